@@ -1,0 +1,195 @@
+//! The camera trait: fill a caller-provided buffer (the loaned shared-memory sample) with an
+//! organised cloud in the base frame.
+
+use crate::geom::{iso_from_row_major, row_major_from_iso};
+use nalgebra::Isometry3;
+use serde::{Deserialize, Serialize};
+use shared_types::{Intrinsics, PointXyz};
+use std::path::{Path, PathBuf};
+
+/// What a camera reports about one frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameInfo {
+    /// Width, pixels (the point count for an unorganised cloud).
+    pub width: u32,
+    /// Height, pixels (1 for an unorganised cloud).
+    pub height: u32,
+    /// Pinhole intrinsics (zero for an unorganised cloud without a camera file).
+    pub intrinsics: Intrinsics,
+    /// Camera pose in the base frame.
+    pub base_from_camera: Isometry3<f64>,
+    /// CLOCK_MONOTONIC time of exposure, ns.
+    pub capture_ns: u64,
+    /// Points with finite coordinates.
+    pub valid_points: u32,
+    /// One of `shared_types::cloud_source`.
+    pub source: u32,
+}
+
+/// Errors capturing a frame.
+#[derive(Debug, thiserror::Error)]
+pub enum CameraCaptureError {
+    /// The buffer does not hold exactly one frame.
+    #[error("capture buffer holds {got} points but the frame has {width} × {height} = {need}")]
+    BufferSize {
+        /// Points the buffer holds.
+        got: usize,
+        /// Points the frame needs.
+        need: usize,
+        /// Frame width.
+        width: u32,
+        /// Frame height.
+        height: u32,
+    },
+    /// A recorded cloud could not be read.
+    #[error(transparent)]
+    Read(#[from] crate::ply::CloudReadError),
+    /// A replay camera has played every file and does not loop.
+    #[error("replay finished: all {files} recorded clouds were played (set loop = true to repeat)")]
+    Exhausted {
+        /// Number of files played.
+        files: usize,
+    },
+    /// The frame would be larger than the cell's cloud service accepts.
+    #[error("frame of {points} points exceeds the cell's maximum of {max}; raise camera.width × camera.height in cell.toml or record smaller clouds")]
+    Oversized {
+        /// Points in the frame.
+        points: usize,
+        /// Maximum.
+        max: usize,
+    },
+    /// The frame has no points at all.
+    #[error("the camera produced an empty frame (0 points)")]
+    Empty,
+}
+
+/// A depth camera that delivers organised clouds in the base frame.
+pub trait Camera: Send {
+    /// Width and height of the next frame, so the caller can loan a buffer of that size. May
+    /// load the next recording (replay), hence `&mut`.
+    fn next_frame_dims(&mut self) -> Result<(u32, u32), CameraCaptureError>;
+
+    /// Captures the next frame into `out`, which must hold exactly `width × height` points of
+    /// the dimensions just reported. Pixels with no return are written as [`PointXyz::NAN`].
+    fn capture(&mut self, out: &mut [PointXyz]) -> Result<FrameInfo, CameraCaptureError>;
+
+    /// The largest frame this camera will deliver, points.
+    fn max_points(&self) -> usize;
+}
+
+/// The `[camera]` table of `truth.toml` and of camera files: what a consumer needs to interpret
+/// an organised cloud.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct CameraInfo {
+    /// Camera pose: maps camera coordinates into the base frame, 4 × 4 row-major, metres.
+    pub base_from_camera: [f64; 16],
+    /// Image width, pixels.
+    pub width: u32,
+    /// Image height, pixels.
+    pub height: u32,
+    /// Focal length x, pixels.
+    pub fx: f64,
+    /// Focal length y, pixels.
+    pub fy: f64,
+    /// Principal point x, pixels.
+    pub cx: f64,
+    /// Principal point y, pixels.
+    pub cy: f64,
+}
+
+/// Errors reading a camera file.
+#[derive(Debug, thiserror::Error)]
+pub enum CameraInfoReadError {
+    /// The file could not be read.
+    #[error("cannot read camera file {path}: {source}")]
+    Io {
+        /// File.
+        path: PathBuf,
+        /// Cause.
+        source: std::io::Error,
+    },
+    /// The file is not a valid camera file.
+    #[error("invalid camera file {path}: {message}")]
+    Invalid {
+        /// File.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+#[derive(Deserialize)]
+struct CameraFile {
+    camera: CameraInfo,
+}
+
+impl CameraInfo {
+    /// Builds it from a frame's info.
+    pub fn from_frame(f: &FrameInfo) -> CameraInfo {
+        CameraInfo {
+            base_from_camera: row_major_from_iso(&f.base_from_camera),
+            width: f.width,
+            height: f.height,
+            fx: f.intrinsics.fx,
+            fy: f.intrinsics.fy,
+            cx: f.intrinsics.cx,
+            cy: f.intrinsics.cy,
+        }
+    }
+
+    /// The camera pose as an isometry (validated).
+    pub fn pose(&self) -> Result<Isometry3<f64>, String> {
+        iso_from_row_major(&self.base_from_camera, 1e-6)
+            .map_err(|e| format!("camera.base-from-camera: {e}"))
+    }
+
+    /// The intrinsics.
+    pub fn intrinsics(&self) -> Intrinsics {
+        Intrinsics {
+            fx: self.fx,
+            fy: self.fy,
+            cx: self.cx,
+            cy: self.cy,
+        }
+    }
+
+    /// Reads the `[camera]` table of a TOML file (a camera file or a `truth.toml`; other tables
+    /// are ignored).
+    pub fn read(path: &Path) -> Result<CameraInfo, CameraInfoReadError> {
+        let text = std::fs::read_to_string(path).map_err(|source| CameraInfoReadError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let table: toml::Table = toml::from_str(&text).map_err(|e| CameraInfoReadError::Invalid {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        let cam = table.get("camera").cloned().ok_or_else(|| CameraInfoReadError::Invalid {
+            path: path.to_path_buf(),
+            message: "no [camera] table".into(),
+        })?;
+        let file: CameraFile = toml::Value::Table(toml::Table::from_iter([("camera".to_string(), cam)]))
+            .try_into()
+            .map_err(|e: toml::de::Error| CameraInfoReadError::Invalid {
+                path: path.to_path_buf(),
+                message: e.to_string(),
+            })?;
+        let c = file.camera;
+        let bad = |message: String| CameraInfoReadError::Invalid {
+            path: path.to_path_buf(),
+            message,
+        };
+        c.pose().map_err(bad)?;
+        if !(c.fx > 0.0 && c.fy > 0.0 && c.cx.is_finite() && c.cy.is_finite()) {
+            return Err(bad(format!(
+                "camera.fx/fy must be positive and cx/cy finite (got fx {} fy {} cx {} cy {})",
+                c.fx, c.fy, c.cx, c.cy
+            )));
+        }
+        if c.width == 0 || c.height == 0 {
+            return Err(bad("camera.width and camera.height must be positive".into()));
+        }
+        Ok(c)
+    }
+}
