@@ -1,1 +1,324 @@
-fn main() {}
+//! `pickcell`: the cell daemon, its control CLI, and the entry point of every stage process
+//! (`pickcell stage ingest …` is spawned by the daemon as a separate OS process).
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand};
+use core::time::Duration;
+use hw::camera::CameraInfo;
+use hw::geom::row_major_from_iso;
+use hw::part::PartModel;
+use hw::scene::{Layout, SimScene};
+use hw::sim_camera::SimCamera;
+use hw::Camera;
+use runtime::config::{CameraSection, CellConfig};
+use runtime::Cell;
+use shared_types::PointXyz;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// pickcell: a cell controller for robotic bin-picking from mixed bins (Kaipa et al. 2016).
+///
+/// The daemon (`pickcell run`) starts each stage as its own process; stages exchange point clouds
+/// through iceoryx2 shared memory. Without --config, ./config/cell.toml is used if present, else
+/// the default compiled into the binary (simulated camera and arm).
+#[derive(Parser)]
+#[command(name = "pickcell", version, propagate_version = true)]
+struct Cli {
+    /// Log as JSON lines instead of human-readable text (stderr).
+    #[arg(long, global = true)]
+    json_logs: bool,
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Run the cell daemon: start the stage processes, drive cycles, stop cleanly on SIGTERM/SIGINT.
+    Run(RunArgs),
+    /// Simulated scenes: export a frame and its ground truth.
+    Scene {
+        #[command(subcommand)]
+        command: SceneCmd,
+    },
+    /// Run one stage process (the daemon starts these; useful for debugging a stage alone).
+    Stage {
+        #[command(subcommand)]
+        stage: StageCmd,
+    },
+    /// List the part types of the parts folder.
+    Parts(ConfigArgs),
+}
+
+#[derive(Args, Clone)]
+struct ConfigArgs {
+    /// Cell configuration file (default: ./config/cell.toml, else the embedded default).
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct RunArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// Cell name (prefix of its services and shared memory); overrides cell.name.
+    #[arg(long, value_name = "NAME")]
+    cell: Option<String>,
+    /// Stream mode: the camera free-runs at HZ and every frame is processed (overrides ingest.stream-hz).
+    #[arg(long, value_name = "HZ")]
+    stream: Option<f64>,
+    /// Stop after N frames (default: run until SIGTERM/SIGINT).
+    #[arg(long, value_name = "N")]
+    frames: Option<u64>,
+}
+
+#[derive(Subcommand)]
+enum SceneCmd {
+    /// Render one simulated frame: DIR/cloud.ply (organised, base frame), DIR/truth.toml (camera and
+    /// true part poses) and DIR/parts/ (the meshes and settings used).
+    Export(ExportArgs),
+}
+
+#[derive(Args)]
+struct ExportArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// Seed of the bin.
+    #[arg(long)]
+    seed: u64,
+    /// Output folder (created).
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Part types, comma separated (default: the [scene] parts of the config).
+    #[arg(long, value_delimiter = ',', value_name = "A,B,…")]
+    parts: Option<Vec<String>>,
+    /// Instances of each part type (default: 2 with --parts, else the config's counts).
+    #[arg(long, value_name = "N")]
+    count: Option<u32>,
+    /// "piled" or "separated" (default: the config's).
+    #[arg(long)]
+    layout: Option<String>,
+}
+
+#[derive(Subcommand)]
+enum StageCmd {
+    /// Camera ingest: frames from the configured camera into the cloud service.
+    Ingest(IngestArgs),
+}
+
+#[derive(Args)]
+struct IngestArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// Cell name (default: cell.name of the config).
+    #[arg(long, value_name = "NAME")]
+    cell: Option<String>,
+    /// Free-run at HZ (0 = order mode, one frame per capture trigger).
+    #[arg(long, value_name = "HZ")]
+    stream: Option<f64>,
+    /// First cycle id in stream mode.
+    #[arg(long, default_value_t = 1)]
+    first_cycle_id: u64,
+    /// Stop after N frames.
+    #[arg(long)]
+    frames: Option<u64>,
+}
+
+fn load_config(a: &ConfigArgs) -> Result<CellConfig> {
+    Ok(match &a.config {
+        Some(p) => CellConfig::load(p)?,
+        None => CellConfig::default_location()?,
+    })
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    runtime::init_tracing(cli.json_logs);
+    let r = match cli.command {
+        Cmd::Run(a) => run(a, cli.json_logs),
+        Cmd::Scene { command: SceneCmd::Export(a) } => export(a),
+        Cmd::Stage { stage: StageCmd::Ingest(a) } => stage_ingest(a),
+        Cmd::Parts(a) => parts(a),
+    };
+    match r {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn check_hz(hz: f64) -> Result<f64> {
+    if !(0.0..=1000.0).contains(&hz) {
+        bail!("--stream {hz}: the rate must be between 0 (order mode) and 1000 Hz");
+    }
+    Ok(hz)
+}
+
+fn run(a: RunArgs, json_logs: bool) -> Result<()> {
+    let cfg = load_config(&a.config)?;
+    let cell_name = a.cell.clone().unwrap_or_else(|| cfg.cell.name.clone());
+    let hz = check_hz(a.stream.unwrap_or(cfg.ingest.stream_hz))?;
+    let cell = Cell::new(&cell_name)?;
+    // A crashed earlier run of this cell may have left dead nodes behind.
+    let cleaned = cell.cleanup_dead_nodes();
+    if cleaned > 0 {
+        tracing::warn!(cleaned, "removed shared memory of dead nodes from an earlier run");
+    }
+    let mut child_args = vec!["--cell".to_string(), cell_name.clone()];
+    if cfg.path.is_file() {
+        let abs = std::fs::canonicalize(&cfg.path).with_context(|| format!("resolving {}", cfg.path.display()))?;
+        child_args.extend(["--config".to_string(), abs.display().to_string()]);
+    }
+    if json_logs {
+        child_args.push("--json-logs".into());
+    }
+    let exe = std::env::current_exe().context("locating the pickcell executable")?;
+    let ingest = match &cfg.stages.ingest {
+        Some(c) if !c.command.is_empty() => supervisor::StageSpec {
+            name: "ingest".into(),
+            kind: shared_types::stage::INGEST,
+            program: PathBuf::from(&c.command[0]),
+            args: c.command[1..].iter().cloned().chain(child_args.iter().cloned()).chain(["--stream".into(), hz.to_string()]).collect(),
+        },
+        _ => supervisor::StageSpec {
+            name: "ingest".into(),
+            kind: shared_types::stage::INGEST,
+            program: exe.clone(),
+            args: ["stage", "ingest"].iter().map(|s| s.to_string()).chain(child_args.iter().cloned()).chain(["--stream".into(), hz.to_string()]).collect(),
+        },
+    };
+    let liveness = supervisor::Liveness {
+        heartbeat_timeout: Duration::from_secs_f64(cfg.cell.heartbeat_timeout_ms * 1e-3),
+        max_restarts: cfg.cell.max_restarts,
+        shutdown_grace: Duration::from_secs_f64(cfg.cell.shutdown_grace_ms * 1e-3),
+    };
+    let stages = supervisor::Stages::start(vec![ingest], liveness)?;
+    let opts = supervisor::RunOptions {
+        stream: hz > 0.0,
+        frames: a.frames,
+        cycle_deadline: Duration::from_secs_f64(cfg.cell.cycle_deadline_ms * 1e-3),
+        first_cycle_id: 1,
+    };
+    let result = supervisor::run_cell(&cell, stages, &opts);
+    cell.remove_leftovers();
+    let s = result?;
+    let ms = |ns: u64| ns as f64 / 1e6;
+    println!("pickcell run: cell '{}' ({} mode)", cell_name, if hz > 0.0 { "stream" } else { "order" });
+    println!("  frames                 {}", s.frames);
+    println!("  deadline misses        {}", s.deadline_misses);
+    println!("  stage restarts         {}", s.restarts);
+    println!(
+        "  capture → supervisor   p50 {:.2} ms   p99 {:.2} ms   max {:.2} ms",
+        ms(supervisor::quantile(&s.capture_to_receipt_ns, 0.5)),
+        ms(supervisor::quantile(&s.capture_to_receipt_ns, 0.99)),
+        ms(s.capture_to_receipt_ns.iter().copied().max().unwrap_or(0)),
+    );
+    if s.interrupted {
+        println!("  stopped by signal");
+    }
+    Ok(())
+}
+
+fn stage_ingest(a: IngestArgs) -> Result<()> {
+    let cfg = load_config(&a.config)?;
+    let cell = Cell::new(a.cell.as_deref().unwrap_or(&cfg.cell.name))?;
+    let hz = check_hz(a.stream.unwrap_or(cfg.ingest.stream_hz))?;
+    let opts = ingest::IngestOptions {
+        mode: if hz > 0.0 { ingest::Mode::Stream(hz) } else { ingest::Mode::Order },
+        first_cycle_id: a.first_cycle_id,
+        frames: a.frames,
+    };
+    ingest::run(&cfg, &cell, &opts)?;
+    Ok(())
+}
+
+fn parts(a: ConfigArgs) -> Result<()> {
+    let cfg = load_config(&a)?;
+    for name in cfg.all_part_names()? {
+        let p = PartModel::load(&cfg.parts_dir(), &name)?;
+        println!(
+            "{name:20} {:3} triangles  {:8.1} cm³  {}",
+            p.mesh.triangles.len(),
+            p.mesh.volume() * 1e6,
+            p.settings.description
+        );
+    }
+    Ok(())
+}
+
+fn export(a: ExportArgs) -> Result<()> {
+    let cfg = load_config(&a.config)?;
+    let CameraSection::Sim(cam_cfg) = &cfg.camera else {
+        bail!("scene export needs the simulated camera: set [camera] kind = \"sim\" in {}", cfg.path.display());
+    };
+    let (names, counts): (Vec<String>, Vec<u32>) = match &a.parts {
+        Some(p) => (p.clone(), vec![a.count.unwrap_or(2); p.len()]),
+        None => cfg.scene.parts.iter().map(|p| (p.name.clone(), a.count.unwrap_or(p.count))).unzip(),
+    };
+    if names.is_empty() {
+        bail!("no parts: pass --parts A,B or list [scene] parts in the config");
+    }
+    if counts.iter().any(|&c| c == 0 || c > 200) {
+        bail!("--count must be 1 to 200");
+    }
+    let layout = match a.layout.as_deref() {
+        None => cfg.scene.layout,
+        Some("piled") => Layout::Piled,
+        Some("separated") => Layout::Separated,
+        Some(other) => bail!("--layout {other}: use \"piled\" or \"separated\""),
+    };
+    let models: Vec<Arc<PartModel>> = names
+        .iter()
+        .map(|n| PartModel::load(&cfg.parts_dir(), n).map(Arc::new))
+        .collect::<Result<_, _>>()?;
+    let scene = SimScene::generate(&cfg.bin, models.clone(), &counts, layout, a.seed)?;
+    let mut camera = SimCamera::new(cam_cfg.clone(), scene.clone());
+    let (w, h) = camera.next_frame_dims()?;
+    let mut cloud = vec![PointXyz::NAN; w as usize * h as usize];
+    let info = camera.capture(&mut cloud)?;
+    std::fs::create_dir_all(a.out.join("parts")).with_context(|| format!("creating {}", a.out.display()))?;
+    hw::ply::write_cloud(&a.out.join("cloud.ply"), &cloud, w, h).context("writing cloud.ply")?;
+    write_truth(&a.out.join("truth.toml"), &CameraInfo::from_frame(&info), &scene, a.seed, layout)?;
+    for m in &models {
+        let settings = cfg.parts_dir().join(format!("{}.toml", m.name));
+        copy_into(&settings, &a.out.join("parts"))?;
+        copy_into(&m.mesh_path, &a.out.join("parts"))?;
+    }
+    println!(
+        "exported {} parts, {} × {} frame ({} valid points) to {}",
+        scene.parts.len(),
+        w,
+        h,
+        info.valid_points,
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn copy_into(file: &Path, dir: &Path) -> Result<()> {
+    let name = file.file_name().context("file without a name")?;
+    std::fs::copy(file, dir.join(name)).with_context(|| format!("copying {}", file.display()))?;
+    Ok(())
+}
+
+fn write_truth(path: &Path, cam: &CameraInfo, scene: &SimScene, seed: u64, layout: Layout) -> Result<()> {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let mat = |m: &[f64; 16]| m.iter().map(|v| format!("{v:.9}")).collect::<Vec<_>>().join(", ");
+    writeln!(s, "# pickcell scene export: ground truth of cloud.ply. Format: docs/scene-export.md")?;
+    writeln!(s, "format-version = 1")?;
+    writeln!(s, "seed = {seed}")?;
+    writeln!(s, "layout = \"{}\"", if layout == Layout::Piled { "piled" } else { "separated" })?;
+    writeln!(s, "\n[camera]")?;
+    writeln!(s, "base-from-camera = [{}]", mat(&cam.base_from_camera))?;
+    writeln!(s, "width = {}\nheight = {}", cam.width, cam.height)?;
+    writeln!(s, "fx = {:?}\nfy = {:?}\ncx = {:?}\ncy = {:?}", cam.fx, cam.fy, cam.cx, cam.cy)?;
+    for p in &scene.parts {
+        writeln!(s, "\n[[part]]")?;
+        writeln!(s, "name = \"{}\"", scene.models[p.model].name)?;
+        writeln!(s, "base-from-part = [{}]", mat(&row_major_from_iso(&p.base_from_part)))?;
+    }
+    std::fs::write(path, s).with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}

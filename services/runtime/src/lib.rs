@@ -1,1 +1,347 @@
-//! placeholder
+//! What every pickcell process repeats, kept small: the cell (its iceoryx2 configuration with a
+//! per-cell prefix), node creation, services opened from the catalogue, heartbeats,
+//! CLOCK_MONOTONIC stamps, shutdown on SIGTERM/SIGINT, config loading and tracing setup.
+//!
+//! Shutdown: iceoryx2 nodes are created with `SignalHandlingMode::HandleTerminationRequests`, so
+//! SIGTERM and SIGINT set a flag that [`Cell::keep_running`] (through `Node::wait`) reports; a
+//! stage's loop ends, its ports and node drop, and its shared memory is released.
+
+pub mod config;
+
+use core::fmt::Debug;
+use core::time::Duration;
+use iceoryx2::node::NodeWaitFailure;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+use shared_types::catalogue::{self, ServiceSpec};
+use shared_types::{CloudHeader, Heartbeat, Name32, PointXyz};
+use std::path::Path;
+
+pub use config::{CellConfig, ConfigLoadError};
+pub use hw::clock::monotonic_ns;
+
+/// The iceoryx2 service type every process of a cell uses.
+pub type Ipc = ipc::Service;
+/// A publish-subscribe service of the cell.
+pub type PubSub<T> = PortFactory<Ipc, T, ()>;
+/// The cloud service.
+pub type CloudService = PortFactory<Ipc, [PointXyz], CloudHeader>;
+
+/// Errors opening a cell's node or services.
+#[derive(Debug, thiserror::Error)]
+pub enum CellOpenError {
+    /// The iceoryx2 config file could not be read.
+    #[error("cannot read iceoryx2 config {path}: {message}")]
+    Config {
+        /// File.
+        path: String,
+        /// Cause.
+        message: String,
+    },
+    /// A name is not valid for iceoryx2.
+    #[error("invalid name '{name}': {message}")]
+    Name {
+        /// The name.
+        name: String,
+        /// Cause.
+        message: String,
+    },
+    /// The node could not be created.
+    #[error("cannot create iceoryx2 node '{node}': {message}")]
+    Node {
+        /// Node name.
+        node: String,
+        /// Cause.
+        message: String,
+    },
+    /// A service could not be opened or created (often: another cell with the same name and
+    /// different sizing is running, or a different payload type).
+    #[error("cannot open service '{service}': {message}")]
+    Service {
+        /// Full service name.
+        service: String,
+        /// Cause.
+        message: String,
+    },
+    /// A port (publisher/subscriber) could not be created.
+    #[error("cannot create a port on '{service}': {message}; the service may have no free slot")]
+    Port {
+        /// Full service name.
+        service: String,
+        /// Cause.
+        message: String,
+    },
+}
+
+/// A cell: its name and the iceoryx2 configuration its processes share.
+#[derive(Debug, Clone)]
+pub struct Cell {
+    name: String,
+    iox: iceoryx2::config::Config,
+}
+
+/// The shared-memory file prefix of cell `name`.
+pub fn cell_prefix(name: &str) -> String {
+    format!("iox2_pc_{name}_")
+}
+
+impl Cell {
+    /// The cell `name`, with `config/iceoryx2.toml` from the working directory if present.
+    pub fn new(name: &str) -> Result<Cell, CellOpenError> {
+        let file = Path::new("config/iceoryx2.toml");
+        let mut iox = if file.exists() {
+            let path = FilePath::new(file.to_string_lossy().as_bytes()).map_err(|e| CellOpenError::Config {
+                path: file.display().to_string(),
+                message: format!("{e:?}"),
+            })?;
+            iceoryx2::config::Config::from_file(&path).map_err(|e| CellOpenError::Config {
+                path: file.display().to_string(),
+                message: format!("{e:?}"),
+            })?
+        } else {
+            iceoryx2::config::Config::default()
+        };
+        let prefix = cell_prefix(name);
+        iox.global.prefix = FileName::new(prefix.as_bytes()).map_err(|e| CellOpenError::Name {
+            name: prefix.clone(),
+            message: format!("{e:?}"),
+        })?;
+        Ok(Cell {
+            name: name.to_string(),
+            iox,
+        })
+    }
+
+    /// Cell name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// The iceoryx2 configuration (with the cell's prefix).
+    pub fn iox_config(&self) -> &iceoryx2::config::Config {
+        &self.iox
+    }
+
+    /// Creates this process's node, named `node`. Creating a node also removes the stale
+    /// resources of dead nodes of this cell (iceoryx2's cleanup-on-creation), so a crashed run
+    /// does not break the next.
+    pub fn node(&self, node: &str) -> Result<Node<Ipc>, CellOpenError> {
+        let name = NodeName::new(node).map_err(|e| CellOpenError::Name {
+            name: node.to_string(),
+            message: format!("{e:?}"),
+        })?;
+        NodeBuilder::new()
+            .name(&name)
+            .config(&self.iox)
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<Ipc>()
+            .map_err(|e| CellOpenError::Node {
+                node: node.to_string(),
+                message: format!("{e:?}"),
+            })
+    }
+
+    /// Full name of a catalogue service in this cell.
+    pub fn service_name(&self, spec: &ServiceSpec) -> String {
+        catalogue::service_name(&self.name, spec)
+    }
+
+    fn iox_service_name(&self, spec: &ServiceSpec) -> Result<ServiceName, CellOpenError> {
+        let n = self.service_name(spec);
+        ServiceName::new(&n).map_err(|e| CellOpenError::Name {
+            name: n,
+            message: format!("{e:?}"),
+        })
+    }
+
+    /// Opens (or creates) a fixed-size publish-subscribe service of the catalogue.
+    pub fn pubsub<T: Debug + ZeroCopySend>(&self, node: &Node<Ipc>, spec: &ServiceSpec) -> Result<PubSub<T>, CellOpenError> {
+        node.service_builder(&self.iox_service_name(spec)?)
+            .publish_subscribe::<T>()
+            .max_publishers(spec.max_publishers)
+            .max_subscribers(spec.max_subscribers)
+            .subscriber_max_buffer_size(spec.subscriber_buffer)
+            .subscriber_max_borrowed_samples(spec.subscriber_borrowed)
+            .history_size(spec.history)
+            .max_nodes(spec.max_nodes)
+            .open_or_create()
+            .map_err(|e| CellOpenError::Service {
+                service: self.service_name(spec),
+                message: format!("{e:?}"),
+            })
+    }
+
+    /// Opens (or creates) the cloud service.
+    pub fn cloud(&self, node: &Node<Ipc>) -> Result<CloudService, CellOpenError> {
+        let spec = &catalogue::CLOUD;
+        node.service_builder(&self.iox_service_name(spec)?)
+            .publish_subscribe::<[PointXyz]>()
+            .user_header::<CloudHeader>()
+            .max_publishers(spec.max_publishers)
+            .max_subscribers(spec.max_subscribers)
+            .subscriber_max_buffer_size(spec.subscriber_buffer)
+            .subscriber_max_borrowed_samples(spec.subscriber_borrowed)
+            .history_size(spec.history)
+            .max_nodes(spec.max_nodes)
+            .open_or_create()
+            .map_err(|e| CellOpenError::Service {
+                service: self.service_name(spec),
+                message: format!("{e:?}"),
+            })
+    }
+
+    /// Removes the shared-memory resources of this cell's dead nodes; returns how many were
+    /// cleaned.
+    pub fn cleanup_dead_nodes(&self) -> u64 {
+        let mut n = 0;
+        let _ = Node::<Ipc>::list(&self.iox, |state| {
+            if let NodeState::Dead(view) = state {
+                if view.try_remove_stale_resources().is_ok() {
+                    n += 1;
+                }
+            }
+            CallbackProgression::Continue
+        });
+        n
+    }
+
+    /// Removes what iceoryx2 keeps per prefix after the last node is gone (its 16-byte node
+    /// counter in `/dev/shm`), so a stopped cell leaves nothing behind. Does nothing while any node
+    /// of the cell is listed. Returns the files removed.
+    pub fn remove_leftovers(&self) -> usize {
+        if self.node_count() > 0 {
+            return 0;
+        }
+        let prefix = cell_prefix(&self.name);
+        let Ok(rd) = std::fs::read_dir("/dev/shm") else {
+            return 0;
+        };
+        rd.filter_map(|e| e.ok())
+            .filter(|e| {
+                let f = e.file_name();
+                let f = f.to_string_lossy();
+                f.starts_with(&prefix) && f.ends_with(".global_mgmt")
+            })
+            .filter(|e| std::fs::remove_file(e.path()).is_ok())
+            .count()
+    }
+
+    /// Files of this cell in `/dev/shm` (for checks and tests).
+    pub fn shm_files(&self) -> Vec<String> {
+        let prefix = cell_prefix(&self.name);
+        std::fs::read_dir("/dev/shm")
+            .map(|rd| {
+                rd.filter_map(|e| e.ok())
+                    .map(|e| e.file_name().to_string_lossy().into_owned())
+                    .filter(|f| f.starts_with(&prefix))
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+
+    /// Number of nodes of this cell that iceoryx2 still lists (alive or not).
+    pub fn node_count(&self) -> usize {
+        let mut n = 0;
+        let _ = Node::<Ipc>::list(&self.iox, |_| {
+            n += 1;
+            CallbackProgression::Continue
+        });
+        n
+    }
+}
+
+/// Sleeps up to `dt` and says whether the process should go on: false after SIGTERM or SIGINT.
+pub fn keep_running(node: &Node<Ipc>, dt: Duration) -> bool {
+    !matches!(
+        node.wait(dt),
+        Err(NodeWaitFailure::TerminationRequest | NodeWaitFailure::Interrupt)
+    )
+}
+
+/// Publishes this process's heartbeat every `period`.
+pub struct Heartbeater {
+    publisher: iceoryx2::port::publisher::Publisher<Ipc, Heartbeat, ()>,
+    period_ns: u64,
+    next_ns: u64,
+    beat: Heartbeat,
+}
+
+impl Heartbeater {
+    /// A heartbeat publisher for stage kind `stage` named `name`.
+    pub fn new(cell: &Cell, node: &Node<Ipc>, stage: u32, name: &str, period: Duration) -> Result<Heartbeater, CellOpenError> {
+        let svc = cell.pubsub::<Heartbeat>(node, &catalogue::HEARTBEAT)?;
+        let publisher = svc.publisher_builder().create().map_err(|e| CellOpenError::Port {
+            service: cell.service_name(&catalogue::HEARTBEAT),
+            message: format!("{e:?}"),
+        })?;
+        Ok(Heartbeater {
+            publisher,
+            period_ns: period.as_nanos() as u64,
+            next_ns: 0,
+            beat: Heartbeat {
+                stage,
+                pid: std::process::id(),
+                name: Name32::new(name),
+                ..Default::default()
+            },
+        })
+    }
+
+    /// Sends a heartbeat if one is due. A failed send is logged: the supervisor will notice the
+    /// silence, which is the right consequence.
+    pub fn tick(&mut self, last_cycle_id: u64) {
+        let now = monotonic_ns();
+        if now < self.next_ns {
+            return;
+        }
+        self.next_ns = now + self.period_ns;
+        self.beat.t_ns = now;
+        self.beat.last_cycle_id = last_cycle_id;
+        if let Err(e) = self.publisher.send_copy(self.beat) {
+            tracing::warn!(error = ?e, "heartbeat not sent");
+        }
+        self.beat.seq += 1;
+    }
+}
+
+/// Sets up tracing: human-readable to stderr by default, JSON lines with `json`. The filter is
+/// `info` unless `RUST_LOG` says otherwise (a developer convenience, not configuration).
+pub fn init_tracing(json: bool) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    let _ = if json { builder.json().try_init() } else { builder.try_init() };
+    // iceoryx2 logs to stdout with its own logger; keep it to warnings so our stdout stays ours.
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Warn);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cells_are_isolated_and_clean_up() {
+        let name = format!("rt{}", std::process::id());
+        let a = Cell::new(&name).unwrap();
+        {
+            let node = a.node("t").unwrap();
+            let svc = a.pubsub::<Heartbeat>(&node, &catalogue::HEARTBEAT).unwrap();
+            let p = svc.publisher_builder().create().unwrap();
+            let s = svc.subscriber_builder().create().unwrap();
+            p.send_copy(Heartbeat { seq: 5, ..Default::default() }).unwrap();
+            assert_eq!(s.receive().unwrap().unwrap().seq, 5);
+            // Another cell does not see this one's service.
+            let b = Cell::new(&format!("{name}b")).unwrap();
+            let nb = b.node("t").unwrap();
+            let sb = b.pubsub::<Heartbeat>(&nb, &catalogue::HEARTBEAT).unwrap();
+            let sub_b = sb.subscriber_builder().create().unwrap();
+            p.send_copy(Heartbeat { seq: 6, ..Default::default() }).unwrap();
+            assert!(sub_b.receive().unwrap().is_none());
+        }
+        assert_eq!(a.node_count(), 0);
+        a.remove_leftovers();
+        Cell::new(&format!("{name}b")).unwrap().remove_leftovers();
+        let left = a.shm_files();
+        assert!(left.is_empty(), "left in /dev/shm: {left:?}");
+    }
+}

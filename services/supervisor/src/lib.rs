@@ -1,1 +1,404 @@
-//! placeholder
+//! The supervisor: owns the cell's stage processes and drives its cycles.
+//!
+//! - [`Stages`] starts each stage as its own OS process, reaps it when it exits (an unreaped
+//!   child keeps its iceoryx2 resources alive), restarts a stage that dies or stops sending
+//!   heartbeats (hangs), up to a limit, and on shutdown forwards SIGTERM, waits a grace period,
+//!   then SIGKILLs whatever is left and removes the dead nodes' shared memory.
+//! - [`run_cell`] is the daemon's loop: in order mode it triggers one capture per cycle and waits
+//!   for the frame within the cycle deadline; in stream mode it observes the free-running frames.
+//!   Later stages (matcher, gate, planner, arm) plug into the same loop.
+
+use core::time::Duration;
+use runtime::{Cell, CellOpenError, keep_running, monotonic_ns};
+use shared_types::{CaptureTrigger, CycleReport, Heartbeat, catalogue, decision, stage};
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::process::{Child, Command, ExitStatus};
+
+/// Errors of the supervisor.
+#[derive(Debug, thiserror::Error)]
+pub enum SupervisorRunError {
+    /// A stage process could not be started.
+    #[error("cannot start stage '{stage}' ({program}): {source}")]
+    Spawn {
+        /// Stage name.
+        stage: String,
+        /// Program.
+        program: String,
+        /// Cause.
+        source: std::io::Error,
+    },
+    /// A stage kept failing.
+    #[error("stage '{stage}' failed {restarts} times (last: {last}); the cell stopped. See the stage's log above")]
+    GaveUp {
+        /// Stage name.
+        stage: String,
+        /// Restarts done.
+        restarts: u32,
+        /// Last failure.
+        last: String,
+    },
+    /// Shared memory could not be set up.
+    #[error(transparent)]
+    Cell(#[from] CellOpenError),
+    /// A port could not be used.
+    #[error("shared memory: {0}")]
+    Port(String),
+}
+
+/// How to start one stage process.
+#[derive(Debug, Clone)]
+pub struct StageSpec {
+    /// Name in logs (e.g. "ingest").
+    pub name: String,
+    /// Stage kind (`shared_types::stage`).
+    pub kind: u32,
+    /// Program.
+    pub program: PathBuf,
+    /// Arguments.
+    pub args: Vec<String>,
+}
+
+struct Running {
+    spec: StageSpec,
+    child: Option<Child>,
+    started_ns: u64,
+    last_heartbeat_ns: u64,
+    restarts: u32,
+}
+
+/// Something that happened to a stage.
+#[derive(Debug, Clone, PartialEq)]
+pub enum StageEvent {
+    /// The stage exited on its own; it was restarted.
+    Restarted {
+        /// Stage.
+        stage: String,
+        /// Why.
+        cause: String,
+    },
+}
+
+/// Liveness thresholds.
+#[derive(Debug, Clone, Copy)]
+pub struct Liveness {
+    /// A stage with no heartbeat for this long is hung.
+    pub heartbeat_timeout: Duration,
+    /// Restarts allowed per stage.
+    pub max_restarts: u32,
+    /// SIGTERM → SIGKILL grace on shutdown.
+    pub shutdown_grace: Duration,
+}
+
+/// The stage processes of a cell.
+pub struct Stages {
+    running: Vec<Running>,
+    liveness: Liveness,
+}
+
+fn spawn(spec: &StageSpec) -> Result<Child, SupervisorRunError> {
+    let mut cmd = Command::new(&spec.program);
+    cmd.args(&spec.args);
+    // If the supervisor itself dies (even by SIGKILL), the kernel sends the stage SIGTERM, so no
+    // orphan keeps the cell's shared memory alive.
+    // SAFETY: prctl and getppid are async-signal-safe; the closure touches no shared state.
+    unsafe {
+        use std::os::unix::process::CommandExt;
+        let parent = libc::getpid();
+        cmd.pre_exec(move || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // The parent may have died between fork and prctl.
+            if libc::getppid() != parent {
+                libc::_exit(1);
+            }
+            Ok(())
+        });
+    }
+    cmd.spawn().map_err(|source| SupervisorRunError::Spawn {
+        stage: spec.name.clone(),
+        program: spec.program.display().to_string(),
+        source,
+    })
+}
+
+fn describe(status: ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    match (status.code(), status.signal()) {
+        (Some(c), _) => format!("exit code {c}"),
+        (_, Some(s)) => format!("killed by signal {s}"),
+        _ => "unknown exit".into(),
+    }
+}
+
+fn signal(child: &Child, sig: i32) {
+    // SAFETY: kill(2) on a pid we own and have not reaped yet, so it cannot name another process.
+    unsafe {
+        libc::kill(child.id() as i32, sig);
+    }
+}
+
+impl Stages {
+    /// Starts every stage.
+    pub fn start(specs: Vec<StageSpec>, liveness: Liveness) -> Result<Stages, SupervisorRunError> {
+        let mut running = Vec::new();
+        let now = monotonic_ns();
+        for spec in specs {
+            let child = spawn(&spec)?;
+            tracing::info!(stage = %spec.name, pid = child.id(), "stage started");
+            running.push(Running {
+                spec,
+                child: Some(child),
+                started_ns: now,
+                last_heartbeat_ns: now,
+                restarts: 0,
+            });
+        }
+        Ok(Stages { running, liveness })
+    }
+
+    /// OS process ids of the running stages.
+    pub fn pids(&self) -> Vec<u32> {
+        self.running.iter().filter_map(|r| r.child.as_ref().map(|c| c.id())).collect()
+    }
+
+    /// Records a heartbeat.
+    pub fn heartbeat(&mut self, hb: &Heartbeat) {
+        if let Some(r) = self.running.iter_mut().find(|r| r.child.as_ref().is_some_and(|c| c.id() == hb.pid)) {
+            r.last_heartbeat_ns = r.last_heartbeat_ns.max(hb.t_ns);
+        }
+    }
+
+    /// Reaps exited stages and kills hung ones, restarting both; `cell` cleans the dead nodes'
+    /// shared memory before a restart.
+    pub fn poll(&mut self, cell: &Cell) -> Result<Vec<StageEvent>, SupervisorRunError> {
+        let mut events = Vec::new();
+        let now = monotonic_ns();
+        let timeout_ns = self.liveness.heartbeat_timeout.as_nanos() as u64;
+        for r in &mut self.running {
+            let Some(child) = r.child.as_mut() else { continue };
+            let cause = match child.try_wait() {
+                Ok(Some(status)) => Some(describe(status)),
+                Ok(None) if now.saturating_sub(r.last_heartbeat_ns.max(r.started_ns)) > timeout_ns => {
+                    tracing::warn!(stage = %r.spec.name, pid = child.id(), timeout_ms = timeout_ns / 1_000_000, "stage hung (no heartbeat); killing it");
+                    let _ = child.kill();
+                    let _ = child.wait();
+                    Some(format!("no heartbeat for {} ms", timeout_ns / 1_000_000))
+                }
+                Ok(None) => None,
+                Err(e) => Some(format!("wait failed: {e}")),
+            };
+            let Some(cause) = cause else { continue };
+            r.child = None;
+            let cleaned = cell.cleanup_dead_nodes();
+            if r.restarts >= self.liveness.max_restarts {
+                return Err(SupervisorRunError::GaveUp {
+                    stage: r.spec.name.clone(),
+                    restarts: r.restarts,
+                    last: cause,
+                });
+            }
+            r.restarts += 1;
+            tracing::warn!(stage = %r.spec.name, %cause, restart = r.restarts, cleaned_nodes = cleaned, "stage died; restarting");
+            let child = spawn(&r.spec)?;
+            r.started_ns = monotonic_ns();
+            r.last_heartbeat_ns = r.started_ns;
+            r.child = Some(child);
+            events.push(StageEvent::Restarted { stage: r.spec.name.clone(), cause });
+        }
+        Ok(events)
+    }
+
+    /// SIGTERM to every stage, wait up to the grace period, SIGKILL the rest, reap all.
+    pub fn shutdown(&mut self) {
+        for r in &self.running {
+            if let Some(c) = &r.child {
+                signal(c, libc::SIGTERM);
+            }
+        }
+        let deadline = monotonic_ns() + self.liveness.shutdown_grace.as_nanos() as u64;
+        loop {
+            let mut alive = false;
+            for r in &mut self.running {
+                if let Some(c) = r.child.as_mut() {
+                    match c.try_wait() {
+                        Ok(Some(status)) => {
+                            tracing::info!(stage = %r.spec.name, status = %describe(status), "stage stopped");
+                            r.child = None;
+                        }
+                        _ => alive = true,
+                    }
+                }
+            }
+            if !alive {
+                return;
+            }
+            if monotonic_ns() > deadline {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        for r in &mut self.running {
+            if let Some(mut c) = r.child.take() {
+                tracing::warn!(stage = %r.spec.name, pid = c.id(), "stage ignored SIGTERM; killing it");
+                let _ = c.kill();
+                let _ = c.wait();
+            }
+        }
+    }
+
+    /// Total restarts so far.
+    pub fn restarts(&self) -> u32 {
+        self.running.iter().map(|r| r.restarts).sum()
+    }
+}
+
+impl Drop for Stages {
+    fn drop(&mut self) {
+        if self.running.iter().any(|r| r.child.is_some()) {
+            self.shutdown();
+        }
+    }
+}
+
+/// Options of [`run_cell`].
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// Stream mode (ingest free-runs); otherwise order mode (supervisor triggers).
+    pub stream: bool,
+    /// Stop after this many frames.
+    pub frames: Option<u64>,
+    /// Capture → release deadline.
+    pub cycle_deadline: Duration,
+    /// First cycle id.
+    pub first_cycle_id: u64,
+}
+
+/// What a run did.
+#[derive(Debug, Clone, Default)]
+pub struct RunSummary {
+    /// Frames seen by the supervisor.
+    pub frames: u64,
+    /// Cycles that missed their deadline.
+    pub deadline_misses: u64,
+    /// Stage restarts.
+    pub restarts: u32,
+    /// Capture → supervisor-receipt latency of each frame, ns.
+    pub capture_to_receipt_ns: Vec<u64>,
+    /// Ended by SIGTERM/SIGINT (rather than by reaching `frames`).
+    pub interrupted: bool,
+}
+
+fn port_err(e: impl core::fmt::Debug) -> SupervisorRunError {
+    SupervisorRunError::Port(format!("{e:?}"))
+}
+
+/// The daemon loop. Stages must already be started; on return they are stopped and the cell's
+/// shared memory is released.
+pub fn run_cell(cell: &Cell, mut stages: Stages, opts: &RunOptions) -> Result<RunSummary, SupervisorRunError> {
+    let result = drive(cell, &mut stages, opts);
+    stages.shutdown();
+    cell.cleanup_dead_nodes();
+    result.map(|mut s| {
+        s.restarts = stages.restarts();
+        s
+    })
+}
+
+fn drive(cell: &Cell, stages: &mut Stages, opts: &RunOptions) -> Result<RunSummary, SupervisorRunError> {
+    let node = cell.node("supervisor")?;
+    let cloud = cell.cloud(&node)?;
+    let cloud_sub = cloud.subscriber_builder().create().map_err(port_err)?;
+    let hb = cell.pubsub::<Heartbeat>(&node, &catalogue::HEARTBEAT)?;
+    let hb_sub = hb.subscriber_builder().create().map_err(port_err)?;
+    let trig = cell.pubsub::<CaptureTrigger>(&node, &catalogue::CAPTURE_TRIGGER)?;
+    let trig_pub = trig.publisher_builder().create().map_err(port_err)?;
+    let reports = cell.pubsub::<CycleReport>(&node, &catalogue::CYCLE_REPORTS)?;
+    let report_pub = reports.publisher_builder().create().map_err(port_err)?;
+
+    let mut summary = RunSummary::default();
+    let mut next_cycle = opts.first_cycle_id;
+    // Order mode: the cycle waiting for its frame, with its trigger time.
+    let mut pending: Option<(u64, u64)> = None;
+    let deadline_ns = opts.cycle_deadline.as_nanos() as u64;
+    // Stage kinds whose heartbeat was seen since the last restart, by pid.
+    let mut alive: HashMap<u32, u32> = HashMap::new();
+    let mode = if opts.stream { "stream" } else { "order" };
+    tracing::info!(cell = cell.name(), mode, "cell running");
+    loop {
+        if opts.frames.is_some_and(|n| summary.frames >= n) {
+            break;
+        }
+        if !keep_running(&node, Duration::from_millis(1)) {
+            summary.interrupted = true;
+            break;
+        }
+        while let Ok(Some(h)) = hb_sub.receive() {
+            alive.insert(h.pid, h.stage);
+            stages.heartbeat(&h);
+        }
+        for ev in stages.poll(cell)? {
+            let StageEvent::Restarted { stage, cause } = ev;
+            tracing::warn!(%stage, %cause, "stage restarted; cycle in flight retried");
+            pending = None;
+            alive.clear();
+        }
+        if !opts.stream && pending.is_none() && alive.values().any(|k| *k == stage::INGEST) {
+            let t = CaptureTrigger { cycle_id: next_cycle, trigger_ns: monotonic_ns() };
+            trig_pub.send_copy(t).map_err(port_err)?;
+            pending = Some((next_cycle, t.trigger_ns));
+            next_cycle += 1;
+        }
+        while let Ok(Some(s)) = cloud_sub.receive() {
+            let h = *s.user_header();
+            drop(s);
+            let now = monotonic_ns();
+            let span = tracing::info_span!("cycle", cycle_id = h.cycle_id);
+            let _g = span.enter();
+            if let Some((id, _)) = pending {
+                if h.cycle_id != id {
+                    tracing::debug!(got = h.cycle_id, want = id, "stale frame ignored");
+                    continue;
+                }
+                pending = None;
+            }
+            summary.frames += 1;
+            summary.capture_to_receipt_ns.push(now.saturating_sub(h.capture_ns));
+            let mut r = CycleReport { cycle_id: h.cycle_id, capture_ns: h.capture_ns, decision: decision::CAPTURED, ..Default::default() };
+            r.stage_end_ns[stage::INGEST as usize] = h.publish_ns;
+            if now.saturating_sub(h.capture_ns) > deadline_ns {
+                r.decision = decision::DEADLINE_MISSED;
+                r.late_stage = stage::INGEST;
+                summary.deadline_misses += 1;
+                tracing::warn!(late_ms = (now - h.capture_ns) / 1_000_000, "cycle missed its deadline");
+            }
+            tracing::info!(valid_points = h.valid_points, width = h.width, height = h.height,
+                capture_to_receipt_us = (now.saturating_sub(h.capture_ns)) / 1000, "frame");
+            if let Err(e) = report_pub.send_copy(r) {
+                tracing::warn!(error = ?e, "cycle report not sent");
+            }
+        }
+        if let Some((id, t0)) = pending {
+            if monotonic_ns().saturating_sub(t0) > deadline_ns {
+                tracing::warn!(cycle_id = id, stage = "ingest", "no frame within the cycle deadline; retrying");
+                summary.deadline_misses += 1;
+                let mut r = CycleReport { cycle_id: id, decision: decision::DEADLINE_MISSED, late_stage: stage::INGEST, ..Default::default() };
+                r.capture_ns = 0;
+                let _ = report_pub.send_copy(r);
+                pending = None;
+            }
+        }
+    }
+    Ok(summary)
+}
+
+/// p-quantile (0..1) of `v` (sorted copy), or 0 for an empty slice.
+pub fn quantile(v: &[u64], p: f64) -> u64 {
+    if v.is_empty() {
+        return 0;
+    }
+    let mut s = v.to_vec();
+    s.sort_unstable();
+    s[((s.len() - 1) as f64 * p).round() as usize]
+}

@@ -1,0 +1,425 @@
+//! `cell.toml`: the cell's configuration, validated on load.
+//!
+//! Every key is kebab-case, documented in `config/cell.toml`, and defaulted; unknown keys and
+//! out-of-range values are errors naming the file, the key and the allowed range.
+
+use hw::arm::SimArmConfig;
+use hw::part::{PartLoadError, PartModel, list_parts};
+use hw::scene::{BinConfig, Layout};
+use hw::sim_camera::SimCameraConfig;
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// The default configuration, compiled into the binary.
+pub const EMBEDDED_CELL_TOML: &str = include_str!("../../../config/cell.toml");
+/// Where the embedded default's relative paths (parts) resolve: the source tree's `config/`.
+pub const EMBEDDED_CONFIG_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config");
+
+/// Errors loading the cell configuration.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigLoadError {
+    /// The file could not be read.
+    #[error("cannot read config {path}: {source}")]
+    Read {
+        /// File.
+        path: PathBuf,
+        /// Cause.
+        source: std::io::Error,
+    },
+    /// Not valid TOML, an unknown key, or a value of the wrong type.
+    #[error("invalid config {path}: {message}")]
+    Parse {
+        /// File.
+        path: PathBuf,
+        /// Parser message (names the key and line).
+        message: String,
+    },
+    /// A value out of its range.
+    #[error("invalid config {path}: {source}")]
+    Range {
+        /// File.
+        path: PathBuf,
+        /// Key, value and allowed range.
+        source: hw::ParamError,
+    },
+    /// A part named in the config cannot be loaded.
+    #[error("config {path}: {source}")]
+    Part {
+        /// File.
+        path: PathBuf,
+        /// Cause.
+        source: PartLoadError,
+    },
+}
+
+/// `[cell]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct CellSection {
+    /// Cell name: the prefix of every service and shared-memory file of this cell.
+    #[serde(default = "d_name")]
+    pub name: String,
+    /// Folder of part types, relative to the config file.
+    #[serde(default = "d_parts")]
+    pub parts_dir: PathBuf,
+    /// Capture → release deadline of one cycle, ms.
+    #[serde(default = "d_deadline")]
+    pub cycle_deadline_ms: f64,
+    /// Period of every stage's heartbeat, ms.
+    #[serde(default = "d_hb")]
+    pub heartbeat_ms: f64,
+    /// A stage with no heartbeat for this long is considered hung and restarted, ms.
+    #[serde(default = "d_hb_timeout")]
+    pub heartbeat_timeout_ms: f64,
+    /// After SIGTERM, how long a stage gets before SIGKILL, ms.
+    #[serde(default = "d_grace")]
+    pub shutdown_grace_ms: f64,
+    /// Restarts of one stage allowed before the cell gives up.
+    #[serde(default = "d_restarts")]
+    pub max_restarts: u32,
+}
+fn d_name() -> String {
+    "default".into()
+}
+fn d_parts() -> PathBuf {
+    "parts".into()
+}
+fn d_deadline() -> f64 {
+    2000.0
+}
+fn d_hb() -> f64 {
+    100.0
+}
+fn d_hb_timeout() -> f64 {
+    3000.0
+}
+fn d_grace() -> f64 {
+    3000.0
+}
+fn d_restarts() -> u32 {
+    3
+}
+
+/// `[camera]`: which camera, and its settings.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum CameraSection {
+    /// The simulated depth camera.
+    Sim(SimCameraConfig),
+    /// Replay of recorded PLY clouds.
+    Replay(ReplaySection),
+}
+
+/// `[camera]` with `kind = "replay"`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct ReplaySection {
+    /// Folder of `*.ply` clouds (played in name order), relative to the config file.
+    pub dir: PathBuf,
+    /// Camera file with a `[camera]` table (intrinsics, pose), relative to the config file.
+    #[serde(default)]
+    pub camera_file: Option<PathBuf>,
+    /// Start again after the last file.
+    #[serde(default)]
+    pub r#loop: bool,
+    /// Largest cloud accepted, points.
+    #[serde(default = "d_max_points")]
+    pub max_points: u32,
+}
+fn d_max_points() -> u32 {
+    1280 * 1024
+}
+
+/// One part type and count of the simulated bin.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct PartCount {
+    /// Part type (a settings file in the parts folder).
+    pub name: String,
+    /// Instances.
+    pub count: u32,
+}
+
+/// `[scene]`: the simulated mixed bin.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct SceneSection {
+    /// Seed of the bin.
+    #[serde(default = "d_seed")]
+    pub seed: u64,
+    /// `piled` or `separated`.
+    #[serde(default = "d_layout")]
+    pub layout: Layout,
+    /// Parts in the bin.
+    #[serde(default)]
+    pub parts: Vec<PartCount>,
+}
+fn d_seed() -> u64 {
+    1
+}
+fn d_layout() -> Layout {
+    Layout::Piled
+}
+
+/// `[arm]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum ArmSection {
+    /// The simulated arm.
+    Sim(SimArmConfig),
+}
+
+/// `[ingest]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct IngestSection {
+    /// Free-running frame rate in stream mode, Hz (0 = order mode: one frame per trigger).
+    #[serde(default)]
+    pub stream_hz: f64,
+}
+
+/// One line of an order.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct OrderItem {
+    /// Part type.
+    pub part: String,
+    /// How many.
+    pub count: u32,
+    /// Required placement accuracy, mm.
+    #[serde(default = "d_acc")]
+    pub accuracy_mm: f64,
+}
+fn d_acc() -> f64 {
+    2.0
+}
+
+/// `[order]`: the default order.
+#[derive(Debug, Clone, Deserialize, Default)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct OrderSection {
+    /// Items, delivered in this sequence.
+    #[serde(default)]
+    pub items: Vec<OrderItem>,
+}
+
+/// A stage's executable, to replace the built-in one (e.g. another planner).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct StageCommand {
+    /// Program and arguments; the supervisor appends `--config FILE --cell NAME`.
+    pub command: Vec<String>,
+}
+
+/// `[stages]`: optional replacements of the built-in stage processes.
+#[derive(Debug, Clone, Deserialize, Default)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct StagesSection {
+    /// Ingest stage command.
+    #[serde(default)]
+    pub ingest: Option<StageCommand>,
+}
+
+/// The whole `cell.toml`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct CellConfig {
+    /// `[cell]`.
+    pub cell: CellSection,
+    /// `[camera]`.
+    pub camera: CameraSection,
+    /// `[bin]`.
+    #[serde(default)]
+    pub bin: BinConfig,
+    /// `[scene]`.
+    pub scene: SceneSection,
+    /// `[arm]`.
+    pub arm: ArmSection,
+    /// `[ingest]`.
+    #[serde(default = "d_ingest")]
+    pub ingest: IngestSection,
+    /// `[order]`.
+    #[serde(default)]
+    pub order: OrderSection,
+    /// `[stages]`.
+    #[serde(default)]
+    pub stages: StagesSection,
+    /// Folder the config file is in (relative paths resolve against it).
+    #[serde(skip)]
+    pub dir: PathBuf,
+    /// The file it was read from (`<embedded>` for the built-in default).
+    #[serde(skip)]
+    pub path: PathBuf,
+}
+fn d_ingest() -> IngestSection {
+    IngestSection { stream_hz: 0.0 }
+}
+
+impl CellConfig {
+    /// Loads and validates `path`.
+    pub fn load(path: &Path) -> Result<CellConfig, ConfigLoadError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigLoadError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        Self::from_str(&text, path, &dir)
+    }
+
+    /// The built-in default (`config/cell.toml` as compiled in).
+    pub fn embedded() -> Result<CellConfig, ConfigLoadError> {
+        Self::from_str(EMBEDDED_CELL_TOML, Path::new("<embedded config/cell.toml>"), Path::new(EMBEDDED_CONFIG_DIR))
+    }
+
+    /// `config/cell.toml` of the working directory if there is one, else the embedded default.
+    pub fn default_location() -> Result<CellConfig, ConfigLoadError> {
+        let local = Path::new("config/cell.toml");
+        if local.exists() { Self::load(local) } else { Self::embedded() }
+    }
+
+    /// Parses and validates `text`, as if read from `path` in folder `dir`.
+    pub fn from_str(text: &str, path: &Path, dir: &Path) -> Result<CellConfig, ConfigLoadError> {
+        let mut cfg: CellConfig = toml::from_str(text).map_err(|e| ConfigLoadError::Parse {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        cfg.dir = dir.to_path_buf();
+        cfg.path = path.to_path_buf();
+        cfg.validate().map_err(|source| ConfigLoadError::Range {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        // Every part named must exist and load, so a typo fails now, not mid-order.
+        for name in cfg.scene.parts.iter().map(|p| &p.name).chain(cfg.order.items.iter().map(|i| &i.part)) {
+            PartModel::load(&cfg.parts_dir(), name).map_err(|source| ConfigLoadError::Part {
+                path: path.to_path_buf(),
+                source,
+            })?;
+        }
+        Ok(cfg)
+    }
+
+    fn validate(&self) -> Result<(), hw::ParamError> {
+        use hw::check_range as r;
+        let c = &self.cell;
+        let name_ok = !c.name.is_empty()
+            && c.name.len() <= 32
+            && c.name.chars().all(|ch| ch.is_ascii_alphanumeric() || ch == '-');
+        if !name_ok {
+            return Err(hw::ParamError {
+                key: "cell.name".into(),
+                value: format!("{:?}", c.name),
+                allowed: "1 to 32 characters of a-z, A-Z, 0-9 and '-' (no '_': it separates the cell prefix in /dev/shm)".into(),
+            });
+        }
+        r("cell.cycle-deadline-ms", c.cycle_deadline_ms, 1.0, 600_000.0)?;
+        r("cell.heartbeat-ms", c.heartbeat_ms, 1.0, 10_000.0)?;
+        r("cell.heartbeat-timeout-ms", c.heartbeat_timeout_ms, 2.0 * c.heartbeat_ms, 600_000.0)?;
+        r("cell.shutdown-grace-ms", c.shutdown_grace_ms, 0.0, 60_000.0)?;
+        r("cell.max-restarts", c.max_restarts as f64, 0.0, 100.0)?;
+        match &self.camera {
+            CameraSection::Sim(s) => s.validate()?,
+            CameraSection::Replay(rp) => r("camera.max-points", rp.max_points as f64, 1.0, 64e6)?,
+        }
+        self.bin.validate()?;
+        match &self.arm {
+            ArmSection::Sim(a) => a.validate()?,
+        }
+        r("ingest.stream-hz", self.ingest.stream_hz, 0.0, 1000.0)?;
+        for (i, p) in self.scene.parts.iter().enumerate() {
+            r(&format!("scene.parts[{i}].count"), p.count as f64, 1.0, 200.0)?;
+        }
+        for (i, it) in self.order.items.iter().enumerate() {
+            r(&format!("order.items[{i}].count"), it.count as f64, 1.0, 1000.0)?;
+            r(&format!("order.items[{i}].accuracy-mm"), it.accuracy_mm, 0.01, 100.0)?;
+        }
+        Ok(())
+    }
+
+    /// The parts folder.
+    pub fn parts_dir(&self) -> PathBuf {
+        self.dir.join(&self.cell.parts_dir)
+    }
+
+    /// Resolves a path of the config against its folder.
+    pub fn resolve(&self, p: &Path) -> PathBuf {
+        self.dir.join(p)
+    }
+
+    /// Largest frame the camera may deliver, points (sizes the cloud service).
+    pub fn max_frame_points(&self) -> usize {
+        match &self.camera {
+            CameraSection::Sim(s) => s.width as usize * s.height as usize,
+            CameraSection::Replay(r) => r.max_points as usize,
+        }
+    }
+
+    /// Loads the part types of the simulated bin, with their counts.
+    pub fn scene_models(&self) -> Result<(Vec<Arc<PartModel>>, Vec<u32>), PartLoadError> {
+        let mut models = Vec::new();
+        let mut counts = Vec::new();
+        for p in &self.scene.parts {
+            models.push(Arc::new(PartModel::load(&self.parts_dir(), &p.name)?));
+            counts.push(p.count);
+        }
+        Ok((models, counts))
+    }
+
+    /// Every part type in the parts folder.
+    pub fn all_part_names(&self) -> Result<Vec<String>, PartLoadError> {
+        list_parts(&self.parts_dir())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn load(text: &str) -> Result<CellConfig, ConfigLoadError> {
+        CellConfig::from_str(text, Path::new("test.toml"), Path::new(EMBEDDED_CONFIG_DIR))
+    }
+
+    #[test]
+    fn embedded_default_is_valid() {
+        let c = CellConfig::embedded().unwrap();
+        assert!(matches!(c.camera, CameraSection::Sim(_)));
+        assert!(c.scene.parts.len() >= 3);
+        assert_eq!(c.max_frame_points(), 1280 * 1024);
+    }
+
+    #[test]
+    fn unknown_keys_are_named() {
+        let text = EMBEDDED_CELL_TOML.replace("[bin]", "[bin]\ncolour = \"red\"");
+        let e = load(&text).unwrap_err().to_string();
+        assert!(e.contains("test.toml") && e.contains("colour"), "{e}");
+        let text = EMBEDDED_CELL_TOML.replace("[camera]", "[camera]\nexposure-ms = 3");
+        let e = load(&text).unwrap_err().to_string();
+        assert!(e.contains("exposure-ms"), "{e}");
+    }
+
+    #[test]
+    fn out_of_range_values_name_key_and_range() {
+        let text = EMBEDDED_CELL_TOML.replace("width = 1280", "width = 3");
+        let e = load(&text).unwrap_err().to_string();
+        assert!(e.contains("camera.width = 3") && e.contains("8 to 8192") && e.contains("test.toml"), "{e}");
+        let text = EMBEDDED_CELL_TOML.replace("cycle-deadline-ms = 2000", "cycle-deadline-ms = -1");
+        assert!(load(&text).unwrap_err().to_string().contains("cell.cycle-deadline-ms"));
+        let text = EMBEDDED_CELL_TOML.replace("name = \"default\"", "name = \"bad name!\"");
+        assert!(load(&text).unwrap_err().to_string().contains("cell.name"));
+    }
+
+    #[test]
+    fn unknown_part_fails_at_load() {
+        let text = EMBEDDED_CELL_TOML.replacen("name = \"shaft\"", "name = \"sprocket\"", 1);
+        let e = load(&text).unwrap_err().to_string();
+        assert!(e.contains("unknown part 'sprocket'"), "{e}");
+    }
+
+    #[test]
+    fn wrong_types_are_named() {
+        let text = EMBEDDED_CELL_TOML.replace("seed = 7", "seed = \"seven\"");
+        let e = load(&text).unwrap_err().to_string();
+        assert!(e.contains("seed"), "{e}");
+    }
+}
