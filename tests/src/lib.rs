@@ -1,1 +1,132 @@
-//! End-to-end tests of pickcell live in `tests/tests/`; this library is empty.
+//! Support for pickcell's end-to-end tests (`tests/tests/`): locating the built binaries, writing
+//! small cell configs, unique cell names, and checking that a cell left nothing behind.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// The repository root.
+pub fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..").canonicalize().unwrap()
+}
+
+/// The `pickcell` binary of the same build profile as the running test.
+pub fn pickcell_bin() -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    let dir = exe.parent().unwrap().parent().unwrap();
+    let bin = dir.join("pickcell");
+    assert!(bin.exists(), "{} not built: run `cargo test --workspace` (it builds the pickcell binary)", bin.display());
+    bin
+}
+
+/// A cell name no other test (or test run) uses.
+pub fn unique_cell(tag: &str) -> String {
+    use std::sync::atomic::{AtomicU32, Ordering};
+    static N: AtomicU32 = AtomicU32::new(0);
+    format!("t-{tag}-{}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed))
+}
+
+/// Writes a small-frame cell config into `dir` (160 × 128 camera, fast liveness settings), with
+/// `replace` applied as (from, to) line substitutions and `extra` appended. Returns its path.
+pub fn small_config(dir: &Path, replace: &[(&str, &str)], extra: &str) -> PathBuf {
+    let base = std::fs::read_to_string(repo().join("config/cell.toml")).unwrap();
+    let parts = repo().join("config/parts");
+    let mut text = base
+        .replace("width = 1280", "width = 160")
+        .replace("height = 1024", "height = 128")
+        .replace("focal-length-px = 1400", "focal-length-px = 175")
+        .replace("parts-dir = \"parts\"", &format!("parts-dir = \"{}\"", parts.display()));
+    for (from, to) in replace {
+        assert!(text.contains(from), "config has no line {from:?}");
+        text = text.replace(from, to);
+    }
+    text.push_str(extra);
+    let p = dir.join("cell.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+/// Starts `pickcell ARGS` with stdout and stderr captured.
+pub fn spawn_pickcell(args: &[&str]) -> Child {
+    Command::new(pickcell_bin())
+        .args(args)
+        .current_dir(repo())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// Waits for `child` to exit within `limit`; kills it and fails the test otherwise. Returns the
+/// exit status with stdout and stderr.
+pub fn wait_output(child: Child, limit: Duration) -> (std::process::ExitStatus, String, String) {
+    let pid = child.id();
+    let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let d2 = done.clone();
+    let watchdog = std::thread::spawn(move || {
+        let t0 = Instant::now();
+        while t0.elapsed() < limit {
+            if d2.load(std::sync::atomic::Ordering::Relaxed) {
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        // SAFETY: pid is our child, not yet reaped (wait_with_output below reaps it).
+        unsafe { libc::kill(pid as i32, libc::SIGKILL) };
+        true
+    });
+    let out = child.wait_with_output().unwrap();
+    done.store(true, std::sync::atomic::Ordering::Relaxed);
+    let killed = watchdog.join().unwrap();
+    let (so, se) = (String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned());
+    assert!(!killed, "pickcell did not exit within {limit:?}\nstdout:\n{so}\nstderr:\n{se}");
+    (out.status, so, se)
+}
+
+/// Direct children of process `pid`.
+pub fn children_of(pid: u32) -> Vec<u32> {
+    let mut out = Vec::new();
+    if let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) {
+        for t in tasks.flatten() {
+            if let Ok(s) = std::fs::read_to_string(t.path().join("children")) {
+                out.extend(s.split_whitespace().filter_map(|v| v.parse::<u32>().ok()));
+            }
+        }
+    }
+    out
+}
+
+/// True if process `pid` exists (and is not a zombie).
+pub fn alive(pid: u32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Ok(s) => !s.rsplit(')').next().unwrap_or("").trim_start().starts_with('Z'),
+        Err(_) => false,
+    }
+}
+
+/// Polls `f` every 10 ms until it is true or `limit` passes.
+pub fn wait_until(limit: Duration, mut f: impl FnMut() -> bool) -> bool {
+    let t0 = Instant::now();
+    while t0.elapsed() < limit {
+        if f() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    f()
+}
+
+/// Shared-memory files and iceoryx2 node entries of cell `name` that are still present.
+pub fn leftovers(name: &str) -> Vec<String> {
+    let prefix = runtime::cell_prefix(name);
+    let mut v: Vec<String> = std::fs::read_dir("/dev/shm")
+        .map(|rd| rd.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).filter(|f| f.starts_with(&prefix)).collect())
+        .unwrap_or_default();
+    for sub in ["/tmp/iceoryx2/nodes", "/tmp/iceoryx2/services", "/tmp/iceoryx2"] {
+        if let Ok(rd) = std::fs::read_dir(sub) {
+            v.extend(rd.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).filter(|f| f.starts_with(&prefix)));
+        }
+    }
+    v
+}
