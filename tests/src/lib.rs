@@ -11,11 +11,24 @@ pub fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..").canonicalize().unwrap()
 }
 
-/// The `pickcell` binary of the same build profile as the running test.
+/// The `pickcell` binary of the same build profile as the running test, built first if this
+/// test binary has not done so yet (`cargo test -p tests` alone does not build other packages'
+/// binaries).
 pub fn pickcell_bin() -> PathBuf {
+    static BUILD: std::sync::Once = std::sync::Once::new();
     let exe = std::env::current_exe().unwrap();
     let dir = exe.parent().unwrap().parent().unwrap();
     let bin = dir.join("pickcell");
+    BUILD.call_once(|| {
+        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+        let mut cmd = Command::new(cargo);
+        cmd.args(["build", "--quiet", "-p", "pickcell"]).current_dir(repo());
+        if dir.file_name().is_some_and(|n| n == "release") {
+            cmd.arg("--release");
+        }
+        let st = cmd.status().unwrap();
+        assert!(st.success(), "building pickcell failed");
+    });
     assert!(bin.exists(), "{} not built: run `cargo test --workspace` (it builds the pickcell binary)", bin.display());
     bin
 }
@@ -123,7 +136,10 @@ pub fn leftovers(name: &str) -> Vec<String> {
     let mut v: Vec<String> = std::fs::read_dir("/dev/shm")
         .map(|rd| rd.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).filter(|f| f.starts_with(&prefix)).collect())
         .unwrap_or_default();
-    for sub in ["/tmp/iceoryx2/nodes", "/tmp/iceoryx2/services", "/tmp/iceoryx2"] {
+    let node_dirs: Vec<String> = std::fs::read_dir("/tmp/iceoryx2/nodes")
+        .map(|rd| rd.flatten().filter(|e| e.path().is_dir()).map(|e| e.path().display().to_string()).collect())
+        .unwrap_or_default();
+    for sub in ["/tmp/iceoryx2/nodes", "/tmp/iceoryx2/services", "/tmp/iceoryx2"].iter().map(|s| s.to_string()).chain(node_dirs) {
         if let Ok(rd) = std::fs::read_dir(sub) {
             v.extend(rd.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).filter(|f| f.starts_with(&prefix)));
         }

@@ -127,5 +127,5 @@ fn after_a_sigkilled_daemon_the_next_run_starts_and_cleans_up() {
     let (status, out, err) = wait_output(again, Duration::from_secs(30));
     assert!(status.success(), "{err}");
     assert!(out.contains("frames                 2"), "{out}");
-    assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));
+    assert!(leftovers(&cell).is_empty(), "{:?}\n{err}", leftovers(&cell));
 }

@@ -160,10 +160,13 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
     let cell_name = a.cell.clone().unwrap_or_else(|| cfg.cell.name.clone());
     let hz = check_hz(a.stream.unwrap_or(cfg.ingest.stream_hz))?;
     let cell = Cell::new(&cell_name)?;
-    // A crashed earlier run of this cell may have left dead nodes behind.
-    let cleaned = cell.cleanup_dead_nodes();
-    if cleaned > 0 {
-        tracing::warn!(cleaned, "removed shared memory of dead nodes from an earlier run");
+    // A crashed earlier run of this cell may have left shared memory behind.
+    match cell.reset_stale() {
+        Ok(0) => {}
+        Ok(n) => tracing::warn!(files = n, "removed shared memory left by an earlier run of this cell"),
+        Err(live) => bail!(
+            "cell '{cell_name}' is already running ({live} live processes); stop it first or pick another name with --cell"
+        ),
     }
     let mut child_args = vec!["--cell".to_string(), cell_name.clone()];
     if cfg.path.is_file() {

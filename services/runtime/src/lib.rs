@@ -239,6 +239,54 @@ impl Cell {
             .unwrap_or_default()
     }
 
+    /// Number of nodes of this cell whose process is alive.
+    pub fn alive_nodes(&self) -> usize {
+        let mut n = 0;
+        let _ = Node::<Ipc>::list(&self.iox, |state| {
+            if matches!(state, NodeState::Alive(_)) {
+                n += 1;
+            }
+            CallbackProgression::Continue
+        });
+        n
+    }
+
+    /// Before a cell starts: if no process of the cell is alive, removes everything an earlier
+    /// run left behind, including what iceoryx2's dead-node cleanup cannot (a service or node
+    /// whose creator was killed half-way through creating it, which would otherwise make the
+    /// next open fail with "hangs in creation"). Returns the number of files removed, or the
+    /// number of live nodes if the cell is in use (then nothing is touched).
+    pub fn reset_stale(&self) -> Result<usize, usize> {
+        let alive = self.alive_nodes();
+        if alive > 0 {
+            return Err(alive);
+        }
+        self.cleanup_dead_nodes();
+        let prefix = cell_prefix(&self.name);
+        let root = self.iox.global.root_path().to_string();
+        let root = std::path::PathBuf::from(root);
+        let mut removed = 0;
+        let mut sweep = |dir: &Path| {
+            let Ok(rd) = std::fs::read_dir(dir) else { return };
+            for e in rd.flatten() {
+                if e.file_name().to_string_lossy().starts_with(&prefix) && std::fs::remove_file(e.path()).is_ok() {
+                    removed += 1;
+                }
+            }
+        };
+        sweep(Path::new("/dev/shm"));
+        sweep(&root.join("services"));
+        sweep(&root.join("nodes"));
+        if let Ok(rd) = std::fs::read_dir(root.join("nodes")) {
+            for e in rd.flatten().filter(|e| e.path().is_dir()) {
+                sweep(&e.path());
+                // Only removes the node folder if it is now empty.
+                let _ = std::fs::remove_dir(e.path());
+            }
+        }
+        Ok(removed)
+    }
+
     /// Number of nodes of this cell that iceoryx2 still lists (alive or not).
     pub fn node_count(&self) -> usize {
         let mut n = 0;
