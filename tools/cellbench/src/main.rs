@@ -1,1 +1,327 @@
-fn main() {}
+//! `cellbench`: pickcell benchmarks that print figures.
+//!
+//! - `cellbench render`: time to render one simulated frame (default 1280 × 1024) on one core.
+//! - `cellbench delivery`: frame delivery latency from a publisher to a subscriber in another
+//!   process, for frame sizes from 64 KiB to 64 MiB, over three transports measured side by side
+//!   in one run: pickcell's cloud path (runtime + ingest's `CloudPublisher`), raw iceoryx2
+//!   (loan/send/receive, no pickcell code), and a copy-based Unix domain socket.
+//!
+//! Latency is measured from a CLOCK_MONOTONIC stamp taken just before `send` to the moment the
+//! subscriber has the frame (for the socket: has read its last byte). Filling the frame is not
+//! timed: it is the camera's work, the same for every transport.
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use core::time::Duration;
+use hdrhistogram::Histogram;
+use hw::camera::{Camera, CameraCaptureError, FrameInfo};
+use iceoryx2::prelude::*;
+use runtime::{Cell, monotonic_ns};
+use shared_types::PointXyz;
+use std::io::{BufRead, BufReader, Read, Write};
+use std::os::unix::net::{UnixListener, UnixStream};
+use std::process::{Command, Stdio};
+
+#[derive(Parser)]
+#[command(name = "cellbench", about = "pickcell benchmarks that print figures")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Render time of the simulated camera on the default scene (one core).
+    Render {
+        /// Frames to time.
+        #[arg(long, default_value_t = 30)]
+        frames: usize,
+        /// Image width.
+        #[arg(long, default_value_t = 1280)]
+        width: u32,
+        /// Image height.
+        #[arg(long, default_value_t = 1024)]
+        height: u32,
+    },
+    /// Frame delivery latency: pickcell vs raw iceoryx2 vs a Unix socket.
+    Delivery {
+        /// Frame sizes in KiB.
+        #[arg(long, value_delimiter = ',', default_value = "64,1024,4096,16384,65536")]
+        sizes_kib: Vec<usize>,
+        /// Timed frames per size and transport.
+        #[arg(long, default_value_t = 200)]
+        samples: usize,
+    },
+    /// (internal) The subscriber side of `delivery`, run as a separate process.
+    #[command(hide = true)]
+    Sub {
+        transport: String,
+        name: String,
+        bytes: usize,
+    },
+}
+
+fn main() -> Result<()> {
+    runtime::init_tracing(false);
+    match Cli::parse().cmd {
+        Cmd::Render { frames, width, height } => render(frames, width, height),
+        Cmd::Delivery { sizes_kib, samples } => delivery(&sizes_kib, samples),
+        Cmd::Sub { transport, name, bytes } => sub(&transport, &name, bytes),
+    }
+}
+
+fn quantiles(v: &mut [u64]) -> (f64, f64, f64) {
+    v.sort_unstable();
+    let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize] as f64;
+    (q(0.5), q(0.95), q(0.99))
+}
+
+fn render(frames: usize, width: u32, height: u32) -> Result<()> {
+    let mut cfg = runtime::CellConfig::embedded()?;
+    if let runtime::config::CameraSection::Sim(s) = &mut cfg.camera {
+        s.focal_length_px *= width as f64 / s.width as f64;
+        s.width = width;
+        s.height = height;
+    }
+    let mut cam = ingest::build_camera(&cfg)?;
+    let n = (width * height) as usize;
+    let mut buf = vec![PointXyz::NAN; n];
+    cam.capture(&mut buf)?; // warm-up
+    let mut t = Vec::with_capacity(frames);
+    let mut valid = 0;
+    for _ in 0..frames {
+        let t0 = monotonic_ns();
+        let info = cam.capture(&mut buf)?;
+        t.push(monotonic_ns() - t0);
+        valid = info.valid_points;
+    }
+    let (p50, p95, _) = quantiles(&mut t);
+    println!("render {width} x {height}: {frames} frames, {valid} valid points/frame");
+    println!("  median {:.2} ms   p95 {:.2} ms   (one thread)", p50 / 1e6, p95 / 1e6);
+    Ok(())
+}
+
+/// A camera that writes a fixed pattern, so delivery is measured without rendering.
+struct PatternCamera {
+    points: usize,
+    last_ns: u64,
+}
+
+impl Camera for PatternCamera {
+    fn next_frame_dims(&mut self) -> Result<(u32, u32), CameraCaptureError> {
+        Ok((self.points as u32, 1))
+    }
+    fn capture(&mut self, out: &mut [PointXyz]) -> Result<FrameInfo, CameraCaptureError> {
+        for (i, p) in out.iter_mut().enumerate() {
+            *p = PointXyz { x: i as f32, y: 0.5, z: 1.0 };
+        }
+        self.last_ns = monotonic_ns().max(self.last_ns + 1);
+        Ok(FrameInfo {
+            width: self.points as u32,
+            height: 1,
+            intrinsics: Default::default(),
+            base_from_camera: nalgebra::Isometry3::identity(),
+            capture_ns: self.last_ns,
+            valid_points: out.len() as u32,
+            source: 0,
+        })
+    }
+    fn max_points(&self) -> usize {
+        self.points
+    }
+}
+
+const WARMUP: usize = 10;
+
+struct SubProc {
+    child: std::process::Child,
+    lines: std::io::Lines<BufReader<std::process::ChildStdout>>,
+}
+
+impl SubProc {
+    fn start(transport: &str, name: &str, bytes: usize) -> Result<SubProc> {
+        let mut child = Command::new(std::env::current_exe()?)
+            .args(["sub", transport, name, &bytes.to_string()])
+            .stdout(Stdio::piped())
+            .spawn()?;
+        let mut lines = BufReader::new(child.stdout.take().context("stdout")?).lines();
+        match lines.next() {
+            Some(Ok(l)) if l == "ready" => Ok(SubProc { child, lines }),
+            other => bail!("subscriber did not start: {other:?}"),
+        }
+    }
+    fn result(mut self) -> Result<(f64, f64, f64)> {
+        let line = self.lines.next().context("no result")??;
+        self.child.wait()?;
+        let v: Vec<f64> = line.split_whitespace().map(|s| s.parse()).collect::<Result<_, _>>()?;
+        Ok((v[0], v[1], v[2]))
+    }
+}
+
+fn delivery(sizes_kib: &[usize], samples: usize) -> Result<()> {
+    let pace = Duration::from_millis(2);
+    println!("frame delivery, publisher → subscriber in another process; {samples} frames per cell; latency in µs (p50 / p99)");
+    println!("{:>10} | {:>21} | {:>21} | {:>21} | {:>12} | {:>13}", "frame", "pickcell", "raw iceoryx2", "unix socket", "pickcell/raw", "socket/pickcell");
+    for &kib in sizes_kib {
+        let bytes = kib * 1024;
+        let points = bytes / std::mem::size_of::<PointXyz>();
+        // pickcell path: runtime's cell + ingest's CloudPublisher, as the ingest stage runs it.
+        let cell_name = format!("bench-{}-{kib}", std::process::id());
+        let pc = {
+            let cell = Cell::new(&cell_name)?;
+            let node = cell.node("bench-pub")?;
+            let svc = cell.cloud(&node)?;
+            let publisher = ingest::CloudPublisher::new(&cell, &svc, points)?;
+            let sp = SubProc::start("pickcell", &cell_name, bytes)?;
+            let mut cam = PatternCamera { points, last_ns: 0 };
+            for k in 0..(samples + WARMUP) {
+                publisher.publish(&mut cam, k as u64 + 1)?;
+                std::thread::sleep(pace);
+            }
+            publisher.publish(&mut cam, 0)?; // cycle 0 = stop
+            let r = sp.result()?;
+            drop(publisher);
+            drop(svc);
+            drop(node);
+            cell.remove_leftovers();
+            r
+        };
+        // Raw iceoryx2: a [u8] slice with a u64 send stamp as user header.
+        let raw_name = format!("bench-raw-{}-{kib}", std::process::id());
+        let raw = {
+            let node = NodeBuilder::new().create::<ipc::Service>()?;
+            let svc = node
+                .service_builder(&ServiceName::new(&raw_name)?)
+                .publish_subscribe::<[u8]>()
+                .user_header::<u64>()
+                .max_subscribers(6)
+                .subscriber_max_buffer_size(1)
+                .subscriber_max_borrowed_samples(1)
+                .open_or_create()?;
+            let publisher = svc.publisher_builder().initial_max_slice_len(bytes).max_loaned_samples(1).create()?;
+            let sp = SubProc::start("raw", &raw_name, bytes)?;
+            for k in 0..=(samples + WARMUP) {
+                let mut s = publisher.loan_slice(bytes)?;
+                s.payload_mut()[0] = k as u8;
+                *s.user_header_mut() = if k == samples + WARMUP { 0 } else { monotonic_ns() };
+                s.send()?;
+                std::thread::sleep(pace);
+            }
+            sp.result()?
+        };
+        // Unix domain socket: the frame is copied through the kernel.
+        let path = std::env::temp_dir().join(format!("cellbench-{}-{kib}.sock", std::process::id()));
+        let _ = std::fs::remove_file(&path);
+        let uds = {
+            let listener = UnixListener::bind(&path)?;
+            let sp = SubProc::start("uds", &path.display().to_string(), bytes)?;
+            let (mut sock, _) = listener.accept()?;
+            let frame = vec![7u8; bytes];
+            for k in 0..=(samples + WARMUP) {
+                let stamp = if k == samples + WARMUP { 0 } else { monotonic_ns() };
+                sock.write_all(&stamp.to_le_bytes())?;
+                sock.write_all(&frame)?;
+                std::thread::sleep(pace);
+            }
+            let r = sp.result()?;
+            let _ = std::fs::remove_file(&path);
+            r
+        };
+        let us = |ns: f64| ns / 1e3;
+        println!(
+            "{:>7} KiB | {:>9.1} / {:>9.1} | {:>9.1} / {:>9.1} | {:>9.1} / {:>9.1} | {:>11.2}x | {:>12.0}x",
+            kib,
+            us(pc.0),
+            us(pc.2),
+            us(raw.0),
+            us(raw.2),
+            us(uds.0),
+            us(uds.2),
+            pc.0 / raw.0,
+            uds.0 / pc.0
+        );
+    }
+    Ok(())
+}
+
+/// The subscriber: prints "ready", receives until the stop frame, prints "p50 p95 p99" in ns.
+fn sub(transport: &str, name: &str, bytes: usize) -> Result<()> {
+    let mut lat = Vec::new();
+    let mut seen = 0usize;
+    let mut record = |sent: u64, now: u64| {
+        seen += 1;
+        if seen > WARMUP {
+            lat.push(now.saturating_sub(sent));
+        }
+    };
+    match transport {
+        "pickcell" => {
+            let cell = Cell::new(name)?;
+            let node = cell.node("bench-sub")?;
+            let svc = cell.cloud(&node)?;
+            let s = svc.subscriber_builder().create()?;
+            println!("ready");
+            std::io::stdout().flush()?;
+            loop {
+                if let Some(sample) = s.receive()? {
+                    let now = monotonic_ns();
+                    let h = sample.user_header();
+                    if h.cycle_id == 0 {
+                        break;
+                    }
+                    // Touch the frame as a consumer would (first and last point).
+                    let p = sample.payload();
+                    std::hint::black_box((p[0].x, p[p.len() - 1].x));
+                    record(h.publish_ns, now);
+                }
+            }
+        }
+        "raw" => {
+            let node = NodeBuilder::new().create::<ipc::Service>()?;
+            let svc = node
+                .service_builder(&ServiceName::new(name)?)
+                .publish_subscribe::<[u8]>()
+                .user_header::<u64>()
+                .open_or_create()?;
+            let s = svc.subscriber_builder().create()?;
+            println!("ready");
+            std::io::stdout().flush()?;
+            loop {
+                if let Some(sample) = s.receive()? {
+                    let now = monotonic_ns();
+                    let sent = *sample.user_header();
+                    if sent == 0 {
+                        break;
+                    }
+                    let p = sample.payload();
+                    std::hint::black_box((p[0], p[p.len() - 1]));
+                    record(sent, now);
+                }
+            }
+        }
+        "uds" => {
+            let mut sock = UnixStream::connect(name)?;
+            println!("ready");
+            std::io::stdout().flush()?;
+            let mut buf = vec![0u8; bytes];
+            loop {
+                let mut st = [0u8; 8];
+                sock.read_exact(&mut st)?;
+                sock.read_exact(&mut buf)?;
+                let now = monotonic_ns();
+                let sent = u64::from_le_bytes(st);
+                if sent == 0 {
+                    break;
+                }
+                record(sent, now);
+            }
+        }
+        other => bail!("unknown transport {other}"),
+    }
+    let mut h = Histogram::<u64>::new(3)?;
+    for v in &lat {
+        h.record(*v)?;
+    }
+    println!("{} {} {}", h.value_at_quantile(0.5), h.value_at_quantile(0.95), h.value_at_quantile(0.99));
+    Ok(())
+}
