@@ -49,7 +49,9 @@ pub enum ArmCommandError {
         index: usize,
     },
     /// Times do not increase.
-    #[error("waypoint {index} at t = {t_s} s is not after the previous one; times must increase strictly from t ≥ 0")]
+    #[error(
+        "waypoint {index} at t = {t_s} s is not after the previous one; times must increase strictly from t ≥ 0"
+    )]
     TimeOrder {
         /// Waypoint index.
         index: usize,
@@ -57,7 +59,9 @@ pub enum ArmCommandError {
         t_s: f64,
     },
     /// The segment into a waypoint is faster than the arm can go.
-    #[error("segment into waypoint {index} needs {needed:.3} {unit}, above the limit {limit:.3} {unit}; slow the plan down")]
+    #[error(
+        "segment into waypoint {index} needs {needed:.3} {unit}, above the limit {limit:.3} {unit}; slow the plan down"
+    )]
     TooFast {
         /// Waypoint index.
         index: usize,
@@ -81,7 +85,9 @@ pub enum ArmCommandError {
         z: f64,
     },
     /// Gripper width out of range.
-    #[error("waypoint {index} asks for a {width_mm:.1} mm opening; the gripper opens 0 to {max_mm:.1} mm")]
+    #[error(
+        "waypoint {index} asks for a {width_mm:.1} mm opening; the gripper opens 0 to {max_mm:.1} mm"
+    )]
     Gripper {
         /// Waypoint index.
         index: usize,
@@ -167,11 +173,26 @@ impl SimArmConfig {
     pub fn validate(&self) -> Result<(), crate::ParamError> {
         use crate::check_range as r;
         r("arm.max-speed-mm-s", self.max_speed_mm_s, 1.0, 10_000.0)?;
-        r("arm.max-angular-speed-deg-s", self.max_angular_speed_deg_s, 1.0, 3600.0)?;
+        r(
+            "arm.max-angular-speed-deg-s",
+            self.max_angular_speed_deg_s,
+            1.0,
+            3600.0,
+        )?;
         r("arm.max-opening-mm", self.max_opening_mm, 1.0, 500.0)?;
         for i in 0..3 {
-            r("arm.workspace-min-mm", self.workspace_min_mm[i], -10_000.0, self.workspace_max_mm[i])?;
-            r("arm.home-mm", self.home_mm[i], self.workspace_min_mm[i], self.workspace_max_mm[i])?;
+            r(
+                "arm.workspace-min-mm",
+                self.workspace_min_mm[i],
+                -10_000.0,
+                self.workspace_max_mm[i],
+            )?;
+            r(
+                "arm.home-mm",
+                self.home_mm[i],
+                self.workspace_min_mm[i],
+                self.workspace_max_mm[i],
+            )?;
         }
         Ok(())
     }
@@ -259,7 +280,12 @@ impl SimArm {
             }
             let p = iso.translation.vector;
             if (0..3).any(|i| p[i] < lo[i] || p[i] > hi[i]) {
-                return Err(ArmCommandError::Unreachable { index, x: p.x, y: p.y, z: p.z });
+                return Err(ArmCommandError::Unreachable {
+                    index,
+                    x: p.x,
+                    y: p.y,
+                    z: p.z,
+                });
             }
             let max_open = self.cfg.max_opening_mm * 1e-3;
             if w.gripper_width_m < 0.0 || w.gripper_width_m > max_open + 1e-9 {
@@ -280,7 +306,12 @@ impl SimArm {
                 (f64::INFINITY, f64::INFINITY)
             };
             if v > vmax * (1.0 + 1e-9) {
-                return Err(ArmCommandError::TooFast { index, needed: v * 1e3, limit: vmax * 1e3, unit: "mm/s" });
+                return Err(ArmCommandError::TooFast {
+                    index,
+                    needed: v * 1e3,
+                    limit: vmax * 1e3,
+                    unit: "mm/s",
+                });
             }
             if om > wmax * (1.0 + 1e-9) {
                 return Err(ArmCommandError::TooFast {
@@ -307,9 +338,20 @@ impl SimArm {
         let mut a = self.start;
         for b in &self.trajectory {
             if t <= b.t_s {
-                let s = if b.t_s > a.t_s { ((t - a.t_s) / (b.t_s - a.t_s)).clamp(0.0, 1.0) } else { 1.0 };
-                let p = a.base_from_tool.translation.vector.lerp(&b.base_from_tool.translation.vector, s);
-                let q = a.base_from_tool.rotation.slerp(&b.base_from_tool.rotation, s);
+                let s = if b.t_s > a.t_s {
+                    ((t - a.t_s) / (b.t_s - a.t_s)).clamp(0.0, 1.0)
+                } else {
+                    1.0
+                };
+                let p = a
+                    .base_from_tool
+                    .translation
+                    .vector
+                    .lerp(&b.base_from_tool.translation.vector, s);
+                let q = a
+                    .base_from_tool
+                    .rotation
+                    .slerp(&b.base_from_tool.rotation, s);
                 let g = a.gripper_width_m + (b.gripper_width_m - a.gripper_width_m) * s;
                 return (Isometry3::from_parts(Translation3::from(p), q), g);
             }
@@ -339,7 +381,7 @@ impl Arm for SimArm {
     }
 
     fn advance(&mut self, dt_s: f64) -> ArmState {
-        if !self.state.moving || !(dt_s > 0.0) {
+        if !self.state.moving || dt_s.is_nan() || dt_s <= 0.0 {
             return self.state;
         }
         let end = self.trajectory.last().map_or(0.0, |w| w.t_s);

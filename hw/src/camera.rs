@@ -51,7 +51,9 @@ pub enum CameraCaptureError {
         files: usize,
     },
     /// The frame would be larger than the cell's cloud service accepts.
-    #[error("frame of {points} points exceeds the cell's maximum of {max}; raise camera.width × camera.height in cell.toml or record smaller clouds")]
+    #[error(
+        "frame of {points} points exceeds the cell's maximum of {max}; raise camera.width × camera.height in cell.toml or record smaller clouds"
+    )]
     Oversized {
         /// Points in the frame.
         points: usize,
@@ -161,20 +163,25 @@ impl CameraInfo {
             path: path.to_path_buf(),
             source,
         })?;
-        let table: toml::Table = toml::from_str(&text).map_err(|e| CameraInfoReadError::Invalid {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
-        let cam = table.get("camera").cloned().ok_or_else(|| CameraInfoReadError::Invalid {
-            path: path.to_path_buf(),
-            message: "no [camera] table".into(),
-        })?;
-        let file: CameraFile = toml::Value::Table(toml::Table::from_iter([("camera".to_string(), cam)]))
-            .try_into()
-            .map_err(|e: toml::de::Error| CameraInfoReadError::Invalid {
+        let table: toml::Table =
+            toml::from_str(&text).map_err(|e| CameraInfoReadError::Invalid {
                 path: path.to_path_buf(),
                 message: e.to_string(),
             })?;
+        let cam = table
+            .get("camera")
+            .cloned()
+            .ok_or_else(|| CameraInfoReadError::Invalid {
+                path: path.to_path_buf(),
+                message: "no [camera] table".into(),
+            })?;
+        let file: CameraFile =
+            toml::Value::Table(toml::Table::from_iter([("camera".to_string(), cam)]))
+                .try_into()
+                .map_err(|e: toml::de::Error| CameraInfoReadError::Invalid {
+                    path: path.to_path_buf(),
+                    message: e.to_string(),
+                })?;
         let c = file.camera;
         let bad = |message: String| CameraInfoReadError::Invalid {
             path: path.to_path_buf(),

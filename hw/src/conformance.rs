@@ -18,15 +18,30 @@ pub fn camera_suite<C: Camera>(mut camera: C, frames: usize) {
     for f in 0..frames {
         let (w, h) = camera.next_frame_dims().unwrap();
         let n = w as usize * h as usize;
-        assert!(n > 0 && n <= camera.max_points(), "frame {f}: {w} × {h} vs max {}", camera.max_points());
+        assert!(
+            n > 0 && n <= camera.max_points(),
+            "frame {f}: {w} × {h} vs max {}",
+            camera.max_points()
+        );
         // Wrong-size buffers are refused, and the frame is still there afterwards.
         let mut small = vec![PointXyz::NAN; n - 1];
         match camera.capture(&mut small) {
             Err(CameraCaptureError::BufferSize { need, .. }) => assert_eq!(need, n),
             other => panic!("frame {f}: expected BufferSize, got {other:?}"),
         }
-        assert_eq!(camera.next_frame_dims().unwrap(), (w, h), "frame {f}: dims changed after a refused capture");
-        let mut buf = vec![PointXyz { x: 7.0, y: 7.0, z: 7.0 }; n];
+        assert_eq!(
+            camera.next_frame_dims().unwrap(),
+            (w, h),
+            "frame {f}: dims changed after a refused capture"
+        );
+        let mut buf = vec![
+            PointXyz {
+                x: 7.0,
+                y: 7.0,
+                z: 7.0
+            };
+            n
+        ];
         let info = camera.capture(&mut buf).unwrap();
         assert_eq!((info.width, info.height), (w, h));
         let valid = buf.iter().filter(|p| p.is_valid()).count();
@@ -37,10 +52,17 @@ pub fn camera_suite<C: Camera>(mut camera: C, frames: usize) {
             assert!(p.is_valid() || all_nan, "frame {f}: point {i} is {p:?}");
         }
         assert!(
-            !buf.iter().any(|p| *p == PointXyz { x: 7.0, y: 7.0, z: 7.0 }),
+            !buf.contains(&PointXyz {
+                x: 7.0,
+                y: 7.0,
+                z: 7.0
+            }),
             "frame {f}: some points were not written"
         );
-        assert!(info.capture_ns > last_ns, "frame {f}: capture time does not increase");
+        assert!(
+            info.capture_ns > last_ns,
+            "frame {f}: capture time does not increase"
+        );
         last_ns = info.capture_ns;
         let r = info.base_from_camera.rotation.to_rotation_matrix();
         assert!((r.matrix().determinant() - 1.0).abs() < 1e-9);
@@ -55,20 +77,64 @@ pub fn arm_suite<A: Arm>(mut arm: A) {
     let s0 = arm.state();
     assert!(!s0.moving);
     let p0 = s0.base_from_tool;
-    let at = |dx: f64, dz: f64| Isometry3::from_parts(Translation3::from(p0.translation.vector + Vector3::new(dx, 0.0, dz)), p0.rotation);
+    let at = |dx: f64, dz: f64| {
+        Isometry3::from_parts(
+            Translation3::from(p0.translation.vector + Vector3::new(dx, 0.0, dz)),
+            p0.rotation,
+        )
+    };
     let g = s0.gripper_width_m;
     let good = [
-        TimedPose { t_s: 0.5, base_from_tool: at(0.05, 0.0), gripper_width_m: g },
-        TimedPose { t_s: 1.0, base_from_tool: at(0.05, -0.05), gripper_width_m: g * 0.5 },
+        TimedPose {
+            t_s: 0.5,
+            base_from_tool: at(0.05, 0.0),
+            gripper_width_m: g,
+        },
+        TimedPose {
+            t_s: 1.0,
+            base_from_tool: at(0.05, -0.05),
+            gripper_width_m: g * 0.5,
+        },
     ];
     let bad: Vec<(Vec<TimedPose>, &str)> = vec![
         (vec![], "empty"),
-        (vec![TimedPose { t_s: f64::NAN, ..good[0] }], "NaN time"),
+        (
+            vec![TimedPose {
+                t_s: f64::NAN,
+                ..good[0]
+            }],
+            "NaN time",
+        ),
         (vec![good[1], good[0]], "time order"),
-        (vec![TimedPose { t_s: 0.0001, ..good[0] }], "too fast"),
-        (vec![TimedPose { t_s: 0.0, ..good[0] }], "jump at t = 0"),
-        (vec![TimedPose { t_s: 100.0, base_from_tool: at(50.0, 0.0), gripper_width_m: g }], "unreachable"),
-        (vec![TimedPose { gripper_width_m: -0.01, ..good[0] }], "gripper"),
+        (
+            vec![TimedPose {
+                t_s: 0.0001,
+                ..good[0]
+            }],
+            "too fast",
+        ),
+        (
+            vec![TimedPose {
+                t_s: 0.0,
+                ..good[0]
+            }],
+            "jump at t = 0",
+        ),
+        (
+            vec![TimedPose {
+                t_s: 100.0,
+                base_from_tool: at(50.0, 0.0),
+                gripper_width_m: g,
+            }],
+            "unreachable",
+        ),
+        (
+            vec![TimedPose {
+                gripper_width_m: -0.01,
+                ..good[0]
+            }],
+            "gripper",
+        ),
     ];
     for (traj, what) in &bad {
         assert!(arm.load_trajectory(traj).is_err(), "{what}: accepted");
@@ -86,11 +152,21 @@ pub fn arm_suite<A: Arm>(mut arm: A) {
         assert!(steps < 10_000, "trajectory never ends");
     }
     let end = arm.state();
-    assert!((end.base_from_tool.translation.vector - good[1].base_from_tool.translation.vector).norm() < 1e-6);
+    assert!(
+        (end.base_from_tool.translation.vector - good[1].base_from_tool.translation.vector).norm()
+            < 1e-6
+    );
     assert!((end.gripper_width_m - good[1].gripper_width_m).abs() < 1e-9);
-    assert!((495..=505).contains(&steps), "1 s at 2 ms took {steps} steps");
+    assert!(
+        (495..=505).contains(&steps),
+        "1 s at 2 ms took {steps} steps"
+    );
     // Halt mid-way holds the pose.
-    let back = [TimedPose { t_s: 1.0, base_from_tool: p0, gripper_width_m: g }];
+    let back = [TimedPose {
+        t_s: 1.0,
+        base_from_tool: p0,
+        gripper_width_m: g,
+    }];
     arm.load_trajectory(&back).unwrap();
     for _ in 0..100 {
         arm.advance(0.002);

@@ -69,10 +69,18 @@ mod tests {
     fn non_rigid_matrices_are_refused() {
         let mut m = row_major_from_iso(&Isometry3::identity());
         m[0] = 2.0;
-        assert!(iso_from_row_major(&m, 1e-6).unwrap_err().contains("rotation"));
+        assert!(
+            iso_from_row_major(&m, 1e-6)
+                .unwrap_err()
+                .contains("rotation")
+        );
         let mut m = row_major_from_iso(&Isometry3::identity());
         m[14] = 1.0;
-        assert!(iso_from_row_major(&m, 1e-6).unwrap_err().contains("last row"));
+        assert!(
+            iso_from_row_major(&m, 1e-6)
+                .unwrap_err()
+                .contains("last row")
+        );
         let mut m = row_major_from_iso(&Isometry3::identity());
         m[5] = f64::NAN;
         assert!(iso_from_row_major(&m, 1e-6).is_err());

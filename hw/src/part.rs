@@ -28,7 +28,9 @@ pub enum PartLoadError {
         message: String,
     },
     /// The mesh file could not be read or parsed.
-    #[error("cannot load mesh {path} (part {part}): {message}; the mesh must be a Wavefront OBJ file")]
+    #[error(
+        "cannot load mesh {path} (part {part}): {message}; the mesh must be a Wavefront OBJ file"
+    )]
     Mesh {
         /// Part name.
         part: String,
@@ -48,7 +50,9 @@ pub enum PartLoadError {
         problem: String,
     },
     /// No part of that name in the parts folder.
-    #[error("unknown part '{name}': known parts are [{known}]; add {dir}/{name}.toml and its mesh to define it")]
+    #[error(
+        "unknown part '{name}': known parts are [{known}]; add {dir}/{name}.toml and its mesh to define it"
+    )]
     Unknown {
         /// Requested name.
         name: String,
@@ -187,7 +191,11 @@ impl Mesh {
                 self.triangles.len()
             ));
         }
-        if let Some(i) = self.vertices.iter().position(|v| !v.coords.iter().all(|c| c.is_finite())) {
+        if let Some(i) = self
+            .vertices
+            .iter()
+            .position(|v| !v.coords.iter().all(|c| c.is_finite()))
+        {
             return Err(format!("vertex {i} is not finite"));
         }
         let n = self.vertices.len() as u32;
@@ -255,10 +263,11 @@ impl PartModel {
                 dir: dir.display().to_string(),
             });
         }
-        let text = std::fs::read_to_string(&path).map_err(|source| PartLoadError::ReadSettings {
-            path: path.clone(),
-            source,
-        })?;
+        let text =
+            std::fs::read_to_string(&path).map_err(|source| PartLoadError::ReadSettings {
+                path: path.clone(),
+                source,
+            })?;
         let settings: PartSettings =
             toml::from_str(&text).map_err(|e| PartLoadError::Settings {
                 path: path.clone(),
@@ -266,7 +275,7 @@ impl PartModel {
             })?;
         for (i, s) in settings.symmetry.iter().enumerate() {
             let axis = Vector3::from(s.axis);
-            if s.order < 2 || !(axis.norm() > 1e-9) {
+            if s.order < 2 || axis.norm().is_nan() || axis.norm() <= 1e-9 {
                 return Err(PartLoadError::Settings {
                     path: path.clone(),
                     message: format!(
@@ -369,16 +378,21 @@ fn load_obj(path: &Path, scale: f64) -> Result<Mesh, String> {
         if p.len() % 3 != 0 {
             return Err("vertex positions are not triples".into());
         }
-        mesh.vertices.extend(
-            p.chunks_exact(3)
-                .map(|c| Point3::new(c[0] as f64 * scale, c[1] as f64 * scale, c[2] as f64 * scale)),
-        );
+        mesh.vertices.extend(p.chunks_exact(3).map(|c| {
+            Point3::new(
+                c[0] as f64 * scale,
+                c[1] as f64 * scale,
+                c[2] as f64 * scale,
+            )
+        }));
         let idx = &m.mesh.indices;
         if idx.len() % 3 != 0 {
             return Err("face indices are not triangles".into());
         }
-        mesh.triangles
-            .extend(idx.chunks_exact(3).map(|c| [c[0] + base, c[1] + base, c[2] + base]));
+        mesh.triangles.extend(
+            idx.chunks_exact(3)
+                .map(|c| [c[0] + base, c[1] + base, c[2] + base]),
+        );
     }
     weld(&mut mesh);
     Ok(mesh)
@@ -441,7 +455,10 @@ mod tests {
     fn unknown_part_lists_known_ones() {
         let e = PartModel::load(&parts_dir(), "no-such-part").unwrap_err();
         let msg = e.to_string();
-        assert!(msg.contains("unknown part 'no-such-part'") && msg.contains("l-bracket"), "{msg}");
+        assert!(
+            msg.contains("unknown part 'no-such-part'") && msg.contains("l-bracket"),
+            "{msg}"
+        );
     }
 
     fn write(dir: &Path, name: &str, text: &str) {
@@ -487,7 +504,11 @@ mod tests {
         write(d.path(), "a.toml", "mesh = \"x.obj\"\ncolour = 3\n");
         let e = PartModel::load(d.path(), "a").unwrap_err().to_string();
         assert!(e.contains("colour"), "{e}");
-        write(d.path(), "b.toml", "mesh = \"x.obj\"\n[[symmetry]]\naxis = [0,0,0]\norder = 2\n");
+        write(
+            d.path(),
+            "b.toml",
+            "mesh = \"x.obj\"\n[[symmetry]]\naxis = [0,0,0]\norder = 2\n",
+        );
         let e = PartModel::load(d.path(), "b").unwrap_err().to_string();
         assert!(e.contains("symmetry[0]"), "{e}");
     }

@@ -31,7 +31,9 @@ pub enum CloudReadError {
         message: String,
     },
     /// No `vertex` element with `x`, `y`, `z` properties.
-    #[error("PLY cloud {path} has no vertex element with float x, y, z properties (found: {found})")]
+    #[error(
+        "PLY cloud {path} has no vertex element with float x, y, z properties (found: {found})"
+    )]
     NoVertices {
         /// File.
         path: PathBuf,
@@ -45,7 +47,9 @@ pub enum CloudReadError {
         path: PathBuf,
     },
     /// More points than the cell accepts.
-    #[error("PLY cloud {path} has {points} points, more than the cell's maximum of {max}; downsample it or raise camera.width × camera.height")]
+    #[error(
+        "PLY cloud {path} has {points} points, more than the cell's maximum of {max}; downsample it or raise camera.width × camera.height"
+    )]
     Oversized {
         /// File.
         path: PathBuf,
@@ -55,7 +59,9 @@ pub enum CloudReadError {
         max: usize,
     },
     /// A point with an infinite coordinate, or a mix of NaN and numbers.
-    #[error("PLY cloud {path}: point {index} is ({x}, {y}, {z}); every point must be finite, or all-NaN for no return")]
+    #[error(
+        "PLY cloud {path}: point {index} is ({x}, {y}, {z}); every point must be finite, or all-NaN for no return"
+    )]
     InvalidPoint {
         /// File.
         path: PathBuf,
@@ -143,7 +149,12 @@ pub fn read_cloud(path: &Path, max_points: usize) -> Result<Cloud, CloudReadErro
     let found = header
         .elements
         .iter()
-        .map(|(k, e)| format!("{k}({})", e.properties.keys().cloned().collect::<Vec<_>>().join(",")))
+        .map(|(k, e)| {
+            format!(
+                "{k}({})",
+                e.properties.keys().cloned().collect::<Vec<_>>().join(",")
+            )
+        })
         .collect::<Vec<_>>()
         .join(" ");
     let Some(vertex) = header.elements.get("vertex") else {
@@ -152,7 +163,10 @@ pub fn read_cloud(path: &Path, max_points: usize) -> Result<Cloud, CloudReadErro
             found,
         });
     };
-    if !["x", "y", "z"].iter().all(|k| vertex.properties.contains_key(*k)) {
+    if !["x", "y", "z"]
+        .iter()
+        .all(|k| vertex.properties.contains_key(*k))
+    {
         return Err(CloudReadError::NoVertices {
             path: path.to_path_buf(),
             found,
@@ -206,7 +220,10 @@ pub fn read_cloud(path: &Path, max_points: usize) -> Result<Cloud, CloudReadErro
         }
     }
     if points.len() != count {
-        return Err(malformed(&format!("expected {count} vertices, read {}", points.len())));
+        return Err(malformed(&format!(
+            "expected {count} vertices, read {}",
+            points.len()
+        )));
     }
     let lines: Vec<String> = header
         .obj_infos
@@ -214,10 +231,14 @@ pub fn read_cloud(path: &Path, max_points: usize) -> Result<Cloud, CloudReadErro
         .chain(header.comments.iter())
         .cloned()
         .collect();
-    let (w, h) = (organisation(&lines, "width"), organisation(&lines, "height"));
+    let (w, h) = (
+        organisation(&lines, "width"),
+        organisation(&lines, "height"),
+    );
     let (width, height, organised) = match (w, h) {
         (Some(w), Some(h)) => {
-            if w.checked_mul(h) != Some(count as u64) || w > u32::MAX as u64 || h > u32::MAX as u64 {
+            if w.checked_mul(h) != Some(count as u64) || w > u32::MAX as u64 || h > u32::MAX as u64
+            {
                 return Err(CloudReadError::Dimensions {
                     path: path.to_path_buf(),
                     width: w,
@@ -238,7 +259,12 @@ pub fn read_cloud(path: &Path, max_points: usize) -> Result<Cloud, CloudReadErro
 }
 
 /// Writes an organised cloud as binary little-endian PLY with width/height recorded.
-pub fn write_cloud(path: &Path, points: &[PointXyz], width: u32, height: u32) -> std::io::Result<()> {
+pub fn write_cloud(
+    path: &Path,
+    points: &[PointXyz],
+    width: u32,
+    height: u32,
+) -> std::io::Result<()> {
     if points.len() != width as usize * height as usize {
         return Err(std::io::Error::new(
             std::io::ErrorKind::InvalidInput,
@@ -269,7 +295,11 @@ mod tests {
                 if i % 5 == 0 {
                     PointXyz::NAN
                 } else {
-                    PointXyz { x: i as f32 * 0.001, y: -0.5, z: 0.25 }
+                    PointXyz {
+                        x: i as f32 * 0.001,
+                        y: -0.5,
+                        z: 0.25,
+                    }
                 }
             })
             .collect()
@@ -310,35 +340,68 @@ mod tests {
         assert!(matches!(e, CloudReadError::Malformed { .. }), "{e}");
         // Truncated header.
         std::fs::write(&f, &bytes[..30]).unwrap();
-        assert!(matches!(read_cloud(&f, 1000).unwrap_err(), CloudReadError::Malformed { .. }));
+        assert!(matches!(
+            read_cloud(&f, 1000).unwrap_err(),
+            CloudReadError::Malformed { .. }
+        ));
         // Not a PLY at all.
         std::fs::write(&f, b"hello world\n").unwrap();
-        assert!(matches!(read_cloud(&f, 1000).unwrap_err(), CloudReadError::Malformed { .. }));
+        assert!(matches!(
+            read_cloud(&f, 1000).unwrap_err(),
+            CloudReadError::Malformed { .. }
+        ));
         // Empty.
         std::fs::write(&f, "ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\nproperty float z\nend_header\n").unwrap();
-        assert!(matches!(read_cloud(&f, 1000).unwrap_err(), CloudReadError::Empty { .. }));
+        assert!(matches!(
+            read_cloud(&f, 1000).unwrap_err(),
+            CloudReadError::Empty { .. }
+        ));
         // No xyz.
         std::fs::write(&f, "ply\nformat ascii 1.0\nelement face 1\nproperty list uchar int vertex_index\nend_header\n3 0 1 2\n").unwrap();
-        assert!(matches!(read_cloud(&f, 1000).unwrap_err(), CloudReadError::NoVertices { .. }));
+        assert!(matches!(
+            read_cloud(&f, 1000).unwrap_err(),
+            CloudReadError::NoVertices { .. }
+        ));
         // Infinite and half-NaN points (binary: the ASCII grammar has no inf/nan tokens, so
         // those files are refused as malformed).
         let p = |x: f32, y: f32, z: f32| PointXyz { x, y, z };
         write_cloud(&f, &[p(0.0, 0.0, 0.0), p(f32::INFINITY, 0.0, 0.0)], 2, 1).unwrap();
         let e = read_cloud(&f, 1000).unwrap_err();
-        assert!(matches!(e, CloudReadError::InvalidPoint { index: 1, .. }), "{e}");
+        assert!(
+            matches!(e, CloudReadError::InvalidPoint { index: 1, .. }),
+            "{e}"
+        );
         write_cloud(&f, &[p(f32::NAN, 0.0, 0.0)], 1, 1).unwrap();
-        assert!(matches!(read_cloud(&f, 1000).unwrap_err(), CloudReadError::InvalidPoint { index: 0, .. }));
+        assert!(matches!(
+            read_cloud(&f, 1000).unwrap_err(),
+            CloudReadError::InvalidPoint { index: 0, .. }
+        ));
         std::fs::write(&f, "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\ninf 0 0\n").unwrap();
-        assert!(matches!(read_cloud(&f, 1000).unwrap_err(), CloudReadError::Malformed { .. }));
+        assert!(matches!(
+            read_cloud(&f, 1000).unwrap_err(),
+            CloudReadError::Malformed { .. }
+        ));
         // Oversized, and a lying header that claims billions of points.
         write_cloud(&f, &pts(100), 10, 10).unwrap();
-        assert!(matches!(read_cloud(&f, 99).unwrap_err(), CloudReadError::Oversized { .. }));
+        assert!(matches!(
+            read_cloud(&f, 99).unwrap_err(),
+            CloudReadError::Oversized { .. }
+        ));
         std::fs::write(&f, "ply\nformat binary_little_endian 1.0\nelement vertex 4000000000\nproperty float x\nproperty float y\nproperty float z\nend_header\n").unwrap();
-        assert!(matches!(read_cloud(&f, usize::MAX).unwrap_err(), CloudReadError::Oversized { .. }));
+        assert!(matches!(
+            read_cloud(&f, usize::MAX).unwrap_err(),
+            CloudReadError::Oversized { .. }
+        ));
         // Dimensions that do not match.
         std::fs::write(&f, "ply\nformat ascii 1.0\nobj_info width 3\nobj_info height 3\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 1 1\n").unwrap();
-        assert!(matches!(read_cloud(&f, 1000).unwrap_err(), CloudReadError::Dimensions { .. }));
+        assert!(matches!(
+            read_cloud(&f, 1000).unwrap_err(),
+            CloudReadError::Dimensions { .. }
+        ));
         // Missing file.
-        assert!(matches!(read_cloud(&d.path().join("nope.ply"), 10).unwrap_err(), CloudReadError::Open { .. }));
+        assert!(matches!(
+            read_cloud(&d.path().join("nope.ply"), 10).unwrap_err(),
+            CloudReadError::Open { .. }
+        ));
     }
 }

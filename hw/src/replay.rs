@@ -22,8 +22,16 @@ pub struct ReplayCamera {
 
 impl ReplayCamera {
     /// A replay camera over `files`; `info` must have been read with [`CameraInfo::read`].
-    pub fn new(files: Vec<PathBuf>, info: Option<CameraInfo>, looping: bool, max_points: usize) -> ReplayCamera {
-        let pose = info.as_ref().and_then(|i| i.pose().ok()).unwrap_or_else(Isometry3::identity);
+    pub fn new(
+        files: Vec<PathBuf>,
+        info: Option<CameraInfo>,
+        looping: bool,
+        max_points: usize,
+    ) -> ReplayCamera {
+        let pose = info
+            .as_ref()
+            .and_then(|i| i.pose().ok())
+            .unwrap_or_else(Isometry3::identity);
         ReplayCamera {
             files,
             next: 0,
@@ -52,7 +60,9 @@ impl ReplayCamera {
                 if self.looping && !self.files.is_empty() {
                     self.next = 0;
                 } else {
-                    return Err(CameraCaptureError::Exhausted { files: self.files.len() });
+                    return Err(CameraCaptureError::Exhausted {
+                        files: self.files.len(),
+                    });
                 }
             }
             let path = &self.files[self.next];
@@ -79,7 +89,12 @@ impl Camera for ReplayCamera {
             let (width, height, need) = (cloud.width, cloud.height, cloud.points.len());
             // Keep the frame for a retry with a buffer of the right size: nothing is lost.
             self.pending = Some(cloud);
-            return Err(CameraCaptureError::BufferSize { got: out.len(), need, width, height });
+            return Err(CameraCaptureError::BufferSize {
+                got: out.len(),
+                need,
+                width,
+                height,
+            });
         }
         out.copy_from_slice(&cloud.points);
         let capture_ns = monotonic_ns().max(self.last_ns + 1);

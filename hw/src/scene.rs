@@ -19,7 +19,9 @@ use std::sync::Arc;
 #[derive(Debug, thiserror::Error)]
 pub enum SceneGenerateError {
     /// A part does not fit in the bin in any resting pose.
-    #[error("part '{part}' ({size_mm:.0} mm across) does not fit in the {bin_mm:.0} mm bin; enlarge [bin] or remove the part")]
+    #[error(
+        "part '{part}' ({size_mm:.0} mm across) does not fit in the {bin_mm:.0} mm bin; enlarge [bin] or remove the part"
+    )]
     PartTooLarge {
         /// Part name.
         part: String,
@@ -29,7 +31,9 @@ pub enum SceneGenerateError {
         bin_mm: f64,
     },
     /// Separated layout: no free spot was found.
-    #[error("cannot place part {index} ('{part}') without touching the others after {tries} tries; use fewer parts, a larger bin or layout = \"piled\"")]
+    #[error(
+        "cannot place part {index} ('{part}') without touching the others after {tries} tries; use fewer parts, a larger bin or layout = \"piled\""
+    )]
     NoFreeSpot {
         /// Index of the part in placement order.
         index: usize,
@@ -47,7 +51,9 @@ pub enum SceneGenerateError {
         message: String,
     },
     /// The pile grew above the bin walls.
-    #[error("the pile is higher than the bin walls after {placed} parts; use fewer parts or a larger bin")]
+    #[error(
+        "the pile is higher than the bin walls after {placed} parts; use fewer parts or a larger bin"
+    )]
     Overfull {
         /// Parts placed before the overflow.
         placed: usize,
@@ -234,16 +240,33 @@ impl SimScene {
         let ly = self.bin.inner_width_mm * 1e-3 / 2.0;
         let h = self.bin.wall_height_mm * 1e-3;
         let t = self.bin.wall_thickness_mm * 1e-3;
-        let at = |x: f64, y: f64, z: f64| Isometry3::from_parts(Translation3::new(x, y, z), UnitQuaternion::identity());
+        let at = |x: f64, y: f64, z: f64| {
+            Isometry3::from_parts(Translation3::new(x, y, z), UnitQuaternion::identity())
+        };
         vec![
             // Floor slab (top face at z = 0), extending under the walls: the table around the
             // bin is not modelled, so pixels outside the bin see nothing (NaN), as with a
             // camera whose working range ends below the bin.
-            (at(0.0, 0.0, -t / 2.0), Vector3::new(lx + t, ly + t, t / 2.0)),
-            (at(lx + t / 2.0, 0.0, h / 2.0), Vector3::new(t / 2.0, ly + t, h / 2.0)),
-            (at(-lx - t / 2.0, 0.0, h / 2.0), Vector3::new(t / 2.0, ly + t, h / 2.0)),
-            (at(0.0, ly + t / 2.0, h / 2.0), Vector3::new(lx, t / 2.0, h / 2.0)),
-            (at(0.0, -ly - t / 2.0, h / 2.0), Vector3::new(lx, t / 2.0, h / 2.0)),
+            (
+                at(0.0, 0.0, -t / 2.0),
+                Vector3::new(lx + t, ly + t, t / 2.0),
+            ),
+            (
+                at(lx + t / 2.0, 0.0, h / 2.0),
+                Vector3::new(t / 2.0, ly + t, h / 2.0),
+            ),
+            (
+                at(-lx - t / 2.0, 0.0, h / 2.0),
+                Vector3::new(t / 2.0, ly + t, h / 2.0),
+            ),
+            (
+                at(0.0, ly + t / 2.0, h / 2.0),
+                Vector3::new(lx, t / 2.0, h / 2.0),
+            ),
+            (
+                at(0.0, -ly - t / 2.0, h / 2.0),
+                Vector3::new(lx, t / 2.0, h / 2.0),
+            ),
         ]
     }
 
@@ -273,9 +296,13 @@ impl SimScene {
                 }
                 pick -= w;
             }
-            let yaw = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), rng.random_range(0.0..std::f64::consts::TAU));
+            let yaw = UnitQuaternion::from_axis_angle(
+                &Vector3::z_axis(),
+                rng.random_range(0.0..std::f64::consts::TAU),
+            );
             let rot = yaw * rot;
-            let pts: Vec<Vector3<f64>> = part.mesh.vertices.iter().map(|v| rot * v.coords).collect();
+            let pts: Vec<Vector3<f64>> =
+                part.mesh.vertices.iter().map(|v| rot * v.coords).collect();
             let min = pts.iter().fold(Vector3::repeat(f64::MAX), |a, b| a.inf(b));
             let max = pts.iter().fold(Vector3::repeat(f64::MIN), |a, b| a.sup(b));
             let margin = 0.002;
@@ -293,7 +320,8 @@ impl SimScene {
                 Layout::Piled => {
                     // Around the centre, spread over about half the bin, so parts land on
                     // each other.
-                    let n = rand_distr::Normal::new(0.0, 1.0).map_err(|_| SceneGenerateError::Overfull { placed: index })?;
+                    let n = rand_distr::Normal::new(0.0, 1.0)
+                        .map_err(|_| SceneGenerateError::Overfull { placed: index })?;
                     let gx: f64 = rng.sample(n);
                     let gy: f64 = rng.sample(n);
                     ((gx * lx / 3.0).clamp(x0, x1), (gy * ly / 3.0).clamp(y0, y1))
@@ -313,7 +341,11 @@ impl SimScene {
                     continue;
                 }
             }
-            let top = self.parts.iter().map(|p| self.top_z(p)).fold(0.0_f64, f64::max);
+            let top = self
+                .parts
+                .iter()
+                .map(|p| self.top_z(p))
+                .fold(0.0_f64, f64::max);
             let z_start = top - min.z + 0.05;
             let start = Isometry3::from_parts(Translation3::new(x, y, z_start), rot);
             let fall = self.fall_distance(model, &start, z_start + 1.0);
@@ -372,15 +404,23 @@ impl SimScene {
         let mut best = max;
         for (iso, half) in self.static_boxes() {
             let cub = Cuboid::new(half.cast::<f32>());
-            if let Ok(Some(hit)) = query::cast_shapes(&p1, &down, g1, &to_f32_iso(&iso), &zero, &cub, opts) {
+            if let Ok(Some(hit)) =
+                query::cast_shapes(&p1, &down, g1, &to_f32_iso(&iso), &zero, &cub, opts)
+            {
                 best = best.min(hit.time_of_impact as f64);
             }
         }
         for p in &self.parts {
             let g2 = self.shapes[p.model].as_ref();
-            if let Ok(Some(hit)) =
-                query::cast_shapes(&p1, &down, g1, &to_f32_iso(&p.base_from_part), &zero, g2, opts)
-            {
+            if let Ok(Some(hit)) = query::cast_shapes(
+                &p1,
+                &down,
+                g1,
+                &to_f32_iso(&p.base_from_part),
+                &zero,
+                g2,
+                opts,
+            ) {
                 best = best.min(hit.time_of_impact as f64);
             }
         }
@@ -402,10 +442,10 @@ impl SimScene {
             for b in &self.parts[i + 1..] {
                 let gb = self.shapes[b.model].as_ref();
                 let pb = to_f32_iso(&b.base_from_part);
-                if let Ok(c) = query::contact(&pa, ga, &pb, gb, 0.0) {
-                    if c.is_some_and(|c| c.dist < -shrink) {
-                        return true;
-                    }
+                if let Ok(Some(c)) = query::contact(&pa, ga, &pb, gb, 0.0)
+                    && c.dist < -shrink
+                {
+                    return true;
                 }
             }
         }
@@ -422,7 +462,9 @@ pub fn stable_orientations(part: &PartModel) -> Vec<(UnitQuaternion<f64>, f64)> 
     let (hv, hi) = parry3d::transformation::convex_hull(&pts);
     let c = part.mesh.centroid();
     let hv: Vec<Point3<f64>> = hv.iter().map(|p| p.cast::<f64>()).collect();
-    let mut faces: Vec<(Vector3<f64>, f64, Vec<[Point3<f64>; 3]>)> = Vec::new();
+    // (normal, weight, triangles) of each hull face.
+    type Face = (Vector3<f64>, f64, Vec<[Point3<f64>; 3]>);
+    let mut faces: Vec<Face> = Vec::new();
     for t in &hi {
         let [a, b, cc] = [hv[t[0] as usize], hv[t[1] as usize], hv[t[2] as usize]];
         let cr = (b - a).cross(&(cc - a));
@@ -452,8 +494,9 @@ pub fn stable_orientations(part: &PartModel) -> Vec<(UnitQuaternion<f64>, f64)> 
         });
         if inside {
             let down = -Vector3::z();
-            let rot = UnitQuaternion::rotation_between(&n, &down)
-                .unwrap_or_else(|| UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI));
+            let rot = UnitQuaternion::rotation_between(&n, &down).unwrap_or_else(|| {
+                UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI)
+            });
             out.push((rot, area));
         }
     }
@@ -485,8 +528,18 @@ fn box_triangles(iso: &Isometry3<f64>, half: &Vector3<f64>, out: &mut Vec<[Point
         c(-1., 1., 1.),
     ];
     const F: [[usize; 3]; 12] = [
-        [0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
-        [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7],
+        [0, 2, 1],
+        [0, 3, 2],
+        [4, 5, 6],
+        [4, 6, 7],
+        [0, 1, 5],
+        [0, 5, 4],
+        [1, 2, 6],
+        [1, 6, 5],
+        [2, 3, 7],
+        [2, 7, 6],
+        [3, 0, 4],
+        [3, 4, 7],
     ];
     for f in F {
         out.push([v[f[0]], v[f[1]], v[f[2]]]);
@@ -501,7 +554,10 @@ mod tests {
 
     pub(crate) fn models(names: &[&str]) -> Vec<Arc<PartModel>> {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/parts");
-        names.iter().map(|n| Arc::new(PartModel::load(&dir, n).unwrap())).collect()
+        names
+            .iter()
+            .map(|n| Arc::new(PartModel::load(&dir, n).unwrap()))
+            .collect()
     }
 
     #[test]
@@ -512,9 +568,22 @@ mod tests {
 
     #[test]
     fn piles_do_not_interpenetrate_and_stay_in_the_bin() {
-        let m = models(&["calibration-block", "shaft", "l-bracket", "hex-prism", "u-channel"]);
+        let m = models(&[
+            "calibration-block",
+            "shaft",
+            "l-bracket",
+            "hex-prism",
+            "u-channel",
+        ]);
         for seed in 0..5 {
-            let s = SimScene::generate(&BinConfig::default(), m.clone(), &[2, 2, 2, 2, 2], Layout::Piled, seed).unwrap();
+            let s = SimScene::generate(
+                &BinConfig::default(),
+                m.clone(),
+                &[2, 2, 2, 2, 2],
+                Layout::Piled,
+                seed,
+            )
+            .unwrap();
             assert_eq!(s.parts.len(), 10);
             assert!(!s.any_interpenetration(), "seed {seed}");
             for p in &s.parts {
@@ -522,14 +591,32 @@ mod tests {
                 assert!(x0 > -0.25 && x1 < 0.25 && y0 > -0.2 && y1 < 0.2, "{p:?}");
                 // Resting: the lowest point is on the floor or on another part, never in the air
                 // far above everything.
-                let low = m[p.model].mesh.vertices.iter().map(|v| (p.base_from_part * v).z).fold(f64::MAX, f64::min);
+                let low = m[p.model]
+                    .mesh
+                    .vertices
+                    .iter()
+                    .map(|v| (p.base_from_part * v).z)
+                    .fold(f64::MAX, f64::min);
                 assert!(low > -1e-4, "below floor: {low}");
             }
             // Something lies on something else in a pile of ten.
-            let on_floor = s.parts.iter().filter(|p| {
-                m[p.model].mesh.vertices.iter().map(|v| (p.base_from_part * v).z).fold(f64::MAX, f64::min) < 1e-3
-            }).count();
-            assert!(on_floor < 10 || seed > 0, "seed {seed}: all parts on the floor");
+            let on_floor = s
+                .parts
+                .iter()
+                .filter(|p| {
+                    m[p.model]
+                        .mesh
+                        .vertices
+                        .iter()
+                        .map(|v| (p.base_from_part * v).z)
+                        .fold(f64::MAX, f64::min)
+                        < 1e-3
+                })
+                .count();
+            assert!(
+                on_floor < 10 || seed > 0,
+                "seed {seed}: all parts on the floor"
+            );
         }
     }
 
@@ -540,9 +627,12 @@ mod tests {
         for (i, a) in s.parts.iter().enumerate() {
             for b in &s.parts[i + 1..] {
                 let d = query::distance(
-                    &to_f32_iso(&a.base_from_part), s.shape(a.model).as_ref(),
-                    &to_f32_iso(&b.base_from_part), s.shape(b.model).as_ref(),
-                ).unwrap();
+                    &to_f32_iso(&a.base_from_part),
+                    s.shape(a.model).as_ref(),
+                    &to_f32_iso(&b.base_from_part),
+                    s.shape(b.model).as_ref(),
+                )
+                .unwrap();
                 assert!(d > 0.009, "distance {d}");
             }
         }
@@ -551,20 +641,29 @@ mod tests {
     #[test]
     fn same_seed_same_bin() {
         let m = models(&["wedge", "shaft"]);
-        let a = SimScene::generate(&BinConfig::default(), m.clone(), &[3, 3], Layout::Piled, 42).unwrap();
+        let a = SimScene::generate(&BinConfig::default(), m.clone(), &[3, 3], Layout::Piled, 42)
+            .unwrap();
         let b = SimScene::generate(&BinConfig::default(), m, &[3, 3], Layout::Piled, 42).unwrap();
         for (p, q) in a.parts.iter().zip(&b.parts) {
             assert_eq!(p.model, q.model);
-            assert!((p.base_from_part.translation.vector - q.base_from_part.translation.vector).norm() < 1e-12);
+            assert!(
+                (p.base_from_part.translation.vector - q.base_from_part.translation.vector).norm()
+                    < 1e-12
+            );
         }
     }
 
     #[test]
     fn too_many_separated_parts_is_a_clear_error() {
         let m = models(&["u-channel"]);
-        let e = SimScene::generate(&BinConfig::default(), m, &[200], Layout::Separated, 1).unwrap_err();
+        let e =
+            SimScene::generate(&BinConfig::default(), m, &[200], Layout::Separated, 1).unwrap_err();
         assert!(matches!(e, SceneGenerateError::NoFreeSpot { .. }), "{e}");
-        let small = BinConfig { inner_length_mm: 50.0, inner_width_mm: 50.0, ..Default::default() };
+        let small = BinConfig {
+            inner_length_mm: 50.0,
+            inner_width_mm: 50.0,
+            ..Default::default()
+        };
         let e = SimScene::generate(&small, models(&["shaft"]), &[1], Layout::Piled, 1).unwrap_err();
         assert!(e.to_string().contains("does not fit"), "{e}");
     }

@@ -103,16 +103,30 @@ impl SimCameraConfig {
         use crate::check_range as r;
         r("camera.width", self.width as f64, 8.0, 8192.0)?;
         r("camera.height", self.height as f64, 8.0, 8192.0)?;
-        r("camera.focal-length-px", self.focal_length_px, 10.0, 100_000.0)?;
+        r(
+            "camera.focal-length-px",
+            self.focal_length_px,
+            10.0,
+            100_000.0,
+        )?;
         r("camera.depth-noise-mm", self.depth_noise_mm, 0.0, 50.0)?;
         r("camera.dropout-base", self.dropout_base, 0.0, 0.5)?;
         r("camera.dropout-edge", self.dropout_edge, 0.0, 1.0)?;
         r("camera.edge-jump-mm", self.edge_jump_mm, 0.1, 1000.0)?;
         r("camera.min-range-mm", self.min_range_mm, 10.0, 10_000.0)?;
-        r("camera.max-range-mm", self.max_range_mm, self.min_range_mm, 20_000.0)?;
+        r(
+            "camera.max-range-mm",
+            self.max_range_mm,
+            self.min_range_mm,
+            20_000.0,
+        )?;
         for (i, v) in self.position_mm.iter().chain(&self.look_at_mm).enumerate() {
             r(
-                if i < 3 { "camera.position-mm" } else { "camera.look-at-mm" },
+                if i < 3 {
+                    "camera.position-mm"
+                } else {
+                    "camera.look-at-mm"
+                },
                 *v,
                 -10_000.0,
                 10_000.0,
@@ -141,7 +155,10 @@ impl SimCameraConfig {
         let x = y_hint.cross(&z).normalize();
         let y = z.cross(&x);
         let r = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z]));
-        Isometry3::from_parts(Translation3::from(p), UnitQuaternion::from_rotation_matrix(&r))
+        Isometry3::from_parts(
+            Translation3::from(p),
+            UnitQuaternion::from_rotation_matrix(&r),
+        )
     }
 
     /// The intrinsics.
@@ -215,14 +232,35 @@ impl SimCamera {
                 return;
             }
             let s = c.map(|p| (k.fx * p.x / p.z + k.cx, k.fy * p.y / p.z + k.cy, 1.0 / p.z));
-            let area = (s[1].0 - s[0].0) * (s[2].1 - s[0].1) - (s[1].1 - s[0].1) * (s[2].0 - s[0].0);
+            let area =
+                (s[1].0 - s[0].0) * (s[2].1 - s[0].1) - (s[1].1 - s[0].1) * (s[2].0 - s[0].0);
             if area.abs() < 1e-12 {
                 return;
             }
-            let u0 = s.iter().map(|p| p.0).fold(f64::MAX, f64::min).ceil().max(0.0) as i64;
-            let u1 = s.iter().map(|p| p.0).fold(f64::MIN, f64::max).floor().min((w - 1) as f64) as i64;
-            let v0 = s.iter().map(|p| p.1).fold(f64::MAX, f64::min).ceil().max(0.0) as i64;
-            let v1 = s.iter().map(|p| p.1).fold(f64::MIN, f64::max).floor().min((h - 1) as f64) as i64;
+            let u0 = s
+                .iter()
+                .map(|p| p.0)
+                .fold(f64::MAX, f64::min)
+                .ceil()
+                .max(0.0) as i64;
+            let u1 = s
+                .iter()
+                .map(|p| p.0)
+                .fold(f64::MIN, f64::max)
+                .floor()
+                .min((w - 1) as f64) as i64;
+            let v0 = s
+                .iter()
+                .map(|p| p.1)
+                .fold(f64::MAX, f64::min)
+                .ceil()
+                .max(0.0) as i64;
+            let v1 = s
+                .iter()
+                .map(|p| p.1)
+                .fold(f64::MIN, f64::max)
+                .floor()
+                .min((h - 1) as f64) as i64;
             if u0 > u1 || v0 > v1 {
                 return;
             }
@@ -274,7 +312,10 @@ impl SimCamera {
         let (w, h) = (self.cfg.width as usize, self.cfg.height as usize);
         let sigma = (self.cfg.depth_noise_mm * 1e-3) as f32;
         let jump = (self.cfg.edge_jump_mm * 1e-3) as f32;
-        let (zmin, zmax) = ((self.cfg.min_range_mm * 1e-3) as f32, (self.cfg.max_range_mm * 1e-3) as f32);
+        let (zmin, zmax) = (
+            (self.cfg.min_range_mm * 1e-3) as f32,
+            (self.cfg.max_range_mm * 1e-3) as f32,
+        );
         let r = self.base_from_camera.rotation.to_rotation_matrix();
         let r = r.matrix().cast::<f32>();
         let t = self.base_from_camera.translation.vector.cast::<f32>();
@@ -298,8 +339,12 @@ impl SimCamera {
                     (v + 1 < h).then(|| d[i + w]),
                 ]
                 .iter()
-                .any(|n| n.is_none_or(|n| !((n - z0).abs() <= jump)));
-                let p_drop = if near_edge { self.cfg.dropout_edge } else { self.cfg.dropout_base };
+                .any(|n| n.is_none_or(|n| (n - z0).abs() > jump || n.is_nan()));
+                let p_drop = if near_edge {
+                    self.cfg.dropout_edge
+                } else {
+                    self.cfg.dropout_base
+                };
                 if p_drop > 0.0 && rng.random::<f64>() < p_drop {
                     *out_i = PointXyz::NAN;
                     continue;
@@ -308,7 +353,11 @@ impl SimCamera {
                 let z = z0 + sigma * n;
                 let pc = Vector3::new((u as f32 - cx) / fx * z, (v as f32 - cy) / fy * z, z);
                 let pb = r * pc + t;
-                *out_i = PointXyz { x: pb.x, y: pb.y, z: pb.z };
+                *out_i = PointXyz {
+                    x: pb.x,
+                    y: pb.y,
+                    z: pb.z,
+                };
                 valid += 1;
             }
         }
@@ -356,8 +405,8 @@ impl Camera for SimCamera {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::scene::{BinConfig, Layout};
     use crate::part::PartModel;
+    use crate::scene::{BinConfig, Layout};
     use parry3d::query::{Ray, RayCast};
     use std::sync::Arc;
 
@@ -371,7 +420,12 @@ mod tests {
     }
 
     fn small() -> SimCameraConfig {
-        SimCameraConfig { width: 160, height: 128, focal_length_px: 175.0, ..Default::default() }
+        SimCameraConfig {
+            width: 160,
+            height: 128,
+            focal_length_px: 175.0,
+            ..Default::default()
+        }
     }
 
     #[test]
@@ -381,9 +435,18 @@ mod tests {
         let mut cam = SimCamera::new(cfg.clone(), s.clone());
         cam.render_depth();
         // Build the same world for parry: every triangle in the base frame.
-        let tris: Vec<[Point3<f64>; 3]> = s.static_triangles().into_iter().chain(s.part_triangles().map(|t| t.1)).collect();
-        let verts: Vec<_> = tris.iter().flat_map(|t| t.iter().map(|p| p.cast::<f32>())).collect();
-        let idx: Vec<[u32; 3]> = (0..tris.len() as u32).map(|i| [3 * i, 3 * i + 1, 3 * i + 2]).collect();
+        let tris: Vec<[Point3<f64>; 3]> = s
+            .static_triangles()
+            .into_iter()
+            .chain(s.part_triangles().map(|t| t.1))
+            .collect();
+        let verts: Vec<_> = tris
+            .iter()
+            .flat_map(|t| t.iter().map(|p| p.cast::<f32>()))
+            .collect();
+        let idx: Vec<[u32; 3]> = (0..tris.len() as u32)
+            .map(|i| [3 * i, 3 * i + 1, 3 * i + 2])
+            .collect();
         let mesh = parry3d::shape::TriMesh::new(verts, idx).unwrap();
         let pose = cfg.base_from_camera();
         let k = cfg.intrinsics();
@@ -392,19 +455,26 @@ mod tests {
             for u in 0..cfg.width {
                 let dir_c = Vector3::new((u as f64 - k.cx) / k.fx, (v as f64 - k.cy) / k.fy, 1.0);
                 let dir_b = pose.rotation * dir_c;
-                let ray = Ray::new(Point3::from(pose.translation.vector).cast::<f32>(), dir_b.cast::<f32>());
+                let ray = Ray::new(
+                    Point3::from(pose.translation.vector).cast::<f32>(),
+                    dir_b.cast::<f32>(),
+                );
                 let hit = mesh.cast_local_ray(&ray, 10.0, true).map(|toi| toi as f64);
                 let z_ray = hit.unwrap_or(f64::INFINITY); // toi is in units of dir, whose z component is 1
                 let z_r = cam.depth()[(v * cfg.width + u) as usize] as f64;
                 checked += 1;
-                let agree = (z_ray.is_infinite() && z_r.is_infinite()) || (z_ray - z_r).abs() < 1e-4;
+                let agree =
+                    (z_ray.is_infinite() && z_r.is_infinite()) || (z_ray - z_r).abs() < 1e-4;
                 if !agree {
                     mismatched += 1;
                 }
             }
         }
         // Only pixels whose centre lies exactly on a triangle edge may differ.
-        assert!(mismatched * 200 < checked, "{mismatched} of {checked} pixels disagree");
+        assert!(
+            mismatched * 200 < checked,
+            "{mismatched} of {checked} pixels disagree"
+        );
     }
 
     #[test]
@@ -415,7 +485,10 @@ mod tests {
         let mut cam = SimCamera::new(cfg.clone(), s);
         let mut out = vec![PointXyz::NAN; 160 * 128];
         let info = cam.capture(&mut out).unwrap();
-        assert_eq!(info.valid_points as usize, out.iter().filter(|p| p.is_valid()).count());
+        assert_eq!(
+            info.valid_points as usize,
+            out.iter().filter(|p| p.is_valid()).count()
+        );
         // Noise: the depth residual along the ray has the configured σ.
         let inv = info.base_from_camera.inverse();
         let mut res = Vec::new();
@@ -427,11 +500,24 @@ mod tests {
                 continue;
             }
             let (u, v) = (i % 160, i / 160);
-            let edge = u == 0 || v == 0 || u == 159 || v == 127
-                || [d[i - 1], d[i + 1], d[i - 160], d[i + 160]].iter().any(|n| (n - z0).abs() > 0.003 || !n.is_finite());
-            if edge { edge_total += 1 } else { flat_total += 1 }
+            let edge = u == 0
+                || v == 0
+                || u == 159
+                || v == 127
+                || [d[i - 1], d[i + 1], d[i - 160], d[i + 160]]
+                    .iter()
+                    .any(|n| (n - z0).abs() > 0.003 || !n.is_finite());
+            if edge {
+                edge_total += 1
+            } else {
+                flat_total += 1
+            }
             if !p.is_valid() {
-                if edge { edge_dropped += 1 } else { flat_dropped += 1 }
+                if edge {
+                    edge_dropped += 1
+                } else {
+                    flat_dropped += 1
+                }
                 continue;
             }
             let pc = inv * Point3::new(p.x as f64, p.y as f64, p.z as f64);
@@ -444,7 +530,10 @@ mod tests {
         assert!(mean.abs() < 0.00005);
         let edge_rate = edge_dropped as f64 / edge_total as f64;
         let flat_rate = flat_dropped as f64 / flat_total as f64;
-        assert!(edge_rate > 0.3 && flat_rate < 0.01, "edge {edge_rate} flat {flat_rate}");
+        assert!(
+            edge_rate > 0.3 && flat_rate < 0.01,
+            "edge {edge_rate} flat {flat_rate}"
+        );
     }
 
     #[test]
@@ -458,9 +547,16 @@ mod tests {
         let mut out = vec![PointXyz::NAN; 160 * 128];
         cam.capture(&mut out).unwrap();
         // Floor points have z = 0, all points are inside the bin's outer box.
-        let floor = out.iter().filter(|p| p.is_valid() && p.z.abs() < 1e-5).count();
+        let floor = out
+            .iter()
+            .filter(|p| p.is_valid() && p.z.abs() < 1e-5)
+            .count();
         assert!(floor > 1000, "{floor}");
-        assert!(out.iter().filter(|p| p.is_valid()).all(|p| p.x.abs() < 0.3 && p.y.abs() < 0.25 && p.z > -0.011 && p.z < 0.16));
+        assert!(
+            out.iter()
+                .filter(|p| p.is_valid())
+                .all(|p| p.x.abs() < 0.3 && p.y.abs() < 0.25 && p.z > -0.011 && p.z < 0.16)
+        );
         // Outside the bin there is nothing (NaN).
         assert!(!out[0].is_valid());
     }
@@ -474,6 +570,10 @@ mod tests {
         let mut fb = fa.clone();
         a.capture(&mut fa).unwrap();
         b.capture(&mut fb).unwrap();
-        assert!(fa.iter().zip(&fb).all(|(p, q)| (p.is_valid() == q.is_valid()) && (!p.is_valid() || p == q)));
+        assert!(
+            fa.iter()
+                .zip(&fb)
+                .all(|(p, q)| (p.is_valid() == q.is_valid()) && (!p.is_valid() || p == q))
+        );
     }
 }

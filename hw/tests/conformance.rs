@@ -1,5 +1,7 @@
 //! Runs the one conformance suite against every camera and arm implementation.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
+use hw::Camera;
 use hw::arm::{SimArm, SimArmConfig};
 use hw::camera::CameraInfo;
 use hw::conformance::{arm_suite, camera_suite};
@@ -7,19 +9,26 @@ use hw::part::PartModel;
 use hw::replay::ReplayCamera;
 use hw::scene::{BinConfig, Layout, SimScene};
 use hw::sim_camera::{SimCamera, SimCameraConfig};
-use hw::Camera;
 use shared_types::PointXyz;
 use std::path::Path;
 use std::sync::Arc;
 
 fn scene() -> SimScene {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/parts");
-    let m = ["hex-prism", "wedge"].iter().map(|n| Arc::new(PartModel::load(&dir, n).unwrap())).collect();
+    let m = ["hex-prism", "wedge"]
+        .iter()
+        .map(|n| Arc::new(PartModel::load(&dir, n).unwrap()))
+        .collect();
     SimScene::generate(&BinConfig::default(), m, &[3, 3], Layout::Piled, 11).unwrap()
 }
 
 fn small_cam() -> SimCameraConfig {
-    SimCameraConfig { width: 128, height: 96, focal_length_px: 140.0, ..Default::default() }
+    SimCameraConfig {
+        width: 128,
+        height: 96,
+        focal_length_px: 140.0,
+        ..Default::default()
+    }
 }
 
 #[test]
@@ -45,14 +54,21 @@ fn replay_camera_conforms() {
     let f = d.path().join("002.ply");
     std::fs::write(&f, "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 0 0\n0 1 0.5\n").unwrap();
     files.push(f);
-    camera_suite(ReplayCamera::new(files.clone(), info.clone(), true, 1 << 20), 5);
+    camera_suite(
+        ReplayCamera::new(files.clone(), info.clone(), true, 1 << 20),
+        5,
+    );
     // Without looping, the end of the recording is a clear error.
     let mut once = ReplayCamera::new(files, info, false, 1 << 20);
     for _ in 0..3 {
         let (w, h) = once.next_frame_dims().unwrap();
-        once.capture(&mut vec![PointXyz::NAN; (w * h) as usize]).unwrap();
+        once.capture(&mut vec![PointXyz::NAN; (w * h) as usize])
+            .unwrap();
     }
-    assert!(matches!(once.next_frame_dims(), Err(hw::CameraCaptureError::Exhausted { files: 3 })));
+    assert!(matches!(
+        once.next_frame_dims(),
+        Err(hw::CameraCaptureError::Exhausted { files: 3 })
+    ));
 }
 
 #[test]

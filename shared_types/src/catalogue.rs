@@ -91,7 +91,8 @@ pub const CLOUD: ServiceSpec = ServiceSpec {
 };
 
 /// Capture requests, supervisor → ingest (order mode).
-pub const CAPTURE_TRIGGER: ServiceSpec = pubsub("capture-trigger", "pickcell::CaptureTrigger", 2, 4, 4);
+pub const CAPTURE_TRIGGER: ServiceSpec =
+    pubsub("capture-trigger", "pickcell::CaptureTrigger", 2, 4, 4);
 /// Matcher output.
 pub const DETECTIONS: ServiceSpec = pubsub("detections", "pickcell::DetectionSet", 2, 6, 4);
 /// Gate output.
@@ -111,11 +112,21 @@ pub const HEARTBEAT: ServiceSpec = pubsub("heartbeat", "pickcell::Heartbeat", 12
 /// Cycle reports, supervisor → probes and journal.
 pub const CYCLE_REPORTS: ServiceSpec = pubsub("cycle-reports", "pickcell::CycleReport", 1, 6, 32);
 /// Human intervention requests.
-pub const INTERVENTION_REQUESTS: ServiceSpec =
-    pubsub("intervention-requests", "pickcell::InterventionRequest", 1, 4, 4);
+pub const INTERVENTION_REQUESTS: ServiceSpec = pubsub(
+    "intervention-requests",
+    "pickcell::InterventionRequest",
+    1,
+    4,
+    4,
+);
 /// Human intervention answers.
-pub const INTERVENTION_ANSWERS: ServiceSpec =
-    pubsub("intervention-answers", "pickcell::InterventionAnswer", 4, 2, 4);
+pub const INTERVENTION_ANSWERS: ServiceSpec = pubsub(
+    "intervention-answers",
+    "pickcell::InterventionAnswer",
+    4,
+    2,
+    4,
+);
 /// Control of the running daemon (request-response).
 pub const CONTROL: ServiceSpec = ServiceSpec {
     name: "control",

@@ -5,8 +5,14 @@ use iceoryx2::prelude::ZeroCopySend;
 /// is a wire-format change and must be deliberate (update `docs/services.md` too).
 macro_rules! layout {
     ($t:ty, $size:expr, $align:expr) => {
-        const _: () = assert!(size_of::<$t>() == $size, concat!("size of ", stringify!($t)));
-        const _: () = assert!(align_of::<$t>() == $align, concat!("align of ", stringify!($t)));
+        const _: () = assert!(
+            size_of::<$t>() == $size,
+            concat!("size of ", stringify!($t))
+        );
+        const _: () = assert!(
+            align_of::<$t>() == $align,
+            concat!("align of ", stringify!($t))
+        );
     };
 }
 
@@ -129,9 +135,9 @@ pub struct CloudHeader {
     pub capture_ns: u64,
     /// CLOCK_MONOTONIC time the ingest stage published the frame, ns.
     pub publish_ns: u64,
-    /// Image width, pixels (1 for an unorganised cloud, then `height` is the point count).
+    /// Image width, pixels (the point count for an unorganised cloud).
     pub width: u32,
-    /// Image height, pixels.
+    /// Image height, pixels (1 for an unorganised cloud).
     pub height: u32,
     /// Number of points with a return (finite coordinates).
     pub valid_points: u32,
@@ -374,7 +380,11 @@ pub struct Plan {
     /// Waypoints in time order.
     pub waypoints: [Waypoint; MAX_WAYPOINTS],
 }
-layout!(Plan, 32 + 32 + 8 + 8 + 8 + 8 + 16 + 8 + 152 * MAX_WAYPOINTS, 8);
+layout!(
+    Plan,
+    32 + 32 + 8 + 8 + 8 + 8 + 16 + 8 + 152 * MAX_WAYPOINTS,
+    8
+);
 
 /// The supervisor's permission for the arm to execute one plan.
 #[repr(C)]
@@ -687,4 +697,10 @@ macro_rules! zeroed_default {
         }
     )*};
 }
-zeroed_default!(Plan, ArmStatus, InterventionRequest, InterventionAnswer, Verdict);
+zeroed_default!(
+    Plan,
+    ArmStatus,
+    InterventionRequest,
+    InterventionAnswer,
+    Verdict
+);

@@ -8,7 +8,10 @@ use std::time::{Duration, Instant};
 
 /// The repository root.
 pub fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..").canonicalize().unwrap()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("..")
+        .canonicalize()
+        .unwrap()
 }
 
 /// The `pickcell` binary of the same build profile as the running test, built first if this
@@ -22,14 +25,19 @@ pub fn pickcell_bin() -> PathBuf {
     BUILD.call_once(|| {
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
         let mut cmd = Command::new(cargo);
-        cmd.args(["build", "--quiet", "-p", "pickcell"]).current_dir(repo());
+        cmd.args(["build", "--quiet", "-p", "pickcell"])
+            .current_dir(repo());
         if dir.file_name().is_some_and(|n| n == "release") {
             cmd.arg("--release");
         }
         let st = cmd.status().unwrap();
         assert!(st.success(), "building pickcell failed");
     });
-    assert!(bin.exists(), "{} not built: run `cargo test --workspace` (it builds the pickcell binary)", bin.display());
+    assert!(
+        bin.exists(),
+        "{} not built: run `cargo test --workspace` (it builds the pickcell binary)",
+        bin.display()
+    );
     bin
 }
 
@@ -37,7 +45,11 @@ pub fn pickcell_bin() -> PathBuf {
 pub fn unique_cell(tag: &str) -> String {
     use std::sync::atomic::{AtomicU32, Ordering};
     static N: AtomicU32 = AtomicU32::new(0);
-    format!("t-{tag}-{}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed))
+    format!(
+        "t-{tag}-{}-{}",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    )
 }
 
 /// Writes a small-frame cell config into `dir` (160 × 128 camera, fast liveness settings), with
@@ -49,7 +61,10 @@ pub fn small_config(dir: &Path, replace: &[(&str, &str)], extra: &str) -> PathBu
         .replace("width = 1280", "width = 160")
         .replace("height = 1024", "height = 128")
         .replace("focal-length-px = 1400", "focal-length-px = 175")
-        .replace("parts-dir = \"parts\"", &format!("parts-dir = \"{}\"", parts.display()));
+        .replace(
+            "parts-dir = \"parts\"",
+            &format!("parts-dir = \"{}\"", parts.display()),
+        );
     for (from, to) in replace {
         assert!(text.contains(from), "config has no line {from:?}");
         text = text.replace(from, to);
@@ -92,8 +107,14 @@ pub fn wait_output(child: Child, limit: Duration) -> (std::process::ExitStatus, 
     let out = child.wait_with_output().unwrap();
     done.store(true, std::sync::atomic::Ordering::Relaxed);
     let killed = watchdog.join().unwrap();
-    let (so, se) = (String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned());
-    assert!(!killed, "pickcell did not exit within {limit:?}\nstdout:\n{so}\nstderr:\n{se}");
+    let (so, se) = (
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    );
+    assert!(
+        !killed,
+        "pickcell did not exit within {limit:?}\nstdout:\n{so}\nstderr:\n{se}"
+    );
     (out.status, so, se)
 }
 
@@ -113,7 +134,12 @@ pub fn children_of(pid: u32) -> Vec<u32> {
 /// True if process `pid` exists (and is not a zombie).
 pub fn alive(pid: u32) -> bool {
     match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
-        Ok(s) => !s.rsplit(')').next().unwrap_or("").trim_start().starts_with('Z'),
+        Ok(s) => !s
+            .rsplit(')')
+            .next()
+            .unwrap_or("")
+            .trim_start()
+            .starts_with('Z'),
         Err(_) => false,
     }
 }
@@ -134,14 +160,36 @@ pub fn wait_until(limit: Duration, mut f: impl FnMut() -> bool) -> bool {
 pub fn leftovers(name: &str) -> Vec<String> {
     let prefix = runtime::cell_prefix(name);
     let mut v: Vec<String> = std::fs::read_dir("/dev/shm")
-        .map(|rd| rd.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).filter(|f| f.starts_with(&prefix)).collect())
+        .map(|rd| {
+            rd.flatten()
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|f| f.starts_with(&prefix))
+                .collect()
+        })
         .unwrap_or_default();
     let node_dirs: Vec<String> = std::fs::read_dir("/tmp/iceoryx2/nodes")
-        .map(|rd| rd.flatten().filter(|e| e.path().is_dir()).map(|e| e.path().display().to_string()).collect())
+        .map(|rd| {
+            rd.flatten()
+                .filter(|e| e.path().is_dir())
+                .map(|e| e.path().display().to_string())
+                .collect()
+        })
         .unwrap_or_default();
-    for sub in ["/tmp/iceoryx2/nodes", "/tmp/iceoryx2/services", "/tmp/iceoryx2"].iter().map(|s| s.to_string()).chain(node_dirs) {
+    for sub in [
+        "/tmp/iceoryx2/nodes",
+        "/tmp/iceoryx2/services",
+        "/tmp/iceoryx2",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .chain(node_dirs)
+    {
         if let Ok(rd) = std::fs::read_dir(sub) {
-            v.extend(rd.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).filter(|f| f.starts_with(&prefix)));
+            v.extend(
+                rd.flatten()
+                    .map(|e| e.file_name().to_string_lossy().into_owned())
+                    .filter(|f| f.starts_with(&prefix)),
+            );
         }
     }
     v

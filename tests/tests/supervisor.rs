@@ -19,23 +19,47 @@ fn sigterm_stops_every_child_and_leaves_no_shared_memory() {
     let d = tempfile::tempdir().unwrap();
     let cfg = small_config(d.path(), &[], "");
     let cell = unique_cell("term");
-    let child = spawn_pickcell(&["run", "--config", cfg.to_str().unwrap(), "--cell", &cell, "--stream", "20"]);
+    let child = spawn_pickcell(&[
+        "run",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--cell",
+        &cell,
+        "--stream",
+        "20",
+    ]);
     let pid = child.id();
     // Wait until the ingest stage runs and frames flow (its shared memory exists).
-    assert!(wait_until(Duration::from_secs(20), || !children_of(pid).is_empty() && leftovers(&cell).len() > 3));
+    assert!(wait_until(Duration::from_secs(20), || !children_of(pid)
+        .is_empty()
+        && leftovers(&cell).len() > 3));
     std::thread::sleep(Duration::from_millis(300));
     let kids = children_of(pid);
-    assert_eq!(kids.len(), 1, "one stage process (ingest) expected: {kids:?}");
+    assert_eq!(
+        kids.len(),
+        1,
+        "one stage process (ingest) expected: {kids:?}"
+    );
     sigterm(pid);
     let (status, out, err) = wait_output(child, Duration::from_secs(20));
     assert!(status.success(), "exit {status:?}\n{err}");
     assert!(out.contains("stopped by signal"), "{out}");
-    let frames: u64 = out.lines().find(|l| l.trim_start().starts_with("frames")).and_then(|l| l.split_whitespace().last()).unwrap().parse().unwrap();
+    let frames: u64 = out
+        .lines()
+        .find(|l| l.trim_start().starts_with("frames"))
+        .and_then(|l| l.split_whitespace().last())
+        .unwrap()
+        .parse()
+        .unwrap();
     assert!(frames >= 1, "{out}");
     for k in kids {
         assert!(!alive(k), "stage {k} still alive");
     }
-    assert!(leftovers(&cell).is_empty(), "left behind: {:?}", leftovers(&cell));
+    assert!(
+        leftovers(&cell).is_empty(),
+        "left behind: {:?}",
+        leftovers(&cell)
+    );
 }
 
 #[test]
@@ -43,14 +67,25 @@ fn order_mode_runs_the_requested_frames_and_exits_clean() {
     let d = tempfile::tempdir().unwrap();
     let cfg = small_config(d.path(), &[], "");
     let cell = unique_cell("order");
-    let child = spawn_pickcell(&["run", "--config", cfg.to_str().unwrap(), "--cell", &cell, "--frames", "4"]);
+    let child = spawn_pickcell(&[
+        "run",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--cell",
+        &cell,
+        "--frames",
+        "4",
+    ]);
     let (status, out, err) = wait_output(child, Duration::from_secs(30));
     assert!(status.success(), "{err}");
     assert!(out.contains("frames                 4"), "{out}");
     assert!(out.contains("deadline misses        0"), "{out}");
     // Every cycle id from 1 to 4 reached the supervisor, in order.
     for id in 1..=4 {
-        assert!(err.contains(&format!("cycle{{cycle_id={id}}}")), "cycle {id} missing:\n{err}");
+        assert!(
+            err.contains(&format!("cycle{{cycle_id={id}}}")),
+            "cycle {id} missing:\n{err}"
+        );
     }
     assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));
 }
@@ -58,31 +93,55 @@ fn order_mode_runs_the_requested_frames_and_exits_clean() {
 #[test]
 fn a_crashing_stage_is_restarted_then_the_cell_gives_up() {
     let d = tempfile::tempdir().unwrap();
-    let extra = format!("\n[stages]\ningest = {{ command = [\"{}\", \"--crash-after-ms\", \"200\"] }}\n", fault_bin());
-    let cfg = small_config(d.path(), &[("max-restarts = 3", "max-restarts = 2")], &extra);
+    let extra = format!(
+        "\n[stages]\ningest = {{ command = [\"{}\", \"--crash-after-ms\", \"200\"] }}\n",
+        fault_bin()
+    );
+    let cfg = small_config(
+        d.path(),
+        &[("max-restarts = 3", "max-restarts = 2")],
+        &extra,
+    );
     let cell = unique_cell("crash");
     let child = spawn_pickcell(&["run", "--config", cfg.to_str().unwrap(), "--cell", &cell]);
     let (status, _out, err) = wait_output(child, Duration::from_secs(30));
     assert!(!status.success());
-    assert_eq!(err.matches("fault_stage crashing on purpose").count(), 3, "{err}");
-    assert!(err.contains("stage 'ingest' failed 2 times (last: exit code 3)"), "{err}");
+    assert_eq!(
+        err.matches("fault_stage crashing on purpose").count(),
+        3,
+        "{err}"
+    );
+    assert!(
+        err.contains("stage 'ingest' failed 2 times (last: exit code 3)"),
+        "{err}"
+    );
     assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));
 }
 
 #[test]
 fn a_hung_stage_is_killed_and_restarted() {
     let d = tempfile::tempdir().unwrap();
-    let extra = format!("\n[stages]\ningest = {{ command = [\"{}\", \"--hang-after-ms\", \"150\"] }}\n", fault_bin());
+    let extra = format!(
+        "\n[stages]\ningest = {{ command = [\"{}\", \"--hang-after-ms\", \"150\"] }}\n",
+        fault_bin()
+    );
     let cfg = small_config(
         d.path(),
-        &[("max-restarts = 3", "max-restarts = 1"), ("heartbeat-timeout-ms = 3000", "heartbeat-timeout-ms = 400")],
+        &[
+            ("max-restarts = 3", "max-restarts = 1"),
+            ("heartbeat-timeout-ms = 3000", "heartbeat-timeout-ms = 400"),
+        ],
         &extra,
     );
     let cell = unique_cell("hang");
     let child = spawn_pickcell(&["run", "--config", cfg.to_str().unwrap(), "--cell", &cell]);
     let (status, _out, err) = wait_output(child, Duration::from_secs(30));
     assert!(!status.success());
-    assert_eq!(err.matches("fault_stage hanging on purpose").count(), 2, "{err}");
+    assert_eq!(
+        err.matches("fault_stage hanging on purpose").count(),
+        2,
+        "{err}"
+    );
     assert!(err.contains("no heartbeat for 400 ms"), "{err}");
     assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));
 }
@@ -90,12 +149,21 @@ fn a_hung_stage_is_killed_and_restarted() {
 #[test]
 fn a_stage_ignoring_sigterm_is_killed_after_the_grace_period() {
     let d = tempfile::tempdir().unwrap();
-    let extra = format!("\n[stages]\ningest = {{ command = [\"{}\", \"--ignore-sigterm\"] }}\n", fault_bin());
-    let cfg = small_config(d.path(), &[("shutdown-grace-ms = 3000", "shutdown-grace-ms = 300")], &extra);
+    let extra = format!(
+        "\n[stages]\ningest = {{ command = [\"{}\", \"--ignore-sigterm\"] }}\n",
+        fault_bin()
+    );
+    let cfg = small_config(
+        d.path(),
+        &[("shutdown-grace-ms = 3000", "shutdown-grace-ms = 300")],
+        &extra,
+    );
     let cell = unique_cell("ignore");
     let child = spawn_pickcell(&["run", "--config", cfg.to_str().unwrap(), "--cell", &cell]);
     let pid = child.id();
-    assert!(wait_until(Duration::from_secs(20), || !children_of(pid).is_empty() && !leftovers(&cell).is_empty()));
+    assert!(wait_until(Duration::from_secs(20), || !children_of(pid)
+        .is_empty()
+        && !leftovers(&cell).is_empty()));
     std::thread::sleep(Duration::from_millis(300));
     let kids = children_of(pid);
     sigterm(pid);
@@ -113,17 +181,38 @@ fn after_a_sigkilled_daemon_the_next_run_starts_and_cleans_up() {
     let d = tempfile::tempdir().unwrap();
     let cfg = small_config(d.path(), &[], "");
     let cell = unique_cell("kill");
-    let child = spawn_pickcell(&["run", "--config", cfg.to_str().unwrap(), "--cell", &cell, "--stream", "20"]);
+    let child = spawn_pickcell(&[
+        "run",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--cell",
+        &cell,
+        "--stream",
+        "20",
+    ]);
     let pid = child.id();
-    assert!(wait_until(Duration::from_secs(20), || !children_of(pid).is_empty() && leftovers(&cell).len() > 3));
+    assert!(wait_until(Duration::from_secs(20), || !children_of(pid)
+        .is_empty()
+        && leftovers(&cell).len() > 3));
     let kids = children_of(pid);
     // SAFETY: pid is our child.
     unsafe { libc::kill(pid as i32, libc::SIGKILL) };
     let _ = wait_output(child, Duration::from_secs(10));
     // The stage gets SIGTERM from the kernel when its parent dies, and stops.
-    assert!(wait_until(Duration::from_secs(10), || kids.iter().all(|k| !alive(*k))), "orphaned stage still running");
+    assert!(
+        wait_until(Duration::from_secs(10), || kids.iter().all(|k| !alive(*k))),
+        "orphaned stage still running"
+    );
     // The daemon's node died without cleanup; the next run of the same cell must still work.
-    let again = spawn_pickcell(&["run", "--config", cfg.to_str().unwrap(), "--cell", &cell, "--frames", "2"]);
+    let again = spawn_pickcell(&[
+        "run",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--cell",
+        &cell,
+        "--frames",
+        "2",
+    ]);
     let (status, out, err) = wait_output(again, Duration::from_secs(30));
     assert!(status.success(), "{err}");
     assert!(out.contains("frames                 2"), "{out}");

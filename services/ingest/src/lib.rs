@@ -8,12 +8,12 @@
 //! memory; [`run`] is the process loop.
 
 use core::time::Duration;
+use hw::Camera;
 use hw::camera::{CameraCaptureError, CameraInfo, FrameInfo};
 use hw::geom::row_major_from_iso;
 use hw::replay::ReplayCamera;
 use hw::scene::SimScene;
 use hw::sim_camera::SimCamera;
-use hw::Camera;
 use runtime::config::{CameraSection, CellConfig};
 use runtime::{Cell, CellOpenError, CloudService, Heartbeater, Ipc, keep_running, monotonic_ns};
 use shared_types::{CaptureTrigger, CloudHeader, PointXyz, catalogue, stage};
@@ -36,9 +36,12 @@ pub enum IngestStartError {
 pub fn build_camera(cfg: &CellConfig) -> Result<Box<dyn Camera>, IngestStartError> {
     match &cfg.camera {
         CameraSection::Sim(sim) => {
-            let (models, counts) = cfg.scene_models().map_err(|e| IngestStartError::Scene(e.to_string()))?;
-            let scene = SimScene::generate(&cfg.bin, models, &counts, cfg.scene.layout, cfg.scene.seed)
+            let (models, counts) = cfg
+                .scene_models()
                 .map_err(|e| IngestStartError::Scene(e.to_string()))?;
+            let scene =
+                SimScene::generate(&cfg.bin, models, &counts, cfg.scene.layout, cfg.scene.seed)
+                    .map_err(|e| IngestStartError::Scene(e.to_string()))?;
             Ok(Box::new(SimCamera::new(sim.clone(), scene)))
         }
         CameraSection::Replay(r) => {
@@ -46,13 +49,24 @@ pub fn build_camera(cfg: &CellConfig) -> Result<Box<dyn Camera>, IngestStartErro
             let files = ReplayCamera::files_in(&dir)
                 .map_err(|e| IngestStartError::Replay(format!("{}: {e}", dir.display())))?;
             if files.is_empty() {
-                return Err(IngestStartError::Replay(format!("{} has no *.ply file", dir.display())));
+                return Err(IngestStartError::Replay(format!(
+                    "{} has no *.ply file",
+                    dir.display()
+                )));
             }
             let info = match &r.camera_file {
-                Some(f) => Some(CameraInfo::read(&cfg.resolve(f)).map_err(|e| IngestStartError::Replay(e.to_string()))?),
+                Some(f) => Some(
+                    CameraInfo::read(&cfg.resolve(f))
+                        .map_err(|e| IngestStartError::Replay(e.to_string()))?,
+                ),
                 None => None,
             };
-            Ok(Box::new(ReplayCamera::new(files, info, r.r#loop, r.max_points as usize)))
+            Ok(Box::new(ReplayCamera::new(
+                files,
+                info,
+                r.r#loop,
+                r.max_points as usize,
+            )))
         }
     }
 }
@@ -155,7 +169,11 @@ pub struct CloudPublisher {
 
 impl CloudPublisher {
     /// A publisher able to send frames of up to `max_points`.
-    pub fn new(cell: &Cell, service: &CloudService, max_points: usize) -> Result<CloudPublisher, CellOpenError> {
+    pub fn new(
+        cell: &Cell,
+        service: &CloudService,
+        max_points: usize,
+    ) -> Result<CloudPublisher, CellOpenError> {
         let publisher = service
             .publisher_builder()
             .initial_max_slice_len(max_points)
@@ -165,12 +183,19 @@ impl CloudPublisher {
                 service: cell.service_name(&catalogue::CLOUD),
                 message: format!("{e:?}"),
             })?;
-        Ok(CloudPublisher { publisher, max_points })
+        Ok(CloudPublisher {
+            publisher,
+            max_points,
+        })
     }
 
     /// Captures one frame from `camera` directly into a loaned sample and publishes it as
     /// cycle `cycle_id`. Returns the header sent.
-    pub fn publish(&self, camera: &mut dyn Camera, cycle_id: u64) -> Result<CloudHeader, IngestFrameError> {
+    pub fn publish(
+        &self,
+        camera: &mut dyn Camera,
+        cycle_id: u64,
+    ) -> Result<CloudHeader, IngestFrameError> {
         let (w, h) = camera.next_frame_dims()?;
         let n = w as usize * h as usize;
         if n == 0 {
@@ -180,17 +205,26 @@ impl CloudPublisher {
             // Consume the frame so the next capture moves on; report it, keep running.
             let mut scratch = vec![PointXyz::NAN; n.min(64 << 20)];
             let _ = camera.capture(&mut scratch);
-            return Err(CameraCaptureError::Oversized { points: n, max: self.max_points }.into());
+            return Err(CameraCaptureError::Oversized {
+                points: n,
+                max: self.max_points,
+            }
+            .into());
         }
-        let mut sample = self.publisher.loan_slice(n).map_err(|e| IngestFrameError::Loan {
-            points: n,
-            message: format!("{e:?}"),
-        })?;
+        let mut sample = self
+            .publisher
+            .loan_slice(n)
+            .map_err(|e| IngestFrameError::Loan {
+                points: n,
+                message: format!("{e:?}"),
+            })?;
         let info = camera.capture(sample.payload_mut())?;
         let mut header = header_for(&info, cycle_id);
         header.publish_ns = monotonic_ns();
         *sample.user_header_mut() = header;
-        sample.send().map_err(|e| IngestFrameError::Send(format!("{e:?}")))?;
+        sample
+            .send()
+            .map_err(|e| IngestFrameError::Send(format!("{e:?}")))?;
         Ok(header)
     }
 }
@@ -207,16 +241,27 @@ pub struct IngestOptions {
 }
 
 /// The ingest process loop: runs until SIGTERM/SIGINT (or `frames` frames).
-pub fn run(cfg: &CellConfig, cell: &Cell, opts: &IngestOptions) -> Result<IngestSummary, IngestStartError> {
+pub fn run(
+    cfg: &CellConfig,
+    cell: &Cell,
+    opts: &IngestOptions,
+) -> Result<IngestSummary, IngestStartError> {
     let mut camera = build_camera(cfg)?;
     let node = cell.node("ingest")?;
     let cloud = cell.cloud(&node)?;
-    let publisher = CloudPublisher::new(cell, &cloud, cfg.max_frame_points().max(camera.max_points()))?;
+    let publisher = CloudPublisher::new(
+        cell,
+        &cloud,
+        cfg.max_frame_points().max(camera.max_points()),
+    )?;
     let triggers = cell.pubsub::<CaptureTrigger>(&node, &catalogue::CAPTURE_TRIGGER)?;
-    let trigger_sub = triggers.subscriber_builder().create().map_err(|e| CellOpenError::Port {
-        service: cell.service_name(&catalogue::CAPTURE_TRIGGER),
-        message: format!("{e:?}"),
-    })?;
+    let trigger_sub = triggers
+        .subscriber_builder()
+        .create()
+        .map_err(|e| CellOpenError::Port {
+            service: cell.service_name(&catalogue::CAPTURE_TRIGGER),
+            message: format!("{e:?}"),
+        })?;
     let mut heartbeat = Heartbeater::new(
         cell,
         &node,
@@ -275,8 +320,13 @@ pub fn run(cfg: &CellConfig, cell: &Cell, opts: &IngestOptions) -> Result<Ingest
             Ok(h) => {
                 summary.published += 1;
                 last_cycle = cycle;
-                tracing::debug!(width = h.width, height = h.height, valid = h.valid_points,
-                    capture_to_publish_us = (h.publish_ns - h.capture_ns) / 1000, "frame published");
+                tracing::debug!(
+                    width = h.width,
+                    height = h.height,
+                    valid = h.valid_points,
+                    capture_to_publish_us = (h.publish_ns - h.capture_ns) / 1000,
+                    "frame published"
+                );
             }
             Err(IngestFrameError::Camera(CameraCaptureError::Exhausted { files })) => {
                 tracing::info!(files, "replay finished; ingest idles");
@@ -289,7 +339,12 @@ pub fn run(cfg: &CellConfig, cell: &Cell, opts: &IngestOptions) -> Result<Ingest
         }
     }
     summary.skipped = clock.map_or(0, |c| c.skipped);
-    tracing::info!(published = summary.published, failed = summary.failed, skipped = summary.skipped, "ingest stopped");
+    tracing::info!(
+        published = summary.published,
+        failed = summary.failed,
+        skipped = summary.skipped,
+        "ingest stopped"
+    );
     Ok(summary)
 }
 
@@ -317,14 +372,22 @@ mod tests {
         let info = FrameInfo {
             width: 4,
             height: 2,
-            intrinsics: shared_types::Intrinsics { fx: 1.0, fy: 2.0, cx: 3.0, cy: 4.0 },
+            intrinsics: shared_types::Intrinsics {
+                fx: 1.0,
+                fy: 2.0,
+                cx: 3.0,
+                cy: 4.0,
+            },
             base_from_camera: nalgebra::Isometry3::translation(0.0, 0.0, 1.0),
             capture_ns: 77,
             valid_points: 5,
             source: shared_types::cloud_source::SIMULATED,
         };
         let h = header_for(&info, 9);
-        assert_eq!((h.cycle_id, h.capture_ns, h.width, h.height, h.valid_points), (9, 77, 4, 2, 5));
+        assert_eq!(
+            (h.cycle_id, h.capture_ns, h.width, h.height, h.valid_points),
+            (9, 77, 4, 2, 5)
+        );
         assert_eq!(h.base_from_camera[11], 1.0);
         assert_eq!(h.intrinsics.cy, 4.0);
     }
@@ -349,13 +412,25 @@ mod tests {
             let s = sub.receive().unwrap().unwrap();
             assert_eq!(s.user_header().cycle_id, 42);
             assert_eq!(s.payload().len(), 64 * 48);
-            assert_eq!(s.payload().iter().filter(|p| p.is_valid()).count() as u32, h.valid_points);
+            assert_eq!(
+                s.payload().iter().filter(|p| p.is_valid()).count() as u32,
+                h.valid_points
+            );
             drop(s);
             drop(p);
             // A frame larger than the publisher allows is refused, not truncated.
             let small = CloudPublisher::new(&cell, &svc, 100).unwrap();
             let e = small.publish(cam.as_mut(), 43).unwrap_err();
-            assert!(matches!(e, IngestFrameError::Camera(CameraCaptureError::Oversized { points: 3072, max: 100 })), "{e}");
+            assert!(
+                matches!(
+                    e,
+                    IngestFrameError::Camera(CameraCaptureError::Oversized {
+                        points: 3072,
+                        max: 100
+                    })
+                ),
+                "{e}"
+            );
         }
         cell.remove_leftovers();
         assert!(cell.shm_files().is_empty(), "{:?}", cell.shm_files());

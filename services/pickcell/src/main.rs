@@ -4,14 +4,14 @@
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 use core::time::Duration;
+use hw::Camera;
 use hw::camera::CameraInfo;
 use hw::geom::row_major_from_iso;
 use hw::part::PartModel;
 use hw::scene::{Layout, SimScene};
 use hw::sim_camera::SimCamera;
-use hw::Camera;
-use runtime::config::{CameraSection, CellConfig};
 use runtime::Cell;
+use runtime::config::{CameraSection, CellConfig};
 use shared_types::PointXyz;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -47,6 +47,8 @@ enum Cmd {
     },
     /// List the part types of the parts folder.
     Parts(ConfigArgs),
+    /// Print the service catalogue and every message's field layout (Markdown), for clients in other languages.
+    Services,
 }
 
 #[derive(Args, Clone)]
@@ -135,9 +137,17 @@ fn main() -> std::process::ExitCode {
     runtime::init_tracing(cli.json_logs);
     let r = match cli.command {
         Cmd::Run(a) => run(a, cli.json_logs),
-        Cmd::Scene { command: SceneCmd::Export(a) } => export(a),
-        Cmd::Stage { stage: StageCmd::Ingest(a) } => stage_ingest(a),
+        Cmd::Scene {
+            command: SceneCmd::Export(a),
+        } => export(a),
+        Cmd::Stage {
+            stage: StageCmd::Ingest(a),
+        } => stage_ingest(a),
         Cmd::Parts(a) => parts(a),
+        Cmd::Services => {
+            print!("{}", runtime::layout::services_markdown());
+            Ok(())
+        }
     };
     match r {
         Ok(()) => std::process::ExitCode::SUCCESS,
@@ -163,14 +173,18 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
     // A crashed earlier run of this cell may have left shared memory behind.
     match cell.reset_stale() {
         Ok(0) => {}
-        Ok(n) => tracing::warn!(files = n, "removed shared memory left by an earlier run of this cell"),
+        Ok(n) => tracing::warn!(
+            files = n,
+            "removed shared memory left by an earlier run of this cell"
+        ),
         Err(live) => bail!(
             "cell '{cell_name}' is already running ({live} live processes); stop it first or pick another name with --cell"
         ),
     }
     let mut child_args = vec!["--cell".to_string(), cell_name.clone()];
     if cfg.path.is_file() {
-        let abs = std::fs::canonicalize(&cfg.path).with_context(|| format!("resolving {}", cfg.path.display()))?;
+        let abs = std::fs::canonicalize(&cfg.path)
+            .with_context(|| format!("resolving {}", cfg.path.display()))?;
         child_args.extend(["--config".to_string(), abs.display().to_string()]);
     }
     if json_logs {
@@ -182,13 +196,23 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
             name: "ingest".into(),
             kind: shared_types::stage::INGEST,
             program: PathBuf::from(&c.command[0]),
-            args: c.command[1..].iter().cloned().chain(child_args.iter().cloned()).chain(["--stream".into(), hz.to_string()]).collect(),
+            args: c.command[1..]
+                .iter()
+                .cloned()
+                .chain(child_args.iter().cloned())
+                .chain(["--stream".into(), hz.to_string()])
+                .collect(),
         },
         _ => supervisor::StageSpec {
             name: "ingest".into(),
             kind: shared_types::stage::INGEST,
             program: exe.clone(),
-            args: ["stage", "ingest"].iter().map(|s| s.to_string()).chain(child_args.iter().cloned()).chain(["--stream".into(), hz.to_string()]).collect(),
+            args: ["stage", "ingest"]
+                .iter()
+                .map(|s| s.to_string())
+                .chain(child_args.iter().cloned())
+                .chain(["--stream".into(), hz.to_string()])
+                .collect(),
         },
     };
     let liveness = supervisor::Liveness {
@@ -207,7 +231,11 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
     cell.remove_leftovers();
     let s = result?;
     let ms = |ns: u64| ns as f64 / 1e6;
-    println!("pickcell run: cell '{}' ({} mode)", cell_name, if hz > 0.0 { "stream" } else { "order" });
+    println!(
+        "pickcell run: cell '{}' ({} mode)",
+        cell_name,
+        if hz > 0.0 { "stream" } else { "order" }
+    );
     println!("  frames                 {}", s.frames);
     println!("  deadline misses        {}", s.deadline_misses);
     println!("  stage restarts         {}", s.restarts);
@@ -228,7 +256,11 @@ fn stage_ingest(a: IngestArgs) -> Result<()> {
     let cell = Cell::new(a.cell.as_deref().unwrap_or(&cfg.cell.name))?;
     let hz = check_hz(a.stream.unwrap_or(cfg.ingest.stream_hz))?;
     let opts = ingest::IngestOptions {
-        mode: if hz > 0.0 { ingest::Mode::Stream(hz) } else { ingest::Mode::Order },
+        mode: if hz > 0.0 {
+            ingest::Mode::Stream(hz)
+        } else {
+            ingest::Mode::Order
+        },
         first_cycle_id: a.first_cycle_id,
         frames: a.frames,
     };
@@ -253,11 +285,19 @@ fn parts(a: ConfigArgs) -> Result<()> {
 fn export(a: ExportArgs) -> Result<()> {
     let cfg = load_config(&a.config)?;
     let CameraSection::Sim(cam_cfg) = &cfg.camera else {
-        bail!("scene export needs the simulated camera: set [camera] kind = \"sim\" in {}", cfg.path.display());
+        bail!(
+            "scene export needs the simulated camera: set [camera] kind = \"sim\" in {}",
+            cfg.path.display()
+        );
     };
     let (names, counts): (Vec<String>, Vec<u32>) = match &a.parts {
         Some(p) => (p.clone(), vec![a.count.unwrap_or(2); p.len()]),
-        None => cfg.scene.parts.iter().map(|p| (p.name.clone(), a.count.unwrap_or(p.count))).unzip(),
+        None => cfg
+            .scene
+            .parts
+            .iter()
+            .map(|p| (p.name.clone(), a.count.unwrap_or(p.count)))
+            .unzip(),
     };
     if names.is_empty() {
         bail!("no parts: pass --parts A,B or list [scene] parts in the config");
@@ -280,9 +320,16 @@ fn export(a: ExportArgs) -> Result<()> {
     let (w, h) = camera.next_frame_dims()?;
     let mut cloud = vec![PointXyz::NAN; w as usize * h as usize];
     let info = camera.capture(&mut cloud)?;
-    std::fs::create_dir_all(a.out.join("parts")).with_context(|| format!("creating {}", a.out.display()))?;
+    std::fs::create_dir_all(a.out.join("parts"))
+        .with_context(|| format!("creating {}", a.out.display()))?;
     hw::ply::write_cloud(&a.out.join("cloud.ply"), &cloud, w, h).context("writing cloud.ply")?;
-    write_truth(&a.out.join("truth.toml"), &CameraInfo::from_frame(&info), &scene, a.seed, layout)?;
+    write_truth(
+        &a.out.join("truth.toml"),
+        &CameraInfo::from_frame(&info),
+        &scene,
+        a.seed,
+        layout,
+    )?;
     for m in &models {
         let settings = cfg.parts_dir().join(format!("{}.toml", m.name));
         copy_into(&settings, &a.out.join("parts"))?;
@@ -305,22 +352,52 @@ fn copy_into(file: &Path, dir: &Path) -> Result<()> {
     Ok(())
 }
 
-fn write_truth(path: &Path, cam: &CameraInfo, scene: &SimScene, seed: u64, layout: Layout) -> Result<()> {
+fn write_truth(
+    path: &Path,
+    cam: &CameraInfo,
+    scene: &SimScene,
+    seed: u64,
+    layout: Layout,
+) -> Result<()> {
     use std::fmt::Write;
     let mut s = String::new();
-    let mat = |m: &[f64; 16]| m.iter().map(|v| format!("{v:.9}")).collect::<Vec<_>>().join(", ");
-    writeln!(s, "# pickcell scene export: ground truth of cloud.ply. Format: docs/scene-export.md")?;
+    let mat = |m: &[f64; 16]| {
+        m.iter()
+            .map(|v| format!("{v:.9}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    writeln!(
+        s,
+        "# pickcell scene export: ground truth of cloud.ply. Format: docs/scene-export.md"
+    )?;
     writeln!(s, "format-version = 1")?;
     writeln!(s, "seed = {seed}")?;
-    writeln!(s, "layout = \"{}\"", if layout == Layout::Piled { "piled" } else { "separated" })?;
+    writeln!(
+        s,
+        "layout = \"{}\"",
+        if layout == Layout::Piled {
+            "piled"
+        } else {
+            "separated"
+        }
+    )?;
     writeln!(s, "\n[camera]")?;
     writeln!(s, "base-from-camera = [{}]", mat(&cam.base_from_camera))?;
     writeln!(s, "width = {}\nheight = {}", cam.width, cam.height)?;
-    writeln!(s, "fx = {:?}\nfy = {:?}\ncx = {:?}\ncy = {:?}", cam.fx, cam.fy, cam.cx, cam.cy)?;
+    writeln!(
+        s,
+        "fx = {:?}\nfy = {:?}\ncx = {:?}\ncy = {:?}",
+        cam.fx, cam.fy, cam.cx, cam.cy
+    )?;
     for p in &scene.parts {
         writeln!(s, "\n[[part]]")?;
         writeln!(s, "name = \"{}\"", scene.models[p.model].name)?;
-        writeln!(s, "base-from-part = [{}]", mat(&row_major_from_iso(&p.base_from_part)))?;
+        writeln!(
+            s,
+            "base-from-part = [{}]",
+            mat(&row_major_from_iso(&p.base_from_part))
+        )?;
     }
     std::fs::write(path, s).with_context(|| format!("writing {}", path.display()))?;
     Ok(())

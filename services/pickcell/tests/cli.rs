@@ -13,11 +13,17 @@ fn pickcell(args: &[&str]) -> Output {
 }
 
 fn text(o: &Output) -> (String, String) {
-    (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
+    (
+        String::from_utf8_lossy(&o.stdout).into_owned(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
 }
 
 fn repo() -> std::path::PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").canonicalize().unwrap()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../..")
+        .canonicalize()
+        .unwrap()
 }
 
 fn small_config(dir: &Path, extra_replace: &[(&str, &str)]) -> std::path::PathBuf {
@@ -26,7 +32,10 @@ fn small_config(dir: &Path, extra_replace: &[(&str, &str)]) -> std::path::PathBu
         .replace("width = 1280", "width = 160")
         .replace("height = 1024", "height = 128")
         .replace("focal-length-px = 1400", "focal-length-px = 175")
-        .replace("parts-dir = \"parts\"", &format!("parts-dir = \"{}\"", repo().join("config/parts").display()));
+        .replace(
+            "parts-dir = \"parts\"",
+            &format!("parts-dir = \"{}\"", repo().join("config/parts").display()),
+        );
     for (a, b) in extra_replace {
         assert!(t.contains(a), "{a}");
         t = t.replacen(a, b, 1);
@@ -61,22 +70,49 @@ fn every_subcommand_has_help() {
 #[test]
 fn bad_config_is_a_clear_error_not_a_panic() {
     let d = tempfile::tempdir().unwrap();
-    let cfg = small_config(d.path(), &[("wall-height-mm = 150", "wall-height-mm = 150\nwall-colour = 3")]);
+    let cfg = small_config(
+        d.path(),
+        &[(
+            "wall-height-mm = 150",
+            "wall-height-mm = 150\nwall-colour = 3",
+        )],
+    );
     let o = pickcell(&["run", "--config", cfg.to_str().unwrap(), "--frames", "1"]);
     let (_, err) = text(&o);
     assert!(!o.status.success());
-    assert!(err.contains("cell.toml") && err.contains("wall-colour"), "{err}");
+    assert!(
+        err.contains("cell.toml") && err.contains("wall-colour"),
+        "{err}"
+    );
     assert!(!err.contains("panicked"), "{err}");
 
-    let cfg = small_config(d.path(), &[("depth-noise-mm = 0.3", "depth-noise-mm = 500")]);
-    let (_, err) = text(&pickcell(&["run", "--config", cfg.to_str().unwrap(), "--frames", "1"]));
-    assert!(err.contains("camera.depth-noise-mm = 500") && err.contains("0 to 50"), "{err}");
+    let cfg = small_config(
+        d.path(),
+        &[("depth-noise-mm = 0.3", "depth-noise-mm = 500")],
+    );
+    let (_, err) = text(&pickcell(&[
+        "run",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--frames",
+        "1",
+    ]));
+    assert!(
+        err.contains("camera.depth-noise-mm = 500") && err.contains("0 to 50"),
+        "{err}"
+    );
 
     let (_, err) = text(&pickcell(&["run", "--config", "/nonexistent/cell.toml"]));
-    assert!(err.contains("cannot read config /nonexistent/cell.toml"), "{err}");
+    assert!(
+        err.contains("cannot read config /nonexistent/cell.toml"),
+        "{err}"
+    );
 
     let (_, err) = text(&pickcell(&["run", "--stream=-3", "--frames", "1"]));
-    assert!(err.contains("--stream -3: the rate must be between 0"), "{err}");
+    assert!(
+        err.contains("--stream -3: the rate must be between 0"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -84,31 +120,84 @@ fn scene_export_writes_cloud_truth_and_meshes() {
     let d = tempfile::tempdir().unwrap();
     let cfg = small_config(d.path(), &[]);
     let out = d.path().join("scene");
-    let o = pickcell(&["scene", "export", "--config", cfg.to_str().unwrap(), "--seed", "5", "--out", out.to_str().unwrap(), "--parts", "shaft,wedge", "--count", "3"]);
+    let o = pickcell(&[
+        "scene",
+        "export",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--seed",
+        "5",
+        "--out",
+        out.to_str().unwrap(),
+        "--parts",
+        "shaft,wedge",
+        "--count",
+        "3",
+    ]);
     let (so, se) = text(&o);
     assert!(o.status.success(), "{se}");
     assert!(so.contains("exported 6 parts"), "{so}");
-    let truth: toml::Table = toml::from_str(&std::fs::read_to_string(out.join("truth.toml")).unwrap()).unwrap();
+    let truth: toml::Table =
+        toml::from_str(&std::fs::read_to_string(out.join("truth.toml")).unwrap()).unwrap();
     let cam = truth["camera"].as_table().unwrap();
     assert_eq!(cam["width"].as_integer(), Some(160));
     assert_eq!(cam["base-from-camera"].as_array().unwrap().len(), 16);
     let parts = truth["part"].as_array().unwrap();
     assert_eq!(parts.len(), 6);
-    assert_eq!(parts.iter().filter(|p| p["name"].as_str() == Some("shaft")).count(), 3);
+    assert_eq!(
+        parts
+            .iter()
+            .filter(|p| p["name"].as_str() == Some("shaft"))
+            .count(),
+        3
+    );
     for f in ["shaft.obj", "shaft.toml", "wedge.obj", "wedge.toml"] {
         assert!(out.join("parts").join(f).exists(), "{f}");
     }
     let ply = std::fs::read(out.join("cloud.ply")).unwrap();
     let header = String::from_utf8_lossy(&ply[..300]);
-    assert!(header.contains("obj_info width 160") && header.contains("element vertex 20480"), "{header}");
+    assert!(
+        header.contains("obj_info width 160") && header.contains("element vertex 20480"),
+        "{header}"
+    );
     // The same seed gives the same scene.
     let out2 = d.path().join("scene2");
-    pickcell(&["scene", "export", "--config", cfg.to_str().unwrap(), "--seed", "5", "--out", out2.to_str().unwrap(), "--parts", "shaft,wedge", "--count", "3"]);
-    assert_eq!(std::fs::read(out.join("truth.toml")).unwrap(), std::fs::read(out2.join("truth.toml")).unwrap());
+    pickcell(&[
+        "scene",
+        "export",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--seed",
+        "5",
+        "--out",
+        out2.to_str().unwrap(),
+        "--parts",
+        "shaft,wedge",
+        "--count",
+        "3",
+    ]);
+    assert_eq!(
+        std::fs::read(out.join("truth.toml")).unwrap(),
+        std::fs::read(out2.join("truth.toml")).unwrap()
+    );
 
-    let o = pickcell(&["scene", "export", "--config", cfg.to_str().unwrap(), "--seed", "1", "--out", out.to_str().unwrap(), "--parts", "sprocket"]);
+    let o = pickcell(&[
+        "scene",
+        "export",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--seed",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+        "--parts",
+        "sprocket",
+    ]);
     let (_, err) = text(&o);
-    assert!(!o.status.success() && err.contains("unknown part 'sprocket'") && err.contains("l-bracket"), "{err}");
+    assert!(
+        !o.status.success() && err.contains("unknown part 'sprocket'") && err.contains("l-bracket"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -116,7 +205,20 @@ fn recorded_clouds_replay_through_the_cell_and_bad_files_are_reported() {
     let d = tempfile::tempdir().unwrap();
     let cfg = small_config(d.path(), &[]);
     let scene = d.path().join("scene");
-    assert!(pickcell(&["scene", "export", "--config", cfg.to_str().unwrap(), "--seed", "2", "--out", scene.to_str().unwrap()]).status.success());
+    assert!(
+        pickcell(&[
+            "scene",
+            "export",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--seed",
+            "2",
+            "--out",
+            scene.to_str().unwrap()
+        ])
+        .status
+        .success()
+    );
     let rec = d.path().join("rec");
     std::fs::create_dir(&rec).unwrap();
     std::fs::copy(scene.join("cloud.ply"), rec.join("a.ply")).unwrap();
@@ -132,12 +234,27 @@ fn recorded_clouds_replay_through_the_cell_and_bad_files_are_reported() {
         scene.join("truth.toml").display()
     );
     let cfg2 = d.path().join("replay.toml");
-    std::fs::write(&cfg2, format!("{}{}{}", &text_cfg[..start], replay, &text_cfg[end..])).unwrap();
+    std::fs::write(
+        &cfg2,
+        format!("{}{}{}", &text_cfg[..start], replay, &text_cfg[end..]),
+    )
+    .unwrap();
     let cell = format!("cli-replay-{}", std::process::id());
-    let o = pickcell(&["run", "--config", cfg2.to_str().unwrap(), "--cell", &cell, "--frames", "2"]);
+    let o = pickcell(&[
+        "run",
+        "--config",
+        cfg2.to_str().unwrap(),
+        "--cell",
+        &cell,
+        "--frames",
+        "2",
+    ]);
     let (so, se) = text(&o);
     assert!(o.status.success(), "{se}");
     assert!(so.contains("frames                 2"), "{so}");
-    assert!(se.contains("malformed PLY cloud") && se.contains("b.ply"), "{se}");
+    assert!(
+        se.contains("malformed PLY cloud") && se.contains("b.ply"),
+        "{se}"
+    );
     assert!(!se.contains("panicked"), "{se}");
 }

@@ -269,13 +269,21 @@ impl CellConfig {
 
     /// The built-in default (`config/cell.toml` as compiled in).
     pub fn embedded() -> Result<CellConfig, ConfigLoadError> {
-        Self::from_str(EMBEDDED_CELL_TOML, Path::new("<embedded config/cell.toml>"), Path::new(EMBEDDED_CONFIG_DIR))
+        Self::from_str(
+            EMBEDDED_CELL_TOML,
+            Path::new("<embedded config/cell.toml>"),
+            Path::new(EMBEDDED_CONFIG_DIR),
+        )
     }
 
     /// `config/cell.toml` of the working directory if there is one, else the embedded default.
     pub fn default_location() -> Result<CellConfig, ConfigLoadError> {
         let local = Path::new("config/cell.toml");
-        if local.exists() { Self::load(local) } else { Self::embedded() }
+        if local.exists() {
+            Self::load(local)
+        } else {
+            Self::embedded()
+        }
     }
 
     /// Parses and validates `text`, as if read from `path` in folder `dir`.
@@ -291,7 +299,13 @@ impl CellConfig {
             source,
         })?;
         // Every part named must exist and load, so a typo fails now, not mid-order.
-        for name in cfg.scene.parts.iter().map(|p| &p.name).chain(cfg.order.items.iter().map(|i| &i.part)) {
+        for name in cfg
+            .scene
+            .parts
+            .iter()
+            .map(|p| &p.name)
+            .chain(cfg.order.items.iter().map(|i| &i.part))
+        {
             PartModel::load(&cfg.parts_dir(), name).map_err(|source| ConfigLoadError::Part {
                 path: path.to_path_buf(),
                 source,
@@ -305,7 +319,9 @@ impl CellConfig {
         let c = &self.cell;
         let name_ok = !c.name.is_empty()
             && c.name.len() <= 32
-            && c.name.chars().all(|ch| ch.is_ascii_alphanumeric() || ch == '-');
+            && c.name
+                .chars()
+                .all(|ch| ch.is_ascii_alphanumeric() || ch == '-');
         if !name_ok {
             return Err(hw::ParamError {
                 key: "cell.name".into(),
@@ -313,9 +329,19 @@ impl CellConfig {
                 allowed: "1 to 32 characters of a-z, A-Z, 0-9 and '-' (no '_': it separates the cell prefix in /dev/shm)".into(),
             });
         }
-        r("cell.cycle-deadline-ms", c.cycle_deadline_ms, 1.0, 600_000.0)?;
+        r(
+            "cell.cycle-deadline-ms",
+            c.cycle_deadline_ms,
+            1.0,
+            600_000.0,
+        )?;
         r("cell.heartbeat-ms", c.heartbeat_ms, 1.0, 10_000.0)?;
-        r("cell.heartbeat-timeout-ms", c.heartbeat_timeout_ms, 2.0 * c.heartbeat_ms, 600_000.0)?;
+        r(
+            "cell.heartbeat-timeout-ms",
+            c.heartbeat_timeout_ms,
+            2.0 * c.heartbeat_ms,
+            600_000.0,
+        )?;
         r("cell.shutdown-grace-ms", c.shutdown_grace_ms, 0.0, 60_000.0)?;
         r("cell.max-restarts", c.max_restarts as f64, 0.0, 100.0)?;
         match &self.camera {
@@ -328,11 +354,26 @@ impl CellConfig {
         }
         r("ingest.stream-hz", self.ingest.stream_hz, 0.0, 1000.0)?;
         for (i, p) in self.scene.parts.iter().enumerate() {
-            r(&format!("scene.parts[{i}].count"), p.count as f64, 1.0, 200.0)?;
+            r(
+                &format!("scene.parts[{i}].count"),
+                p.count as f64,
+                1.0,
+                200.0,
+            )?;
         }
         for (i, it) in self.order.items.iter().enumerate() {
-            r(&format!("order.items[{i}].count"), it.count as f64, 1.0, 1000.0)?;
-            r(&format!("order.items[{i}].accuracy-mm"), it.accuracy_mm, 0.01, 100.0)?;
+            r(
+                &format!("order.items[{i}].count"),
+                it.count as f64,
+                1.0,
+                1000.0,
+            )?;
+            r(
+                &format!("order.items[{i}].accuracy-mm"),
+                it.accuracy_mm,
+                0.01,
+                100.0,
+            )?;
         }
         Ok(())
     }
@@ -402,9 +443,17 @@ mod tests {
     fn out_of_range_values_name_key_and_range() {
         let text = EMBEDDED_CELL_TOML.replace("width = 1280", "width = 3");
         let e = load(&text).unwrap_err().to_string();
-        assert!(e.contains("camera.width = 3") && e.contains("8 to 8192") && e.contains("test.toml"), "{e}");
+        assert!(
+            e.contains("camera.width = 3") && e.contains("8 to 8192") && e.contains("test.toml"),
+            "{e}"
+        );
         let text = EMBEDDED_CELL_TOML.replace("cycle-deadline-ms = 2000", "cycle-deadline-ms = -1");
-        assert!(load(&text).unwrap_err().to_string().contains("cell.cycle-deadline-ms"));
+        assert!(
+            load(&text)
+                .unwrap_err()
+                .to_string()
+                .contains("cell.cycle-deadline-ms")
+        );
         let text = EMBEDDED_CELL_TOML.replace("name = \"default\"", "name = \"bad name!\"");
         assert!(load(&text).unwrap_err().to_string().contains("cell.name"));
     }

@@ -7,6 +7,7 @@
 //! stage's loop ends, its ports and node drop, and its shared memory is released.
 
 pub mod config;
+pub mod layout;
 
 use core::fmt::Debug;
 use core::time::Duration;
@@ -90,9 +91,11 @@ impl Cell {
     pub fn new(name: &str) -> Result<Cell, CellOpenError> {
         let file = Path::new("config/iceoryx2.toml");
         let mut iox = if file.exists() {
-            let path = FilePath::new(file.to_string_lossy().as_bytes()).map_err(|e| CellOpenError::Config {
-                path: file.display().to_string(),
-                message: format!("{e:?}"),
+            let path = FilePath::new(file.to_string_lossy().as_bytes()).map_err(|e| {
+                CellOpenError::Config {
+                    path: file.display().to_string(),
+                    message: format!("{e:?}"),
+                }
             })?;
             iceoryx2::config::Config::from_file(&path).map_err(|e| CellOpenError::Config {
                 path: file.display().to_string(),
@@ -155,7 +158,11 @@ impl Cell {
     }
 
     /// Opens (or creates) a fixed-size publish-subscribe service of the catalogue.
-    pub fn pubsub<T: Debug + ZeroCopySend>(&self, node: &Node<Ipc>, spec: &ServiceSpec) -> Result<PubSub<T>, CellOpenError> {
+    pub fn pubsub<T: Debug + ZeroCopySend>(
+        &self,
+        node: &Node<Ipc>,
+        spec: &ServiceSpec,
+    ) -> Result<PubSub<T>, CellOpenError> {
         node.service_builder(&self.iox_service_name(spec)?)
             .publish_subscribe::<T>()
             .max_publishers(spec.max_publishers)
@@ -195,10 +202,10 @@ impl Cell {
     pub fn cleanup_dead_nodes(&self) -> u64 {
         let mut n = 0;
         let _ = Node::<Ipc>::list(&self.iox, |state| {
-            if let NodeState::Dead(view) = state {
-                if view.try_remove_stale_resources().is_ok() {
-                    n += 1;
-                }
+            if let NodeState::Dead(view) = state
+                && view.try_remove_stale_resources().is_ok()
+            {
+                n += 1;
             }
             CallbackProgression::Continue
         });
@@ -267,9 +274,13 @@ impl Cell {
         let root = std::path::PathBuf::from(root);
         let mut removed = 0;
         let mut sweep = |dir: &Path| {
-            let Ok(rd) = std::fs::read_dir(dir) else { return };
+            let Ok(rd) = std::fs::read_dir(dir) else {
+                return;
+            };
             for e in rd.flatten() {
-                if e.file_name().to_string_lossy().starts_with(&prefix) && std::fs::remove_file(e.path()).is_ok() {
+                if e.file_name().to_string_lossy().starts_with(&prefix)
+                    && std::fs::remove_file(e.path()).is_ok()
+                {
                     removed += 1;
                 }
             }
@@ -316,12 +327,21 @@ pub struct Heartbeater {
 
 impl Heartbeater {
     /// A heartbeat publisher for stage kind `stage` named `name`.
-    pub fn new(cell: &Cell, node: &Node<Ipc>, stage: u32, name: &str, period: Duration) -> Result<Heartbeater, CellOpenError> {
+    pub fn new(
+        cell: &Cell,
+        node: &Node<Ipc>,
+        stage: u32,
+        name: &str,
+        period: Duration,
+    ) -> Result<Heartbeater, CellOpenError> {
         let svc = cell.pubsub::<Heartbeat>(node, &catalogue::HEARTBEAT)?;
-        let publisher = svc.publisher_builder().create().map_err(|e| CellOpenError::Port {
-            service: cell.service_name(&catalogue::HEARTBEAT),
-            message: format!("{e:?}"),
-        })?;
+        let publisher = svc
+            .publisher_builder()
+            .create()
+            .map_err(|e| CellOpenError::Port {
+                service: cell.service_name(&catalogue::HEARTBEAT),
+                message: format!("{e:?}"),
+            })?;
         Ok(Heartbeater {
             publisher,
             period_ns: period.as_nanos() as u64,
@@ -362,7 +382,11 @@ pub fn init_tracing(json: bool) {
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
         .with_ansi(std::io::stderr().is_terminal());
-    let _ = if json { builder.json().try_init() } else { builder.try_init() };
+    let _ = if json {
+        builder.json().try_init()
+    } else {
+        builder.try_init()
+    };
     // iceoryx2 logs to stdout with its own logger; keep it to warnings so our stdout stays ours.
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Warn);
 }
@@ -380,14 +404,22 @@ mod tests {
             let svc = a.pubsub::<Heartbeat>(&node, &catalogue::HEARTBEAT).unwrap();
             let p = svc.publisher_builder().create().unwrap();
             let s = svc.subscriber_builder().create().unwrap();
-            p.send_copy(Heartbeat { seq: 5, ..Default::default() }).unwrap();
+            p.send_copy(Heartbeat {
+                seq: 5,
+                ..Default::default()
+            })
+            .unwrap();
             assert_eq!(s.receive().unwrap().unwrap().seq, 5);
             // Another cell does not see this one's service.
             let b = Cell::new(&format!("{name}b")).unwrap();
             let nb = b.node("t").unwrap();
             let sb = b.pubsub::<Heartbeat>(&nb, &catalogue::HEARTBEAT).unwrap();
             let sub_b = sb.subscriber_builder().create().unwrap();
-            p.send_copy(Heartbeat { seq: 6, ..Default::default() }).unwrap();
+            p.send_copy(Heartbeat {
+                seq: 6,
+                ..Default::default()
+            })
+            .unwrap();
             assert!(sub_b.receive().unwrap().is_none());
         }
         assert_eq!(a.node_count(), 0);

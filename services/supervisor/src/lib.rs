@@ -29,7 +29,9 @@ pub enum SupervisorRunError {
         source: std::io::Error,
     },
     /// A stage kept failing.
-    #[error("stage '{stage}' failed {restarts} times (last: {last}); the cell stopped. See the stage's log above")]
+    #[error(
+        "stage '{stage}' failed {restarts} times (last: {last}); the cell stopped. See the stage's log above"
+    )]
     GaveUp {
         /// Stage name.
         stage: String,
@@ -160,12 +162,19 @@ impl Stages {
 
     /// OS process ids of the running stages.
     pub fn pids(&self) -> Vec<u32> {
-        self.running.iter().filter_map(|r| r.child.as_ref().map(|c| c.id())).collect()
+        self.running
+            .iter()
+            .filter_map(|r| r.child.as_ref().map(|c| c.id()))
+            .collect()
     }
 
     /// Records a heartbeat.
     pub fn heartbeat(&mut self, hb: &Heartbeat) {
-        if let Some(r) = self.running.iter_mut().find(|r| r.child.as_ref().is_some_and(|c| c.id() == hb.pid)) {
+        if let Some(r) = self
+            .running
+            .iter_mut()
+            .find(|r| r.child.as_ref().is_some_and(|c| c.id() == hb.pid))
+        {
             r.last_heartbeat_ns = r.last_heartbeat_ns.max(hb.t_ns);
         }
     }
@@ -177,10 +186,14 @@ impl Stages {
         let now = monotonic_ns();
         let timeout_ns = self.liveness.heartbeat_timeout.as_nanos() as u64;
         for r in &mut self.running {
-            let Some(child) = r.child.as_mut() else { continue };
+            let Some(child) = r.child.as_mut() else {
+                continue;
+            };
             let cause = match child.try_wait() {
                 Ok(Some(status)) => Some(describe(status)),
-                Ok(None) if now.saturating_sub(r.last_heartbeat_ns.max(r.started_ns)) > timeout_ns => {
+                Ok(None)
+                    if now.saturating_sub(r.last_heartbeat_ns.max(r.started_ns)) > timeout_ns =>
+                {
                     tracing::warn!(stage = %r.spec.name, pid = child.id(), timeout_ms = timeout_ns / 1_000_000, "stage hung (no heartbeat); killing it");
                     let _ = child.kill();
                     let _ = child.wait();
@@ -205,7 +218,10 @@ impl Stages {
             r.started_ns = monotonic_ns();
             r.last_heartbeat_ns = r.started_ns;
             r.child = Some(child);
-            events.push(StageEvent::Restarted { stage: r.spec.name.clone(), cause });
+            events.push(StageEvent::Restarted {
+                stage: r.spec.name.clone(),
+                cause,
+            });
         }
         Ok(events)
     }
@@ -296,7 +312,11 @@ fn port_err(e: impl core::fmt::Debug) -> SupervisorRunError {
 
 /// The daemon loop. Stages must already be started; on return they are stopped and the cell's
 /// shared memory is released.
-pub fn run_cell(cell: &Cell, mut stages: Stages, opts: &RunOptions) -> Result<RunSummary, SupervisorRunError> {
+pub fn run_cell(
+    cell: &Cell,
+    mut stages: Stages,
+    opts: &RunOptions,
+) -> Result<RunSummary, SupervisorRunError> {
     let result = drive(cell, &mut stages, opts);
     stages.shutdown();
     cell.cleanup_dead_nodes();
@@ -306,7 +326,11 @@ pub fn run_cell(cell: &Cell, mut stages: Stages, opts: &RunOptions) -> Result<Ru
     })
 }
 
-fn drive(cell: &Cell, stages: &mut Stages, opts: &RunOptions) -> Result<RunSummary, SupervisorRunError> {
+fn drive(
+    cell: &Cell,
+    stages: &mut Stages,
+    opts: &RunOptions,
+) -> Result<RunSummary, SupervisorRunError> {
     let node = cell.node("supervisor")?;
     let cloud = cell.cloud(&node)?;
     let cloud_sub = cloud.subscriber_builder().create().map_err(port_err)?;
@@ -345,7 +369,10 @@ fn drive(cell: &Cell, stages: &mut Stages, opts: &RunOptions) -> Result<RunSumma
             alive.clear();
         }
         if !opts.stream && pending.is_none() && alive.values().any(|k| *k == stage::INGEST) {
-            let t = CaptureTrigger { cycle_id: next_cycle, trigger_ns: monotonic_ns() };
+            let t = CaptureTrigger {
+                cycle_id: next_cycle,
+                trigger_ns: monotonic_ns(),
+            };
             trig_pub.send_copy(t).map_err(port_err)?;
             pending = Some((next_cycle, t.trigger_ns));
             next_cycle += 1;
@@ -364,30 +391,55 @@ fn drive(cell: &Cell, stages: &mut Stages, opts: &RunOptions) -> Result<RunSumma
                 pending = None;
             }
             summary.frames += 1;
-            summary.capture_to_receipt_ns.push(now.saturating_sub(h.capture_ns));
-            let mut r = CycleReport { cycle_id: h.cycle_id, capture_ns: h.capture_ns, decision: decision::CAPTURED, ..Default::default() };
+            summary
+                .capture_to_receipt_ns
+                .push(now.saturating_sub(h.capture_ns));
+            let mut r = CycleReport {
+                cycle_id: h.cycle_id,
+                capture_ns: h.capture_ns,
+                decision: decision::CAPTURED,
+                ..Default::default()
+            };
             r.stage_end_ns[stage::INGEST as usize] = h.publish_ns;
             if now.saturating_sub(h.capture_ns) > deadline_ns {
                 r.decision = decision::DEADLINE_MISSED;
                 r.late_stage = stage::INGEST;
                 summary.deadline_misses += 1;
-                tracing::warn!(late_ms = (now - h.capture_ns) / 1_000_000, "cycle missed its deadline");
+                tracing::warn!(
+                    late_ms = (now - h.capture_ns) / 1_000_000,
+                    "cycle missed its deadline"
+                );
             }
-            tracing::info!(valid_points = h.valid_points, width = h.width, height = h.height,
-                capture_to_receipt_us = (now.saturating_sub(h.capture_ns)) / 1000, "frame");
+            tracing::info!(
+                valid_points = h.valid_points,
+                width = h.width,
+                height = h.height,
+                capture_to_receipt_us = (now.saturating_sub(h.capture_ns)) / 1000,
+                "frame"
+            );
             if let Err(e) = report_pub.send_copy(r) {
                 tracing::warn!(error = ?e, "cycle report not sent");
             }
         }
-        if let Some((id, t0)) = pending {
-            if monotonic_ns().saturating_sub(t0) > deadline_ns {
-                tracing::warn!(cycle_id = id, stage = "ingest", "no frame within the cycle deadline; retrying");
-                summary.deadline_misses += 1;
-                let mut r = CycleReport { cycle_id: id, decision: decision::DEADLINE_MISSED, late_stage: stage::INGEST, ..Default::default() };
-                r.capture_ns = 0;
-                let _ = report_pub.send_copy(r);
-                pending = None;
+        if let Some((id, t0)) = pending
+            && monotonic_ns().saturating_sub(t0) > deadline_ns
+        {
+            tracing::warn!(
+                cycle_id = id,
+                stage = "ingest",
+                "no frame within the cycle deadline; retrying"
+            );
+            summary.deadline_misses += 1;
+            let r = CycleReport {
+                cycle_id: id,
+                decision: decision::DEADLINE_MISSED,
+                late_stage: stage::INGEST,
+                ..Default::default()
+            };
+            if let Err(e) = report_pub.send_copy(r) {
+                tracing::warn!(error = ?e, "cycle report not sent");
             }
+            pending = None;
         }
     }
     Ok(summary)

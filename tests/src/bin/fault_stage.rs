@@ -12,7 +12,9 @@ use runtime::{Cell, Heartbeater};
 use shared_types::{Heartbeat, catalogue, stage};
 
 fn arg(args: &[String], name: &str) -> Option<String> {
-    args.iter().position(|a| a == name).and_then(|i| args.get(i + 1).cloned())
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1).cloned())
 }
 
 fn main() {
@@ -27,15 +29,28 @@ fn main() {
             libc::signal(libc::SIGTERM, libc::SIG_IGN);
         }
     }
-    let mode = if ignore { SignalHandlingMode::Disabled } else { SignalHandlingMode::HandleTerminationRequests };
+    let mode = if ignore {
+        SignalHandlingMode::Disabled
+    } else {
+        SignalHandlingMode::HandleTerminationRequests
+    };
     let node = NodeBuilder::new()
         .name(&NodeName::new("fault").unwrap())
         .config(cell.iox_config())
         .signal_handling_mode(mode)
         .create::<ipc::Service>()
         .unwrap();
-    let _ = cell.pubsub::<Heartbeat>(&node, &catalogue::HEARTBEAT).unwrap();
-    let mut hb = Heartbeater::new(&cell, &node, stage::INGEST, "fault", Duration::from_millis(20)).unwrap();
+    let _ = cell
+        .pubsub::<Heartbeat>(&node, &catalogue::HEARTBEAT)
+        .unwrap();
+    let mut hb = Heartbeater::new(
+        &cell,
+        &node,
+        stage::INGEST,
+        "fault",
+        Duration::from_millis(20),
+    )
+    .unwrap();
     let start = std::time::Instant::now();
     eprintln!("fault_stage {} started", std::process::id());
     loop {

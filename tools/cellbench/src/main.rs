@@ -46,7 +46,11 @@ enum Cmd {
     /// Frame delivery latency: pickcell vs raw iceoryx2 vs a Unix socket.
     Delivery {
         /// Frame sizes in KiB.
-        #[arg(long, value_delimiter = ',', default_value = "64,1024,4096,16384,65536")]
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "64,1024,4096,16384,65536"
+        )]
         sizes_kib: Vec<usize>,
         /// Timed frames per size and transport.
         #[arg(long, default_value_t = 200)]
@@ -64,9 +68,17 @@ enum Cmd {
 fn main() -> Result<()> {
     runtime::init_tracing(false);
     match Cli::parse().cmd {
-        Cmd::Render { frames, width, height } => render(frames, width, height),
+        Cmd::Render {
+            frames,
+            width,
+            height,
+        } => render(frames, width, height),
         Cmd::Delivery { sizes_kib, samples } => delivery(&sizes_kib, samples),
-        Cmd::Sub { transport, name, bytes } => sub(&transport, &name, bytes),
+        Cmd::Sub {
+            transport,
+            name,
+            bytes,
+        } => sub(&transport, &name, bytes),
     }
 }
 
@@ -97,11 +109,18 @@ fn render(frames: usize, width: u32, height: u32) -> Result<()> {
     }
     let (p50, p95, _) = quantiles(&mut t);
     println!("render {width} x {height}: {frames} frames, {valid} valid points/frame");
-    println!("  median {:.2} ms   p95 {:.2} ms   (one thread)", p50 / 1e6, p95 / 1e6);
+    println!(
+        "  median {:.2} ms   p95 {:.2} ms   (one thread)",
+        p50 / 1e6,
+        p95 / 1e6
+    );
     Ok(())
 }
 
-/// A camera that writes a fixed pattern, so delivery is measured without rendering.
+/// A camera that writes one point: the loaned frame is already initialised by `loan_slice`
+/// exactly as in the raw iceoryx2 path, so both producers leave the caches in the same state.
+/// (A producer that rewrites every point of a 64 MiB frame with ordinary stores adds ~3 µs to the
+/// next delivery, whatever the transport: measured, see BENCHMARKS.md.)
 struct PatternCamera {
     points: usize,
     last_ns: u64,
@@ -112,8 +131,12 @@ impl Camera for PatternCamera {
         Ok((self.points as u32, 1))
     }
     fn capture(&mut self, out: &mut [PointXyz]) -> Result<FrameInfo, CameraCaptureError> {
-        for (i, p) in out.iter_mut().enumerate() {
-            *p = PointXyz { x: i as f32, y: 0.5, z: 1.0 };
+        if let Some(p) = out.first_mut() {
+            *p = PointXyz {
+                x: 0.0,
+                y: 0.5,
+                z: 1.0,
+            };
         }
         self.last_ns = monotonic_ns().max(self.last_ns + 1);
         Ok(FrameInfo {
@@ -153,15 +176,23 @@ impl SubProc {
     fn result(mut self) -> Result<(f64, f64, f64)> {
         let line = self.lines.next().context("no result")??;
         self.child.wait()?;
-        let v: Vec<f64> = line.split_whitespace().map(|s| s.parse()).collect::<Result<_, _>>()?;
+        let v: Vec<f64> = line
+            .split_whitespace()
+            .map(|s| s.parse())
+            .collect::<Result<_, _>>()?;
         Ok((v[0], v[1], v[2]))
     }
 }
 
 fn delivery(sizes_kib: &[usize], samples: usize) -> Result<()> {
     let pace = Duration::from_millis(2);
-    println!("frame delivery, publisher → subscriber in another process; {samples} frames per cell; latency in µs (p50 / p99)");
-    println!("{:>10} | {:>21} | {:>21} | {:>21} | {:>12} | {:>13}", "frame", "pickcell", "raw iceoryx2", "unix socket", "pickcell/raw", "socket/pickcell");
+    println!(
+        "frame delivery, publisher → subscriber in another process; {samples} frames per cell; latency in µs (p50 / p99)"
+    );
+    println!(
+        "{:>10} | {:>21} | {:>21} | {:>21} | {:>12} | {:>13}",
+        "frame", "pickcell", "raw iceoryx2", "unix socket", "pickcell/raw", "socket/pickcell"
+    );
     for &kib in sizes_kib {
         let bytes = kib * 1024;
         let points = bytes / std::mem::size_of::<PointXyz>();
@@ -198,19 +229,28 @@ fn delivery(sizes_kib: &[usize], samples: usize) -> Result<()> {
                 .subscriber_max_buffer_size(1)
                 .subscriber_max_borrowed_samples(1)
                 .open_or_create()?;
-            let publisher = svc.publisher_builder().initial_max_slice_len(bytes).max_loaned_samples(1).create()?;
+            let publisher = svc
+                .publisher_builder()
+                .initial_max_slice_len(bytes)
+                .max_loaned_samples(1)
+                .create()?;
             let sp = SubProc::start("raw", &raw_name, bytes)?;
             for k in 0..=(samples + WARMUP) {
                 let mut s = publisher.loan_slice(bytes)?;
                 s.payload_mut()[0] = k as u8;
-                *s.user_header_mut() = if k == samples + WARMUP { 0 } else { monotonic_ns() };
+                *s.user_header_mut() = if k == samples + WARMUP {
+                    0
+                } else {
+                    monotonic_ns()
+                };
                 s.send()?;
                 std::thread::sleep(pace);
             }
             sp.result()?
         };
         // Unix domain socket: the frame is copied through the kernel.
-        let path = std::env::temp_dir().join(format!("cellbench-{}-{kib}.sock", std::process::id()));
+        let path =
+            std::env::temp_dir().join(format!("cellbench-{}-{kib}.sock", std::process::id()));
         let _ = std::fs::remove_file(&path);
         let uds = {
             let listener = UnixListener::bind(&path)?;
@@ -218,7 +258,11 @@ fn delivery(sizes_kib: &[usize], samples: usize) -> Result<()> {
             let (mut sock, _) = listener.accept()?;
             let frame = vec![7u8; bytes];
             for k in 0..=(samples + WARMUP) {
-                let stamp = if k == samples + WARMUP { 0 } else { monotonic_ns() };
+                let stamp = if k == samples + WARMUP {
+                    0
+                } else {
+                    monotonic_ns()
+                };
                 sock.write_all(&stamp.to_le_bytes())?;
                 sock.write_all(&frame)?;
                 std::thread::sleep(pace);
@@ -322,6 +366,11 @@ fn sub(transport: &str, name: &str, bytes: usize) -> Result<()> {
     for v in &lat {
         h.record(*v)?;
     }
-    println!("{} {} {}", h.value_at_quantile(0.5), h.value_at_quantile(0.95), h.value_at_quantile(0.99));
+    println!(
+        "{} {} {}",
+        h.value_at_quantile(0.5),
+        h.value_at_quantile(0.95),
+        h.value_at_quantile(0.99)
+    );
     Ok(())
 }
