@@ -1,0 +1,511 @@
+//! Scene features (§4.1 steps 1–3): normals, planar segments, oriented edges.
+//!
+//! Organised clouds use the image grid: normals from the cross product of central differences,
+//! segments by region growing over 4-neighbours (normal agreement + spatial connectivity: a Gauss
+//! map clustering restricted to connected regions). Unorganised clouds get k-NN normals and
+//! radius-based region growing through a kiddo KD-tree.
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use nalgebra::{Matrix3, Point3, SymmetricEigen, Vector3};
+use shared_types::PointXyz;
+use std::num::NonZero;
+
+/// A view of one cloud.
+#[derive(Debug, Clone, Copy)]
+pub struct CloudView<'a> {
+    /// Points (base frame), row-major if organised; NaN = no return.
+    pub points: &'a [PointXyz],
+    /// Width (point count if unorganised).
+    pub width: usize,
+    /// Height (1 if unorganised).
+    pub height: usize,
+    /// Camera centre in the base frame.
+    pub camera: Point3<f64>,
+}
+
+impl CloudView<'_> {
+    /// True if the cloud is an image grid.
+    pub fn organised(&self) -> bool {
+        self.height > 1
+    }
+    fn p(&self, i: usize) -> Option<Vector3<f64>> {
+        let q = self.points[i];
+        q.is_valid().then(|| Vector3::new(q.x as f64, q.y as f64, q.z as f64))
+    }
+}
+
+/// Feature extraction settings.
+#[derive(Debug, Clone)]
+pub struct FeatureParams {
+    /// Pixel step of the central differences for normals.
+    pub normal_step_px: usize,
+    /// Neighbours farther than this (along the ray) break a normal, metres.
+    pub normal_max_jump_m: f64,
+    /// Neighbouring normals must agree within this to grow a segment, radians.
+    pub grow_angle_rad: f64,
+    /// …and with the segment's mean normal within this, radians.
+    pub segment_angle_rad: f64,
+    /// …and lie within this of the segment's plane, metres.
+    pub plane_tolerance_m: f64,
+    /// Smallest segment kept, points.
+    pub min_segment_points: usize,
+    /// k of the k-NN normals (unorganised clouds).
+    pub knn: usize,
+    /// Segments whose borders come within this are adjacent (pixels for organised clouds).
+    pub adjacency_px: usize,
+    /// Radius for adjacency and growth in unorganised clouds, metres.
+    pub radius_m: f64,
+    /// A segment narrower than this (standard deviation across its long axis) is dropped, metres.
+    pub min_segment_width_m: f64,
+}
+
+impl Default for FeatureParams {
+    fn default() -> Self {
+        Self {
+            normal_step_px: 2,
+            normal_max_jump_m: 0.004,
+            grow_angle_rad: 6f64.to_radians(),
+            segment_angle_rad: 12f64.to_radians(),
+            plane_tolerance_m: 0.003,
+            min_segment_points: 60,
+            knn: 12,
+            adjacency_px: 4,
+            radius_m: 0.004,
+            min_segment_width_m: 0.003,
+        }
+    }
+}
+
+/// A planar segment.
+#[derive(Debug, Clone)]
+pub struct Segment {
+    /// Point indices.
+    pub indices: Vec<usize>,
+    /// Unit normal (towards the camera).
+    pub normal: Vector3<f64>,
+    /// Centroid.
+    pub centroid: Point3<f64>,
+}
+
+/// An oriented edge from two adjacent planes.
+#[derive(Debug, Clone)]
+pub struct SceneEdge {
+    /// A point on the line (middle of the supported extent).
+    pub point: Point3<f64>,
+    /// Unit direction.
+    pub dir: Vector3<f64>,
+    /// Supported extent along `dir` from `point`: [lo, hi], metres.
+    pub extent: (f64, f64),
+    /// Normal of the first segment.
+    pub n1: Vector3<f64>,
+    /// Normal of the second segment.
+    pub n2: Vector3<f64>,
+    /// Convex (a ridge seen from the camera) or concave (a valley).
+    pub convex: bool,
+    /// Segment indices.
+    pub segments: (usize, usize),
+}
+
+impl SceneEdge {
+    /// Supported length, metres.
+    pub fn length(&self) -> f64 {
+        self.extent.1 - self.extent.0
+    }
+}
+
+/// Per-point normals (None where undefined).
+pub fn normals(cloud: &CloudView, p: &FeatureParams) -> Vec<Option<Vector3<f64>>> {
+    if cloud.organised() {
+        organised_normals(cloud, p)
+    } else {
+        knn_normals(cloud, p)
+    }
+}
+
+fn organised_normals(c: &CloudView, prm: &FeatureParams) -> Vec<Option<Vector3<f64>>> {
+    let (w, h, k) = (c.width, c.height, prm.normal_step_px);
+    let mut out = vec![None; w * h];
+    for v in k..h.saturating_sub(k) {
+        for u in k..w.saturating_sub(k) {
+            let i = v * w + u;
+            let Some(p0) = c.p(i) else { continue };
+            let (Some(l), Some(r), Some(d), Some(uu)) = (c.p(i - k), c.p(i + k), c.p(i - k * w), c.p(i + k * w)) else {
+                continue;
+            };
+            // On a surface the second difference is ~0; across a depth discontinuity it is the
+            // size of the jump.
+            let j = prm.normal_max_jump_m;
+            if (r - p0 - (p0 - l)).norm() > j || (uu - p0 - (p0 - d)).norm() > j {
+                continue;
+            }
+            let n = (r - l).cross(&(uu - d));
+            let len = n.norm();
+            if len < 1e-12 {
+                continue;
+            }
+            let mut n = n / len;
+            if n.dot(&(c.camera.coords - p0)) < 0.0 {
+                n = -n;
+            }
+            out[i] = Some(n);
+        }
+    }
+    out
+}
+
+/// PCA plane of a set of points: (normal = smallest-eigenvalue eigenvector, centroid, variances
+/// along the three principal axes, smallest first).
+pub fn pca(points: impl Iterator<Item = Vector3<f64>>) -> Option<(Vector3<f64>, Vector3<f64>, [f64; 3])> {
+    let pts: Vec<_> = points.collect();
+    if pts.len() < 3 {
+        return None;
+    }
+    let c = pts.iter().sum::<Vector3<f64>>() / pts.len() as f64;
+    let mut m = Matrix3::zeros();
+    for p in &pts {
+        let d = p - c;
+        m += d * d.transpose();
+    }
+    m /= pts.len() as f64;
+    let e = SymmetricEigen::new(m);
+    let mut idx = [0usize, 1, 2];
+    idx.sort_by(|&a, &b| e.eigenvalues[a].total_cmp(&e.eigenvalues[b]));
+    let var = [e.eigenvalues[idx[0]], e.eigenvalues[idx[1]], e.eigenvalues[idx[2]]];
+    Some((e.eigenvectors.column(idx[0]).into_owned(), c, var))
+}
+
+fn knn_normals(c: &CloudView, prm: &FeatureParams) -> Vec<Option<Vector3<f64>>> {
+    let valid: Vec<usize> = (0..c.points.len()).filter(|&i| c.points[i].is_valid()).collect();
+    let mut out = vec![None; c.points.len()];
+    if valid.len() < prm.knn {
+        return out;
+    }
+    let pts: Vec<[f32; 3]> = valid.iter().map(|&i| [c.points[i].x, c.points[i].y, c.points[i].z]).collect();
+    let Ok(tree) = ImmutableKdTree::<f32, 3>::new_from_slice(&pts) else { return out };
+    let Some(k) = NonZero::new(prm.knn) else { return out };
+    for (vi, &i) in valid.iter().enumerate() {
+        let nn = tree.query(&pts[vi]).nearest_n::<SquaredEuclidean<f32>>(k).execute();
+        let Some((n, _, var)) = pca(nn.iter().map(|r| {
+            let q = pts[r.item as usize];
+            Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64)
+        })) else {
+            continue;
+        };
+        if var[0] > 0.05 * var[2] {
+            continue; // not planar enough here (an edge or noise)
+        }
+        let p0 = Vector3::new(pts[vi][0] as f64, pts[vi][1] as f64, pts[vi][2] as f64);
+        out[i] = Some(if n.dot(&(c.camera.coords - p0)) < 0.0 { -n } else { n });
+    }
+    out
+}
+
+/// Planar segments by region growing; also returns the segment label of every point
+/// (`usize::MAX` = none).
+pub fn segments(c: &CloudView, normals: &[Option<Vector3<f64>>], prm: &FeatureParams) -> (Vec<Segment>, Vec<usize>) {
+    let n = c.points.len();
+    let mut label = vec![usize::MAX; n];
+    let mut segs = Vec::new();
+    let tree = (!c.organised()).then(|| {
+        let pts: Vec<[f32; 3]> = c.points.iter().map(|p| if p.is_valid() { [p.x, p.y, p.z] } else { [1e9, 1e9, 1e9] }).collect();
+        (ImmutableKdTree::<f32, 3>::new_from_slice(&pts).ok(), pts)
+    });
+    let cos_grow = prm.grow_angle_rad.cos();
+    let cos_seg = prm.segment_angle_rad.cos();
+    let mut stack = Vec::new();
+    let mut members = Vec::new();
+    for seed in 0..n {
+        if label[seed] != usize::MAX || normals[seed].is_none() {
+            continue;
+        }
+        let id = segs.len();
+        members.clear();
+        stack.clear();
+        stack.push(seed);
+        label[seed] = id;
+        let mut sum_n = Vector3::zeros();
+        let mut sum_p = Vector3::zeros();
+        while let Some(i) = stack.pop() {
+            members.push(i);
+            let (Some(ni), Some(pi)) = (normals[i], c.p(i)) else { continue };
+            sum_n += ni;
+            sum_p += pi;
+            let mean_n = sum_n.normalize();
+            let mean_p = sum_p / members.len() as f64;
+            let mut try_push = |j: usize, stack: &mut Vec<usize>| {
+                if label[j] != usize::MAX {
+                    return;
+                }
+                let (Some(nj), Some(pj)) = (normals[j], c.p(j)) else { return };
+                if nj.dot(&ni) >= cos_grow
+                    && nj.dot(&mean_n) >= cos_seg
+                    && ((pj - mean_p).dot(&mean_n)).abs() <= prm.plane_tolerance_m.max(0.0) + if members.len() < 20 { 0.01 } else { 0.0 }
+                    && (pj - pi).norm() < 0.01
+                {
+                    label[j] = id;
+                    stack.push(j);
+                }
+            };
+            if c.organised() {
+                let (u, v, w) = (i % c.width, i / c.width, c.width);
+                if u > 0 {
+                    try_push(i - 1, &mut stack);
+                }
+                if u + 1 < w {
+                    try_push(i + 1, &mut stack);
+                }
+                if v > 0 {
+                    try_push(i - w, &mut stack);
+                }
+                if v + 1 < c.height {
+                    try_push(i + w, &mut stack);
+                }
+            } else if let Some((Some(t), pts)) = &tree {
+                let r2 = (prm.radius_m * prm.radius_m) as f32;
+                for r in t.query(&pts[i]).within::<SquaredEuclidean<f32>>(r2).execute() {
+                    try_push(r.item as usize, &mut stack);
+                }
+            }
+        }
+        let plane = (members.len() >= prm.min_segment_points)
+            .then(|| pca(members.iter().filter_map(|&i| c.p(i))))
+            .flatten()
+            // A strip (one pixel wide along a ridge) is not a plane: its normal is undefined.
+            .filter(|(_, _, var)| var[1].sqrt() >= prm.min_segment_width_m);
+        let Some((mut normal, centroid, _)) = plane else {
+            for &m in &members {
+                label[m] = usize::MAX - 1; // visited, not a segment
+            }
+            continue;
+        };
+        if normal.dot(&(c.camera.coords - centroid)) < 0.0 {
+            normal = -normal;
+        }
+        segs.push(Segment { indices: members.clone(), normal, centroid: Point3::from(centroid) });
+    }
+    for l in &mut label {
+        if *l == usize::MAX - 1 {
+            *l = usize::MAX;
+        }
+    }
+    (segs, label)
+}
+
+/// Oriented edges where two adjacent segments meet at an angle between 30° and 150°.
+pub fn edges(c: &CloudView, segs: &[Segment], label: &[usize], prm: &FeatureParams) -> Vec<SceneEdge> {
+    // Border points per adjacent pair.
+    let mut pairs: std::collections::HashMap<(usize, usize), Vec<usize>> = std::collections::HashMap::new();
+    let mut add = |a: usize, b: usize, i: usize, j: usize| {
+        if a == b || a >= segs.len() || b >= segs.len() {
+            return;
+        }
+        let key = (a.min(b), a.max(b));
+        let v = pairs.entry(key).or_default();
+        v.push(i);
+        v.push(j);
+    };
+    if c.organised() {
+        let (w, h, r) = (c.width, c.height, prm.adjacency_px);
+        for v in 0..h {
+            for u in 0..w {
+                let i = v * w + u;
+                let a = label[i];
+                if a == usize::MAX {
+                    continue;
+                }
+                if u + r < w {
+                    add(a, label[i + r], i, i + r);
+                }
+                if v + r < h {
+                    add(a, label[i + r * w], i, i + r * w);
+                }
+            }
+        }
+    } else {
+        let pts: Vec<[f32; 3]> = c.points.iter().map(|p| if p.is_valid() { [p.x, p.y, p.z] } else { [1e9, 1e9, 1e9] }).collect();
+        if let Ok(t) = ImmutableKdTree::<f32, 3>::new_from_slice(&pts) {
+            let r2 = (4.0 * prm.radius_m * prm.radius_m) as f32;
+            for i in 0..pts.len() {
+                let a = label[i];
+                if a == usize::MAX {
+                    continue;
+                }
+                for r in t.query(&pts[i]).within::<SquaredEuclidean<f32>>(r2).execute() {
+                    let j = r.item as usize;
+                    if j > i && label[j] != usize::MAX {
+                        add(a, label[j], i, j);
+                    }
+                }
+            }
+        }
+    }
+    let mut out = Vec::new();
+    let mut keys: Vec<_> = pairs.keys().copied().collect();
+    keys.sort_unstable();
+    for (a, b) in keys {
+        let border = &pairs[&(a, b)];
+        if border.len() < 10 {
+            continue;
+        }
+        let (sa, sb) = (&segs[a], &segs[b]);
+        let ang = sa.normal.angle(&sb.normal);
+        if !(30f64.to_radians()..=150f64.to_radians()).contains(&ang) {
+            continue;
+        }
+        let (n1, n2) = (sa.normal, sb.normal);
+        let (d1, d2) = (n1.dot(&sa.centroid.coords), n2.dot(&sb.centroid.coords));
+        let dir = n1.cross(&n2).normalize();
+        let n12 = n1.dot(&n2);
+        let det = 1.0 - n12 * n12;
+        let p0 = (n1 * (d1 - d2 * n12) + n2 * (d2 - d1 * n12)) / det;
+        // Border points near the line define the supported extent.
+        let ts: Vec<f64> = border
+            .iter()
+            .filter_map(|&i| c.p(i))
+            .filter(|q| {
+                let d = q - p0;
+                (d - dir * d.dot(&dir)).norm() < 0.006
+            })
+            .map(|q| (q - p0).dot(&dir))
+            .collect();
+        if ts.len() < 6 {
+            continue;
+        }
+        let mut ts = ts;
+        ts.sort_by(|x, y| x.total_cmp(y));
+        // Robust ends: drop the outer 2 % on each side.
+        let k = ts.len() / 50;
+        let (lo, hi) = (ts[k], ts[ts.len() - 1 - k]);
+        if hi - lo < 0.008 {
+            continue;
+        }
+        let mid = (lo + hi) / 2.0;
+        let point = Point3::from(p0 + dir * mid);
+        // A ridge: each segment lies behind the other's plane.
+        let convex = (sb.centroid - point).dot(&n1) < 0.0 && (sa.centroid - point).dot(&n2) < 0.0;
+        out.push(SceneEdge { point, dir, extent: (lo - mid, hi - mid), n1, n2, convex, segments: (a, b) });
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An organised view of a synthetic scene given as a depth function of the pixel.
+    pub(crate) fn render(w: usize, h: usize, f: f64, depth: impl Fn(f64, f64) -> Option<f64>) -> Vec<PointXyz> {
+        // Camera at (0,0,1) looking down: x right, y = −base y.
+        let mut v = Vec::with_capacity(w * h);
+        for j in 0..h {
+            for i in 0..w {
+                let (x, y) = ((i as f64 - w as f64 / 2.0) / f, (j as f64 - h as f64 / 2.0) / f);
+                match depth(x, y) {
+                    Some(z) => v.push(PointXyz { x: (x * z) as f32, y: (-y * z) as f32, z: (1.0 - z) as f32 }),
+                    None => v.push(PointXyz::NAN),
+                }
+            }
+        }
+        v
+    }
+
+    #[test]
+    fn normals_of_a_known_plane() {
+        // The plane z = 0.1 x (tilted about y), seen from above.
+        let pts = render(80, 60, 100.0, |x, _| Some(1.0 / (1.0 + 0.1 * x)));
+        let c = CloudView { points: &pts, width: 80, height: 60, camera: Point3::new(0.0, 0.0, 1.0) };
+        let ns = normals(&c, &FeatureParams::default());
+        let expect = Vector3::new(-0.1, 0.0, 1.0).normalize();
+        let got: Vec<_> = ns.iter().flatten().collect();
+        assert!(got.len() > 60 * 80 / 2);
+        for n in got {
+            assert!(n.angle(&expect) < 1e-3, "{n:?}");
+        }
+        // Unorganised: k-NN normals agree.
+        let c2 = CloudView { points: &pts, width: pts.len(), height: 1, camera: Point3::new(0.0, 0.0, 1.0) };
+        let ns2 = normals(&c2, &FeatureParams::default());
+        let good = ns2.iter().flatten().filter(|n| n.angle(&expect) < 0.01).count();
+        assert!(good > pts.len() * 9 / 10, "{good}");
+    }
+
+    fn cuboid_scene() -> (Vec<PointXyz>, Point3<f64>) {
+        // The floor at z = 0 and a box [−0.05,0.05]×[−0.04,0.04]×[0,0.06] rotated 30° about z,
+        // seen obliquely from a camera at (0.3, 0.2, 0.8) so three faces are visible.
+        let cam = Point3::new(0.25, 0.45, 0.8);
+        let rot = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), 0.5);
+        let look = (Point3::new(0.0, 0.0, 0.03) - cam).normalize();
+        let x = (-Vector3::y()).cross(&look).normalize();
+        let y = look.cross(&x);
+        let (w, h, f) = (240usize, 200usize, 700.0);
+        let mut pts = Vec::new();
+        for j in 0..h {
+            for i in 0..w {
+                let d = (x * ((i as f64 - w as f64 / 2.0) / f) + y * ((j as f64 - h as f64 / 2.0) / f) + look).normalize();
+                // Ray-box (slab) in the box frame, then the floor.
+                let o = rot.inverse() * cam.coords;
+                let dd = rot.inverse() * d;
+                let (lo, hi) = (Vector3::new(-0.05, -0.04, 0.0), Vector3::new(0.05, 0.04, 0.06));
+                let (mut t0, mut t1) = (0.0f64, f64::MAX);
+                for k in 0..3 {
+                    let (a, b) = ((lo[k] - o[k]) / dd[k], (hi[k] - o[k]) / dd[k]);
+                    t0 = t0.max(a.min(b));
+                    t1 = t1.min(a.max(b));
+                }
+                let t = if t0 <= t1 { t0 } else { -cam.z / d.z };
+                let p = cam.coords + d * t;
+                pts.push(PointXyz { x: p.x as f32, y: p.y as f32, z: p.z as f32 });
+            }
+        }
+        (pts, cam)
+    }
+
+    #[test]
+    fn a_cuboid_gives_three_faces_and_their_edges() {
+        let (pts, cam) = cuboid_scene();
+        let c = CloudView { points: &pts, width: 240, height: 200, camera: cam };
+        let p = FeatureParams::default();
+        let ns = normals(&c, &p);
+        let (segs, label) = segments(&c, &ns, &p);
+        // Floor + three visible box faces.
+        let rot = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), 0.5);
+        let faces = [Vector3::z(), rot * Vector3::x(), rot * Vector3::y()];
+        for f in faces {
+            assert!(segs.iter().any(|s| s.normal.angle(&f) < 0.02), "no segment with normal {f:?}: {:?}", segs.iter().map(|s| (s.normal, s.indices.len())).collect::<Vec<_>>());
+        }
+        // The box's three visible faces meet in three convex edges (top edges and a vertical one).
+        let es = edges(&c, &segs, &label, &p);
+        let convex: Vec<_> = es.iter().filter(|e| e.convex).collect();
+        assert!(convex.len() >= 3, "{es:?}");
+        let vertical = rot * Vector3::z();
+        assert!(convex.iter().any(|e| e.dir.cross(&vertical).norm() < 0.02 && (e.length() - 0.06).abs() < 0.012), "{convex:?}");
+    }
+
+    #[test]
+    fn the_edge_of_two_known_planes() {
+        // Two planes meeting at x = 0: z = 0.1 + 0.5 x for x < 0 and z = 0.1 - 0.5 x for x > 0 (a ridge).
+        let cam = Point3::new(0.0, 0.0, 1.0);
+        let mut pts = Vec::new();
+        let (w, h, f) = (120usize, 100usize, 900.0);
+        for j in 0..h {
+            for i in 0..w {
+                let (dx, dy) = ((i as f64 - 60.0) / f, (j as f64 - 50.0) / f);
+                let d = Vector3::new(dx, -dy, -1.0);
+                // The roof z = 0.1 - 0.5 |x| hit by the ray cam + t d.
+                let t = 0.9 / (1.0 - 0.5 * dx.abs());
+                let p = cam.coords + d * t;
+                pts.push(PointXyz { x: p.x as f32, y: p.y as f32, z: p.z as f32 });
+            }
+        }
+        let c = CloudView { points: &pts, width: w, height: h, camera: cam };
+        let p = FeatureParams::default();
+        let ns = normals(&c, &p);
+        let (segs, label) = segments(&c, &ns, &p);
+        assert_eq!(segs.len(), 2, "{:?}", segs.iter().map(|s| s.normal).collect::<Vec<_>>());
+        let es = edges(&c, &segs, &label, &p);
+        assert_eq!(es.len(), 1);
+        let e = &es[0];
+        assert!(e.convex);
+        assert!(e.dir.cross(&Vector3::y()).norm() < 1e-3, "{:?}", e.dir);
+        assert!(e.point.x.abs() < 5e-4 && (e.point.z - 0.1).abs() < 5e-4, "{:?}", e.point);
+        assert!((e.n1.angle(&e.n2) - 2.0 * 0.5f64.atan()).abs() < 0.01);
+    }
+}

@@ -1,0 +1,3 @@
+//! The matcher stage (Kaipa et al. §4.1).
+pub mod features;
+pub mod model;
