@@ -1,3 +1,548 @@
-//! The matcher stage (Kaipa et al. §4.1).
+//! The matcher stage (Kaipa et al. §4.1): finds instances of one part type in an organised (or
+//! unorganised) cloud and estimates each pose with its uncertainty.
+//!
+//! Steps: normals → planar segments (region growing on the Gauss map with spatial connectivity)
+//! → oriented edges where two segments meet → for every compatible (scene edge, model edge)
+//! pair, dock the model and line-search the translation along the edge for the lowest ρ (mean
+//! nearest-neighbour distance of the visible model points) → beyond the paper: point-to-plane ICP
+//! refinement of the best candidates, several distinct instances (non-maximum suppression), and
+//! a per-detection pose uncertainty from the ICP residual and information matrix.
+//!
+//! Everything here runs in-process on a [`features::CloudView`]; the stage process wiring is in
+//! the `stage` module.
+
+pub mod dock;
 pub mod features;
 pub mod model;
+
+use dock::{ScoreParams, ScoreScene, distinct_edges, docked_pose, dockings, refine, score};
+use features::{CloudView, FeatureParams};
+use kiddo::ImmutableKdTree;
+use model::Model;
+use nalgebra::{Isometry3, Point3, SymmetricEigen, UnitQuaternion, Vector3};
+use shared_types::{Intrinsics, reason};
+use std::time::Instant;
+
+/// Matcher settings.
+#[derive(Debug, Clone)]
+pub struct MatcherParams {
+    /// Scene feature extraction.
+    pub features: FeatureParams,
+    /// Model surface sampling spacing, metres.
+    pub model_spacing_m: f64,
+    /// Model points used in the coarse line search.
+    pub coarse_points: usize,
+    /// Line-search step along an edge, metres.
+    pub step_m: f64,
+    /// Tolerance on the angle between face normals when pairing edges, radians.
+    pub edge_angle_tolerance_rad: f64,
+    /// Coarse candidates refined with ICP.
+    pub refine_candidates: usize,
+    /// ICP iterations.
+    pub icp_iterations: usize,
+    /// A detection needs ρ at most this, metres.
+    pub max_rho_m: f64,
+    /// …and at most this fraction of the model filtered out.
+    pub max_filtered: f64,
+    /// Instances closer than this (centre distance) are the same instance, metres.
+    pub nms_distance_m: f64,
+    /// Most instances returned.
+    pub max_instances: usize,
+    /// Scene subsampling stride (pixels in each direction) for the KD-tree.
+    pub tree_stride: usize,
+    /// Scoring settings.
+    pub score: ScoreParams,
+    /// Worker threads for the coarse search.
+    pub threads: usize,
+}
+
+impl Default for MatcherParams {
+    fn default() -> Self {
+        Self {
+            features: FeatureParams::default(),
+            model_spacing_m: 0.002,
+            coarse_points: 160,
+            step_m: 0.003,
+            edge_angle_tolerance_rad: 10f64.to_radians(),
+            refine_candidates: 12,
+            icp_iterations: 20,
+            max_rho_m: 0.0025,
+            max_filtered: 0.9,
+            nms_distance_m: 0.02,
+            max_instances: shared_types::MAX_DETECTIONS,
+            tree_stride: 2,
+            score: ScoreParams {
+                cutoff_m: 0.01,
+                occlusion_tolerance_m: 0.004,
+                self_occlusion: true,
+            },
+            threads: 2,
+        }
+    }
+}
+
+/// One detected instance.
+#[derive(Debug, Clone)]
+pub struct Found {
+    /// Pose of the part in the base frame.
+    pub base_from_part: Isometry3<f64>,
+    /// ρ, metres (final, all model points, self-occlusion on).
+    pub rho_m: f64,
+    /// Filtered fraction.
+    pub filtered_fraction: f64,
+    /// 1-σ position uncertainty, metres.
+    pub sigma_position_m: f64,
+    /// 1-σ orientation uncertainty, radians.
+    pub sigma_rotation_rad: f64,
+}
+
+/// Where the time went, seconds.
+#[derive(Debug, Clone, Default)]
+pub struct Timings {
+    /// Normals.
+    pub normals_s: f64,
+    /// Segments.
+    pub segments_s: f64,
+    /// Edges.
+    pub edges_s: f64,
+    /// KD-tree build.
+    pub tree_s: f64,
+    /// Docking and line search.
+    pub docking_s: f64,
+    /// ICP refinement and final scoring.
+    pub refine_s: f64,
+    /// Total.
+    pub total_s: f64,
+}
+
+/// The matcher's answer for one cloud.
+#[derive(Debug, Clone)]
+pub struct MatchOutput {
+    /// Instances, best first.
+    pub found: Vec<Found>,
+    /// `reason::NONE` if any, else why not.
+    pub reason: u32,
+    /// A sentence for people when nothing was found.
+    pub explanation: String,
+    /// Docked candidates evaluated.
+    pub candidates: u32,
+    /// Scene segments and edges found.
+    pub segments: usize,
+    /// Scene edges.
+    pub edges: usize,
+    /// Timings.
+    pub timings: Timings,
+}
+
+/// A matcher for one part type.
+pub struct Matcher {
+    /// The model.
+    pub model: Model,
+    /// Settings.
+    pub params: MatcherParams,
+    coarse: Vec<usize>,
+    all: Vec<usize>,
+}
+
+impl Matcher {
+    /// Prepares the model of `part`.
+    pub fn new(
+        part: &hw::part::PartModel,
+        params: MatcherParams,
+    ) -> Result<Matcher, model::ModelPrepareError> {
+        let model = Model::new(part, params.model_spacing_m)?;
+        let n = model.points.len();
+        let stride = (n / params.coarse_points.max(1)).max(1);
+        let coarse = (0..n).step_by(stride).collect();
+        Ok(Matcher {
+            all: (0..n).collect(),
+            coarse,
+            model,
+            params,
+        })
+    }
+
+    /// Finds instances of the part in `view`. `base_from_camera` and `intrinsics` describe the
+    /// camera (intrinsics with fx = 0 for an unorganised cloud).
+    pub fn find(
+        &self,
+        view: CloudView,
+        base_from_camera: &Isometry3<f64>,
+        intrinsics: Intrinsics,
+    ) -> MatchOutput {
+        let t0 = Instant::now();
+        let mut tm = Timings::default();
+        let none =
+            |reason: u32, explanation: String, tm: Timings, segments: usize, edges: usize| {
+                MatchOutput {
+                    found: Vec::new(),
+                    reason,
+                    explanation,
+                    candidates: 0,
+                    segments,
+                    edges,
+                    timings: tm,
+                }
+            };
+        let valid = view.points.iter().filter(|p| p.is_valid()).count();
+        if valid < 100 {
+            return none(
+                reason::EMPTY_CLOUD,
+                format!("the cloud has {valid} valid points"),
+                tm,
+                0,
+                0,
+            );
+        }
+        let prm = &self.params;
+        let t = Instant::now();
+        let normals = features::normals(&view, &prm.features);
+        tm.normals_s = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let (segs, label) = features::segments(&view, &normals, &prm.features);
+        tm.segments_s = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let edges = features::edges(&view, &segs, &label, &prm.features);
+        tm.edges_s = t.elapsed().as_secs_f64();
+        if edges.is_empty() {
+            tm.total_s = t0.elapsed().as_secs_f64();
+            return none(
+                reason::NO_FEATURES,
+                format!(
+                    "{} planar segments but no edge between two of them",
+                    segs.len()
+                ),
+                tm,
+                segs.len(),
+                0,
+            );
+        }
+        let t = Instant::now();
+        let stride = if view.organised() {
+            prm.tree_stride.max(1)
+        } else {
+            1
+        };
+        let mut tree_points = Vec::new();
+        let mut tree_normals = Vec::new();
+        for (i, p) in view.points.iter().enumerate() {
+            let keep = !view.organised()
+                || ((i % view.width).is_multiple_of(stride)
+                    && (i / view.width).is_multiple_of(stride));
+            if keep && p.is_valid() {
+                tree_points.push([p.x, p.y, p.z]);
+                tree_normals.push(normals[i].unwrap_or_else(Vector3::zeros));
+            }
+        }
+        let Ok(tree) = ImmutableKdTree::<f32, 3>::new_from_slice(&tree_points) else {
+            return none(
+                reason::EMPTY_CLOUD,
+                "cannot index the cloud".into(),
+                tm,
+                segs.len(),
+                edges.len(),
+            );
+        };
+        let scene = ScoreScene {
+            view,
+            tree,
+            tree_points,
+            tree_normals,
+            camera_from_base: base_from_camera.inverse(),
+            intrinsics: (intrinsics.fx > 0.0).then_some(intrinsics),
+        };
+        tm.tree_s = t.elapsed().as_secs_f64();
+
+        // Coarse search over every docking, split across threads.
+        let t = Instant::now();
+        let medges = distinct_edges(&self.model);
+        let mut jobs = Vec::new();
+        for e in &edges {
+            for m in &medges {
+                for d in dockings(e, m, prm.edge_angle_tolerance_rad) {
+                    jobs.push((d, m.a));
+                }
+            }
+        }
+        let coarse_prm = ScoreParams {
+            self_occlusion: false,
+            ..prm.score
+        };
+        let threads = prm.threads.max(1);
+        let chunk = jobs.len().div_ceil(threads).max(1);
+        let mut cands: Vec<(f64, Isometry3<f64>)> = Vec::new();
+        let mut evaluated = 0u32;
+        let _ = crossbeam::scope(|s| {
+            let handles: Vec<_> = jobs
+                .chunks(chunk)
+                .map(|part| {
+                    let scene = &scene;
+                    let coarse = &self.coarse;
+                    let model = &self.model;
+                    s.spawn(move |_| {
+                        let mut out = Vec::new();
+                        let mut n = 0u32;
+                        for ((rot, on_line, dir, lo, hi), a) in part {
+                            let mut best = (f64::INFINITY, Isometry3::identity());
+                            let steps = ((hi - lo) / prm.step_m).ceil().max(0.0) as usize;
+                            for k in 0..=steps {
+                                let sv = (lo + k as f64 * prm.step_m).min(*hi);
+                                let pose = docked_pose(rot, on_line, dir, a, sv);
+                                let sc = score(scene, model, &pose, coarse, &coarse_prm);
+                                n += 1;
+                                let r = sc.rho + 0.002 * sc.filtered;
+                                if r < best.0 && sc.filtered < prm.max_filtered {
+                                    best = (r, pose);
+                                }
+                            }
+                            if best.0.is_finite() {
+                                out.push(best);
+                            }
+                        }
+                        (out, n)
+                    })
+                })
+                .collect();
+            for h in handles {
+                if let Ok((o, n)) = h.join() {
+                    cands.extend(o);
+                    evaluated += n;
+                }
+            }
+        });
+        cands.sort_by(|a, b| a.0.total_cmp(&b.0));
+        tm.docking_s = t.elapsed().as_secs_f64();
+
+        // Refine the best distinct candidates.
+        let t = Instant::now();
+        let mut refined: Vec<Found> = Vec::new();
+        let mut tried: Vec<Isometry3<f64>> = Vec::new();
+        for (_, pose) in cands.iter() {
+            if tried.len() >= prm.refine_candidates * 2 {
+                break;
+            }
+            if tried
+                .iter()
+                .any(|p| same_instance(p, pose, &self.model, 0.004, 0.05))
+            {
+                continue;
+            }
+            tried.push(*pose);
+            let (p1, s1, i1) = refine(
+                &scene,
+                &self.model,
+                pose,
+                &self.coarse,
+                &prm.score,
+                prm.icp_iterations,
+            );
+            // A polish with every model point; if it finds too few correspondences, keep the first.
+            let (p2, s2, i2) = refine(&scene, &self.model, &p1, &self.all, &prm.score, 5);
+            let (pose, sigma, info) = if s2.is_finite() {
+                (p2, s2, i2)
+            } else {
+                (p1, s1, i1)
+            };
+            let sc = score(&scene, &self.model, &pose, &self.all, &prm.score);
+            let (sp, sr) = uncertainty(sigma, &info);
+            refined.push(Found {
+                base_from_part: pose,
+                rho_m: sc.rho,
+                filtered_fraction: sc.filtered,
+                sigma_position_m: sp,
+                sigma_rotation_rad: sr,
+            });
+            if tried.len() >= prm.refine_candidates
+                && refined.iter().filter(|f| f.rho_m <= prm.max_rho_m).count() >= prm.max_instances
+            {
+                break;
+            }
+        }
+        refined.sort_by(|a, b| a.rho_m.total_cmp(&b.rho_m));
+        let mut found: Vec<Found> = Vec::new();
+        for f in refined {
+            if f.rho_m > prm.max_rho_m || f.filtered_fraction > prm.max_filtered {
+                continue;
+            }
+            if found.iter().any(|g| {
+                (g.base_from_part.translation.vector - f.base_from_part.translation.vector).norm()
+                    < prm.nms_distance_m
+            }) {
+                continue;
+            }
+            found.push(f);
+            if found.len() >= prm.max_instances {
+                break;
+            }
+        }
+        tm.refine_s = t.elapsed().as_secs_f64();
+        tm.total_s = t0.elapsed().as_secs_f64();
+        let (reason, explanation) = if found.is_empty() {
+            let best = cands.first().map_or(f64::NAN, |c| c.0);
+            (
+                reason::NO_MATCH,
+                format!(
+                    "{} candidates, none with ρ ≤ {:.1} mm (best coarse score {:.2} mm)",
+                    evaluated,
+                    prm.max_rho_m * 1e3,
+                    best * 1e3
+                ),
+            )
+        } else {
+            (reason::NONE, String::new())
+        };
+        MatchOutput {
+            found,
+            reason,
+            explanation,
+            candidates: evaluated,
+            segments: segs.len(),
+            edges: edges.len(),
+            timings: tm,
+        }
+    }
+}
+
+/// 1-σ position and orientation uncertainty from the ICP residual σ and information JᵀJ: the
+/// largest standard deviation of the translational and rotational blocks of σ²(JᵀJ)⁻¹.
+pub fn uncertainty(sigma: f64, info: &nalgebra::Matrix6<f64>) -> (f64, f64) {
+    let Some(inv) = info.try_inverse() else {
+        return (f64::INFINITY, f64::INFINITY);
+    };
+    if !sigma.is_finite() {
+        return (f64::INFINITY, f64::INFINITY);
+    }
+    let cov = inv * sigma * sigma;
+    let rr = SymmetricEigen::new(cov.fixed_view::<3, 3>(0, 0).into_owned())
+        .eigenvalues
+        .max();
+    let tt = SymmetricEigen::new(cov.fixed_view::<3, 3>(3, 3).into_owned())
+        .eigenvalues
+        .max();
+    (tt.max(0.0).sqrt(), rr.max(0.0).sqrt())
+}
+
+/// True if two poses are the same instance up to the model's symmetry.
+pub fn same_instance(
+    a: &Isometry3<f64>,
+    b: &Isometry3<f64>,
+    model: &Model,
+    pos_m: f64,
+    rot_rad: f64,
+) -> bool {
+    let (e_pos, e_rot) = pose_error(a, b, &model.symmetry);
+    e_pos < pos_m && e_rot < rot_rad
+}
+
+/// Position and rotation error between an estimate and the truth, modulo the symmetry group:
+/// min over symmetries g of the error between `est` and `truth · g`.
+pub fn pose_error(
+    est: &Isometry3<f64>,
+    truth: &Isometry3<f64>,
+    symmetry: &[UnitQuaternion<f64>],
+) -> (f64, f64) {
+    let mut best = (f64::INFINITY, f64::INFINITY);
+    let id = [UnitQuaternion::identity()];
+    let group = if symmetry.is_empty() {
+        &id[..]
+    } else {
+        symmetry
+    };
+    for g in group {
+        let t = truth * Isometry3::from_parts(nalgebra::Translation3::identity(), *g);
+        // The part origin lies on every symmetry axis, so position error is symmetry-free; the
+        // rotation error is the angle between the orientations.
+        let ep = (est.translation.vector - t.translation.vector).norm();
+        let er = est.rotation.angle_to(&t.rotation);
+        if er < best.1 {
+            best = (ep, er);
+        }
+    }
+    best
+}
+
+/// Camera centre of a pose.
+pub fn camera_centre(base_from_camera: &Isometry3<f64>) -> Point3<f64> {
+    base_from_camera * Point3::origin()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use hw::Camera;
+    use hw::part::PartModel;
+    use hw::scene::{BinConfig, Layout, SimScene};
+    use hw::sim_camera::{SimCamera, SimCameraConfig};
+    use shared_types::PointXyz;
+    use std::sync::Arc;
+
+    fn parts_dir() -> std::path::PathBuf {
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts")
+    }
+
+    pub(crate) fn frame(
+        names: &[&str],
+        counts: &[u32],
+        layout: Layout,
+        seed: u64,
+        w: u32,
+        h: u32,
+    ) -> (SimScene, Vec<PointXyz>, hw::FrameInfo) {
+        let models = names
+            .iter()
+            .map(|n| Arc::new(PartModel::load(&parts_dir(), n).unwrap()))
+            .collect();
+        let scene =
+            SimScene::generate(&BinConfig::default(), models, counts, layout, seed).unwrap();
+        let cfg = SimCameraConfig {
+            width: w,
+            height: h,
+            focal_length_px: 1400.0 * w as f64 / 1280.0,
+            position_mm: [0.0, -450.0, 850.0],
+            ..Default::default()
+        };
+        let mut cam = SimCamera::new(cfg, scene.clone());
+        let mut buf = vec![PointXyz::NAN; (w * h) as usize];
+        let info = cam.capture(&mut buf).unwrap();
+        (scene, buf, info)
+    }
+
+    #[test]
+    fn finds_separated_blocks_at_their_true_pose() {
+        let (scene, pts, info) =
+            frame(&["calibration-block"], &[3], Layout::Separated, 4, 640, 512);
+        let part = PartModel::load(&parts_dir(), "calibration-block").unwrap();
+        let m = Matcher::new(&part, MatcherParams::default()).unwrap();
+        let view = CloudView {
+            points: &pts,
+            width: 640,
+            height: 512,
+            camera: camera_centre(&info.base_from_camera),
+            pixel_m: 1.0 / info.intrinsics.fx,
+        };
+        let out = m.find(view, &info.base_from_camera, info.intrinsics);
+        eprintln!(
+            "{:?} {} {:?}",
+            out.timings,
+            out.explanation,
+            out.found
+                .iter()
+                .map(|f| (f.rho_m, f.filtered_fraction))
+                .collect::<Vec<_>>()
+        );
+        assert!(!out.found.is_empty(), "{}", out.explanation);
+        let best = &out.found[0];
+        let err = scene
+            .parts
+            .iter()
+            .map(|p| pose_error(&best.base_from_part, &p.base_from_part, &m.model.symmetry))
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .unwrap();
+        assert!(
+            err.0 < 0.002 && err.1 < 2f64.to_radians(),
+            "error {:.2} mm {:.2}°",
+            err.0 * 1e3,
+            err.1.to_degrees()
+        );
+    }
+}

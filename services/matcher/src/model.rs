@@ -55,7 +55,9 @@ pub struct Model {
 #[derive(Debug, thiserror::Error)]
 pub enum ModelPrepareError {
     /// The mesh has no sharp edge to dock on (a smooth part).
-    #[error("part '{0}' has no sharp edge (two faces meeting at 20° or more); the edge-docking matcher cannot find it")]
+    #[error(
+        "part '{0}' has no sharp edge (two faces meeting at 20° or more); the edge-docking matcher cannot find it"
+    )]
     NoEdges(String),
     /// The mesh could not become a collision mesh.
     #[error("part '{part}': {message}")]
@@ -101,11 +103,16 @@ impl Model {
             return Err(ModelPrepareError::NoEdges(part.name.clone()));
         }
         let verts: Vec<_> = mesh.vertices.iter().map(|p| p.cast::<f32>()).collect();
-        let tri = TriMesh::new(verts, mesh.triangles.clone()).map_err(|e| ModelPrepareError::Mesh {
-            part: part.name.clone(),
-            message: e.to_string(),
-        })?;
-        let radius = mesh.vertices.iter().map(|v| v.coords.norm()).fold(0.0, f64::max);
+        let tri =
+            TriMesh::new(verts, mesh.triangles.clone()).map_err(|e| ModelPrepareError::Mesh {
+                part: part.name.clone(),
+                message: e.to_string(),
+            })?;
+        let radius = mesh
+            .vertices
+            .iter()
+            .map(|v| v.coords.norm())
+            .fold(0.0, f64::max);
         Ok(Model {
             name: part.name.clone(),
             points,
@@ -151,7 +158,13 @@ fn sharp_edges(part: &PartModel) -> Vec<ModelEdge> {
         let b = mesh.vertices[key.1 as usize];
         // Convex if the second face lies behind the first face's plane.
         let convex = (centroid(tris[1]) - a).dot(&n1) < 0.0;
-        out.push(ModelEdge { a, b, n1, n2, convex });
+        out.push(ModelEdge {
+            a,
+            b,
+            n1,
+            n2,
+            convex,
+        });
     }
     out
 }
@@ -162,21 +175,31 @@ mod tests {
     use std::path::Path;
 
     fn part(name: &str) -> PartModel {
-        PartModel::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts"), name).unwrap()
+        PartModel::load(
+            &Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts"),
+            name,
+        )
+        .unwrap()
     }
 
     #[test]
     fn cuboid_has_twelve_convex_right_angle_edges_and_uniform_samples() {
         let m = Model::new(&part("calibration-block"), 0.002).unwrap();
         assert_eq!(m.edges.len(), 12);
-        assert!(m.edges.iter().all(|e| e.convex && (e.normal_angle() - std::f64::consts::FRAC_PI_2).abs() < 1e-9));
+        assert!(
+            m.edges
+                .iter()
+                .all(|e| e.convex && (e.normal_angle() - std::f64::consts::FRAC_PI_2).abs() < 1e-9)
+        );
         // About area / spacing² samples: 2(80·60 + 80·40 + 60·40) mm² / 4 mm².
         let expect = 2.0 * (80.0 * 60.0 + 80.0 * 40.0 + 60.0 * 40.0) / 4.0;
         let n = m.points.len() as f64;
         assert!(n > 0.8 * expect && n < 1.6 * expect, "{n} vs {expect}");
         // Every sample lies on the surface of the block.
         for p in &m.points {
-            let on = (p.x.abs() - 0.04).abs() < 1e-9 || (p.y.abs() - 0.03).abs() < 1e-9 || (p.z.abs() - 0.02).abs() < 1e-9;
+            let on = (p.x.abs() - 0.04).abs() < 1e-9
+                || (p.y.abs() - 0.03).abs() < 1e-9
+                || (p.z.abs() - 0.02).abs() < 1e-9;
             assert!(on, "{p}");
         }
     }

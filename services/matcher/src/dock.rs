@@ -1,0 +1,324 @@
+//! Docking the model along scene edges and scoring postures (§4.1 step 4), then refinement.
+//!
+//! For a scene edge and a model edge with the same convexity and a matching angle between face
+//! normals, the model is rotated so its two face normals meet the scene's (both assignments),
+//! its edge is put on the scene edge's line, and a line search over the translation s along the
+//! edge minimises ρ: the mean distance from the visible model points Q_f to their nearest scene
+//! point (kiddo KD-tree). Visibility: back-facing model points, points hidden by the model itself
+//! (ray cast against its mesh) and points hidden by other objects (the organised cloud sees
+//! something nearer along that pixel's ray) are filtered out; their share is the filtered
+//! fraction of §4.2.
+
+use crate::features::{CloudView, SceneEdge};
+use crate::model::{Model, ModelEdge};
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use nalgebra::{
+    Isometry3, Matrix3, Matrix6, Point3, Rotation3, Translation3, UnitQuaternion, Vector3, Vector6,
+};
+use parry3d::query::{Ray, RayCast};
+use shared_types::Intrinsics;
+
+/// The scene as the scorer needs it.
+pub struct ScoreScene<'a> {
+    /// The cloud.
+    pub view: CloudView<'a>,
+    /// KD-tree over (a subsample of) the valid scene points.
+    pub tree: ImmutableKdTree<f32, 3>,
+    /// Tree points.
+    pub tree_points: Vec<[f32; 3]>,
+    /// Normal at each tree point (zero if undefined).
+    pub tree_normals: Vec<Vector3<f64>>,
+    /// Maps base to camera coordinates.
+    pub camera_from_base: Isometry3<f64>,
+    /// Intrinsics, for the occlusion test in organised clouds.
+    pub intrinsics: Option<Intrinsics>,
+}
+
+/// Result of scoring one posture.
+#[derive(Debug, Clone, Copy)]
+pub struct Score {
+    /// ρ over visible points (distances truncated at the cutoff), metres.
+    pub rho: f64,
+    /// Fraction of model points filtered out.
+    pub filtered: f64,
+    /// Visible points used.
+    pub visible: usize,
+}
+
+impl ScoreScene<'_> {
+    /// Distance and tree index of the nearest scene point.
+    pub fn nearest(&self, p: &Point3<f64>) -> (f64, usize) {
+        let q = [p.x as f32, p.y as f32, p.z as f32];
+        let r = self
+            .tree
+            .query(&q)
+            .nearest_one::<SquaredEuclidean<f32>>()
+            .execute();
+        ((r.distance as f64).sqrt(), r.item as usize)
+    }
+
+    /// True if the organised cloud sees something clearly nearer than `p` along p's pixel ray.
+    fn occluded_by_scene(&self, p: &Point3<f64>, tol: f64) -> bool {
+        let Some(k) = self.intrinsics.filter(|k| k.fx > 0.0) else {
+            return false;
+        };
+        if !self.view.organised() {
+            return false;
+        }
+        let pc = self.camera_from_base * p;
+        if pc.z <= 0.0 {
+            return true;
+        }
+        let u = (k.fx * pc.x / pc.z + k.cx).round();
+        let v = (k.fy * pc.y / pc.z + k.cy).round();
+        if u < 0.0 || v < 0.0 || u >= self.view.width as f64 || v >= self.view.height as f64 {
+            return true; // outside the image: not seen
+        }
+        let q = self.view.points[v as usize * self.view.width + u as usize];
+        if !q.is_valid() {
+            return false;
+        }
+        let qc = self.camera_from_base * Point3::new(q.x as f64, q.y as f64, q.z as f64);
+        qc.z < pc.z - tol
+    }
+}
+
+/// Scoring settings.
+#[derive(Debug, Clone, Copy)]
+pub struct ScoreParams {
+    /// Nearest-neighbour distances are truncated here, so one outlier cannot dominate, metres.
+    pub cutoff_m: f64,
+    /// A model point is hidden by the scene if the scene is this much nearer, metres.
+    pub occlusion_tolerance_m: f64,
+    /// Test self-occlusion by ray casting (exact, slower).
+    pub self_occlusion: bool,
+}
+
+/// Scores `pose` with the model points `subset` (indices into `model.points`).
+pub fn score(
+    scene: &ScoreScene,
+    model: &Model,
+    pose: &Isometry3<f64>,
+    subset: &[usize],
+    prm: &ScoreParams,
+) -> Score {
+    let cam_base = scene.camera_from_base.inverse() * Point3::origin();
+    let cam_model = pose.inverse() * cam_base;
+    let mut sum = 0.0;
+    let mut visible = 0usize;
+    for &i in subset {
+        let q = model.points[i];
+        let n = model.normals[i];
+        let to_cam = cam_model - q;
+        if n.dot(&to_cam) <= 0.02 * to_cam.norm() {
+            continue; // back-facing (or grazing)
+        }
+        if prm.self_occlusion {
+            let dist = to_cam.norm();
+            let dir = to_cam / dist;
+            let origin = q + dir * 1e-4;
+            let ray = Ray::new(origin.cast::<f32>(), dir.cast::<f32>());
+            if model.mesh.cast_local_ray(&ray, dist as f32, true).is_some() {
+                continue;
+            }
+        }
+        let p = pose * q;
+        if scene.occluded_by_scene(&p, prm.occlusion_tolerance_m) {
+            continue;
+        }
+        let (d, _) = scene.nearest(&p);
+        sum += d.min(prm.cutoff_m);
+        visible += 1;
+    }
+    let filtered = 1.0 - visible as f64 / subset.len().max(1) as f64;
+    let rho = if visible == 0 {
+        f64::INFINITY
+    } else {
+        sum / visible as f64
+    };
+    Score {
+        rho,
+        filtered,
+        visible,
+    }
+}
+
+/// Rotation taking the pair of unit vectors (a1, a2) onto (b1, b2), splitting any mismatch of
+/// their angles evenly (frames built on the bisectors).
+pub fn align_pairs(
+    a1: &Vector3<f64>,
+    a2: &Vector3<f64>,
+    b1: &Vector3<f64>,
+    b2: &Vector3<f64>,
+) -> Option<UnitQuaternion<f64>> {
+    let frame = |x: &Vector3<f64>, y: &Vector3<f64>| {
+        let s = (x + y).try_normalize(1e-9)?;
+        let d = (x - y).try_normalize(1e-9)?;
+        Some(Matrix3::from_columns(&[s, d, s.cross(&d)]))
+    };
+    let fa = frame(a1, a2)?;
+    let fb = frame(b1, b2)?;
+    let r = fb * fa.transpose();
+    Some(UnitQuaternion::from_rotation_matrix(
+        &Rotation3::from_matrix_unchecked(r),
+    ))
+}
+
+/// One docking: the model's rotation, a point on the scene edge line, the model edge's direction
+/// there, and the line-search interval [lo, hi] of the model edge's start along it.
+pub type Docking = (UnitQuaternion<f64>, Point3<f64>, Vector3<f64>, f64, f64);
+
+/// The docked postures to search for one (scene edge, model edge) pair: for each face
+/// assignment, a rotation and the line-search interval. Empty if incompatible.
+pub fn dockings(e: &SceneEdge, m: &ModelEdge, angle_tol: f64) -> Vec<Docking> {
+    let mut out = Vec::new();
+    if e.convex != m.convex {
+        return out;
+    }
+    if (e.n1.angle(&e.n2) - m.normal_angle()).abs() > angle_tol {
+        return out;
+    }
+    // An observed edge can be shorter than the model's (occlusion), not much longer.
+    let len = m.length();
+    if e.length() > len + 0.006 {
+        return out;
+    }
+    for (s1, s2) in [(m.n1, m.n2), (m.n2, m.n1)] {
+        let Some(rot) = align_pairs(&s1, &s2, &e.n1, &e.n2) else {
+            continue;
+        };
+        let dir_m = rot * (m.b - m.a) / len;
+        // Scene extent in the model edge's direction.
+        let sign = dir_m.dot(&e.dir).signum();
+        let (lo, hi) = if sign > 0.0 {
+            e.extent
+        } else {
+            (-e.extent.1, -e.extent.0)
+        };
+        // The model edge [0, len] from its start must cover [lo, hi]: start s ∈ [hi − len, lo].
+        let (a, b) = if hi - len <= lo {
+            (hi - len, lo)
+        } else {
+            ((lo + hi - len) / 2.0, (lo + hi - len) / 2.0)
+        };
+        out.push((rot, e.point, dir_m, a, b));
+    }
+    out
+}
+
+/// The pose for start offset `s` of a docking.
+pub fn docked_pose(
+    rot: &UnitQuaternion<f64>,
+    on_line: &Point3<f64>,
+    dir: &Vector3<f64>,
+    model_a: &Point3<f64>,
+    s: f64,
+) -> Isometry3<f64> {
+    let start = on_line + dir * s;
+    let t = start.coords - rot * model_a.coords;
+    Isometry3::from_parts(Translation3::from(t), *rot)
+}
+
+/// Point-to-plane ICP from `pose`; returns the refined pose, the residual σ (m) and the 6 × 6
+/// information matrix JᵀJ (rotation first, then translation).
+pub fn refine(
+    scene: &ScoreScene,
+    model: &Model,
+    pose: &Isometry3<f64>,
+    subset: &[usize],
+    prm: &ScoreParams,
+    iterations: usize,
+) -> (Isometry3<f64>, f64, Matrix6<f64>) {
+    let mut pose = *pose;
+    let mut sigma = f64::INFINITY;
+    let mut info = Matrix6::zeros();
+    let cam_base = scene.camera_from_base.inverse() * Point3::origin();
+    for it in 0..iterations {
+        let gate = if it < iterations / 2 { 0.006 } else { 0.003 };
+        let cam_model = pose.inverse() * cam_base;
+        let mut jtj = Matrix6::zeros();
+        let mut jtr = Vector6::zeros();
+        let mut sr2 = 0.0;
+        let mut n = 0usize;
+        for &i in subset {
+            let q = model.points[i];
+            if model.normals[i].dot(&(cam_model - q)) <= 0.0 {
+                continue;
+            }
+            let p = pose * q;
+            if scene.occluded_by_scene(&p, prm.occlusion_tolerance_m) {
+                continue;
+            }
+            let (d, k) = scene.nearest(&p);
+            let nq = scene.tree_normals[k];
+            if d > gate || nq.norm_squared() < 0.5 {
+                continue;
+            }
+            let tp = scene.tree_points[k];
+            let s = Vector3::new(tp[0] as f64, tp[1] as f64, tp[2] as f64);
+            let r = (s - p.coords).dot(&nq);
+            let j = Vector6::from_iterator(
+                p.coords
+                    .cross(&nq)
+                    .iter()
+                    .copied()
+                    .chain(nq.iter().copied()),
+            );
+            jtj += j * j.transpose();
+            jtr += j * r;
+            sr2 += r * r;
+            n += 1;
+        }
+        if n < 12 {
+            break;
+        }
+        let Some(x) = jtj.cholesky().map(|c| c.solve(&jtr)) else {
+            break;
+        };
+        let w = Vector3::new(x[0], x[1], x[2]);
+        let t = Vector3::new(x[3], x[4], x[5]);
+        let dr = UnitQuaternion::from_scaled_axis(w);
+        pose = Isometry3::from_parts(
+            Translation3::from(dr * pose.translation.vector + t),
+            dr * pose.rotation,
+        );
+        sigma = (sr2 / (n as f64 - 6.0).max(1.0)).sqrt();
+        info = jtj;
+        if w.norm() < 1e-6 && t.norm() < 1e-7 {
+            break;
+        }
+    }
+    (pose, sigma, info)
+}
+
+/// Model edges up to the model's symmetry: one representative per orbit.
+pub fn distinct_edges(model: &Model) -> Vec<ModelEdge> {
+    let mut keep: Vec<ModelEdge> = Vec::new();
+    let same = |x: &Point3<f64>, y: &Point3<f64>| (x - y).norm() < 1e-6;
+    for e in &model.edges {
+        let dup = keep.iter().any(|k| {
+            model.symmetry.iter().any(|g| {
+                let (a, b) = (g * e.a, g * e.b);
+                (same(&a, &k.a) && same(&b, &k.b)) || (same(&a, &k.b) && same(&b, &k.a))
+            })
+        });
+        if !dup {
+            keep.push(*e);
+        }
+    }
+    keep
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn align_pairs_maps_normals() {
+        let r0 = UnitQuaternion::from_euler_angles(0.3, -0.7, 1.1);
+        let (a1, a2) = (Vector3::x(), Vector3::y());
+        let (b1, b2) = (r0 * a1, r0 * a2);
+        let r = align_pairs(&a1, &a2, &b1, &b2).unwrap();
+        assert!(r.angle_to(&r0) < 1e-9);
+    }
+}
