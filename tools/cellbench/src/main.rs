@@ -56,6 +56,21 @@ enum Cmd {
         #[arg(long, default_value_t = 200)]
         samples: usize,
     },
+    /// Matcher accuracy and speed over generated bins of the paper's three complexity classes.
+    Match {
+        /// Bins per class.
+        #[arg(long, default_value_t = 50)]
+        bins: usize,
+        /// Image width (height = 0.8 × width).
+        #[arg(long, default_value_t = 640)]
+        width: u32,
+        /// Camera centre, mm (default: the cell's camera).
+        #[arg(long, value_delimiter = ',')]
+        camera_mm: Option<Vec<f64>>,
+        /// Classes to run (1 = one type not touching, 2 = one type overlapping, 3 = mixed types overlapping).
+        #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
+        classes: Vec<u32>,
+    },
     /// (internal) The subscriber side of `delivery`, run as a separate process.
     #[command(hide = true)]
     Sub {
@@ -74,6 +89,7 @@ fn main() -> Result<()> {
             height,
         } => render(frames, width, height),
         Cmd::Delivery { sizes_kib, samples } => delivery(&sizes_kib, samples),
+        Cmd::Match { bins, width, camera_mm, classes } => match_bench(bins, width, camera_mm, &classes),
         Cmd::Sub {
             transport,
             name,
@@ -372,5 +388,111 @@ fn sub(transport: &str, name: &str, bytes: usize) -> Result<()> {
         h.value_at_quantile(0.95),
         h.value_at_quantile(0.99)
     );
+    Ok(())
+}
+
+fn match_bench(bins: usize, width: u32, camera_mm: Option<Vec<f64>>, classes: &[u32]) -> Result<()> {
+    use hw::part::PartModel;
+    use hw::scene::{Layout, SimScene};
+    use hw::sim_camera::SimCamera;
+    use std::sync::Arc;
+    let cfg = runtime::CellConfig::embedded()?;
+    let runtime::config::CameraSection::Sim(mut cam_cfg) = cfg.camera.clone() else { bail!("needs the simulated camera") };
+    cam_cfg.focal_length_px *= width as f64 / cam_cfg.width as f64;
+    cam_cfg.width = width;
+    cam_cfg.height = width * 4 / 5;
+    if let Some(c) = camera_mm {
+        if c.len() != 3 {
+            bail!("--camera-mm takes x,y,z");
+        }
+        cam_cfg.position_mm = [c[0], c[1], c[2]];
+    }
+    let names = cfg.all_part_names()?;
+    let parts: Vec<Arc<PartModel>> = names.iter().map(|n| PartModel::load(&cfg.parts_dir(), n).map(Arc::new)).collect::<Result<_, _>>()?;
+    let mut matchers = Vec::new();
+    for p in &parts {
+        matchers.push(matcher::Matcher::new(p, matcher::MatcherParams::default())?);
+    }
+    println!("matcher on generated bins, {} x {}, camera at {:?} mm, success = best detection within 2 mm and 2° (symmetry-aware)", cam_cfg.width, cam_cfg.height, cam_cfg.position_mm);
+    for &class in classes {
+        let mut ok = 0;
+        let (mut ep, mut er, mut ts) = (Vec::new(), Vec::new(), Vec::new());
+        let mut none = 0;
+        let mut stages = [0.0f64; 6];
+        for b in 0..bins {
+            let target = b % parts.len();
+            let (models, counts, layout) = match class {
+                1 => (vec![parts[target].clone()], vec![4], Layout::Separated),
+                2 => (vec![parts[target].clone()], vec![5], Layout::Piled),
+                _ => {
+                    let o1 = (target + 1 + b / parts.len()) % parts.len();
+                    let o2 = (target + 3) % parts.len();
+                    let mut m = vec![parts[target].clone(), parts[o1].clone()];
+                    if o2 != target && o2 != o1 {
+                        m.push(parts[o2].clone());
+                    }
+                    let c = vec![2; m.len()];
+                    (m, c, Layout::Piled)
+                }
+            };
+            let seed = 1000 * class as u64 + b as u64;
+            let scene = SimScene::generate(&cfg.bin, models, &counts, layout, seed)?;
+            let mut cam = SimCamera::new(cam_cfg.clone(), scene.clone());
+            let mut buf = vec![PointXyz::NAN; (cam_cfg.width * cam_cfg.height) as usize];
+            let info = cam.capture(&mut buf)?;
+            let view = matcher::features::CloudView {
+                points: &buf,
+                width: cam_cfg.width as usize,
+                height: cam_cfg.height as usize,
+                camera: matcher::camera_centre(&info.base_from_camera),
+                pixel_m: 1.0 / info.intrinsics.fx,
+            };
+            let m = &matchers[target];
+            let out = m.find(view, &info.base_from_camera, info.intrinsics);
+            let t = &out.timings;
+            for (k, v) in [t.normals_s, t.segments_s, t.edges_s, t.tree_s, t.docking_s, t.refine_s].iter().enumerate() {
+                stages[k] += v;
+            }
+            ts.push((t.total_s * 1e9) as u64);
+            let Some(best) = out.found.first() else {
+                none += 1;
+                continue;
+            };
+            let err = scene
+                .parts
+                .iter()
+                .filter(|p| scene.models[p.model].name == parts[target].name)
+                .map(|p| matcher::pose_error(&best.base_from_part, &p.base_from_part, &m.model.symmetry))
+                .min_by(|a, b| a.0.total_cmp(&b.0))
+                .unwrap_or((f64::INFINITY, f64::INFINITY));
+            if err.0 <= 0.002 && err.1 <= 2f64.to_radians() {
+                ok += 1;
+            }
+            ep.push((err.0 * 1e9) as u64);
+            er.push((err.1.to_degrees() * 1e6) as u64);
+        }
+        let q = |v: &mut Vec<u64>, p: f64| {
+            if v.is_empty() {
+                return f64::NAN;
+            }
+            v.sort_unstable();
+            v[((v.len() - 1) as f64 * p).round() as usize] as f64
+        };
+        println!(
+            "class {class}: success {ok}/{bins} = {:.0} %  (no detection: {none})  position error median {:.2} mm p95 {:.2} mm  rotation error median {:.2}° p95 {:.2}°  time median {:.0} ms p95 {:.0} ms",
+            100.0 * ok as f64 / bins as f64,
+            q(&mut ep, 0.5) / 1e6,
+            q(&mut ep, 0.95) / 1e6,
+            q(&mut er, 0.5) / 1e6,
+            q(&mut er, 0.95) / 1e6,
+            q(&mut ts, 0.5) / 1e6,
+            q(&mut ts, 0.95) / 1e6,
+        );
+        let n = bins as f64;
+        println!(
+            "         mean time per stage: normals {:.1} ms, segments {:.1} ms, edges {:.1} ms, tree {:.1} ms, docking {:.1} ms, refinement {:.1} ms",
+            stages[0] / n * 1e3, stages[1] / n * 1e3, stages[2] / n * 1e3, stages[3] / n * 1e3, stages[4] / n * 1e3, stages[5] / n * 1e3
+        );
+    }
     Ok(())
 }
