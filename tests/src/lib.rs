@@ -194,3 +194,23 @@ pub fn leftovers(name: &str) -> Vec<String> {
     }
     v
 }
+
+/// Starts `pickcell run ARGS` for `cell` and waits until a stage process runs and the cell has at
+/// least `min_files` shared-memory files (its services exist).
+pub fn start_cell(cell: &str, args: &[&str], min_files: usize) -> Child {
+    let mut all = vec!["run", "--cell", cell];
+    all.extend_from_slice(args);
+    let child = spawn_pickcell(&all);
+    let pid = child.id();
+    let up = wait_until(Duration::from_secs(20), || {
+        !children_of(pid).is_empty() && leftovers(cell).len() >= min_files
+    });
+    assert!(up, "cell {cell} did not come up");
+    child
+}
+
+/// Sends `sig` to process `pid` (a child of the test).
+pub fn signal(pid: u32, sig: i32) {
+    // SAFETY: kill(2) on a process this test started and has not reaped.
+    unsafe { libc::kill(pid as i32, sig) };
+}

@@ -42,8 +42,7 @@ fn python_client_reads_frames_of_a_running_cell() {
         .current_dir(repo())
         .output()
         .unwrap();
-    // SAFETY: the daemon is our child.
-    unsafe { libc::kill(daemon.id() as i32, libc::SIGTERM) };
+    signal(daemon.id(), libc::SIGTERM);
     let (status, _, err) = wait_output(daemon, Duration::from_secs(20));
     assert!(status.success(), "{err}");
     let stdout = String::from_utf8_lossy(&out.stdout);

@@ -10,8 +10,7 @@ fn fault_bin() -> String {
 }
 
 fn sigterm(pid: u32) {
-    // SAFETY: pid is a child of this test.
-    unsafe { libc::kill(pid as i32, libc::SIGTERM) };
+    signal(pid, libc::SIGTERM);
 }
 
 #[test]
@@ -19,20 +18,13 @@ fn sigterm_stops_every_child_and_leaves_no_shared_memory() {
     let d = tempfile::tempdir().unwrap();
     let cfg = small_config(d.path(), &[], "");
     let cell = unique_cell("term");
-    let child = spawn_pickcell(&[
-        "run",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--cell",
-        &cell,
-        "--stream",
-        "20",
-    ]);
-    let pid = child.id();
     // Wait until the ingest stage runs and frames flow (its shared memory exists).
-    assert!(wait_until(Duration::from_secs(20), || !children_of(pid)
-        .is_empty()
-        && leftovers(&cell).len() > 3));
+    let child = start_cell(
+        &cell,
+        &["--config", cfg.to_str().unwrap(), "--stream", "20"],
+        4,
+    );
+    let pid = child.id();
     std::thread::sleep(Duration::from_millis(300));
     let kids = children_of(pid);
     assert_eq!(
@@ -159,11 +151,8 @@ fn a_stage_ignoring_sigterm_is_killed_after_the_grace_period() {
         &extra,
     );
     let cell = unique_cell("ignore");
-    let child = spawn_pickcell(&["run", "--config", cfg.to_str().unwrap(), "--cell", &cell]);
+    let child = start_cell(&cell, &["--config", cfg.to_str().unwrap()], 1);
     let pid = child.id();
-    assert!(wait_until(Duration::from_secs(20), || !children_of(pid)
-        .is_empty()
-        && !leftovers(&cell).is_empty()));
     std::thread::sleep(Duration::from_millis(300));
     let kids = children_of(pid);
     sigterm(pid);
@@ -181,22 +170,15 @@ fn after_a_sigkilled_daemon_the_next_run_starts_and_cleans_up() {
     let d = tempfile::tempdir().unwrap();
     let cfg = small_config(d.path(), &[], "");
     let cell = unique_cell("kill");
-    let child = spawn_pickcell(&[
-        "run",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--cell",
+    // Wait until the ingest stage runs and frames flow (its shared memory exists).
+    let child = start_cell(
         &cell,
-        "--stream",
-        "20",
-    ]);
+        &["--config", cfg.to_str().unwrap(), "--stream", "20"],
+        4,
+    );
     let pid = child.id();
-    assert!(wait_until(Duration::from_secs(20), || !children_of(pid)
-        .is_empty()
-        && leftovers(&cell).len() > 3));
     let kids = children_of(pid);
-    // SAFETY: pid is our child.
-    unsafe { libc::kill(pid as i32, libc::SIGKILL) };
+    signal(pid, libc::SIGKILL);
     let _ = wait_output(child, Duration::from_secs(10));
     // The stage gets SIGTERM from the kernel when its parent dies, and stops.
     assert!(

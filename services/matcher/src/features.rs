@@ -125,6 +125,20 @@ impl SceneEdge {
     }
 }
 
+/// Points as KD-tree entries, invalid ones moved far away so indices stay those of the cloud.
+fn far_for_invalid(points: &[PointXyz]) -> Vec<[f32; 3]> {
+    points
+        .iter()
+        .map(|p| {
+            if p.is_valid() {
+                [p.x, p.y, p.z]
+            } else {
+                [1e9, 1e9, 1e9]
+            }
+        })
+        .collect()
+}
+
 /// Per-point normals (None where undefined).
 pub fn normals(cloud: &CloudView, p: &FeatureParams) -> Vec<Option<Vector3<f64>>> {
     if cloud.organised() {
@@ -248,17 +262,7 @@ pub fn segments(
     let mut label = vec![usize::MAX; n];
     let mut segs = Vec::new();
     let tree = (!c.organised()).then(|| {
-        let pts: Vec<[f32; 3]> = c
-            .points
-            .iter()
-            .map(|p| {
-                if p.is_valid() {
-                    [p.x, p.y, p.z]
-                } else {
-                    [1e9, 1e9, 1e9]
-                }
-            })
-            .collect();
+        let pts = far_for_invalid(c.points);
         (ImmutableKdTree::<f32, 3>::new_from_slice(&pts).ok(), pts)
     });
     let cos_grow = prm.grow_angle_rad.cos();
@@ -394,17 +398,7 @@ pub fn edges(
             }
         }
     } else {
-        let pts: Vec<[f32; 3]> = c
-            .points
-            .iter()
-            .map(|p| {
-                if p.is_valid() {
-                    [p.x, p.y, p.z]
-                } else {
-                    [1e9, 1e9, 1e9]
-                }
-            })
-            .collect();
+        let pts = far_for_invalid(c.points);
         if let Ok(t) = ImmutableKdTree::<f32, 3>::new_from_slice(&pts) {
             let r2 = (4.0 * prm.radius_m * prm.radius_m) as f32;
             for i in 0..pts.len() {

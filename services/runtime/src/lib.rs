@@ -163,38 +163,31 @@ impl Cell {
         node: &Node<Ipc>,
         spec: &ServiceSpec,
     ) -> Result<PubSub<T>, CellOpenError> {
-        node.service_builder(&self.iox_service_name(spec)?)
-            .publish_subscribe::<T>()
-            .max_publishers(spec.max_publishers)
-            .max_subscribers(spec.max_subscribers)
-            .subscriber_max_buffer_size(spec.subscriber_buffer)
-            .subscriber_max_borrowed_samples(spec.subscriber_borrowed)
-            .history_size(spec.history)
-            .max_nodes(spec.max_nodes)
+        let builder = node
+            .service_builder(&self.iox_service_name(spec)?)
+            .publish_subscribe::<T>();
+        sized(builder, spec)
             .open_or_create()
-            .map_err(|e| CellOpenError::Service {
-                service: self.service_name(spec),
-                message: format!("{e:?}"),
-            })
+            .map_err(|e| self.service_error(spec, e))
     }
 
     /// Opens (or creates) the cloud service.
     pub fn cloud(&self, node: &Node<Ipc>) -> Result<CloudService, CellOpenError> {
         let spec = &catalogue::CLOUD;
-        node.service_builder(&self.iox_service_name(spec)?)
+        let builder = node
+            .service_builder(&self.iox_service_name(spec)?)
             .publish_subscribe::<[PointXyz]>()
-            .user_header::<CloudHeader>()
-            .max_publishers(spec.max_publishers)
-            .max_subscribers(spec.max_subscribers)
-            .subscriber_max_buffer_size(spec.subscriber_buffer)
-            .subscriber_max_borrowed_samples(spec.subscriber_borrowed)
-            .history_size(spec.history)
-            .max_nodes(spec.max_nodes)
+            .user_header::<CloudHeader>();
+        sized(builder, spec)
             .open_or_create()
-            .map_err(|e| CellOpenError::Service {
-                service: self.service_name(spec),
-                message: format!("{e:?}"),
-            })
+            .map_err(|e| self.service_error(spec, e))
+    }
+
+    fn service_error(&self, spec: &ServiceSpec, e: impl Debug) -> CellOpenError {
+        CellOpenError::Service {
+            service: self.service_name(spec),
+            message: format!("{e:?}"),
+        }
     }
 
     /// Removes the shared-memory resources of this cell's dead nodes; returns how many were
@@ -307,6 +300,23 @@ impl Cell {
         });
         n
     }
+}
+
+/// Applies the catalogue's sizing to a publish-subscribe service builder.
+fn sized<P, H>(
+    b: iceoryx2::service::builder::publish_subscribe::Builder<P, H, Ipc>,
+    spec: &ServiceSpec,
+) -> iceoryx2::service::builder::publish_subscribe::Builder<P, H, Ipc>
+where
+    P: Debug + iceoryx2::prelude::IceoryxSend + ?Sized,
+    H: Debug + ZeroCopySend,
+{
+    b.max_publishers(spec.max_publishers)
+        .max_subscribers(spec.max_subscribers)
+        .subscriber_max_buffer_size(spec.subscriber_buffer)
+        .subscriber_max_borrowed_samples(spec.subscriber_borrowed)
+        .history_size(spec.history)
+        .max_nodes(spec.max_nodes)
 }
 
 /// Sleeps up to `dt` and says whether the process should go on: false after SIGTERM or SIGINT.

@@ -89,7 +89,12 @@ fn main() -> Result<()> {
             height,
         } => render(frames, width, height),
         Cmd::Delivery { sizes_kib, samples } => delivery(&sizes_kib, samples),
-        Cmd::Match { bins, width, camera_mm, classes } => match_bench(bins, width, camera_mm, &classes),
+        Cmd::Match {
+            bins,
+            width,
+            camera_mm,
+            classes,
+        } => match_bench(bins, width, camera_mm, &classes),
         Cmd::Sub {
             transport,
             name,
@@ -391,13 +396,20 @@ fn sub(transport: &str, name: &str, bytes: usize) -> Result<()> {
     Ok(())
 }
 
-fn match_bench(bins: usize, width: u32, camera_mm: Option<Vec<f64>>, classes: &[u32]) -> Result<()> {
+fn match_bench(
+    bins: usize,
+    width: u32,
+    camera_mm: Option<Vec<f64>>,
+    classes: &[u32],
+) -> Result<()> {
     use hw::part::PartModel;
     use hw::scene::{Layout, SimScene};
     use hw::sim_camera::SimCamera;
     use std::sync::Arc;
     let cfg = runtime::CellConfig::embedded()?;
-    let runtime::config::CameraSection::Sim(mut cam_cfg) = cfg.camera.clone() else { bail!("needs the simulated camera") };
+    let runtime::config::CameraSection::Sim(mut cam_cfg) = cfg.camera.clone() else {
+        bail!("needs the simulated camera")
+    };
     cam_cfg.focal_length_px *= width as f64 / cam_cfg.width as f64;
     cam_cfg.width = width;
     cam_cfg.height = width * 4 / 5;
@@ -408,12 +420,18 @@ fn match_bench(bins: usize, width: u32, camera_mm: Option<Vec<f64>>, classes: &[
         cam_cfg.position_mm = [c[0], c[1], c[2]];
     }
     let names = cfg.all_part_names()?;
-    let parts: Vec<Arc<PartModel>> = names.iter().map(|n| PartModel::load(&cfg.parts_dir(), n).map(Arc::new)).collect::<Result<_, _>>()?;
+    let parts: Vec<Arc<PartModel>> = names
+        .iter()
+        .map(|n| PartModel::load(&cfg.parts_dir(), n).map(Arc::new))
+        .collect::<Result<_, _>>()?;
     let mut matchers = Vec::new();
     for p in &parts {
         matchers.push(matcher::Matcher::new(p, matcher::MatcherParams::default())?);
     }
-    println!("matcher on generated bins, {} x {}, camera at {:?} mm, success = best detection within 2 mm and 2° (symmetry-aware)", cam_cfg.width, cam_cfg.height, cam_cfg.position_mm);
+    println!(
+        "matcher on generated bins, {} x {}, camera at {:?} mm, success = best detection within 2 mm and 2° (symmetry-aware)",
+        cam_cfg.width, cam_cfg.height, cam_cfg.position_mm
+    );
     for &class in classes {
         let mut ok = 0;
         let (mut ep, mut er, mut ts) = (Vec::new(), Vec::new(), Vec::new());
@@ -450,7 +468,17 @@ fn match_bench(bins: usize, width: u32, camera_mm: Option<Vec<f64>>, classes: &[
             let m = &matchers[target];
             let out = m.find(view, &info.base_from_camera, info.intrinsics);
             let t = &out.timings;
-            for (k, v) in [t.normals_s, t.segments_s, t.edges_s, t.tree_s, t.docking_s, t.refine_s].iter().enumerate() {
+            for (k, v) in [
+                t.normals_s,
+                t.segments_s,
+                t.edges_s,
+                t.tree_s,
+                t.docking_s,
+                t.refine_s,
+            ]
+            .iter()
+            .enumerate()
+            {
                 stages[k] += v;
             }
             ts.push((t.total_s * 1e9) as u64);
@@ -462,7 +490,9 @@ fn match_bench(bins: usize, width: u32, camera_mm: Option<Vec<f64>>, classes: &[
                 .parts
                 .iter()
                 .filter(|p| scene.models[p.model].name == parts[target].name)
-                .map(|p| matcher::pose_error(&best.base_from_part, &p.base_from_part, &m.model.symmetry))
+                .map(|p| {
+                    matcher::pose_error(&best.base_from_part, &p.base_from_part, &m.model.symmetry)
+                })
                 .min_by(|a, b| a.0.total_cmp(&b.0))
                 .unwrap_or((f64::INFINITY, f64::INFINITY));
             if err.0 <= 0.002 && err.1 <= 2f64.to_radians() {
@@ -491,7 +521,12 @@ fn match_bench(bins: usize, width: u32, camera_mm: Option<Vec<f64>>, classes: &[
         let n = bins as f64;
         println!(
             "         mean time per stage: normals {:.1} ms, segments {:.1} ms, edges {:.1} ms, tree {:.1} ms, docking {:.1} ms, refinement {:.1} ms",
-            stages[0] / n * 1e3, stages[1] / n * 1e3, stages[2] / n * 1e3, stages[3] / n * 1e3, stages[4] / n * 1e3, stages[5] / n * 1e3
+            stages[0] / n * 1e3,
+            stages[1] / n * 1e3,
+            stages[2] / n * 1e3,
+            stages[3] / n * 1e3,
+            stages[4] / n * 1e3,
+            stages[5] / n * 1e3
         );
     }
     Ok(())
