@@ -54,6 +54,9 @@ pub struct MatcherParams {
     pub score: ScoreParams,
     /// Worker threads for the coarse search.
     pub threads: usize,
+    /// Ranking cost = ρ + this × filtered fraction, metres: a posture that hides most of the model
+    /// behind other objects explains little of the scene and must not win on a small ρ.
+    pub filtered_penalty_m: f64,
 }
 
 impl Default for MatcherParams {
@@ -77,6 +80,7 @@ impl Default for MatcherParams {
                 self_occlusion: true,
             },
             threads: 2,
+            filtered_penalty_m: 0.004,
         }
     }
 }
@@ -290,7 +294,7 @@ impl Matcher {
                                 let pose = docked_pose(rot, on_line, dir, a, sv);
                                 let sc = score(scene, model, &pose, coarse, &coarse_prm);
                                 n += 1;
-                                let r = sc.rho + 0.002 * sc.filtered;
+                                let r = sc.rho + prm.filtered_penalty_m * sc.filtered;
                                 if r < best.0 && sc.filtered < prm.max_filtered {
                                     best = (r, pose);
                                 }
@@ -358,7 +362,8 @@ impl Matcher {
                 break;
             }
         }
-        refined.sort_by(|a, b| a.rho_m.total_cmp(&b.rho_m));
+        let cost = |f: &Found| f.rho_m + prm.filtered_penalty_m * f.filtered_fraction;
+        refined.sort_by(|a, b| cost(a).total_cmp(&cost(b)));
         let mut found: Vec<Found> = Vec::new();
         for f in refined {
             if f.rho_m > prm.max_rho_m || f.filtered_fraction > prm.max_filtered {

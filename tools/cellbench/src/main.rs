@@ -437,6 +437,8 @@ fn match_bench(
         let (mut ep, mut er, mut ts) = (Vec::new(), Vec::new(), Vec::new());
         let mut none = 0;
         let mut stages = [0.0f64; 6];
+        // Per target part: (successes, bins, no detection).
+        let mut per_part = vec![(0usize, 0usize, 0usize); parts.len()];
         for b in 0..bins {
             let target = b % parts.len();
             let (models, counts, layout) = match class {
@@ -482,8 +484,10 @@ fn match_bench(
                 stages[k] += v;
             }
             ts.push((t.total_s * 1e9) as u64);
+            per_part[target].1 += 1;
             let Some(best) = out.found.first() else {
                 none += 1;
+                per_part[target].2 += 1;
                 continue;
             };
             let err = scene
@@ -497,6 +501,7 @@ fn match_bench(
                 .unwrap_or((f64::INFINITY, f64::INFINITY));
             if err.0 <= 0.002 && err.1 <= 2f64.to_radians() {
                 ok += 1;
+                per_part[target].0 += 1;
             }
             ep.push((err.0 * 1e9) as u64);
             er.push((err.1.to_degrees() * 1e6) as u64);
@@ -518,6 +523,13 @@ fn match_bench(
             q(&mut ts, 0.5) / 1e6,
             q(&mut ts, 0.95) / 1e6,
         );
+        let by_part: Vec<String> = per_part
+            .iter()
+            .zip(&parts)
+            .filter(|(c, _)| c.1 > 0)
+            .map(|(c, p)| format!("{} {}/{} ({} none)", p.name, c.0, c.1, c.2))
+            .collect();
+        println!("         by part: {}", by_part.join(", "));
         let n = bins as f64;
         println!(
             "         mean time per stage: normals {:.1} ms, segments {:.1} ms, edges {:.1} ms, tree {:.1} ms, docking {:.1} ms, refinement {:.1} ms",
