@@ -147,8 +147,10 @@ pub struct CloudHeader {
     pub intrinsics: Intrinsics,
     /// Camera pose: maps camera coordinates (x right, y down, z forward) into the base frame.
     pub base_from_camera: [f64; 16],
+    /// The part type this cycle looks for (from the capture trigger; empty if none).
+    pub part: Name32,
 }
-layout!(CloudHeader, 200, 8);
+layout!(CloudHeader, 232, 8);
 
 impl Default for CloudHeader {
     fn default() -> Self {
@@ -162,6 +164,7 @@ impl Default for CloudHeader {
             source: 0,
             intrinsics: Intrinsics::default(),
             base_from_camera: crate::IDENTITY_4X4,
+            part: Name32::default(),
         }
     }
 }
@@ -557,8 +560,10 @@ pub struct CaptureTrigger {
     pub cycle_id: u64,
     /// When the trigger was sent, ns.
     pub trigger_ns: u64,
+    /// The part type the cycle looks for.
+    pub part: Name32,
 }
-layout!(CaptureTrigger, 16, 8);
+layout!(CaptureTrigger, 48, 8);
 
 /// Cycle decisions recorded in a [`CycleReport`].
 pub mod decision {

@@ -29,8 +29,8 @@ fn sigterm_stops_every_child_and_leaves_no_shared_memory() {
     let kids = children_of(pid);
     assert_eq!(
         kids.len(),
-        1,
-        "one stage process (ingest) expected: {kids:?}"
+        2,
+        "two stage processes (ingest, matcher) expected: {kids:?}"
     );
     sigterm(pid);
     let (status, out, err) = wait_output(child, Duration::from_secs(20));

@@ -44,6 +44,7 @@ class CloudHeader(ctypes.Structure):
         ("source", ctypes.c_uint32),
         ("intrinsics", Intrinsics),
         ("base_from_camera", ctypes.c_double * 16),
+        ("part", ctypes.c_uint8 * 32),
     ]
 
     @staticmethod
@@ -53,7 +54,7 @@ class CloudHeader(ctypes.Structure):
 
 # The wire layout of shared_types; a mismatch would be refused by iceoryx2 anyway, but say why.
 assert ctypes.sizeof(PointXyz) == 12 and ctypes.alignment(PointXyz) == 4
-assert ctypes.sizeof(CloudHeader) == 200 and ctypes.alignment(CloudHeader) == 8
+assert ctypes.sizeof(CloudHeader) == 232 and ctypes.alignment(CloudHeader) == 8
 
 
 def open_cloud(cell: str):
@@ -72,8 +73,9 @@ def open_cloud(cell: str):
 def frame_line(header: CloudHeader, points: np.ndarray) -> str:
     valid = points[~np.isnan(points).any(axis=1)]
     mean = valid.mean(axis=0) if len(valid) else np.array([np.nan] * 3)
+    part = bytes(header.part).rstrip(b"\0").decode("utf-8", "replace") or "-"
     return (
-        f"cycle_id={header.cycle_id} width={header.width} height={header.height} "
+        f"cycle_id={header.cycle_id} part={part} width={header.width} height={header.height} "
         f"points={len(points)} valid={len(valid)} header-valid={header.valid_points} "
         f"mean=({mean[0]:.4f}, {mean[1]:.4f}, {mean[2]:.4f})"
     )

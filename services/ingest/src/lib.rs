@@ -16,7 +16,7 @@ use hw::scene::SimScene;
 use hw::sim_camera::SimCamera;
 use runtime::config::{CameraSection, CellConfig};
 use runtime::{Cell, CellOpenError, CloudService, Heartbeater, Ipc, keep_running, monotonic_ns};
-use shared_types::{CaptureTrigger, CloudHeader, PointXyz, catalogue, stage};
+use shared_types::{CaptureTrigger, CloudHeader, Name32, PointXyz, catalogue, stage};
 
 /// Errors starting the ingest stage.
 #[derive(Debug, thiserror::Error)]
@@ -71,9 +71,10 @@ pub fn build_camera(cfg: &CellConfig) -> Result<Box<dyn Camera>, IngestStartErro
     }
 }
 
-/// The cloud header for a captured frame.
-pub fn header_for(info: &FrameInfo, cycle_id: u64) -> CloudHeader {
+/// The cloud header for a captured frame of cycle `cycle_id` looking for `part`.
+pub fn header_for(info: &FrameInfo, cycle_id: u64, part: Name32) -> CloudHeader {
     CloudHeader {
+        part,
         cycle_id,
         capture_ns: info.capture_ns,
         publish_ns: 0,
@@ -195,6 +196,7 @@ impl CloudPublisher {
         &self,
         camera: &mut dyn Camera,
         cycle_id: u64,
+        part: Name32,
     ) -> Result<CloudHeader, IngestFrameError> {
         let (w, h) = camera.next_frame_dims()?;
         let n = w as usize * h as usize;
@@ -219,7 +221,7 @@ impl CloudPublisher {
                 message: format!("{e:?}"),
             })?;
         let info = camera.capture(sample.payload_mut())?;
-        let mut header = header_for(&info, cycle_id);
+        let mut header = header_for(&info, cycle_id, part);
         header.publish_ns = monotonic_ns();
         *sample.user_header_mut() = header;
         sample
@@ -238,6 +240,8 @@ pub struct IngestOptions {
     pub first_cycle_id: u64,
     /// Stop after this many frames (None = until SIGTERM/SIGINT).
     pub frames: Option<u64>,
+    /// Part type stream-mode frames look for (order mode takes it from each trigger).
+    pub stream_part: Name32,
 }
 
 /// The ingest process loop: runs until SIGTERM/SIGINT (or `frames` frames).
@@ -281,7 +285,7 @@ pub fn run(
     let done = |s: &IngestSummary| opts.frames.is_some_and(|n| s.published + s.failed >= n);
     while !done(&summary) {
         heartbeat.tick(last_cycle);
-        let cycle = match &mut clock {
+        let (cycle, part) = match &mut clock {
             Some(c) => {
                 let now = monotonic_ns();
                 let due = c.due_ns();
@@ -295,10 +299,10 @@ pub fn run(
                 c.take(now);
                 let id = next_cycle;
                 next_cycle += 1;
-                id
+                (id, opts.stream_part)
             }
             None => match trigger_sub.receive() {
-                Ok(Some(t)) => t.cycle_id,
+                Ok(Some(t)) => (t.cycle_id, t.part),
                 Ok(None) => {
                     if !keep_running(&node, Duration::from_millis(1)) {
                         break;
@@ -316,7 +320,7 @@ pub fn run(
         }
         let span = tracing::debug_span!("cycle", cycle_id = cycle, stage = "ingest");
         let _g = span.enter();
-        match publisher.publish(camera.as_mut(), cycle) {
+        match publisher.publish(camera.as_mut(), cycle, part) {
             Ok(h) => {
                 summary.published += 1;
                 last_cycle = cycle;
@@ -383,7 +387,7 @@ mod tests {
             valid_points: 5,
             source: shared_types::cloud_source::SIMULATED,
         };
-        let h = header_for(&info, 9);
+        let h = header_for(&info, 9, Name32::new("shaft"));
         assert_eq!(
             (h.cycle_id, h.capture_ns, h.width, h.height, h.valid_points),
             (9, 77, 4, 2, 5)
@@ -408,9 +412,10 @@ mod tests {
             let svc = cell.cloud(&node).unwrap();
             let sub = svc.subscriber_builder().create().unwrap();
             let p = CloudPublisher::new(&cell, &svc, 64 * 48).unwrap();
-            let h = p.publish(cam.as_mut(), 42).unwrap();
+            let h = p.publish(cam.as_mut(), 42, Name32::new("shaft")).unwrap();
             let s = sub.receive().unwrap().unwrap();
             assert_eq!(s.user_header().cycle_id, 42);
+            assert_eq!(s.user_header().part.as_str(), "shaft");
             assert_eq!(s.payload().len(), 64 * 48);
             assert_eq!(
                 s.payload().iter().filter(|p| p.is_valid()).count() as u32,
@@ -420,7 +425,9 @@ mod tests {
             drop(p);
             // A frame larger than the publisher allows is refused, not truncated.
             let small = CloudPublisher::new(&cell, &svc, 100).unwrap();
-            let e = small.publish(cam.as_mut(), 43).unwrap_err();
+            let e = small
+                .publish(cam.as_mut(), 43, Name32::default())
+                .unwrap_err();
             assert!(
                 matches!(
                     e,

@@ -14,6 +14,7 @@
 pub mod dock;
 pub mod features;
 pub mod model;
+pub mod stage;
 
 use dock::{ScoreParams, ScoreScene, distinct_edges, docked_pose, dockings, refine, score};
 use features::{CloudView, FeatureParams};
@@ -136,6 +137,8 @@ pub struct MatchOutput {
     pub edges: usize,
     /// Timings.
     pub timings: Timings,
+    /// The search stopped at its deadline.
+    pub truncated: bool,
 }
 
 /// A matcher for one part type.
@@ -174,6 +177,19 @@ impl Matcher {
         base_from_camera: &Isometry3<f64>,
         intrinsics: Intrinsics,
     ) -> MatchOutput {
+        self.find_within(view, base_from_camera, intrinsics, None)
+    }
+
+    /// [`Matcher::find`] that stops searching at `deadline` and returns the best found so far
+    /// (`MatchOutput::truncated` says so).
+    pub fn find_within(
+        &self,
+        view: CloudView,
+        base_from_camera: &Isometry3<f64>,
+        intrinsics: Intrinsics,
+        deadline: Option<Instant>,
+    ) -> MatchOutput {
+        let late = || deadline.is_some_and(|d| Instant::now() > d);
         let t0 = Instant::now();
         let mut tm = Timings::default();
         let none =
@@ -186,6 +202,7 @@ impl Matcher {
                     segments,
                     edges,
                     timings: tm,
+                    truncated: false,
                 }
             };
         let valid = view.points.iter().filter(|p| p.is_valid()).count();
@@ -287,6 +304,9 @@ impl Matcher {
                         let mut out = Vec::new();
                         let mut n = 0u32;
                         for ((rot, on_line, dir, lo, hi), a) in part {
+                            if late() {
+                                break;
+                            }
                             let mut best = (f64::INFINITY, Isometry3::identity());
                             let steps = ((hi - lo) / prm.step_m).ceil().max(0.0) as usize;
                             for k in 0..=steps {
@@ -321,8 +341,13 @@ impl Matcher {
         let t = Instant::now();
         let mut refined: Vec<Found> = Vec::new();
         let mut tried: Vec<Isometry3<f64>> = Vec::new();
+        let mut truncated = late();
         for (_, pose) in cands.iter() {
             if tried.len() >= prm.refine_candidates * 2 {
+                break;
+            }
+            if late() {
+                truncated = true;
                 break;
             }
             if tried
@@ -404,6 +429,7 @@ impl Matcher {
             segments: segs.len(),
             edges: edges.len(),
             timings: tm,
+            truncated,
         }
     }
 }

@@ -105,6 +105,17 @@ struct ExportArgs {
 enum StageCmd {
     /// Camera ingest: frames from the configured camera into the cloud service.
     Ingest(IngestArgs),
+    /// Matcher: finds the cycle's part in each cloud and publishes detections.
+    Matcher(StageArgs),
+}
+
+#[derive(Args)]
+struct StageArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// Cell name (default: cell.name of the config).
+    #[arg(long, value_name = "NAME")]
+    cell: Option<String>,
 }
 
 #[derive(Args)]
@@ -143,6 +154,9 @@ fn main() -> std::process::ExitCode {
         Cmd::Stage {
             stage: StageCmd::Ingest(a),
         } => stage_ingest(a),
+        Cmd::Stage {
+            stage: StageCmd::Matcher(a),
+        } => stage_matcher(a),
         Cmd::Parts(a) => parts(a),
         Cmd::Services => {
             print!("{}", runtime::layout::services_markdown());
@@ -191,41 +205,52 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
         child_args.push("--json-logs".into());
     }
     let exe = std::env::current_exe().context("locating the pickcell executable")?;
-    let ingest = match &cfg.stages.ingest {
-        Some(c) if !c.command.is_empty() => supervisor::StageSpec {
-            name: "ingest".into(),
-            kind: shared_types::stage::INGEST,
-            program: PathBuf::from(&c.command[0]),
-            args: c.command[1..]
-                .iter()
-                .cloned()
-                .chain(child_args.iter().cloned())
-                .chain(["--stream".into(), hz.to_string()])
-                .collect(),
-        },
-        _ => supervisor::StageSpec {
-            name: "ingest".into(),
-            kind: shared_types::stage::INGEST,
-            program: exe.clone(),
-            args: ["stage", "ingest"]
-                .iter()
-                .map(|s| s.to_string())
-                .chain(child_args.iter().cloned())
-                .chain(["--stream".into(), hz.to_string()])
-                .collect(),
-        },
+    let stage_spec = |name: &str,
+                      kind: u32,
+                      custom: &Option<runtime::config::StageCommand>,
+                      extra: &[String]| {
+        let (program, mut args) = match custom {
+            Some(c) if !c.command.is_empty() => {
+                (PathBuf::from(&c.command[0]), c.command[1..].to_vec())
+            }
+            _ => (exe.clone(), vec!["stage".to_string(), name.to_string()]),
+        };
+        args.extend(child_args.iter().cloned());
+        args.extend(extra.iter().cloned());
+        supervisor::StageSpec {
+            name: name.into(),
+            kind,
+            program,
+            args,
+        }
     };
+    let mut specs = vec![stage_spec(
+        "ingest",
+        shared_types::stage::INGEST,
+        &cfg.stages.ingest,
+        &["--stream".into(), hz.to_string()],
+    )];
+    if cfg.matcher.enabled {
+        specs.push(stage_spec(
+            "matcher",
+            shared_types::stage::MATCHER,
+            &cfg.stages.matcher,
+            &[],
+        ));
+    }
     let liveness = supervisor::Liveness {
         heartbeat_timeout: Duration::from_secs_f64(cfg.cell.heartbeat_timeout_ms * 1e-3),
         max_restarts: cfg.cell.max_restarts,
         shutdown_grace: Duration::from_secs_f64(cfg.cell.shutdown_grace_ms * 1e-3),
     };
-    let stages = supervisor::Stages::start(vec![ingest], liveness)?;
+    let stages = supervisor::Stages::start(specs, liveness)?;
     let opts = supervisor::RunOptions {
         stream: hz > 0.0,
         frames: a.frames,
         cycle_deadline: Duration::from_secs_f64(cfg.cell.cycle_deadline_ms * 1e-3),
         first_cycle_id: 1,
+        part: shared_types::Name32::new(cfg.order.first_part()),
+        await_detections: cfg.matcher.enabled,
     };
     let result = supervisor::run_cell(&cell, stages, &opts);
     cell.remove_leftovers();
@@ -237,6 +262,19 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
         if hz > 0.0 { "stream" } else { "order" }
     );
     println!("  frames                 {}", s.frames);
+    if cfg.matcher.enabled {
+        println!("  cycles                 {}", s.cycles);
+        println!(
+            "  with detections        {} (part '{}')",
+            s.detected,
+            cfg.order.first_part()
+        );
+        println!(
+            "  capture → detections   p50 {:.2} ms   p99 {:.2} ms",
+            ms(supervisor::quantile(&s.capture_to_detection_ns, 0.5)),
+            ms(supervisor::quantile(&s.capture_to_detection_ns, 0.99)),
+        );
+    }
     println!("  deadline misses        {}", s.deadline_misses);
     println!("  stage restarts         {}", s.restarts);
     println!(
@@ -262,9 +300,17 @@ fn stage_ingest(a: IngestArgs) -> Result<()> {
             ingest::Mode::Order
         },
         first_cycle_id: a.first_cycle_id,
+        stream_part: shared_types::Name32::new(cfg.order.first_part()),
         frames: a.frames,
     };
     ingest::run(&cfg, &cell, &opts)?;
+    Ok(())
+}
+
+fn stage_matcher(a: StageArgs) -> Result<()> {
+    let cfg = load_config(&a.config)?;
+    let cell = Cell::new(a.cell.as_deref().unwrap_or(&cfg.cell.name))?;
+    matcher::stage::run(&cfg, &cell)?;
     Ok(())
 }
 

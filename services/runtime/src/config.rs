@@ -204,6 +204,46 @@ pub struct OrderSection {
     pub items: Vec<OrderItem>,
 }
 
+impl OrderSection {
+    /// The part of the first item ("" for an empty order); stream mode looks for it.
+    pub fn first_part(&self) -> &str {
+        self.items.first().map_or("", |i| i.part.as_str())
+    }
+}
+
+/// `[matcher]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct MatcherSection {
+    /// Run the matcher stage.
+    #[serde(default = "d_true")]
+    pub enabled: bool,
+    /// A frame older than this when the matcher gets to it is shed, ms.
+    #[serde(default = "d_budget")]
+    pub budget_ms: f64,
+    /// Worker threads of the docking search.
+    #[serde(default = "d_threads")]
+    pub threads: u32,
+}
+fn d_true() -> bool {
+    true
+}
+fn d_budget() -> f64 {
+    1000.0
+}
+fn d_threads() -> u32 {
+    2
+}
+impl Default for MatcherSection {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            budget_ms: d_budget(),
+            threads: d_threads(),
+        }
+    }
+}
+
 /// A stage's executable, to replace the built-in one (e.g. another planner).
 #[derive(Debug, Clone, Deserialize)]
 #[serde(rename_all = "kebab-case", deny_unknown_fields)]
@@ -219,6 +259,9 @@ pub struct StagesSection {
     /// Ingest stage command.
     #[serde(default)]
     pub ingest: Option<StageCommand>,
+    /// Matcher stage command.
+    #[serde(default)]
+    pub matcher: Option<StageCommand>,
 }
 
 /// The whole `cell.toml`.
@@ -242,6 +285,9 @@ pub struct CellConfig {
     /// `[order]`.
     #[serde(default)]
     pub order: OrderSection,
+    /// `[matcher]`.
+    #[serde(default)]
+    pub matcher: MatcherSection,
     /// `[stages]`.
     #[serde(default)]
     pub stages: StagesSection,
@@ -353,6 +399,8 @@ impl CellConfig {
             ArmSection::Sim(a) => a.validate()?,
         }
         r("ingest.stream-hz", self.ingest.stream_hz, 0.0, 1000.0)?;
+        r("matcher.budget-ms", self.matcher.budget_ms, 1.0, 600_000.0)?;
+        r("matcher.threads", self.matcher.threads as f64, 1.0, 64.0)?;
         for (i, p) in self.scene.parts.iter().enumerate() {
             r(
                 &format!("scene.parts[{i}].count"),

@@ -58,7 +58,8 @@ pub fn messages() -> Vec<Message> {
             cycle_id: "u64", "cycle this frame starts"; capture_ns: "u64", "CLOCK_MONOTONIC ns, exposure";
             publish_ns: "u64", "CLOCK_MONOTONIC ns, just before send"; width: "u32", "px (point count if unorganised)";
             height: "u32", "px (1 if unorganised)"; valid_points: "u32", "finite points"; source: "u32", "1 = simulated, 2 = replay";
-            intrinsics: "pickcell::Intrinsics", "pinhole, px"; base_from_camera: "f64[16]", "row-major 4x4, m"]),
+            intrinsics: "pickcell::Intrinsics", "pinhole, px"; base_from_camera: "f64[16]", "row-major 4x4, m";
+            part: "u8[32]", "part type sought, UTF-8, NUL-padded"]),
         message!(StageStamp, "pickcell::StageStamp", [cycle_id: "u64", ""; capture_ns: "u64", "ns"; start_ns: "u64", "ns"; end_ns: "u64", "ns"]),
         message!(Detection, "pickcell::Detection", [base_from_part: "f64[16]", "row-major 4x4, m"; rho_m: "f64", "m";
             filtered_fraction: "f64", "0..1"; sigma_position_m: "f64", "m"; sigma_rotation_rad: "f64", "rad";
@@ -84,7 +85,8 @@ pub fn messages() -> Vec<Message> {
             placement_error_m: "f64", "m"; placement_error_rad: "f64", "rad"]),
         message!(Heartbeat, "pickcell::Heartbeat", [t_ns: "u64", "ns"; seq: "u64", ""; last_cycle_id: "u64", ""; stage: "u32", "stage kind";
             pid: "u32", "OS pid"; name: "u8[32]", "UTF-8"]),
-        message!(CaptureTrigger, "pickcell::CaptureTrigger", [cycle_id: "u64", "id the frame must carry"; trigger_ns: "u64", "ns"]),
+        message!(CaptureTrigger, "pickcell::CaptureTrigger", [cycle_id: "u64", "id the frame must carry"; trigger_ns: "u64", "ns";
+            part: "u8[32]", "part type sought, UTF-8"]),
         message!(CycleReport, "pickcell::CycleReport", [cycle_id: "u64", ""; capture_ns: "u64", "ns"; stage_end_ns: "u64[7]", "ns, by stage kind";
             release_ns: "u64", "ns"; decision: "u32", "decision code"; late_stage: "u32", "stage kind, 0 = none"]),
         message!(InterventionRequest, "pickcell::InterventionRequest", [cycle_id: "u64", ""; capture_ns: "u64", "ns"; part: "u8[32]", "UTF-8";

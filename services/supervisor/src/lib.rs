@@ -10,7 +10,9 @@
 
 use core::time::Duration;
 use runtime::{Cell, CellOpenError, keep_running, monotonic_ns};
-use shared_types::{CaptureTrigger, CycleReport, Heartbeat, catalogue, decision, stage};
+use shared_types::{
+    CaptureTrigger, CycleReport, DetectionSet, Heartbeat, catalogue, decision, stage,
+};
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::process::{Child, Command, ExitStatus};
@@ -289,6 +291,10 @@ pub struct RunOptions {
     pub cycle_deadline: Duration,
     /// First cycle id.
     pub first_cycle_id: u64,
+    /// Part type the cycles look for.
+    pub part: shared_types::Name32,
+    /// A matcher stage runs: a cycle ends with its detections, not with its frame.
+    pub await_detections: bool,
 }
 
 /// What a run did.
@@ -302,6 +308,12 @@ pub struct RunSummary {
     pub restarts: u32,
     /// Capture → supervisor-receipt latency of each frame, ns.
     pub capture_to_receipt_ns: Vec<u64>,
+    /// Cycles completed (frames, or detection sets when a matcher runs).
+    pub cycles: u64,
+    /// Cycles with at least one detection.
+    pub detected: u64,
+    /// Capture → detections-received latency of each cycle, ns.
+    pub capture_to_detection_ns: Vec<u64>,
     /// Ended by SIGTERM/SIGINT (rather than by reaching `frames`).
     pub interrupted: bool,
 }
@@ -338,20 +350,34 @@ fn drive(
     let hb_sub = hb.subscriber_builder().create().map_err(port_err)?;
     let trig = cell.pubsub::<CaptureTrigger>(&node, &catalogue::CAPTURE_TRIGGER)?;
     let trig_pub = trig.publisher_builder().create().map_err(port_err)?;
+    let dets = cell.pubsub::<DetectionSet>(&node, &catalogue::DETECTIONS)?;
+    let det_sub = dets.subscriber_builder().create().map_err(port_err)?;
     let reports = cell.pubsub::<CycleReport>(&node, &catalogue::CYCLE_REPORTS)?;
     let report_pub = reports.publisher_builder().create().map_err(port_err)?;
 
     let mut summary = RunSummary::default();
     let mut next_cycle = opts.first_cycle_id;
-    // Order mode: the cycle waiting for its frame, with its trigger time.
-    let mut pending: Option<(u64, u64)> = None;
+    // Order mode: the cycle in flight, its trigger time, and whether its frame arrived.
+    let mut pending: Option<(u64, u64, bool)> = None;
+    // Reports of cycles whose frame arrived and whose detections are awaited.
+    let mut open: HashMap<u64, CycleReport> = HashMap::new();
     let deadline_ns = opts.cycle_deadline.as_nanos() as u64;
     // Stage kinds whose heartbeat was seen since the last restart, by pid.
     let mut alive: HashMap<u32, u32> = HashMap::new();
     let mode = if opts.stream { "stream" } else { "order" };
-    tracing::info!(cell = cell.name(), mode, "cell running");
+    tracing::info!(
+        cell = cell.name(),
+        mode,
+        part = opts.part.as_str(),
+        "cell running"
+    );
+    let send_report = |r: &CycleReport| {
+        if let Err(e) = report_pub.send_copy(*r) {
+            tracing::warn!(error = ?e, "cycle report not sent");
+        }
+    };
     loop {
-        if opts.frames.is_some_and(|n| summary.frames >= n) {
+        if opts.frames.is_some_and(|n| summary.cycles >= n) {
             break;
         }
         if !keep_running(&node, Duration::from_millis(1)) {
@@ -368,13 +394,16 @@ fn drive(
             pending = None;
             alive.clear();
         }
-        if !opts.stream && pending.is_none() && alive.values().any(|k| *k == stage::INGEST) {
+        let ready = alive.values().any(|k| *k == stage::INGEST)
+            && (!opts.await_detections || alive.values().any(|k| *k == stage::MATCHER));
+        if !opts.stream && pending.is_none() && ready {
             let t = CaptureTrigger {
                 cycle_id: next_cycle,
                 trigger_ns: monotonic_ns(),
+                part: opts.part,
             };
             trig_pub.send_copy(t).map_err(port_err)?;
-            pending = Some((next_cycle, t.trigger_ns));
+            pending = Some((next_cycle, t.trigger_ns, false));
             next_cycle += 1;
         }
         while let Ok(Some(s)) = cloud_sub.receive() {
@@ -383,12 +412,12 @@ fn drive(
             let now = monotonic_ns();
             let span = tracing::info_span!("cycle", cycle_id = h.cycle_id);
             let _g = span.enter();
-            if let Some((id, _)) = pending {
+            if let Some((id, t0, _)) = pending {
                 if h.cycle_id != id {
                     tracing::debug!(got = h.cycle_id, want = id, "stale frame ignored");
                     continue;
                 }
-                pending = None;
+                pending = Some((id, t0, true));
             }
             summary.frames += 1;
             summary
@@ -401,15 +430,6 @@ fn drive(
                 ..Default::default()
             };
             r.stage_end_ns[stage::INGEST as usize] = h.publish_ns;
-            if now.saturating_sub(h.capture_ns) > deadline_ns {
-                r.decision = decision::DEADLINE_MISSED;
-                r.late_stage = stage::INGEST;
-                summary.deadline_misses += 1;
-                tracing::warn!(
-                    late_ms = (now - h.capture_ns) / 1_000_000,
-                    "cycle missed its deadline"
-                );
-            }
             tracing::info!(
                 valid_points = h.valid_points,
                 width = h.width,
@@ -417,29 +437,92 @@ fn drive(
                 capture_to_receipt_us = (now.saturating_sub(h.capture_ns)) / 1000,
                 "frame"
             );
-            if let Err(e) = report_pub.send_copy(r) {
-                tracing::warn!(error = ?e, "cycle report not sent");
+            if opts.await_detections {
+                open.insert(h.cycle_id, r);
+            } else {
+                summary.cycles += 1;
+                if !opts.stream {
+                    pending = None;
+                }
+                send_report(&r);
             }
         }
-        if let Some((id, t0)) = pending
+        while let Ok(Some(d)) = det_sub.receive() {
+            let set = *d;
+            drop(d);
+            let now = monotonic_ns();
+            let id = set.stamp.cycle_id;
+            let span = tracing::info_span!("cycle", cycle_id = id);
+            let _g = span.enter();
+            let Some(mut r) = open.remove(&id) else {
+                tracing::debug!(
+                    cycle_id = id,
+                    "detections of an unknown or finished cycle ignored"
+                );
+                continue;
+            };
+            r.stage_end_ns[stage::MATCHER as usize] = set.stamp.end_ns;
+            let latency = now.saturating_sub(set.stamp.capture_ns);
+            summary.capture_to_detection_ns.push(latency);
+            if set.count > 0 {
+                summary.detected += 1;
+            }
+            if latency > deadline_ns {
+                r.decision = decision::DEADLINE_MISSED;
+                r.late_stage = stage::MATCHER;
+                summary.deadline_misses += 1;
+                tracing::warn!(late_ms = latency / 1_000_000, "cycle missed its deadline");
+            }
+            let best = set.detections[0];
+            tracing::info!(
+                part = set.part.as_str(),
+                found = set.count,
+                reason = set.reason,
+                best_rho_mm = if set.count > 0 {
+                    best.rho_m * 1e3
+                } else {
+                    f64::NAN
+                },
+                x_mm = best.base_from_part[3] * 1e3,
+                y_mm = best.base_from_part[7] * 1e3,
+                z_mm = best.base_from_part[11] * 1e3,
+                match_ms = (set.stamp.end_ns.saturating_sub(set.stamp.start_ns)) as f64 / 1e6,
+                capture_to_detection_ms = latency as f64 / 1e6,
+                "detections"
+            );
+            summary.cycles += 1;
+            if pending.is_some_and(|p| p.0 == id) {
+                pending = None;
+            }
+            send_report(&r);
+        }
+        if let Some((id, t0, framed)) = pending
             && monotonic_ns().saturating_sub(t0) > deadline_ns
         {
+            let late = if framed {
+                stage::MATCHER
+            } else {
+                stage::INGEST
+            };
             tracing::warn!(
                 cycle_id = id,
-                stage = "ingest",
-                "no frame within the cycle deadline; retrying"
+                late_stage = late,
+                "cycle not done within its deadline; retrying"
             );
             summary.deadline_misses += 1;
-            let r = CycleReport {
+            open.remove(&id);
+            send_report(&CycleReport {
                 cycle_id: id,
                 decision: decision::DEADLINE_MISSED,
-                late_stage: stage::INGEST,
+                late_stage: late,
                 ..Default::default()
-            };
-            if let Err(e) = report_pub.send_copy(r) {
-                tracing::warn!(error = ?e, "cycle report not sent");
-            }
+            });
             pending = None;
+        }
+        // Stream mode: forget cycles whose detections never came (shed by overflow).
+        if open.len() > 64 {
+            let oldest = open.keys().copied().min().unwrap_or(0);
+            open.remove(&oldest);
         }
     }
     Ok(summary)

@@ -227,10 +227,10 @@ fn delivery(sizes_kib: &[usize], samples: usize) -> Result<()> {
             let sp = SubProc::start("pickcell", &cell_name, bytes)?;
             let mut cam = PatternCamera { points, last_ns: 0 };
             for k in 0..(samples + WARMUP) {
-                publisher.publish(&mut cam, k as u64 + 1)?;
+                publisher.publish(&mut cam, k as u64 + 1, Default::default())?;
                 std::thread::sleep(pace);
             }
-            publisher.publish(&mut cam, 0)?; // cycle 0 = stop
+            publisher.publish(&mut cam, 0, Default::default())?; // cycle 0 = stop
             let r = sp.result()?;
             drop(publisher);
             drop(svc);

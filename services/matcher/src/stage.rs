@@ -1,0 +1,201 @@
+//! The matcher stage process: reads the newest cloud in place (zero copy), finds the part the
+//! cycle asks for, publishes a `DetectionSet`.
+//!
+//! It never holds up ingest: the cloud subscription keeps one queued frame with safe overflow, so
+//! a slow match makes the matcher skip to the newest frame instead of back-pressuring the camera;
+//! a frame already older than the budget when the matcher gets to it is shed with a reason.
+
+use crate::features::CloudView;
+use crate::{Found, MatchOutput, Matcher, MatcherParams};
+use core::time::Duration;
+use hw::geom::{iso_from_row_major, row_major_from_iso};
+use hw::part::PartModel;
+use runtime::config::CellConfig;
+use runtime::{Cell, CellOpenError, Heartbeater, keep_running, monotonic_ns};
+use shared_types::{
+    CloudHeader, Detection, DetectionSet, MAX_DETECTIONS, PointXyz, StageStamp, catalogue, reason,
+    stage,
+};
+use std::collections::HashMap;
+
+/// Builds the `DetectionSet` message for one cycle.
+pub fn detection_set(h: &CloudHeader, start_ns: u64, out: &MatchOutput) -> DetectionSet {
+    let mut set = DetectionSet {
+        stamp: StageStamp {
+            cycle_id: h.cycle_id,
+            capture_ns: h.capture_ns,
+            start_ns,
+            end_ns: monotonic_ns(),
+        },
+        part: h.part,
+        count: out.found.len().min(MAX_DETECTIONS) as u32,
+        reason: out.reason,
+        ..Default::default()
+    };
+    for (d, f) in set.detections.iter_mut().zip(&out.found) {
+        *d = detection(f, out.candidates);
+    }
+    set
+}
+
+/// One `Detection` message.
+pub fn detection(f: &Found, candidates: u32) -> Detection {
+    Detection {
+        base_from_part: row_major_from_iso(&f.base_from_part),
+        rho_m: f.rho_m,
+        filtered_fraction: f.filtered_fraction,
+        sigma_position_m: f.sigma_position_m,
+        sigma_rotation_rad: f.sigma_rotation_rad,
+        candidates_tried: candidates,
+        reserved: 0,
+    }
+}
+
+/// Runs [`Matcher::find`] on a cloud sample's contents.
+pub fn match_frame(
+    m: &Matcher,
+    h: &CloudHeader,
+    points: &[PointXyz],
+    deadline: Option<std::time::Instant>,
+) -> MatchOutput {
+    let pose = iso_from_row_major(&h.base_from_camera, 1e-4)
+        .unwrap_or_else(|_| nalgebra::Isometry3::identity());
+    let (width, height) = (h.width as usize, h.height as usize);
+    let organised = height > 1 && width * height == points.len();
+    let view = CloudView {
+        points,
+        width: if organised { width } else { points.len() },
+        height: if organised { height } else { 1 },
+        camera: crate::camera_centre(&pose),
+        pixel_m: if h.intrinsics.fx > 0.0 {
+            1.0 / h.intrinsics.fx
+        } else {
+            0.0
+        },
+    };
+    m.find_within(view, &pose, h.intrinsics, deadline)
+}
+
+/// Errors starting the matcher stage.
+#[derive(Debug, thiserror::Error)]
+pub enum MatcherStartError {
+    /// Shared memory could not be set up.
+    #[error(transparent)]
+    Cell(#[from] CellOpenError),
+}
+
+/// The stage loop; runs until SIGTERM/SIGINT.
+pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, MatcherStartError> {
+    let node = cell.node("matcher")?;
+    let cloud = cell.cloud(&node)?;
+    let port = |e: &dyn core::fmt::Debug, spec: &catalogue::ServiceSpec| CellOpenError::Port {
+        service: cell.service_name(spec),
+        message: format!("{e:?}"),
+    };
+    let sub = cloud
+        .subscriber_builder()
+        .create()
+        .map_err(|e| port(&e, &catalogue::CLOUD))?;
+    let dets = cell.pubsub::<DetectionSet>(&node, &catalogue::DETECTIONS)?;
+    let publisher = dets
+        .publisher_builder()
+        .create()
+        .map_err(|e| port(&e, &catalogue::DETECTIONS))?;
+    let mut heartbeat = Heartbeater::new(
+        cell,
+        &node,
+        stage::MATCHER,
+        "matcher",
+        Duration::from_secs_f64(cfg.cell.heartbeat_ms * 1e-3),
+    )?;
+    let budget_ns = (cfg.matcher.budget_ms * 1e6) as u64;
+    let params = MatcherParams {
+        threads: cfg.matcher.threads as usize,
+        ..Default::default()
+    };
+    let mut matchers: HashMap<String, Result<Matcher, String>> = HashMap::new();
+    let mut last_cycle = 0;
+    let mut done = 0u64;
+    tracing::info!("matcher ready");
+    while keep_running(&node, Duration::from_millis(1)) {
+        heartbeat.tick(last_cycle);
+        let sample = match sub.receive() {
+            Ok(Some(s)) => s,
+            Ok(None) => continue,
+            Err(e) => {
+                tracing::warn!(error = ?e, "cloud not received");
+                continue;
+            }
+        };
+        let start_ns = monotonic_ns();
+        let h = *sample.user_header();
+        last_cycle = h.cycle_id;
+        let span = tracing::info_span!("cycle", cycle_id = h.cycle_id, stage = "matcher");
+        let _g = span.enter();
+        let part = h.part.as_str().to_string();
+        let shed = start_ns.saturating_sub(h.capture_ns) > budget_ns;
+        let set = if shed {
+            tracing::warn!(
+                age_ms = (start_ns - h.capture_ns) / 1_000_000,
+                "frame older than the matcher budget; shed"
+            );
+            DetectionSet {
+                stamp: StageStamp {
+                    cycle_id: h.cycle_id,
+                    capture_ns: h.capture_ns,
+                    start_ns,
+                    end_ns: start_ns,
+                },
+                part: h.part,
+                reason: reason::SHED_STALE,
+                ..Default::default()
+            }
+        } else {
+            let m = matchers.entry(part.clone()).or_insert_with(|| {
+                PartModel::load(&cfg.parts_dir(), &part)
+                    .map_err(|e| e.to_string())
+                    .and_then(|p| Matcher::new(&p, params.clone()).map_err(|e| e.to_string()))
+            });
+            match m {
+                Ok(m) => {
+                    // The budget counts from capture: what is left of it bounds the search.
+                    let left =
+                        budget_ns.saturating_sub(monotonic_ns().saturating_sub(h.capture_ns));
+                    let deadline = std::time::Instant::now() + Duration::from_nanos(left);
+                    let out = match_frame(m, &h, sample.payload(), Some(deadline));
+                    let t = &out.timings;
+                    tracing::info!(
+                        found = out.found.len(),
+                        best_rho_mm = out.found.first().map(|f| f.rho_m * 1e3),
+                        why = %out.explanation,
+                        total_ms = t.total_s * 1e3,
+                        truncated = out.truncated,
+                        "match"
+                    );
+                    detection_set(&h, start_ns, &out)
+                }
+                Err(e) => {
+                    tracing::error!(part = %part, error = %e, "cannot match this part");
+                    DetectionSet {
+                        stamp: StageStamp {
+                            cycle_id: h.cycle_id,
+                            capture_ns: h.capture_ns,
+                            start_ns,
+                            end_ns: monotonic_ns(),
+                        },
+                        part: h.part,
+                        reason: reason::UNKNOWN_PART,
+                        ..Default::default()
+                    }
+                }
+            }
+        };
+        drop(sample);
+        if let Err(e) = publisher.send_copy(set) {
+            tracing::warn!(error = ?e, "detections not sent");
+        }
+        done += 1;
+    }
+    tracing::info!(frames = done, "matcher stopped");
+    Ok(done)
+}
