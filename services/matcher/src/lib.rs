@@ -49,8 +49,15 @@ pub struct MatcherParams {
     pub nms_distance_m: f64,
     /// Most instances returned.
     pub max_instances: usize,
-    /// Scene subsampling stride (pixels in each direction) for the KD-tree.
-    pub tree_stride: usize,
+    /// Height of the surface the parts rest on (the bin floor) in the base frame, metres: no part
+    /// can reach below it, which rules out "ghost" postures that hide behind the floor.
+    pub floor_z_m: Option<f64>,
+    /// Half length and half width of the bin's inner floor (centred on the base origin), metres:
+    /// parts lie inside the bin, so a posture reaching outside it (say, docked on a wall's top
+    /// edge) is not a part.
+    pub bin_half_extent_m: Option<[f64; 2]>,
+    /// Scene points are subsampled for the KD-tree to about this spacing, metres.
+    pub tree_spacing_m: f64,
     /// Scoring settings.
     pub score: ScoreParams,
     /// Worker threads for the coarse search.
@@ -74,7 +81,9 @@ impl Default for MatcherParams {
             max_filtered: 0.9,
             nms_distance_m: 0.02,
             max_instances: shared_types::MAX_DETECTIONS,
-            tree_stride: 2,
+            tree_spacing_m: 0.0012,
+            floor_z_m: Some(0.0),
+            bin_half_extent_m: Some([0.25, 0.2]),
             score: ScoreParams {
                 cutoff_m: 0.01,
                 occlusion_tolerance_m: 0.004,
@@ -169,6 +178,20 @@ impl Matcher {
         })
     }
 
+    /// False if the posture puts part of the model below the floor or outside the bin (2 mm
+    /// tolerance).
+    fn plausible(&self, pose: &Isometry3<f64>) -> bool {
+        let tol = 0.002;
+        self.model.vertices.iter().all(|v| {
+            let w = pose * v;
+            self.params.floor_z_m.is_none_or(|z| w.z >= z - tol)
+                && self
+                    .params
+                    .bin_half_extent_m
+                    .is_none_or(|[hx, hy]| w.x.abs() <= hx + tol && w.y.abs() <= hy + tol)
+        })
+    }
+
     /// Finds instances of the part in `view`. `base_from_camera` and `intrinsics` describe the
     /// camera (intrinsics with fx = 0 for an unorganised cloud).
     pub fn find(
@@ -239,8 +262,9 @@ impl Matcher {
             );
         }
         let t = Instant::now();
+        // Keep the scene's point spacing near `tree_spacing_m` whatever the resolution.
         let stride = if view.organised() {
-            prm.tree_stride.max(1)
+            view.px(prm.tree_spacing_m).max(1)
         } else {
             1
         };
@@ -312,6 +336,9 @@ impl Matcher {
                             for k in 0..=steps {
                                 let sv = (lo + k as f64 * prm.step_m).min(*hi);
                                 let pose = docked_pose(rot, on_line, dir, a, sv);
+                                if !self.plausible(&pose) {
+                                    continue;
+                                }
                                 let sc = score(scene, model, &pose, coarse, &coarse_prm);
                                 n += 1;
                                 let r = sc.rho + prm.filtered_penalty_m * sc.filtered;
@@ -391,7 +418,10 @@ impl Matcher {
         refined.sort_by(|a, b| cost(a).total_cmp(&cost(b)));
         let mut found: Vec<Found> = Vec::new();
         for f in refined {
-            if f.rho_m > prm.max_rho_m || f.filtered_fraction > prm.max_filtered {
+            if f.rho_m > prm.max_rho_m
+                || f.filtered_fraction > prm.max_filtered
+                || !self.plausible(&f.base_from_part)
+            {
                 continue;
             }
             if found.iter().any(|g| {
@@ -529,13 +559,177 @@ mod tests {
             width: w,
             height: h,
             focal_length_px: 1400.0 * w as f64 / 1280.0,
-            position_mm: [0.0, -450.0, 850.0],
             ..Default::default()
         };
         let mut cam = SimCamera::new(cfg, scene.clone());
         let mut buf = vec![PointXyz::NAN; (w * h) as usize];
         let info = cam.capture(&mut buf).unwrap();
         (scene, buf, info)
+    }
+
+    fn find_in(
+        part: &str,
+        pts: &[PointXyz],
+        info: &hw::FrameInfo,
+        w: usize,
+        h: usize,
+    ) -> (Matcher, MatchOutput) {
+        let p = PartModel::load(&parts_dir(), part).unwrap();
+        let m = Matcher::new(&p, MatcherParams::default()).unwrap();
+        let view = CloudView {
+            points: pts,
+            width: w,
+            height: h,
+            camera: camera_centre(&info.base_from_camera),
+            pixel_m: 1.0 / info.intrinsics.fx,
+        };
+        let out = m.find(view, &info.base_from_camera, info.intrinsics);
+        (m, out)
+    }
+
+    #[test]
+    fn no_part_only_nan_and_a_bare_plane_give_reasons_not_poses() {
+        // Only NaN.
+        let pts = vec![PointXyz::NAN; 320 * 256];
+        let (_, info) = {
+            let (_, _, i) = frame(&["wedge"], &[1], Layout::Separated, 1, 320, 256);
+            ((), i)
+        };
+        let (_, out) = find_in("wedge", &pts, &info, 320, 256);
+        assert!(
+            out.found.is_empty() && out.reason == reason::EMPTY_CLOUD,
+            "{}",
+            out.explanation
+        );
+        // A bare floor seen from above (one plane, no edge).
+        let flat: Vec<PointXyz> = (0..320 * 256)
+            .map(|i| PointXyz {
+                x: (i % 320) as f32 * 0.001,
+                y: (i / 320) as f32 * 0.001,
+                z: 0.0,
+            })
+            .collect();
+        let (_, out) = find_in("wedge", &flat, &info, 320, 256);
+        assert!(
+            out.found.is_empty() && out.reason == reason::NO_FEATURES,
+            "{}",
+            out.explanation
+        );
+        // An empty bin: floor and walls, no part.
+        let (mut scene, _, _) = frame(&["wedge"], &[1], Layout::Separated, 1, 320, 256);
+        scene.parts.clear();
+        let cfg = SimCameraConfig {
+            width: 640,
+            height: 512,
+            focal_length_px: 700.0,
+            ..Default::default()
+        };
+        let mut cam = SimCamera::new(cfg, scene);
+        let mut buf = vec![PointXyz::NAN; 640 * 512];
+        let info = cam.capture(&mut buf).unwrap();
+        for part in ["wedge", "calibration-block", "l-bracket"] {
+            let (_, out) = find_in(part, &buf, &info, 640, 512);
+            assert!(
+                out.found.is_empty(),
+                "{part}: a detection in an empty bin: {:?}",
+                out.found
+                    .first()
+                    .map(|f| (f.base_from_part.translation.vector, f.rho_m))
+            );
+            assert!(matches!(out.reason, reason::NO_MATCH | reason::NO_FEATURES));
+            assert!(!out.explanation.is_empty());
+        }
+    }
+
+    #[test]
+    fn docking_along_a_true_edge_recovers_the_pose() {
+        let part = PartModel::load(&parts_dir(), "l-bracket").unwrap();
+        let model = Model::new(&part, 0.002).unwrap();
+        let truth = Isometry3::new(
+            Vector3::new(0.05, -0.02, 0.03),
+            Vector3::new(0.4, -0.3, 1.2),
+        );
+        for e in &model.edges {
+            // The scene edge this model edge would produce, observed over its middle half.
+            let (a, b) = (truth * e.a, truth * e.b);
+            let dir = (b - a).normalize();
+            let (n1, n2) = (truth.rotation * e.n1, truth.rotation * e.n2);
+            let dir = if n1.cross(&n2).dot(&dir) < 0.0 {
+                -dir
+            } else {
+                dir
+            };
+            let len = e.length();
+            let mid = Point3::from((a.coords + b.coords) / 2.0);
+            let se = features::SceneEdge {
+                point: mid,
+                dir,
+                extent: (-len / 4.0, len / 4.0),
+                n1,
+                n2,
+                convex: e.convex,
+                segments: (0, 1),
+            };
+            let ds = dockings(&se, e, 0.1);
+            assert!(!ds.is_empty());
+            // Some docking, at some offset in its interval, is the true pose.
+            let hit = ds.iter().any(|(rot, on, d, lo, hi)| {
+                (0..=100).any(|k| {
+                    let s = lo + (hi - lo) * k as f64 / 100.0;
+                    let p = docked_pose(rot, on, d, &e.a, s);
+                    let (ep, er) = pose_error(&p, &truth, &[]);
+                    ep < 0.002 && er < 1e-6
+                })
+            });
+            assert!(hit, "edge {e:?} does not dock back onto the true pose");
+        }
+    }
+
+    #[test]
+    fn rho_of_the_model_against_itself_is_zero() {
+        let part = PartModel::load(&parts_dir(), "u-channel").unwrap();
+        let m = Matcher::new(&part, MatcherParams::default()).unwrap();
+        let pose = Isometry3::new(Vector3::new(0.0, 0.0, 0.05), Vector3::new(0.2, 0.1, 0.3));
+        let pts: Vec<PointXyz> = m
+            .model
+            .points
+            .iter()
+            .map(|p| {
+                let q = pose * p;
+                PointXyz {
+                    x: q.x as f32,
+                    y: q.y as f32,
+                    z: q.z as f32,
+                }
+            })
+            .collect();
+        let tree_points: Vec<[f32; 3]> = pts.iter().map(|p| [p.x, p.y, p.z]).collect();
+        let camera = Isometry3::new(Vector3::new(0.0, -0.4, 0.9), Vector3::zeros());
+        let scene = ScoreScene {
+            view: CloudView {
+                points: &pts,
+                width: pts.len(),
+                height: 1,
+                camera: camera * Point3::origin(),
+                pixel_m: 0.0,
+            },
+            tree: ImmutableKdTree::new_from_slice(&tree_points).unwrap(),
+            tree_normals: vec![Vector3::zeros(); pts.len()],
+            tree_points,
+            camera_from_base: camera.inverse(),
+            intrinsics: None,
+        };
+        let all: Vec<usize> = (0..m.model.points.len()).collect();
+        let sc = score(&scene, &m.model, &pose, &all, &m.params.score);
+        assert!(sc.rho < 1e-6, "ρ = {}", sc.rho);
+        assert!(
+            sc.visible > 0 && sc.filtered > 0.2 && sc.filtered < 0.9,
+            "filtered {}",
+            sc.filtered
+        );
+        // Moving the model off by 5 mm in every axis raises ρ.
+        let off = Isometry3::translation(0.005, 0.005, 0.005) * pose;
+        assert!(score(&scene, &m.model, &off, &all, &m.params.score).rho > 0.001);
     }
 
     #[test]

@@ -49,6 +49,8 @@ pub struct Model {
     pub symmetry: Vec<UnitQuaternion<f64>>,
     /// Radius of the bounding sphere about the part origin, metres.
     pub radius: f64,
+    /// Mesh vertices, part frame.
+    pub vertices: Vec<Point3<f64>>,
 }
 
 /// Errors preparing a model.
@@ -121,6 +123,7 @@ impl Model {
             mesh: tri,
             symmetry: part.symmetry_rotations(),
             radius,
+            vertices: mesh.vertices.clone(),
         })
     }
 }

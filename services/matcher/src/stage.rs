@@ -18,6 +18,19 @@ use shared_types::{
 };
 use std::collections::HashMap;
 
+/// Matcher settings for a cell: its bin bounds the postures, its config the threads.
+pub fn params_for(cfg: &CellConfig) -> MatcherParams {
+    MatcherParams {
+        threads: cfg.matcher.threads as usize,
+        floor_z_m: Some(0.0),
+        bin_half_extent_m: Some([
+            cfg.bin.inner_length_mm * 0.5e-3,
+            cfg.bin.inner_width_mm * 0.5e-3,
+        ]),
+        ..Default::default()
+    }
+}
+
 /// Builds the `DetectionSet` message for one cycle.
 pub fn detection_set(h: &CloudHeader, start_ns: u64, out: &MatchOutput) -> DetectionSet {
     let mut set = DetectionSet {

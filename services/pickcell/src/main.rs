@@ -45,6 +45,8 @@ enum Cmd {
         #[command(subcommand)]
         stage: StageCmd,
     },
+    /// Find a part in a recorded cloud (offline matcher, §4.1) and print the detections.
+    Match(MatchArgs),
     /// List the part types of the parts folder.
     Parts(ConfigArgs),
     /// Print the service catalogue and every message's field layout (Markdown), for clients in other languages.
@@ -71,6 +73,27 @@ struct RunArgs {
     /// Stop after N frames (default: run until SIGTERM/SIGINT).
     #[arg(long, value_name = "N")]
     frames: Option<u64>,
+}
+
+#[derive(Args)]
+struct MatchArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// A `scene export` folder (cloud.ply + truth.toml); also prints the error against the truth.
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["cloud", "camera"])]
+    scene: Option<PathBuf>,
+    /// A cloud (PLY, base frame, organised or not).
+    #[arg(long, value_name = "FILE.ply", requires = "camera")]
+    cloud: Option<PathBuf>,
+    /// Camera file with a [camera] table (pose, intrinsics) for --cloud.
+    #[arg(long, value_name = "FILE.toml")]
+    camera: Option<PathBuf>,
+    /// Part type to find (a settings file in the parts folder).
+    #[arg(long)]
+    part: String,
+    /// Print a JSON array, one object per detection.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Subcommand)]
@@ -157,6 +180,7 @@ fn main() -> std::process::ExitCode {
         Cmd::Stage {
             stage: StageCmd::Matcher(a),
         } => stage_matcher(a),
+        Cmd::Match(a) => match_cmd(a),
         Cmd::Parts(a) => parts(a),
         Cmd::Services => {
             print!("{}", runtime::layout::services_markdown());
@@ -447,4 +471,157 @@ fn write_truth(
     }
     std::fs::write(path, s).with_context(|| format!("writing {}", path.display()))?;
     Ok(())
+}
+
+fn match_cmd(a: MatchArgs) -> Result<()> {
+    let cfg = load_config(&a.config)?;
+    let (cloud_path, camera_path) = match (&a.scene, &a.cloud, &a.camera) {
+        (Some(d), _, _) => (d.join("cloud.ply"), d.join("truth.toml")),
+        (None, Some(c), Some(k)) => (c.clone(), k.clone()),
+        _ => bail!("give --scene DIR, or --cloud FILE.ply with --camera FILE.toml"),
+    };
+    let part = PartModel::load(&cfg.parts_dir(), &a.part)?;
+    let cam = CameraInfo::read(&camera_path)?;
+    let pose = cam.pose().map_err(anyhow::Error::msg)?;
+    let cloud = hw::ply::read_cloud(&cloud_path, 64 << 20)?;
+    let m = matcher::Matcher::new(&part, matcher::stage::params_for(&cfg))?;
+    let intrinsics = if cloud.organised {
+        cam.intrinsics()
+    } else {
+        shared_types::Intrinsics::default()
+    };
+    let view = matcher::features::CloudView {
+        points: &cloud.points,
+        width: cloud.width as usize,
+        height: cloud.height as usize,
+        camera: matcher::camera_centre(&pose),
+        pixel_m: if cloud.organised && cam.fx > 0.0 {
+            1.0 / cam.fx
+        } else {
+            0.0
+        },
+    };
+    let out = m.find(view, &pose, intrinsics);
+    // Ground truth of a scene export: the true poses of this part type.
+    let truth: Vec<nalgebra::Isometry3<f64>> = match &a.scene {
+        Some(d) => read_truth(&d.join("truth.toml"), &a.part)?,
+        None => Vec::new(),
+    };
+    let errors: Vec<Option<(f64, f64)>> = out
+        .found
+        .iter()
+        .map(|f| {
+            truth
+                .iter()
+                .map(|t| matcher::pose_error(&f.base_from_part, t, &m.model.symmetry))
+                .min_by(|x, y| x.0.total_cmp(&y.0))
+        })
+        .collect();
+    if a.json {
+        let arr: Vec<serde_json::Value> = out
+            .found
+            .iter()
+            .zip(&errors)
+            .map(|(f, e)| {
+                let mut o = serde_json::json!({
+                    "part": a.part,
+                    "base-from-part": row_major_from_iso(&f.base_from_part),
+                    "rho-m": f.rho_m,
+                    "filtered-fraction": f.filtered_fraction,
+                    "sigma-position-m": f.sigma_position_m,
+                    "sigma-rotation-rad": f.sigma_rotation_rad,
+                    "time-s": out.timings.total_s,
+                    "candidates": out.candidates,
+                });
+                if let Some((p, r)) = e {
+                    o["error-position-m"] = serde_json::json!(p);
+                    o["error-rotation-rad"] = serde_json::json!(r);
+                }
+                o
+            })
+            .collect();
+        println!("{}", serde_json::to_string_pretty(&arr)?);
+        return Ok(());
+    }
+    let t = &out.timings;
+    println!(
+        "{}: {} detection(s) in {:.1} ms ({} segments, {} edges, {} candidates; normals {:.1}, segments {:.1}, edges {:.1}, tree {:.1}, docking {:.1}, refinement {:.1} ms)",
+        a.part,
+        out.found.len(),
+        t.total_s * 1e3,
+        out.segments,
+        out.edges,
+        out.candidates,
+        t.normals_s * 1e3,
+        t.segments_s * 1e3,
+        t.edges_s * 1e3,
+        t.tree_s * 1e3,
+        t.docking_s * 1e3,
+        t.refine_s * 1e3
+    );
+    if out.found.is_empty() {
+        println!("no detection: {}", out.explanation);
+    }
+    for (i, (f, e)) in out.found.iter().zip(&errors).enumerate() {
+        let p = f.base_from_part.translation.vector * 1e3;
+        let (r, pi, y) = f.base_from_part.rotation.euler_angles();
+        print!(
+            "  #{i}: position ({:.1}, {:.1}, {:.1}) mm  rpy ({:.1}, {:.1}, {:.1})°  ρ {:.2} mm  filtered {:.0} %  σ {:.2} mm / {:.2}°",
+            p.x,
+            p.y,
+            p.z,
+            r.to_degrees(),
+            pi.to_degrees(),
+            y.to_degrees(),
+            f.rho_m * 1e3,
+            f.filtered_fraction * 100.0,
+            f.sigma_position_m * 1e3,
+            f.sigma_rotation_rad.to_degrees()
+        );
+        match e {
+            Some((ep, er)) => println!(
+                "  error vs truth {:.2} mm / {:.2}°",
+                ep * 1e3,
+                er.to_degrees()
+            ),
+            None => println!(),
+        }
+    }
+    Ok(())
+}
+
+fn read_truth(path: &Path, part: &str) -> Result<Vec<nalgebra::Isometry3<f64>>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let t: toml::Table =
+        toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let mut out = Vec::new();
+    for (i, p) in t
+        .get("part")
+        .and_then(|v| v.as_array())
+        .into_iter()
+        .flatten()
+        .enumerate()
+    {
+        if p.get("name").and_then(|v| v.as_str()) != Some(part) {
+            continue;
+        }
+        let m: Vec<f64> = p
+            .get("base-from-part")
+            .and_then(|v| v.as_array())
+            .map(|a| a.iter().filter_map(|x| x.as_float()).collect())
+            .unwrap_or_default();
+        let arr: [f64; 16] = m.try_into().map_err(|_| {
+            anyhow::anyhow!(
+                "{}: part[{i}].base-from-part must have 16 numbers",
+                path.display()
+            )
+        })?;
+        out.push(
+            hw::geom::iso_from_row_major(&arr, 1e-6).map_err(|e| {
+                anyhow::anyhow!("{}: part[{i}].base-from-part: {e}", path.display())
+            })?,
+        );
+    }
+    Ok(out)
 }

@@ -426,7 +426,7 @@ fn match_bench(
         .collect::<Result<_, _>>()?;
     let mut matchers = Vec::new();
     for p in &parts {
-        matchers.push(matcher::Matcher::new(p, matcher::MatcherParams::default())?);
+        matchers.push(matcher::Matcher::new(p, matcher::stage::params_for(&cfg))?);
     }
     println!(
         "matcher on generated bins, {} x {}, camera at {:?} mm, success = best detection within 2 mm and 2° (symmetry-aware)",
