@@ -152,33 +152,44 @@ fn organised_normals(c: &CloudView, prm: &FeatureParams) -> Vec<Option<Vector3<f
     let (w, h) = (c.width, c.height);
     let k = c.px(prm.normal_baseline_m);
     let mut out = vec![None; w * h];
-    for v in k..h.saturating_sub(k) {
-        for u in k..w.saturating_sub(k) {
-            let i = v * w + u;
-            let Some(p0) = c.p(i) else { continue };
-            let (Some(l), Some(r), Some(d), Some(uu)) =
-                (c.p(i - k), c.p(i + k), c.p(i - k * w), c.p(i + k * w))
-            else {
-                continue;
-            };
-            // On a surface the second difference is ~0; across a depth discontinuity it is the
-            // size of the jump.
-            let j = prm.normal_max_jump_m;
-            if (r - p0 - (p0 - l)).norm() > j || (uu - p0 - (p0 - d)).norm() > j {
-                continue;
-            }
-            let n = (r - l).cross(&(uu - d));
-            let len = n.norm();
-            if len < 1e-12 {
-                continue;
-            }
-            let mut n = n / len;
-            if n.dot(&(c.camera.coords - p0)) < 0.0 {
-                n = -n;
-            }
-            out[i] = Some(n);
+    let normal_at = |i: usize| -> Option<Vector3<f64>> {
+        let p0 = c.p(i)?;
+        let (l, r, d, uu) = (c.p(i - k)?, c.p(i + k)?, c.p(i - k * w)?, c.p(i + k * w)?);
+        // On a surface the second difference is ~0; across a depth discontinuity it is the
+        // size of the jump.
+        let j = prm.normal_max_jump_m;
+        if (r - p0 - (p0 - l)).norm() > j || (uu - p0 - (p0 - d)).norm() > j {
+            return None;
         }
+        let n = (r - l).cross(&(uu - d)).try_normalize(1e-12)?;
+        Some(if n.dot(&(c.camera.coords - p0)) < 0.0 {
+            -n
+        } else {
+            n
+        })
+    };
+    if h <= 2 * k || w <= 2 * k {
+        return out;
     }
+    // Rows are independent: split them over two threads.
+    let rows: Vec<(usize, &mut [Option<Vector3<f64>>])> = out.chunks_mut(w).enumerate().collect();
+    let half = rows.len() / 2;
+    let mut rows = rows;
+    let second = rows.split_off(half);
+    let work = |chunk: Vec<(usize, &mut [Option<Vector3<f64>>])>| {
+        for (v, row) in chunk {
+            if v < k || v + k >= h {
+                continue;
+            }
+            for (u, slot) in row.iter_mut().enumerate().take(w - k).skip(k) {
+                *slot = normal_at(v * w + u);
+            }
+        }
+    };
+    let _ = crossbeam::scope(|s| {
+        s.spawn(|_| work(second));
+        work(rows);
+    });
     out
 }
 

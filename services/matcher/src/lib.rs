@@ -364,26 +364,24 @@ impl Matcher {
         cands.sort_by(|a, b| a.0.total_cmp(&b.0));
         tm.docking_s = t.elapsed().as_secs_f64();
 
-        // Refine the best distinct candidates.
+        // Refine the best distinct candidates, split over the worker threads.
         let t = Instant::now();
-        let mut refined: Vec<Found> = Vec::new();
         let mut tried: Vec<Isometry3<f64>> = Vec::new();
-        let mut truncated = late();
         for (_, pose) in cands.iter() {
             if tried.len() >= prm.refine_candidates * 2 {
                 break;
             }
-            if late() {
-                truncated = true;
-                break;
-            }
-            if tried
+            if !tried
                 .iter()
                 .any(|p| same_instance(p, pose, &self.model, 0.004, 0.05))
             {
-                continue;
+                tried.push(*pose);
             }
-            tried.push(*pose);
+        }
+        let refine_one = |pose: &Isometry3<f64>| -> Option<Found> {
+            if late() {
+                return None;
+            }
             let (p1, s1, i1) = refine(
                 &scene,
                 &self.model,
@@ -401,19 +399,30 @@ impl Matcher {
             };
             let sc = score(&scene, &self.model, &pose, &self.all, &prm.score);
             let (sp, sr) = uncertainty(sigma, &info);
-            refined.push(Found {
+            Some(Found {
                 base_from_part: pose,
                 rho_m: sc.rho,
                 filtered_fraction: sc.filtered,
                 sigma_position_m: sp,
                 sigma_rotation_rad: sr,
-            });
-            if tried.len() >= prm.refine_candidates
-                && refined.iter().filter(|f| f.rho_m <= prm.max_rho_m).count() >= prm.max_instances
-            {
-                break;
+            })
+        };
+        let mut refined: Vec<Found> = Vec::new();
+        // The coarse search may already have been cut short by the deadline.
+        let mut truncated = late();
+        let per = tried.len().div_ceil(threads).max(1);
+        let _ = crossbeam::scope(|s| {
+            let handles: Vec<_> = tried
+                .chunks(per)
+                .map(|chunk| s.spawn(move |_| chunk.iter().map(refine_one).collect::<Vec<_>>()))
+                .collect();
+            for h in handles {
+                if let Ok(v) = h.join() {
+                    truncated |= v.iter().any(Option::is_none);
+                    refined.extend(v.into_iter().flatten());
+                }
             }
-        }
+        });
         let cost = |f: &Found| f.rho_m + prm.filtered_penalty_m * f.filtered_fraction;
         refined.sort_by(|a, b| cost(a).total_cmp(&cost(b)));
         let mut found: Vec<Found> = Vec::new();
