@@ -57,30 +57,53 @@ impl ScoreScene<'_> {
         ((r.distance as f64).sqrt(), r.item as usize)
     }
 
-    /// True if the organised cloud sees something clearly nearer than `p` along p's pixel ray.
-    fn occluded_by_scene(&self, p: &Point3<f64>, tol: f64) -> bool {
+    /// What the organised cloud saw along the pixel ray through `p`.
+    fn sight(&self, p: &Point3<f64>, tol: f64) -> Sight {
         let Some(k) = self.intrinsics.filter(|k| k.fx > 0.0) else {
-            return false;
+            return Sight::Unknown;
         };
         if !self.view.organised() {
-            return false;
+            return Sight::Unknown;
         }
         let pc = self.camera_from_base * p;
         if pc.z <= 0.0 {
-            return true;
+            return Sight::Hidden;
         }
         let u = (k.fx * pc.x / pc.z + k.cx).round();
         let v = (k.fy * pc.y / pc.z + k.cy).round();
         if u < 0.0 || v < 0.0 || u >= self.view.width as f64 || v >= self.view.height as f64 {
-            return true; // outside the image: not seen
+            return Sight::Hidden; // outside the image: not seen
         }
         let q = self.view.points[v as usize * self.view.width + u as usize];
         if !q.is_valid() {
-            return false;
+            return Sight::Unknown;
         }
         let qc = self.camera_from_base * Point3::new(q.x as f64, q.y as f64, q.z as f64);
-        qc.z < pc.z - tol
+        if qc.z < pc.z - tol {
+            Sight::Hidden
+        } else if qc.z > pc.z + tol {
+            Sight::SeenThrough
+        } else {
+            Sight::Consistent
+        }
     }
+
+    fn occluded_by_scene(&self, p: &Point3<f64>, tol: f64) -> bool {
+        self.sight(p, tol) == Sight::Hidden
+    }
+}
+
+/// What the camera saw along a model point's pixel ray.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Sight {
+    /// Something nearer hides the point (occlusion by another object): filtered out.
+    Hidden,
+    /// The camera saw farther than the point: the model claims a surface where there is none.
+    SeenThrough,
+    /// The observed surface is at the point.
+    Consistent,
+    /// No return at that pixel, or an unorganised cloud.
+    Unknown,
 }
 
 /// Scoring settings.
@@ -123,11 +146,13 @@ pub fn score(
             }
         }
         let p = pose * q;
-        if scene.occluded_by_scene(&p, prm.occlusion_tolerance_m) {
-            continue;
+        match scene.sight(&p, prm.occlusion_tolerance_m) {
+            Sight::Hidden => continue,
+            // Free space where the model says surface: the worst a point can score, whatever
+            // surface happens to lie near it.
+            Sight::SeenThrough => sum += prm.cutoff_m,
+            Sight::Consistent | Sight::Unknown => sum += scene.nearest(&p).0.min(prm.cutoff_m),
         }
-        let (d, _) = scene.nearest(&p);
-        sum += d.min(prm.cutoff_m);
         visible += 1;
     }
     let filtered = 1.0 - visible as f64 / subset.len().max(1) as f64;

@@ -83,7 +83,7 @@ impl Default for FeatureParams {
             knn: 12,
             adjacency_m: 0.012,
             radius_m: 0.004,
-            min_segment_width_m: 0.003,
+            min_segment_width_m: 0.0015,
         }
     }
 }
