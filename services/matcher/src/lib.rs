@@ -21,7 +21,7 @@ use features::{CloudView, FeatureParams};
 use kiddo::ImmutableKdTree;
 use model::Model;
 use nalgebra::{Isometry3, Point3, SymmetricEigen, UnitQuaternion, Vector3};
-use shared_types::{Intrinsics, reason};
+use shared_types::{Intrinsics, PointXyz, reason};
 use std::time::Instant;
 
 /// Matcher settings.
@@ -33,6 +33,8 @@ pub struct MatcherParams {
     pub model_spacing_m: f64,
     /// Model points used in the coarse line search.
     pub coarse_points: usize,
+    /// Model points (at most about) used in the final ICP pass and the reported ρ.
+    pub fine_points: usize,
     /// Line-search step along an edge, metres.
     pub step_m: f64,
     /// Tolerance on the angle between face normals when pairing edges, radians.
@@ -56,6 +58,8 @@ pub struct MatcherParams {
     /// parts lie inside the bin, so a posture reaching outside it (say, docked on a wall's top
     /// edge) is not a part.
     pub bin_half_extent_m: Option<[f64; 2]>,
+    /// Features are extracted on an image subsampled to about this pixel size, metres.
+    pub feature_spacing_m: f64,
     /// Scene points are subsampled for the KD-tree to about this spacing, metres.
     pub tree_spacing_m: f64,
     /// Scoring settings.
@@ -73,6 +77,7 @@ impl Default for MatcherParams {
             features: FeatureParams::default(),
             model_spacing_m: 0.002,
             coarse_points: 160,
+            fine_points: 1200,
             step_m: 0.003,
             edge_angle_tolerance_rad: 10f64.to_radians(),
             refine_candidates: 12,
@@ -82,6 +87,7 @@ impl Default for MatcherParams {
             nms_distance_m: 0.02,
             max_instances: shared_types::MAX_DETECTIONS,
             tree_spacing_m: 0.0012,
+            feature_spacing_m: 0.0006,
             floor_z_m: Some(0.0),
             bin_half_extent_m: Some([0.25, 0.2]),
             score: ScoreParams {
@@ -170,8 +176,9 @@ impl Matcher {
         let n = model.points.len();
         let stride = (n / params.coarse_points.max(1)).max(1);
         let coarse = (0..n).step_by(stride).collect();
+        let fine_stride = (n / params.fine_points.max(1)).max(1);
         Ok(Matcher {
-            all: (0..n).collect(),
+            all: (0..n).step_by(fine_stride).collect(),
             coarse,
             model,
             params,
@@ -239,14 +246,41 @@ impl Matcher {
             );
         }
         let prm = &self.params;
+        // Features (normals, segments, edges) need no more than ~1.2 mm pixels: a finer image is
+        // subsampled for them, while scoring and ICP keep every point.
+        let fs = if view.organised() {
+            view.px(prm.feature_spacing_m).max(1)
+        } else {
+            1
+        };
+        let (ws, hs) = (view.width.div_ceil(fs), view.height.div_ceil(fs));
+        let sub: Vec<PointXyz> = if fs > 1 {
+            (0..hs)
+                .flat_map(|v| (0..ws).map(move |u| (u, v)))
+                .map(|(u, v)| view.points[v * fs * view.width + u * fs])
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let fview = if fs > 1 {
+            CloudView {
+                points: &sub,
+                width: ws,
+                height: hs,
+                camera: view.camera,
+                pixel_m: view.pixel_m * fs as f64,
+            }
+        } else {
+            view
+        };
         let t = Instant::now();
-        let normals = features::normals(&view, &prm.features);
+        let normals = features::normals(&fview, &prm.features);
         tm.normals_s = t.elapsed().as_secs_f64();
         let t = Instant::now();
-        let (segs, label) = features::segments(&view, &normals, &prm.features);
+        let (segs, label) = features::segments(&fview, &normals, &prm.features);
         tm.segments_s = t.elapsed().as_secs_f64();
         let t = Instant::now();
-        let edges = features::edges(&view, &segs, &label, &prm.features);
+        let edges = features::edges(&fview, &segs, &label, &prm.features);
         tm.edges_s = t.elapsed().as_secs_f64();
         if edges.is_empty() {
             tm.total_s = t0.elapsed().as_secs_f64();
@@ -276,7 +310,12 @@ impl Matcher {
                     && (i / view.width).is_multiple_of(stride));
             if keep && p.is_valid() {
                 tree_points.push([p.x, p.y, p.z]);
-                tree_normals.push(normals[i].unwrap_or_else(Vector3::zeros));
+                let fi = if fs > 1 {
+                    ((i / view.width) / fs).min(hs - 1) * ws + ((i % view.width) / fs).min(ws - 1)
+                } else {
+                    i
+                };
+                tree_normals.push(normals[fi].unwrap_or_else(Vector3::zeros));
             }
         }
         let Ok(tree) = ImmutableKdTree::<f32, 3>::new_from_slice(&tree_points) else {

@@ -258,3 +258,91 @@ fn recorded_clouds_replay_through_the_cell_and_bad_files_are_reported() {
     );
     assert!(!se.contains("panicked"), "{se}");
 }
+
+#[test]
+fn match_on_a_scene_export_prints_detections_with_their_error_as_json() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = small_config(d.path(), &[]);
+    // 640 × 512 so the matcher has enough pixels; two separated blocks (seed 3 is known to work).
+    let mut t = std::fs::read_to_string(&cfg).unwrap();
+    t = t
+        .replace("width = 160", "width = 640")
+        .replace("height = 128", "height = 512")
+        .replace("focal-length-px = 175", "focal-length-px = 700");
+    std::fs::write(&cfg, t).unwrap();
+    let scene = d.path().join("scene");
+    let o = pickcell(&[
+        "scene",
+        "export",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--seed",
+        "3",
+        "--out",
+        scene.to_str().unwrap(),
+        "--parts",
+        "calibration-block",
+        "--count",
+        "2",
+        "--layout",
+        "separated",
+    ]);
+    assert!(o.status.success());
+    let o = pickcell(&[
+        "match",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--scene",
+        scene.to_str().unwrap(),
+        "--part",
+        "calibration-block",
+        "--json",
+    ]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let arr = v.as_array().unwrap();
+    assert!(!arr.is_empty(), "{out}");
+    for key in [
+        "part",
+        "base-from-part",
+        "rho-m",
+        "filtered-fraction",
+        "sigma-position-m",
+        "sigma-rotation-rad",
+        "time-s",
+        "error-position-m",
+    ] {
+        assert!(arr[0].get(key).is_some(), "missing {key}: {out}");
+    }
+    assert_eq!(arr[0]["base-from-part"].as_array().unwrap().len(), 16);
+    assert!(
+        arr[0]["error-position-m"].as_f64().unwrap() < 0.002,
+        "{out}"
+    );
+    // --cloud/--camera gives the same detections (the camera table of truth.toml is a camera file).
+    let o = pickcell(&[
+        "match",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--cloud",
+        scene.join("cloud.ply").to_str().unwrap(),
+        "--camera",
+        scene.join("truth.toml").to_str().unwrap(),
+        "--part",
+        "calibration-block",
+    ]);
+    let (out, _) = text(&o);
+    assert!(o.status.success() && out.contains("detection(s)"), "{out}");
+    // A part that is not defined is a clear error.
+    let (_, err) = text(&pickcell(&[
+        "match",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--scene",
+        scene.to_str().unwrap(),
+        "--part",
+        "sprocket",
+    ]));
+    assert!(err.contains("unknown part 'sprocket'"), "{err}");
+}
