@@ -14,28 +14,16 @@ pub fn repo() -> PathBuf {
         .unwrap()
 }
 
-/// The `pickcell` binary of the same build profile as the running test, built first if this
-/// test binary has not done so yet (`cargo test -p tests` alone does not build other packages'
-/// binaries).
+/// The `pickcell` binary of the same build profile as the running test. `cargo test --workspace`
+/// builds it (the pickcell package has integration tests); building it from here instead would
+/// wait on the build-directory lock that the running `cargo test` holds.
 pub fn pickcell_bin() -> PathBuf {
-    static BUILD: std::sync::Once = std::sync::Once::new();
     let exe = std::env::current_exe().unwrap();
     let dir = exe.parent().unwrap().parent().unwrap();
     let bin = dir.join("pickcell");
-    BUILD.call_once(|| {
-        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-        let mut cmd = Command::new(cargo);
-        cmd.args(["build", "--quiet", "-p", "pickcell"])
-            .current_dir(repo());
-        if dir.file_name().is_some_and(|n| n == "release") {
-            cmd.arg("--release");
-        }
-        let st = cmd.status().unwrap();
-        assert!(st.success(), "building pickcell failed");
-    });
     assert!(
         bin.exists(),
-        "{} not built: run `cargo test --workspace` (it builds the pickcell binary)",
+        "{} is not built: run `cargo test --workspace` (or `cargo build -p pickcell` first)",
         bin.display()
     );
     bin

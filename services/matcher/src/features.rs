@@ -269,6 +269,9 @@ pub fn segments(
     normals: &[Option<Vector3<f64>>],
     prm: &FeatureParams,
 ) -> (Vec<Segment>, Vec<usize>) {
+    if c.organised() && c.height >= 16 {
+        return segments_organised(c, normals, prm);
+    }
     let n = c.points.len();
     let mut label = vec![usize::MAX; n];
     let mut segs = Vec::new();
@@ -367,6 +370,195 @@ pub fn segments(
         if *l == usize::MAX - 1 {
             *l = usize::MAX;
         }
+    }
+    (segs, label)
+}
+
+/// Region growing over the rows [r0, r1) of an organised cloud (4-neighbours inside the band);
+/// returns every region, whatever its size, as global pixel indices.
+fn grow_band(
+    c: &CloudView,
+    normals: &[Option<Vector3<f64>>],
+    prm: &FeatureParams,
+    r0: usize,
+    r1: usize,
+) -> Vec<Vec<usize>> {
+    let w = c.width;
+    let base = r0 * w;
+    let mut seen = vec![false; (r1 - r0) * w];
+    let cos_grow = prm.grow_angle_rad.cos();
+    let cos_seg = prm.segment_angle_rad.cos();
+    let mut regions = Vec::new();
+    let mut stack = Vec::new();
+    for seed in base..r1 * w {
+        if seen[seed - base] || normals[seed].is_none() {
+            continue;
+        }
+        let mut members = Vec::new();
+        stack.clear();
+        stack.push(seed);
+        seen[seed - base] = true;
+        let mut sum_n = Vector3::zeros();
+        let mut sum_p = Vector3::zeros();
+        while let Some(i) = stack.pop() {
+            members.push(i);
+            let (Some(ni), Some(pi)) = (normals[i], c.p(i)) else {
+                continue;
+            };
+            sum_n += ni;
+            sum_p += pi;
+            let mean_n = sum_n.normalize();
+            let mean_p = sum_p / members.len() as f64;
+            let slack = if members.len() < 20 { 0.01 } else { 0.0 };
+            let (u, v) = (i % w, i / w);
+            let mut try_push = |j: usize| {
+                if seen[j - base] {
+                    return;
+                }
+                let (Some(nj), Some(pj)) = (normals[j], c.p(j)) else {
+                    return;
+                };
+                if nj.dot(&ni) >= cos_grow
+                    && nj.dot(&mean_n) >= cos_seg
+                    && ((pj - mean_p).dot(&mean_n)).abs() <= prm.plane_tolerance_m + slack
+                    && (pj - pi).norm() < 0.01
+                {
+                    seen[j - base] = true;
+                    stack.push(j);
+                }
+            };
+            if u > 0 {
+                try_push(i - 1);
+            }
+            if u + 1 < w {
+                try_push(i + 1);
+            }
+            if v > r0 {
+                try_push(i - w);
+            }
+            if v + 1 < r1 {
+                try_push(i + w);
+            }
+        }
+        regions.push(members);
+    }
+    regions
+}
+
+/// Organised clouds: the image is grown in two bands on two threads, then regions that meet
+/// across the seam with the same plane are merged; small or strip-like segments are dropped.
+fn segments_organised(
+    c: &CloudView,
+    normals: &[Option<Vector3<f64>>],
+    prm: &FeatureParams,
+) -> (Vec<Segment>, Vec<usize>) {
+    let (w, h) = (c.width, c.height);
+    let mid = h / 2;
+    let mut regions = Vec::new();
+    let _ = crossbeam::scope(|s| {
+        let top = s.spawn(|_| grow_band(c, normals, prm, 0, mid));
+        let bottom = grow_band(c, normals, prm, mid, h);
+        if let Ok(t) = top.join() {
+            regions = t;
+        }
+        regions.extend(bottom);
+    });
+    let mut raw = vec![u32::MAX; w * h];
+    for (r, m) in regions.iter().enumerate() {
+        for &i in m {
+            raw[i] = r as u32;
+        }
+    }
+    // Mean normal and centroid of each region, for the seam test.
+    let stats: Vec<(Vector3<f64>, Vector3<f64>)> = regions
+        .iter()
+        .map(|m| {
+            let (mut sn, mut sp, mut k) = (Vector3::zeros(), Vector3::zeros(), 0.0f64);
+            for &i in m {
+                if let (Some(n), Some(p)) = (normals[i], c.p(i)) {
+                    sn += n;
+                    sp += p;
+                    k += 1.0;
+                }
+            }
+            (
+                sn.try_normalize(1e-12).unwrap_or_else(Vector3::z),
+                sp / k.max(1.0),
+            )
+        })
+        .collect();
+    let mut parent: Vec<usize> = (0..regions.len()).collect();
+    fn root(parent: &mut [usize], mut x: usize) -> usize {
+        while parent[x] != x {
+            parent[x] = parent[parent[x]];
+            x = parent[x];
+        }
+        x
+    }
+    let cos_seg = prm.segment_angle_rad.cos();
+    let cos_grow = prm.grow_angle_rad.cos();
+    if mid > 0 {
+        for u in 0..w {
+            let (i, j) = ((mid - 1) * w + u, mid * w + u);
+            let (a, b) = (raw[i], raw[j]);
+            if a == u32::MAX || b == u32::MAX {
+                continue;
+            }
+            let (ra, rb) = (root(&mut parent, a as usize), root(&mut parent, b as usize));
+            if ra == rb {
+                continue;
+            }
+            let (Some(ni), Some(nj), Some(pi), Some(pj)) = (normals[i], normals[j], c.p(i), c.p(j))
+            else {
+                continue;
+            };
+            let (na, ca) = stats[a as usize];
+            let (nb, cb) = stats[b as usize];
+            if ni.dot(&nj) >= cos_grow
+                && na.dot(&nb) >= cos_seg
+                && ((cb - ca).dot(&na)).abs() <= 2.0 * prm.plane_tolerance_m + 0.005
+                && (pj - pi).norm() < 0.01
+            {
+                parent[ra] = rb;
+            }
+        }
+    }
+    let mut groups: std::collections::HashMap<usize, Vec<usize>> = std::collections::HashMap::new();
+    for r in 0..regions.len() {
+        let g = root(&mut parent, r);
+        groups.entry(g).or_default().push(r);
+    }
+    let mut keys: Vec<usize> = groups.keys().copied().collect();
+    keys.sort_unstable();
+    let mut label = vec![usize::MAX; w * h];
+    let mut segs = Vec::new();
+    for g in keys {
+        let members: Vec<usize> = groups[&g]
+            .iter()
+            .flat_map(|&r| regions[r].iter().copied())
+            .collect();
+        if members.len() < prm.min_segment_points {
+            continue;
+        }
+        let Some((mut normal, centroid, var)) = pca(members.iter().filter_map(|&i| c.p(i))) else {
+            continue;
+        };
+        // A strip (one pixel wide along a ridge) is not a plane: its normal is undefined.
+        if var[1].sqrt() < prm.min_segment_width_m {
+            continue;
+        }
+        if normal.dot(&(c.camera.coords - centroid)) < 0.0 {
+            normal = -normal;
+        }
+        let id = segs.len();
+        for &i in &members {
+            label[i] = id;
+        }
+        segs.push(Segment {
+            indices: members,
+            normal,
+            centroid: Point3::from(centroid),
+        });
     }
     (segs, label)
 }
