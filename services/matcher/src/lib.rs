@@ -276,60 +276,12 @@ impl Matcher {
         let t = Instant::now();
         let normals = features::normals(&fview, &prm.features);
         tm.normals_s = t.elapsed().as_secs_f64();
-        // The KD-tree does not depend on the segments: build it alongside them.
-        let stride = if view.organised() {
-            view.px(prm.tree_spacing_m).max(1)
-        } else {
-            1
-        };
-        let build_tree = || {
-            let t = Instant::now();
-            let mut tree_points = Vec::new();
-            let mut tree_normals = Vec::new();
-            for (i, p) in view.points.iter().enumerate() {
-                let keep = !view.organised()
-                    || ((i % view.width).is_multiple_of(stride)
-                        && (i / view.width).is_multiple_of(stride));
-                if keep && p.is_valid() {
-                    tree_points.push([p.x, p.y, p.z]);
-                    let fi = if fs > 1 {
-                        ((i / view.width) / fs).min(hs - 1) * ws
-                            + ((i % view.width) / fs).min(ws - 1)
-                    } else {
-                        i
-                    };
-                    tree_normals.push(normals[fi].unwrap_or_else(Vector3::zeros));
-                }
-            }
-            let tree = ImmutableKdTree::<f32, 3>::new_from_slice(&tree_points).ok();
-            (tree, tree_points, tree_normals, t.elapsed().as_secs_f64())
-        };
-        let mut built = None;
-        let mut feats = None;
-        let _ = crossbeam::scope(|s| {
-            let h = s.spawn(|_| build_tree());
-            let t = Instant::now();
-            let (segs, label) = features::segments(&fview, &normals, &prm.features);
-            let seg_s = t.elapsed().as_secs_f64();
-            let t = Instant::now();
-            let edges = features::edges(&fview, &segs, &label, &prm.features);
-            feats = Some((segs, edges, seg_s, t.elapsed().as_secs_f64()));
-            built = h.join().ok();
-        });
-        let (Some((segs, edges, seg_s, edge_s)), Some((tree, tree_points, tree_normals, tree_s))) =
-            (feats, built)
-        else {
-            return none(
-                reason::NO_FEATURES,
-                "feature extraction failed".into(),
-                tm,
-                0,
-                0,
-            );
-        };
-        tm.segments_s = seg_s;
-        tm.edges_s = edge_s;
-        tm.tree_s = tree_s;
+        let t = Instant::now();
+        let (segs, label) = features::segments(&fview, &normals, &prm.features);
+        tm.segments_s = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let edges = features::edges(&fview, &segs, &label, &prm.features);
+        tm.edges_s = t.elapsed().as_secs_f64();
         if edges.is_empty() {
             tm.total_s = t0.elapsed().as_secs_f64();
             return none(
@@ -343,7 +295,30 @@ impl Matcher {
                 0,
             );
         }
-        let Some(tree) = tree else {
+        let t = Instant::now();
+        // Keep the scene's point spacing near `tree_spacing_m` whatever the resolution.
+        let stride = if view.organised() {
+            view.px(prm.tree_spacing_m).max(1)
+        } else {
+            1
+        };
+        let mut tree_points = Vec::new();
+        let mut tree_normals = Vec::new();
+        for (i, p) in view.points.iter().enumerate() {
+            let keep = !view.organised()
+                || ((i % view.width).is_multiple_of(stride)
+                    && (i / view.width).is_multiple_of(stride));
+            if keep && p.is_valid() {
+                tree_points.push([p.x, p.y, p.z]);
+                let fi = if fs > 1 {
+                    ((i / view.width) / fs).min(hs - 1) * ws + ((i % view.width) / fs).min(ws - 1)
+                } else {
+                    i
+                };
+                tree_normals.push(normals[fi].unwrap_or_else(Vector3::zeros));
+            }
+        }
+        let Ok(tree) = ImmutableKdTree::<f32, 3>::new_from_slice(&tree_points) else {
             return none(
                 reason::EMPTY_CLOUD,
                 "cannot index the cloud".into(),
@@ -360,6 +335,7 @@ impl Matcher {
             camera_from_base: base_from_camera.inverse(),
             intrinsics: (intrinsics.fx > 0.0).then_some(intrinsics),
         };
+        tm.tree_s = t.elapsed().as_secs_f64();
 
         // Coarse search over every docking, split across threads.
         let t = Instant::now();
