@@ -7,7 +7,7 @@
 //! at the current pose), so a bad plan is refused instead of jerking the arm.
 
 use crate::scene::SimScene;
-use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
 
 /// A timed tool pose.
@@ -402,9 +402,4 @@ impl Arm for SimArm {
         self.state.moving = false;
         self.state.halted = true;
     }
-}
-
-/// The tool position as a point.
-pub fn tool_position(s: &ArmState) -> Point3<f64> {
-    Point3::from(s.base_from_tool.translation.vector)
 }
