@@ -31,19 +31,26 @@ pub fn params_for(cfg: &CellConfig) -> MatcherParams {
     }
 }
 
-/// Builds the `DetectionSet` message for one cycle.
-pub fn detection_set(h: &CloudHeader, start_ns: u64, out: &MatchOutput) -> DetectionSet {
-    let mut set = DetectionSet {
+/// An empty `DetectionSet` for the cycle of `h`, explained by `reason`.
+pub fn no_detection(h: &CloudHeader, start_ns: u64, end_ns: u64, reason: u32) -> DetectionSet {
+    DetectionSet {
         stamp: StageStamp {
             cycle_id: h.cycle_id,
             capture_ns: h.capture_ns,
             start_ns,
-            end_ns: monotonic_ns(),
+            end_ns,
         },
         part: h.part,
-        count: out.found.len().min(MAX_DETECTIONS) as u32,
-        reason: out.reason,
+        reason,
         ..Default::default()
+    }
+}
+
+/// Builds the `DetectionSet` message for one cycle.
+pub fn detection_set(h: &CloudHeader, start_ns: u64, out: &MatchOutput) -> DetectionSet {
+    let mut set = DetectionSet {
+        count: out.found.len().min(MAX_DETECTIONS) as u32,
+        ..no_detection(h, start_ns, monotonic_ns(), out.reason)
     };
     for (d, f) in set.detections.iter_mut().zip(&out.found) {
         *d = detection(f, out.candidates);
@@ -152,17 +159,7 @@ pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, MatcherStartError> {
                 age_ms = (start_ns - h.capture_ns) / 1_000_000,
                 "frame older than the matcher budget; shed"
             );
-            DetectionSet {
-                stamp: StageStamp {
-                    cycle_id: h.cycle_id,
-                    capture_ns: h.capture_ns,
-                    start_ns,
-                    end_ns: start_ns,
-                },
-                part: h.part,
-                reason: reason::SHED_STALE,
-                ..Default::default()
-            }
+            no_detection(&h, start_ns, start_ns, reason::SHED_STALE)
         } else {
             let m = matchers.entry(part.clone()).or_insert_with(|| {
                 PartModel::load(&cfg.parts_dir(), &part)
@@ -189,17 +186,7 @@ pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, MatcherStartError> {
                 }
                 Err(e) => {
                     tracing::error!(part = %part, error = %e, "cannot match this part");
-                    DetectionSet {
-                        stamp: StageStamp {
-                            cycle_id: h.cycle_id,
-                            capture_ns: h.capture_ns,
-                            start_ns,
-                            end_ns: monotonic_ns(),
-                        },
-                        part: h.part,
-                        reason: reason::UNKNOWN_PART,
-                        ..Default::default()
-                    }
+                    no_detection(&h, start_ns, monotonic_ns(), reason::UNKNOWN_PART)
                 }
             }
         };
