@@ -291,6 +291,7 @@ pub fn segments(
         label[seed] = id;
         let mut sum_n = Vector3::zeros();
         let mut sum_p = Vector3::zeros();
+        let (mut mean_n, mut mean_p) = (Vector3::zeros(), Vector3::zeros());
         while let Some(i) = stack.pop() {
             members.push(i);
             let (Some(ni), Some(pi)) = (normals[i], c.p(i)) else {
@@ -298,8 +299,12 @@ pub fn segments(
             };
             sum_n += ni;
             sum_p += pi;
-            let mean_n = sum_n.normalize();
-            let mean_p = sum_p / members.len() as f64;
+            // The segment's plane moves little once it has a few dozen points: refresh it at
+            // every point while small, then every 16th.
+            if members.len() < 64 || members.len() % 16 == 0 {
+                mean_n = sum_n.normalize();
+                mean_p = sum_p / members.len() as f64;
+            }
             let mut try_push = |j: usize, stack: &mut Vec<usize>| {
                 if label[j] != usize::MAX {
                     return;
@@ -312,7 +317,7 @@ pub fn segments(
                     && ((pj - mean_p).dot(&mean_n)).abs()
                         <= prm.plane_tolerance_m.max(0.0)
                             + if members.len() < 20 { 0.01 } else { 0.0 }
-                    && (pj - pi).norm() < 0.01
+                    && (pj - pi).norm_squared() < 1e-4
                 {
                     label[j] = id;
                     stack.push(j);
