@@ -5,8 +5,19 @@
 use std::time::Duration;
 use tests::*;
 
-fn fault_bin() -> String {
-    env!("CARGO_BIN_EXE_fault_stage").to_string()
+/// A small cell whose ingest stage is `fault_stage FAULT_ARGS…`.
+fn fault_config(
+    dir: &std::path::Path,
+    fault_args: &[&str],
+    replace: &[(&str, &str)],
+) -> std::path::PathBuf {
+    let args: Vec<String> = fault_args.iter().map(|a| format!("\"{a}\"")).collect();
+    let extra = format!(
+        "\n[stages]\ningest = {{ command = [\"{}\", {}] }}\n",
+        env!("CARGO_BIN_EXE_fault_stage"),
+        args.join(", ")
+    );
+    small_config(dir, replace, &extra)
 }
 
 fn sigterm(pid: u32) {
@@ -85,14 +96,10 @@ fn order_mode_runs_the_requested_frames_and_exits_clean() {
 #[test]
 fn a_crashing_stage_is_restarted_then_the_cell_gives_up() {
     let d = tempfile::tempdir().unwrap();
-    let extra = format!(
-        "\n[stages]\ningest = {{ command = [\"{}\", \"--crash-after-ms\", \"200\"] }}\n",
-        fault_bin()
-    );
-    let cfg = small_config(
+    let cfg = fault_config(
         d.path(),
+        &["--crash-after-ms", "200"],
         &[("max-restarts = 3", "max-restarts = 2")],
-        &extra,
     );
     let cell = unique_cell("crash");
     let child = spawn_pickcell(&["run", "--config", cfg.to_str().unwrap(), "--cell", &cell]);
@@ -113,17 +120,13 @@ fn a_crashing_stage_is_restarted_then_the_cell_gives_up() {
 #[test]
 fn a_hung_stage_is_killed_and_restarted() {
     let d = tempfile::tempdir().unwrap();
-    let extra = format!(
-        "\n[stages]\ningest = {{ command = [\"{}\", \"--hang-after-ms\", \"150\"] }}\n",
-        fault_bin()
-    );
-    let cfg = small_config(
+    let cfg = fault_config(
         d.path(),
+        &["--hang-after-ms", "150"],
         &[
             ("max-restarts = 3", "max-restarts = 1"),
             ("heartbeat-timeout-ms = 3000", "heartbeat-timeout-ms = 400"),
         ],
-        &extra,
     );
     let cell = unique_cell("hang");
     let child = spawn_pickcell(&["run", "--config", cfg.to_str().unwrap(), "--cell", &cell]);
@@ -141,14 +144,10 @@ fn a_hung_stage_is_killed_and_restarted() {
 #[test]
 fn a_stage_ignoring_sigterm_is_killed_after_the_grace_period() {
     let d = tempfile::tempdir().unwrap();
-    let extra = format!(
-        "\n[stages]\ningest = {{ command = [\"{}\", \"--ignore-sigterm\"] }}\n",
-        fault_bin()
-    );
-    let cfg = small_config(
+    let cfg = fault_config(
         d.path(),
+        &["--ignore-sigterm"],
         &[("shutdown-grace-ms = 3000", "shutdown-grace-ms = 300")],
-        &extra,
     );
     let cell = unique_cell("ignore");
     let child = start_cell(&cell, &["--config", cfg.to_str().unwrap()], 1);

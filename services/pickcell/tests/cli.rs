@@ -12,6 +12,22 @@ fn pickcell(args: &[&str]) -> Output {
         .unwrap()
 }
 
+/// `pickcell scene export --config CFG --seed SEED --out OUT EXTRA…`.
+fn export(cfg: &Path, seed: &str, out: &Path, extra: &[&str]) -> Output {
+    let mut args = vec![
+        "scene",
+        "export",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--seed",
+        seed,
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    pickcell(&args)
+}
+
 fn text(o: &Output) -> (String, String) {
     (
         String::from_utf8_lossy(&o.stdout).into_owned(),
@@ -120,20 +136,7 @@ fn scene_export_writes_cloud_truth_and_meshes() {
     let d = tempfile::tempdir().unwrap();
     let cfg = small_config(d.path(), &[]);
     let out = d.path().join("scene");
-    let o = pickcell(&[
-        "scene",
-        "export",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--seed",
-        "5",
-        "--out",
-        out.to_str().unwrap(),
-        "--parts",
-        "shaft,wedge",
-        "--count",
-        "3",
-    ]);
+    let o = export(&cfg, "5", &out, &["--parts", "shaft,wedge", "--count", "3"]);
     let (so, se) = text(&o);
     assert!(o.status.success(), "{se}");
     assert!(so.contains("exported 6 parts"), "{so}");
@@ -162,37 +165,18 @@ fn scene_export_writes_cloud_truth_and_meshes() {
     );
     // The same seed gives the same scene.
     let out2 = d.path().join("scene2");
-    pickcell(&[
-        "scene",
-        "export",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--seed",
+    export(
+        &cfg,
         "5",
-        "--out",
-        out2.to_str().unwrap(),
-        "--parts",
-        "shaft,wedge",
-        "--count",
-        "3",
-    ]);
+        &out2,
+        &["--parts", "shaft,wedge", "--count", "3"],
+    );
     assert_eq!(
         std::fs::read(out.join("truth.toml")).unwrap(),
         std::fs::read(out2.join("truth.toml")).unwrap()
     );
 
-    let o = pickcell(&[
-        "scene",
-        "export",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--seed",
-        "1",
-        "--out",
-        out.to_str().unwrap(),
-        "--parts",
-        "sprocket",
-    ]);
+    let o = export(&cfg, "1", &out, &["--parts", "sprocket"]);
     let (_, err) = text(&o);
     assert!(
         !o.status.success() && err.contains("unknown part 'sprocket'") && err.contains("l-bracket"),
@@ -205,20 +189,7 @@ fn recorded_clouds_replay_through_the_cell_and_bad_files_are_reported() {
     let d = tempfile::tempdir().unwrap();
     let cfg = small_config(d.path(), &[]);
     let scene = d.path().join("scene");
-    assert!(
-        pickcell(&[
-            "scene",
-            "export",
-            "--config",
-            cfg.to_str().unwrap(),
-            "--seed",
-            "2",
-            "--out",
-            scene.to_str().unwrap()
-        ])
-        .status
-        .success()
-    );
+    assert!(export(&cfg, "2", &scene, &[]).status.success());
     let rec = d.path().join("rec");
     std::fs::create_dir(&rec).unwrap();
     std::fs::copy(scene.join("cloud.ply"), rec.join("a.ply")).unwrap();
@@ -271,22 +242,19 @@ fn match_on_a_scene_export_prints_detections_with_their_error_as_json() {
         .replace("focal-length-px = 175", "focal-length-px = 700");
     std::fs::write(&cfg, t).unwrap();
     let scene = d.path().join("scene");
-    let o = pickcell(&[
-        "scene",
-        "export",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--seed",
+    let o = export(
+        &cfg,
         "3",
-        "--out",
-        scene.to_str().unwrap(),
-        "--parts",
-        "calibration-block",
-        "--count",
-        "2",
-        "--layout",
-        "separated",
-    ]);
+        &scene,
+        &[
+            "--parts",
+            "calibration-block",
+            "--count",
+            "2",
+            "--layout",
+            "separated",
+        ],
+    );
     assert!(o.status.success());
     let o = pickcell(&[
         "match",
