@@ -20,6 +20,15 @@ fn fault_config(
     small_config(dir, replace, &extra)
 }
 
+/// Starts `cell` in stream mode at 20 Hz and waits until its frames flow (its shared memory exists).
+fn streaming_cell(cell: &str, cfg: &std::path::Path) -> std::process::Child {
+    start_cell(
+        cell,
+        &["--config", cfg.to_str().unwrap(), "--stream", "20"],
+        4,
+    )
+}
+
 fn sigterm(pid: u32) {
     signal(pid, libc::SIGTERM);
 }
@@ -29,12 +38,7 @@ fn sigterm_stops_every_child_and_leaves_no_shared_memory() {
     let d = tempfile::tempdir().unwrap();
     let cfg = small_config(d.path(), &[], "");
     let cell = unique_cell("term");
-    // Wait until the ingest stage runs and frames flow (its shared memory exists).
-    let child = start_cell(
-        &cell,
-        &["--config", cfg.to_str().unwrap(), "--stream", "20"],
-        4,
-    );
+    let child = streaming_cell(&cell, &cfg);
     let pid = child.id();
     std::thread::sleep(Duration::from_millis(300));
     let kids = children_of(pid);
@@ -169,12 +173,7 @@ fn after_a_sigkilled_daemon_the_next_run_starts_and_cleans_up() {
     let d = tempfile::tempdir().unwrap();
     let cfg = small_config(d.path(), &[], "");
     let cell = unique_cell("kill");
-    // Wait until the ingest stage runs and frames flow (its shared memory exists).
-    let child = start_cell(
-        &cell,
-        &["--config", cfg.to_str().unwrap(), "--stream", "20"],
-        4,
-    );
+    let child = streaming_cell(&cell, &cfg);
     let pid = child.id();
     let kids = children_of(pid);
     signal(pid, libc::SIGKILL);

@@ -144,10 +144,7 @@ struct StageArgs {
 #[derive(Args)]
 struct IngestArgs {
     #[command(flatten)]
-    config: ConfigArgs,
-    /// Cell name (default: cell.name of the config).
-    #[arg(long, value_name = "NAME")]
-    cell: Option<String>,
+    stage: StageArgs,
     /// Free-run at HZ (0 = order mode, one frame per capture trigger).
     #[arg(long, value_name = "HZ")]
     stream: Option<f64>,
@@ -313,9 +310,17 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
     Ok(())
 }
 
+impl StageArgs {
+    /// The stage's config and cell.
+    fn open(&self) -> Result<(CellConfig, Cell)> {
+        let cfg = load_config(&self.config)?;
+        let cell = Cell::new(self.cell.as_deref().unwrap_or(&cfg.cell.name))?;
+        Ok((cfg, cell))
+    }
+}
+
 fn stage_ingest(a: IngestArgs) -> Result<()> {
-    let cfg = load_config(&a.config)?;
-    let cell = Cell::new(a.cell.as_deref().unwrap_or(&cfg.cell.name))?;
+    let (cfg, cell) = a.stage.open()?;
     let hz = check_hz(a.stream.unwrap_or(cfg.ingest.stream_hz))?;
     let opts = ingest::IngestOptions {
         mode: if hz > 0.0 {
@@ -332,8 +337,7 @@ fn stage_ingest(a: IngestArgs) -> Result<()> {
 }
 
 fn stage_matcher(a: StageArgs) -> Result<()> {
-    let cfg = load_config(&a.config)?;
-    let cell = Cell::new(a.cell.as_deref().unwrap_or(&cfg.cell.name))?;
+    let (cfg, cell) = a.open()?;
     matcher::stage::run(&cfg, &cell)?;
     Ok(())
 }
