@@ -43,6 +43,28 @@ pub struct Score {
     pub filtered: f64,
     /// Visible points used.
     pub visible: usize,
+    /// Where every model point of the subset went.
+    pub census: Census,
+}
+
+/// Where the model points of one scored posture went.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Census {
+    /// Facing away from the camera.
+    pub back_facing: usize,
+    /// Hidden by the model itself.
+    pub self_hidden: usize,
+    /// Hidden by something nearer in the scene.
+    pub hidden: usize,
+    /// Of those, hidden less than `ScoreParams::occluder_min_m` behind the observed surface: the
+    /// model would sit inside whatever the camera saw there.
+    pub hidden_shallow: usize,
+    /// The camera saw farther than the point (free space where the model claims surface).
+    pub seen_through: usize,
+    /// At the observed depth (or no return / unorganised), scored by distance.
+    pub consistent: usize,
+    /// Of those, within `ScoreParams::support_m` of the scene.
+    pub supported: usize,
 }
 
 impl ScoreScene<'_> {
@@ -59,32 +81,38 @@ impl ScoreScene<'_> {
 
     /// What the organised cloud saw along the pixel ray through `p`.
     fn sight(&self, p: &Point3<f64>, tol: f64) -> Sight {
+        self.sight_gap(p, tol).0
+    }
+
+    /// [`Self::sight`] and how far behind the observed surface the point lies, metres (0 unless
+    /// hidden).
+    fn sight_gap(&self, p: &Point3<f64>, tol: f64) -> (Sight, f64) {
         let Some(k) = self.intrinsics.filter(|k| k.fx > 0.0) else {
-            return Sight::Unknown;
+            return (Sight::Unknown, 0.0);
         };
         if !self.view.organised() {
-            return Sight::Unknown;
+            return (Sight::Unknown, 0.0);
         }
         let pc = self.camera_from_base * p;
         if pc.z <= 0.0 {
-            return Sight::Hidden;
+            return (Sight::Hidden, f64::INFINITY);
         }
         let u = (k.fx * pc.x / pc.z + k.cx).round();
         let v = (k.fy * pc.y / pc.z + k.cy).round();
         if u < 0.0 || v < 0.0 || u >= self.view.width as f64 || v >= self.view.height as f64 {
-            return Sight::Hidden; // outside the image: not seen
+            return (Sight::Hidden, f64::INFINITY); // outside the image: not seen
         }
         let q = self.view.points[v as usize * self.view.width + u as usize];
         if !q.is_valid() {
-            return Sight::Unknown;
+            return (Sight::Unknown, 0.0);
         }
         let qc = self.camera_from_base * Point3::new(q.x as f64, q.y as f64, q.z as f64);
         if qc.z < pc.z - tol {
-            Sight::Hidden
+            (Sight::Hidden, pc.z - qc.z)
         } else if qc.z > pc.z + tol {
-            Sight::SeenThrough
+            (Sight::SeenThrough, 0.0)
         } else {
-            Sight::Consistent
+            (Sight::Consistent, 0.0)
         }
     }
 
@@ -115,6 +143,11 @@ pub struct ScoreParams {
     pub occlusion_tolerance_m: f64,
     /// Test self-occlusion by ray casting (exact, slower).
     pub self_occlusion: bool,
+    /// Thinnest occluder expected (the thinnest wall of any part), metres: a model point hidden
+    /// by less than this would lie inside the occluding object.
+    pub occluder_min_m: f64,
+    /// A consistent point this close to the scene supports the posture, metres.
+    pub support_m: f64,
 }
 
 /// Scores `pose` with the model points `subset` (indices into `model.points`).
@@ -129,12 +162,14 @@ pub fn score(
     let cam_model = pose.inverse() * cam_base;
     let mut sum = 0.0;
     let mut visible = 0usize;
+    let mut c = Census::default();
     for &i in subset {
         let q = model.points[i];
         let n = model.normals[i];
         let to_cam = cam_model - q;
         if n.dot(&to_cam) <= 0.02 * to_cam.norm() {
-            continue; // back-facing (or grazing)
+            c.back_facing += 1; // or grazing
+            continue;
         }
         if prm.self_occlusion {
             let dist = to_cam.norm();
@@ -142,16 +177,33 @@ pub fn score(
             let origin = q + dir * 1e-4;
             let ray = Ray::new(origin.cast::<f32>(), dir.cast::<f32>());
             if model.mesh.cast_local_ray(&ray, dist as f32, true).is_some() {
+                c.self_hidden += 1;
                 continue;
             }
         }
         let p = pose * q;
-        match scene.sight(&p, prm.occlusion_tolerance_m) {
-            Sight::Hidden => continue,
+        match scene.sight_gap(&p, prm.occlusion_tolerance_m) {
+            (Sight::Hidden, gap) => {
+                c.hidden += 1;
+                if gap < prm.occluder_min_m {
+                    c.hidden_shallow += 1;
+                }
+                continue;
+            }
             // Free space where the model says surface: the worst a point can score, whatever
             // surface happens to lie near it.
-            Sight::SeenThrough => sum += prm.cutoff_m,
-            Sight::Consistent | Sight::Unknown => sum += scene.nearest(&p).0.min(prm.cutoff_m),
+            (Sight::SeenThrough, _) => {
+                c.seen_through += 1;
+                sum += prm.cutoff_m
+            }
+            (Sight::Consistent | Sight::Unknown, _) => {
+                let d = scene.nearest(&p).0;
+                c.consistent += 1;
+                if d <= prm.support_m {
+                    c.supported += 1;
+                }
+                sum += d.min(prm.cutoff_m)
+            }
         }
         visible += 1;
     }
@@ -165,6 +217,7 @@ pub fn score(
         rho,
         filtered,
         visible,
+        census: c,
     }
 }
 

@@ -44,6 +44,10 @@ impl CloudView<'_> {
         q.is_valid()
             .then(|| Vector3::new(q.x as f64, q.y as f64, q.z as f64))
     }
+    fn pf(&self, i: usize) -> Option<Vector3<f32>> {
+        let q = self.points[i];
+        q.is_valid().then(|| Vector3::new(q.x, q.y, q.z))
+    }
 }
 
 /// Feature extraction settings.
@@ -139,8 +143,13 @@ fn far_for_invalid(points: &[PointXyz]) -> Vec<[f32; 3]> {
         .collect()
 }
 
-/// Per-point normals (None where undefined).
-pub fn normals(cloud: &CloudView, p: &FeatureParams) -> Vec<Option<Vector3<f64>>> {
+/// A unit normal towards the camera; `None` where undefined. Single precision: it halves the
+/// memory the region growing streams through, and f32 resolves a 4 mm baseline far below the
+/// sensor noise.
+pub type Normal = Option<Vector3<f32>>;
+
+/// Per-point normals.
+pub fn normals(cloud: &CloudView, p: &FeatureParams) -> Vec<Normal> {
     if cloud.organised() {
         organised_normals(cloud, p)
     } else {
@@ -148,35 +157,37 @@ pub fn normals(cloud: &CloudView, p: &FeatureParams) -> Vec<Option<Vector3<f64>>
     }
 }
 
-fn organised_normals(c: &CloudView, prm: &FeatureParams) -> Vec<Option<Vector3<f64>>> {
+fn organised_normals(c: &CloudView, prm: &FeatureParams) -> Vec<Normal> {
     let (w, h) = (c.width, c.height);
     let k = c.px(prm.normal_baseline_m);
     let mut out = vec![None; w * h];
-    let normal_at = |i: usize| -> Option<Vector3<f64>> {
-        let p0 = c.p(i)?;
-        let (l, r, d, uu) = (c.p(i - k)?, c.p(i + k)?, c.p(i - k * w)?, c.p(i + k * w)?);
+    let camera: Vector3<f32> = c.camera.coords.cast();
+    let j2 = (prm.normal_max_jump_m * prm.normal_max_jump_m) as f32;
+    let normal_at = |i: usize| -> Normal {
+        let p0 = c.pf(i)?;
+        let (l, r, d, uu) = (
+            c.pf(i - k)?,
+            c.pf(i + k)?,
+            c.pf(i - k * w)?,
+            c.pf(i + k * w)?,
+        );
         // On a surface the second difference is ~0; across a depth discontinuity it is the
         // size of the jump.
-        let j = prm.normal_max_jump_m;
-        if (r - p0 - (p0 - l)).norm() > j || (uu - p0 - (p0 - d)).norm() > j {
+        if (r - p0 - (p0 - l)).norm_squared() > j2 || (uu - p0 - (p0 - d)).norm_squared() > j2 {
             return None;
         }
-        let n = (r - l).cross(&(uu - d)).try_normalize(1e-12)?;
-        Some(if n.dot(&(c.camera.coords - p0)) < 0.0 {
-            -n
-        } else {
-            n
-        })
+        let n = (r - l).cross(&(uu - d)).try_normalize(1e-20)?;
+        Some(if n.dot(&(camera - p0)) < 0.0 { -n } else { n })
     };
     if h <= 2 * k || w <= 2 * k {
         return out;
     }
     // Rows are independent: split them over two threads.
-    let rows: Vec<(usize, &mut [Option<Vector3<f64>>])> = out.chunks_mut(w).enumerate().collect();
+    let rows: Vec<(usize, &mut [Normal])> = out.chunks_mut(w).enumerate().collect();
     let half = rows.len() / 2;
     let mut rows = rows;
     let second = rows.split_off(half);
-    let work = |chunk: Vec<(usize, &mut [Option<Vector3<f64>>])>| {
+    let work = |chunk: Vec<(usize, &mut [Normal])>| {
         for (v, row) in chunk {
             if v < k || v + k >= h {
                 continue;
@@ -220,7 +231,7 @@ pub fn pca(
     Some((e.eigenvectors.column(idx[0]).into_owned(), c, var))
 }
 
-fn knn_normals(c: &CloudView, prm: &FeatureParams) -> Vec<Option<Vector3<f64>>> {
+fn knn_normals(c: &CloudView, prm: &FeatureParams) -> Vec<Normal> {
     let valid: Vec<usize> = (0..c.points.len())
         .filter(|&i| c.points[i].is_valid())
         .collect();
@@ -254,9 +265,9 @@ fn knn_normals(c: &CloudView, prm: &FeatureParams) -> Vec<Option<Vector3<f64>>> 
         }
         let p0 = Vector3::new(pts[vi][0] as f64, pts[vi][1] as f64, pts[vi][2] as f64);
         out[i] = Some(if n.dot(&(c.camera.coords - p0)) < 0.0 {
-            -n
+            -n.cast()
         } else {
-            n
+            n.cast()
         });
     }
     out
@@ -266,7 +277,7 @@ fn knn_normals(c: &CloudView, prm: &FeatureParams) -> Vec<Option<Vector3<f64>>> 
 /// (`usize::MAX` = none).
 pub fn segments(
     c: &CloudView,
-    normals: &[Option<Vector3<f64>>],
+    normals: &[Normal],
     prm: &FeatureParams,
 ) -> (Vec<Segment>, Vec<usize>) {
     let n = c.points.len();
@@ -276,8 +287,8 @@ pub fn segments(
         let pts = far_for_invalid(c.points);
         (ImmutableKdTree::<f32, 3>::new_from_slice(&pts).ok(), pts)
     });
-    let cos_grow = prm.grow_angle_rad.cos();
-    let cos_seg = prm.segment_angle_rad.cos();
+    let cos_grow = prm.grow_angle_rad.cos() as f32;
+    let cos_seg = prm.segment_angle_rad.cos() as f32;
     let mut stack = Vec::new();
     let mut members = Vec::new();
     for seed in 0..n {
@@ -289,34 +300,35 @@ pub fn segments(
         stack.clear();
         stack.push(seed);
         label[seed] = id;
-        let mut sum_n = Vector3::zeros();
-        let mut sum_p = Vector3::zeros();
-        let (mut mean_n, mut mean_p) = (Vector3::zeros(), Vector3::zeros());
+        // Sums in f64 (a segment can have 10⁵ points), tests in f32.
+        let mut sum_n = Vector3::<f64>::zeros();
+        let mut sum_p = Vector3::<f64>::zeros();
+        let (mut mean_n, mut mean_p) = (Vector3::<f32>::zeros(), Vector3::<f32>::zeros());
         while let Some(i) = stack.pop() {
             members.push(i);
-            let (Some(ni), Some(pi)) = (normals[i], c.p(i)) else {
+            let (Some(ni), Some(pi)) = (normals[i], c.pf(i)) else {
                 continue;
             };
-            sum_n += ni;
-            sum_p += pi;
+            sum_n += ni.cast::<f64>();
+            sum_p += pi.cast::<f64>();
             // The segment's plane moves little once it has a few dozen points: refresh it at
             // every point while small, then every 16th.
             if members.len() < 64 || members.len() % 16 == 0 {
-                mean_n = sum_n.normalize();
-                mean_p = sum_p / members.len() as f64;
+                mean_n = sum_n.normalize().cast();
+                mean_p = (sum_p / members.len() as f64).cast();
             }
+            let tol = (prm.plane_tolerance_m.max(0.0) + if members.len() < 20 { 0.01 } else { 0.0 })
+                as f32;
             let mut try_push = |j: usize, stack: &mut Vec<usize>| {
                 if label[j] != usize::MAX {
                     return;
                 }
-                let (Some(nj), Some(pj)) = (normals[j], c.p(j)) else {
+                let (Some(nj), Some(pj)) = (normals[j], c.pf(j)) else {
                     return;
                 };
                 if nj.dot(&ni) >= cos_grow
                     && nj.dot(&mean_n) >= cos_seg
-                    && ((pj - mean_p).dot(&mean_n)).abs()
-                        <= prm.plane_tolerance_m.max(0.0)
-                            + if members.len() < 20 { 0.01 } else { 0.0 }
+                    && ((pj - mean_p).dot(&mean_n)).abs() <= tol
                     && (pj - pi).norm_squared() < 1e-4
                 {
                     label[j] = id;
@@ -540,7 +552,7 @@ mod tests {
         let got: Vec<_> = ns.iter().flatten().collect();
         assert!(got.len() > 60 * 80 / 2);
         for n in got {
-            assert!(n.angle(&expect) < 1e-3, "{n:?}");
+            assert!(n.cast::<f64>().angle(&expect) < 1e-3, "{n:?}");
         }
         // Unorganised: k-NN normals agree.
         let c2 = CloudView {
@@ -554,7 +566,7 @@ mod tests {
         let good = ns2
             .iter()
             .flatten()
-            .filter(|n| n.angle(&expect) < 0.01)
+            .filter(|n| n.cast::<f64>().angle(&expect) < 0.01)
             .count();
         assert!(good > pts.len() * 9 / 10, "{good}");
     }

@@ -18,9 +18,9 @@ pub mod stage;
 
 use dock::{ScoreParams, ScoreScene, distinct_edges, docked_pose, dockings, refine, score};
 use features::{CloudView, FeatureParams};
-use kiddo::ImmutableKdTree;
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use model::Model;
-use nalgebra::{Isometry3, Point3, SymmetricEigen, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Matrix6, Point3, SymmetricEigen, UnitQuaternion, Vector3};
 use shared_types::{Intrinsics, PointXyz, reason};
 use std::time::Instant;
 
@@ -39,8 +39,10 @@ pub struct MatcherParams {
     pub step_m: f64,
     /// Tolerance on the angle between face normals when pairing edges, radians.
     pub edge_angle_tolerance_rad: f64,
-    /// Coarse candidates refined with ICP.
+    /// Coarse candidates refined with ICP on the coarse model points.
     pub refine_candidates: usize,
+    /// Of those, the best this many are polished with every model point and scored in full.
+    pub polish_candidates: usize,
     /// ICP iterations.
     pub icp_iterations: usize,
     /// A detection needs ρ at most this, metres.
@@ -69,6 +71,13 @@ pub struct MatcherParams {
     /// Ranking cost = ρ + this × filtered fraction, metres: a posture that hides most of the model
     /// behind other objects explains little of the scene and must not win on a small ρ.
     pub filtered_penalty_m: f64,
+    /// A scene point farther than this from every model point lies beyond the model's outline,
+    /// metres.
+    pub outline_margin_m: f64,
+    /// A detection is refused when more than this share of a scene plane that supports it lies
+    /// beyond its outline: the plane belongs to a larger object (a wrong part type, or a piece
+    /// of a bigger part that looks like this one).
+    pub max_overhang: f64,
 }
 
 impl Default for MatcherParams {
@@ -81,6 +90,7 @@ impl Default for MatcherParams {
             step_m: 0.003,
             edge_angle_tolerance_rad: 10f64.to_radians(),
             refine_candidates: 12,
+            polish_candidates: 8,
             icp_iterations: 20,
             max_rho_m: 0.0025,
             max_filtered: 0.9,
@@ -94,9 +104,13 @@ impl Default for MatcherParams {
                 cutoff_m: 0.01,
                 occlusion_tolerance_m: 0.004,
                 self_occlusion: true,
+                occluder_min_m: 0.008,
+                support_m: 0.0015,
             },
             threads: 2,
             filtered_penalty_m: 0.004,
+            outline_margin_m: 0.003,
+            max_overhang: 0.15,
         }
     }
 }
@@ -114,6 +128,11 @@ pub struct Found {
     pub sigma_position_m: f64,
     /// 1-σ orientation uncertainty, radians.
     pub sigma_rotation_rad: f64,
+    /// Where the model points went in the final scoring.
+    pub census: dock::Census,
+    /// Worst share of a supporting scene plane beyond the model's outline (see
+    /// `MatcherParams::max_overhang`).
+    pub overhang: f64,
 }
 
 /// Where the time went, seconds.
@@ -156,6 +175,17 @@ pub struct MatchOutput {
     pub truncated: bool,
 }
 
+/// The feature image the segments were found on (the cloud, or its subsample).
+struct FeatureImage<'a> {
+    points: &'a [PointXyz],
+    width: usize,
+    height: usize,
+    /// Cloud pixels per feature pixel.
+    step: usize,
+    label: &'a [usize],
+    segments: &'a [features::Segment],
+}
+
 /// A matcher for one part type.
 pub struct Matcher {
     /// The model.
@@ -164,6 +194,8 @@ pub struct Matcher {
     pub params: MatcherParams,
     coarse: Vec<usize>,
     all: Vec<usize>,
+    /// KD-tree over every model point (part frame), for the outline test.
+    model_tree: ImmutableKdTree<f32, 3>,
 }
 
 impl Matcher {
@@ -177,7 +209,18 @@ impl Matcher {
         let stride = (n / params.coarse_points.max(1)).max(1);
         let coarse = (0..n).step_by(stride).collect();
         let fine_stride = (n / params.fine_points.max(1)).max(1);
+        let mp: Vec<[f32; 3]> = model
+            .points
+            .iter()
+            .map(|p| [p.x as f32, p.y as f32, p.z as f32])
+            .collect();
+        let model_tree =
+            ImmutableKdTree::new_from_slice(&mp).map_err(|e| model::ModelPrepareError::Mesh {
+                part: model.name.clone(),
+                message: format!("cannot index the surface samples: {e}"),
+            })?;
         Ok(Matcher {
+            model_tree,
             all: (0..n).step_by(fine_stride).collect(),
             coarse,
             model,
@@ -197,6 +240,79 @@ impl Matcher {
                     .bin_half_extent_m
                     .is_none_or(|[hx, hy]| w.x.abs() <= hx + tol && w.y.abs() <= hy + tol)
         })
+    }
+
+    /// The outline test: the share of the scene's planar surface, among the segments that support
+    /// the posture, that lies beyond the model's outline (farther than `outline_margin_m` from
+    /// every model point). A real part's face ends at its outline; a plane that carries on is a
+    /// larger object that happens to contain a piece shaped like the model. Returns the worst
+    /// segment's share (0 when no segment supports enough points, or for unorganised clouds).
+    fn overhang(&self, pose: &Isometry3<f64>, scene: &ScoreScene, feat: &FeatureImage) -> f64 {
+        let prm = &self.params;
+        let Some(k) = scene.intrinsics else {
+            return 0.0;
+        };
+        let cam_model = pose.inverse() * (scene.camera_from_base.inverse() * Point3::origin());
+        // Which scene segments the visible model points land on.
+        let mut hits: Vec<(usize, usize)> = Vec::new();
+        for &i in &self.all {
+            let q = self.model.points[i];
+            if self.model.normals[i].dot(&(cam_model - q)) <= 0.0 {
+                continue;
+            }
+            let p = pose * q;
+            if scene.nearest(&p).0 > prm.score.support_m {
+                continue;
+            }
+            let pc = scene.camera_from_base * p;
+            if pc.z <= 0.0 {
+                continue;
+            }
+            let u = (k.fx * pc.x / pc.z + k.cx).round();
+            let v = (k.fy * pc.y / pc.z + k.cy).round();
+            if u < 0.0 || v < 0.0 {
+                continue;
+            }
+            let (uf, vf) = (u as usize / feat.step, v as usize / feat.step);
+            if uf >= feat.width || vf >= feat.height {
+                continue;
+            }
+            let l = feat.label[vf * feat.width + uf];
+            if l == usize::MAX {
+                continue;
+            }
+            match hits.iter_mut().find(|h| h.0 == l) {
+                Some(h) => h.1 += 1,
+                None => hits.push((l, 1)),
+            }
+        }
+        let part_from_base = pose.inverse();
+        let margin2 = (prm.outline_margin_m * prm.outline_margin_m) as f32;
+        let mut worst = 0.0f64;
+        for (l, count) in hits {
+            if count < 20 {
+                continue;
+            }
+            let idx = &feat.segments[l].indices;
+            let stride = (idx.len() / 1500).max(1);
+            let (mut out, mut all) = (0usize, 0usize);
+            for &j in idx.iter().step_by(stride) {
+                let q = feat.points[j];
+                let pm = part_from_base * Point3::new(q.x as f64, q.y as f64, q.z as f64);
+                let d2 = self
+                    .model_tree
+                    .query(&[pm.x as f32, pm.y as f32, pm.z as f32])
+                    .nearest_one::<SquaredEuclidean<f32>>()
+                    .execute()
+                    .distance;
+                all += 1;
+                if d2 > margin2 {
+                    out += 1;
+                }
+            }
+            worst = worst.max(out as f64 / all.max(1) as f64);
+        }
+        worst
     }
 
     /// Finds instances of the part in `view`. `base_from_camera` and `intrinsics` describe the
@@ -276,9 +392,58 @@ impl Matcher {
         let t = Instant::now();
         let normals = features::normals(&fview, &prm.features);
         tm.normals_s = t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        let (segs, label) = features::segments(&fview, &normals, &prm.features);
-        tm.segments_s = t.elapsed().as_secs_f64();
+        // The KD-tree over the scene does not depend on the segments: build it on a second thread
+        // while this one grows them (region growing is sequential).
+        let build_tree = || {
+            let t = Instant::now();
+            // Keep the scene's point spacing near `tree_spacing_m` whatever the resolution.
+            let stride = if view.organised() {
+                view.px(prm.tree_spacing_m).max(1)
+            } else {
+                1
+            };
+            let mut tree_points = Vec::new();
+            let mut tree_normals = Vec::new();
+            for (i, p) in view.points.iter().enumerate() {
+                let keep = !view.organised()
+                    || ((i % view.width).is_multiple_of(stride)
+                        && (i / view.width).is_multiple_of(stride));
+                if keep && p.is_valid() {
+                    tree_points.push([p.x, p.y, p.z]);
+                    let fi = if fs > 1 {
+                        ((i / view.width) / fs).min(hs - 1) * ws
+                            + ((i % view.width) / fs).min(ws - 1)
+                    } else {
+                        i
+                    };
+                    tree_normals.push(normals[fi].map_or_else(Vector3::zeros, |n| n.cast()));
+                }
+            }
+            let tree = ImmutableKdTree::<f32, 3>::new_from_slice(&tree_points).ok();
+            (tree_points, tree_normals, tree, t.elapsed().as_secs_f64())
+        };
+        let grow = || {
+            let t = Instant::now();
+            let (segs, label) = features::segments(&fview, &normals, &prm.features);
+            (segs, label, t.elapsed().as_secs_f64())
+        };
+        let both = crossbeam::scope(|s| {
+            let tree = s.spawn(|_| build_tree());
+            let grown = grow();
+            tree.join().ok().map(|t| (grown, t))
+        });
+        let Ok(Some(((segs, label, segments_s), (tree_points, tree_normals, tree, tree_s)))) = both
+        else {
+            return none(
+                reason::EMPTY_CLOUD,
+                "the scene index could not be built (worker thread failed)".into(),
+                tm,
+                0,
+                0,
+            );
+        };
+        tm.segments_s = segments_s;
+        tm.tree_s = tree_s;
         let t = Instant::now();
         let edges = features::edges(&fview, &segs, &label, &prm.features);
         tm.edges_s = t.elapsed().as_secs_f64();
@@ -295,30 +460,7 @@ impl Matcher {
                 0,
             );
         }
-        let t = Instant::now();
-        // Keep the scene's point spacing near `tree_spacing_m` whatever the resolution.
-        let stride = if view.organised() {
-            view.px(prm.tree_spacing_m).max(1)
-        } else {
-            1
-        };
-        let mut tree_points = Vec::new();
-        let mut tree_normals = Vec::new();
-        for (i, p) in view.points.iter().enumerate() {
-            let keep = !view.organised()
-                || ((i % view.width).is_multiple_of(stride)
-                    && (i / view.width).is_multiple_of(stride));
-            if keep && p.is_valid() {
-                tree_points.push([p.x, p.y, p.z]);
-                let fi = if fs > 1 {
-                    ((i / view.width) / fs).min(hs - 1) * ws + ((i % view.width) / fs).min(ws - 1)
-                } else {
-                    i
-                };
-                tree_normals.push(normals[fi].unwrap_or_else(Vector3::zeros));
-            }
-        }
-        let Ok(tree) = ImmutableKdTree::<f32, 3>::new_from_slice(&tree_points) else {
+        let Some(tree) = tree else {
             return none(
                 reason::EMPTY_CLOUD,
                 "cannot index the cloud".into(),
@@ -335,7 +477,15 @@ impl Matcher {
             camera_from_base: base_from_camera.inverse(),
             intrinsics: (intrinsics.fx > 0.0).then_some(intrinsics),
         };
-        tm.tree_s = t.elapsed().as_secs_f64();
+
+        let feat = FeatureImage {
+            points: fview.points,
+            width: fview.width,
+            height: fview.height,
+            step: fs,
+            label: &label,
+            segments: &segs,
+        };
 
         // Coarse search over every docking, split across threads.
         let t = Instant::now();
@@ -417,7 +567,9 @@ impl Matcher {
                 tried.push(*pose);
             }
         }
-        let refine_one = |pose: &Isometry3<f64>| -> Option<Found> {
+        // Two tiers: every distinct candidate gets the cheap ICP on the coarse model points and a
+        // coarse score; only the best `polish_candidates` get the full-model polish and score.
+        let coarse_icp = |pose: &Isometry3<f64>| {
             if late() {
                 return None;
             }
@@ -429,43 +581,58 @@ impl Matcher {
                 &prm.score,
                 prm.icp_iterations,
             );
+            let sc = score(&scene, &self.model, &p1, &self.coarse, &prm.score);
+            Some((sc.rho + prm.filtered_penalty_m * sc.filtered, p1, s1, i1))
+        };
+        // The coarse search may already have been cut short by the deadline.
+        let mut truncated = late();
+        let stage_a = par_map(&tried, threads, coarse_icp);
+        truncated |= stage_a.iter().any(Option::is_none);
+        let mut stage_a: Vec<_> = stage_a.into_iter().flatten().collect();
+        stage_a.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mut polish: Vec<(Isometry3<f64>, f64, Matrix6<f64>)> = Vec::new();
+        for (_, p1, s1, i1) in stage_a {
+            if polish.len() >= prm.polish_candidates {
+                break;
+            }
+            if !polish
+                .iter()
+                .any(|q| same_instance(&q.0, &p1, &self.model, 0.002, 0.03))
+            {
+                polish.push((p1, s1, i1));
+            }
+        }
+        let polish_one = |(p1, s1, i1): &(Isometry3<f64>, f64, Matrix6<f64>)| -> Option<Found> {
+            if late() {
+                return None;
+            }
             // A polish with every model point; if it finds too few correspondences, keep the first.
-            let (p2, s2, i2) = refine(&scene, &self.model, &p1, &self.all, &prm.score, 5);
+            let (p2, s2, i2) = refine(&scene, &self.model, p1, &self.all, &prm.score, 5);
             let (pose, sigma, info) = if s2.is_finite() {
                 (p2, s2, i2)
             } else {
-                (p1, s1, i1)
+                (*p1, *s1, *i1)
             };
             let sc = score(&scene, &self.model, &pose, &self.all, &prm.score);
             let (sp, sr) = uncertainty(sigma, &info);
             Some(Found {
+                overhang: 0.0, // measured below, only for the postures that get that far
                 base_from_part: pose,
                 rho_m: sc.rho,
                 filtered_fraction: sc.filtered,
                 sigma_position_m: sp,
                 sigma_rotation_rad: sr,
+                census: sc.census,
             })
         };
-        let mut refined: Vec<Found> = Vec::new();
-        // The coarse search may already have been cut short by the deadline.
-        let mut truncated = late();
-        let per = tried.len().div_ceil(threads).max(1);
-        let _ = crossbeam::scope(|s| {
-            let handles: Vec<_> = tried
-                .chunks(per)
-                .map(|chunk| s.spawn(move |_| chunk.iter().map(refine_one).collect::<Vec<_>>()))
-                .collect();
-            for h in handles {
-                if let Ok(v) = h.join() {
-                    truncated |= v.iter().any(Option::is_none);
-                    refined.extend(v.into_iter().flatten());
-                }
-            }
-        });
+        let polished = par_map(&polish, threads, polish_one);
+        truncated |= polished.iter().any(Option::is_none);
+        let mut refined: Vec<Found> = polished.into_iter().flatten().collect();
         let cost = |f: &Found| f.rho_m + prm.filtered_penalty_m * f.filtered_fraction;
         refined.sort_by(|a, b| cost(a).total_cmp(&cost(b)));
         let mut found: Vec<Found> = Vec::new();
-        for f in refined {
+        let mut beyond_outline = 0usize;
+        for mut f in refined {
             if f.rho_m > prm.max_rho_m
                 || f.filtered_fraction > prm.max_filtered
                 || !self.plausible(&f.base_from_part)
@@ -478,6 +645,11 @@ impl Matcher {
             }) {
                 continue;
             }
+            f.overhang = self.overhang(&f.base_from_part, &scene, &feat);
+            if f.overhang > prm.max_overhang {
+                beyond_outline += 1;
+                continue;
+            }
             found.push(f);
             if found.len() >= prm.max_instances {
                 break;
@@ -487,10 +659,17 @@ impl Matcher {
         tm.total_s = t0.elapsed().as_secs_f64();
         let (reason, explanation) = if found.is_empty() {
             let best = cands.first().map_or(f64::NAN, |c| c.0);
+            let outline = if beyond_outline > 0 {
+                format!(
+                    "; {beyond_outline} that fit refused because the scene's plane carries on beyond the part's outline (a larger object, likely another part type)"
+                )
+            } else {
+                String::new()
+            };
             (
                 reason::NO_MATCH,
                 format!(
-                    "{} candidates, none with ρ ≤ {:.1} mm (best coarse score {:.2} mm)",
+                    "{} candidates, none with ρ ≤ {:.1} mm (best coarse score {:.2} mm){outline}",
                     evaluated,
                     prm.max_rho_m * 1e3,
                     best * 1e3
@@ -510,6 +689,25 @@ impl Matcher {
             truncated,
         }
     }
+}
+
+/// `f` over `items` on up to `threads` threads (contiguous chunks), results in order.
+fn par_map<T: Sync, R: Send>(items: &[T], threads: usize, f: impl Fn(&T) -> R + Sync) -> Vec<R> {
+    let per = items.len().div_ceil(threads.max(1)).max(1);
+    let f = &f;
+    let mut out = Vec::with_capacity(items.len());
+    let _ = crossbeam::scope(|s| {
+        let handles: Vec<_> = items
+            .chunks(per)
+            .map(|chunk| s.spawn(move |_| chunk.iter().map(f).collect::<Vec<R>>()))
+            .collect();
+        for h in handles {
+            if let Ok(v) = h.join() {
+                out.extend(v);
+            }
+        }
+    });
+    out
 }
 
 /// 1-σ position and orientation uncertainty from the ICP residual σ and information JᵀJ: the

@@ -437,6 +437,8 @@ fn match_bench(
         let (mut ep, mut er, mut ts) = (Vec::new(), Vec::new(), Vec::new());
         let mut none = 0;
         let mut stages = [0.0f64; 6];
+        // (ρ, filtered fraction) of correct and of wrong best detections.
+        let (mut right_stats, mut wrong_stats) = (Vec::new(), Vec::new());
         // Per target part: (successes, bins, no detection).
         let mut per_part = vec![(0usize, 0usize, 0usize); parts.len()];
         for b in 0..bins {
@@ -444,6 +446,16 @@ fn match_bench(
             let (models, counts, layout) = match class {
                 1 => (vec![parts[target].clone()], vec![4], Layout::Separated),
                 2 => (vec![parts[target].clone()], vec![5], Layout::Piled),
+                // Wrong part: the target type is not in the bin; success is no detection.
+                4 => {
+                    let o1 = (target + 1 + b / parts.len()) % parts.len();
+                    let mut o2 = (target + 3) % parts.len();
+                    if o2 == o1 {
+                        o2 = (o1 + 1) % parts.len();
+                    }
+                    let m = vec![parts[o1].clone(), parts[o2].clone()];
+                    (m, vec![2, 2], Layout::Piled)
+                }
                 _ => {
                     let o1 = (target + 1 + b / parts.len()) % parts.len();
                     let o2 = (target + 3) % parts.len();
@@ -488,8 +500,32 @@ fn match_bench(
             let Some(best) = out.found.first() else {
                 none += 1;
                 per_part[target].2 += 1;
+                if class == 4 {
+                    ok += 1;
+                    per_part[target].0 += 1;
+                }
                 continue;
             };
+            if class == 4 {
+                wrong_stats.push((
+                    best.rho_m,
+                    best.filtered_fraction,
+                    best.census,
+                    best.overhang,
+                ));
+                if std::env::var_os("CELLBENCH_VERBOSE").is_some() {
+                    let inbin: Vec<&str> = scene.models.iter().map(|m| m.name.as_str()).collect();
+                    eprintln!(
+                        "bin {b} seed {seed}: {} found among {inbin:?} at {:?}: {:?} overhang {:.2} rho {:.3} mm",
+                        parts[target].name,
+                        best.base_from_part.translation.vector,
+                        best.census,
+                        best.overhang,
+                        best.rho_m * 1e3
+                    );
+                }
+                continue;
+            }
             let err = scene
                 .parts
                 .iter()
@@ -502,6 +538,19 @@ fn match_bench(
             if err.0 <= 0.002 && err.1 <= 2f64.to_radians() {
                 ok += 1;
                 per_part[target].0 += 1;
+                right_stats.push((
+                    best.rho_m,
+                    best.filtered_fraction,
+                    best.census,
+                    best.overhang,
+                ));
+            } else {
+                wrong_stats.push((
+                    best.rho_m,
+                    best.filtered_fraction,
+                    best.census,
+                    best.overhang,
+                ));
             }
             ep.push((err.0 * 1e9) as u64);
             er.push((err.1.to_degrees() * 1e6) as u64);
@@ -530,6 +579,58 @@ fn match_bench(
             .map(|(c, p)| format!("{} {}/{} ({} none)", p.name, c.0, c.1, c.2))
             .collect();
         println!("         by part: {}", by_part.join(", "));
+        for (what, st) in [("correct", &mut right_stats), ("wrong", &mut wrong_stats)] {
+            if st.is_empty() {
+                continue;
+            }
+            let mut rho: Vec<u64> = st.iter().map(|s| (s.0 * 1e9) as u64).collect();
+            let mut fil: Vec<u64> = st.iter().map(|s| (s.1 * 1e6) as u64).collect();
+            let front = |c: &matcher::dock::Census| {
+                (c.hidden + c.seen_through + c.consistent).max(1) as f64
+            };
+            let mut shallow: Vec<u64> = st
+                .iter()
+                .map(|s| (s.2.hidden_shallow as f64 / front(&s.2) * 1e6) as u64)
+                .collect();
+            let mut support: Vec<u64> = st
+                .iter()
+                .map(|s| (s.2.supported as f64 / front(&s.2) * 1e6) as u64)
+                .collect();
+            let mut through: Vec<u64> = st
+                .iter()
+                .map(|s| (s.2.seen_through as f64 / front(&s.2) * 1e6) as u64)
+                .collect();
+            println!(
+                "         {what}: of camera-facing points, hidden shallow min {:.2} median {:.2} max {:.2}; supported min {:.2} median {:.2} max {:.2}; seen through min {:.2} median {:.2} max {:.2}",
+                q(&mut shallow, 0.0) / 1e6,
+                q(&mut shallow, 0.5) / 1e6,
+                q(&mut shallow, 1.0) / 1e6,
+                q(&mut support, 0.0) / 1e6,
+                q(&mut support, 0.5) / 1e6,
+                q(&mut support, 1.0) / 1e6,
+                q(&mut through, 0.0) / 1e6,
+                q(&mut through, 0.5) / 1e6,
+                q(&mut through, 1.0) / 1e6,
+            );
+            let mut over: Vec<u64> = st.iter().map(|s| (s.3 * 1e6) as u64).collect();
+            println!(
+                "         {what}: overhang min {:.2} median {:.2} p90 {:.2} max {:.2}",
+                q(&mut over, 0.0) / 1e6,
+                q(&mut over, 0.5) / 1e6,
+                q(&mut over, 0.9) / 1e6,
+                q(&mut over, 1.0) / 1e6
+            );
+            println!(
+                "         {what} detections ({}): rho min {:.3} median {:.3} max {:.3} mm, filtered min {:.2} median {:.2} max {:.2}",
+                st.len(),
+                q(&mut rho, 0.0) / 1e6,
+                q(&mut rho, 0.5) / 1e6,
+                q(&mut rho, 1.0) / 1e6,
+                q(&mut fil, 0.0) / 1e6,
+                q(&mut fil, 0.5) / 1e6,
+                q(&mut fil, 1.0) / 1e6,
+            );
+        }
         let n = bins as f64;
         println!(
             "         mean time per stage: normals {:.1} ms, segments {:.1} ms, edges {:.1} ms, tree {:.1} ms, docking {:.1} ms, refinement {:.1} ms",
