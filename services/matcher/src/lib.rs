@@ -631,12 +631,23 @@ impl Matcher {
         let cost = |f: &Found| f.rho_m + prm.filtered_penalty_m * f.filtered_fraction;
         refined.sort_by(|a, b| cost(a).total_cmp(&cost(b)));
         let mut found: Vec<Found> = Vec::new();
-        let mut beyond_outline = 0usize;
+        // Why postures were refused, for the explanation when none is left.
+        let (mut poor_fit, mut hidden, mut implausible, mut beyond_outline) = (0, 0, 0, 0);
+        let best_rho = refined
+            .iter()
+            .map(|f| f.rho_m)
+            .fold(f64::INFINITY, f64::min);
         for mut f in refined {
-            if f.rho_m > prm.max_rho_m
-                || f.filtered_fraction > prm.max_filtered
-                || !self.plausible(&f.base_from_part)
-            {
+            if f.rho_m > prm.max_rho_m {
+                poor_fit += 1;
+                continue;
+            }
+            if f.filtered_fraction > prm.max_filtered {
+                hidden += 1;
+                continue;
+            }
+            if !self.plausible(&f.base_from_part) {
+                implausible += 1;
                 continue;
             }
             if found.iter().any(|g| {
@@ -658,23 +669,47 @@ impl Matcher {
         tm.refine_s = t.elapsed().as_secs_f64();
         tm.total_s = t0.elapsed().as_secs_f64();
         let (reason, explanation) = if found.is_empty() {
-            let best = cands.first().map_or(f64::NAN, |c| c.0);
-            let outline = if beyond_outline > 0 {
+            let text = if evaluated == 0 {
                 format!(
-                    "; {beyond_outline} that fit refused because the scene's plane carries on beyond the part's outline (a larger object, likely another part type)"
+                    "no scene edge ({} found) is compatible with an edge of '{}' (angle, convexity, length): nothing to dock",
+                    edges.len(),
+                    self.model.name
                 )
             } else {
-                String::new()
-            };
-            (
-                reason::NO_MATCH,
+                let mut why = Vec::new();
+                if poor_fit > 0 {
+                    why.push(format!(
+                        "{poor_fit} fit poorly (best ρ {:.2} mm, limit {:.2} mm)",
+                        best_rho * 1e3,
+                        prm.max_rho_m * 1e3
+                    ));
+                }
+                if hidden > 0 {
+                    why.push(format!(
+                        "{hidden} left more than {:.0} % of the model unseen",
+                        prm.max_filtered * 100.0
+                    ));
+                }
+                if implausible > 0 {
+                    why.push(format!(
+                        "{implausible} reached below the floor or outside the bin"
+                    ));
+                }
+                if beyond_outline > 0 {
+                    why.push(format!(
+                        "{beyond_outline} lay on a plane that carries on beyond the part's outline (a larger object, likely another part type)"
+                    ));
+                }
+                if why.is_empty() {
+                    why.push("the search was cut short by its deadline".into());
+                }
                 format!(
-                    "{} candidates, none with ρ ≤ {:.1} mm (best coarse score {:.2} mm){outline}",
-                    evaluated,
-                    prm.max_rho_m * 1e3,
-                    best * 1e3
-                ),
-            )
+                    "{evaluated} postures scored, {} refined, none accepted: {}",
+                    polish.len(),
+                    why.join("; ")
+                )
+            };
+            (reason::NO_MATCH, text)
         } else {
             (reason::NONE, String::new())
         };
@@ -1015,5 +1050,53 @@ mod tests {
             err.0 * 1e3,
             err.1.to_degrees()
         );
+    }
+}
+
+#[cfg(test)]
+mod wrong_part {
+    use super::tests::frame;
+    use super::*;
+    use hw::part::PartModel;
+    use hw::scene::Layout;
+
+    #[test]
+    fn a_part_type_that_is_not_in_the_bin_gives_no_detection_and_says_why() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts");
+        let mut outline_refusals = 0;
+        for (bin, target) in [
+            // A wedge's two square faces fit a block's corner: only the outline test refuses it.
+            ("calibration-block", "wedge"),
+            ("wedge", "l-bracket"),
+            ("hex-prism", "calibration-block"),
+        ] {
+            let p = PartModel::load(&dir, target).unwrap();
+            let m = Matcher::new(&p, MatcherParams::default()).unwrap();
+            for seed in 1..3 {
+                let (_, pts, info) = frame(&[bin], &[4], Layout::Piled, seed, 640, 512);
+                let view = CloudView {
+                    points: &pts,
+                    width: 640,
+                    height: 512,
+                    camera: camera_centre(&info.base_from_camera),
+                    pixel_m: 1.0 / info.intrinsics.fx,
+                };
+                let out = m.find(view, &info.base_from_camera, info.intrinsics);
+                assert!(
+                    out.found.is_empty(),
+                    "{target} 'found' in a bin of {bin} (seed {seed}): {:?}",
+                    out.found
+                        .iter()
+                        .map(|f| (f.base_from_part.translation.vector, f.rho_m))
+                        .collect::<Vec<_>>()
+                );
+                assert_eq!(out.reason, reason::NO_MATCH, "{}", out.explanation);
+                assert!(
+                    out.explanation.contains(&p.name) || out.explanation.contains("none accepted")
+                );
+                outline_refusals += out.explanation.contains("beyond the part's outline") as usize;
+            }
+        }
+        assert!(outline_refusals >= 2, "the outline test refused nothing");
     }
 }
