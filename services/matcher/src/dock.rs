@@ -28,6 +28,8 @@ pub struct ScoreScene<'a> {
     pub tree_points: Vec<[f32; 3]>,
     /// Normal at each tree point (zero if undefined).
     pub tree_normals: Vec<Vector3<f64>>,
+    /// Index of each tree point in the feature image (the cloud, or its subsample).
+    pub tree_feature: Vec<u32>,
     /// Maps base to camera coordinates.
     pub camera_from_base: Isometry3<f64>,
     /// Intrinsics, for the occlusion test in organised clouds.

@@ -249,27 +249,52 @@ fn knn_normals(c: &CloudView, prm: &FeatureParams) -> Vec<Normal> {
     let Some(k) = NonZero::new(prm.knn) else {
         return out;
     };
-    for (vi, &i) in valid.iter().enumerate() {
+    let normal_at = |vi: &usize| -> Normal {
         let nn = tree
-            .query(&pts[vi])
+            .query(&pts[*vi])
             .nearest_n::<SquaredEuclidean<f32>>(k)
             .execute();
-        let Some((n, _, var)) = pca(nn.iter().map(|r| {
+        let (n, _, var) = pca(nn.iter().map(|r| {
             let q = pts[r.item as usize];
             Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64)
-        })) else {
-            continue;
-        };
+        }))?;
         if var[0] > 0.05 * var[2] {
-            continue; // not planar enough here (an edge or noise)
+            return None; // not planar enough here (an edge or noise)
         }
-        let p0 = Vector3::new(pts[vi][0] as f64, pts[vi][1] as f64, pts[vi][2] as f64);
-        out[i] = Some(if n.dot(&(c.camera.coords - p0)) < 0.0 {
+        let p0 = Vector3::new(pts[*vi][0] as f64, pts[*vi][1] as f64, pts[*vi][2] as f64);
+        Some(if n.dot(&(c.camera.coords - p0)) < 0.0 {
             -n.cast()
         } else {
             n.cast()
-        });
+        })
+    };
+    let order: Vec<usize> = (0..valid.len()).collect();
+    for (vi, n) in par_map(&order, 2, normal_at).into_iter().enumerate() {
+        out[valid[vi]] = n;
     }
+    out
+}
+
+/// `f` over `items` on up to `threads` threads (contiguous chunks), results in order.
+pub(crate) fn par_map<T: Sync, R: Send>(
+    items: &[T],
+    threads: usize,
+    f: impl Fn(&T) -> R + Sync,
+) -> Vec<R> {
+    let per = items.len().div_ceil(threads.max(1)).max(1);
+    let f = &f;
+    let mut out = Vec::with_capacity(items.len());
+    let _ = crossbeam::scope(|s| {
+        let handles: Vec<_> = items
+            .chunks(per)
+            .map(|chunk| s.spawn(move |_| chunk.iter().map(f).collect::<Vec<R>>()))
+            .collect();
+        for h in handles {
+            if let Ok(v) = h.join() {
+                out.extend(v);
+            }
+        }
+    });
     out
 }
 
@@ -429,20 +454,24 @@ pub fn edges(
         let pts = far_for_invalid(c.points);
         if let Ok(t) = ImmutableKdTree::<f32, 3>::new_from_slice(&pts) {
             let r2 = (4.0 * prm.radius_m * prm.radius_m) as f32;
-            for i in 0..pts.len() {
-                let a = label[i];
-                if a == usize::MAX {
-                    continue;
-                }
-                for r in t
-                    .query(&pts[i])
+            // Every third labelled point asks for its neighbours: a border is still sampled
+            // every ~2 mm, for a third of the (dominant) radius queries.
+            let askers: Vec<usize> = (0..pts.len())
+                .filter(|&i| label[i] != usize::MAX)
+                .step_by(3)
+                .collect();
+            let across = |&i: &usize| -> Vec<usize> {
+                t.query(&pts[i])
                     .within::<SquaredEuclidean<f32>>(r2)
                     .execute()
-                {
-                    let j = r.item as usize;
-                    if j > i && label[j] != usize::MAX {
-                        add(a, label[j], i, j);
-                    }
+                    .iter()
+                    .map(|r| r.item as usize)
+                    .filter(|&j| label[j] != usize::MAX && label[j] != label[i])
+                    .collect()
+            };
+            for (i, js) in askers.iter().zip(par_map(&askers, 2, across)) {
+                for j in js {
+                    add(label[*i], label[j], *i, j);
                 }
             }
         }

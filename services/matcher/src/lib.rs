@@ -17,7 +17,7 @@ pub mod model;
 pub mod stage;
 
 use dock::{ScoreParams, ScoreScene, distinct_edges, docked_pose, dockings, refine, score};
-use features::{CloudView, FeatureParams};
+use features::{CloudView, FeatureParams, par_map};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use model::Model;
 use nalgebra::{Isometry3, Matrix6, Point3, SymmetricEigen, UnitQuaternion, Vector3};
@@ -178,10 +178,6 @@ pub struct MatchOutput {
 /// The feature image the segments were found on (the cloud, or its subsample).
 struct FeatureImage<'a> {
     points: &'a [PointXyz],
-    width: usize,
-    height: usize,
-    /// Cloud pixels per feature pixel.
-    step: usize,
     label: &'a [usize],
     segments: &'a [features::Segment],
 }
@@ -246,38 +242,29 @@ impl Matcher {
     /// the posture, that lies beyond the model's outline (farther than `outline_margin_m` from
     /// every model point). A real part's face ends at its outline; a plane that carries on is a
     /// larger object that happens to contain a piece shaped like the model. Returns the worst
-    /// segment's share (0 when no segment supports enough points, or for unorganised clouds).
+    /// segment's share (0 when no segment supports enough points).
     fn overhang(&self, pose: &Isometry3<f64>, scene: &ScoreScene, feat: &FeatureImage) -> f64 {
         let prm = &self.params;
-        let Some(k) = scene.intrinsics else {
-            return 0.0;
-        };
         let cam_model = pose.inverse() * (scene.camera_from_base.inverse() * Point3::origin());
-        // Which scene segments the visible model points land on.
+        // Which scene segments the visible model points land on (through their nearest scene
+        // point, so organised and unorganised clouds are treated alike).
         let mut hits: Vec<(usize, usize)> = Vec::new();
         for &i in &self.all {
             let q = self.model.points[i];
             if self.model.normals[i].dot(&(cam_model - q)) <= 0.0 {
                 continue;
             }
-            let p = pose * q;
-            if scene.nearest(&p).0 > prm.score.support_m {
+            let (d, k) = scene.nearest(&(pose * q));
+            if d > prm.score.support_m {
                 continue;
             }
-            let pc = scene.camera_from_base * p;
-            if pc.z <= 0.0 {
+            let Some(&l) = scene
+                .tree_feature
+                .get(k)
+                .and_then(|&fi| feat.label.get(fi as usize))
+            else {
                 continue;
-            }
-            let u = (k.fx * pc.x / pc.z + k.cx).round();
-            let v = (k.fy * pc.y / pc.z + k.cy).round();
-            if u < 0.0 || v < 0.0 {
-                continue;
-            }
-            let (uf, vf) = (u as usize / feat.step, v as usize / feat.step);
-            if uf >= feat.width || vf >= feat.height {
-                continue;
-            }
-            let l = feat.label[vf * feat.width + uf];
+            };
             if l == usize::MAX {
                 continue;
             }
@@ -404,6 +391,7 @@ impl Matcher {
             };
             let mut tree_points = Vec::new();
             let mut tree_normals = Vec::new();
+            let mut tree_feature = Vec::new();
             for (i, p) in view.points.iter().enumerate() {
                 let keep = !view.organised()
                     || ((i % view.width).is_multiple_of(stride)
@@ -417,10 +405,17 @@ impl Matcher {
                         i
                     };
                     tree_normals.push(normals[fi].map_or_else(Vector3::zeros, |n| n.cast()));
+                    tree_feature.push(fi as u32);
                 }
             }
             let tree = ImmutableKdTree::<f32, 3>::new_from_slice(&tree_points).ok();
-            (tree_points, tree_normals, tree, t.elapsed().as_secs_f64())
+            (
+                tree_points,
+                tree_normals,
+                tree_feature,
+                tree,
+                t.elapsed().as_secs_f64(),
+            )
         };
         let grow = || {
             let t = Instant::now();
@@ -432,7 +427,10 @@ impl Matcher {
             let grown = grow();
             tree.join().ok().map(|t| (grown, t))
         });
-        let Ok(Some(((segs, label, segments_s), (tree_points, tree_normals, tree, tree_s)))) = both
+        let Ok(Some((
+            (segs, label, segments_s),
+            (tree_points, tree_normals, tree_feature, tree, tree_s),
+        ))) = both
         else {
             return none(
                 reason::EMPTY_CLOUD,
@@ -474,15 +472,13 @@ impl Matcher {
             tree,
             tree_points,
             tree_normals,
+            tree_feature,
             camera_from_base: base_from_camera.inverse(),
             intrinsics: (intrinsics.fx > 0.0).then_some(intrinsics),
         };
 
         let feat = FeatureImage {
             points: fview.points,
-            width: fview.width,
-            height: fview.height,
-            step: fs,
             label: &label,
             segments: &segs,
         };
@@ -724,25 +720,6 @@ impl Matcher {
             truncated,
         }
     }
-}
-
-/// `f` over `items` on up to `threads` threads (contiguous chunks), results in order.
-fn par_map<T: Sync, R: Send>(items: &[T], threads: usize, f: impl Fn(&T) -> R + Sync) -> Vec<R> {
-    let per = items.len().div_ceil(threads.max(1)).max(1);
-    let f = &f;
-    let mut out = Vec::with_capacity(items.len());
-    let _ = crossbeam::scope(|s| {
-        let handles: Vec<_> = items
-            .chunks(per)
-            .map(|chunk| s.spawn(move |_| chunk.iter().map(f).collect::<Vec<R>>()))
-            .collect();
-        for h in handles {
-            if let Ok(v) = h.join() {
-                out.extend(v);
-            }
-        }
-    });
-    out
 }
 
 /// 1-σ position and orientation uncertainty from the ICP residual σ and information JᵀJ: the
@@ -996,6 +973,7 @@ mod tests {
             },
             tree: ImmutableKdTree::new_from_slice(&tree_points).unwrap(),
             tree_normals: vec![Vector3::zeros(); pts.len()],
+            tree_feature: (0..pts.len() as u32).collect(),
             tree_points,
             camera_from_base: camera.inverse(),
             intrinsics: None,

@@ -67,7 +67,11 @@ enum Cmd {
         /// Camera centre, mm (default: the cell's camera).
         #[arg(long, value_delimiter = ',')]
         camera_mm: Option<Vec<f64>>,
-        /// Classes to run (1 = one type not touching, 2 = one type overlapping, 3 = mixed types overlapping).
+        /// Match on the valid points only, as an unorganised cloud (no image grid).
+        #[arg(long)]
+        unorganised: bool,
+        /// Classes to run (1 = one type not touching, 2 = one type overlapping, 3 = mixed types
+        /// overlapping, 4 = the target type absent: success is no detection).
         #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
         classes: Vec<u32>,
     },
@@ -93,8 +97,9 @@ fn main() -> Result<()> {
             bins,
             width,
             camera_mm,
+            unorganised,
             classes,
-        } => match_bench(bins, width, camera_mm, &classes),
+        } => match_bench(bins, width, camera_mm, unorganised, &classes),
         Cmd::Sub {
             transport,
             name,
@@ -400,6 +405,7 @@ fn match_bench(
     bins: usize,
     width: u32,
     camera_mm: Option<Vec<f64>>,
+    unorganised: bool,
     classes: &[u32],
 ) -> Result<()> {
     use hw::part::PartModel;
@@ -429,8 +435,15 @@ fn match_bench(
         matchers.push(matcher::Matcher::new(p, matcher::stage::params_for(&cfg))?);
     }
     println!(
-        "matcher on generated bins, {} x {}, camera at {:?} mm, success = best detection within 2 mm and 2° (symmetry-aware)",
-        cam_cfg.width, cam_cfg.height, cam_cfg.position_mm
+        "matcher on generated bins, {} x {}{}, camera at {:?} mm, success = best detection within 2 mm and 2° (symmetry-aware)",
+        cam_cfg.width,
+        cam_cfg.height,
+        if unorganised {
+            " (as unorganised clouds)"
+        } else {
+            ""
+        },
+        cam_cfg.position_mm
     );
     for &class in classes {
         let mut ok = 0;
@@ -472,15 +485,29 @@ fn match_bench(
             let mut cam = SimCamera::new(cam_cfg.clone(), scene.clone());
             let mut buf = vec![PointXyz::NAN; (cam_cfg.width * cam_cfg.height) as usize];
             let info = cam.capture(&mut buf)?;
-            let view = matcher::features::CloudView {
-                points: &buf,
-                width: cam_cfg.width as usize,
-                height: cam_cfg.height as usize,
-                camera: matcher::camera_centre(&info.base_from_camera),
-                pixel_m: 1.0 / info.intrinsics.fx,
+            let valid: Vec<PointXyz>;
+            let (view, intrinsics) = if unorganised {
+                valid = buf.iter().copied().filter(|p| p.is_valid()).collect();
+                let view = matcher::features::CloudView {
+                    points: &valid,
+                    width: valid.len(),
+                    height: 1,
+                    camera: matcher::camera_centre(&info.base_from_camera),
+                    pixel_m: 0.0,
+                };
+                (view, shared_types::Intrinsics::default())
+            } else {
+                let view = matcher::features::CloudView {
+                    points: &buf,
+                    width: cam_cfg.width as usize,
+                    height: cam_cfg.height as usize,
+                    camera: matcher::camera_centre(&info.base_from_camera),
+                    pixel_m: 1.0 / info.intrinsics.fx,
+                };
+                (view, info.intrinsics)
             };
             let m = &matchers[target];
-            let out = m.find(view, &info.base_from_camera, info.intrinsics);
+            let out = m.find(view, &info.base_from_camera, intrinsics);
             let t = &out.timings;
             for (k, v) in [
                 t.normals_s,
