@@ -129,10 +129,7 @@ pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, MatcherStartError> {
         Duration::from_secs_f64(cfg.cell.heartbeat_ms * 1e-3),
     )?;
     let budget_ns = (cfg.matcher.budget_ms * 1e6) as u64;
-    let params = MatcherParams {
-        threads: cfg.matcher.threads as usize,
-        ..Default::default()
-    };
+    let params = params_for(cfg);
     let mut matchers: HashMap<String, Result<Matcher, String>> = HashMap::new();
     let mut last_cycle = 0;
     let mut done = 0u64;

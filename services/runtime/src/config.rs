@@ -244,6 +244,48 @@ impl Default for MatcherSection {
     }
 }
 
+/// `[gate]`: the confidence gate (§4.2).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct GateSection {
+    /// Run the gate stage (needs the matcher).
+    #[serde(default = "d_true")]
+    pub enabled: bool,
+    /// Accept a dissimilarity within μ ± this many σ of the part's calibration.
+    #[serde(default = "d_band")]
+    pub band_sigmas: f64,
+    /// Refuse a match with more than this fraction of the model filtered out (hidden, facing
+    /// away or outside the view), 0–1.
+    #[serde(default = "d_gate_filtered")]
+    pub max_filtered: f64,
+    /// Folder of the per-part calibration files (relative to this file's folder).
+    #[serde(default = "d_calibration_dir")]
+    pub calibration_dir: String,
+    /// A detection set older than this (from capture) when the gate gets to it is shed, ms.
+    #[serde(default = "d_budget")]
+    pub budget_ms: f64,
+}
+fn d_band() -> f64 {
+    3.0
+}
+fn d_gate_filtered() -> f64 {
+    0.7
+}
+fn d_calibration_dir() -> String {
+    "calibration".into()
+}
+impl Default for GateSection {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            band_sigmas: d_band(),
+            max_filtered: d_gate_filtered(),
+            calibration_dir: d_calibration_dir(),
+            budget_ms: d_budget(),
+        }
+    }
+}
+
 /// A stage's executable, to replace the built-in one (e.g. another planner).
 #[derive(Debug, Clone, Deserialize)]
 #[serde(rename_all = "kebab-case", deny_unknown_fields)]
@@ -262,6 +304,9 @@ pub struct StagesSection {
     /// Matcher stage command.
     #[serde(default)]
     pub matcher: Option<StageCommand>,
+    /// Gate stage command.
+    #[serde(default)]
+    pub gate: Option<StageCommand>,
 }
 
 /// The whole `cell.toml`.
@@ -288,6 +333,9 @@ pub struct CellConfig {
     /// `[matcher]`.
     #[serde(default)]
     pub matcher: MatcherSection,
+    /// `[gate]`.
+    #[serde(default)]
+    pub gate: GateSection,
     /// `[stages]`.
     #[serde(default)]
     pub stages: StagesSection,
@@ -401,6 +449,9 @@ impl CellConfig {
         r("ingest.stream-hz", self.ingest.stream_hz, 0.0, 1000.0)?;
         r("matcher.budget-ms", self.matcher.budget_ms, 1.0, 600_000.0)?;
         r("matcher.threads", self.matcher.threads as f64, 1.0, 64.0)?;
+        r("gate.band-sigmas", self.gate.band_sigmas, 0.1, 100.0)?;
+        r("gate.max-filtered", self.gate.max_filtered, 0.0, 1.0)?;
+        r("gate.budget-ms", self.gate.budget_ms, 1.0, 600_000.0)?;
         for (i, p) in self.scene.parts.iter().enumerate() {
             r(
                 &format!("scene.parts[{i}].count"),
@@ -429,6 +480,11 @@ impl CellConfig {
     /// The parts folder.
     pub fn parts_dir(&self) -> PathBuf {
         self.dir.join(&self.cell.parts_dir)
+    }
+
+    /// Folder of the per-part gate calibrations.
+    pub fn calibration_dir(&self) -> PathBuf {
+        self.dir.join(&self.gate.calibration_dir)
     }
 
     /// Resolves a path of the config against its folder.
