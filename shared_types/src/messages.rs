@@ -299,12 +299,22 @@ pub struct Verdict {
     pub verdict: u32,
     /// One of [`reason`].
     pub reason: u32,
-    /// The detection being judged.
+    /// The detection being judged: the best accepted one of the cycle, else the best one
+    /// (zeroed when the matcher found nothing).
     pub detection: Detection,
     /// Signature dissimilarity to the ideal (§4.2).
     pub dissimilarity: f64,
+    /// 1-σ position uncertainty for the planner (calibrated σ_p, or the detection's own if
+    /// larger), metres.
+    pub sigma_position_m: f64,
+    /// 1-σ orientation uncertainty for the planner, radians.
+    pub sigma_rotation_rad: f64,
+    /// Detections judged this cycle.
+    pub judged: u32,
+    /// Of those, accepted.
+    pub accepted: u32,
 }
-layout!(Verdict, 32 + 32 + 8 + 168 + 8, 8);
+layout!(Verdict, 32 + 32 + 8 + 168 + 8 + 16 + 8, 8);
 
 /// Maximum waypoints in a [`Plan`].
 pub const MAX_WAYPOINTS: usize = 64;
@@ -577,6 +587,10 @@ pub mod decision {
     pub const RANDOMIZE: u32 = 4;
     /// The cycle missed its deadline.
     pub const DEADLINE_MISSED: u32 = 5;
+    /// The gate trusted a detection (the cycle ends here while no planner runs).
+    pub const ACCEPTED: u32 = 6;
+    /// The gate trusted no detection (the cycle ends here while no intervention path runs).
+    pub const LOW_CONFIDENCE: u32 = 7;
 }
 
 /// The supervisor's summary of one cycle.

@@ -52,6 +52,19 @@ pub fn small_config(dir: &Path, replace: &[(&str, &str)], extra: &str) -> PathBu
         .replace(
             "parts-dir = \"parts\"",
             &format!("parts-dir = \"{}\"", parts.display()),
+        )
+        // The shipped gate calibrations are for the full-size camera: tests that want the
+        // gate switch it on and calibrate for their frame size.
+        .replace(
+            "enabled = true\nband-sigmas",
+            "enabled = false\nband-sigmas",
+        )
+        .replace(
+            "calibration-dir = \"calibration\"",
+            &format!(
+                "calibration-dir = \"{}\"",
+                repo().join("config/calibration").display()
+            ),
         );
     for (from, to) in replace {
         assert!(text.contains(from), "config has no line {from:?}");

@@ -152,6 +152,62 @@ pub struct ScoreParams {
     pub support_m: f64,
 }
 
+/// What became of one model point in a posture.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PointFate {
+    /// Facing away from the camera (or grazing): filtered out.
+    BackFacing,
+    /// Hidden by the model itself: filtered out.
+    SelfHidden,
+    /// Hidden by something nearer in the scene, this far behind it (metres): filtered out.
+    Hidden(f64),
+    /// The camera saw farther than the point: free space where the model claims surface.
+    SeenThrough,
+    /// Seen (at the observed depth, or no return / unorganised), this far from the nearest scene
+    /// point (metres) and that point's tree index.
+    Seen(f64, usize),
+}
+
+/// Classifies model point `i` of `model` in `pose`; `cam_model` is the camera centre in the part
+/// frame.
+pub fn point_fate(
+    scene: &ScoreScene,
+    model: &Model,
+    pose: &Isometry3<f64>,
+    cam_model: &Point3<f64>,
+    i: usize,
+    prm: &ScoreParams,
+) -> PointFate {
+    let q = model.points[i];
+    let to_cam = cam_model - q;
+    if model.normals[i].dot(&to_cam) <= 0.02 * to_cam.norm() {
+        return PointFate::BackFacing;
+    }
+    if prm.self_occlusion {
+        let dist = to_cam.norm();
+        let dir = to_cam / dist;
+        let origin = q + dir * 1e-4;
+        let ray = Ray::new(origin.cast::<f32>(), dir.cast::<f32>());
+        if model.mesh.cast_local_ray(&ray, dist as f32, true).is_some() {
+            return PointFate::SelfHidden;
+        }
+    }
+    let p = pose * q;
+    match scene.sight_gap(&p, prm.occlusion_tolerance_m) {
+        (Sight::Hidden, gap) => PointFate::Hidden(gap),
+        (Sight::SeenThrough, _) => PointFate::SeenThrough,
+        (Sight::Consistent | Sight::Unknown, _) => {
+            let (d, k) = scene.nearest(&p);
+            PointFate::Seen(d, k)
+        }
+    }
+}
+
+/// The camera centre in the part frame of `pose`.
+pub fn camera_in_part(scene: &ScoreScene, pose: &Isometry3<f64>) -> Point3<f64> {
+    pose.inverse() * (scene.camera_from_base.inverse() * Point3::origin())
+}
+
 /// Scores `pose` with the model points `subset` (indices into `model.points`).
 pub fn score(
     scene: &ScoreScene,
@@ -160,54 +216,36 @@ pub fn score(
     subset: &[usize],
     prm: &ScoreParams,
 ) -> Score {
-    let cam_base = scene.camera_from_base.inverse() * Point3::origin();
-    let cam_model = pose.inverse() * cam_base;
+    let cam_model = camera_in_part(scene, pose);
     let mut sum = 0.0;
     let mut visible = 0usize;
     let mut c = Census::default();
     for &i in subset {
-        let q = model.points[i];
-        let n = model.normals[i];
-        let to_cam = cam_model - q;
-        if n.dot(&to_cam) <= 0.02 * to_cam.norm() {
-            c.back_facing += 1; // or grazing
-            continue;
-        }
-        if prm.self_occlusion {
-            let dist = to_cam.norm();
-            let dir = to_cam / dist;
-            let origin = q + dir * 1e-4;
-            let ray = Ray::new(origin.cast::<f32>(), dir.cast::<f32>());
-            if model.mesh.cast_local_ray(&ray, dist as f32, true).is_some() {
-                c.self_hidden += 1;
-                continue;
-            }
-        }
-        let p = pose * q;
-        match scene.sight_gap(&p, prm.occlusion_tolerance_m) {
-            (Sight::Hidden, gap) => {
+        match point_fate(scene, model, pose, &cam_model, i, prm) {
+            PointFate::BackFacing => c.back_facing += 1,
+            PointFate::SelfHidden => c.self_hidden += 1,
+            PointFate::Hidden(gap) => {
                 c.hidden += 1;
                 if gap < prm.occluder_min_m {
                     c.hidden_shallow += 1;
                 }
-                continue;
             }
             // Free space where the model says surface: the worst a point can score, whatever
             // surface happens to lie near it.
-            (Sight::SeenThrough, _) => {
+            PointFate::SeenThrough => {
                 c.seen_through += 1;
-                sum += prm.cutoff_m
+                sum += prm.cutoff_m;
+                visible += 1;
             }
-            (Sight::Consistent | Sight::Unknown, _) => {
-                let d = scene.nearest(&p).0;
+            PointFate::Seen(d, _) => {
                 c.consistent += 1;
                 if d <= prm.support_m {
                     c.supported += 1;
                 }
-                sum += d.min(prm.cutoff_m)
+                sum += d.min(prm.cutoff_m);
+                visible += 1;
             }
         }
-        visible += 1;
     }
     let filtered = 1.0 - visible as f64 / subset.len().max(1) as f64;
     let rho = if visible == 0 {

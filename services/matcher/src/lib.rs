@@ -110,7 +110,7 @@ impl Default for MatcherParams {
             threads: 2,
             filtered_penalty_m: 0.004,
             outline_margin_m: 0.003,
-            max_overhang: 0.15,
+            max_overhang: 0.05,
         }
     }
 }
@@ -442,6 +442,14 @@ impl Matcher {
         };
         tm.segments_s = segments_s;
         tm.tree_s = tree_s;
+        for sg in &segs {
+            tracing::trace!(
+                at_mm = ?(sg.centroid.coords * 1e3).as_slice(),
+                points = sg.indices.len(),
+                normal = ?sg.normal.as_slice(),
+                "segment"
+            );
+        }
         let t = Instant::now();
         let edges = features::edges(&fview, &segs, &label, &prm.features);
         tm.edges_s = t.elapsed().as_secs_f64();
@@ -488,6 +496,13 @@ impl Matcher {
         let medges = distinct_edges(&self.model);
         let mut jobs = Vec::new();
         for e in &edges {
+            tracing::debug!(
+                at_mm = ?(e.point.coords * 1e3).as_slice(),
+                length_mm = e.length() * 1e3,
+                angle_deg = e.n1.angle(&e.n2).to_degrees(),
+                convex = e.convex,
+                "scene edge"
+            );
             for m in &medges {
                 for d in dockings(e, m, prm.edge_angle_tolerance_rad) {
                     jobs.push((d, m.a));

@@ -47,6 +47,12 @@ enum Cmd {
     },
     /// Find a part in a recorded cloud (offline matcher, §4.1) and print the detections.
     Match(MatchArgs),
+    /// Match, then judge each detection with the confidence gate (§4.2): signature,
+    /// dissimilarity, verdict.
+    Gate(MatchArgs),
+    /// Calibrate the gate for a part (§4.2): synthetic reference clouds → μ, σ, σ_p, σ_o, written
+    /// to the calibration folder.
+    Calibrate(CalibrateArgs),
     /// List the part types of the parts folder.
     Parts(ConfigArgs),
     /// Print the service catalogue and every message's field layout (Markdown), for clients in other languages.
@@ -96,6 +102,30 @@ struct MatchArgs {
     json: bool,
 }
 
+#[derive(Args)]
+struct CalibrateArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// Part type to calibrate.
+    #[arg(long, required_unless_present = "all", conflicts_with = "all")]
+    part: Option<String>,
+    /// Calibrate every part type of the parts folder.
+    #[arg(long)]
+    all: bool,
+    /// Synthetic reference clouds per part.
+    #[arg(long, default_value_t = 100)]
+    samples: usize,
+    /// Seed of the reference clouds (same seed, same camera → same file).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Image width of the reference clouds (default: the configured camera's).
+    #[arg(long)]
+    width: Option<u32>,
+    /// Write into this folder instead of the configured calibration folder.
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+}
+
 #[derive(Subcommand)]
 enum SceneCmd {
     /// Render one simulated frame: DIR/cloud.ply (organised, base frame), DIR/truth.toml (camera and
@@ -130,6 +160,8 @@ enum StageCmd {
     Ingest(IngestArgs),
     /// Matcher: finds the cycle's part in each cloud and publishes detections.
     Matcher(StageArgs),
+    /// Gate: judges each cycle's detections against its cloud and publishes a verdict.
+    Gate(StageArgs),
 }
 
 #[derive(Args)]
@@ -177,7 +209,12 @@ fn main() -> std::process::ExitCode {
         Cmd::Stage {
             stage: StageCmd::Matcher(a),
         } => stage_matcher(a),
+        Cmd::Stage {
+            stage: StageCmd::Gate(a),
+        } => stage_gate(a),
         Cmd::Match(a) => match_cmd(a),
+        Cmd::Gate(a) => gate_cmd(a),
+        Cmd::Calibrate(a) => calibrate_cmd(a),
         Cmd::Parts(a) => parts(a),
         Cmd::Services => {
             print!("{}", runtime::layout::services_markdown());
@@ -259,6 +296,19 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
             &[],
         ));
     }
+    let gate_on = cfg.matcher.enabled && cfg.gate.enabled;
+    if gate_on {
+        // Refuse to start a cell whose order asks for a part the gate cannot judge.
+        for item in &cfg.order.items {
+            gate::Calibration::load(&cfg.calibration_dir(), &item.part)?;
+        }
+        specs.push(stage_spec(
+            "gate",
+            shared_types::stage::GATE,
+            &cfg.stages.gate,
+            &[],
+        ));
+    }
     let liveness = supervisor::Liveness {
         heartbeat_timeout: Duration::from_secs_f64(cfg.cell.heartbeat_timeout_ms * 1e-3),
         max_restarts: cfg.cell.max_restarts,
@@ -272,6 +322,7 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
         first_cycle_id: 1,
         part: shared_types::Name32::new(cfg.order.first_part()),
         await_detections: cfg.matcher.enabled,
+        await_verdicts: gate_on,
     };
     let result = supervisor::run_cell(&cell, stages, &opts);
     cell.remove_leftovers();
@@ -294,6 +345,29 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
             "  capture → detections   p50 {:.2} ms   p99 {:.2} ms",
             ms(supervisor::quantile(&s.capture_to_detection_ns, 0.5)),
             ms(supervisor::quantile(&s.capture_to_detection_ns, 0.99)),
+        );
+    }
+    if gate_on {
+        let mut why: Vec<String> = s
+            .low_confidence
+            .iter()
+            .map(|(r, n)| format!("{n} {}", reason_name(*r)))
+            .collect();
+        why.sort();
+        println!(
+            "  verdicts               {} accepted, {} low confidence{}",
+            s.accepted,
+            s.low_confidence.values().sum::<u64>(),
+            if why.is_empty() {
+                String::new()
+            } else {
+                format!(" ({})", why.join(", "))
+            }
+        );
+        println!(
+            "  capture → verdict      p50 {:.2} ms   p99 {:.2} ms",
+            ms(supervisor::quantile(&s.capture_to_verdict_ns, 0.5)),
+            ms(supervisor::quantile(&s.capture_to_verdict_ns, 0.99)),
         );
     }
     println!("  deadline misses        {}", s.deadline_misses);
@@ -339,6 +413,73 @@ fn stage_ingest(a: IngestArgs) -> Result<()> {
 fn stage_matcher(a: StageArgs) -> Result<()> {
     let (cfg, cell) = a.open()?;
     matcher::stage::run(&cfg, &cell)?;
+    Ok(())
+}
+
+fn stage_gate(a: StageArgs) -> Result<()> {
+    let (cfg, cell) = a.open()?;
+    gate::stage::run(&cfg, &cell)?;
+    Ok(())
+}
+
+/// A reason code for people.
+fn reason_name(r: u32) -> &'static str {
+    use shared_types::reason as R;
+    match r {
+        R::NONE => "none",
+        R::EMPTY_CLOUD => "empty cloud",
+        R::NO_FEATURES => "no features",
+        R::NO_MATCH => "no match",
+        R::SHED_STALE => "shed (stale)",
+        R::UNKNOWN_PART => "unknown part",
+        R::DISSIMILARITY => "dissimilarity out of band",
+        R::OCCLUDED => "too occluded",
+        R::NO_PLAN => "no plan",
+        R::NOT_CALIBRATED => "not calibrated",
+        _ => "other",
+    }
+}
+
+fn calibrate_cmd(a: CalibrateArgs) -> Result<()> {
+    use std::io::Write;
+    let cfg = load_config(&a.config)?;
+    let parts = match &a.part {
+        Some(p) => vec![p.clone()],
+        None => cfg.all_part_names()?,
+    };
+    if a.samples < 3 {
+        bail!("--samples {}: need at least 3 reference clouds", a.samples);
+    }
+    let dir = a.out.clone().unwrap_or_else(|| cfg.calibration_dir());
+    let opts = gate::calibrate::CalibrateOptions {
+        samples: a.samples,
+        seed: a.seed,
+        width: a.width,
+        ..Default::default()
+    };
+    for part in parts {
+        let t = std::time::Instant::now();
+        let mut progress = |done: usize, total: usize| {
+            if done == total || done.is_multiple_of((total / 20).max(1)) {
+                eprint!("\rcalibrate {part}: reference cloud {done}/{total}");
+                let _ = std::io::stderr().flush();
+            }
+        };
+        let c = gate::calibrate::calibrate(&cfg, &part, &opts, &mut progress)?;
+        eprintln!();
+        let path = c.save(&dir)?;
+        println!(
+            "{part}: μ = {:.4}, σ = {:.4}, σ_p = {:.3} mm, σ_o = {:.3}° ({} of {} matched, {:.0} s) → {}",
+            c.mu,
+            c.sigma,
+            c.sigma_position_mm,
+            c.sigma_rotation_deg,
+            c.matched,
+            c.samples,
+            t.elapsed().as_secs_f64(),
+            path.display()
+        );
+    }
     Ok(())
 }
 
@@ -477,8 +618,31 @@ fn write_truth(
     Ok(())
 }
 
-fn match_cmd(a: MatchArgs) -> Result<()> {
-    let cfg = load_config(&a.config)?;
+/// A recorded cloud, matched: what `pickcell match` and `pickcell gate` share.
+struct Offline {
+    cloud: hw::ply::Cloud,
+    pose: nalgebra::Isometry3<f64>,
+    intrinsics: shared_types::Intrinsics,
+    pixel_m: f64,
+    matcher: matcher::Matcher,
+    out: matcher::MatchOutput,
+    /// Error of each detection against the nearest true instance (scene exports only).
+    errors: Vec<Option<(f64, f64)>>,
+}
+
+impl Offline {
+    fn view(&self) -> matcher::features::CloudView<'_> {
+        matcher::features::CloudView {
+            points: &self.cloud.points,
+            width: self.cloud.width as usize,
+            height: self.cloud.height as usize,
+            camera: matcher::camera_centre(&self.pose),
+            pixel_m: self.pixel_m,
+        }
+    }
+}
+
+fn offline_match(a: &MatchArgs, cfg: &CellConfig) -> Result<Offline> {
     let (cloud_path, camera_path) = match (&a.scene, &a.cloud, &a.camera) {
         (Some(d), _, _) => (d.join("cloud.ply"), d.join("truth.toml")),
         (None, Some(c), Some(k)) => (c.clone(), k.clone()),
@@ -488,39 +652,171 @@ fn match_cmd(a: MatchArgs) -> Result<()> {
     let cam = CameraInfo::read(&camera_path)?;
     let pose = cam.pose().map_err(anyhow::Error::msg)?;
     let cloud = hw::ply::read_cloud(&cloud_path, 64 << 20)?;
-    let m = matcher::Matcher::new(&part, matcher::stage::params_for(&cfg))?;
+    let m = matcher::Matcher::new(&part, matcher::stage::params_for(cfg))?;
     let intrinsics = if cloud.organised {
         cam.intrinsics()
     } else {
         shared_types::Intrinsics::default()
     };
-    let view = matcher::features::CloudView {
-        points: &cloud.points,
-        width: cloud.width as usize,
-        height: cloud.height as usize,
-        camera: matcher::camera_centre(&pose),
-        pixel_m: if cloud.organised && cam.fx > 0.0 {
-            1.0 / cam.fx
-        } else {
-            0.0
-        },
+    let pixel_m = if cloud.organised && cam.fx > 0.0 {
+        1.0 / cam.fx
+    } else {
+        0.0
     };
-    let out = m.find(view, &pose, intrinsics);
+    let mut off = Offline {
+        cloud,
+        pose,
+        intrinsics,
+        pixel_m,
+        matcher: m,
+        out: matcher::MatchOutput {
+            found: Vec::new(),
+            reason: 0,
+            explanation: String::new(),
+            candidates: 0,
+            segments: 0,
+            edges: 0,
+            timings: Default::default(),
+            truncated: false,
+        },
+        errors: Vec::new(),
+    };
+    off.out = off.matcher.find(off.view(), &off.pose, off.intrinsics);
     // Ground truth of a scene export: the true poses of this part type.
     let truth: Vec<nalgebra::Isometry3<f64>> = match &a.scene {
         Some(d) => read_truth(&d.join("truth.toml"), &a.part)?,
         None => Vec::new(),
     };
-    let errors: Vec<Option<(f64, f64)>> = out
+    off.errors = off
+        .out
         .found
         .iter()
         .map(|f| {
             truth
                 .iter()
-                .map(|t| matcher::pose_error(&f.base_from_part, t, &m.model.symmetry))
+                .map(|t| matcher::pose_error(&f.base_from_part, t, &off.matcher.model.symmetry))
                 .min_by(|x, y| x.0.total_cmp(&y.0))
         })
         .collect();
+    Ok(off)
+}
+
+fn gate_cmd(a: MatchArgs) -> Result<()> {
+    let cfg = load_config(&a.config)?;
+    let gate = gate::Gate::for_part(&cfg, &a.part)?;
+    let off = offline_match(&a, &cfg)?;
+    let t = std::time::Instant::now();
+    let judged: Vec<gate::Judgement> = off
+        .out
+        .found
+        .iter()
+        .map(|f| {
+            gate.judge(
+                off.view(),
+                &off.pose,
+                off.intrinsics,
+                &f.base_from_part,
+                f.sigma_position_m,
+                f.sigma_rotation_rad,
+            )
+        })
+        .collect();
+    let gate_s = t.elapsed().as_secs_f64();
+    let c = &gate.calibration;
+    let grid = c.grid();
+    let verdict = |j: &gate::Judgement| if j.accept { "accept" } else { "low-confidence" };
+    if a.json {
+        let arr: Vec<serde_json::Value> = off
+            .out
+            .found
+            .iter()
+            .zip(&judged)
+            .zip(&off.errors)
+            .map(|((f, j), e)| {
+                let mut o = serde_json::json!({
+                    "part": a.part,
+                    "base-from-part": row_major_from_iso(&f.base_from_part),
+                    "verdict": verdict(j),
+                    "reason": if j.accept { String::new() } else { j.explanation.clone() },
+                    "dissimilarity": j.observation.dissimilarity,
+                    "filtered-fraction": j.observation.filtered_fraction,
+                    "band": [c.mu - gate.params.band_sigmas * c.sigma, c.mu + gate.params.band_sigmas * c.sigma],
+                    "signature": j.observation.signature,
+                    "signature-d-t-m": (0..grid.steps).map(|k| grid.threshold(k)).collect::<Vec<_>>(),
+                    "rho-m": f.rho_m,
+                    "sigma-position-m": j.sigma_position_m,
+                    "sigma-rotation-rad": j.sigma_rotation_rad,
+                    "match-time-s": off.out.timings.total_s,
+                    "gate-time-s": gate_s / judged.len().max(1) as f64,
+                });
+                if let Some((p, r)) = e {
+                    o["error-position-m"] = serde_json::json!(p);
+                    o["error-rotation-rad"] = serde_json::json!(r);
+                }
+                o
+            })
+            .collect();
+        println!("{}", serde_json::to_string_pretty(&arr)?);
+        return Ok(());
+    }
+    println!(
+        "{}: {} detection(s); calibration μ = {:.4}, σ = {:.4} → band [{:.4}, {:.4}], filtered ≤ {:.0} %; gate {:.1} ms per detection",
+        a.part,
+        off.out.found.len(),
+        c.mu,
+        c.sigma,
+        c.mu - gate.params.band_sigmas * c.sigma,
+        c.mu + gate.params.band_sigmas * c.sigma,
+        gate.params.max_filtered * 100.0,
+        gate_s * 1e3 / judged.len().max(1) as f64
+    );
+    if off.out.found.is_empty() {
+        println!("no detection: {}", off.out.explanation);
+    }
+    for (i, ((f, j), e)) in off
+        .out
+        .found
+        .iter()
+        .zip(&judged)
+        .zip(&off.errors)
+        .enumerate()
+    {
+        let p = f.base_from_part.translation.vector * 1e3;
+        println!(
+            "  #{i}: {} — {}  (position ({:.1}, {:.1}, {:.1}) mm, filtered {:.0} %{})",
+            verdict(j),
+            j.explanation,
+            p.x,
+            p.y,
+            p.z,
+            j.observation.filtered_fraction * 100.0,
+            e.map_or(String::new(), |(ep, er)| format!(
+                ", error vs truth {:.2} mm / {:.2}°",
+                ep * 1e3,
+                er.to_degrees()
+            ))
+        );
+        let pick = [0.1e-3, 0.25e-3, 0.5e-3, 1e-3, 2e-3, 3e-3];
+        let sig: Vec<String> = pick
+            .iter()
+            .filter_map(|&d| {
+                let k = (0..grid.steps).find(|&k| grid.threshold(k) >= d - 1e-9)?;
+                Some(format!(
+                    "ξ({:.2} mm) = {:.2} (ideal {:.2})",
+                    grid.threshold(k) * 1e3,
+                    j.observation.signature[k],
+                    c.ideal[k]
+                ))
+            })
+            .collect();
+        println!("       {}", sig.join(", "));
+    }
+    Ok(())
+}
+
+fn match_cmd(a: MatchArgs) -> Result<()> {
+    let cfg = load_config(&a.config)?;
+    let Offline { out, errors, .. } = offline_match(&a, &cfg)?;
     if a.json {
         let arr: Vec<serde_json::Value> = out
             .found

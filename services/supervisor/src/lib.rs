@@ -11,7 +11,8 @@
 use core::time::Duration;
 use runtime::{Cell, CellOpenError, keep_running, monotonic_ns};
 use shared_types::{
-    CaptureTrigger, CycleReport, DetectionSet, Heartbeat, catalogue, decision, stage,
+    CaptureTrigger, CycleReport, DetectionSet, Heartbeat, Verdict, catalogue, decision, stage,
+    verdict,
 };
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -295,6 +296,8 @@ pub struct RunOptions {
     pub part: shared_types::Name32,
     /// A matcher stage runs: a cycle ends with its detections, not with its frame.
     pub await_detections: bool,
+    /// A gate stage runs too: a cycle ends with its verdict.
+    pub await_verdicts: bool,
 }
 
 /// What a run did.
@@ -314,6 +317,12 @@ pub struct RunSummary {
     pub detected: u64,
     /// Capture → detections-received latency of each cycle, ns.
     pub capture_to_detection_ns: Vec<u64>,
+    /// Cycles whose verdict accepted a detection.
+    pub accepted: u64,
+    /// Cycles whose verdict trusted no detection, by reason code.
+    pub low_confidence: HashMap<u32, u64>,
+    /// Capture → verdict-received latency of each cycle, ns.
+    pub capture_to_verdict_ns: Vec<u64>,
     /// Ended by SIGTERM/SIGINT (rather than by reaching `frames`).
     pub interrupted: bool,
 }
@@ -352,6 +361,8 @@ fn drive(
     let trig_pub = trig.publisher_builder().create().map_err(port_err)?;
     let dets = cell.pubsub::<DetectionSet>(&node, &catalogue::DETECTIONS)?;
     let det_sub = dets.subscriber_builder().create().map_err(port_err)?;
+    let verdicts = cell.pubsub::<Verdict>(&node, &catalogue::VERDICTS)?;
+    let verdict_sub = verdicts.subscriber_builder().create().map_err(port_err)?;
     let reports = cell.pubsub::<CycleReport>(&node, &catalogue::CYCLE_REPORTS)?;
     let report_pub = reports.publisher_builder().create().map_err(port_err)?;
 
@@ -395,7 +406,8 @@ fn drive(
             alive.clear();
         }
         let ready = alive.values().any(|k| *k == stage::INGEST)
-            && (!opts.await_detections || alive.values().any(|k| *k == stage::MATCHER));
+            && (!opts.await_detections || alive.values().any(|k| *k == stage::MATCHER))
+            && (!opts.await_verdicts || alive.values().any(|k| *k == stage::GATE));
         if !opts.stream && pending.is_none() && ready {
             let t = CaptureTrigger {
                 cycle_id: next_cycle,
@@ -490,6 +502,59 @@ fn drive(
                 capture_to_detection_ms = latency as f64 / 1e6,
                 "detections"
             );
+            if opts.await_verdicts && r.decision != decision::DEADLINE_MISSED {
+                open.insert(id, r);
+                continue;
+            }
+            summary.cycles += 1;
+            if pending.is_some_and(|p| p.0 == id) {
+                pending = None;
+            }
+            send_report(&r);
+        }
+        while let Ok(Some(v)) = verdict_sub.receive() {
+            let v = *v;
+            let now = monotonic_ns();
+            let id = v.stamp.cycle_id;
+            let span = tracing::info_span!("cycle", cycle_id = id);
+            let _g = span.enter();
+            let Some(mut r) = open.remove(&id) else {
+                tracing::debug!(
+                    cycle_id = id,
+                    "verdict of an unknown or finished cycle ignored"
+                );
+                continue;
+            };
+            r.stage_end_ns[stage::GATE as usize] = v.stamp.end_ns;
+            let latency = now.saturating_sub(v.stamp.capture_ns);
+            summary.capture_to_verdict_ns.push(latency);
+            if v.verdict == verdict::ACCEPT {
+                summary.accepted += 1;
+                r.decision = decision::ACCEPTED;
+            } else {
+                *summary.low_confidence.entry(v.reason).or_default() += 1;
+                r.decision = decision::LOW_CONFIDENCE;
+            }
+            if latency > deadline_ns {
+                r.decision = decision::DEADLINE_MISSED;
+                r.late_stage = stage::GATE;
+                summary.deadline_misses += 1;
+                tracing::warn!(late_ms = latency / 1_000_000, "cycle missed its deadline");
+            }
+            tracing::info!(
+                verdict = if v.verdict == verdict::ACCEPT {
+                    "accept"
+                } else {
+                    "low-confidence"
+                },
+                reason = v.reason,
+                dissimilarity = v.dissimilarity,
+                judged = v.judged,
+                accepted = v.accepted,
+                gate_ms = (v.stamp.end_ns.saturating_sub(v.stamp.start_ns)) as f64 / 1e6,
+                capture_to_verdict_ms = latency as f64 / 1e6,
+                "verdict"
+            );
             summary.cycles += 1;
             if pending.is_some_and(|p| p.0 == id) {
                 pending = None;
@@ -499,10 +564,18 @@ fn drive(
         if let Some((id, t0, framed)) = pending
             && monotonic_ns().saturating_sub(t0) > deadline_ns
         {
-            let late = if framed {
-                stage::MATCHER
-            } else {
+            // The stage that still owed its output: the frame, else the detections (matcher),
+            // else the verdict (gate).
+            let late = if !framed {
                 stage::INGEST
+            } else if opts.await_verdicts
+                && open
+                    .get(&id)
+                    .is_some_and(|r| r.stage_end_ns[stage::MATCHER as usize] > 0)
+            {
+                stage::GATE
+            } else {
+                stage::MATCHER
             };
             tracing::warn!(
                 cycle_id = id,

@@ -10,6 +10,8 @@
 //! subscriber has the frame (for the socket: has read its last byte). Filling the frame is not
 //! timed: it is the camera's work, the same for every transport.
 
+mod gate_bench;
+
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use core::time::Duration;
@@ -75,6 +77,13 @@ enum Cmd {
         #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
         classes: Vec<u32>,
     },
+    /// Confidence gate confusion table over generated bins and adversarial cases (uses the
+    /// calibrations in config/calibration, made for the cell's 1280 × 1024 camera).
+    Gate {
+        /// Bins per category.
+        #[arg(long, default_value_t = 50)]
+        bins: usize,
+    },
     /// (internal) The subscriber side of `delivery`, run as a separate process.
     #[command(hide = true)]
     Sub {
@@ -100,6 +109,7 @@ fn main() -> Result<()> {
             unorganised,
             classes,
         } => match_bench(bins, width, camera_mm, unorganised, &classes),
+        Cmd::Gate { bins } => gate_bench::gate_bench(bins),
         Cmd::Sub {
             transport,
             name,
@@ -401,6 +411,52 @@ fn sub(transport: &str, name: &str, bytes: usize) -> Result<()> {
     Ok(())
 }
 
+/// The parts, counts and layout of bin `b` of complexity `class` for target `b % parts.len()`
+/// (1: four of the target apart; 2: five piled; 3: two each of two or three types piled, the
+/// target among them; 4: two each of two other types piled, the target absent).
+pub(crate) fn class_bin(
+    parts: &[std::sync::Arc<hw::part::PartModel>],
+    class: u32,
+    b: usize,
+) -> (
+    Vec<std::sync::Arc<hw::part::PartModel>>,
+    Vec<u32>,
+    hw::scene::Layout,
+) {
+    use hw::scene::Layout;
+    let target = b % parts.len();
+    match class {
+        1 => (vec![parts[target].clone()], vec![4], Layout::Separated),
+        2 => (vec![parts[target].clone()], vec![5], Layout::Piled),
+        // Wrong part: the target type is not in the bin; success is no detection.
+        4 => {
+            let n = parts.len();
+            let others: Vec<usize> = (1..n).map(|k| (target + k) % n).collect();
+            if others.is_empty() {
+                return (vec![parts[target].clone()], vec![0], Layout::Piled);
+            }
+            let o1 = others[(b / n) % others.len()];
+            let o2 = others[(b / n + 2) % others.len()];
+            let (m, c) = if o1 == o2 {
+                (vec![parts[o1].clone()], vec![4])
+            } else {
+                (vec![parts[o1].clone(), parts[o2].clone()], vec![2, 2])
+            };
+            (m, c, Layout::Piled)
+        }
+        _ => {
+            let o1 = (target + 1 + b / parts.len()) % parts.len();
+            let o2 = (target + 3) % parts.len();
+            let mut m = vec![parts[target].clone(), parts[o1].clone()];
+            if o2 != target && o2 != o1 {
+                m.push(parts[o2].clone());
+            }
+            let c = vec![2; m.len()];
+            (m, c, Layout::Piled)
+        }
+    }
+}
+
 fn match_bench(
     bins: usize,
     width: u32,
@@ -409,7 +465,7 @@ fn match_bench(
     classes: &[u32],
 ) -> Result<()> {
     use hw::part::PartModel;
-    use hw::scene::{Layout, SimScene};
+    use hw::scene::SimScene;
     use hw::sim_camera::SimCamera;
     use std::sync::Arc;
     let cfg = runtime::CellConfig::embedded()?;
@@ -456,30 +512,7 @@ fn match_bench(
         let mut per_part = vec![(0usize, 0usize, 0usize); parts.len()];
         for b in 0..bins {
             let target = b % parts.len();
-            let (models, counts, layout) = match class {
-                1 => (vec![parts[target].clone()], vec![4], Layout::Separated),
-                2 => (vec![parts[target].clone()], vec![5], Layout::Piled),
-                // Wrong part: the target type is not in the bin; success is no detection.
-                4 => {
-                    let o1 = (target + 1 + b / parts.len()) % parts.len();
-                    let mut o2 = (target + 3) % parts.len();
-                    if o2 == o1 {
-                        o2 = (o1 + 1) % parts.len();
-                    }
-                    let m = vec![parts[o1].clone(), parts[o2].clone()];
-                    (m, vec![2, 2], Layout::Piled)
-                }
-                _ => {
-                    let o1 = (target + 1 + b / parts.len()) % parts.len();
-                    let o2 = (target + 3) % parts.len();
-                    let mut m = vec![parts[target].clone(), parts[o1].clone()];
-                    if o2 != target && o2 != o1 {
-                        m.push(parts[o2].clone());
-                    }
-                    let c = vec![2; m.len()];
-                    (m, c, Layout::Piled)
-                }
-            };
+            let (models, counts, layout) = class_bin(&parts, class, b);
             let seed = 1000 * class as u64 + b as u64;
             let scene = SimScene::generate(&cfg.bin, models, &counts, layout, seed)?;
             let mut cam = SimCamera::new(cam_cfg.clone(), scene.clone());

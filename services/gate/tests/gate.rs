@@ -1,0 +1,265 @@
+//! The gate against known cases: a perfect match reproduces the ideal signature; the right part
+//! at its true pose is accepted; a wrong part, the part scaled to 80 % and to 120 %, and a
+//! heavily occluded instance are refused; a part without calibration is refused with advice.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use gate::{Calibration, Gate, GateParams, Grid, observe, signature};
+use hw::Camera;
+use hw::part::PartModel;
+use hw::scene::{BinConfig, Layout, SimScene};
+use hw::sim_camera::{SimCamera, SimCameraConfig};
+use matcher::features::CloudView;
+use matcher::model::Model;
+use nalgebra::{Isometry3, Point3, Vector3};
+use rand::{Rng, SeedableRng};
+use shared_types::{Intrinsics, PointXyz, reason};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+fn parts_dir() -> PathBuf {
+    repo().join("config/parts")
+}
+fn part(name: &str) -> PartModel {
+    PartModel::load(&parts_dir(), name).unwrap()
+}
+fn gate(name: &str) -> Gate {
+    let c = Calibration::load(&repo().join("config/calibration"), name).unwrap();
+    Gate::new(&part(name), c, GateParams::default()).unwrap()
+}
+
+#[test]
+fn a_perfect_match_has_the_ideal_signature() {
+    // The scene is the model's own surface, each point pushed along its normal by Gaussian
+    // noise: the nearest scene point of every model point is its own noisy copy, so the
+    // observed signature is the signature of the noise alone, which is what the ideal is.
+    let p = part("calibration-block");
+    let model = Model::new(&p, 0.002).unwrap();
+    let pose = Isometry3::new(Vector3::new(0.02, -0.01, 0.03), Vector3::new(0.3, 0.2, 0.1));
+    let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+    let mut noise = Vec::new();
+    let scene: Vec<PointXyz> = model
+        .points
+        .iter()
+        .zip(&model.normals)
+        .map(|(q, n)| {
+            let e: f64 = (rng.random::<f64>() - 0.5) * 0.0008; // |e| ≤ 0.4 mm
+            noise.push(e.abs());
+            let w = pose * (q + n * e);
+            PointXyz {
+                x: w.x as f32,
+                y: w.y as f32,
+                z: w.z as f32,
+            }
+        })
+        .collect();
+    let grid = Grid::DEFAULT;
+    let all: Vec<usize> = (0..model.points.len()).collect();
+    // Seen from a camera above, unorganised (no occlusion test): only back faces are filtered.
+    let base_from_camera = Isometry3::translation(0.0, 0.0, 1.0);
+    let view = CloudView {
+        points: &scene,
+        width: scene.len(),
+        height: 1,
+        camera: Point3::new(0.0, 0.0, 1.0),
+        pixel_m: 0.0,
+    };
+    let score = matcher::MatcherParams::default().score;
+    // The ideal over exactly the points the camera sees.
+    let cam_part = pose.inverse() * Point3::new(0.0, 0.0, 1.0);
+    let seen: Vec<f64> = model
+        .points
+        .iter()
+        .zip(&model.normals)
+        .zip(&noise)
+        .filter(|((q, n), _)| n.dot(&(cam_part - *q)) > 0.02 * (cam_part - *q).norm())
+        .map(|(_, e)| *e)
+        .collect();
+    let ideal = signature(&seen, &grid);
+    let obs = observe(
+        &model,
+        &all,
+        view,
+        &base_from_camera,
+        Intrinsics::default(),
+        &pose,
+        &grid,
+        &ideal,
+        &score,
+    );
+    let worst = obs
+        .signature
+        .iter()
+        .zip(&ideal)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(worst < 0.02, "signature differs from the ideal by {worst}");
+    assert!(
+        (obs.dissimilarity - 1.0).abs() < 0.01,
+        "D = {}",
+        obs.dissimilarity
+    );
+    assert!(obs.filtered_fraction > 0.2 && obs.filtered_fraction < 0.8);
+}
+
+/// A full-size frame of one `name` part (its mesh scaled by `scale`) resting on the floor.
+fn frame(name: &str, scale: f64, seed: u64) -> (SimScene, Vec<PointXyz>, hw::FrameInfo) {
+    let mut p = part(name);
+    for v in &mut p.mesh.vertices {
+        v.coords *= scale;
+    }
+    let scene = SimScene::generate(
+        &BinConfig::default(),
+        vec![Arc::new(p)],
+        &[1],
+        Layout::Separated,
+        seed,
+    )
+    .unwrap();
+    let cfg = runtime::CellConfig::embedded().unwrap();
+    let runtime::config::CameraSection::Sim(cam) = cfg.camera else {
+        panic!("the default camera is simulated")
+    };
+    let cam = SimCameraConfig { seed, ..cam };
+    let mut c = SimCamera::new(cam.clone(), scene.clone());
+    let mut buf = vec![PointXyz::NAN; (cam.width * cam.height) as usize];
+    let info = c.capture(&mut buf).unwrap();
+    (scene, buf, info)
+}
+
+fn view<'a>(buf: &'a [PointXyz], info: &hw::FrameInfo) -> CloudView<'a> {
+    CloudView {
+        points: buf,
+        width: info.width as usize,
+        height: info.height as usize,
+        camera: matcher::camera_centre(&info.base_from_camera),
+        pixel_m: 1.0 / info.intrinsics.fx,
+    }
+}
+
+fn judge(
+    g: &Gate,
+    buf: &[PointXyz],
+    info: &hw::FrameInfo,
+    pose: &Isometry3<f64>,
+) -> gate::Judgement {
+    g.judge(
+        view(buf, info),
+        &info.base_from_camera,
+        info.intrinsics,
+        pose,
+        0.0,
+        0.0,
+    )
+}
+
+#[test]
+fn the_right_part_is_accepted_and_wrong_or_rescaled_parts_are_refused() {
+    let block = gate("calibration-block");
+    for seed in [11, 12] {
+        // The right part at its true pose.
+        let (scene, buf, info) = frame("calibration-block", 1.0, seed);
+        let truth = scene.parts[0].base_from_part;
+        let j = judge(&block, &buf, &info, &truth);
+        assert!(
+            j.accept,
+            "seed {seed}: the true pose refused: {}",
+            j.explanation
+        );
+        assert_eq!(j.reason, reason::NONE);
+        assert!(j.sigma_position_m > 0.0 && j.sigma_rotation_rad > 0.0);
+        // Another part type's model at the block's pose (Fig. 13's "different part").
+        let wedge = gate("wedge");
+        let j = judge(&wedge, &buf, &info, &truth);
+        assert!(
+            !j.accept,
+            "seed {seed}: a wedge accepted on a block: {}",
+            j.explanation
+        );
+        // The block's model on blocks scaled to 80 % and 120 % (Fig. 13), at their true poses.
+        for scale in [0.8, 1.2] {
+            let (scene, buf, info) = frame("calibration-block", scale, seed);
+            let j = judge(&block, &buf, &info, &scene.parts[0].base_from_part);
+            assert!(
+                !j.accept,
+                "seed {seed}: a block scaled to {scale} accepted: {}",
+                j.explanation
+            );
+            assert!(matches!(j.reason, reason::DISSIMILARITY | reason::OCCLUDED));
+        }
+    }
+}
+
+#[test]
+fn a_mostly_hidden_part_is_refused_for_occlusion() {
+    let block = gate("calibration-block");
+    let (scene, mut buf, info) = frame("calibration-block", 1.0, 11);
+    let truth = scene.parts[0].base_from_part;
+    assert!(judge(&block, &buf, &info, &truth).accept);
+    // An occluder 30 mm in front of most of the block: every pixel within the block's
+    // bounding sphere moves towards the camera, except a thin slice at one end.
+    let cam = matcher::camera_centre(&info.base_from_camera);
+    let centre = truth * Point3::origin();
+    for p in buf.iter_mut().filter(|p| p.is_valid()) {
+        let q = Point3::new(p.x as f64, p.y as f64, p.z as f64);
+        if (q - centre).norm() < 0.06 && q.x < centre.x + 0.02 {
+            let to_cam = (cam - q).normalize();
+            let m = q + to_cam * 0.03;
+            *p = PointXyz {
+                x: m.x as f32,
+                y: m.y as f32,
+                z: m.z as f32,
+            };
+        }
+    }
+    let j = judge(&block, &buf, &info, &truth);
+    assert!(!j.accept);
+    assert_eq!(j.reason, reason::OCCLUDED, "{}", j.explanation);
+    assert!(j.observation.filtered_fraction > 0.7);
+}
+
+#[test]
+fn a_part_without_calibration_is_refused_with_advice() {
+    let dir = tempfile_dir();
+    let e = Calibration::load(&dir, "wedge").unwrap_err().to_string();
+    assert!(e.contains("pickcell calibrate --part wedge"), "{e}");
+    // A damaged file names itself and says what to do.
+    std::fs::write(dir.join("wedge.toml"), "part = \"wedge\"\nmu = 1.0\n").unwrap();
+    let e = Calibration::load(&dir, "wedge").unwrap_err().to_string();
+    assert!(e.contains("wedge.toml") && e.contains("re-run"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+fn tempfile_dir() -> PathBuf {
+    let d = std::env::temp_dir().join(format!("pickcell-gate-test-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn shipped_calibrations_cover_every_part_and_reproduce_from_their_seed() {
+    let cfg = runtime::CellConfig::embedded().unwrap();
+    for name in cfg.all_part_names().unwrap() {
+        let c = Calibration::load(&cfg.calibration_dir(), &name).unwrap();
+        assert_eq!(c.part, name);
+        assert!(c.matched >= 5 && c.mu > 0.5 && c.mu < 1.2, "{name}: {c:?}");
+        assert_eq!(c.dissimilarities.len(), c.matched);
+    }
+    // Re-running a calibration with its seed (a few samples, to stay quick) gives the same
+    // numbers as running it again: nothing depends on timing or threads.
+    let opts = gate::calibrate::CalibrateOptions {
+        samples: 4,
+        ideal_frames: 2,
+        width: Some(640),
+        ..Default::default()
+    };
+    let a = gate::calibrate::calibrate(&cfg, "calibration-block", &opts, &mut |_, _| {});
+    let b = gate::calibrate::calibrate(&cfg, "calibration-block", &opts, &mut |_, _| {});
+    match (a, b) {
+        (Ok(a), Ok(b)) => assert_eq!(a, b),
+        (Err(a), Err(b)) => assert_eq!(a.to_string(), b.to_string()),
+        (a, b) => panic!("two runs disagree: {a:?} vs {b:?}"),
+    }
+}

@@ -1,0 +1,130 @@
+//! Ingest → matcher → gate → supervisor as real processes: an easy bin gets an accept, a bin
+//! without the ordered part gets a low-confidence verdict. The gate is calibrated first for this
+//! test's frame size with `pickcell calibrate` (a few samples).
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::time::Duration;
+use tests::*;
+
+fn config(
+    dir: &std::path::Path,
+    scene_part: &str,
+    calibration: &std::path::Path,
+) -> std::path::PathBuf {
+    small_config(
+        dir,
+        &[
+            ("width = 160", "width = 640"),
+            ("height = 128", "height = 512"),
+            ("focal-length-px = 175", "focal-length-px = 700"),
+            ("seed = 7", "seed = 3"),
+            ("layout = \"piled\"", "layout = \"separated\""),
+            (
+                "parts = [\n    { name = \"shaft\", count = 3 },\n    { name = \"l-bracket\", count = 3 },\n    { name = \"calibration-block\", count = 1 },\n    { name = \"hex-prism\", count = 2 },\n    { name = \"u-channel\", count = 2 },\n]",
+                &format!("parts = [{{ name = \"{scene_part}\", count = 2 }}]"),
+            ),
+            (
+                "{ part = \"shaft\", count = 2, accuracy-mm = 2.0 },\n    { part = \"l-bracket\", count = 1, accuracy-mm = 2.0 },",
+                "{ part = \"calibration-block\", count = 2, accuracy-mm = 2.0 },",
+            ),
+            (
+                "enabled = false\nband-sigmas",
+                "enabled = true\nband-sigmas",
+            ),
+            (
+                &format!(
+                    "calibration-dir = \"{}\"",
+                    repo().join("config/calibration").display()
+                ),
+                &format!("calibration-dir = \"{}\"", calibration.display()),
+            ),
+        ],
+        "",
+    )
+}
+
+#[test]
+fn the_gate_stage_accepts_an_easy_bin_and_doubts_a_bin_without_the_part() {
+    let d = tempfile::tempdir().unwrap();
+    let calib = d.path().join("calibration");
+    let easy_dir = d.path().join("easy");
+    let wrong_dir = d.path().join("wrong");
+    std::fs::create_dir_all(&easy_dir).unwrap();
+    std::fs::create_dir_all(&wrong_dir).unwrap();
+    let easy = config(&easy_dir, "calibration-block", &calib);
+    let wrong = config(&wrong_dir, "hex-prism", &calib);
+
+    // No calibration yet: the daemon refuses to start and says how to make one.
+    let (status, _, err) = wait_output(
+        spawn_pickcell(&[
+            "run",
+            "--config",
+            easy.to_str().unwrap(),
+            "--cell",
+            &unique_cell("gatenocal"),
+            "--frames",
+            "1",
+        ]),
+        Duration::from_secs(60),
+    );
+    assert!(!status.success());
+    assert!(
+        err.contains("pickcell calibrate --part calibration-block"),
+        "{err}"
+    );
+
+    let (status, out, err) = wait_output(
+        spawn_pickcell(&[
+            "calibrate",
+            "--config",
+            easy.to_str().unwrap(),
+            "--part",
+            "calibration-block",
+            "--samples",
+            "8",
+        ]),
+        Duration::from_secs(300),
+    );
+    assert!(status.success(), "{out}\n{err}");
+    assert!(calib.join("calibration-block.toml").exists(), "{out}");
+
+    let cell = unique_cell("gateok");
+    let (status, out, err) = wait_output(
+        spawn_pickcell(&[
+            "run",
+            "--config",
+            easy.to_str().unwrap(),
+            "--cell",
+            &cell,
+            "--frames",
+            "2",
+        ]),
+        Duration::from_secs(180),
+    );
+    assert!(status.success(), "{err}");
+    assert!(
+        out.contains("verdicts               2 accepted, 0 low confidence"),
+        "{out}\n{err}"
+    );
+    assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));
+
+    let cell = unique_cell("gatewrong");
+    let (status, out, err) = wait_output(
+        spawn_pickcell(&[
+            "run",
+            "--config",
+            wrong.to_str().unwrap(),
+            "--cell",
+            &cell,
+            "--frames",
+            "2",
+        ]),
+        Duration::from_secs(180),
+    );
+    assert!(status.success(), "{err}");
+    assert!(
+        out.contains("verdicts               0 accepted, 2 low confidence"),
+        "{out}\n{err}"
+    );
+    assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));
+}
