@@ -59,10 +59,16 @@ pub struct Calibration {
     pub grid_steps: usize,
     /// The ideal signature (sensor noise only), one value per d_t.
     pub ideal: Vec<f64>,
-    /// Mean dissimilarity of correct matches.
+    /// Centre of the dissimilarity of correct matches: the median (robust to the tail of
+    /// matches that are correct but imperfect, which a mean would follow).
     pub mu: f64,
-    /// Its standard deviation.
+    /// Its spread: 1.4826 × the median absolute deviation (the standard deviation for normal
+    /// data, robust to that tail).
     pub sigma: f64,
+    /// The plain mean of the dissimilarities (the paper's μ), for comparison.
+    pub mean: f64,
+    /// The plain sample standard deviation (the paper's σ), for comparison.
+    pub std_dev: f64,
     /// Position error of the matches, RMS per axis, mm.
     pub sigma_position_mm: f64,
     /// Orientation error of the matches, RMS per axis, degrees.
@@ -416,8 +422,19 @@ pub fn calibrate(
         });
     }
     let n = ds.len() as f64;
-    let mu = ds.iter().sum::<f64>() / n;
-    let sigma = (ds.iter().map(|d| (d - mu) * (d - mu)).sum::<f64>() / (n - 1.0)).sqrt();
+    let mean = ds.iter().sum::<f64>() / n;
+    let std_dev = (ds.iter().map(|d| (d - mean) * (d - mean)).sum::<f64>() / (n - 1.0)).sqrt();
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        let m = v.len() / 2;
+        if v.len().is_multiple_of(2) {
+            (v[m - 1] + v[m]) / 2.0
+        } else {
+            v[m]
+        }
+    };
+    let mu = median(&mut ds.clone());
+    let sigma = 1.4826 * median(&mut ds.iter().map(|d| (d - mu).abs()).collect());
     Ok(Calibration {
         part: part.into(),
         seed: opts.seed,
@@ -436,6 +453,8 @@ pub fn calibrate(
         mu,
         // A σ of exactly 0 (identical samples) would make the band empty.
         sigma: sigma.max(1e-4),
+        mean,
+        std_dev,
         sigma_position_mm: (ep2 / (3.0 * n)).sqrt() * 1e3,
         sigma_rotation_deg: (er2 / (3.0 * n)).sqrt().to_degrees(),
         mean_filtered_fraction: filt / n,

@@ -6,9 +6,9 @@
 //! planes (the paper's calibration object). The *dissimilarity* of a signature is the ratio of the
 //! areas under the two curves, `D = A(ξ_observed) / A(ξ_ideal)` over [0, d_max] (1 = as good as
 //! sensor noise allows; points farther than the sensor explains pull it down; the paper's area
-//! comparison, normalised so its calibrated μ = 0.9751 reads the same way). A per-part normal
-//! model (μ, σ) of D over correct matches of synthetic reference clouds is the part's
-//! calibration (`calibrate`); the gate accepts a match whose D lies in μ ± kσ and whose filtered
+//! comparison, normalised so its calibrated μ = 0.9751 reads the same way). A per-part model
+//! (μ, σ) of D over correct matches of synthetic reference clouds is the part's calibration
+//! (`calibrate`; μ the median and σ 1.4826 × the median absolute deviation, see there); the gate accepts a match whose D lies in μ ± kσ and whose filtered
 //! fraction is at most the limit (70 % in the paper), and says why otherwise.
 
 pub mod calibrate;
@@ -289,10 +289,16 @@ impl Gate {
     }
 }
 
+/// A nearest scene point at most this far sideways of a model point is measured along the
+/// model's normal, metres (about two pixel footprints at the working distance).
+pub const LATERAL_M: f64 = 0.0015;
+
 /// The observation of `model` (points `subset`) at `pose`: visibility as in the matcher (back
 /// faces, self-occlusion, occlusion by the scene in an organised cloud), then nearest-neighbour
 /// distances from the visible points to every scene point near the part (full resolution). A
 /// visible point where the camera saw free space beyond it counts as unmatched at every d_t.
+/// A nearest scene point within [`LATERAL_M`] sideways is measured along the model's normal
+/// (so a correct match's signature is comparable with the point-to-plane ideal).
 #[allow(clippy::too_many_arguments)]
 pub fn observe(
     model: &Model,
@@ -346,7 +352,19 @@ pub fn observe(
         match point_fate(&scene, model, pose, &cam, i, prm) {
             PointFate::BackFacing | PointFate::SelfHidden | PointFate::Hidden(_) => {}
             PointFate::SeenThrough => dist.push(f64::INFINITY),
-            PointFate::Seen(d, _) => dist.push(d),
+            PointFate::Seen(d, k) => {
+                // Along the model's normal when the nearest scene point is within a pixel
+                // footprint sideways: the lateral part of a point-to-point distance is the
+                // scene's sampling (it varies with the viewing angle), not a fit error, and
+                // the ideal signature has none (point-to-plane, §4.2).
+                let t = scene.tree_points[k];
+                let off = Vector3::new(t[0] as f64, t[1] as f64, t[2] as f64)
+                    - (pose * model.points[i]).coords;
+                let n = pose.rotation * model.normals[i];
+                let along = off.dot(&n);
+                let lateral = (off - n * along).norm();
+                dist.push(if lateral <= LATERAL_M { along.abs() } else { d });
+            }
         }
     }
     let filtered = 1.0 - dist.len() as f64 / subset.len().max(1) as f64;

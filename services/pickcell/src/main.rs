@@ -469,9 +469,11 @@ fn calibrate_cmd(a: CalibrateArgs) -> Result<()> {
         eprintln!();
         let path = c.save(&dir)?;
         println!(
-            "{part}: μ = {:.4}, σ = {:.4}, σ_p = {:.3} mm, σ_o = {:.3}° ({} of {} matched, {:.0} s) → {}",
+            "{part}: μ = {:.4}, σ = {:.4} (median, 1.4826 MAD; mean {:.4}, std dev {:.4}), σ_p = {:.3} mm, σ_o = {:.3}° ({} of {} matched, {:.0} s) → {}",
             c.mu,
             c.sigma,
+            c.mean,
+            c.std_dev,
             c.sigma_position_mm,
             c.sigma_rotation_deg,
             c.matched,

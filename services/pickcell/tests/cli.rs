@@ -53,7 +53,10 @@ fn small_config(dir: &Path, extra_replace: &[(&str, &str)]) -> std::path::PathBu
             &format!("parts-dir = \"{}\"", repo().join("config/parts").display()),
         )
         // The shipped gate calibrations are for the full-size camera, not these small frames.
-        .replace("enabled = true\nband-sigmas", "enabled = false\nband-sigmas");
+        .replace(
+            "enabled = true\nband-sigmas",
+            "enabled = false\nband-sigmas",
+        );
     for (a, b) in extra_replace {
         assert!(t.contains(a), "{a}");
         t = t.replacen(a, b, 1);

@@ -75,6 +75,8 @@ pub fn gate_bench(bins: usize) -> Result<()> {
     ];
     let mut total = Tally::default();
     let mut gate_ns: Vec<u64> = Vec::new();
+    // (correct, |D − μ| / σ, filtered fraction) of every judged detection, for the band sweep.
+    let mut sweep: Vec<(bool, f64, f64)> = Vec::new();
     for (label, class, scale) in categories {
         let mut t = Tally::default();
         for b in 0..bins {
@@ -137,6 +139,12 @@ pub fn gate_bench(bins: usize) -> Result<()> {
                         f.rho_m * 1e3
                     );
                 }
+                let cal = &gates[target].calibration;
+                sweep.push((
+                    correct,
+                    (j.observation.dissimilarity - cal.mu).abs() / cal.sigma,
+                    j.observation.filtered_fraction,
+                ));
                 let c = Case {
                     correct,
                     accept: j.accept,
@@ -159,6 +167,20 @@ pub fn gate_bench(bins: usize) -> Result<()> {
         100.0 * cr as f64 / (ca + cr).max(1) as f64,
         total.refused_for_occlusion_correct
     );
+    let max_filtered = gates.first().map_or(0.7, |g| g.params.max_filtered);
+    println!("band sweep (accept when |D − μ| ≤ kσ and filtered ≤ {max_filtered}):");
+    for k in [2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0] {
+        let acc = |s: &&(bool, f64, f64)| s.1 <= k && s.2 <= max_filtered;
+        let fa = sweep.iter().filter(|s| !s.0).filter(acc).count();
+        let correct = sweep.iter().filter(|s| s.0).count();
+        let fr = correct - sweep.iter().filter(|s| s.0).filter(acc).count();
+        println!(
+            "  k = {k:4.1}: false accepts {fa:3} / {} = {:5.1} %   false rejects {fr:3} / {correct} = {:5.1} %",
+            sweep.len(),
+            100.0 * fa as f64 / sweep.len().max(1) as f64,
+            100.0 * fr as f64 / correct.max(1) as f64
+        );
+    }
     gate_ns.sort_unstable();
     if !gate_ns.is_empty() {
         let q = |p: f64| gate_ns[((gate_ns.len() - 1) as f64 * p).round() as usize] as f64 / 1e6;
