@@ -297,6 +297,13 @@ impl Matcher {
                     out += 1;
                 }
             }
+            tracing::trace!(
+                segment = l,
+                hits = count,
+                segment_points = idx.len(),
+                beyond = out as f64 / all.max(1) as f64,
+                "outline"
+            );
             worst = worst.max(out as f64 / all.max(1) as f64);
         }
         worst
