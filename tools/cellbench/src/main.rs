@@ -11,6 +11,7 @@
 //! timed: it is the camera's work, the same for every transport.
 
 mod gate_bench;
+mod plan_bench;
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
@@ -84,6 +85,15 @@ enum Cmd {
         #[arg(long, default_value_t = 50)]
         bins: usize,
     },
+    /// Planner timing: grasp synthesis, scene preparation, Monte-Carlo evaluation per plan.
+    Plan {
+        /// Bins per part type.
+        #[arg(long, default_value_t = 5)]
+        bins: usize,
+        /// Trials per plan.
+        #[arg(long, default_value_t = 100)]
+        trials: usize,
+    },
     /// (internal) The subscriber side of `delivery`, run as a separate process.
     #[command(hide = true)]
     Sub {
@@ -110,6 +120,7 @@ fn main() -> Result<()> {
             classes,
         } => match_bench(bins, width, camera_mm, unorganised, &classes),
         Cmd::Gate { bins } => gate_bench::gate_bench(bins),
+        Cmd::Plan { bins, trials } => plan_bench::plan_bench(bins, trials),
         Cmd::Sub {
             transport,
             name,

@@ -1,0 +1,431 @@
+//! Monte-Carlo evaluation of a candidate plan (§5.1.2).
+//!
+//! The scene is split into "the bin without the part" (the cloud minus the points within a few
+//! millimetres of the estimated part) and "the part" (its model). Each trial draws the part's
+//! true pose from N(estimate, σ) and checks every waypoint with the paper's phase rules:
+//! approach — the gripper against the whole scene (bin and part); grasp — the gripper against
+//! the bin without the part, and the part must lie between the pads; extraction — the gripper
+//! against the bin without the part and the carried part against the rest of the bin. A
+//! clearance below the threshold is a collision; P_f = failed trials / trials.
+//!
+//! The gripper's clearance to the bin does not depend on the trial (the plan is fixed, only the
+//! part moves), so it is computed once per plan; trials check only what the part's pose changes.
+
+use crate::gripper::{Gripper, ToolBox};
+use crate::plan::CandidatePlan;
+use crate::{Estimate, PlannerParams};
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use matcher::model::Model;
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use rand::SeedableRng;
+use rand_distr::{Distribution, Normal};
+use rand_xoshiro::Xoshiro256PlusPlus;
+use shared_types::{PointXyz, phase};
+use std::collections::HashMap;
+
+/// The bin without the part, as a KD-tree.
+pub struct PlanScene {
+    tree: Option<ImmutableKdTree<f32, 3>>,
+    points: Vec<[f32; 3]>,
+}
+
+impl PlanScene {
+    /// The valid points of `cloud` thinned to one per `voxel_m` cube, without those within
+    /// `remove_m` of the part `model` at `base_from_part`.
+    pub fn new(
+        cloud: &[PointXyz],
+        model: &Model,
+        base_from_part: &Isometry3<f64>,
+        remove_m: f64,
+        voxel_m: f64,
+    ) -> PlanScene {
+        let mp: Vec<[f32; 3]> = model
+            .points
+            .iter()
+            .map(|p| [p.x as f32, p.y as f32, p.z as f32])
+            .collect();
+        let model_tree = ImmutableKdTree::<f32, 3>::new_from_slice(&mp).ok();
+        let centre = base_from_part * Point3::origin();
+        let inv = base_from_part.inverse();
+        let r2 = (model.radius + remove_m).powi(2);
+        let mut seen: HashMap<(i32, i32, i32), ()> = HashMap::new();
+        let mut points = Vec::new();
+        let v = voxel_m.max(1e-4);
+        for p in cloud.iter().filter(|p| p.is_valid()) {
+            let q = Point3::new(p.x as f64, p.y as f64, p.z as f64);
+            if (q - centre).norm_squared() <= r2
+                && let Some(t) = &model_tree
+            {
+                let m = inv * q;
+                let d2 = t
+                    .query(&[m.x as f32, m.y as f32, m.z as f32])
+                    .nearest_one::<SquaredEuclidean<f32>>()
+                    .execute()
+                    .distance;
+                if (d2 as f64) <= remove_m * remove_m {
+                    continue; // the part itself
+                }
+            }
+            let key = (
+                (q.x / v).floor() as i32,
+                (q.y / v).floor() as i32,
+                (q.z / v).floor() as i32,
+            );
+            if seen.insert(key, ()).is_none() {
+                points.push([p.x, p.y, p.z]);
+            }
+        }
+        let tree = ImmutableKdTree::<f32, 3>::new_from_slice(&points).ok();
+        PlanScene { tree, points }
+    }
+
+    /// Points kept.
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    /// True if no point is left (an empty bin cloud).
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    /// Highest bin point within `r` (horizontally) of the segment from `a` to `b`'s vertical
+    /// projection (−∞ if none): above it, nothing can be hit.
+    pub fn top_near(&self, a: &Point3<f64>, b: &Point3<f64>, r: f64) -> f64 {
+        let (ax, ay, bx, by) = (a.x, a.y, b.x, b.y);
+        let (dx, dy) = (bx - ax, by - ay);
+        let l2 = dx * dx + dy * dy;
+        let mut top = f64::NEG_INFINITY;
+        for q in &self.points {
+            let (px, py) = (q[0] as f64 - ax, q[1] as f64 - ay);
+            let t = if l2 > 0.0 {
+                ((px * dx + py * dy) / l2).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            let (ex, ey) = (px - t * dx, py - t * dy);
+            if ex * ex + ey * ey <= r * r {
+                top = top.max(q[2] as f64);
+            }
+        }
+        top
+    }
+
+    /// Distance from `p` to the nearest bin point (∞ for an empty scene).
+    pub fn nearest(&self, p: &Point3<f64>) -> f64 {
+        match &self.tree {
+            Some(t) if !self.points.is_empty() => (t
+                .query(&[p.x as f32, p.y as f32, p.z as f32])
+                .nearest_one::<SquaredEuclidean<f32>>()
+                .execute()
+                .distance as f64)
+                .sqrt(),
+            _ => f64::INFINITY,
+        }
+    }
+
+    /// Clearance between a gripper box at `base_from_tool` and the bin, exact below `cap`
+    /// (returns at least `cap` when the box is farther than that).
+    pub fn box_clearance(&self, b: &ToolBox, base_from_tool: &Isometry3<f64>, cap: f64) -> f64 {
+        let Some(t) = &self.tree else {
+            return f64::INFINITY;
+        };
+        let base_from_box = base_from_tool * b.tool_from_box;
+        let c = base_from_box * Point3::origin();
+        let r = b.radius();
+        let lower = self.nearest(&c) - r;
+        if lower >= cap {
+            return lower;
+        }
+        let reach = (r + cap) as f32;
+        let tool_from_base = base_from_tool.inverse();
+        let mut best = cap;
+        for n in t
+            .query(&[c.x as f32, c.y as f32, c.z as f32])
+            .within::<SquaredEuclidean<f32>>(reach * reach)
+            .execute()
+        {
+            let q = self.points[n.item as usize];
+            let pt = tool_from_base * Point3::new(q[0] as f64, q[1] as f64, q[2] as f64);
+            best = best.min(b.distance(&pt));
+        }
+        best
+    }
+}
+
+/// The result of evaluating one plan.
+#[derive(Debug, Clone)]
+pub struct Evaluation {
+    /// P_f = failed trials / trials.
+    pub p_fail: f64,
+    /// Trials run.
+    pub trials: usize,
+    /// Failed trials by the phase that failed first: approach, grasp, extraction.
+    pub failures: [usize; 3],
+    /// The gripper's clearance to the bin at each waypoint (capped at 2 × the threshold).
+    pub bin_clearance_m: Vec<f64>,
+}
+
+/// The pose of trial `i`: the estimate perturbed by N(0, σ) per axis in position and in
+/// orientation (a rotation vector about the part's origin).
+pub fn trial_pose(est: &Estimate, rng: &mut Xoshiro256PlusPlus) -> Isometry3<f64> {
+    let mut g = |s: f64| {
+        if s > 0.0 {
+            Normal::new(0.0, s).map_or(0.0, |n| n.sample(rng))
+        } else {
+            0.0
+        }
+    };
+    let dt = Vector3::new(
+        g(est.sigma_position_m),
+        g(est.sigma_position_m),
+        g(est.sigma_position_m),
+    );
+    let dr = Vector3::new(
+        g(est.sigma_rotation_rad),
+        g(est.sigma_rotation_rad),
+        g(est.sigma_rotation_rad),
+    );
+    Isometry3::from_parts(
+        Translation3::from(est.base_from_part.translation.vector + dt),
+        UnitQuaternion::from_scaled_axis(dr) * est.base_from_part.rotation,
+    )
+}
+
+/// The generator of trial `i` of plan `plan`: independent of how trials are split over threads.
+fn trial_rng(seed: u64, plan: u64, i: u64) -> Xoshiro256PlusPlus {
+    // SplitMix64 of the three, so neighbouring indices give unrelated streams.
+    let mut z = seed
+        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        .wrapping_add(plan.wrapping_mul(0xBF58_476D_1CE4_E5B9))
+        .wrapping_add(i.wrapping_mul(0x94D0_49BB_1331_11EB));
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    Xoshiro256PlusPlus::seed_from_u64(z ^ (z >> 31))
+}
+
+/// Model points used for the part in collision checks: every 3rd of the 2 mm surface samples.
+fn part_subset(model: &Model) -> Vec<usize> {
+    (0..model.points.len()).step_by(3).collect()
+}
+
+/// Evaluates `plan` (index `plan_index` for the trial streams) with `prm.trials` trials.
+pub fn evaluate(
+    plan: &CandidatePlan,
+    scene: &PlanScene,
+    model: &Model,
+    gripper: &Gripper,
+    est: &Estimate,
+    prm: &PlannerParams,
+    plan_index: u64,
+) -> Evaluation {
+    let clr = prm.clearance_m;
+    let cap = 2.0 * clr;
+    // Trial-independent: the gripper against the bin without the part, every phase.
+    let bin_clearance_m: Vec<f64> = plan
+        .waypoints
+        .iter()
+        .map(|w| {
+            gripper
+                .boxes(w.opening_m)
+                .iter()
+                .map(|b| scene.box_clearance(b, &w.base_from_tool, cap))
+                .fold(f64::INFINITY, f64::min)
+        })
+        .collect();
+    let static_fail = plan
+        .waypoints
+        .iter()
+        .zip(&bin_clearance_m)
+        .find(|(_, c)| **c < clr)
+        .map(|(w, _)| phase_slot(w.phase));
+    let n = prm.trials.max(1);
+    if let Some(slot) = static_fail {
+        let mut failures = [0; 3];
+        failures[slot] = n;
+        return Evaluation {
+            p_fail: 1.0,
+            trials: n,
+            failures,
+            bin_clearance_m,
+        };
+    }
+    let subset = part_subset(model);
+    // How far any gripper point can be from the tool origin.
+    let reach = gripper
+        .boxes(gripper.max_opening_m)
+        .iter()
+        .map(|b| b.tool_from_box.translation.vector.norm() + b.radius())
+        .fold(0.0, f64::max);
+    let grasp_inv = plan.base_from_grasp.inverse();
+    // The highest bin point under the extraction path (with room for the part's perturbation):
+    // a carried part entirely above it cannot hit the bin.
+    let lift_end = plan
+        .waypoints
+        .last()
+        .map_or(plan.base_from_grasp.translation.vector, |w| {
+            w.base_from_tool.translation.vector
+        });
+    let spread =
+        4.0 * est.sigma_position_m + model.radius * (4.0 * est.sigma_rotation_rad).min(2.0);
+    let top = scene.top_near(
+        &Point3::from(plan.base_from_grasp.translation.vector),
+        &Point3::from(lift_end),
+        2.0 * model.radius + spread + clr,
+    );
+    // Per waypoint: the inverse pose and the gripper's boxes at its opening.
+    let frames: Vec<(Isometry3<f64>, [ToolBox; 3])> = plan
+        .waypoints
+        .iter()
+        .map(|w| (w.base_from_tool.inverse(), gripper.boxes(w.opening_m)))
+        .collect();
+    let lift_start = plan.base_from_grasp.translation.vector.z;
+    let run = |i: usize| -> Option<usize> {
+        let mut rng = trial_rng(prm.seed, plan_index, i as u64);
+        let truth = trial_pose(est, &mut rng);
+        let centre = truth * Point3::origin();
+        // Conservative advancement during the lift: a point's clearance shrinks by at most the
+        // distance it moved since it was last measured, so it is re-measured only when that
+        // could take it below the threshold.
+        let mut known: Vec<f64> = vec![f64::NEG_INFINITY; subset.len()];
+        let mut last: Option<Isometry3<f64>> = None;
+        // The same during the approach, for the part's clearance to the gripper (the gripper
+        // moves, the part stands still).
+        let mut known_app: Vec<f64> = vec![f64::NEG_INFINITY; subset.len()];
+        let mut last_app: Option<Vector3<f64>> = None;
+        for (w, (tool_from_base, boxes)) in plan.waypoints.iter().zip(&frames) {
+            match w.phase {
+                phase::APPROACH => {
+                    if (tool_from_base * centre).coords.norm() - model.radius > reach + clr {
+                        continue;
+                    }
+                    let tool_from_part = tool_from_base * truth;
+                    let c = tool_from_part * Point3::origin();
+                    // Only boxes whose bounding sphere comes within reach of the part's.
+                    let near: Vec<&ToolBox> = boxes
+                        .iter()
+                        .filter(|b| {
+                            (b.tool_from_box * Point3::origin() - c).norm()
+                                <= b.radius() + model.radius + clr
+                        })
+                        .collect();
+                    if near.is_empty() {
+                        continue;
+                    }
+                    let t = w.base_from_tool.translation.vector;
+                    let moved = last_app.map_or(f64::INFINITY, |l| (t - l).norm());
+                    last_app = Some(t);
+                    for (slot, &k) in known_app.iter_mut().zip(&subset) {
+                        *slot -= moved;
+                        if *slot >= clr {
+                            continue;
+                        }
+                        let q = tool_from_part * model.points[k];
+                        let d = boxes
+                            .iter()
+                            .map(|b| b.distance(&q))
+                            .fold(f64::INFINITY, f64::min);
+                        if d < clr {
+                            return Some(0);
+                        }
+                        *slot = d;
+                    }
+                }
+                phase::GRASP => {
+                    // The part must be between the pads: both contacts on the pad areas.
+                    let tool_from_part = grasp_inv * truth;
+                    let on_pads = plan.grasp.contacts.iter().all(|c| {
+                        let q = tool_from_part * c;
+                        q.y.abs() <= gripper.finger_width_m / 2.0
+                            && q.z.abs() <= gripper.pad_length_m / 2.0
+                            && q.x.abs() <= plan.open_m / 2.0
+                    });
+                    if !on_pads {
+                        return Some(1);
+                    }
+                }
+                _ => {
+                    // The carried part, once lifted clear of what it rested on, against the bin.
+                    if w.base_from_tool.translation.vector.z - lift_start < 2.0 * clr {
+                        continue;
+                    }
+                    let base_from_carried = w.base_from_tool * grasp_inv * truth;
+                    let c = base_from_carried * Point3::origin();
+                    if c.z - model.radius > top + clr {
+                        continue;
+                    }
+                    let dc = scene.nearest(&c);
+                    if dc - model.radius > clr {
+                        continue;
+                    }
+                    // How far any part point moved since the previous check (translation plus
+                    // rotation about the centre times the part's radius).
+                    let moved = last.map_or(f64::INFINITY, |l: Isometry3<f64>| {
+                        let d = l.inverse() * base_from_carried;
+                        d.translation.vector.norm() + d.rotation.angle() * model.radius
+                    });
+                    last = Some(base_from_carried);
+                    for (slot, &k) in known.iter_mut().zip(&subset) {
+                        *slot -= moved;
+                        if *slot >= clr {
+                            continue;
+                        }
+                        let q = base_from_carried * model.points[k];
+                        // A point nearer the centre than (its nearest bin distance − clearance)
+                        // is clear without asking the tree.
+                        let d = if (q - c).norm() <= dc - clr {
+                            dc - (q - c).norm()
+                        } else {
+                            scene.nearest(&q)
+                        };
+                        if d < clr {
+                            return Some(2);
+                        }
+                        *slot = d;
+                    }
+                }
+            }
+        }
+        None
+    };
+    let threads = prm.threads.max(1);
+    let per = n.div_ceil(threads);
+    let mut failures = [0usize; 3];
+    let _ = crossbeam::scope(|s| {
+        let handles: Vec<_> = (0..threads)
+            .map(|t| {
+                let run = &run;
+                s.spawn(move |_| {
+                    let mut f = [0usize; 3];
+                    for i in (t * per)..((t + 1) * per).min(n) {
+                        if let Some(k) = run(i) {
+                            f[k] += 1;
+                        }
+                    }
+                    f
+                })
+            })
+            .collect();
+        for h in handles {
+            if let Ok(f) = h.join() {
+                for k in 0..3 {
+                    failures[k] += f[k];
+                }
+            }
+        }
+    });
+    Evaluation {
+        p_fail: failures.iter().sum::<usize>() as f64 / n as f64,
+        trials: n,
+        failures,
+        bin_clearance_m,
+    }
+}
+
+fn phase_slot(p: u32) -> usize {
+    match p {
+        phase::APPROACH => 0,
+        phase::GRASP => 1,
+        _ => 2,
+    }
+}

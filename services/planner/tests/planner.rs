@@ -1,0 +1,269 @@
+//! The planner against known geometry: grasps on a block, plans that drive into a wall or into
+//! the part, a part off the pads, determinism across thread counts, degenerate inputs.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use hw::part::PartModel;
+use matcher::model::Model;
+use nalgebra::{Isometry3, Point3, Translation3, Vector3};
+use planner::*;
+use shared_types::PointXyz;
+use std::path::Path;
+
+fn block() -> Model {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts");
+    Model::new(&PartModel::load(&dir, "calibration-block").unwrap(), 0.002).unwrap()
+}
+
+/// A floor of points at z = 0 over ±0.2 m, every 2 mm, optionally with a wall.
+fn floor(wall_x: Option<f64>) -> Vec<PointXyz> {
+    let mut v = Vec::new();
+    for i in -100..=100 {
+        for j in -100..=100 {
+            v.push(PointXyz {
+                x: i as f32 * 0.002,
+                y: j as f32 * 0.002,
+                z: 0.0,
+            });
+        }
+    }
+    if let Some(x) = wall_x {
+        for j in -100..=100 {
+            for k in 0..150 {
+                v.push(PointXyz {
+                    x: x as f32,
+                    y: j as f32 * 0.002,
+                    z: k as f32 * 0.002,
+                });
+            }
+        }
+    }
+    v
+}
+
+/// The block resting on the floor at the origin (its z half-height above it).
+fn resting(m: &Model) -> Isometry3<f64> {
+    let zmin = m.vertices.iter().map(|v| v.z).fold(f64::INFINITY, f64::min);
+    Isometry3::from_parts(
+        Translation3::new(0.0, 0.0, -zmin + 0.0005),
+        Default::default(),
+    )
+}
+
+fn est(pose: Isometry3<f64>, sp: f64, sr: f64) -> Estimate {
+    Estimate {
+        base_from_part: pose,
+        sigma_position_m: sp,
+        sigma_rotation_rad: sr,
+    }
+}
+
+fn setup() -> (Model, Vec<Grasp>, Gripper, Isometry3<f64>) {
+    let m = block();
+    let g = Gripper::default();
+    let grasps = synthesize(&m, &g, &SynthesisParams::default());
+    let pose = resting(&m);
+    (m, grasps, g, pose)
+}
+
+#[test]
+fn a_block_has_high_quality_grasps_across_parallel_faces() {
+    let (m, grasps, g, _) = setup();
+    assert!(!grasps.is_empty());
+    let best = grasps[0];
+    assert!(best.quality >= 0.9, "best quality {}", best.quality);
+    // Across two parallel faces: the width is one of the block's dimensions.
+    let ext: Vec<f64> = (0..3)
+        .map(|k| {
+            let (lo, hi) = m
+                .vertices
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+                    (a.min(v[k]), b.max(v[k]))
+                });
+            hi - lo
+        })
+        .collect();
+    assert!(
+        ext.iter().any(|e| (e - best.width_m).abs() < 1e-3),
+        "width {} vs {ext:?}",
+        best.width_m
+    );
+    assert!(grasps.iter().all(|x| x.width_m <= g.max_opening_m));
+}
+
+#[test]
+fn a_clear_bin_gives_p_fail_zero_and_a_wall_in_the_way_gives_one() {
+    let (m, grasps, g, pose) = setup();
+    let prm = PlannerParams {
+        trials: 40,
+        ..Default::default()
+    };
+    let clear = PlanScene::new(&floor(None), &m, &pose, 0.002, 0.002);
+    let out = plan_pick(
+        &m,
+        &grasps,
+        &g,
+        &clear,
+        &est(pose, 0.0005, 0.005),
+        &prm,
+        None,
+    );
+    let (_, e) = out.best.as_ref().expect(&out.explanation);
+    assert_eq!(e.p_fail, 0.0, "{}", out.explanation);
+    assert!(out.released);
+    // A wall through the part's site: every approach meets it.
+    let wall = PlanScene::new(&floor(Some(0.0)), &m, &pose, 0.002, 0.002);
+    let cands = candidate_plans(&grasps, &g, &pose, &prm);
+    for (k, c) in cands.iter().enumerate() {
+        let e = evaluate(c, &wall, &m, &g, &est(pose, 0.0005, 0.005), &prm, k as u64);
+        assert_eq!(e.p_fail, 1.0);
+    }
+    let out = plan_pick(
+        &m,
+        &grasps,
+        &g,
+        &wall,
+        &est(pose, 0.0005, 0.005),
+        &prm,
+        None,
+    );
+    assert!(!out.released && !out.explanation.is_empty());
+}
+
+#[test]
+fn phase_rules_catch_the_part_under_a_finger_and_the_part_off_the_pads() {
+    let (m, grasps, g, pose) = setup();
+    let prm = PlannerParams {
+        trials: 10,
+        candidates: 1,
+        ..Default::default()
+    };
+    let scene = PlanScene::new(&[], &m, &pose, 0.002, 0.002);
+    let plan = candidate_plans(&grasps, &g, &pose, &prm).remove(0);
+    let e = evaluate(&plan, &scene, &m, &g, &est(pose, 0.0, 0.0), &prm, 0);
+    assert_eq!(e.p_fail, 0.0);
+    let x = plan.base_from_grasp.rotation * Vector3::x();
+    let y = plan.base_from_grasp.rotation * Vector3::y();
+    // The true part 12 mm along the closing axis: a finger comes down on it (approach rule).
+    let shifted = Isometry3::from_parts(
+        Translation3::from(pose.translation.vector + x * (plan.open_m / 2.0 + 0.002)),
+        pose.rotation,
+    );
+    let e = evaluate(&plan, &scene, &m, &g, &est(shifted, 0.0, 0.0), &prm, 0);
+    assert_eq!(e.failures[0], prm.trials, "{:?}", e.failures);
+    // 15 mm across the pads (they are 20 mm wide): no collision on the way down, but the
+    // contacts are off the pads (grasp rule).
+    let across = Isometry3::from_parts(
+        Translation3::from(pose.translation.vector + y * 0.015),
+        pose.rotation,
+    );
+    let e = evaluate(&plan, &scene, &m, &g, &est(across, 0.0, 0.0), &prm, 0);
+    assert_eq!(e.failures[1], prm.trials, "{:?}", e.failures);
+}
+
+#[test]
+fn a_seed_fixes_the_result_whatever_the_thread_count() {
+    let (m, grasps, g, pose) = setup();
+    let scene = PlanScene::new(&floor(Some(0.06)), &m, &pose, 0.002, 0.002);
+    let e = est(pose, 0.004, 0.05);
+    let run = |threads| {
+        let prm = PlannerParams {
+            trials: 60,
+            threads,
+            ..Default::default()
+        };
+        let out = plan_pick(&m, &grasps, &g, &scene, &e, &prm, None);
+        let (p, ev) = out.best.unwrap();
+        (
+            ev.p_fail,
+            ev.failures,
+            p.waypoints.len(),
+            out.plans_evaluated,
+        )
+    };
+    let one = run(1);
+    assert_eq!(one, run(2));
+    assert_eq!(one, run(3));
+    assert!(
+        one.0 > 0.0 && one.0 < 1.0,
+        "σ should make some but not all trials fail: {one:?}"
+    );
+}
+
+#[test]
+fn degenerate_inputs_give_clear_verdicts() {
+    let (m, grasps, g, pose) = setup();
+    let prm = PlannerParams {
+        trials: 20,
+        ..Default::default()
+    };
+    let scene = PlanScene::new(&floor(None), &m, &pose, 0.002, 0.002);
+    // σ = 0: every trial is the estimate, so P_f is 0 or 1.
+    let out = plan_pick(&m, &grasps, &g, &scene, &est(pose, 0.0, 0.0), &prm, None);
+    let p = out.best.as_ref().unwrap().1.p_fail;
+    assert!(p == 0.0 || p == 1.0);
+    // Huge σ: nothing reaches τ_s; the explanation says so.
+    let out = plan_pick(&m, &grasps, &g, &scene, &est(pose, 0.5, 3.0), &prm, None);
+    assert!(!out.released);
+    assert!(out.explanation.contains("trials"), "{}", out.explanation);
+    // Non-finite σ is refused before planning.
+    let out = plan_pick(
+        &m,
+        &grasps,
+        &g,
+        &scene,
+        &est(pose, f64::NAN, 0.0),
+        &prm,
+        None,
+    );
+    assert!(out.best.is_none() && out.explanation.contains("uncertainty"));
+    // An empty bin cloud still plans (nothing to collide with but the part).
+    let empty = PlanScene::new(&[], &m, &pose, 0.002, 0.002);
+    assert!(empty.is_empty());
+    let out = plan_pick(
+        &m,
+        &grasps,
+        &g,
+        &empty,
+        &est(pose, 0.0005, 0.005),
+        &prm,
+        None,
+    );
+    assert!(out.released, "{}", out.explanation);
+    // Ungraspable: the block scaled 3× is wider than the gripper opens in every direction.
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts");
+    let mut big = PartModel::load(&dir, "calibration-block").unwrap();
+    for v in &mut big.mesh.vertices {
+        v.coords *= 3.0;
+    }
+    let bm = Model::new(&big, 0.004).unwrap();
+    let bg = synthesize(&bm, &g, &SynthesisParams::default());
+    assert!(bg.is_empty());
+    let out = plan_pick(
+        &bm,
+        &bg,
+        &g,
+        &scene,
+        &est(resting(&bm), 0.0005, 0.005),
+        &prm,
+        None,
+    );
+    assert!(
+        out.best.is_none() && out.explanation.contains("no reachable grasp"),
+        "{}",
+        out.explanation
+    );
+    // An expired deadline returns at once, saying so.
+    let past = std::time::Instant::now() - std::time::Duration::from_millis(1);
+    let out = plan_pick(
+        &m,
+        &grasps,
+        &g,
+        &scene,
+        &est(pose, 0.0005, 0.005),
+        &prm,
+        Some(past),
+    );
+    assert!(out.truncated && out.best.is_none(), "{out:?}");
+    let _ = Point3::<f64>::origin();
+}
