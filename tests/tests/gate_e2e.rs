@@ -1,6 +1,6 @@
-//! Ingest → matcher → gate → supervisor as real processes: an easy bin gets an accept, a bin
-//! without the ordered part gets a low-confidence verdict. The gate is calibrated first for this
-//! test's frame size with `pickcell calibrate` (a few samples).
+//! Ingest → matcher → gate → planner → supervisor as real processes: an easy bin gets accepts
+//! and released plans, a bin without the ordered part gets low-confidence verdicts. The gate is
+//! calibrated first for this test's frame size with `pickcell calibrate` (a few samples).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::time::Duration;
@@ -44,7 +44,7 @@ fn config(
 }
 
 #[test]
-fn the_gate_stage_accepts_an_easy_bin_and_doubts_a_bin_without_the_part() {
+fn the_gate_accepts_and_the_planner_plans_an_easy_bin_and_a_bin_without_the_part_is_doubted() {
     let d = tempfile::tempdir().unwrap();
     let calib = d.path().join("calibration");
     let easy_dir = d.path().join("easy");

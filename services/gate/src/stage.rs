@@ -147,7 +147,7 @@ pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, GateStartError> {
     )?;
     let budget_ns = (cfg.gate.budget_ms * 1e6) as u64;
     let mut gates: HashMap<String, Result<Gate, String>> = HashMap::new();
-    let mut held = None;
+    let mut held = runtime::HeldCloud::default();
     let (mut last_cycle, mut done) = (0u64, 0u64);
     tracing::info!("gate ready");
     while keep_running(&node, Duration::from_millis(1)) {
@@ -165,26 +165,7 @@ pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, GateStartError> {
         last_cycle = c;
         let span = tracing::info_span!("cycle", cycle_id = c, stage = "gate");
         let _g = span.enter();
-        // Bring the held frame up to this cycle (see the module comment).
-        loop {
-            let behind = held.as_ref().is_none_or(
-                |s: &iceoryx2::sample::Sample<_, [PointXyz], CloudHeader>| {
-                    s.user_header().cycle_id < c
-                },
-            );
-            if !behind {
-                break;
-            }
-            held = None;
-            match clouds.receive() {
-                Ok(Some(s)) => held = Some(s),
-                Ok(None) => break,
-                Err(e) => {
-                    tracing::warn!(error = ?e, "cloud not received");
-                    break;
-                }
-            }
-        }
+        let frame = held.for_cycle(&clouds, c);
         let part = set.part.as_str().to_string();
         let v = if start_ns.saturating_sub(set.stamp.capture_ns) > budget_ns {
             tracing::warn!(
@@ -198,7 +179,7 @@ pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, GateStartError> {
             let g = gates.entry(part.clone()).or_insert_with(|| {
                 Gate::for_part(cfg, &part).map_err(|e: GatePrepareError| e.to_string())
             });
-            match (g, &held) {
+            match (g, frame) {
                 (Err(e), _) => {
                     tracing::error!(part = %part, error = %e, "cannot gate this part");
                     let why = if e.contains("no gate calibration") {
@@ -208,7 +189,7 @@ pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, GateStartError> {
                     };
                     no_verdict(&set, start_ns, why)
                 }
-                (Ok(gate), Some(s)) if s.user_header().cycle_id == c => {
+                (Ok(gate), Some(s)) => {
                     let judged = judge_set(gate, &set, s.user_header(), s.payload());
                     let v = cycle_verdict(&set, start_ns, &judged);
                     tracing::info!(

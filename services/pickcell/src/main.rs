@@ -162,6 +162,18 @@ enum StageCmd {
     Matcher(StageArgs),
     /// Gate: judges each cycle's detections against its cloud and publishes a verdict.
     Gate(StageArgs),
+    /// Planner: plans a pick for each accepted verdict and publishes it.
+    Planner(PlannerStageArgs),
+}
+
+#[derive(Args)]
+struct PlannerStageArgs {
+    #[command(flatten)]
+    stage: StageArgs,
+    /// Planner generation this process publishes under (the supervisor releases only the
+    /// active one).
+    #[arg(long, default_value_t = 1)]
+    generation: u64,
 }
 
 #[derive(Args)]
@@ -212,6 +224,9 @@ fn main() -> std::process::ExitCode {
         Cmd::Stage {
             stage: StageCmd::Gate(a),
         } => stage_gate(a),
+        Cmd::Stage {
+            stage: StageCmd::Planner(a),
+        } => stage_planner(a),
         Cmd::Match(a) => match_cmd(a),
         Cmd::Gate(a) => gate_cmd(a),
         Cmd::Calibrate(a) => calibrate_cmd(a),
@@ -309,6 +324,15 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
             &[],
         ));
     }
+    let planner_on = gate_on && cfg.planner.enabled;
+    if planner_on {
+        specs.push(stage_spec(
+            "planner",
+            shared_types::stage::PLANNER,
+            &cfg.stages.planner,
+            &["--generation".into(), "1".into()],
+        ));
+    }
     let liveness = supervisor::Liveness {
         heartbeat_timeout: Duration::from_secs_f64(cfg.cell.heartbeat_timeout_ms * 1e-3),
         max_restarts: cfg.cell.max_restarts,
@@ -323,6 +347,9 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
         part: shared_types::Name32::new(cfg.order.first_part()),
         await_detections: cfg.matcher.enabled,
         await_verdicts: gate_on,
+        await_plans: planner_on,
+        active_generation: 1,
+        low_sigma_m: cfg.planner.low_sigma_mm * 1e-3,
     };
     let result = supervisor::run_cell(&cell, stages, &opts);
     cell.remove_leftovers();
@@ -370,6 +397,24 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
             ms(supervisor::quantile(&s.capture_to_verdict_ns, 0.99)),
         );
     }
+    if planner_on {
+        println!(
+            "  plans                  {} released, {} no plan → randomize, {} no plan → person{}",
+            s.released,
+            s.randomize,
+            s.no_plan_intervention,
+            if s.stale_generation > 0 {
+                format!(", {} from an inactive generation", s.stale_generation)
+            } else {
+                String::new()
+            }
+        );
+        println!(
+            "  capture → release      p50 {:.2} ms   p99 {:.2} ms",
+            ms(supervisor::quantile(&s.capture_to_release_ns, 0.5)),
+            ms(supervisor::quantile(&s.capture_to_release_ns, 0.99)),
+        );
+    }
     println!("  deadline misses        {}", s.deadline_misses);
     println!("  stage restarts         {}", s.restarts);
     println!(
@@ -413,6 +458,12 @@ fn stage_ingest(a: IngestArgs) -> Result<()> {
 fn stage_matcher(a: StageArgs) -> Result<()> {
     let (cfg, cell) = a.open()?;
     matcher::stage::run(&cfg, &cell)?;
+    Ok(())
+}
+
+fn stage_planner(a: PlannerStageArgs) -> Result<()> {
+    let (cfg, cell) = a.stage.open()?;
+    planner::stage::run(&cfg, &cell, a.generation)?;
     Ok(())
 }
 

@@ -164,6 +164,9 @@ pub struct Evaluation {
     pub failures: [usize; 3],
     /// The gripper's clearance to the bin at each waypoint (capped at 2 × the threshold).
     pub bin_clearance_m: Vec<f64>,
+    /// The first waypoint where the gripper meets the bin whatever the part's pose (then every
+    /// trial fails there).
+    pub blocked_at: Option<usize>,
 }
 
 /// The pose of trial `i`: the estimate perturbed by N(0, σ) per axis in position and in
@@ -233,21 +236,17 @@ pub fn evaluate(
                 .fold(f64::INFINITY, f64::min)
         })
         .collect();
-    let static_fail = plan
-        .waypoints
-        .iter()
-        .zip(&bin_clearance_m)
-        .find(|(_, c)| **c < clr)
-        .map(|(w, _)| phase_slot(w.phase));
+    let blocked_at = bin_clearance_m.iter().position(|c| *c < clr);
     let n = prm.trials.max(1);
-    if let Some(slot) = static_fail {
+    if let Some(i) = blocked_at {
         let mut failures = [0; 3];
-        failures[slot] = n;
+        failures[phase_slot(plan.waypoints[i].phase)] = n;
         return Evaluation {
             p_fail: 1.0,
             trials: n,
             failures,
             bin_clearance_m,
+            blocked_at,
         };
     }
     let subset = part_subset(model);
@@ -419,6 +418,7 @@ pub fn evaluate(
         trials: n,
         failures,
         bin_clearance_m,
+        blocked_at: None,
     }
 }
 

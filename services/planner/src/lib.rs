@@ -14,6 +14,7 @@ pub mod evaluate;
 pub mod grasp;
 pub mod gripper;
 pub mod plan;
+pub mod stage;
 
 pub use evaluate::{Evaluation, PlanScene, evaluate};
 pub use grasp::{Grasp, SynthesisParams, force_closure, synthesize};
@@ -159,11 +160,21 @@ pub fn plan_pick(
             break; // nothing beats a plan that never failed
         }
     }
-    if let Some((_, e)) = &out.best {
+    if let Some((p, e)) = &out.best {
         out.released = 1.0 - e.p_fail >= prm.success_threshold;
         if !out.released {
+            let blocked = e.blocked_at.map_or(String::new(), |i| {
+                let w = &p.waypoints[i];
+                format!(
+                    "; the gripper meets the bin at waypoint {} of {} ({} mm above the floor, clearance {:.1} mm) whatever the part's pose",
+                    i + 1,
+                    p.waypoints.len(),
+                    (w.base_from_tool.translation.vector.z * 1e3).round(),
+                    e.bin_clearance_m[i] * 1e3
+                )
+            });
             out.explanation = format!(
-                "best of {} plans succeeds in {:.1} % of {} trials (needs {:.1} %); failures: approach {}, grasp {}, extraction {}",
+                "best of {} plans succeeds in {:.1} % of {} trials (needs {:.1} %); failures: approach {}, grasp {}, extraction {}{blocked}",
                 out.plans_evaluated,
                 100.0 * (1.0 - e.p_fail),
                 e.trials,

@@ -286,6 +286,144 @@ impl Default for GateSection {
     }
 }
 
+/// `[gripper]`: the parallel-jaw gripper (§5).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct GripperSection {
+    /// Largest opening between the pads, mm.
+    #[serde(default = "d_open")]
+    pub max_opening_mm: f64,
+    /// Finger length along the approach axis, mm.
+    #[serde(default = "d_flen")]
+    pub finger_length_mm: f64,
+    /// Finger (and pad) width, mm.
+    #[serde(default = "d_fwid")]
+    pub finger_width_mm: f64,
+    /// Finger thickness along the closing axis, mm.
+    #[serde(default = "d_fthk")]
+    pub finger_thickness_mm: f64,
+    /// Pad length at the finger tip, mm.
+    #[serde(default = "d_pad")]
+    pub pad_length_mm: f64,
+    /// Palm size (along the closing axis, across, along the approach), mm.
+    #[serde(default = "d_palm")]
+    pub palm_mm: [f64; 3],
+    /// Coulomb friction coefficient between pads and parts.
+    #[serde(default = "d_friction")]
+    pub friction: f64,
+}
+fn d_open() -> f64 {
+    85.0
+}
+fn d_flen() -> f64 {
+    50.0
+}
+fn d_fwid() -> f64 {
+    20.0
+}
+fn d_fthk() -> f64 {
+    8.0
+}
+fn d_pad() -> f64 {
+    20.0
+}
+fn d_palm() -> [f64; 3] {
+    [120.0, 40.0, 40.0]
+}
+fn d_friction() -> f64 {
+    0.5
+}
+impl Default for GripperSection {
+    fn default() -> Self {
+        Self {
+            max_opening_mm: d_open(),
+            finger_length_mm: d_flen(),
+            finger_width_mm: d_fwid(),
+            finger_thickness_mm: d_fthk(),
+            pad_length_mm: d_pad(),
+            palm_mm: d_palm(),
+            friction: d_friction(),
+        }
+    }
+}
+
+/// `[planner]`: the singulation planner (§5).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct PlannerSection {
+    /// Run the planner stage (needs the gate).
+    #[serde(default = "d_true")]
+    pub enabled: bool,
+    /// Monte-Carlo trials per candidate plan.
+    #[serde(default = "d_trials")]
+    pub trials: u32,
+    /// Release a plan only if its success probability is at least this (τ_s).
+    #[serde(default = "d_tau")]
+    pub success_threshold: f64,
+    /// A clearance below this is a collision, mm.
+    #[serde(default = "d_clearance")]
+    pub clearance_mm: f64,
+    /// Height of the initial approach and the extraction's end, mm above the bin floor.
+    #[serde(default = "d_safe")]
+    pub safe_height_mm: f64,
+    /// Candidate plans per cycle (fewer if the budget runs out).
+    #[serde(default = "d_cands")]
+    pub candidates: u32,
+    /// Seed of plan sampling and trials.
+    #[serde(default = "d_plan_seed")]
+    pub seed: u64,
+    /// Worker threads for the trials.
+    #[serde(default = "d_threads")]
+    pub threads: u32,
+    /// The planner stops at this much time after the verdict arrives, ms (anytime).
+    #[serde(default = "d_plan_budget")]
+    pub budget_ms: f64,
+    /// A "no plan" with position σ at or below this asks to randomize the bin; above it, a
+    /// person (Fig. 7), mm.
+    #[serde(default = "d_sigma_split")]
+    pub low_sigma_mm: f64,
+}
+fn d_trials() -> u32 {
+    100
+}
+fn d_tau() -> f64 {
+    0.99
+}
+fn d_clearance() -> f64 {
+    3.0
+}
+fn d_safe() -> f64 {
+    150.0
+}
+fn d_cands() -> u32 {
+    12
+}
+fn d_plan_seed() -> u64 {
+    1
+}
+fn d_plan_budget() -> f64 {
+    300.0
+}
+fn d_sigma_split() -> f64 {
+    2.0
+}
+impl Default for PlannerSection {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            trials: d_trials(),
+            success_threshold: d_tau(),
+            clearance_mm: d_clearance(),
+            safe_height_mm: d_safe(),
+            candidates: d_cands(),
+            seed: d_plan_seed(),
+            threads: d_threads(),
+            budget_ms: d_plan_budget(),
+            low_sigma_mm: d_sigma_split(),
+        }
+    }
+}
+
 /// A stage's executable, to replace the built-in one (e.g. another planner).
 #[derive(Debug, Clone, Deserialize)]
 #[serde(rename_all = "kebab-case", deny_unknown_fields)]
@@ -307,6 +445,9 @@ pub struct StagesSection {
     /// Gate stage command.
     #[serde(default)]
     pub gate: Option<StageCommand>,
+    /// Planner stage command.
+    #[serde(default)]
+    pub planner: Option<StageCommand>,
 }
 
 /// The whole `cell.toml`.
@@ -336,6 +477,12 @@ pub struct CellConfig {
     /// `[gate]`.
     #[serde(default)]
     pub gate: GateSection,
+    /// `[gripper]`.
+    #[serde(default)]
+    pub gripper: GripperSection,
+    /// `[planner]`.
+    #[serde(default)]
+    pub planner: PlannerSection,
     /// `[stages]`.
     #[serde(default)]
     pub stages: StagesSection,
@@ -452,6 +599,38 @@ impl CellConfig {
         r("gate.band-sigmas", self.gate.band_sigmas, 0.1, 100.0)?;
         r("gate.max-filtered", self.gate.max_filtered, 0.0, 1.0)?;
         r("gate.budget-ms", self.gate.budget_ms, 1.0, 600_000.0)?;
+        let g = &self.gripper;
+        let arm_open = match &self.arm {
+            ArmSection::Sim(a) => a.max_opening_mm,
+        };
+        r("gripper.max-opening-mm", g.max_opening_mm, 1.0, arm_open)?;
+        r("gripper.finger-length-mm", g.finger_length_mm, 1.0, 500.0)?;
+        r("gripper.finger-width-mm", g.finger_width_mm, 1.0, 200.0)?;
+        r(
+            "gripper.finger-thickness-mm",
+            g.finger_thickness_mm,
+            0.5,
+            100.0,
+        )?;
+        r(
+            "gripper.pad-length-mm",
+            g.pad_length_mm,
+            1.0,
+            g.finger_length_mm,
+        )?;
+        for (i, v) in g.palm_mm.iter().enumerate() {
+            r(&format!("gripper.palm-mm[{i}]"), *v, 1.0, 1000.0)?;
+        }
+        r("gripper.friction", g.friction, 0.0, 5.0)?;
+        let p = &self.planner;
+        r("planner.trials", p.trials as f64, 1.0, 1e6)?;
+        r("planner.success-threshold", p.success_threshold, 0.0, 1.0)?;
+        r("planner.clearance-mm", p.clearance_mm, 0.0, 100.0)?;
+        r("planner.safe-height-mm", p.safe_height_mm, 1.0, 2000.0)?;
+        r("planner.candidates", p.candidates as f64, 1.0, 10_000.0)?;
+        r("planner.threads", p.threads as f64, 1.0, 64.0)?;
+        r("planner.budget-ms", p.budget_ms, 1.0, 600_000.0)?;
+        r("planner.low-sigma-mm", p.low_sigma_mm, 0.0, 1000.0)?;
         for (i, p) in self.scene.parts.iter().enumerate() {
             r(
                 &format!("scene.parts[{i}].count"),

@@ -27,6 +27,48 @@ pub type Ipc = ipc::Service;
 pub type PubSub<T> = PortFactory<Ipc, T, ()>;
 /// The cloud service.
 pub type CloudService = PortFactory<Ipc, [PointXyz], CloudHeader>;
+/// A subscriber of the cloud service.
+pub type CloudSubscriber = iceoryx2::port::subscriber::Subscriber<Ipc, [PointXyz], CloudHeader>;
+/// A received cloud sample (read in place in shared memory).
+pub type CloudSample = iceoryx2::sample::Sample<Ipc, [PointXyz], CloudHeader>;
+
+/// The frame a downstream stage (gate, planner) holds while it waits for the results of the
+/// stages before it: it takes the next frame only when a result for a newer cycle arrives, so
+/// in order mode (one frame per cycle) it always has the frame those results came from. A cloud
+/// subscriber may hold one sample, so taking the next drops the held one first.
+#[derive(Default)]
+pub struct HeldCloud {
+    sample: Option<CloudSample>,
+}
+
+impl HeldCloud {
+    /// The held frame if it belongs to `cycle`, after taking newer frames from `sub` while the
+    /// held one is older. `None`: the frame of that cycle is gone (a newer one replaced it in
+    /// the subscriber's one-frame queue) or never came.
+    pub fn for_cycle(&mut self, sub: &CloudSubscriber, cycle: u64) -> Option<&CloudSample> {
+        loop {
+            let behind = self
+                .sample
+                .as_ref()
+                .is_none_or(|s| s.user_header().cycle_id < cycle);
+            if !behind {
+                break;
+            }
+            self.sample = None;
+            match sub.receive() {
+                Ok(Some(s)) => self.sample = Some(s),
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::warn!(error = ?e, "cloud not received");
+                    break;
+                }
+            }
+        }
+        self.sample
+            .as_ref()
+            .filter(|s| s.user_header().cycle_id == cycle)
+    }
+}
 
 /// Errors opening a cell's node or services.
 #[derive(Debug, thiserror::Error)]

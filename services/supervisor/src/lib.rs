@@ -11,8 +11,8 @@
 use core::time::Duration;
 use runtime::{Cell, CellOpenError, keep_running, monotonic_ns};
 use shared_types::{
-    CaptureTrigger, CycleReport, DetectionSet, Heartbeat, Verdict, catalogue, decision, stage,
-    verdict,
+    CaptureTrigger, CycleReport, DetectionSet, Heartbeat, Plan, Release, Verdict, catalogue,
+    decision, reason, stage, verdict,
 };
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -298,6 +298,12 @@ pub struct RunOptions {
     pub await_detections: bool,
     /// A gate stage runs too: a cycle ends with its verdict.
     pub await_verdicts: bool,
+    /// A planner stage runs too: a cycle with an accepted verdict ends with its plan.
+    pub await_plans: bool,
+    /// The planner generation whose plans may be released.
+    pub active_generation: u64,
+    /// "No plan" with position σ at or below this → randomize the bin, above → a person, m.
+    pub low_sigma_m: f64,
 }
 
 /// What a run did.
@@ -323,6 +329,16 @@ pub struct RunSummary {
     pub low_confidence: HashMap<u32, u64>,
     /// Capture → verdict-received latency of each cycle, ns.
     pub capture_to_verdict_ns: Vec<u64>,
+    /// Plans released to the arm.
+    pub released: u64,
+    /// Cycles ending in "no plan, low σ: randomize the bin".
+    pub randomize: u64,
+    /// Cycles ending in "ask a person" (no plan with high σ).
+    pub no_plan_intervention: u64,
+    /// Plans not released because they came from an inactive generation.
+    pub stale_generation: u64,
+    /// Capture → release latency of each released plan, ns.
+    pub capture_to_release_ns: Vec<u64>,
     /// Ended by SIGTERM/SIGINT (rather than by reaching `frames`).
     pub interrupted: bool,
 }
@@ -363,6 +379,10 @@ fn drive(
     let det_sub = dets.subscriber_builder().create().map_err(port_err)?;
     let verdicts = cell.pubsub::<Verdict>(&node, &catalogue::VERDICTS)?;
     let verdict_sub = verdicts.subscriber_builder().create().map_err(port_err)?;
+    let plans = cell.pubsub::<Plan>(&node, &catalogue::PLANS)?;
+    let plan_sub = plans.subscriber_builder().create().map_err(port_err)?;
+    let releases = cell.pubsub::<Release>(&node, &catalogue::RELEASES)?;
+    let release_pub = releases.publisher_builder().create().map_err(port_err)?;
     let reports = cell.pubsub::<CycleReport>(&node, &catalogue::CYCLE_REPORTS)?;
     let report_pub = reports.publisher_builder().create().map_err(port_err)?;
 
@@ -407,7 +427,8 @@ fn drive(
         }
         let ready = alive.values().any(|k| *k == stage::INGEST)
             && (!opts.await_detections || alive.values().any(|k| *k == stage::MATCHER))
-            && (!opts.await_verdicts || alive.values().any(|k| *k == stage::GATE));
+            && (!opts.await_verdicts || alive.values().any(|k| *k == stage::GATE))
+            && (!opts.await_plans || alive.values().any(|k| *k == stage::PLANNER));
         if !opts.stream && pending.is_none() && ready {
             let t = CaptureTrigger {
                 cycle_id: next_cycle,
@@ -541,6 +562,7 @@ fn drive(
                 summary.deadline_misses += 1;
                 tracing::warn!(late_ms = latency / 1_000_000, "cycle missed its deadline");
             }
+            let wait_plan = opts.await_plans && r.decision == decision::ACCEPTED;
             tracing::info!(
                 verdict = if v.verdict == verdict::ACCEPT {
                     "accept"
@@ -555,8 +577,106 @@ fn drive(
                 capture_to_verdict_ms = latency as f64 / 1e6,
                 "verdict"
             );
+            if wait_plan {
+                open.insert(id, r);
+                continue;
+            }
             summary.cycles += 1;
             if pending.is_some_and(|p| p.0 == id) {
+                pending = None;
+            }
+            send_report(&r);
+        }
+        while let Ok(Some(p)) = plan_sub.receive() {
+            let now = monotonic_ns();
+            let (
+                id,
+                reason_code,
+                generation,
+                planner_id,
+                sigma,
+                p_fail,
+                trials,
+                capture_ns,
+                end_ns,
+                start_ns,
+            ) = (
+                p.stamp.cycle_id,
+                p.reason,
+                p.generation,
+                p.planner_id,
+                p.sigma_position_m,
+                p.p_fail,
+                p.trials,
+                p.stamp.capture_ns,
+                p.stamp.end_ns,
+                p.stamp.start_ns,
+            );
+            drop(p);
+            let span = tracing::info_span!("cycle", cycle_id = id);
+            let _g = span.enter();
+            let Some(mut r) = open.remove(&id) else {
+                tracing::debug!(
+                    cycle_id = id,
+                    "plan of an unknown or finished cycle ignored"
+                );
+                continue;
+            };
+            r.stage_end_ns[stage::PLANNER as usize] = end_ns;
+            let latency = now.saturating_sub(capture_ns);
+            if generation != opts.active_generation {
+                // Never released: a planner of another generation made it.
+                summary.stale_generation += 1;
+                tracing::warn!(
+                    generation,
+                    active = opts.active_generation,
+                    "plan of an inactive planner generation not released"
+                );
+                open.insert(id, r);
+                continue;
+            }
+            if latency > deadline_ns {
+                r.decision = decision::DEADLINE_MISSED;
+                r.late_stage = stage::PLANNER;
+                summary.deadline_misses += 1;
+                tracing::warn!(
+                    late_ms = latency / 1_000_000,
+                    "plan arrived after the cycle's deadline; not released"
+                );
+            } else if reason_code == reason::NONE {
+                let rel = Release {
+                    cycle_id: id,
+                    capture_ns,
+                    release_ns: monotonic_ns(),
+                    generation,
+                    planner_id,
+                    reserved: 0,
+                };
+                release_pub.send_copy(rel).map_err(port_err)?;
+                r.release_ns = rel.release_ns;
+                r.decision = decision::RELEASED;
+                summary.released += 1;
+                summary
+                    .capture_to_release_ns
+                    .push(rel.release_ns.saturating_sub(capture_ns));
+            } else if sigma <= opts.low_sigma_m {
+                r.decision = decision::RANDOMIZE;
+                summary.randomize += 1;
+            } else {
+                r.decision = decision::INTERVENTION;
+                summary.no_plan_intervention += 1;
+            }
+            tracing::info!(
+                decision = r.decision,
+                p_fail,
+                trials,
+                sigma_mm = sigma * 1e3,
+                plan_ms = end_ns.saturating_sub(start_ns) as f64 / 1e6,
+                capture_to_plan_ms = latency as f64 / 1e6,
+                "plan"
+            );
+            summary.cycles += 1;
+            if pending.is_some_and(|q| q.0 == id) {
                 pending = None;
             }
             send_report(&r);
@@ -566,13 +686,15 @@ fn drive(
         {
             // The stage that still owed its output: the frame, else the detections (matcher),
             // else the verdict (gate).
+            let ended = |k: u32| {
+                open.get(&id)
+                    .is_some_and(|r| r.stage_end_ns[k as usize] > 0)
+            };
             let late = if !framed {
                 stage::INGEST
-            } else if opts.await_verdicts
-                && open
-                    .get(&id)
-                    .is_some_and(|r| r.stage_end_ns[stage::MATCHER as usize] > 0)
-            {
+            } else if opts.await_plans && ended(stage::GATE) {
+                stage::PLANNER
+            } else if opts.await_verdicts && ended(stage::MATCHER) {
                 stage::GATE
             } else {
                 stage::MATCHER

@@ -1,0 +1,258 @@
+//! The planner stage process: for each accepted verdict, plans a pick of the detection against
+//! the cycle's cloud (the same shared-memory sample, no copy) and publishes a `Plan` tagged with
+//! this process's planner id and generation. Low-confidence verdicts are the supervisor's to
+//! handle (Fig. 7); the planner ignores them.
+
+use crate::{Estimate, Gripper, PlanOutcome, PlanScene, PlannerParams, SynthesisParams};
+use core::time::Duration;
+use hw::geom::{iso_from_row_major, row_major_from_iso};
+use matcher::model::Model;
+use runtime::config::CellConfig;
+use runtime::{Cell, CellOpenError, Heartbeater, keep_running, monotonic_ns};
+use shared_types::{
+    MAX_WAYPOINTS, Plan, StageStamp, Verdict, Waypoint, catalogue, reason, stage, verdict,
+};
+use std::collections::HashMap;
+use std::time::Instant;
+
+/// Errors starting the planner stage.
+#[derive(Debug, thiserror::Error)]
+pub enum PlannerStartError {
+    /// Shared memory could not be set up.
+    #[error(transparent)]
+    Cell(#[from] CellOpenError),
+}
+
+/// The gripper of the cell's `[gripper]` section.
+pub fn gripper_for(cfg: &CellConfig) -> Gripper {
+    let g = &cfg.gripper;
+    Gripper {
+        max_opening_m: g.max_opening_mm * 1e-3,
+        finger_length_m: g.finger_length_mm * 1e-3,
+        finger_width_m: g.finger_width_mm * 1e-3,
+        finger_thickness_m: g.finger_thickness_mm * 1e-3,
+        pad_length_m: g.pad_length_mm * 1e-3,
+        palm_m: g.palm_mm.map(|v| v * 1e-3),
+    }
+}
+
+/// Planner settings of the cell's `[planner]` section.
+pub fn params_for(cfg: &CellConfig) -> PlannerParams {
+    let p = &cfg.planner;
+    PlannerParams {
+        trials: p.trials as usize,
+        success_threshold: p.success_threshold,
+        clearance_m: p.clearance_mm * 1e-3,
+        safe_height_m: p.safe_height_mm * 1e-3,
+        candidates: p.candidates as usize,
+        seed: p.seed,
+        threads: p.threads as usize,
+        ..Default::default()
+    }
+}
+
+/// Seconds the arm takes between waypoints at this speed, plus the closing time at the grasp.
+const TOOL_SPEED_M_S: f64 = 0.25;
+const CLOSE_S: f64 = 0.5;
+
+/// The `Plan` message of an outcome.
+pub fn plan_message(
+    v: &Verdict,
+    start_ns: u64,
+    out: &PlanOutcome,
+    planner_id: u32,
+    generation: u64,
+) -> Plan {
+    let mut m = Plan {
+        stamp: StageStamp {
+            cycle_id: v.stamp.cycle_id,
+            capture_ns: v.stamp.capture_ns,
+            start_ns,
+            end_ns: monotonic_ns(),
+        },
+        part: v.part,
+        planner_id,
+        reason: if out.released {
+            reason::NONE
+        } else {
+            reason::NO_PLAN
+        },
+        generation,
+        p_fail: out.best.as_ref().map_or(1.0, |(_, e)| e.p_fail),
+        trials: out.trials_run as u32,
+        plans_evaluated: out.plans_evaluated as u32,
+        sigma_position_m: v.sigma_position_m,
+        sigma_rotation_rad: v.sigma_rotation_rad,
+        ..Default::default()
+    };
+    if let Some((p, _)) = &out.best {
+        let mut t = 0.0;
+        let mut prev: Option<nalgebra::Vector3<f64>> = None;
+        for (slot, w) in m
+            .waypoints
+            .iter_mut()
+            .zip(p.waypoints.iter().take(MAX_WAYPOINTS))
+        {
+            let pos = w.base_from_tool.translation.vector;
+            t += prev.map_or(0.0, |q| (pos - q).norm() / TOOL_SPEED_M_S);
+            if w.phase == shared_types::phase::GRASP {
+                t += CLOSE_S;
+            }
+            prev = Some(pos);
+            *slot = Waypoint {
+                base_from_tool: row_major_from_iso(&w.base_from_tool),
+                t_s: t,
+                gripper_width_m: w.opening_m,
+                phase: w.phase,
+                reserved: 0,
+            };
+        }
+        m.waypoint_count = p.waypoints.len().min(MAX_WAYPOINTS) as u32;
+    }
+    m
+}
+
+/// A part's model and grasps, prepared once.
+struct Prepared {
+    model: Model,
+    grasps: Vec<crate::Grasp>,
+}
+
+/// The stage loop; runs until SIGTERM/SIGINT.
+pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, PlannerStartError> {
+    let node = cell.node("planner")?;
+    let port = |e: &dyn core::fmt::Debug, spec: &catalogue::ServiceSpec| CellOpenError::Port {
+        service: cell.service_name(spec),
+        message: format!("{e:?}"),
+    };
+    let clouds = cell
+        .cloud(&node)?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| port(&e, &catalogue::CLOUD))?;
+    let verdicts = cell
+        .pubsub::<Verdict>(&node, &catalogue::VERDICTS)?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| port(&e, &catalogue::VERDICTS))?;
+    let publisher = cell
+        .pubsub::<Plan>(&node, &catalogue::PLANS)?
+        .publisher_builder()
+        .create()
+        .map_err(|e| port(&e, &catalogue::PLANS))?;
+    let mut heartbeat = Heartbeater::new(
+        cell,
+        &node,
+        stage::PLANNER,
+        "planner",
+        Duration::from_secs_f64(cfg.cell.heartbeat_ms * 1e-3),
+    )?;
+    let gripper = gripper_for(cfg);
+    let prm = params_for(cfg);
+    let synth = SynthesisParams {
+        friction: cfg.gripper.friction,
+        ..Default::default()
+    };
+    let planner_id = std::process::id();
+    let budget = Duration::from_secs_f64(cfg.planner.budget_ms * 1e-3);
+    let mut parts: HashMap<String, Result<Prepared, String>> = HashMap::new();
+    let mut held = runtime::HeldCloud::default();
+    let (mut last_cycle, mut done) = (0u64, 0u64);
+    tracing::info!(generation, planner_id, "planner ready");
+    while keep_running(&node, Duration::from_millis(1)) {
+        heartbeat.tick(last_cycle);
+        let v = match verdicts.receive() {
+            Ok(Some(s)) => *s.payload(),
+            Ok(None) => continue,
+            Err(e) => {
+                tracing::warn!(error = ?e, "verdict not received");
+                continue;
+            }
+        };
+        if v.verdict != verdict::ACCEPT {
+            continue;
+        }
+        let start_ns = monotonic_ns();
+        let deadline = Instant::now() + budget;
+        let c = v.stamp.cycle_id;
+        last_cycle = c;
+        let span = tracing::info_span!("cycle", cycle_id = c, stage = "planner");
+        let _g = span.enter();
+        let part = v.part.as_str().to_string();
+        let prepared = parts.entry(part.clone()).or_insert_with(|| {
+            let p =
+                hw::part::PartModel::load(&cfg.parts_dir(), &part).map_err(|e| e.to_string())?;
+            let model = Model::new(&p, 0.002).map_err(|e| e.to_string())?;
+            let t = Instant::now();
+            let grasps = crate::synthesize(&model, &gripper, &synth);
+            tracing::info!(
+                part = %part,
+                grasps = grasps.len(),
+                ms = t.elapsed().as_secs_f64() * 1e3,
+                "grasps synthesised"
+            );
+            Ok(Prepared { model, grasps })
+        });
+        let pose = iso_from_row_major(&v.detection.base_from_part, 1e-4);
+        let msg = match (prepared, held.for_cycle(&clouds, c), pose) {
+            (Err(e), _, _) => {
+                tracing::error!(part = %part, error = %e, "cannot plan for this part");
+                plan_message(&v, start_ns, &empty_outcome(), planner_id, generation)
+            }
+            (_, None, _) => {
+                tracing::warn!("the cloud of this cycle is no longer available; no plan");
+                plan_message(&v, start_ns, &empty_outcome(), planner_id, generation)
+            }
+            (_, _, Err(e)) => {
+                tracing::warn!(error = %e, "the verdict's pose is not a rigid transform; no plan");
+                plan_message(&v, start_ns, &empty_outcome(), planner_id, generation)
+            }
+            (Ok(pr), Some(s), Ok(pose)) => {
+                let scene = PlanScene::new(s.payload(), &pr.model, &pose, 0.004, 0.002);
+                let est = Estimate {
+                    base_from_part: pose,
+                    sigma_position_m: v.sigma_position_m,
+                    sigma_rotation_rad: v.sigma_rotation_rad,
+                };
+                let out = crate::plan_pick(
+                    &pr.model,
+                    &pr.grasps,
+                    &gripper,
+                    &scene,
+                    &est,
+                    &prm,
+                    Some(deadline),
+                );
+                tracing::info!(
+                    released = out.released,
+                    p_fail = out.best.as_ref().map(|(_, e)| e.p_fail),
+                    plans = out.plans_evaluated,
+                    trials = out.trials_run,
+                    truncated = out.truncated,
+                    why = %out.explanation,
+                    ms = out.time_s * 1e3,
+                    "plan"
+                );
+                plan_message(&v, start_ns, &out, planner_id, generation)
+            }
+        };
+        if let Err(e) = publisher.send_copy(msg) {
+            tracing::warn!(error = ?e, "plan not sent");
+        }
+        done += 1;
+    }
+    tracing::info!(cycles = done, "planner stopped");
+    Ok(done)
+}
+
+fn empty_outcome() -> PlanOutcome {
+    PlanOutcome {
+        best: None,
+        released: false,
+        plans_evaluated: 0,
+        trials_run: 0,
+        explanation: String::new(),
+        truncated: false,
+        time_s: 0.0,
+    }
+}
