@@ -186,6 +186,33 @@ impl SimScene {
         Ok(scene)
     }
 
+    /// A scene of given part instances (e.g. the ground truth of a scene export).
+    pub fn from_parts(
+        bin: &BinConfig,
+        models: Vec<Arc<PartModel>>,
+        parts: Vec<PlacedPart>,
+    ) -> Result<SimScene, SceneGenerateError> {
+        let shapes = models
+            .iter()
+            .map(|m| {
+                SharedShape::trimesh(to_f32_points(&m.mesh.vertices), m.mesh.triangles.clone())
+                    .map_err(|e| SceneGenerateError::Shape {
+                        part: m.name.clone(),
+                        message: e.to_string(),
+                    })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(SimScene {
+            bin: bin.clone(),
+            models,
+            parts: parts
+                .into_iter()
+                .filter(|p| p.model < shapes.len())
+                .collect(),
+            shapes,
+        })
+    }
+
     /// Re-piles the remaining parts at new random resting poses (the randomize-bin action).
     pub fn randomize(&mut self, seed: u64) -> Result<(), SceneGenerateError> {
         let models: Vec<usize> = self.parts.iter().map(|p| p.model).collect();

@@ -53,6 +53,9 @@ enum Cmd {
     /// Calibrate the gate for a part (§4.2): synthetic reference clouds → μ, σ, σ_p, σ_o, written
     /// to the calibration folder.
     Calibrate(CalibrateArgs),
+    /// Match, gate and plan a pick (§5) in a recorded cloud; on a scene export, also execute the
+    /// plan against the true scene.
+    Plan(PlanArgs),
     /// List the part types of the parts folder.
     Parts(ConfigArgs),
     /// Print the service catalogue and every message's field layout (Markdown), for clients in other languages.
@@ -100,6 +103,18 @@ struct MatchArgs {
     /// Print a JSON array, one object per detection.
     #[arg(long)]
     json: bool,
+}
+
+#[derive(Args)]
+struct PlanArgs {
+    #[command(flatten)]
+    target: MatchArgs,
+    /// Position σ to plan with, mm (default: the gate's).
+    #[arg(long)]
+    sigma_mm: Option<f64>,
+    /// Orientation σ to plan with, degrees (default: the gate's).
+    #[arg(long)]
+    sigma_deg: Option<f64>,
 }
 
 #[derive(Args)]
@@ -230,6 +245,7 @@ fn main() -> std::process::ExitCode {
         Cmd::Match(a) => match_cmd(a),
         Cmd::Gate(a) => gate_cmd(a),
         Cmd::Calibrate(a) => calibrate_cmd(a),
+        Cmd::Plan(a) => plan_cmd(a),
         Cmd::Parts(a) => parts(a),
         Cmd::Services => {
             print!("{}", runtime::layout::services_markdown());
@@ -867,6 +883,181 @@ fn gate_cmd(a: MatchArgs) -> Result<()> {
     Ok(())
 }
 
+fn plan_cmd(a: PlanArgs) -> Result<()> {
+    let t0 = std::time::Instant::now();
+    let m = &a.target;
+    let cfg = load_config(&m.config)?;
+    for (name, v) in [("--sigma-mm", a.sigma_mm), ("--sigma-deg", a.sigma_deg)] {
+        if let Some(x) = v
+            && !(x.is_finite() && (0.0..=1000.0).contains(&x))
+        {
+            bail!("{name} {x}: give a value from 0 to 1000");
+        }
+    }
+    let gate = gate::Gate::for_part(&cfg, &m.part)?;
+    let off = offline_match(m, &cfg)?;
+    let Some(best) = off.out.found.first() else {
+        bail!("no detection of '{}': {}", m.part, off.out.explanation);
+    };
+    let j = gate.judge(
+        off.view(),
+        &off.pose,
+        off.intrinsics,
+        &best.base_from_part,
+        best.sigma_position_m,
+        best.sigma_rotation_rad,
+    );
+    let est = planner::Estimate {
+        base_from_part: best.base_from_part,
+        sigma_position_m: a.sigma_mm.map_or(j.sigma_position_m, |v| v * 1e-3),
+        sigma_rotation_rad: a.sigma_deg.map_or(j.sigma_rotation_rad, f64::to_radians),
+    };
+    let gripper = planner::stage::gripper_for(&cfg);
+    let prm = planner::stage::params_for(&cfg);
+    let model = matcher::model::Model::new(&PartModel::load(&cfg.parts_dir(), &m.part)?, 0.002)?;
+    let grasps = planner::synthesize(
+        &model,
+        &gripper,
+        &planner::SynthesisParams {
+            friction: cfg.gripper.friction,
+            ..Default::default()
+        },
+    );
+    let scene = planner::PlanScene::new(
+        &off.cloud.points,
+        &model,
+        &best.base_from_part,
+        0.004,
+        0.002,
+    );
+    let out = planner::plan_pick(&model, &grasps, &gripper, &scene, &est, &prm, None);
+    // On a scene export: execute the best plan in the true scene.
+    let truth = match (&m.scene, &out.best) {
+        (Some(d), Some((plan, _))) => {
+            let all = read_truth_all(&d.join("truth.toml"))?;
+            let mut names: Vec<String> = all.iter().map(|(n, _)| n.clone()).collect();
+            names.sort();
+            names.dedup();
+            let parts_dir = if d.join("parts").is_dir() {
+                d.join("parts")
+            } else {
+                cfg.parts_dir()
+            };
+            let models: Vec<Arc<PartModel>> = names
+                .iter()
+                .map(|n| PartModel::load(&parts_dir, n).map(Arc::new))
+                .collect::<Result<_, _>>()?;
+            let placed: Vec<hw::scene::PlacedPart> = all
+                .iter()
+                .filter_map(|(n, p)| {
+                    Some(hw::scene::PlacedPart {
+                        model: names.iter().position(|x| x == n)?,
+                        base_from_part: *p,
+                    })
+                })
+                .collect();
+            let world = SimScene::from_parts(&cfg.bin, models, placed)?;
+            // The instance the plan is for: the nearest true one of that type.
+            let target = world
+                .parts
+                .iter()
+                .enumerate()
+                .filter(|(_, p)| names[p.model] == m.part)
+                .min_by(|x, y| {
+                    let d = |p: &hw::scene::PlacedPart| {
+                        (p.base_from_part.translation.vector
+                            - best.base_from_part.translation.vector)
+                            .norm()
+                    };
+                    d(x.1).total_cmp(&d(y.1))
+                })
+                .map(|(i, _)| i);
+            target.map(|t| {
+                planner::truth::execute_in_truth(&world, t, plan, &gripper, prm.clearance_m)
+            })
+        }
+        _ => None,
+    };
+    let time_s = t0.elapsed().as_secs_f64();
+    if m.json {
+        let waypoints: Vec<serde_json::Value> = out
+            .best
+            .iter()
+            .flat_map(|(p, _)| p.waypoints.iter())
+            .map(|w| {
+                serde_json::json!({
+                    "base-from-tool": row_major_from_iso(&w.base_from_tool),
+                    "phase": match w.phase {
+                        shared_types::phase::APPROACH => "approach",
+                        shared_types::phase::GRASP => "grasp",
+                        _ => "extraction",
+                    },
+                    "opening-m": w.opening_m,
+                })
+            })
+            .collect();
+        let mut o = serde_json::json!({
+            "part": m.part,
+            "released": out.released,
+            "p-fail": out.best.as_ref().map(|(_, e)| e.p_fail),
+            "trials": out.trials_run,
+            "plans-evaluated": out.plans_evaluated,
+            "time-s": time_s,
+            "plan-time-s": out.time_s,
+            "sigma-position-m": est.sigma_position_m,
+            "sigma-rotation-rad": est.sigma_rotation_rad,
+            "verdict": if j.accept { "accept" } else { "low-confidence" },
+            "explanation": out.explanation,
+            "waypoints": waypoints,
+        });
+        if let Some(t) = &truth {
+            o["truth-success"] = serde_json::json!(t.success);
+            o["truth-min-clearance-m"] = serde_json::json!(t.min_clearance_m);
+        }
+        println!("{}", serde_json::to_string_pretty(&o)?);
+        return Ok(());
+    }
+    println!(
+        "{}: gate {} ({}); planned with σ {:.2} mm / {:.2}°: {} plans, {} trials in {:.1} ms",
+        m.part,
+        if j.accept { "accept" } else { "LOW CONFIDENCE" },
+        j.explanation,
+        est.sigma_position_m * 1e3,
+        est.sigma_rotation_rad.to_degrees(),
+        out.plans_evaluated,
+        out.trials_run,
+        out.time_s * 1e3
+    );
+    match &out.best {
+        Some((p, e)) => println!(
+            "  best plan: P_f = {:.3} ({} waypoints, grasp width {:.1} mm, quality {:.2}) → {}",
+            e.p_fail,
+            p.waypoints.len(),
+            p.grasp.width_m * 1e3,
+            p.grasp.quality,
+            if out.released {
+                "released"
+            } else {
+                "not released"
+            }
+        ),
+        None => println!("  no plan"),
+    }
+    if !out.explanation.is_empty() {
+        println!("  {}", out.explanation);
+    }
+    if let Some(t) = truth {
+        println!(
+            "  in the true scene: {} (smallest clearance {:.1} mm{})",
+            if t.success { "singulated" } else { "FAILED" },
+            t.min_clearance_m * 1e3,
+            t.failed_phase
+                .map_or(String::new(), |p| format!(", failed in phase {p}"))
+        );
+    }
+    Ok(())
+}
+
 fn match_cmd(a: MatchArgs) -> Result<()> {
     let cfg = load_config(&a.config)?;
     let Offline { out, errors, .. } = offline_match(&a, &cfg)?;
@@ -944,6 +1135,15 @@ fn match_cmd(a: MatchArgs) -> Result<()> {
 }
 
 fn read_truth(path: &Path, part: &str) -> Result<Vec<nalgebra::Isometry3<f64>>> {
+    Ok(read_truth_all(path)?
+        .into_iter()
+        .filter(|(n, _)| n == part)
+        .map(|(_, p)| p)
+        .collect())
+}
+
+/// Every part instance of a `truth.toml`: (part type, pose).
+fn read_truth_all(path: &Path) -> Result<Vec<(String, nalgebra::Isometry3<f64>)>> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let t: toml::Table =
@@ -956,9 +1156,10 @@ fn read_truth(path: &Path, part: &str) -> Result<Vec<nalgebra::Isometry3<f64>>> 
         .flatten()
         .enumerate()
     {
-        if p.get("name").and_then(|v| v.as_str()) != Some(part) {
-            continue;
-        }
+        let name = p
+            .get("name")
+            .and_then(|v| v.as_str())
+            .with_context(|| format!("{}: part[{i}] has no name", path.display()))?;
         let m: Vec<f64> = p
             .get("base-from-part")
             .and_then(|v| v.as_array())
@@ -970,11 +1171,9 @@ fn read_truth(path: &Path, part: &str) -> Result<Vec<nalgebra::Isometry3<f64>>> 
                 path.display()
             )
         })?;
-        out.push(
-            hw::geom::iso_from_row_major(&arr, 1e-6).map_err(|e| {
-                anyhow::anyhow!("{}: part[{i}].base-from-part: {e}", path.display())
-            })?,
-        );
+        let pose = hw::geom::iso_from_row_major(&arr, 1e-6)
+            .map_err(|e| anyhow::anyhow!("{}: part[{i}].base-from-part: {e}", path.display()))?;
+        out.push((name.to_string(), pose));
     }
     Ok(out)
 }

@@ -319,3 +319,67 @@ fn match_on_a_scene_export_prints_detections_with_their_error_as_json() {
     ]));
     assert!(err.contains("unknown part 'sprocket'"), "{err}");
 }
+
+#[test]
+fn plan_on_a_scene_export_prints_the_plan_and_the_true_outcome_as_json() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = repo().join("config/cell.toml");
+    let scene = d.path().join("scene");
+    let o = pickcell(&[
+        "scene",
+        "export",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--seed",
+        "4",
+        "--parts",
+        "calibration-block",
+        "--count",
+        "3",
+        "--layout",
+        "separated",
+        "--out",
+        scene.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o).1);
+    let o = pickcell(&[
+        "plan",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--scene",
+        scene.to_str().unwrap(),
+        "--part",
+        "calibration-block",
+        "--json",
+    ]);
+    let (so, se) = text(&o);
+    assert!(o.status.success(), "{se}");
+    let v: serde_json::Value = serde_json::from_str(&so).unwrap();
+    for key in [
+        "released",
+        "p-fail",
+        "trials",
+        "plans-evaluated",
+        "time-s",
+        "waypoints",
+        "truth-success",
+    ] {
+        assert!(v.get(key).is_some(), "no {key} in {so}");
+    }
+    assert_eq!(v["released"], true, "{so}");
+    assert_eq!(v["truth-success"], true, "{so}");
+    assert!(v["waypoints"].as_array().unwrap().len() >= 4);
+    // A σ outside the allowed range is refused with the flag's name.
+    let o = pickcell(&[
+        "plan",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--scene",
+        scene.to_str().unwrap(),
+        "--part",
+        "calibration-block",
+        "--sigma-mm=-1",
+    ]);
+    assert!(!o.status.success());
+    assert!(text(&o).1.contains("--sigma-mm"), "{}", text(&o).1);
+}

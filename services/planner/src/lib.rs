@@ -15,6 +15,7 @@ pub mod grasp;
 pub mod gripper;
 pub mod plan;
 pub mod stage;
+pub mod truth;
 
 pub use evaluate::{Evaluation, PlanScene, evaluate};
 pub use grasp::{Grasp, SynthesisParams, force_closure, synthesize};

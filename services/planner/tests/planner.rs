@@ -267,3 +267,36 @@ fn degenerate_inputs_give_clear_verdicts() {
     assert!(out.truncated && out.best.is_none(), "{out:?}");
     let _ = Point3::<f64>::origin();
 }
+
+#[test]
+fn the_ground_truth_check_follows_the_true_scene_not_the_estimate() {
+    let (_, grasps, g, pose) = setup();
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts");
+    let part = std::sync::Arc::new(PartModel::load(&dir, "calibration-block").unwrap());
+    let world = hw::scene::SimScene::from_parts(
+        &hw::scene::BinConfig::default(),
+        vec![part],
+        vec![hw::scene::PlacedPart {
+            model: 0,
+            base_from_part: pose,
+        }],
+    )
+    .unwrap();
+    let prm = PlannerParams {
+        candidates: 1,
+        ..Default::default()
+    };
+    // Planned at the true pose: it singulates.
+    let plan = candidate_plans(&grasps, &g, &pose, &prm).remove(0);
+    let t = planner::truth::execute_in_truth(&world, 0, &plan, &g, prm.clearance_m);
+    assert!(t.success, "{t:?}");
+    // Planned for an estimate 15 mm off across the pads: the true part is not between them.
+    let y = plan.base_from_grasp.rotation * Vector3::y();
+    let wrong = Isometry3::from_parts(
+        Translation3::from(pose.translation.vector - y * 0.015),
+        pose.rotation,
+    );
+    let plan = candidate_plans(&grasps, &g, &wrong, &prm).remove(0);
+    let t = planner::truth::execute_in_truth(&world, 0, &plan, &g, prm.clearance_m);
+    assert!(!t.success, "{t:?}");
+}
