@@ -56,6 +56,11 @@ enum Cmd {
     /// Match, gate and plan a pick (§5) in a recorded cloud; on a scene export, also execute the
     /// plan against the true scene.
     Plan(PlanArgs),
+    /// Parameter sweeps that reproduce figures of the paper.
+    Sweep {
+        #[command(subcommand)]
+        what: SweepCmd,
+    },
     /// List the part types of the parts folder.
     Parts(ConfigArgs),
     /// Print the service catalogue and every message's field layout (Markdown), for clients in other languages.
@@ -103,6 +108,28 @@ struct MatchArgs {
     /// Print a JSON array, one object per detection.
     #[arg(long)]
     json: bool,
+}
+
+#[derive(Subcommand)]
+enum SweepCmd {
+    /// Fig. 22: success probability of a fixed good plan vs positional σ (0–20 mm, orientation
+    /// σ 4°) in four bins; writes CSV.
+    Uncertainty(SweepArgs),
+}
+
+#[derive(Args)]
+struct SweepArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// Part type of the four bins.
+    #[arg(long, default_value = "calibration-block")]
+    part: String,
+    /// Monte-Carlo trials per point.
+    #[arg(long, default_value_t = 500)]
+    trials: usize,
+    /// Output CSV file.
+    #[arg(long, value_name = "FILE.csv", default_value = "fig22-uncertainty.csv")]
+    out: PathBuf,
 }
 
 #[derive(Args)]
@@ -246,6 +273,9 @@ fn main() -> std::process::ExitCode {
         Cmd::Gate(a) => gate_cmd(a),
         Cmd::Calibrate(a) => calibrate_cmd(a),
         Cmd::Plan(a) => plan_cmd(a),
+        Cmd::Sweep {
+            what: SweepCmd::Uncertainty(a),
+        } => sweep_uncertainty(a),
         Cmd::Parts(a) => parts(a),
         Cmd::Services => {
             print!("{}", runtime::layout::services_markdown());
@@ -880,6 +910,109 @@ fn gate_cmd(a: MatchArgs) -> Result<()> {
             .collect();
         println!("       {}", sig.join(", "));
     }
+    Ok(())
+}
+
+fn sweep_uncertainty(a: SweepArgs) -> Result<()> {
+    use std::fmt::Write;
+    let cfg = load_config(&a.config)?;
+    let CameraSection::Sim(cam) = &cfg.camera else {
+        bail!(
+            "the sweep renders simulated bins: set [camera] kind = \"sim\" in {}",
+            cfg.path.display()
+        );
+    };
+    if a.trials == 0 || a.trials > 1_000_000 {
+        bail!("--trials {}: give 1 to 1000000", a.trials);
+    }
+    let part = Arc::new(PartModel::load(&cfg.parts_dir(), &a.part)?);
+    let model = matcher::model::Model::new(&part, 0.002)?;
+    let gripper = planner::stage::gripper_for(&cfg);
+    let grasps = planner::synthesize(&model, &gripper, &planner::SynthesisParams::default());
+    let base = planner::stage::params_for(&cfg);
+    let sigmas: Vec<f64> = (0..=20).map(|k| k as f64 * 1e-3).collect();
+    let mut columns: Vec<Vec<f64>> = Vec::new();
+    let mut bins_used = Vec::new();
+    let mut seed = 1u64;
+    while columns.len() < 4 && seed < 200 {
+        // A piled bin of five; the topmost part; the plan that fares best at σ = 5 mm / 4°, which
+        // must also never fail when the pose is nearly known.
+        let scene = SimScene::generate(&cfg.bin, vec![part.clone()], &[5], Layout::Piled, seed)?;
+        seed += 1;
+        let Some(top) = scene.parts.iter().max_by(|x, y| {
+            x.base_from_part
+                .translation
+                .z
+                .total_cmp(&y.base_from_part.translation.z)
+        }) else {
+            continue;
+        };
+        let mut c = SimCamera::new(cam.clone(), scene.clone());
+        let (w, h) = c.next_frame_dims()?;
+        let mut buf = vec![PointXyz::NAN; w as usize * h as usize];
+        c.capture(&mut buf)?;
+        let pose = top.base_from_part;
+        let ps = planner::PlanScene::new(&buf, &model, &pose, 0.004, 0.002);
+        let est = |sp: f64| planner::Estimate {
+            base_from_part: pose,
+            sigma_position_m: sp,
+            sigma_rotation_rad: 4f64.to_radians(),
+        };
+        let out = planner::plan_pick(&model, &grasps, &gripper, &ps, &est(0.005), &base, None);
+        let Some((plan, _)) = out.best else { continue };
+        let prm = planner::PlannerParams {
+            trials: a.trials,
+            ..base
+        };
+        if planner::evaluate(&plan, &ps, &model, &gripper, &est(0.0), &prm, 0).p_fail > 0.0 {
+            continue; // not a good plan even when the position is known
+        }
+        let col: Vec<f64> = sigmas
+            .iter()
+            .map(|&sp| {
+                1.0 - planner::evaluate(&plan, &ps, &model, &gripper, &est(sp), &prm, 0).p_fail
+            })
+            .collect();
+        bins_used.push(seed - 1);
+        columns.push(col);
+    }
+    if columns.is_empty() {
+        bail!(
+            "no bin of '{}' gave a plan that never fails at low uncertainty",
+            a.part
+        );
+    }
+    let mut csv = String::from(
+        "# Fig. 22: success probability of a fixed good plan vs positional sigma (orientation sigma 4 deg)\nsigma_position_mm",
+    );
+    for b in &bins_used {
+        write!(csv, ",bin_seed_{b}")?;
+    }
+    csv.push('\n');
+    for (k, sp) in sigmas.iter().enumerate() {
+        write!(csv, "{:.0}", sp * 1e3)?;
+        for c in &columns {
+            write!(csv, ",{:.4}", c[k])?;
+        }
+        csv.push('\n');
+    }
+    std::fs::write(&a.out, &csv).with_context(|| format!("writing {}", a.out.display()))?;
+    print!("{csv}");
+    for (b, c) in bins_used.iter().zip(&columns) {
+        let drop = sigmas
+            .iter()
+            .zip(c)
+            .find(|(_, s)| **s < base.success_threshold);
+        println!(
+            "bin seed {b}: success drops below {:.2} at σ = {}",
+            base.success_threshold,
+            drop.map_or("> 20 mm".to_string(), |(sp, _)| format!(
+                "{:.0} mm",
+                sp * 1e3
+            ))
+        );
+    }
+    println!("wrote {}", a.out.display());
     Ok(())
 }
 

@@ -41,7 +41,7 @@ fn lerp(a: &Isometry3<f64>, b: &Isometry3<f64>, t: f64) -> Isometry3<f64> {
 }
 
 /// Candidate plans for the part at `base_from_part`: grasps in quality order whose approach is
-/// within `max_tilt` of straight down, each with its key postures sampled (grasp depth 0–0.45
+/// within `max_tilt` of straight down, each with its key postures sampled (grasp depth 0–0.3
 /// pad lengths back from the contacts, pre-grasp distance 0.6–1.4 × nominal, initial approach
 /// within 30 mm sideways of above the pre-grasp, extraction end within 10 mm sideways of
 /// straight up) from the seed, until `candidates` plans.
@@ -70,8 +70,9 @@ pub fn candidate_plans(
         let nominal = base_from_part * g.part_from_tool;
         let z = nominal.rotation * Vector3::z();
         // Grasp depth: the pads may hold the part anywhere along their length, and holding it
-        // nearer the tips keeps them off what the part rests on; drawn in [0, 0.45] pad.
-        let depth = gripper.pad_length_m * rng.random_range(0.0..0.45);
+        // nearer the tips keeps them off what the part rests on; drawn in [0, 0.3] pad, which
+        // keeps the contacts at least a fifth of the pad from its edge.
+        let depth = gripper.pad_length_m * rng.random_range(0.0..0.3);
         let grasp_pose = Isometry3::from_parts(
             Translation3::from(nominal.translation.vector - z * depth),
             nominal.rotation,

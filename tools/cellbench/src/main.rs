@@ -12,6 +12,7 @@
 
 mod gate_bench;
 mod plan_bench;
+mod reliability;
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
@@ -94,6 +95,12 @@ enum Cmd {
         #[arg(long, default_value_t = 100)]
         trials: usize,
     },
+    /// Planner calibration: predicted success vs the ground-truth check, by bucket.
+    PlanTruth {
+        /// Cases.
+        #[arg(long, default_value_t = 200)]
+        cases: usize,
+    },
     /// (internal) The subscriber side of `delivery`, run as a separate process.
     #[command(hide = true)]
     Sub {
@@ -121,6 +128,7 @@ fn main() -> Result<()> {
         } => match_bench(bins, width, camera_mm, unorganised, &classes),
         Cmd::Gate { bins } => gate_bench::gate_bench(bins),
         Cmd::Plan { bins, trials } => plan_bench::plan_bench(bins, trials),
+        Cmd::PlanTruth { cases } => reliability::plan_truth(cases),
         Cmd::Sub {
             transport,
             name,

@@ -1,0 +1,135 @@
+//! `cellbench plan-truth`: is the planner's predicted success calibrated? For generated bins, the
+//! topmost part's true pose is disturbed by N(0, σ) (a detection with that uncertainty), the
+//! planner plans for the disturbed estimate with that σ, and the best plan is executed against
+//! the true scene; predicted success (1 − P_f) is compared with the outcome, by bucket.
+
+use anyhow::{Result, bail};
+use hw::Camera;
+use hw::part::PartModel;
+use hw::scene::{Layout, SimScene};
+use hw::sim_camera::SimCamera;
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use rand::SeedableRng;
+use rand_distr::{Distribution, Normal};
+use shared_types::PointXyz;
+use std::sync::Arc;
+
+/// Runs `cases` cases.
+pub fn plan_truth(cases: usize) -> Result<()> {
+    let cfg = runtime::CellConfig::embedded()?;
+    let runtime::config::CameraSection::Sim(cam_cfg) = cfg.camera.clone() else {
+        bail!("needs the simulated camera")
+    };
+    let gripper = planner::stage::gripper_for(&cfg);
+    let prm = planner::stage::params_for(&cfg);
+    let names = cfg.all_part_names()?;
+    let parts: Vec<Arc<PartModel>> = names
+        .iter()
+        .map(|n| PartModel::load(&cfg.parts_dir(), n).map(Arc::new))
+        .collect::<Result<_, _>>()?;
+    let models: Vec<matcher::model::Model> = parts
+        .iter()
+        .map(|p| matcher::model::Model::new(p, 0.002))
+        .collect::<Result<_, _>>()?;
+    let grasps: Vec<Vec<planner::Grasp>> = models
+        .iter()
+        .map(|m| planner::synthesize(m, &gripper, &planner::SynthesisParams::default()))
+        .collect();
+    let sigmas = [(0.001, 1.0), (0.003, 2.0), (0.006, 3.0), (0.010, 4.0)];
+    // Buckets of predicted success: [lo, hi) → (cases, true successes).
+    let edges = [0.0, 0.5, 0.8, 0.95, 0.99, 1.0 + 1e-9];
+    let mut buckets = vec![(0usize, 0usize); edges.len() - 1];
+    let (mut released, mut released_ok, mut no_plan) = (0usize, 0usize, 0usize);
+    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(77);
+    let small = (cam_cfg.width / 2, cam_cfg.height / 2);
+    let mut cam_small = cam_cfg.clone();
+    cam_small.width = small.0;
+    cam_small.height = small.1;
+    cam_small.focal_length_px /= 2.0;
+    for c in 0..cases {
+        let t = c % parts.len();
+        let layout = if c % 2 == 0 {
+            Layout::Separated
+        } else {
+            Layout::Piled
+        };
+        let scene = SimScene::generate(
+            &cfg.bin,
+            vec![parts[t].clone()],
+            &[4],
+            layout,
+            5000 + c as u64,
+        )?;
+        let Some((ti, top)) = scene.parts.iter().enumerate().max_by(|a, b| {
+            a.1.base_from_part
+                .translation
+                .z
+                .total_cmp(&b.1.base_from_part.translation.z)
+        }) else {
+            continue;
+        };
+        let (sp, sd) = sigmas[c % sigmas.len()];
+        let sr = f64::to_radians(sd);
+        let n = |s: f64, rng: &mut rand_xoshiro::Xoshiro256PlusPlus| {
+            Normal::new(0.0, s).map_or(0.0, |d| d.sample(rng))
+        };
+        let dt = Vector3::new(n(sp, &mut rng), n(sp, &mut rng), n(sp, &mut rng));
+        let dr = Vector3::new(n(sr, &mut rng), n(sr, &mut rng), n(sr, &mut rng));
+        let truth = top.base_from_part;
+        let estimate = Isometry3::from_parts(
+            Translation3::from(truth.translation.vector + dt),
+            UnitQuaternion::from_scaled_axis(dr) * truth.rotation,
+        );
+        // The planner sees the cloud (half resolution is plenty for 2 mm voxels).
+        let mut camera = SimCamera::new(cam_small.clone(), scene.clone());
+        let mut buf = vec![PointXyz::NAN; (small.0 * small.1) as usize];
+        camera.capture(&mut buf)?;
+        let ps = planner::PlanScene::new(&buf, &models[t], &estimate, 0.004 + 2.0 * sp, 0.002);
+        let est = planner::Estimate {
+            base_from_part: estimate,
+            sigma_position_m: sp,
+            sigma_rotation_rad: sr,
+        };
+        let out = planner::plan_pick(&models[t], &grasps[t], &gripper, &ps, &est, &prm, None);
+        let Some((plan, e)) = &out.best else {
+            no_plan += 1;
+            continue;
+        };
+        let ok =
+            planner::truth::execute_in_truth(&scene, ti, plan, &gripper, prm.clearance_m).success;
+        let pred = 1.0 - e.p_fail;
+        if let Some(k) = (0..buckets.len()).find(|&k| pred >= edges[k] && pred < edges[k + 1]) {
+            buckets[k].0 += 1;
+            buckets[k].1 += usize::from(ok);
+        }
+        if out.released {
+            released += 1;
+            released_ok += usize::from(ok);
+        }
+    }
+    println!(
+        "planner calibration over {cases} cases (σ cycled over 1 mm/1°, 3 mm/2°, 6 mm/3°, 10 mm/4°; the estimate disturbed by that σ):"
+    );
+    println!("  predicted success   cases   truly singulated");
+    for (k, (n, ok)) in buckets.iter().enumerate() {
+        println!(
+            "  [{:.2}, {:.2})        {n:5}   {ok:5} = {}",
+            edges[k],
+            edges[k + 1].min(1.0),
+            if *n > 0 {
+                format!("{:.1} %", 100.0 * *ok as f64 / *n as f64)
+            } else {
+                "–".into()
+            }
+        );
+    }
+    println!(
+        "  released plans: {released}, truly singulated {released_ok} = {}; no plan at all: {no_plan}",
+        if released > 0 {
+            format!("{:.1} %", 100.0 * released_ok as f64 / released as f64)
+        } else {
+            "–".into()
+        }
+    );
+    Ok(())
+}
