@@ -10,6 +10,9 @@
 //!
 //! The gripper's clearance to the bin does not depend on the trial (the plan is fixed, only the
 //! part moves), so it is computed once per plan; trials check only what the part's pose changes.
+//! The carried part's clearance during the lift is measured once per plan at the estimated pose;
+//! a trial's part point lies at most |Δt| + Δθ · radius from its estimated place, so only the
+//! points whose estimated clearance is within that of the threshold are measured again.
 
 use crate::gripper::{Gripper, ToolBox};
 use crate::plan::CandidatePlan;
@@ -279,20 +282,64 @@ pub fn evaluate(
         .map(|w| (w.base_from_tool.inverse(), gripper.boxes(w.opening_m)))
         .collect();
     let lift_start = plan.base_from_grasp.translation.vector.z;
+    // The carried part's clearance to the bin at every lift waypoint for the *estimated* pose,
+    // once per plan: a trial's part point is displaced from its estimated place by at most
+    // |Δt| + Δθ · radius, so only points whose estimated clearance is within that of the
+    // threshold need measuring again.
+    // Waypoints where the whole part is far from the bin keep one lower bound instead of one
+    // clearance per point.
+    let lift_at = |w: &crate::plan::PlanWaypoint| -> Option<Lift> {
+        (w.phase == phase::EXTRACTION
+            && w.base_from_tool.translation.vector.z - lift_start >= 2.0 * clr)
+            .then(|| {
+                let carried = w.base_from_tool * grasp_inv * est.base_from_part;
+                let c = carried * Point3::origin();
+                let above = c.z - model.radius - top;
+                let lb = (scene.nearest(&c) - model.radius).max(above);
+                if lb >= clr + 0.01 {
+                    return Lift::Far(lb);
+                }
+                Lift::Points(
+                    subset
+                        .iter()
+                        .map(|&k| scene.nearest(&(carried * model.points[k])))
+                        .collect(),
+                )
+            })
+    };
+    // Spread over the worker threads (contiguous chunks, results in waypoint order).
+    let per_w = plan.waypoints.len().div_ceil(prm.threads.max(1)).max(1);
+    let mut lifted: Vec<Option<Lift>> = Vec::with_capacity(plan.waypoints.len());
+    let _ = crossbeam::scope(|s| {
+        let hs: Vec<_> = plan
+            .waypoints
+            .chunks(per_w)
+            .map(|ch| {
+                let lift_at = &lift_at;
+                s.spawn(move |_| ch.iter().map(lift_at).collect::<Vec<_>>())
+            })
+            .collect();
+        for h in hs {
+            if let Ok(v) = h.join() {
+                lifted.extend(v);
+            }
+        }
+    });
+    if lifted.len() != plan.waypoints.len() {
+        // A worker died: measure on this thread instead.
+        lifted = plan.waypoints.iter().map(lift_at).collect();
+    }
     let run = |i: usize| -> Option<usize> {
         let mut rng = trial_rng(prm.seed, plan_index, i as u64);
         let truth = trial_pose(est, &mut rng);
         let centre = truth * Point3::origin();
-        // Conservative advancement during the lift: a point's clearance shrinks by at most the
-        // distance it moved since it was last measured, so it is re-measured only when that
-        // could take it below the threshold.
-        let mut known: Vec<f64> = vec![f64::NEG_INFINITY; subset.len()];
-        let mut last: Option<Isometry3<f64>> = None;
+        let rel = est.base_from_part.inverse() * truth;
+        let disp = rel.translation.vector.norm() + rel.rotation.angle() * model.radius;
         // The same during the approach, for the part's clearance to the gripper (the gripper
         // moves, the part stands still).
         let mut known_app: Vec<f64> = vec![f64::NEG_INFINITY; subset.len()];
         let mut last_app: Option<Vector3<f64>> = None;
-        for (w, (tool_from_base, boxes)) in plan.waypoints.iter().zip(&frames) {
+        for (wi, (w, (tool_from_base, boxes))) in plan.waypoints.iter().zip(&frames).enumerate() {
             match w.phase {
                 phase::APPROACH => {
                     if (tool_from_base * centre).coords.norm() - model.radius > reach + clr {
@@ -345,42 +392,25 @@ pub fn evaluate(
                 }
                 _ => {
                     // The carried part, once lifted clear of what it rested on, against the bin.
-                    if w.base_from_tool.translation.vector.z - lift_start < 2.0 * clr {
+                    let Some(lift) = &lifted[wi] else {
                         continue;
-                    }
+                    };
                     let base_from_carried = w.base_from_tool * grasp_inv * truth;
                     let c = base_from_carried * Point3::origin();
                     if c.z - model.radius > top + clr {
                         continue;
                     }
-                    let dc = scene.nearest(&c);
-                    if dc - model.radius > clr {
-                        continue;
-                    }
-                    // How far any part point moved since the previous check (translation plus
-                    // rotation about the centre times the part's radius).
-                    let moved = last.map_or(f64::INFINITY, |l: Isometry3<f64>| {
-                        let d = l.inverse() * base_from_carried;
-                        d.translation.vector.norm() + d.rotation.angle() * model.radius
-                    });
-                    last = Some(base_from_carried);
-                    for (slot, &k) in known.iter_mut().zip(&subset) {
-                        *slot -= moved;
-                        if *slot >= clr {
+                    let near_estimate = |k: usize| match lift {
+                        Lift::Far(lb) => *lb,
+                        Lift::Points(v) => v[k],
+                    };
+                    for (j, &k) in subset.iter().enumerate() {
+                        if near_estimate(j) - disp >= clr {
                             continue;
                         }
-                        let q = base_from_carried * model.points[k];
-                        // A point nearer the centre than (its nearest bin distance − clearance)
-                        // is clear without asking the tree.
-                        let d = if (q - c).norm() <= dc - clr {
-                            dc - (q - c).norm()
-                        } else {
-                            scene.nearest(&q)
-                        };
-                        if d < clr {
+                        if scene.nearest(&(base_from_carried * model.points[k])) < clr {
                             return Some(2);
                         }
-                        *slot = d;
                     }
                 }
             }
@@ -420,6 +450,14 @@ pub fn evaluate(
         bin_clearance_m,
         blocked_at: None,
     }
+}
+
+/// The carried part's clearance to the bin at one lift waypoint, for the estimated pose.
+enum Lift {
+    /// Every point is at least this far (the part is well clear).
+    Far(f64),
+    /// Per point of the collision subset.
+    Points(Vec<f64>),
 }
 
 fn phase_slot(p: u32) -> usize {

@@ -134,7 +134,50 @@ pub fn plan_pick(
         );
         return out;
     }
-    let cands = candidate_plans(grasps, gripper, &estimate.base_from_part, prm);
+    // Grasps whose fingers, open at the grasp pose, already meet the bin cannot work whatever the
+    // other key postures are: screen them out cheaply (in quality order, until there are enough)
+    // so the candidates are not all spent on one blocked family.
+    let usable: Vec<Grasp> = grasps
+        .iter()
+        .filter(|g| {
+            let z = (estimate.base_from_part * g.part_from_tool).rotation * nalgebra::Vector3::z();
+            z.z <= -prm.max_tilt_rad.cos()
+        })
+        .take(600)
+        .filter(|g| {
+            let nominal = estimate.base_from_part * g.part_from_tool;
+            let z = nominal.rotation * nalgebra::Vector3::z();
+            let pose = nalgebra::Isometry3::from_parts(
+                nalgebra::Translation3::from(
+                    nominal.translation.vector - z * 0.15 * gripper.pad_length_m,
+                ),
+                nominal.rotation,
+            );
+            let open = (g.width_m + 2.0 * prm.open_margin_m).min(gripper.max_opening_m);
+            // Only the finger tips (the pads), the part of the gripper that reaches deepest into
+            // the pile: a cheap screen; the candidates are then evaluated in full.
+            let [_, f1, f2] = gripper.boxes(open);
+            [f1, f2].iter().all(|f| {
+                let mut tip = *f;
+                tip.half.z = gripper.pad_length_m / 2.0;
+                tip.tool_from_box.translation.z = 0.0;
+                scene.box_clearance(&tip, &pose, prm.clearance_m) >= prm.clearance_m
+            })
+        })
+        .take(2 * prm.candidates.max(1))
+        .copied()
+        .collect();
+    let pool = if usable.is_empty() {
+        grasps
+    } else {
+        &usable[..]
+    };
+    tracing::debug!(
+        usable = usable.len(),
+        ms = t0.elapsed().as_secs_f64() * 1e3,
+        "grasps screened"
+    );
+    let cands = candidate_plans(pool, gripper, &estimate.base_from_part, prm);
     if cands.is_empty() {
         out.explanation = format!(
             "no reachable grasp: none of the {} grasps of '{}' can be approached within {:.0}° of straight down at this pose",
