@@ -300,3 +300,56 @@ fn the_ground_truth_check_follows_the_true_scene_not_the_estimate() {
     let t = planner::truth::execute_in_truth(&world, 0, &plan, &g, prm.clearance_m);
     assert!(!t.success, "{t:?}");
 }
+
+#[test]
+fn extraction_rule_catches_the_carried_part_under_an_overhang_the_gripper_clears() {
+    let (m, grasps, g, pose) = setup();
+    let prm = PlannerParams {
+        trials: 10,
+        candidates: 24,
+        ..Default::default()
+    };
+    // A top-down plan closing across the block's 60 mm side, so its 80 mm length lies along the
+    // tool's y axis and reaches 40 mm each way, beyond the palm's 20 mm.
+    let cands = candidate_plans(&grasps, &g, &pose, &prm);
+    let plan = cands
+        .into_iter()
+        .find(|c| {
+            (c.grasp.width_m - 0.06).abs() < 1e-3
+                && (c.base_from_grasp.rotation * Vector3::z()).z < -0.999
+        })
+        .expect("a top-down grasp across the 60 mm side");
+    let top = m
+        .vertices
+        .iter()
+        .map(|v| (pose * v).z)
+        .fold(f64::NEG_INFINITY, f64::max);
+    // A bar above the block's +y end, 15 mm over its top: 26–34 mm from the grasp axis along
+    // tool y, so the palm (±20 mm) passes it by 6 mm but the carried block (±40 mm) does not.
+    let mut bar = Vec::new();
+    for i in -10..=10 {
+        for j in 0..=8 {
+            let p =
+                plan.base_from_grasp * Point3::new(i as f64 * 0.002, 0.026 + j as f64 * 0.001, 0.0);
+            bar.push(PointXyz {
+                x: p.x as f32,
+                y: p.y as f32,
+                z: (top + 0.015) as f32,
+            });
+        }
+    }
+    let scene = PlanScene::new(&bar, &m, &pose, 0.002, 0.001);
+    let e = evaluate(&plan, &scene, &m, &g, &est(pose, 0.0, 0.0), &prm, 0);
+    assert!(
+        e.blocked_at.is_none(),
+        "the gripper itself meets the bar: {:?}",
+        e.bin_clearance_m
+    );
+    assert_eq!(e.failures[2], prm.trials, "{:?}", e.failures);
+    // Without the bar the same plan lifts the block out.
+    let clear = PlanScene::new(&[], &m, &pose, 0.002, 0.001);
+    assert_eq!(
+        evaluate(&plan, &clear, &m, &g, &est(pose, 0.0, 0.0), &prm, 0).p_fail,
+        0.0
+    );
+}
