@@ -119,25 +119,9 @@ pub fn judge_set(
 /// The stage loop; runs until SIGTERM/SIGINT.
 pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, GateStartError> {
     let node = cell.node("gate")?;
-    let port = |e: &dyn core::fmt::Debug, spec: &catalogue::ServiceSpec| CellOpenError::Port {
-        service: cell.service_name(spec),
-        message: format!("{e:?}"),
-    };
-    let clouds = cell
-        .cloud(&node)?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| port(&e, &catalogue::CLOUD))?;
-    let dets = cell
-        .pubsub::<DetectionSet>(&node, &catalogue::DETECTIONS)?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| port(&e, &catalogue::DETECTIONS))?;
-    let publisher = cell
-        .pubsub::<Verdict>(&node, &catalogue::VERDICTS)?
-        .publisher_builder()
-        .create()
-        .map_err(|e| port(&e, &catalogue::VERDICTS))?;
+    let clouds = cell.cloud_subscriber(&node)?;
+    let dets = cell.subscriber::<DetectionSet>(&node, &catalogue::DETECTIONS)?;
+    let publisher = cell.publisher::<Verdict>(&node, &catalogue::VERDICTS)?;
     let mut heartbeat = Heartbeater::new(
         cell,
         &node,

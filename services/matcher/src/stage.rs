@@ -107,20 +107,8 @@ pub enum MatcherStartError {
 /// The stage loop; runs until SIGTERM/SIGINT.
 pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, MatcherStartError> {
     let node = cell.node("matcher")?;
-    let cloud = cell.cloud(&node)?;
-    let port = |e: &dyn core::fmt::Debug, spec: &catalogue::ServiceSpec| CellOpenError::Port {
-        service: cell.service_name(spec),
-        message: format!("{e:?}"),
-    };
-    let sub = cloud
-        .subscriber_builder()
-        .create()
-        .map_err(|e| port(&e, &catalogue::CLOUD))?;
-    let dets = cell.pubsub::<DetectionSet>(&node, &catalogue::DETECTIONS)?;
-    let publisher = dets
-        .publisher_builder()
-        .create()
-        .map_err(|e| port(&e, &catalogue::DETECTIONS))?;
+    let sub = cell.cloud_subscriber(&node)?;
+    let publisher = cell.publisher::<DetectionSet>(&node, &catalogue::DETECTIONS)?;
     let mut heartbeat = Heartbeater::new(
         cell,
         &node,

@@ -121,25 +121,9 @@ struct Prepared {
 /// The stage loop; runs until SIGTERM/SIGINT.
 pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, PlannerStartError> {
     let node = cell.node("planner")?;
-    let port = |e: &dyn core::fmt::Debug, spec: &catalogue::ServiceSpec| CellOpenError::Port {
-        service: cell.service_name(spec),
-        message: format!("{e:?}"),
-    };
-    let clouds = cell
-        .cloud(&node)?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| port(&e, &catalogue::CLOUD))?;
-    let verdicts = cell
-        .pubsub::<Verdict>(&node, &catalogue::VERDICTS)?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| port(&e, &catalogue::VERDICTS))?;
-    let publisher = cell
-        .pubsub::<Plan>(&node, &catalogue::PLANS)?
-        .publisher_builder()
-        .create()
-        .map_err(|e| port(&e, &catalogue::PLANS))?;
+    let clouds = cell.cloud_subscriber(&node)?;
+    let verdicts = cell.subscriber::<Verdict>(&node, &catalogue::VERDICTS)?;
+    let publisher = cell.publisher::<Plan>(&node, &catalogue::PLANS)?;
     let mut heartbeat = Heartbeater::new(
         cell,
         &node,

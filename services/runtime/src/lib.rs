@@ -213,6 +213,45 @@ impl Cell {
             .map_err(|e| self.service_error(spec, e))
     }
 
+    fn port_error(&self, spec: &ServiceSpec, e: impl Debug) -> CellOpenError {
+        CellOpenError::Port {
+            service: self.service_name(spec),
+            message: format!("{e:?}"),
+        }
+    }
+
+    /// A subscriber of the publish-subscribe service `spec`.
+    pub fn subscriber<T: Debug + ZeroCopySend>(
+        &self,
+        node: &Node<Ipc>,
+        spec: &ServiceSpec,
+    ) -> Result<iceoryx2::port::subscriber::Subscriber<Ipc, T, ()>, CellOpenError> {
+        self.pubsub::<T>(node, spec)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| self.port_error(spec, e))
+    }
+
+    /// A publisher of the publish-subscribe service `spec`.
+    pub fn publisher<T: Debug + ZeroCopySend>(
+        &self,
+        node: &Node<Ipc>,
+        spec: &ServiceSpec,
+    ) -> Result<iceoryx2::port::publisher::Publisher<Ipc, T, ()>, CellOpenError> {
+        self.pubsub::<T>(node, spec)?
+            .publisher_builder()
+            .create()
+            .map_err(|e| self.port_error(spec, e))
+    }
+
+    /// A subscriber of the cloud service.
+    pub fn cloud_subscriber(&self, node: &Node<Ipc>) -> Result<CloudSubscriber, CellOpenError> {
+        self.cloud(node)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| self.port_error(&catalogue::CLOUD, e))
+    }
+
     /// Opens (or creates) the cloud service.
     pub fn cloud(&self, node: &Node<Ipc>) -> Result<CloudService, CellOpenError> {
         let spec = &catalogue::CLOUD;
