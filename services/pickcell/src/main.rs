@@ -1086,14 +1086,18 @@ fn plan_cmd(a: PlanArgs) -> Result<()> {
     };
     let gripper = planner::stage::gripper_for(&cfg);
     let prm = planner::stage::params_for(&cfg);
-    let model = matcher::model::Model::new(&PartModel::load(&cfg.parts_dir(), &m.part)?, 0.002)?;
-    let grasps = planner::synthesize(
+    let part = PartModel::load(&cfg.parts_dir(), &m.part)?;
+    let model = matcher::model::Model::new(&part, 0.002)?;
+    let (grasps, _) = planner::cache::grasps_for(
+        &part,
         &model,
+        0.002,
         &gripper,
         &planner::SynthesisParams {
             friction: cfg.gripper.friction,
             ..Default::default()
         },
+        &cfg.grasp_cache_dir(),
     );
     let scene = planner::PlanScene::new(
         &off.cloud.points,

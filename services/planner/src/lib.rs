@@ -10,6 +10,7 @@
 //! τ_s. Trials run in parallel with one seeded generator per trial, so a seed fixes the result
 //! whatever the number of threads.
 
+pub mod cache;
 pub mod evaluate;
 pub mod grasp;
 pub mod gripper;

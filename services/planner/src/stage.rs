@@ -168,12 +168,20 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
                 hw::part::PartModel::load(&cfg.parts_dir(), &part).map_err(|e| e.to_string())?;
             let model = Model::new(&p, 0.002).map_err(|e| e.to_string())?;
             let t = Instant::now();
-            let grasps = crate::synthesize(&model, &gripper, &synth);
+            let (grasps, source) = crate::cache::grasps_for(
+                &p,
+                &model,
+                0.002,
+                &gripper,
+                &synth,
+                &cfg.grasp_cache_dir(),
+            );
             tracing::info!(
                 part = %part,
                 grasps = grasps.len(),
+                from = ?source,
                 ms = t.elapsed().as_secs_f64() * 1e3,
-                "grasps synthesised"
+                "grasps ready"
             );
             Ok(Prepared { model, grasps })
         });

@@ -353,3 +353,48 @@ fn extraction_rule_catches_the_carried_part_under_an_overhang_the_gripper_clears
         0.0
     );
 }
+
+#[test]
+fn grasps_are_cached_per_part_and_rebuilt_when_the_gripper_changes() {
+    let dir = std::env::temp_dir().join(format!("pickcell-grasp-test-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    let parts = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts");
+    let part = PartModel::load(&parts, "wedge").unwrap();
+    let m = Model::new(&part, 0.002).unwrap();
+    let g = Gripper::default();
+    let prm = SynthesisParams::default();
+    let (a, s1) = planner::cache::grasps_for(&part, &m, 0.002, &g, &prm, &dir);
+    assert_eq!(s1, planner::cache::Source::Synthesised);
+    let (b, s2) = planner::cache::grasps_for(&part, &m, 0.002, &g, &prm, &dir);
+    assert_eq!(s2, planner::cache::Source::Cache);
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert!(
+            (x.part_from_tool.translation.vector - y.part_from_tool.translation.vector).norm()
+                < 1e-12
+        );
+        assert!(
+            x.part_from_tool
+                .rotation
+                .angle_to(&y.part_from_tool.rotation)
+                < 1e-9
+        );
+        assert_eq!(x.quality, y.quality);
+    }
+    // Another gripper: a different key, so the grasps are synthesised again.
+    let wider = Gripper {
+        max_opening_m: 0.06,
+        ..g
+    };
+    let (_, s3) = planner::cache::grasps_for(&part, &m, 0.002, &wider, &prm, &dir);
+    assert_eq!(s3, planner::cache::Source::Synthesised);
+    // A damaged file is not trusted.
+    std::fs::write(
+        planner::cache::path(&dir, "wedge"),
+        "pickcell-grasps 1 zz\n1 2 3\n",
+    )
+    .unwrap();
+    let (_, s4) = planner::cache::grasps_for(&part, &m, 0.002, &g, &prm, &dir);
+    assert_eq!(s4, planner::cache::Source::Synthesised);
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -382,6 +382,10 @@ pub struct PlannerSection {
     /// person (Fig. 7), mm.
     #[serde(default = "d_sigma_split")]
     pub low_sigma_mm: f64,
+    /// Folder of the grasp cache (relative to this file's folder); empty: `pickcell-grasps` in
+    /// the system's temporary folder.
+    #[serde(default)]
+    pub grasp_cache_dir: String,
 }
 fn d_trials() -> u32 {
     100
@@ -420,6 +424,7 @@ impl Default for PlannerSection {
             threads: d_threads(),
             budget_ms: d_plan_budget(),
             low_sigma_mm: d_sigma_split(),
+            grasp_cache_dir: String::new(),
         }
     }
 }
@@ -659,6 +664,15 @@ impl CellConfig {
     /// The parts folder.
     pub fn parts_dir(&self) -> PathBuf {
         self.dir.join(&self.cell.parts_dir)
+    }
+
+    /// Folder of the planner's grasp cache.
+    pub fn grasp_cache_dir(&self) -> PathBuf {
+        if self.planner.grasp_cache_dir.is_empty() {
+            std::env::temp_dir().join("pickcell-grasps")
+        } else {
+            self.dir.join(&self.planner.grasp_cache_dir)
+        }
     }
 
     /// Folder of the per-part gate calibrations.
