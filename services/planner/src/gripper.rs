@@ -1,4 +1,6 @@
-//! The parallel-jaw gripper: a palm and two finger pads as boxes in the tool frame.
+//! The parallel-jaw gripper: a palm and two finger pads as boxes in the tool frame (parry
+//! cuboids for the ground-truth check; the Monte-Carlo trials use the same boxes through a
+//! closed-form point-to-box distance, which is all they need and much cheaper).
 //!
 //! Tool frame: origin midway between the pads' inner faces at the pad centre, x the closing
 //! axis (the fingers move along ±x), z the approach direction (from the palm towards the part),
@@ -55,6 +57,11 @@ impl ToolBox {
             (q.z.abs() - self.half.z).max(0.0),
         );
         d.norm()
+    }
+
+    /// The box as a parry shape (centred at its own origin; place it with `tool_from_box`).
+    pub fn cuboid(&self) -> parry3d::shape::Cuboid {
+        parry3d::shape::Cuboid::new(self.half.cast::<f32>())
     }
 
     /// Radius of the sphere about the box centre that holds it.

@@ -95,7 +95,7 @@ pub fn execute_in_truth(
         let skip = (w.phase != phase::APPROACH).then_some(target);
         for b in gripper.boxes(w.opening_m) {
             let pose = w.base_from_tool * b.tool_from_box;
-            let c = world(&pose, &Cuboid::new(b.half.cast::<f32>()), skip);
+            let c = world(&pose, &b.cuboid(), skip);
             min_c = min_c.min(c);
             if c < clearance_m {
                 return fail(w.phase, c);
