@@ -131,6 +131,21 @@ pub struct PlacedPart {
     pub base_from_part: Isometry3<f64>,
 }
 
+/// Collision meshes of the part types (parry, f32, part frames).
+fn collision_shapes(models: &[Arc<PartModel>]) -> Result<Vec<SharedShape>, SceneGenerateError> {
+    models
+        .iter()
+        .map(|m| {
+            SharedShape::trimesh(to_f32_points(&m.mesh.vertices), m.mesh.triangles.clone()).map_err(
+                |e| SceneGenerateError::Shape {
+                    part: m.name.clone(),
+                    message: e.to_string(),
+                },
+            )
+        })
+        .collect()
+}
+
 /// The simulated world: bin, part types and part instances.
 #[derive(Debug, Clone)]
 pub struct SimScene {
@@ -154,16 +169,7 @@ impl SimScene {
         layout: Layout,
         seed: u64,
     ) -> Result<SimScene, SceneGenerateError> {
-        let shapes = models
-            .iter()
-            .map(|m| {
-                SharedShape::trimesh(to_f32_points(&m.mesh.vertices), m.mesh.triangles.clone())
-                    .map_err(|e| SceneGenerateError::Shape {
-                        part: m.name.clone(),
-                        message: e.to_string(),
-                    })
-            })
-            .collect::<Result<Vec<_>, _>>()?;
+        let shapes = collision_shapes(&models)?;
         let mut scene = SimScene {
             bin: bin.clone(),
             models,
@@ -192,16 +198,7 @@ impl SimScene {
         models: Vec<Arc<PartModel>>,
         parts: Vec<PlacedPart>,
     ) -> Result<SimScene, SceneGenerateError> {
-        let shapes = models
-            .iter()
-            .map(|m| {
-                SharedShape::trimesh(to_f32_points(&m.mesh.vertices), m.mesh.triangles.clone())
-                    .map_err(|e| SceneGenerateError::Shape {
-                        part: m.name.clone(),
-                        message: e.to_string(),
-                    })
-            })
-            .collect::<Result<Vec<_>, _>>()?;
+        let shapes = collision_shapes(&models)?;
         Ok(SimScene {
             bin: bin.clone(),
             models,

@@ -88,32 +88,30 @@ fn the_gate_accepts_and_the_planner_plans_an_easy_bin_and_a_bin_without_the_part
     assert!(status.success(), "{out}\n{err}");
     assert!(calib.join("calibration-block.toml").exists(), "{out}");
 
-    let cell = unique_cell("gateok");
-    let (status, out, err) = wait_output(
-        spawn_pickcell(&[
-            "run",
-            "--config",
-            easy.to_str().unwrap(),
-            "--cell",
-            &cell,
-            "--frames",
-            "2",
-        ]),
-        Duration::from_secs(180),
-    );
-    assert!(status.success(), "{err}");
+    let out = run_two_frames(&easy, "gateok");
     assert!(
         out.contains("verdicts               2 accepted, 0 low confidence"),
-        "{out}\n{err}"
+        "{out}"
     );
-    assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));
+    // The planner stage plans both accepted blocks, and the supervisor releases the plans.
+    assert!(out.contains("plans                  2 released"), "{out}");
 
-    let cell = unique_cell("gatewrong");
+    let out = run_two_frames(&wrong, "gatewrong");
+    assert!(
+        out.contains("verdicts               0 accepted, 2 low confidence"),
+        "{out}"
+    );
+}
+
+/// `pickcell run --frames 2` on `cfg` in a cell of its own; checks it succeeded and left no
+/// shared memory, and returns its summary (stdout, with stderr appended for failure messages).
+fn run_two_frames(cfg: &std::path::Path, tag: &str) -> String {
+    let cell = unique_cell(tag);
     let (status, out, err) = wait_output(
         spawn_pickcell(&[
             "run",
             "--config",
-            wrong.to_str().unwrap(),
+            cfg.to_str().unwrap(),
             "--cell",
             &cell,
             "--frames",
@@ -122,9 +120,6 @@ fn the_gate_accepts_and_the_planner_plans_an_easy_bin_and_a_bin_without_the_part
         Duration::from_secs(180),
     );
     assert!(status.success(), "{err}");
-    assert!(
-        out.contains("verdicts               0 accepted, 2 low confidence"),
-        "{out}\n{err}"
-    );
     assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));
+    format!("{out}\n{err}")
 }

@@ -802,6 +802,19 @@ pub fn pose_error(
     best
 }
 
+/// The error of `est` against the nearest of `truths` (by position), modulo the symmetry group;
+/// `None` if there is no truth.
+pub fn nearest_pose_error<'a>(
+    est: &Isometry3<f64>,
+    truths: impl IntoIterator<Item = &'a Isometry3<f64>>,
+    symmetry: &[UnitQuaternion<f64>],
+) -> Option<(f64, f64)> {
+    truths
+        .into_iter()
+        .map(|t| pose_error(est, t, symmetry))
+        .min_by(|a, b| a.0.total_cmp(&b.0))
+}
+
 /// Camera centre of a pose.
 pub fn camera_centre(base_from_camera: &Isometry3<f64>) -> Point3<f64> {
     base_from_camera * Point3::origin()

@@ -791,10 +791,7 @@ fn offline_match(a: &MatchArgs, cfg: &CellConfig) -> Result<Offline> {
         .found
         .iter()
         .map(|f| {
-            truth
-                .iter()
-                .map(|t| matcher::pose_error(&f.base_from_part, t, &off.matcher.model.symmetry))
-                .min_by(|x, y| x.0.total_cmp(&y.0))
+            matcher::nearest_pose_error(&f.base_from_part, &truth, &off.matcher.model.symmetry)
         })
         .collect();
     Ok(off)

@@ -117,15 +117,16 @@ pub fn gate_bench(bins: usize) -> Result<()> {
                     f.sigma_rotation_rad,
                 );
                 gate_ns.push(t0.elapsed().as_nanos() as u64);
-                let err = scene
-                    .parts
-                    .iter()
-                    .filter(|p| scene.models[p.model].name == parts[target].name)
-                    .map(|p| {
-                        matcher::pose_error(&f.base_from_part, &p.base_from_part, &m.model.symmetry)
-                    })
-                    .min_by(|a, b| a.0.total_cmp(&b.0))
-                    .unwrap_or((f64::INFINITY, f64::INFINITY));
+                let err = matcher::nearest_pose_error(
+                    &f.base_from_part,
+                    scene
+                        .parts
+                        .iter()
+                        .filter(|p| scene.models[p.model].name == parts[target].name)
+                        .map(|p| &p.base_from_part),
+                    &m.model.symmetry,
+                )
+                .unwrap_or((f64::INFINITY, f64::INFINITY));
                 let correct = scale == 1.0 && err.0 <= 0.002 && err.1 <= 2f64.to_radians();
                 if !correct && j.accept && std::env::var_os("CELLBENCH_VERBOSE").is_some() {
                     eprintln!(

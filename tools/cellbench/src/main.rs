@@ -605,15 +605,16 @@ fn match_bench(
                 }
                 continue;
             }
-            let err = scene
-                .parts
-                .iter()
-                .filter(|p| scene.models[p.model].name == parts[target].name)
-                .map(|p| {
-                    matcher::pose_error(&best.base_from_part, &p.base_from_part, &m.model.symmetry)
-                })
-                .min_by(|a, b| a.0.total_cmp(&b.0))
-                .unwrap_or((f64::INFINITY, f64::INFINITY));
+            let err = matcher::nearest_pose_error(
+                &best.base_from_part,
+                scene
+                    .parts
+                    .iter()
+                    .filter(|p| scene.models[p.model].name == parts[target].name)
+                    .map(|p| &p.base_from_part),
+                &m.model.symmetry,
+            )
+            .unwrap_or((f64::INFINITY, f64::INFINITY));
             if err.0 <= 0.002 && err.1 <= 2f64.to_radians() {
                 ok += 1;
                 per_part[target].0 += 1;
