@@ -136,6 +136,25 @@ pub struct SimArmConfig {
     /// Home position of the tool (pointing down), mm.
     #[serde(default = "d_home")]
     pub home_mm: [f64; 3],
+    /// Simulated in-hand slip at grasp along the approach axis (1 σ), mm: how far a grasped
+    /// part settles from where the fingers closed on it.
+    #[serde(default = "d_slip_mm")]
+    pub grasp_slip_mm: f64,
+    /// Simulated in-hand slip about the pinch axis (1 σ), degrees.
+    #[serde(default = "d_slip_deg")]
+    pub grasp_slip_deg: f64,
+    /// Seed of the simulated arm's random draws (slip, drop-off, randomize-bin).
+    #[serde(default = "d_arm_seed")]
+    pub seed: u64,
+}
+fn d_slip_mm() -> f64 {
+    1.0
+}
+fn d_slip_deg() -> f64 {
+    2.0
+}
+fn d_arm_seed() -> u64 {
+    1
 }
 fn d_speed() -> f64 {
     1000.0
@@ -164,6 +183,9 @@ impl Default for SimArmConfig {
             workspace_min_mm: d_wmin(),
             workspace_max_mm: d_wmax(),
             home_mm: d_home(),
+            grasp_slip_mm: d_slip_mm(),
+            grasp_slip_deg: d_slip_deg(),
+            seed: d_arm_seed(),
         }
     }
 }
@@ -180,6 +202,8 @@ impl SimArmConfig {
             3600.0,
         )?;
         r("arm.max-opening-mm", self.max_opening_mm, 1.0, 500.0)?;
+        r("arm.grasp-slip-mm", self.grasp_slip_mm, 0.0, 100.0)?;
+        r("arm.grasp-slip-deg", self.grasp_slip_deg, 0.0, 90.0)?;
         for i in 0..3 {
             r(
                 "arm.workspace-min-mm",

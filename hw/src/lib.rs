@@ -5,6 +5,8 @@
 //!   Gaussian depth noise and dropout near depth discontinuities.
 //! - [`replay`]: a camera that replays recorded clouds from PLY files.
 //! - [`arm`]: the arm trait and a kinematic Cartesian simulated arm holding the simulated scene.
+//! - [`world`]: the simulated world file the simulated camera and arm share (the bin's state).
+//! - [`placement`]: the simulated destination: drop-off error and the corrective pushes of §6.
 //! - [`conformance`]: the one test suite every camera and arm implementation must pass.
 //!
 //! Everything here works in-process with no shared memory; the ingest and arm stages wire it to
@@ -16,10 +18,12 @@ pub mod clock;
 pub mod conformance;
 pub mod geom;
 pub mod part;
+pub mod placement;
 pub mod ply;
 pub mod replay;
 pub mod scene;
 pub mod sim_camera;
+pub mod world;
 
 pub use arm::{Arm, ArmCommandError, ArmState, SimArm, TimedPose};
 pub use camera::{Camera, CameraCaptureError, CameraInfo, FrameInfo};

@@ -127,6 +127,8 @@ pub const INTERVENTION_ANSWERS: ServiceSpec = pubsub(
     2,
     4,
 );
+/// Poses to refine instead of searching (operator answers), supervisor → matcher.
+pub const POSE_HINTS: ServiceSpec = pubsub("pose-hints", "pickcell::PoseHint", 1, 4, 4);
 /// Control of the running daemon (request-response).
 pub const CONTROL: ServiceSpec = ServiceSpec {
     name: "control",
@@ -157,6 +159,7 @@ pub const ALL: &[ServiceSpec] = &[
     CYCLE_REPORTS,
     INTERVENTION_REQUESTS,
     INTERVENTION_ANSWERS,
+    POSE_HINTS,
     CONTROL,
 ];
 

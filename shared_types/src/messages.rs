@@ -444,10 +444,19 @@ pub struct ArmCommand {
     pub cycle_id: u64,
     /// The release being executed (for `EXECUTE`).
     pub release: Release,
-    /// Destination pose of the part in the base frame (for `EXECUTE`).
+    /// Destination pose of the part in the base frame (for `EXECUTE`): where the part's frame
+    /// should end up, resting on the destination surface.
     pub base_from_destination: [f64; 16],
+    /// The cell's estimate of the part's pose in the bin, the one the plan was made for (the arm
+    /// computes the drop-off pose of the tool from it).
+    pub base_from_part_estimate: [f64; 16],
+    /// Position uncertainty (1 σ) of the grasped part, metres: sizes the drop-off offset and the
+    /// release clearance of fine positioning.
+    pub sigma_position_m: f64,
+    /// Orientation uncertainty (1 σ) of the grasped part, radians.
+    pub sigma_rotation_rad: f64,
 }
-layout!(ArmCommand, 8 + 8 + 40 + 128, 8);
+layout!(ArmCommand, 8 + 8 + 40 + 128 + 128 + 16, 8);
 
 /// Arm states.
 pub mod arm_state {
@@ -520,8 +529,41 @@ pub struct PickOutcome {
     pub placement_error_m: f64,
     /// Placement orientation error, radians.
     pub placement_error_rad: f64,
+    /// Version of the simulated world after the command (0 on real hardware); the capture that
+    /// follows sees this world.
+    pub world_version: u64,
+    /// Phase of the plan where a failed pick failed (`phase`), 0 otherwise.
+    pub failed_phase: u32,
+    /// Waypoint index where it failed, or the number of waypoints executed.
+    pub waypoint: u32,
 }
-layout!(PickOutcome, 32 + 8 + 16, 8);
+layout!(PickOutcome, 32 + 8 + 16 + 16, 8);
+
+/// Hint sources of a [`PoseHint`].
+pub mod hint_source {
+    /// A person (or the simulated operator) answered an intervention request.
+    pub const OPERATOR: u32 = 1;
+}
+
+/// A pose for the matcher to refine instead of searching (§7: the operator's answer, refined by
+/// the matcher and re-checked by the gate). Supervisor → matcher, sent before the capture
+/// trigger of the cycle it is for.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("pickcell::PoseHint")]
+pub struct PoseHint {
+    /// Cycle whose frame the hint is for.
+    pub cycle_id: u64,
+    /// Part type.
+    pub part: Name32,
+    /// One of [`hint_source`].
+    pub source: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
+    /// The pose to start from, base frame.
+    pub base_from_part: [f64; 16],
+}
+layout!(PoseHint, 8 + 32 + 8 + 128, 8);
 
 /// Stage kinds, for heartbeats and reports.
 pub mod stage {
@@ -537,6 +579,9 @@ pub mod stage {
     pub const ARM: u32 = 5;
     /// The supervisor itself.
     pub const SUPERVISOR: u32 = 6;
+    /// The (simulated) operator answering interventions; not a pipeline stage, so it has no
+    /// slot in per-stage tables.
+    pub const OPERATOR: u32 = 7;
     /// Number of stage kinds + 1 (array size for per-stage tables indexed by kind).
     pub const COUNT: usize = 7;
 }
@@ -717,6 +762,7 @@ macro_rules! zeroed_default {
     )*};
 }
 zeroed_default!(
+    PoseHint,
     Plan,
     ArmStatus,
     InterventionRequest,

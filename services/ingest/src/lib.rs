@@ -35,15 +35,7 @@ pub enum IngestStartError {
 /// Builds the camera the config asks for.
 pub fn build_camera(cfg: &CellConfig) -> Result<Box<dyn Camera>, IngestStartError> {
     match &cfg.camera {
-        CameraSection::Sim(sim) => {
-            let (models, counts) = cfg
-                .scene_models()
-                .map_err(|e| IngestStartError::Scene(e.to_string()))?;
-            let scene =
-                SimScene::generate(&cfg.bin, models, &counts, cfg.scene.layout, cfg.scene.seed)
-                    .map_err(|e| IngestStartError::Scene(e.to_string()))?;
-            Ok(Box::new(SimCamera::new(sim.clone(), scene)))
-        }
+        CameraSection::Sim(sim) => Ok(Box::new(SimCamera::new(sim.clone(), fresh_scene(cfg)?))),
         CameraSection::Replay(r) => {
             let dir = cfg.resolve(&r.dir);
             let files = ReplayCamera::files_in(&dir)
@@ -68,6 +60,88 @@ pub fn build_camera(cfg: &CellConfig) -> Result<Box<dyn Camera>, IngestStartErro
                 r.max_points as usize,
             )))
         }
+    }
+}
+
+/// The simulated bin the config describes (before any pick).
+pub fn fresh_scene(cfg: &CellConfig) -> Result<SimScene, IngestStartError> {
+    let (models, counts) = cfg
+        .scene_models()
+        .map_err(|e| IngestStartError::Scene(e.to_string()))?;
+    SimScene::generate(&cfg.bin, models, &counts, cfg.scene.layout, cfg.scene.seed)
+        .map_err(|e| IngestStartError::Scene(e.to_string()))
+}
+
+/// The simulated camera of an order-mode cell, kept in step with the shared world file the
+/// simulated arm writes (a pick removes a part, randomize re-piles): before each capture the
+/// file's version is compared with the rendered one and the scene reloaded when it moved on.
+pub struct WorldCamera {
+    camera: SimCamera,
+    world: hw::world::SharedWorld,
+    version: u64,
+    bin: hw::scene::BinConfig,
+    models: Vec<std::sync::Arc<hw::part::PartModel>>,
+}
+
+impl WorldCamera {
+    /// The camera of `cfg` over the world in `path` (the config's bin until the file exists).
+    pub fn new(
+        cfg: &CellConfig,
+        sim: &hw::sim_camera::SimCameraConfig,
+        path: std::path::PathBuf,
+    ) -> Result<WorldCamera, IngestStartError> {
+        let (models, _) = cfg
+            .scene_models()
+            .map_err(|e| IngestStartError::Scene(e.to_string()))?;
+        let mut w = WorldCamera {
+            camera: SimCamera::new(sim.clone(), fresh_scene(cfg)?),
+            world: hw::world::SharedWorld::new(path),
+            version: 0,
+            bin: cfg.bin.clone(),
+            models,
+        };
+        w.refresh();
+        Ok(w)
+    }
+
+    /// Reloads the scene if the world file changed. A damaged file keeps the last scene and is
+    /// reported; the capture goes on.
+    pub fn refresh(&mut self) {
+        match self.world.read() {
+            Ok(Some(state)) if state.version != self.version => {
+                match state.scene(&self.bin, self.models.clone(), self.world.path()) {
+                    Ok(scene) => {
+                        tracing::debug!(
+                            version = state.version,
+                            parts = scene.parts.len(),
+                            "simulated world reloaded"
+                        );
+                        self.camera.set_scene(scene);
+                        self.version = state.version;
+                    }
+                    Err(e) => {
+                        tracing::error!(error = %e, "simulated world not loaded; the camera keeps the last one")
+                    }
+                }
+            }
+            Ok(_) => {}
+            Err(e) => {
+                tracing::error!(error = %e, "simulated world not read; the camera keeps the last one")
+            }
+        }
+    }
+}
+
+impl Camera for WorldCamera {
+    fn next_frame_dims(&mut self) -> Result<(u32, u32), CameraCaptureError> {
+        self.refresh();
+        self.camera.next_frame_dims()
+    }
+    fn capture(&mut self, out: &mut [PointXyz]) -> Result<FrameInfo, CameraCaptureError> {
+        self.camera.capture(out)
+    }
+    fn max_points(&self) -> usize {
+        self.camera.max_points()
     }
 }
 
@@ -242,6 +316,8 @@ pub struct IngestOptions {
     pub frames: Option<u64>,
     /// Part type stream-mode frames look for (order mode takes it from each trigger).
     pub stream_part: Name32,
+    /// A simulated camera follows the shared world file (order mode with the arm).
+    pub shared_world: bool,
 }
 
 /// The ingest process loop: runs until SIGTERM/SIGINT (or `frames` frames).
@@ -250,7 +326,13 @@ pub fn run(
     cell: &Cell,
     opts: &IngestOptions,
 ) -> Result<IngestSummary, IngestStartError> {
-    let mut camera = build_camera(cfg)?;
+    // In order mode the simulated camera follows the world the simulated arm changes.
+    let mut camera: Box<dyn Camera> = match (&cfg.camera, opts.shared_world) {
+        (CameraSection::Sim(sim), true) => {
+            Box::new(WorldCamera::new(cfg, sim, cfg.world_path(cell.name()))?)
+        }
+        _ => build_camera(cfg)?,
+    };
     let node = cell.node("ingest")?;
     let cloud = cell.cloud(&node)?;
     let publisher = CloudPublisher::new(

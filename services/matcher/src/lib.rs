@@ -329,6 +329,30 @@ impl Matcher {
         intrinsics: Intrinsics,
         deadline: Option<Instant>,
     ) -> MatchOutput {
+        self.search(view, base_from_camera, intrinsics, deadline, None)
+    }
+
+    /// Refines a given pose (a person's answer to an intervention, §7) instead of searching:
+    /// the same ICP, scoring and acceptance rules as [`Matcher::find`], started from `hint`.
+    pub fn refine_from(
+        &self,
+        view: CloudView,
+        base_from_camera: &Isometry3<f64>,
+        intrinsics: Intrinsics,
+        hint: &Isometry3<f64>,
+        deadline: Option<Instant>,
+    ) -> MatchOutput {
+        self.search(view, base_from_camera, intrinsics, deadline, Some(*hint))
+    }
+
+    fn search(
+        &self,
+        view: CloudView,
+        base_from_camera: &Isometry3<f64>,
+        intrinsics: Intrinsics,
+        deadline: Option<Instant>,
+        hint: Option<Isometry3<f64>>,
+    ) -> MatchOutput {
         let late = || deadline.is_some_and(|d| Instant::now() > d);
         let t0 = Instant::now();
         let mut tm = Timings::default();
@@ -460,7 +484,7 @@ impl Matcher {
         let t = Instant::now();
         let edges = features::edges(&fview, &segs, &label, &prm.features);
         tm.edges_s = t.elapsed().as_secs_f64();
-        if edges.is_empty() {
+        if edges.is_empty() && hint.is_none() {
             tm.total_s = t0.elapsed().as_secs_f64();
             return none(
                 reason::NO_FEATURES,
@@ -502,7 +526,7 @@ impl Matcher {
         let t = Instant::now();
         let medges = distinct_edges(&self.model);
         let mut jobs = Vec::new();
-        for e in &edges {
+        for e in edges.iter().filter(|_| hint.is_none()) {
             tracing::debug!(
                 at_mm = ?(e.point.coords * 1e3).as_slice(),
                 length_mm = e.length() * 1e3,
@@ -568,6 +592,10 @@ impl Matcher {
                 }
             }
         });
+        if let Some(h) = hint {
+            cands.push((0.0, h));
+            evaluated += 1;
+        }
         cands.sort_by(|a, b| a.0.total_cmp(&b.0));
         tm.docking_s = t.elapsed().as_secs_f64();
 

@@ -71,12 +71,14 @@ pub fn detection(f: &Found, candidates: u32) -> Detection {
     }
 }
 
-/// Runs [`Matcher::find`] on a cloud sample's contents.
+/// Runs [`Matcher::find`] on a cloud sample's contents, or [`Matcher::refine_from`] when a
+/// hint (an operator's pose) came for this cycle.
 pub fn match_frame(
     m: &Matcher,
     h: &CloudHeader,
     points: &[PointXyz],
     deadline: Option<std::time::Instant>,
+    hint: Option<&nalgebra::Isometry3<f64>>,
 ) -> MatchOutput {
     let pose = iso_from_row_major(&h.base_from_camera, 1e-4)
         .unwrap_or_else(|_| nalgebra::Isometry3::identity());
@@ -93,7 +95,10 @@ pub fn match_frame(
             0.0
         },
     };
-    m.find_within(view, &pose, h.intrinsics, deadline)
+    match hint {
+        Some(p) => m.refine_from(view, &pose, h.intrinsics, p, deadline),
+        None => m.find_within(view, &pose, h.intrinsics, deadline),
+    }
 }
 
 /// Errors starting the matcher stage.
@@ -109,6 +114,8 @@ pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, MatcherStartError> {
     let node = cell.node("matcher")?;
     let sub = cell.cloud_subscriber(&node)?;
     let publisher = cell.publisher::<DetectionSet>(&node, &catalogue::DETECTIONS)?;
+    let hints = cell.subscriber::<shared_types::PoseHint>(&node, &catalogue::POSE_HINTS)?;
+    let mut pending_hints: HashMap<u64, nalgebra::Isometry3<f64>> = HashMap::new();
     let mut heartbeat = Heartbeater::new(
         cell,
         &node,
@@ -134,6 +141,19 @@ pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, MatcherStartError> {
         };
         let start_ns = monotonic_ns();
         let h = *sample.user_header();
+        // Hints are sent before the capture they are for, so they are here by now.
+        while let Ok(Some(hs)) = hints.receive() {
+            match iso_from_row_major(&hs.base_from_part, 1e-3) {
+                Ok(p) => {
+                    pending_hints.insert(hs.cycle_id, p);
+                }
+                Err(e) => {
+                    tracing::warn!(cycle_id = hs.cycle_id, error = %e, "pose hint is not a pose; ignored")
+                }
+            }
+        }
+        pending_hints.retain(|c, _| *c >= h.cycle_id);
+        let hint = pending_hints.remove(&h.cycle_id);
         last_cycle = h.cycle_id;
         let span = tracing::info_span!("cycle", cycle_id = h.cycle_id, stage = "matcher");
         let _g = span.enter();
@@ -157,9 +177,10 @@ pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, MatcherStartError> {
                     let left =
                         budget_ns.saturating_sub(monotonic_ns().saturating_sub(h.capture_ns));
                     let deadline = std::time::Instant::now() + Duration::from_nanos(left);
-                    let out = match_frame(m, &h, sample.payload(), Some(deadline));
+                    let out = match_frame(m, &h, sample.payload(), Some(deadline), hint.as_ref());
                     let t = &out.timings;
                     tracing::info!(
+                        hinted = hint.is_some(),
                         found = out.found.len(),
                         best_rho_mm = out.found.first().map(|f| f.rho_m * 1e3),
                         why = %out.explanation,

@@ -1,6 +1,8 @@
 //! `pickcell`: the cell daemon, its control CLI, and the entry point of every stage process
 //! (`pickcell stage ingest …` is spawned by the daemon as a separate OS process).
 
+mod orders;
+
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 use core::time::Duration;
@@ -61,6 +63,18 @@ enum Cmd {
         #[command(subcommand)]
         what: SweepCmd,
     },
+    /// Orders of a running daemon.
+    Order {
+        #[command(subcommand)]
+        command: orders::OrderCmd,
+    },
+    /// Ask a running daemon what it is doing (order, item, progress).
+    Status(orders::ClientArgs),
+    /// Characterisations of the cell that feed its decisions.
+    Characterize {
+        #[command(subcommand)]
+        what: orders::CharacterizeCmd,
+    },
     /// List the part types of the parts folder.
     Parts(ConfigArgs),
     /// Print the service catalogue and every message's field layout (Markdown), for clients in other languages.
@@ -84,9 +98,14 @@ struct RunArgs {
     /// Stream mode: the camera free-runs at HZ and every frame is processed (overrides ingest.stream-hz).
     #[arg(long, value_name = "HZ")]
     stream: Option<f64>,
-    /// Stop after N frames (default: run until SIGTERM/SIGINT).
-    #[arg(long, value_name = "N")]
+    /// Dry run: N perception-and-planning cycles of the first order part; the arm does not move
+    /// and no order is worked on.
+    #[arg(long, value_name = "N", conflicts_with = "exit_when_idle")]
     frames: Option<u64>,
+    /// Order mode: finish the configured order (or resume an unfinished one), then exit with a
+    /// summary instead of waiting for `pickcell order submit`.
+    #[arg(long)]
+    exit_when_idle: bool,
 }
 
 #[derive(Args)]
@@ -206,6 +225,10 @@ enum StageCmd {
     Gate(StageArgs),
     /// Planner: plans a pick for each accepted verdict and publishes it.
     Planner(PlannerStageArgs),
+    /// Arm: executes released plans at the control rate, fine-positions, randomizes the bin.
+    Arm(StageArgs),
+    /// The simulated operator: answers intervention requests (true pose + noise, after a delay).
+    Operator(StageArgs),
 }
 
 #[derive(Args)]
@@ -240,6 +263,9 @@ struct IngestArgs {
     /// Stop after N frames.
     #[arg(long)]
     frames: Option<u64>,
+    /// A simulated camera follows the shared world file the simulated arm changes.
+    #[arg(long)]
+    shared_world: bool,
 }
 
 fn load_config(a: &ConfigArgs) -> Result<CellConfig> {
@@ -269,6 +295,19 @@ fn main() -> std::process::ExitCode {
         Cmd::Stage {
             stage: StageCmd::Planner(a),
         } => stage_planner(a),
+        Cmd::Stage {
+            stage: StageCmd::Arm(a),
+        } => a
+            .open()
+            .and_then(|(cfg, cell)| Ok(arm::stage::run(&cfg, &cell).map(|_| ())?)),
+        Cmd::Stage {
+            stage: StageCmd::Operator(a),
+        } => a
+            .open()
+            .and_then(|(cfg, cell)| Ok(operator::run(&cfg, &cell).map(|_| ())?)),
+        Cmd::Order { command } => orders::order_cmd(command),
+        Cmd::Status(a) => orders::status_cmd(a),
+        Cmd::Characterize { what } => orders::characterize_cmd(what),
         Cmd::Match(a) => match_cmd(a),
         Cmd::Gate(a) => gate_cmd(a),
         Cmd::Calibrate(a) => calibrate_cmd(a),
@@ -343,11 +382,16 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
             args,
         }
     };
+    let order_mode = hz == 0.0 && a.frames.is_none();
+    let mut ingest_args = vec!["--stream".to_string(), hz.to_string()];
+    if order_mode {
+        ingest_args.push("--shared-world".into());
+    }
     let mut specs = vec![stage_spec(
         "ingest",
         shared_types::stage::INGEST,
         &cfg.stages.ingest,
-        &["--stream".into(), hz.to_string()],
+        &ingest_args,
     )];
     if cfg.matcher.enabled {
         specs.push(stage_spec(
@@ -378,6 +422,33 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
             &cfg.stages.planner,
             &["--generation".into(), "1".into()],
         ));
+    }
+    if order_mode {
+        if !planner_on {
+            bail!(
+                "order mode needs the matcher, gate and planner stages ([matcher] / [gate] / [planner] enabled = true); use --frames N for a dry run or --stream HZ"
+            );
+        }
+        specs.push(stage_spec(
+            "arm",
+            shared_types::stage::ARM,
+            &cfg.stages.arm,
+            &[],
+        ));
+        if cfg.operator.kind == "sim" {
+            specs.push(stage_spec(
+                "operator",
+                shared_types::stage::OPERATOR,
+                &None,
+                &[],
+            ));
+        }
+        let liveness = supervisor::Liveness {
+            heartbeat_timeout: Duration::from_secs_f64(cfg.cell.heartbeat_timeout_ms * 1e-3),
+            max_restarts: cfg.cell.max_restarts,
+            shutdown_grace: Duration::from_secs_f64(cfg.cell.shutdown_grace_ms * 1e-3),
+        };
+        return orders::run_orders(&cfg, &cell, &cell_name, specs, liveness, a.exit_when_idle);
     }
     let liveness = supervisor::Liveness {
         heartbeat_timeout: Duration::from_secs_f64(cfg.cell.heartbeat_timeout_ms * 1e-3),
@@ -496,6 +567,7 @@ fn stage_ingest(a: IngestArgs) -> Result<()> {
         first_cycle_id: a.first_cycle_id,
         stream_part: shared_types::Name32::new(cfg.order.first_part()),
         frames: a.frames,
+        shared_world: a.shared_world,
     };
     ingest::run(&cfg, &cell, &opts)?;
     Ok(())

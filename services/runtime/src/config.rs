@@ -78,6 +78,13 @@ pub struct CellSection {
     /// Restarts of one stage allowed before the cell gives up.
     #[serde(default = "d_restarts")]
     pub max_restarts: u32,
+    /// Folder of the cell's durable state (journal, simulated world, intervention files),
+    /// relative to the config file.
+    #[serde(default = "d_state")]
+    pub state_dir: PathBuf,
+}
+fn d_state() -> PathBuf {
+    "../state".into()
 }
 fn d_name() -> String {
     "default".into()
@@ -190,18 +197,167 @@ pub struct OrderItem {
     /// Required placement accuracy, mm.
     #[serde(default = "d_acc")]
     pub accuracy_mm: f64,
+    /// Required placement accuracy about the vertical, degrees.
+    #[serde(default = "d_acc")]
+    pub accuracy_deg: f64,
 }
 fn d_acc() -> f64 {
     2.0
 }
 
-/// `[order]`: the default order.
-#[derive(Debug, Clone, Deserialize, Default)]
+/// `[order]`: the default order, and where delivered parts go.
+#[derive(Debug, Clone, Deserialize)]
 #[serde(rename_all = "kebab-case", deny_unknown_fields)]
 pub struct OrderSection {
     /// Items, delivered in this sequence.
     #[serde(default)]
     pub items: Vec<OrderItem>,
+    /// Destination of the first part delivered (base frame, on the destination table), mm.
+    #[serde(default = "d_dest")]
+    pub destination_mm: [f64; 3],
+    /// Step from one destination to the next, mm.
+    #[serde(default = "d_pitch")]
+    pub destination_pitch_mm: [f64; 3],
+    /// Direction of the destination's X axis (the pinch axis at release) about the vertical, deg.
+    #[serde(default)]
+    pub destination_yaw_deg: f64,
+    /// Pick attempts (cycles) per part before the item is given up.
+    #[serde(default = "d_attempts")]
+    pub max_attempts: u32,
+}
+fn d_dest() -> [f64; 3] {
+    [450.0, -300.0, 0.0]
+}
+fn d_pitch() -> [f64; 3] {
+    [0.0, 60.0, 0.0]
+}
+fn d_attempts() -> u32 {
+    8
+}
+impl Default for OrderSection {
+    fn default() -> Self {
+        Self {
+            items: Vec::new(),
+            destination_mm: d_dest(),
+            destination_pitch_mm: d_pitch(),
+            destination_yaw_deg: 0.0,
+            max_attempts: d_attempts(),
+        }
+    }
+}
+
+/// `[motion]`: the arm stage's control loop and motion parameters (§6: coarse and fine).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct MotionSection {
+    /// Control-loop rate, Hz.
+    #[serde(default = "d_control_hz")]
+    pub control_hz: f64,
+    /// Arm status messages per second.
+    #[serde(default = "d_status_hz")]
+    pub status_hz: f64,
+    /// Coarse motion speed, mm/s (at most the arm's max-speed-mm-s).
+    #[serde(default = "d_coarse")]
+    pub coarse_speed_mm_s: f64,
+    /// Fine motion speed, mm/s (grasp, drop-off, corrective moves).
+    #[serde(default = "d_fine")]
+    pub fine_speed_mm_s: f64,
+    /// Length of the fine move before a grasp or drop-off, mm.
+    #[serde(default = "d_fine_dist")]
+    pub fine_distance_mm: f64,
+    /// Finger speed, mm/s.
+    #[serde(default = "d_grip_speed")]
+    pub gripper_speed_mm_s: f64,
+    /// Fine-positioning characterisations (`pickcell characterize fine-positioning`), relative
+    /// to the config file.
+    #[serde(default = "d_fp_dir")]
+    pub fine_positioning_dir: String,
+}
+fn d_control_hz() -> f64 {
+    500.0
+}
+fn d_status_hz() -> f64 {
+    50.0
+}
+fn d_coarse() -> f64 {
+    800.0
+}
+fn d_fine() -> f64 {
+    60.0
+}
+fn d_fine_dist() -> f64 {
+    30.0
+}
+fn d_grip_speed() -> f64 {
+    150.0
+}
+fn d_fp_dir() -> String {
+    "fine-positioning".into()
+}
+impl Default for MotionSection {
+    fn default() -> Self {
+        Self {
+            control_hz: d_control_hz(),
+            status_hz: d_status_hz(),
+            coarse_speed_mm_s: d_coarse(),
+            fine_speed_mm_s: d_fine(),
+            fine_distance_mm: d_fine_dist(),
+            gripper_speed_mm_s: d_grip_speed(),
+            fine_positioning_dir: d_fp_dir(),
+        }
+    }
+}
+
+/// `[operator]`: who answers human-intervention requests (§7).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct OperatorSection {
+    /// "sim" (the simulated operator: true pose plus noise, after a delay) or "none" (requests
+    /// wait for an external operator client).
+    #[serde(default = "d_op_kind")]
+    pub kind: String,
+    /// How long the simulated operator takes to answer, ms.
+    #[serde(default = "d_op_delay")]
+    pub delay_ms: f64,
+    /// Position noise (1 σ per axis) of the simulated operator's answer, mm.
+    #[serde(default = "d_op_noise")]
+    pub noise_mm: f64,
+    /// Orientation noise (1 σ per axis), degrees.
+    #[serde(default = "d_op_noise")]
+    pub noise_deg: f64,
+    /// Seed of the simulated operator's noise.
+    #[serde(default = "d_op_seed")]
+    pub seed: u64,
+    /// How long the supervisor waits for an answer before it randomizes the bin instead, ms.
+    #[serde(default = "d_op_timeout")]
+    pub timeout_ms: f64,
+}
+fn d_op_kind() -> String {
+    "sim".into()
+}
+fn d_op_delay() -> f64 {
+    500.0
+}
+fn d_op_noise() -> f64 {
+    1.0
+}
+fn d_op_seed() -> u64 {
+    1
+}
+fn d_op_timeout() -> f64 {
+    120_000.0
+}
+impl Default for OperatorSection {
+    fn default() -> Self {
+        Self {
+            kind: d_op_kind(),
+            delay_ms: d_op_delay(),
+            noise_mm: d_op_noise(),
+            noise_deg: d_op_noise(),
+            seed: d_op_seed(),
+            timeout_ms: d_op_timeout(),
+        }
+    }
 }
 
 impl OrderSection {
@@ -453,6 +609,9 @@ pub struct StagesSection {
     /// Planner stage command.
     #[serde(default)]
     pub planner: Option<StageCommand>,
+    /// Arm stage command.
+    #[serde(default)]
+    pub arm: Option<StageCommand>,
 }
 
 /// The whole `cell.toml`.
@@ -488,6 +647,12 @@ pub struct CellConfig {
     /// `[planner]`.
     #[serde(default)]
     pub planner: PlannerSection,
+    /// `[motion]`.
+    #[serde(default)]
+    pub motion: MotionSection,
+    /// `[operator]`.
+    #[serde(default)]
+    pub operator: OperatorSection,
     /// `[stages]`.
     #[serde(default)]
     pub stages: StagesSection,
@@ -657,8 +822,104 @@ impl CellConfig {
                 0.01,
                 100.0,
             )?;
+            r(
+                &format!("order.items[{i}].accuracy-deg"),
+                it.accuracy_deg,
+                0.01,
+                180.0,
+            )?;
         }
+        let o = &self.order;
+        r("order.max-attempts", o.max_attempts as f64, 1.0, 1000.0)?;
+        r(
+            "order.destination-yaw-deg",
+            o.destination_yaw_deg,
+            -360.0,
+            360.0,
+        )?;
+        let ArmSection::Sim(arm) = &self.arm;
+        for i in 0..3 {
+            r(
+                "order.destination-mm",
+                o.destination_mm[i],
+                arm.workspace_min_mm[i],
+                arm.workspace_max_mm[i],
+            )?;
+            r(
+                "order.destination-pitch-mm",
+                o.destination_pitch_mm[i],
+                -1000.0,
+                1000.0,
+            )?;
+        }
+        let m = &self.motion;
+        r("motion.control-hz", m.control_hz, 1.0, 10_000.0)?;
+        r("motion.status-hz", m.status_hz, 0.1, m.control_hz)?;
+        r(
+            "motion.coarse-speed-mm-s",
+            m.coarse_speed_mm_s,
+            1.0,
+            arm.max_speed_mm_s,
+        )?;
+        r(
+            "motion.fine-speed-mm-s",
+            m.fine_speed_mm_s,
+            0.1,
+            m.coarse_speed_mm_s,
+        )?;
+        r("motion.fine-distance-mm", m.fine_distance_mm, 0.0, 500.0)?;
+        r(
+            "motion.gripper-speed-mm-s",
+            m.gripper_speed_mm_s,
+            1.0,
+            10_000.0,
+        )?;
+        let op = &self.operator;
+        if op.kind != "sim" && op.kind != "none" {
+            return Err(hw::ParamError {
+                key: "operator.kind".into(),
+                value: format!("{:?}", op.kind),
+                allowed:
+                    "\"sim\" (simulated operator) or \"none\" (an external operator client answers)"
+                        .into(),
+            });
+        }
+        r("operator.delay-ms", op.delay_ms, 0.0, 3_600_000.0)?;
+        r("operator.noise-mm", op.noise_mm, 0.0, 100.0)?;
+        r("operator.noise-deg", op.noise_deg, 0.0, 90.0)?;
+        r("operator.timeout-ms", op.timeout_ms, 1.0, 86_400_000.0)?;
         Ok(())
+    }
+
+    /// The cell's durable-state folder (journal, simulated world).
+    pub fn state_dir(&self) -> PathBuf {
+        self.dir.join(&self.cell.state_dir)
+    }
+
+    /// The journal of cell `cell` (SQLite).
+    pub fn journal_path(&self, cell: &str) -> PathBuf {
+        self.state_dir().join(format!("{cell}-journal.sqlite"))
+    }
+
+    /// The simulated world file of cell `cell`.
+    pub fn world_path(&self, cell: &str) -> PathBuf {
+        self.state_dir().join(format!("{cell}-world.json"))
+    }
+
+    /// Folder of the per-part fine-positioning characterisations.
+    pub fn fine_positioning_dir(&self) -> PathBuf {
+        self.dir.join(&self.motion.fine_positioning_dir)
+    }
+
+    /// Destination of the `k`-th part delivered (0-based), base frame, metres, with the
+    /// destination yaw.
+    pub fn destination(&self, k: u32) -> ([f64; 3], f64) {
+        let o = &self.order;
+        let mut p = [0.0; 3];
+        for (i, v) in p.iter_mut().enumerate() {
+            *v = (o.destination_mm[i] + o.destination_pitch_mm[i] * k as f64) * 1e-3;
+        }
+        (p, o.destination_yaw_deg.to_radians())
     }
 
     /// The parts folder.

@@ -78,12 +78,16 @@ pub fn messages() -> Vec<Message> {
         message!(Release, "pickcell::Release", [cycle_id: "u64", ""; capture_ns: "u64", "ns"; release_ns: "u64", "ns";
             generation: "u64", ""; planner_id: "u32", ""; reserved: "u32", "0"]),
         message!(ArmCommand, "pickcell::ArmCommand", [kind: "u32", "1 execute, 2 randomize, 3 halt, 4 home"; strategy: "u32", "fine-positioning strategy";
-            cycle_id: "u64", ""; release: "pickcell::Release", ""; base_from_destination: "f64[16]", "row-major 4x4, m"]),
+            cycle_id: "u64", ""; release: "pickcell::Release", ""; base_from_destination: "f64[16]", "row-major 4x4, m";
+            base_from_part_estimate: "f64[16]", "row-major 4x4, m"; sigma_position_m: "f64", "m"; sigma_rotation_rad: "f64", "rad"]),
         message!(ArmStatus, "pickcell::ArmStatus", [t_ns: "u64", "ns"; cycle_id: "u64", ""; base_from_tool: "f64[16]", "row-major 4x4, m";
             gripper_width_m: "f64", "m"; progress: "f64", "0..1"; period_p99_ns: "u64", "ns"; jitter_p99_ns: "u64", "ns";
             overruns: "u64", ""; state: "u32", "1 idle, 2 moving, 3 halted, 4 fault"; reserved: "u32", "0"]),
         message!(PickOutcome, "pickcell::PickOutcome", [stamp: "pickcell::StageStamp", ""; outcome: "u32", "outcome code"; strategy: "u32", "";
-            placement_error_m: "f64", "m"; placement_error_rad: "f64", "rad"]),
+            placement_error_m: "f64", "m"; placement_error_rad: "f64", "rad"; world_version: "u64", "simulated world after the command";
+            failed_phase: "u32", "phase code, 0 = none"; waypoint: "u32", "index reached"]),
+        message!(PoseHint, "pickcell::PoseHint", [cycle_id: "u64", ""; part: "u8[32]", "UTF-8"; source: "u32", "1 operator";
+            reserved: "u32", "0"; base_from_part: "f64[16]", "row-major 4x4, m"]),
         message!(Heartbeat, "pickcell::Heartbeat", [t_ns: "u64", "ns"; seq: "u64", ""; last_cycle_id: "u64", ""; stage: "u32", "stage kind";
             pid: "u32", "OS pid"; name: "u8[32]", "UTF-8"]),
         message!(CaptureTrigger, "pickcell::CaptureTrigger", [cycle_id: "u64", "id the frame must carry"; trigger_ns: "u64", "ns";

@@ -27,6 +27,14 @@ pub type Ipc = ipc::Service;
 pub type PubSub<T> = PortFactory<Ipc, T, ()>;
 /// The cloud service.
 pub type CloudService = PortFactory<Ipc, [PointXyz], CloudHeader>;
+/// The daemon's control service.
+pub type ControlService = iceoryx2::service::port_factory::request_response::PortFactory<
+    Ipc,
+    shared_types::ControlRequest,
+    (),
+    shared_types::ControlResponse,
+    (),
+>;
 /// A subscriber of the cloud service.
 pub type CloudSubscriber = iceoryx2::port::subscriber::Subscriber<Ipc, [PointXyz], CloudHeader>;
 /// A received cloud sample (read in place in shared memory).
@@ -242,6 +250,20 @@ impl Cell {
             .publisher_builder()
             .create()
             .map_err(|e| self.port_error(spec, e))
+    }
+
+    /// Opens (or creates) the daemon's control service (request-response).
+    pub fn control(&self, node: &Node<Ipc>) -> Result<ControlService, CellOpenError> {
+        let spec = &catalogue::CONTROL;
+        node.service_builder(&self.iox_service_name(spec)?)
+            .request_response::<shared_types::ControlRequest, shared_types::ControlResponse>()
+            .max_clients(spec.max_publishers)
+            .max_servers(spec.max_subscribers)
+            .max_nodes(spec.max_nodes)
+            .max_active_requests_per_client(spec.subscriber_buffer)
+            .max_response_buffer_size(spec.subscriber_borrowed)
+            .open_or_create()
+            .map_err(|e| self.service_error(spec, e))
     }
 
     /// A subscriber of the cloud service.

@@ -8,6 +8,9 @@
 //!   for the frame within the cycle deadline; in stream mode it observes the free-running frames.
 //!   Later stages (matcher, gate, planner, arm) plug into the same loop.
 
+pub mod journal;
+pub mod order;
+
 use core::time::Duration;
 use runtime::{Cell, CellOpenError, keep_running, monotonic_ns};
 use shared_types::{

@@ -1,0 +1,196 @@
+//! A pick executed against the true scene (simulation): the arm follows the plan's waypoints;
+//! the world decides whether the fingers hit something on the way in, whether they close on a
+//! part of the ordered type, and whether that part comes out without hitting anything. The
+//! plan's own failure estimate plays no part.
+
+use hw::scene::SimScene;
+use nalgebra::{Isometry3, Translation3, Vector3};
+use parry3d::query;
+use parry3d::shape::{Cuboid, Shape};
+use planner::gripper::Gripper;
+use shared_types::{outcome, phase};
+
+/// Contact distance: closer than this counts as touching, m.
+pub const CONTACT_M: f64 = 0.0005;
+
+/// One waypoint of a plan as the arm executes it.
+#[derive(Debug, Clone, Copy)]
+pub struct Step {
+    /// Tool pose.
+    pub base_from_tool: Isometry3<f64>,
+    /// Finger opening, m.
+    pub width_m: f64,
+    /// `shared_types::phase`.
+    pub phase: u32,
+}
+
+/// What the world did with the pick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PickTruth {
+    /// `shared_types::outcome` (SUCCESS means singulated; placement comes after).
+    pub outcome: u32,
+    /// Phase that failed, 0 if none.
+    pub failed_phase: u32,
+    /// Waypoints executed (the index of the failing one, or all).
+    pub steps_done: usize,
+    /// The part held, as an index into the scene's parts.
+    pub held: Option<usize>,
+    /// Its pose in the tool frame once held.
+    pub tool_from_part: Isometry3<f64>,
+    /// Why, for the log.
+    pub why: &'static str,
+}
+
+fn gap(p1: &Isometry3<f64>, s1: &dyn Shape, p2: &Isometry3<f64>, s2: &dyn Shape) -> f64 {
+    query::distance(&p1.cast::<f32>(), s1, &p2.cast::<f32>(), s2).map_or(0.0, |d| d as f64)
+}
+
+/// Executes `steps` in `scene` for a part of type `part`.
+pub fn simulate_pick(scene: &SimScene, gripper: &Gripper, steps: &[Step], part: &str) -> PickTruth {
+    let statics: Vec<(Isometry3<f64>, Cuboid)> = scene
+        .static_boxes()
+        .into_iter()
+        .map(|(iso, h)| (iso, Cuboid::new(h.cast::<f32>())))
+        .collect();
+    let world = |pose: &Isometry3<f64>, shape: &dyn Shape, skip: Option<usize>| -> f64 {
+        let mut c = statics
+            .iter()
+            .map(|(iso, b)| gap(pose, shape, iso, b))
+            .fold(f64::INFINITY, f64::min);
+        for (i, p) in scene.parts.iter().enumerate() {
+            if Some(i) != skip {
+                c = c.min(gap(
+                    pose,
+                    shape,
+                    &p.base_from_part,
+                    scene.shape(p.model).as_ref(),
+                ));
+            }
+        }
+        c
+    };
+    let fail = |o: u32, ph: u32, k: usize, why: &'static str| PickTruth {
+        outcome: o,
+        failed_phase: ph,
+        steps_done: k,
+        held: None,
+        tool_from_part: Isometry3::identity(),
+        why,
+    };
+    let mut held: Option<(usize, Isometry3<f64>, f64)> = None;
+    let mut open_m = gripper.max_opening_m;
+    for (k, s) in steps.iter().enumerate() {
+        if s.phase == phase::GRASP && held.is_none() {
+            // The closing pads meet a part when it reaches into the space between them on both
+            // sides of the tool's centre plane, within the pads' width and length.
+            let w = (open_m / 2.0 - 0.001).max(0.0005);
+            let half = |sign: f64| {
+                let iso = s.base_from_tool
+                    * Isometry3::from_parts(
+                        Translation3::new(sign * (0.001 + w / 2.0), 0.0, 0.0),
+                        Default::default(),
+                    );
+                let b = Cuboid::new(
+                    Vector3::new(
+                        w / 2.0,
+                        gripper.finger_width_m / 2.0,
+                        gripper.pad_length_m / 2.0,
+                    )
+                    .cast::<f32>(),
+                );
+                (iso, b)
+            };
+            let (lp, lb) = half(-1.0);
+            let (rp, rb) = half(1.0);
+            let dist = |p: &hw::scene::PlacedPart| {
+                (p.base_from_part.translation.vector - s.base_from_tool.translation.vector).norm()
+            };
+            let candidate = scene
+                .parts
+                .iter()
+                .enumerate()
+                .filter(|(_, p)| {
+                    let sh = scene.shape(p.model);
+                    gap(&lp, &lb, &p.base_from_part, sh.as_ref()) <= 0.0
+                        && gap(&rp, &rb, &p.base_from_part, sh.as_ref()) <= 0.0
+                })
+                .min_by(|a, b| dist(a.1).total_cmp(&dist(b.1)));
+            let Some((i, p)) = candidate else {
+                return fail(
+                    outcome::FAIL_GRASP,
+                    phase::GRASP,
+                    k,
+                    "the fingers closed on nothing",
+                );
+            };
+            if scene.models[p.model].name != part {
+                return fail(
+                    outcome::FAIL_GRASP,
+                    phase::GRASP,
+                    k,
+                    "the fingers closed on a part of another type",
+                );
+            }
+            held = Some((
+                i,
+                s.base_from_tool.inverse() * p.base_from_part,
+                s.base_from_tool.translation.vector.z,
+            ));
+        }
+        let skip = held.map(|h| h.0);
+        for b in gripper.boxes(s.width_m) {
+            let pose = s.base_from_tool * b.tool_from_box;
+            if world(&pose, &b.cuboid(), skip) < CONTACT_M {
+                return match held {
+                    None => fail(
+                        outcome::FAIL_APPROACH,
+                        phase::APPROACH,
+                        k,
+                        "the gripper hit the bin or a part on the way in",
+                    ),
+                    Some(_) => fail(
+                        outcome::FAIL_EXTRACTION,
+                        phase::EXTRACTION,
+                        k,
+                        "the gripper hit something while grasping or extracting",
+                    ),
+                };
+            }
+        }
+        match held {
+            None => open_m = s.width_m,
+            Some((i, tool_from_part, z0)) => {
+                // The part rests on others at the grasp: judge it once it has been lifted.
+                if s.base_from_tool.translation.vector.z - z0 < 0.005 {
+                    continue;
+                }
+                let carried = s.base_from_tool * tool_from_part;
+                let model = scene.parts[i].model;
+                if world(&carried, scene.shape(model).as_ref(), Some(i)) < CONTACT_M {
+                    return fail(
+                        outcome::FAIL_EXTRACTION,
+                        phase::EXTRACTION,
+                        k,
+                        "the part caught on the pile while extracting (tangle or collision)",
+                    );
+                }
+            }
+        }
+    }
+    match held {
+        Some((i, tool_from_part, _)) => PickTruth {
+            outcome: outcome::SUCCESS,
+            failed_phase: 0,
+            steps_done: steps.len(),
+            held: Some(i),
+            tool_from_part,
+            why: "singulated",
+        },
+        None => fail(
+            outcome::FAIL_GRASP,
+            phase::GRASP,
+            steps.len(),
+            "the plan never closed the fingers",
+        ),
+    }
+}

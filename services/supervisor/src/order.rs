@@ -1,0 +1,1187 @@
+//! Order mode (Fig. 7): the supervisor works through sequenced part orders.
+//!
+//! For the current item: capture → match → gate. Accepted → plan → release → the arm executes,
+//! transports and fine-positions the part → next part. Low confidence (or no detection) → a
+//! human intervention; the answer's pose is sent to the matcher for the next frame, refined
+//! there and re-checked by the gate. No plan with a small σ → randomize the bin and retry; no
+//! plan with a large σ → a person. A cycle that started from an operator's pose and still fails
+//! → randomize. Every capture is an attempt; an item that used up its attempts is given up, so an
+//! order always ends, with a report that says what was delivered and what was not.
+//!
+//! Every order, cycle, pick, intervention and randomize goes to the [`Journal`]; a pick is
+//! journaled as started (and committed) before the arm gets the command, and its outcome
+//! (committed) before the next capture, so a daemon killed at any point resumes the order
+//! without losing or repeating a part (an interrupted pick is settled from the simulated world's
+//! record of deliveries on restart).
+
+use crate::journal::{CycleRecord, ItemRow, Journal, OpenPick, OrderRow};
+use crate::{StageEvent, Stages, SupervisorRunError, quantile};
+use arm::finepos::FinePositioningTable;
+use core::time::Duration;
+use hw::geom::{iso_from_row_major, row_major_from_iso};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use runtime::{Cell, HeldCloud, keep_running, monotonic_ns};
+use shared_types::{
+    ArmCommand, ArmStatus, CaptureTrigger, ControlRequest, ControlResponse, CycleReport,
+    DetectionSet, Heartbeat, InterventionAnswer, InterventionRequest, Name32, PickOutcome, Plan,
+    PoseHint, Release, Text256, Verdict, arm_command, catalogue, control, decision, hint_source,
+    outcome, reason, stage, verdict,
+};
+use std::collections::{HashMap, VecDeque};
+use std::path::PathBuf;
+
+/// Settings of order mode.
+#[derive(Debug, Clone)]
+pub struct OrderOptions {
+    /// Capture → release deadline.
+    pub cycle_deadline: Duration,
+    /// "No plan" with position σ at or below this → randomize, above → a person, m.
+    pub low_sigma_m: f64,
+    /// Captures per part before the item is given up.
+    pub max_attempts: u32,
+    /// Planner generation whose plans may be released.
+    pub active_generation: u64,
+    /// Stop when no order is left (else wait for `pickcell order submit`).
+    pub exit_when_idle: bool,
+    /// Destinations: first slot, step between slots (m) and yaw (rad).
+    pub destination: ([f64; 3], [f64; 3], f64),
+    /// Fine-positioning characterisations by part.
+    pub fine_tables: HashMap<String, FinePositioningTable>,
+    /// The simulated arm's in-hand slip (1 σ): mm, degrees.
+    pub slip: (f64, f64),
+    /// An operator process answers (else requests wait for an external client).
+    pub operator: bool,
+    /// Wait this long for an operator's answer before randomizing instead.
+    pub operator_timeout: Duration,
+    /// Wait this long for the arm before the command counts as lost.
+    pub arm_timeout: Duration,
+    /// Folder for intervention files (scene image, cloud).
+    pub intervention_dir: PathBuf,
+    /// Parts folder (the model an intervention request names).
+    pub parts_dir: PathBuf,
+    /// Calibration folder, to refuse orders for parts the gate cannot judge.
+    pub calibration_dir: PathBuf,
+    /// The simulated world file (settles interrupted picks on restart).
+    pub world_path: Option<PathBuf>,
+    /// Stage kinds that must be alive before a capture.
+    pub needed: Vec<u32>,
+}
+
+/// What order mode did.
+#[derive(Debug, Clone, Default)]
+pub struct OrderSummary {
+    /// Orders finished.
+    pub orders_done: u64,
+    /// Parts asked for by the orders worked on.
+    pub parts_wanted: u64,
+    /// Parts delivered.
+    pub parts_delivered: u64,
+    /// Picks started (arm executions).
+    pub picks: u64,
+    /// Picks that failed, by outcome code.
+    pub pick_failures: HashMap<u32, u64>,
+    /// Deliveries within the required accuracy.
+    pub within_accuracy: u64,
+    /// Placement errors of deliveries, mm and degrees.
+    pub placement_errors: Vec<(f64, f64)>,
+    /// Strategy used per delivery.
+    pub strategies: HashMap<u32, u64>,
+    /// Seconds from an item's first capture (or the previous delivery) to each delivery.
+    pub time_per_part_s: Vec<f64>,
+    /// Interventions asked, and answered with a pose.
+    pub interventions: (u64, u64),
+    /// Randomize-bin actions.
+    pub randomizations: u64,
+    /// Cycles run, deadline misses.
+    pub cycles: u64,
+    /// Cycles that missed their deadline.
+    pub deadline_misses: u64,
+    /// Capture → release of released plans, ns.
+    pub capture_to_release_ns: Vec<u64>,
+    /// Items given up: (order, part, delivered, wanted).
+    pub gave_up: Vec<(i64, String, u32, u32)>,
+    /// Picks settled on restart from the world's record.
+    pub recovered: u64,
+    /// The arm's control loop: period p99, jitter p99 (ns), overruns (last status).
+    pub arm_loop: (u64, u64, u64),
+    /// Stage restarts.
+    pub restarts: u32,
+    /// Ended by a signal or a shutdown request.
+    pub interrupted: bool,
+    /// Last cycle id used.
+    pub last_cycle_id: u64,
+}
+
+impl OrderSummary {
+    /// The report printed at the end of a run.
+    pub fn report(&self) -> String {
+        let mut s = String::new();
+        let ms = |ns: u64| ns as f64 / 1e6;
+        let fails: u64 = self.pick_failures.values().sum();
+        s += &format!(
+            "  parts delivered        {} of {} ordered ({} orders finished)\n",
+            self.parts_delivered, self.parts_wanted, self.orders_done
+        );
+        s += &format!(
+            "  picks                  {} executed, {} singulated ({:.1} %), {} failed{}\n",
+            self.picks,
+            self.picks.saturating_sub(fails),
+            if self.picks > 0 {
+                100.0 * (self.picks - fails) as f64 / self.picks as f64
+            } else {
+                0.0
+            },
+            fails,
+            if fails > 0 {
+                let mut v: Vec<String> = self
+                    .pick_failures
+                    .iter()
+                    .map(|(k, n)| format!("{n} {}", outcome_name(*k)))
+                    .collect();
+                v.sort();
+                format!(" ({})", v.join(", "))
+            } else {
+                String::new()
+            }
+        );
+        s += &format!(
+            "  placements in accuracy {} of {} delivered\n",
+            self.within_accuracy, self.parts_delivered
+        );
+        if !self.placement_errors.is_empty() {
+            let mm: Vec<u64> = self
+                .placement_errors
+                .iter()
+                .map(|e| (e.0 * 1000.0) as u64)
+                .collect();
+            let deg: Vec<u64> = self
+                .placement_errors
+                .iter()
+                .map(|e| (e.1 * 1000.0) as u64)
+                .collect();
+            s += &format!(
+                "  placement error        p50 {:.2} mm / {:.2}°   max {:.2} mm / {:.2}°\n",
+                quantile(&mm, 0.5) as f64 / 1e3,
+                quantile(&deg, 0.5) as f64 / 1e3,
+                quantile(&mm, 1.0) as f64 / 1e3,
+                quantile(&deg, 1.0) as f64 / 1e3
+            );
+            let mut st: Vec<String> = self
+                .strategies
+                .iter()
+                .map(|(k, n)| format!("{n}× strategy {k}"))
+                .collect();
+            st.sort();
+            s += &format!("  fine positioning       {}\n", st.join(", "));
+        }
+        s += &format!(
+            "  interventions          {} asked, {} answered with a pose\n",
+            self.interventions.0, self.interventions.1
+        );
+        s += &format!("  randomize-bin          {}\n", self.randomizations);
+        let tp: Vec<u64> = self
+            .time_per_part_s
+            .iter()
+            .map(|t| (t * 1e3) as u64)
+            .collect();
+        s += &format!(
+            "  time per part          p50 {:.2} s   p95 {:.2} s\n",
+            quantile(&tp, 0.5) as f64 / 1e3,
+            quantile(&tp, 0.95) as f64 / 1e3
+        );
+        s += &format!(
+            "  cycles                 {} ({} deadline misses)\n",
+            self.cycles, self.deadline_misses
+        );
+        s += &format!(
+            "  capture → release      p50 {:.2} ms   p99 {:.2} ms\n",
+            ms(quantile(&self.capture_to_release_ns, 0.5)),
+            ms(quantile(&self.capture_to_release_ns, 0.99))
+        );
+        s += &format!(
+            "  arm control loop       period p99 {:.3} ms, jitter p99 {:.3} ms, {} overruns\n",
+            ms(self.arm_loop.0),
+            ms(self.arm_loop.1),
+            self.arm_loop.2
+        );
+        if self.recovered > 0 {
+            s += &format!(
+                "  recovered on restart   {} interrupted picks settled from the world's record\n",
+                self.recovered
+            );
+        }
+        for (o, part, d, n) in &self.gave_up {
+            s += &format!(
+                "  GAVE UP                order {o}: '{part}' {d} of {n} delivered (attempt limit reached)\n"
+            );
+        }
+        s += &format!("  stage restarts         {}\n", self.restarts);
+        if self.interrupted {
+            s += "  stopped before the orders were done (signal or shutdown request); `pickcell run` resumes them\n";
+        }
+        s
+    }
+}
+
+/// Name of an outcome code.
+pub fn outcome_name(k: u32) -> &'static str {
+    match k {
+        outcome::SUCCESS => "success",
+        outcome::FAIL_APPROACH => "approach collision",
+        outcome::FAIL_GRASP => "grasp failure",
+        outcome::FAIL_EXTRACTION => "extraction collision",
+        outcome::RANDOMIZED => "randomized",
+        _ => "aborted",
+    }
+}
+
+fn reason_name(r: u32) -> &'static str {
+    match r {
+        reason::NONE => "",
+        reason::EMPTY_CLOUD => "empty-cloud",
+        reason::NO_FEATURES => "no-features",
+        reason::NO_MATCH => "no-match",
+        reason::SHED_STALE => "shed-stale",
+        reason::UNKNOWN_PART => "unknown-part",
+        reason::DISSIMILARITY => "dissimilarity",
+        reason::OCCLUDED => "occluded",
+        reason::NO_PLAN => "no-plan",
+        reason::NOT_CALIBRATED => "not-calibrated",
+        _ => "other",
+    }
+}
+
+struct Active {
+    row: OrderRow,
+    cur: usize,
+    slot: u32,
+}
+
+impl Active {
+    fn item(&self) -> Option<&ItemRow> {
+        self.row.items.get(self.cur)
+    }
+    fn advance(&mut self) {
+        while self
+            .row
+            .items
+            .get(self.cur)
+            .is_some_and(|i| i.state != "pending" || i.delivered >= i.count)
+        {
+            self.cur += 1;
+        }
+    }
+}
+
+struct Track {
+    id: u64,
+    hinted: bool,
+    trigger_ns: u64,
+    capture_ns: u64,
+    report: CycleReport,
+    detections: Option<DetectionSet>,
+    verdict: Option<Verdict>,
+}
+
+enum Phase {
+    Idle,
+    Cycle(Box<Track>),
+    Executing { cycle_id: u64, sent_ns: u64 },
+    Randomizing { cycle_id: u64, sent_ns: u64 },
+    Operator { cycle_id: u64, asked_ns: u64 },
+}
+
+enum End {
+    Released(Release, Verdict),
+    LowConfidence(u32, Verdict),
+    NoPlan(f64),
+    Deadline(u32),
+}
+
+fn ms_since(capture_ns: u64, t_ns: u64) -> f64 {
+    if t_ns == 0 || capture_ns == 0 {
+        f64::NAN
+    } else {
+        t_ns.saturating_sub(capture_ns) as f64 / 1e6
+    }
+}
+
+/// The order file of `pickcell order submit` (the `[order]` items of a cell config).
+#[derive(Debug, serde::Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+struct OrderFile {
+    items: Vec<runtime::config::OrderItem>,
+}
+
+/// Reads and checks an order file: known parts (calibrated for the gate), counts ≥ 1.
+pub fn read_order_file(
+    path: &std::path::Path,
+    parts_dir: &std::path::Path,
+    calibration_dir: &std::path::Path,
+) -> Result<Vec<ItemRow>, String> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    let f: OrderFile = toml::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+    if f.items.is_empty() {
+        return Err(format!(
+            "{}: the order has no items; write items = [{{ part = \"shaft\", count = 1 }}]",
+            path.display()
+        ));
+    }
+    let mut out = Vec::new();
+    for (i, it) in f.items.iter().enumerate() {
+        hw::part::PartModel::load(parts_dir, &it.part)
+            .map_err(|e| format!("{}: items[{i}]: {e}", path.display()))?;
+        if !(1..=1000).contains(&it.count) {
+            return Err(format!(
+                "{}: items[{i}].count = {} is out of range; allowed: 1 to 1000",
+                path.display(),
+                it.count
+            ));
+        }
+        if !calibration_dir.join(format!("{}.toml", it.part)).exists() {
+            return Err(format!(
+                "{}: items[{i}]: part '{}' has no gate calibration in {}; run `pickcell calibrate --part {}`",
+                path.display(),
+                it.part,
+                calibration_dir.display(),
+                it.part
+            ));
+        }
+        out.push(item_row(i as u32, it));
+    }
+    Ok(out)
+}
+
+/// The journal row of a config order item.
+pub fn item_row(idx: u32, it: &runtime::config::OrderItem) -> ItemRow {
+    ItemRow {
+        idx,
+        part: it.part.clone(),
+        count: it.count,
+        accuracy_mm: it.accuracy_mm,
+        accuracy_deg: it.accuracy_deg,
+        delivered: 0,
+        attempts: 0,
+        state: "pending".into(),
+    }
+}
+
+/// Settles picks a crash interrupted: a pick the simulated world records as delivered counts as
+/// done, any other as interrupted. Returns how many were delivered.
+pub fn settle_open_picks(
+    journal: &Journal,
+    orders: &mut [OrderRow],
+    open: &[OpenPick],
+    world_path: Option<&std::path::Path>,
+) -> u64 {
+    let delivered: Vec<u64> = world_path
+        .and_then(|p| hw::world::SharedWorld::new(p).read().ok().flatten())
+        .map(|w| w.deliveries.iter().map(|d| d.cycle_id).collect())
+        .unwrap_or_default();
+    let mut n = 0;
+    for p in open {
+        let Some(it) = orders
+            .iter_mut()
+            .find(|o| o.id == p.order_id)
+            .and_then(|o| o.items.iter_mut().find(|i| i.idx == p.item))
+        else {
+            continue;
+        };
+        let done = delivered.contains(&p.cycle_id);
+        if done {
+            it.delivered += 1;
+            if it.delivered >= it.count {
+                it.state = "done".into();
+            }
+            n += 1;
+        }
+        tracing::warn!(
+            cycle_id = p.cycle_id,
+            delivered = done,
+            "pick interrupted by a daemon stop; settled from the world's record"
+        );
+        journal.pick_finished(
+            p.cycle_id,
+            if done { "success" } else { "interrupted" },
+            f64::NAN,
+            f64::NAN,
+            false,
+            f64::NAN,
+            true,
+            (p.order_id, it),
+        );
+    }
+    n
+}
+
+fn render_intervention(
+    dir: &std::path::Path,
+    cycle: u64,
+    sample: &runtime::CloudSample,
+) -> Result<(String, String), String> {
+    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let h = *sample.user_header();
+    let png = dir.join(format!("cycle-{cycle}.png"));
+    let ply = dir.join(format!("cycle-{cycle}.ply"));
+    let pts = sample.payload();
+    hw::ply::write_cloud(&ply, pts, h.width, pts.len() as u32 / h.width.max(1))
+        .map_err(|e| format!("{}: {e}", ply.display()))?;
+    // A height image: what the camera saw, brighter = higher, black = no return.
+    let (w, hgt) = (h.width, pts.len() as u32 / h.width.max(1));
+    let (lo, hi) = pts
+        .iter()
+        .filter(|p| p.is_valid())
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), p| {
+            (a.min(p.z), b.max(p.z))
+        });
+    {
+        use plotters::prelude::*;
+        let root = BitMapBackend::new(&png, (w, hgt)).into_drawing_area();
+        root.fill(&BLACK).map_err(|e| e.to_string())?;
+        for (i, p) in pts.iter().enumerate() {
+            if !p.is_valid() {
+                continue;
+            }
+            let v = ((p.z - lo) / (hi - lo).max(1e-6) * 215.0 + 40.0) as u8;
+            let (u, vv) = ((i as u32 % w) as i32, (i as u32 / w) as i32);
+            root.draw_pixel((u, vv), &RGBColor(v, v, v))
+                .map_err(|e| e.to_string())?;
+        }
+        root.present().map_err(|e| e.to_string())?;
+    }
+    Ok((png.display().to_string(), ply.display().to_string()))
+}
+
+fn destination_pose(opts: &OrderOptions, slot: u32) -> [f64; 16] {
+    let (p0, step, yaw) = opts.destination;
+    let p = Vector3::new(
+        p0[0] + step[0] * slot as f64,
+        p0[1] + step[1] * slot as f64,
+        p0[2] + step[2] * slot as f64,
+    );
+    row_major_from_iso(&Isometry3::from_parts(
+        Translation3::from(p),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw),
+    ))
+}
+
+/// The strategy for a pick: the part's table, the grasp uncertainty (perception σ combined with
+/// the gripper's slip), the item's accuracy.
+fn pick_strategy(opts: &OrderOptions, part: &str, v: &Verdict, it: &ItemRow) -> (u32, String) {
+    let s_mm = (v.sigma_position_m * 1e3).hypot(opts.slip.0);
+    let s_deg = v.sigma_rotation_rad.to_degrees().hypot(opts.slip.1);
+    let sigma = s_mm.max(s_deg);
+    match opts.fine_tables.get(part) {
+        None => (
+            5,
+            format!(
+                "no fine-positioning characterisation for '{part}': using the most accurate strategy"
+            ),
+        ),
+        Some(t) => match t.select(sigma, it.accuracy_mm, it.accuracy_deg) {
+            Some(r) => (
+                r.strategy,
+                format!(
+                    "σ {sigma:.2} → strategy {} (p95 {:.2} mm / {:.2}°, {:.1} s) meets {:.2} mm / {:.2}°",
+                    r.strategy, r.p95_mm, r.p95_deg, r.time_s, it.accuracy_mm, it.accuracy_deg
+                ),
+            ),
+            None => (
+                5,
+                format!(
+                    "no characterised strategy meets {:.2} mm / {:.2}° at σ {sigma:.2}: using the most accurate one",
+                    it.accuracy_mm, it.accuracy_deg
+                ),
+            ),
+        },
+    }
+}
+
+/// Runs order mode until no order is left (with `exit_when_idle`), a signal or a shutdown
+/// request. `orders` are the unfinished orders (resumed first).
+pub fn run_orders(
+    cell: &Cell,
+    stages: &mut Stages,
+    opts: &OrderOptions,
+    journal: &Journal,
+    orders: Vec<OrderRow>,
+    first_cycle_id: u64,
+) -> Result<OrderSummary, SupervisorRunError> {
+    let perr = |e: runtime::CellOpenError| SupervisorRunError::Cell(e);
+    let node = cell.node("supervisor")?;
+    let cloud_sub = cell.cloud_subscriber(&node).map_err(perr)?;
+    let hb_sub = cell.subscriber::<Heartbeat>(&node, &catalogue::HEARTBEAT)?;
+    let trig_pub = cell.publisher::<CaptureTrigger>(&node, &catalogue::CAPTURE_TRIGGER)?;
+    let det_sub = cell.subscriber::<DetectionSet>(&node, &catalogue::DETECTIONS)?;
+    let verdict_sub = cell.subscriber::<Verdict>(&node, &catalogue::VERDICTS)?;
+    let plan_sub = cell.subscriber::<Plan>(&node, &catalogue::PLANS)?;
+    let release_pub = cell.publisher::<Release>(&node, &catalogue::RELEASES)?;
+    let cmd_pub = cell.publisher::<ArmCommand>(&node, &catalogue::ARM_COMMANDS)?;
+    let status_sub = cell.subscriber::<ArmStatus>(&node, &catalogue::ARM_STATUS)?;
+    let outcome_sub = cell.subscriber::<PickOutcome>(&node, &catalogue::PICK_OUTCOMES)?;
+    let report_pub = cell.publisher::<CycleReport>(&node, &catalogue::CYCLE_REPORTS)?;
+    let ask_pub =
+        cell.publisher::<InterventionRequest>(&node, &catalogue::INTERVENTION_REQUESTS)?;
+    let answer_sub =
+        cell.subscriber::<InterventionAnswer>(&node, &catalogue::INTERVENTION_ANSWERS)?;
+    let hint_pub = cell.publisher::<PoseHint>(&node, &catalogue::POSE_HINTS)?;
+    let control = cell.control(&node)?;
+    let server = control
+        .server_builder()
+        .create()
+        .map_err(|e| SupervisorRunError::Port(format!("control server: {e:?}")))?;
+
+    let mut summary = OrderSummary {
+        last_cycle_id: first_cycle_id.saturating_sub(1),
+        ..Default::default()
+    };
+    let mut queue: VecDeque<Active> = VecDeque::new();
+    for row in orders {
+        let slot = journal.delivered_in_order(row.id).unwrap_or(0);
+        summary.parts_wanted += row
+            .items
+            .iter()
+            .map(|i| i.count.saturating_sub(i.delivered) as u64)
+            .sum::<u64>();
+        let mut a = Active { row, cur: 0, slot };
+        a.advance();
+        tracing::info!(order = a.row.id, source = %a.row.source, slot, "order queued");
+        queue.push_back(a);
+    }
+    let mut next_cycle = first_cycle_id;
+    let mut phase = Phase::Idle;
+    let mut held = HeldCloud::default();
+    let mut alive: HashMap<u32, u32> = HashMap::new();
+    let mut hint: Option<[f64; 16]> = None;
+    let mut item_clock_ns = monotonic_ns();
+    let deadline_ns = opts.cycle_deadline.as_nanos() as u64;
+    let send = |r: &CycleReport| {
+        if let Err(e) = report_pub.send_copy(*r) {
+            tracing::debug!(error = ?e, "cycle report not sent");
+        }
+    };
+    tracing::info!(
+        cell = cell.name(),
+        orders = queue.len(),
+        "cell running (order mode)"
+    );
+    loop {
+        if !keep_running(&node, Duration::from_millis(1)) {
+            summary.interrupted = true;
+            break;
+        }
+        while let Ok(Some(h)) = hb_sub.receive() {
+            alive.insert(h.pid, h.stage);
+            stages.heartbeat(&h);
+        }
+        for ev in stages.poll(cell)? {
+            let StageEvent::Restarted { stage: s, cause } = ev;
+            tracing::warn!(stage = %s, %cause, "stage restarted");
+            alive.clear();
+            if matches!(phase, Phase::Cycle(_)) {
+                phase = Phase::Idle;
+            }
+        }
+        while let Ok(Some(s)) = status_sub.receive() {
+            summary.arm_loop = (s.period_p99_ns, s.jitter_p99_ns, s.overruns);
+        }
+        // Control requests: status, order submission, shutdown.
+        while let Ok(Some(req)) = server.receive() {
+            let r: ControlRequest = *req.payload();
+            let (done, total) = queue.front().map_or((0, 0), |a| {
+                (
+                    a.row.items.iter().map(|i| i.delivered).sum::<u32>(),
+                    a.row.items.iter().map(|i| i.count).sum::<u32>(),
+                )
+            });
+            let mut resp = ControlResponse {
+                mode: 1,
+                last_cycle_id: summary.last_cycle_id,
+                planner_generation: opts.active_generation,
+                parts_done: done,
+                parts_total: total,
+                ..Default::default()
+            };
+            let text = match r.kind {
+                control::STATUS => {
+                    let now = match &phase {
+                        Phase::Idle => "idle",
+                        Phase::Cycle(_) => "perceiving",
+                        Phase::Executing { .. } => "picking",
+                        Phase::Randomizing { .. } => "randomizing the bin",
+                        Phase::Operator { .. } => "waiting for an operator",
+                    };
+                    match queue.front().and_then(|a| a.item().map(|i| (a.row.id, i))) {
+                        Some((id, i)) => format!(
+                            "order {id}: '{}' {}/{} delivered, attempt {}; {now}; {} orders queued; {} parts delivered this run",
+                            i.part,
+                            i.delivered,
+                            i.count,
+                            i.attempts,
+                            queue.len(),
+                            summary.parts_delivered
+                        ),
+                        None => format!(
+                            "no order; {now}; {} parts delivered this run",
+                            summary.parts_delivered
+                        ),
+                    }
+                }
+                control::SUBMIT_ORDER => {
+                    match read_order_file(
+                        std::path::Path::new(r.argument.as_str()),
+                        &opts.parts_dir,
+                        &opts.calibration_dir,
+                    )
+                    .map_err(|e| e.to_string())
+                    .and_then(|items| {
+                        journal
+                            .submit_order(r.argument.as_str(), items.clone())
+                            .map(|id| (id, items))
+                            .map_err(|e| e.to_string())
+                    }) {
+                        Ok((id, items)) => {
+                            let n: u32 = items.iter().map(|i| i.count).sum();
+                            summary.parts_wanted += n as u64;
+                            queue.push_back(Active {
+                                row: OrderRow {
+                                    id,
+                                    source: r.argument.as_str().into(),
+                                    items,
+                                },
+                                cur: 0,
+                                slot: 0,
+                            });
+                            tracing::info!(order = id, parts = n, "order submitted");
+                            format!(
+                                "order {id} accepted: {n} parts, position {} in the queue",
+                                queue.len()
+                            )
+                        }
+                        Err(e) => {
+                            resp.code = 1;
+                            e
+                        }
+                    }
+                }
+                control::SHUTDOWN => {
+                    summary.interrupted = true;
+                    "shutting down".into()
+                }
+                k => {
+                    resp.code = 2;
+                    format!("request kind {k} is not supported by this daemon")
+                }
+            };
+            resp.message = Text256::new(&text);
+            if let Err(e) = req.send_copy(resp) {
+                tracing::warn!(error = ?e, "control response not sent");
+            }
+        }
+        if summary.interrupted {
+            break;
+        }
+        // Results of the cycle in flight.
+        while let Ok(Some(d)) = det_sub.receive() {
+            if let Phase::Cycle(t) = &mut phase
+                && d.stamp.cycle_id == t.id
+            {
+                t.report.stage_end_ns[stage::MATCHER as usize] = d.stamp.end_ns;
+                t.detections = Some(*d);
+            }
+        }
+        while let Ok(Some(v)) = verdict_sub.receive() {
+            if let Phase::Cycle(t) = &mut phase
+                && v.stamp.cycle_id == t.id
+            {
+                t.report.stage_end_ns[stage::GATE as usize] = v.stamp.end_ns;
+                t.verdict = Some(*v);
+            }
+        }
+        let mut plan_in: Option<(u64, u32, u64, u32, f64, u64)> = None;
+        while let Ok(Some(p)) = plan_sub.receive() {
+            if let Phase::Cycle(t) = &phase
+                && p.stamp.cycle_id == t.id
+            {
+                plan_in = Some((
+                    p.generation,
+                    p.reason,
+                    p.stamp.end_ns,
+                    p.planner_id,
+                    p.sigma_position_m,
+                    p.stamp.capture_ns,
+                ));
+            }
+        }
+        let mut end: Option<End> = None;
+        if let Phase::Cycle(t) = &mut phase {
+            if t.capture_ns == 0
+                && let Some(s) = held.for_cycle(&cloud_sub, t.id)
+            {
+                let h = s.user_header();
+                t.capture_ns = h.capture_ns;
+                t.report.capture_ns = h.capture_ns;
+                t.report.stage_end_ns[stage::INGEST as usize] = h.publish_ns;
+            }
+            let now = monotonic_ns();
+            if let Some(v) = t.verdict {
+                if v.verdict != verdict::ACCEPT {
+                    end = Some(End::LowConfidence(v.reason, v));
+                } else if let Some((generation, rcode, end_ns, planner_id, sigma, capture_ns)) =
+                    plan_in
+                {
+                    t.report.stage_end_ns[stage::PLANNER as usize] = end_ns;
+                    if generation != opts.active_generation {
+                        tracing::warn!(
+                            generation,
+                            "plan of an inactive planner generation not released"
+                        );
+                    } else if now.saturating_sub(capture_ns) > deadline_ns {
+                        end = Some(End::Deadline(stage::PLANNER));
+                    } else if rcode == reason::NONE {
+                        end = Some(End::Released(
+                            Release {
+                                cycle_id: t.id,
+                                capture_ns,
+                                release_ns: monotonic_ns(),
+                                generation,
+                                planner_id,
+                                reserved: 0,
+                            },
+                            v,
+                        ));
+                    } else {
+                        end = Some(End::NoPlan(sigma));
+                    }
+                }
+            }
+            let since = if t.capture_ns > 0 {
+                t.capture_ns
+            } else {
+                t.trigger_ns
+            };
+            if end.is_none() && now.saturating_sub(since) > deadline_ns {
+                let late = if t.capture_ns == 0 {
+                    stage::INGEST
+                } else if t.detections.is_none() {
+                    stage::MATCHER
+                } else if t.verdict.is_none() {
+                    stage::GATE
+                } else {
+                    stage::PLANNER
+                };
+                end = Some(End::Deadline(late));
+            }
+        }
+        if let Some(e) = end {
+            let Phase::Cycle(t) = std::mem::replace(&mut phase, Phase::Idle) else {
+                continue;
+            };
+            let mut t = *t;
+            summary.cycles += 1;
+            let Some(order) = queue.front_mut() else {
+                continue;
+            };
+            let order_id = order.row.id;
+            let Some(idx) = order.row.items.get(order.cur).map(|i| i.idx) else {
+                continue;
+            };
+            let item = order.row.items[order.cur].clone();
+            let mut rec = CycleRecord {
+                cycle_id: t.id,
+                order_id,
+                item: idx,
+                part: item.part.clone(),
+                hinted: t.hinted,
+                match_ms: ms_since(t.capture_ns, t.report.stage_end_ns[stage::MATCHER as usize]),
+                gate_ms: ms_since(t.capture_ns, t.report.stage_end_ns[stage::GATE as usize]),
+                plan_ms: ms_since(t.capture_ns, t.report.stage_end_ns[stage::PLANNER as usize]),
+                release_ms: f64::NAN,
+                ..Default::default()
+            };
+            let span = tracing::info_span!("cycle", cycle_id = t.id, part = %item.part);
+            let _g = span.enter();
+            // What to do next (Fig. 7).
+            let mut want_operator: Option<(u32, [f64; 16])> = None;
+            let mut want_randomize: Option<&'static str> = None;
+            match e {
+                End::Released(rel, v) => {
+                    release_pub
+                        .send_copy(rel)
+                        .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
+                    t.report.release_ns = rel.release_ns;
+                    t.report.decision = decision::RELEASED;
+                    let lat = rel.release_ns.saturating_sub(rel.capture_ns);
+                    summary.capture_to_release_ns.push(lat);
+                    rec.decision = "released".into();
+                    rec.release_ms = lat as f64 / 1e6;
+                    let (strategy, why) = pick_strategy(opts, &item.part, &v, &item);
+                    tracing::info!(capture_to_release_ms = lat as f64 / 1e6, strategy, %why, slot = order.slot, "plan released; picking");
+                    journal.cycle(rec.clone());
+                    journal.pick_started(t.id, order_id, idx, &item.part, order.slot, strategy);
+                    // The pick must be on record before the arm moves.
+                    if let Err(e) = journal.sync() {
+                        tracing::error!(error = %e, "journal unavailable; the pick is not executed");
+                        send(&t.report);
+                        continue;
+                    }
+                    let cmd = ArmCommand {
+                        kind: arm_command::EXECUTE,
+                        strategy,
+                        cycle_id: t.id,
+                        release: rel,
+                        base_from_destination: destination_pose(opts, order.slot),
+                        base_from_part_estimate: v.detection.base_from_part,
+                        sigma_position_m: v.sigma_position_m,
+                        sigma_rotation_rad: v.sigma_rotation_rad,
+                    };
+                    cmd_pub
+                        .send_copy(cmd)
+                        .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
+                    summary.picks += 1;
+                    phase = Phase::Executing {
+                        cycle_id: t.id,
+                        sent_ns: monotonic_ns(),
+                    };
+                    send(&t.report);
+                    continue;
+                }
+                End::LowConfidence(r, v) => {
+                    t.report.decision = decision::LOW_CONFIDENCE;
+                    rec.decision = "low-confidence".into();
+                    rec.reason = reason_name(r).into();
+                    let guess = if v.judged > 0 {
+                        v.detection.base_from_part
+                    } else {
+                        shared_types::IDENTITY_4X4
+                    };
+                    tracing::info!(reason = reason_name(r), hinted = t.hinted, "low confidence");
+                    if t.hinted {
+                        want_randomize = Some("the operator's pose did not pass the gate either");
+                    } else {
+                        want_operator = Some((r, guess));
+                    }
+                }
+                End::NoPlan(sigma) => {
+                    rec.decision = "no-plan".into();
+                    rec.reason = "no-plan".into();
+                    if sigma <= opts.low_sigma_m {
+                        t.report.decision = decision::RANDOMIZE;
+                        want_randomize =
+                            Some("no plan for a well-located part (difficult posture)");
+                    } else if !t.hinted {
+                        t.report.decision = decision::INTERVENTION;
+                        let guess = t
+                            .verdict
+                            .map_or(shared_types::IDENTITY_4X4, |v| v.detection.base_from_part);
+                        want_operator = Some((reason::NO_PLAN, guess));
+                    } else {
+                        t.report.decision = decision::RANDOMIZE;
+                        want_randomize = Some("no plan even from the operator's pose");
+                    }
+                    tracing::info!(sigma_mm = sigma * 1e3, "no plan");
+                }
+                End::Deadline(late) => {
+                    t.report.decision = decision::DEADLINE_MISSED;
+                    t.report.late_stage = late;
+                    summary.deadline_misses += 1;
+                    rec.decision = "deadline-missed".into();
+                    rec.late_stage = late;
+                    tracing::warn!(late_stage = late, "cycle missed its deadline; retrying");
+                }
+            }
+            if want_operator.is_some() && !opts.operator && opts.operator_timeout.is_zero() {
+                want_operator = None;
+                want_randomize = Some("no operator");
+            }
+            if let Some((r, guess)) = want_operator {
+                t.report.decision = decision::INTERVENTION;
+                rec.decision = "intervention".into();
+                let (image, cloud) = match held.for_cycle(&cloud_sub, t.id) {
+                    Some(s) => {
+                        render_intervention(&opts.intervention_dir, t.id, s).unwrap_or_else(|e| {
+                            tracing::warn!(error = %e, "intervention files not written");
+                            (String::new(), String::new())
+                        })
+                    }
+                    None => (String::new(), String::new()),
+                };
+                let model = opts
+                    .parts_dir
+                    .join(format!("{}.toml", item.part))
+                    .display()
+                    .to_string();
+                let req = InterventionRequest {
+                    cycle_id: t.id,
+                    capture_ns: t.capture_ns,
+                    part: Name32::new(&item.part),
+                    reason: r,
+                    reserved: 0,
+                    image_path: Text256::new(&image),
+                    cloud_path: Text256::new(&cloud),
+                    model_path: Text256::new(&model),
+                    base_from_part_guess: guess,
+                };
+                ask_pub
+                    .send_copy(req)
+                    .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
+                journal.intervention(t.id, order_id, &item.part, reason_name(r), &image, &cloud);
+                summary.interventions.0 += 1;
+                tracing::info!(image = %image, cloud = %cloud, "human intervention requested");
+                phase = Phase::Operator {
+                    cycle_id: t.id,
+                    asked_ns: monotonic_ns(),
+                };
+            } else if let Some(why) = want_randomize {
+                t.report.decision = decision::RANDOMIZE;
+                rec.decision = "randomize".into();
+                let cmd = ArmCommand {
+                    kind: arm_command::RANDOMIZE,
+                    cycle_id: t.id,
+                    ..Default::default()
+                };
+                cmd_pub
+                    .send_copy(cmd)
+                    .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
+                journal.randomized(t.id, order_id, why);
+                summary.randomizations += 1;
+                tracing::info!(%why, "randomizing the bin");
+                phase = Phase::Randomizing {
+                    cycle_id: t.id,
+                    sent_ns: monotonic_ns(),
+                };
+            }
+            journal.cycle(rec);
+            send(&t.report);
+            continue;
+        }
+        // The arm.
+        while let Ok(Some(o)) = outcome_sub.receive() {
+            let o = *o;
+            match &phase {
+                Phase::Executing { cycle_id, .. } if *cycle_id == o.stamp.cycle_id => {
+                    let Some(order) = queue.front_mut() else {
+                        break;
+                    };
+                    let order_id = order.row.id;
+                    let cur = order.cur;
+                    let it = &mut order.row.items[cur];
+                    let took = o.stamp.end_ns.saturating_sub(o.stamp.start_ns) as f64 * 1e-9;
+                    let (emm, edeg) = (
+                        o.placement_error_m * 1e3,
+                        o.placement_error_rad.to_degrees(),
+                    );
+                    let within = o.outcome == outcome::SUCCESS
+                        && emm <= it.accuracy_mm
+                        && edeg <= it.accuracy_deg;
+                    if o.outcome == outcome::SUCCESS {
+                        it.delivered += 1;
+                        if it.delivered >= it.count {
+                            it.state = "done".into();
+                        }
+                        order.slot += 1;
+                        summary.parts_delivered += 1;
+                        summary.placement_errors.push((emm, edeg));
+                        *summary.strategies.entry(o.strategy).or_default() += 1;
+                        if within {
+                            summary.within_accuracy += 1;
+                        }
+                        let now = monotonic_ns();
+                        summary
+                            .time_per_part_s
+                            .push(now.saturating_sub(item_clock_ns) as f64 * 1e-9);
+                        item_clock_ns = now;
+                    } else {
+                        *summary.pick_failures.entry(o.outcome).or_default() += 1;
+                    }
+                    tracing::info!(
+                        outcome = outcome_name(o.outcome),
+                        placement_error_mm = emm,
+                        placement_error_deg = edeg,
+                        within_accuracy = within,
+                        took_s = took,
+                        delivered = it.delivered,
+                        of = it.count,
+                        "pick done"
+                    );
+                    let row = it.clone();
+                    journal.pick_finished(
+                        o.stamp.cycle_id,
+                        outcome_name(o.outcome),
+                        emm,
+                        edeg,
+                        within,
+                        took,
+                        false,
+                        (order_id, &row),
+                    );
+                    if let Err(e) = journal.sync() {
+                        tracing::error!(error = %e, "journal unavailable");
+                    }
+                    phase = Phase::Idle;
+                }
+                Phase::Randomizing { cycle_id, .. } if *cycle_id == o.stamp.cycle_id => {
+                    tracing::info!(world_version = o.world_version, "bin re-piled");
+                    phase = Phase::Idle;
+                }
+                _ => tracing::debug!(
+                    cycle_id = o.stamp.cycle_id,
+                    "outcome of no pending command ignored"
+                ),
+            }
+        }
+        match &phase {
+            Phase::Executing { cycle_id, sent_ns } | Phase::Randomizing { cycle_id, sent_ns }
+                if monotonic_ns().saturating_sub(*sent_ns) > opts.arm_timeout.as_nanos() as u64 =>
+            {
+                tracing::error!(
+                    cycle_id,
+                    "no outcome from the arm in time; the command counts as lost"
+                );
+                *summary.pick_failures.entry(outcome::ABORTED).or_default() += 1;
+                phase = Phase::Idle;
+            }
+            _ => {}
+        }
+        // The operator.
+        while let Ok(Some(a)) = answer_sub.receive() {
+            let a = *a;
+            if let Phase::Operator { cycle_id, asked_ns } = &phase
+                && *cycle_id == a.cycle_id
+            {
+                let after = monotonic_ns().saturating_sub(*asked_ns) as f64 * 1e-9;
+                journal.intervention_answered(a.cycle_id, a.found == 1, a.operator.as_str(), after);
+                let valid = a.found == 1 && iso_from_row_major(&a.base_from_part, 1e-3).is_ok();
+                tracing::info!(
+                    found = valid,
+                    operator = a.operator.as_str(),
+                    after_s = after,
+                    "operator answered"
+                );
+                if valid {
+                    summary.interventions.1 += 1;
+                    hint = Some(a.base_from_part);
+                    phase = Phase::Idle;
+                } else {
+                    let id = a.cycle_id;
+                    let order_id = queue.front().map_or(0, |o| o.row.id);
+                    cmd_pub
+                        .send_copy(ArmCommand {
+                            kind: arm_command::RANDOMIZE,
+                            cycle_id: id,
+                            ..Default::default()
+                        })
+                        .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
+                    journal.randomized(id, order_id, "the operator did not find the part");
+                    summary.randomizations += 1;
+                    phase = Phase::Randomizing {
+                        cycle_id: id,
+                        sent_ns: monotonic_ns(),
+                    };
+                }
+            }
+        }
+        if let Phase::Operator { cycle_id, asked_ns } = &phase
+            && monotonic_ns().saturating_sub(*asked_ns) > opts.operator_timeout.as_nanos() as u64
+        {
+            let id = *cycle_id;
+            tracing::warn!(
+                cycle_id = id,
+                "no operator answer in time; randomizing the bin instead"
+            );
+            let order_id = queue.front().map_or(0, |o| o.row.id);
+            cmd_pub
+                .send_copy(ArmCommand {
+                    kind: arm_command::RANDOMIZE,
+                    cycle_id: id,
+                    ..Default::default()
+                })
+                .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
+            journal.randomized(id, order_id, "no operator answer in time");
+            summary.randomizations += 1;
+            phase = Phase::Randomizing {
+                cycle_id: id,
+                sent_ns: monotonic_ns(),
+            };
+        }
+        // Next capture, next item, next order.
+        if matches!(phase, Phase::Idle) {
+            let Some(order) = queue.front_mut() else {
+                if opts.exit_when_idle {
+                    break;
+                }
+                continue;
+            };
+            order.advance();
+            let Some(cur) = order.row.items.get(order.cur).map(|_| order.cur) else {
+                journal.order_state(order.row.id, "done");
+                let _ = journal.sync();
+                tracing::info!(order = order.row.id, "order finished");
+                summary.orders_done += 1;
+                queue.pop_front();
+                hint = None;
+                continue;
+            };
+            let order_id = order.row.id;
+            let it = &mut order.row.items[cur];
+            if it.attempts >= opts.max_attempts {
+                it.state = "gave-up".into();
+                tracing::error!(order = order_id, part = %it.part, delivered = it.delivered, of = it.count, attempts = it.attempts, "attempt limit reached; item given up");
+                summary
+                    .gave_up
+                    .push((order_id, it.part.clone(), it.delivered, it.count));
+                journal.item(order_id, it);
+                hint = None;
+                continue;
+            }
+            let ready = opts.needed.iter().all(|k| alive.values().any(|v| v == k));
+            if !ready {
+                continue;
+            }
+            it.attempts += 1;
+            journal.item(order_id, it);
+            let id = next_cycle;
+            next_cycle += 1;
+            summary.last_cycle_id = id;
+            let part = Name32::new(&it.part);
+            let hinted = hint.is_some();
+            if let Some(pose) = hint.take() {
+                hint_pub
+                    .send_copy(PoseHint {
+                        cycle_id: id,
+                        part,
+                        source: hint_source::OPERATOR,
+                        reserved: 0,
+                        base_from_part: pose,
+                    })
+                    .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
+            }
+            let t = CaptureTrigger {
+                cycle_id: id,
+                trigger_ns: monotonic_ns(),
+                part,
+            };
+            trig_pub
+                .send_copy(t)
+                .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
+            tracing::debug!(cycle_id = id, part = %it.part, attempt = it.attempts, hinted, "capture");
+            phase = Phase::Cycle(Box::new(Track {
+                id,
+                hinted,
+                trigger_ns: t.trigger_ns,
+                capture_ns: 0,
+                report: CycleReport {
+                    cycle_id: id,
+                    decision: decision::CAPTURED,
+                    ..Default::default()
+                },
+                detections: None,
+                verdict: None,
+            }));
+        }
+    }
+    let _ = journal.sync();
+    summary.restarts = stages.restarts();
+    Ok(summary)
+}
