@@ -59,6 +59,14 @@ pub fn small_config(dir: &Path, replace: &[(&str, &str)], extra: &str) -> PathBu
             "enabled = true\nband-sigmas",
             "enabled = false\nband-sigmas",
         )
+        .replace("state-dir = \"../state\"", "state-dir = \"state\"")
+        .replace(
+            "fine-positioning-dir = \"fine-positioning\"",
+            &format!(
+                "fine-positioning-dir = \"{}\"",
+                repo().join("config/fine-positioning").display()
+            ),
+        )
         .replace(
             "calibration-dir = \"calibration\"",
             &format!(

@@ -159,7 +159,12 @@ pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, MatcherStartError> {
         let _g = span.enter();
         let part = h.part.as_str().to_string();
         let shed = start_ns.saturating_sub(h.capture_ns) > budget_ns;
-        let set = if shed {
+        let set = if !cfg.matcher.automatic && hint.is_none() {
+            tracing::info!(
+                "automatic search off ([matcher] automatic = false): waiting for an operator's pose"
+            );
+            no_detection(&h, start_ns, monotonic_ns(), reason::NO_MATCH)
+        } else if shed {
             tracing::warn!(
                 age_ms = (start_ns - h.capture_ns) / 1_000_000,
                 "frame older than the matcher budget; shed"

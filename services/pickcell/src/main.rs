@@ -382,7 +382,20 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
             args,
         }
     };
-    let order_mode = hz == 0.0 && a.frames.is_none();
+    // Orders need the whole pipeline; with a stage switched off the daemon only runs capture
+    // cycles (useful to test a camera or a stage alone).
+    let pipeline = cfg.matcher.enabled && cfg.gate.enabled && cfg.planner.enabled;
+    let order_mode = hz == 0.0 && a.frames.is_none() && pipeline;
+    if hz == 0.0 && a.frames.is_none() && !pipeline {
+        if a.exit_when_idle {
+            bail!(
+                "order mode needs the matcher, gate and planner stages ([matcher] / [gate] / [planner] enabled = true); use --frames N for a dry run or --stream HZ"
+            );
+        }
+        tracing::warn!(
+            "matcher, gate or planner disabled: no orders are worked on; capture cycles run until SIGTERM"
+        );
+    }
     let mut ingest_args = vec!["--stream".to_string(), hz.to_string()];
     if order_mode {
         ingest_args.push("--shared-world".into());
@@ -424,11 +437,6 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
         ));
     }
     if order_mode {
-        if !planner_on {
-            bail!(
-                "order mode needs the matcher, gate and planner stages ([matcher] / [gate] / [planner] enabled = true); use --frames N for a dry run or --stream HZ"
-            );
-        }
         specs.push(stage_spec(
             "arm",
             shared_types::stage::ARM,

@@ -337,5 +337,12 @@ pub fn run_orders(
         jpath.display()
     );
     print!("{}", s.report());
+    if !s.gave_up.is_empty() {
+        bail!(
+            "{} order item(s) given up after {} attempts each; see GAVE UP above and the journal",
+            s.gave_up.len(),
+            cfg.order.max_attempts
+        );
+    }
     Ok(())
 }

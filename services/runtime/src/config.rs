@@ -380,6 +380,10 @@ pub struct MatcherSection {
     /// Worker threads of the docking search.
     #[serde(default = "d_threads")]
     pub threads: u32,
+    /// Search automatically. `false`: the matcher only refines poses an operator gives (§7), so
+    /// every part is first located by a person — for part types the search cannot find yet.
+    #[serde(default = "d_true")]
+    pub automatic: bool,
 }
 fn d_true() -> bool {
     true
@@ -396,6 +400,7 @@ impl Default for MatcherSection {
             enabled: true,
             budget_ms: d_budget(),
             threads: d_threads(),
+            automatic: true,
         }
     }
 }

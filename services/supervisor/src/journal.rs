@@ -53,7 +53,7 @@ pub struct ItemRow {
     pub accuracy_deg: f64,
     /// Parts delivered.
     pub delivered: u32,
-    /// Cycles spent on it.
+    /// Captures spent on its next part (reset by each delivery).
     pub attempts: u32,
     /// "pending", "done" or "gave-up".
     pub state: String,
@@ -305,7 +305,7 @@ impl Journal {
     pub fn cycle(&self, r: CycleRecord) {
         self.run(Box::new(move |c| {
             c.execute(
-                "INSERT OR REPLACE INTO cycles VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13)",
+                "INSERT INTO cycles VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13)",
                 params![
                     r.cycle_id as i64,
                     r.order_id,

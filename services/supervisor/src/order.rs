@@ -37,7 +37,7 @@ pub struct OrderOptions {
     pub cycle_deadline: Duration,
     /// "No plan" with position σ at or below this → randomize, above → a person, m.
     pub low_sigma_m: f64,
-    /// Captures per part before the item is given up.
+    /// Captures per part (since the item's previous delivery) before the item is given up.
     pub max_attempts: u32,
     /// Planner generation whose plans may be released.
     pub active_generation: u64,
@@ -977,6 +977,8 @@ pub fn run_orders(
                         && edeg <= it.accuracy_deg;
                     if o.outcome == outcome::SUCCESS {
                         it.delivered += 1;
+                        // The attempt limit is per part: the next part starts afresh.
+                        it.attempts = 0;
                         if it.delivered >= it.count {
                             it.state = "done".into();
                         }

@@ -1,0 +1,274 @@
+//! Order mode (Fig. 7) through every stage process: ingest → matcher → gate → planner →
+//! supervisor → arm, with the simulated operator. The outcome of each pick is decided by the
+//! simulated world (the shared world file the arm changes), and the journal is read back.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+use std::time::Duration;
+use supervisor::journal::{count_rows, read_picks};
+use tests::*;
+
+/// The gate calibration of the calibration block for this test's frame size, made once per
+/// test binary with `pickcell calibrate` (a few samples).
+fn calibration() -> &'static Path {
+    static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let d = tempfile::tempdir().unwrap();
+        let cfg = config(d.path(), d.path(), 3, 2, 8, &[]);
+        let (status, out, err) = wait_output(
+            spawn_pickcell(&[
+                "calibrate",
+                "--config",
+                cfg.to_str().unwrap(),
+                "--part",
+                "calibration-block",
+                "--samples",
+                "8",
+                "--out",
+                d.path().join("calibration").to_str().unwrap(),
+            ]),
+            Duration::from_secs(300),
+        );
+        assert!(status.success(), "{out}\n{err}");
+        d
+    })
+    .path()
+}
+
+/// A 640 × 512 cell of `blocks` separated calibration blocks ordering `wanted` of them, with a
+/// fast arm (so a pick takes about a second) and `extra` replacements.
+fn config(
+    dir: &Path,
+    calib_root: &Path,
+    blocks: u32,
+    wanted: u32,
+    attempts: u32,
+    extra: &[(&str, &str)],
+) -> PathBuf {
+    let mut rep: Vec<(String, String)> = vec![
+        ("width = 160".into(), "width = 640".into()),
+        ("height = 128".into(), "height = 512".into()),
+        ("focal-length-px = 175".into(), "focal-length-px = 700".into()),
+        ("seed = 7".into(), "seed = 3".into()),
+        ("layout = \"piled\"".into(), "layout = \"separated\"".into()),
+        (
+            "parts = [\n    { name = \"shaft\", count = 3 },\n    { name = \"l-bracket\", count = 3 },\n    { name = \"calibration-block\", count = 1 },\n    { name = \"hex-prism\", count = 2 },\n    { name = \"u-channel\", count = 2 },\n]".into(),
+            format!("parts = [{{ name = \"calibration-block\", count = {blocks} }}]"),
+        ),
+        (
+            "{ part = \"shaft\", count = 2, accuracy-mm = 2.0 },\n    { part = \"l-bracket\", count = 1, accuracy-mm = 2.0 },".into(),
+            format!("{{ part = \"calibration-block\", count = {wanted}, accuracy-mm = 2.0 }},"),
+        ),
+        ("enabled = false\nband-sigmas".into(), "enabled = true\nband-sigmas".into()),
+        (
+            format!("calibration-dir = \"{}\"", repo().join("config/calibration").display()),
+            format!("calibration-dir = \"{}\"", calib_root.join("calibration").display()),
+        ),
+        ("max-speed-mm-s = 1000".into(), "max-speed-mm-s = 5000".into()),
+        ("max-angular-speed-deg-s = 180".into(), "max-angular-speed-deg-s = 720".into()),
+        ("coarse-speed-mm-s = 800".into(), "coarse-speed-mm-s = 4000".into()),
+        ("fine-speed-mm-s = 60".into(), "fine-speed-mm-s = 400".into()),
+        ("gripper-speed-mm-s = 150".into(), "gripper-speed-mm-s = 1000".into()),
+        ("delay-ms = 500".into(), "delay-ms = 100".into()),
+        ("max-attempts = 8".into(), format!("max-attempts = {attempts}")),
+    ];
+    rep.extend(extra.iter().map(|(a, b)| (a.to_string(), b.to_string())));
+    let refs: Vec<(&str, &str)> = rep.iter().map(|(a, b)| (a.as_str(), b.as_str())).collect();
+    small_config(dir, &refs, "")
+}
+
+fn run_order(cfg: &Path, cell: &str) -> (bool, String) {
+    let (status, out, err) = wait_output(
+        spawn_pickcell(&[
+            "run",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--cell",
+            cell,
+            "--exit-when-idle",
+        ]),
+        Duration::from_secs(300),
+    );
+    assert!(leftovers(cell).is_empty(), "{:?}", leftovers(cell));
+    assert!(!err.contains("journal write failed"), "{err}");
+    (status.success(), format!("{out}\n--- stderr ---\n{err}"))
+}
+
+fn world(dir: &Path, cell: &str) -> hw::world::WorldState {
+    hw::world::SharedWorld::new(dir.join("state").join(format!("{cell}-world.json")))
+        .read()
+        .unwrap()
+        .expect("the arm wrote the simulated world")
+}
+
+fn journal(dir: &Path, cell: &str) -> PathBuf {
+    dir.join("state").join(format!("{cell}-journal.sqlite"))
+}
+
+/// Successful picks agree with the world's deliveries: each delivered part is one journaled
+/// success, destination slots 0..n once each.
+fn check_deliveries(dir: &Path, cell: &str, n: usize, out: &str) {
+    let picks = read_picks(&journal(dir, cell)).unwrap();
+    let ok: Vec<_> = picks
+        .iter()
+        .filter(|p| p.4.as_deref() == Some("success"))
+        .collect();
+    assert_eq!(ok.len(), n, "{picks:?}\n{out}");
+    let mut slots: Vec<u32> = ok.iter().map(|p| p.3).collect();
+    slots.sort();
+    assert_eq!(slots, (0..n as u32).collect::<Vec<_>>(), "{picks:?}");
+    let w = world(dir, cell);
+    let mut delivered: Vec<u64> = w.deliveries.iter().map(|d| d.cycle_id).collect();
+    let mut journaled: Vec<u64> = ok.iter().map(|p| p.0).collect();
+    delivered.sort();
+    journaled.sort();
+    assert_eq!(delivered, journaled, "world and journal disagree\n{out}");
+}
+
+#[test]
+fn a_small_order_is_delivered_through_every_stage_judged_by_the_simulated_world() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = config(d.path(), calibration(), 3, 2, 20, &[]);
+    let cell = unique_cell("order");
+    let (ok, out) = run_order(&cfg, &cell);
+    assert!(ok, "{out}");
+    assert!(
+        out.contains("parts delivered        2 of 2 ordered (1 orders finished)"),
+        "{out}"
+    );
+    check_deliveries(d.path(), &cell, 2, &out);
+    // Two parts left the simulated bin; the camera's next frames saw the bin without them.
+    let w = world(d.path(), &cell);
+    assert_eq!(w.parts.len(), 1, "{out}");
+    assert!(
+        w.deliveries.iter().all(|x| x.placement_error_m < 0.05),
+        "{w:?}"
+    );
+    assert_eq!(count_rows(&journal(d.path(), &cell), "orders").unwrap(), 1);
+}
+
+#[test]
+fn a_part_the_matcher_cannot_find_goes_through_the_simulated_operator() {
+    let d = tempfile::tempdir().unwrap();
+    // With the automatic search off every first look is "no match": a person must locate it.
+    let cfg = config(
+        d.path(),
+        calibration(),
+        2,
+        1,
+        8,
+        &[("automatic = true", "automatic = false")],
+    );
+    let cell = unique_cell("operator");
+    let (ok, out) = run_order(&cfg, &cell);
+    assert!(ok, "{out}");
+    assert!(out.contains("parts delivered        1 of 1"), "{out}");
+    assert!(
+        out.contains("interventions          1 asked, 1 answered with a pose"),
+        "{out}"
+    );
+    assert!(
+        out.contains("hinted=true"),
+        "the matcher refined the operator's pose\n{out}"
+    );
+    let j = journal(d.path(), &cell);
+    assert_eq!(count_rows(&j, "interventions").unwrap(), 1);
+    check_deliveries(d.path(), &cell, 1, &out);
+    // The request carried the scene image and the cloud.
+    let shots: Vec<_> =
+        std::fs::read_dir(d.path().join("state").join(format!("{cell}-interventions")))
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect();
+    assert!(
+        shots.iter().any(|f| f.ends_with(".png")) && shots.iter().any(|f| f.ends_with(".ply")),
+        "{shots:?}"
+    );
+}
+
+#[test]
+fn a_part_no_plan_can_reach_ends_in_randomize_and_the_order_gives_up_cleanly() {
+    let d = tempfile::tempdir().unwrap();
+    // Fingers that open 20 mm cannot hold a 40 mm block in any grasp: no plan, with a small σ.
+    let cfg = config(
+        d.path(),
+        calibration(),
+        2,
+        1,
+        2,
+        &[("max-opening-mm = 85", "max-opening-mm = 20")],
+    );
+    let cell = unique_cell("randomize");
+    let (ok, out) = run_order(&cfg, &cell);
+    assert!(
+        !ok,
+        "an order that could not be delivered is not a success\n{out}"
+    );
+    assert!(out.contains("randomize-bin          2"), "{out}");
+    assert!(out.contains("GAVE UP"), "{out}");
+    assert!(out.contains("parts delivered        0 of 1"), "{out}");
+    let j = journal(d.path(), &cell);
+    assert_eq!(count_rows(&j, "randomizations").unwrap(), 2);
+    assert_eq!(
+        world(d.path(), &cell).randomizations,
+        2,
+        "the arm re-piled the bin"
+    );
+}
+
+#[test]
+fn a_daemon_killed_mid_order_resumes_without_losing_or_repeating_a_part() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = config(d.path(), calibration(), 4, 3, 20, &[]);
+    let cell = unique_cell("resume");
+    let j = journal(d.path(), &cell);
+    let daemon = spawn_pickcell(&[
+        "run",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--cell",
+        &cell,
+        "--exit-when-idle",
+    ]);
+    let pid = daemon.id();
+    // Kill it once the first part is delivered and the next pick is under way (or, failing
+    // that, right after the first delivery): any point must be safe.
+    let started = wait_until(Duration::from_secs(240), || {
+        read_picks(&j)
+            .map(|p| {
+                p.iter()
+                    .filter(|x| x.4.as_deref() == Some("success"))
+                    .count()
+                    >= 1
+                    && p.iter().any(|x| x.4.is_none())
+            })
+            .unwrap_or(false)
+    });
+    let kids = children_of(pid);
+    signal(pid, libc::SIGKILL);
+    let (_, _, err1) = wait_output(daemon, Duration::from_secs(30));
+    assert!(started, "the first run never got to a second pick\n{err1}");
+    // The stages follow their supervisor (SIGTERM on parent death).
+    assert!(wait_until(Duration::from_secs(20), || kids
+        .iter()
+        .all(|k| !alive(*k))));
+    let before = read_picks(&j).unwrap();
+    let (ok, out) = run_order(&cfg, &cell);
+    assert!(ok, "{out}");
+    assert!(out.contains("order mode, resumed"), "{out}");
+    eprintln!("{out}");
+    check_deliveries(d.path(), &cell, 3, &out);
+    assert_eq!(world(d.path(), &cell).parts.len(), 1, "{out}");
+    // Cycle ids are unique over both runs: the second run's picks come after the first's.
+    let after = read_picks(&j).unwrap();
+    let max_before = before.iter().map(|p| p.0).max().unwrap();
+    assert!(
+        after
+            .iter()
+            .filter(|p| !before.iter().any(|b| b.0 == p.0))
+            .all(|p| p.0 > max_before),
+        "{before:?}\n{after:?}"
+    );
+}
