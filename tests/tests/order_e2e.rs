@@ -272,3 +272,76 @@ fn a_daemon_killed_mid_order_resumes_without_losing_or_repeating_a_part() {
         "{before:?}\n{after:?}"
     );
 }
+
+#[test]
+fn orders_are_submitted_to_and_reported_by_the_running_daemon() {
+    let d = tempfile::tempdir().unwrap();
+    // No configured order: the daemon starts idle and waits for submissions.
+    let cfg = config(
+        d.path(),
+        calibration(),
+        3,
+        1,
+        20,
+        &[(
+            "items = [\n    { part = \"calibration-block\", count = 1, accuracy-mm = 2.0 },\n]",
+            "items = []",
+        )],
+    );
+    let cell = unique_cell("control");
+    let c = cfg.to_str().unwrap();
+    let daemon = start_cell(&cell, &["--config", c], 4);
+    let client = |args: &[&str]| {
+        let mut all = args.to_vec();
+        all.extend_from_slice(&["--config", c, "--cell", &cell]);
+        wait_output(spawn_pickcell(&all), Duration::from_secs(30))
+    };
+    let ready = wait_until(Duration::from_secs(30), || {
+        let (ok, out, _) = client(&["status"]);
+        ok.success() && out.contains("no order")
+    });
+    assert!(ready, "the daemon never answered status");
+    // A bad order file is refused with the reason, and nothing is queued.
+    let bad = d.path().join("bad.toml");
+    std::fs::write(&bad, "items = [{ part = \"sprocket\", count = 1 }]\n").unwrap();
+    let (ok, _, err) = client(&["order", "submit", bad.to_str().unwrap()]);
+    assert!(
+        !ok.success() && err.contains("unknown part 'sprocket'"),
+        "{err}"
+    );
+    let good = d.path().join("order.toml");
+    std::fs::write(
+        &good,
+        "items = [{ part = \"calibration-block\", count = 1, accuracy-mm = 3.0 }]\n",
+    )
+    .unwrap();
+    let (ok, out, err) = client(&["order", "submit", good.to_str().unwrap()]);
+    assert!(ok.success(), "{out}\n{err}");
+    assert!(out.contains("order 1 accepted: 1 parts"), "{out}");
+    let j = journal(d.path(), &cell);
+    let delivered = wait_until(Duration::from_secs(120), || {
+        read_picks(&j)
+            .map(|p| p.iter().any(|x| x.4.as_deref() == Some("success")))
+            .unwrap_or(false)
+    });
+    assert!(delivered, "the submitted order was not worked on");
+    let idle = wait_until(Duration::from_secs(30), || {
+        let (_, out, _) = client(&["status"]);
+        out.contains("no order; idle; 1 parts delivered this run")
+    });
+    assert!(idle, "{:?}", client(&["status"]));
+    signal(daemon.id(), libc::SIGTERM);
+    let (status, out, err) = wait_output(daemon, Duration::from_secs(30));
+    assert!(status.success(), "{out}\n{err}");
+    assert!(
+        out.contains("parts delivered        1 of 1 ordered (1 orders finished)"),
+        "{out}"
+    );
+    assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));
+    // Without a daemon the client says so instead of waiting.
+    let (ok, _, err) = client(&["status"]);
+    assert!(
+        !ok.success() && err.contains("no daemon is running"),
+        "{err}"
+    );
+}

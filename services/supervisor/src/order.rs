@@ -108,6 +108,8 @@ pub struct OrderSummary {
     pub restarts: u32,
     /// Ended by a signal or a shutdown request.
     pub interrupted: bool,
+    /// Orders not finished when the run ended.
+    pub orders_left: usize,
     /// Last cycle id used.
     pub last_cycle_id: u64,
 }
@@ -216,8 +218,13 @@ impl OrderSummary {
             );
         }
         s += &format!("  stage restarts         {}\n", self.restarts);
-        if self.interrupted {
-            s += "  stopped before the orders were done (signal or shutdown request); `pickcell run` resumes them\n";
+        if self.interrupted && self.orders_left > 0 {
+            s += &format!(
+                "  stopped with {} unfinished orders (signal or shutdown request); `pickcell run` resumes them\n",
+                self.orders_left
+            );
+        } else if self.interrupted {
+            s += "  stopped by signal or shutdown request while idle\n";
         }
         s
     }
@@ -1185,5 +1192,6 @@ pub fn run_orders(
     }
     let _ = journal.sync();
     summary.restarts = stages.restarts();
+    summary.orders_left = queue.len();
     Ok(summary)
 }
