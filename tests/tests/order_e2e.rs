@@ -337,6 +337,9 @@ fn orders_are_submitted_to_and_reported_by_the_running_daemon() {
         out.contains("parts delivered        1 of 1 ordered (1 orders finished)"),
         "{out}"
     );
+    // A part of an order submitted later still gets its characterised strategy.
+    assert!(!err.contains("no fine-positioning characterisation"), "{err}");
+    assert!(err.contains("meets 3.00 mm / 2.00°"), "{err}");
     assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));
     // Without a daemon the client says so instead of waiting.
     let (ok, _, err) = client(&["status"]);

@@ -58,7 +58,7 @@ pub struct FineArgs {
     #[arg(long)]
     all: bool,
     /// Placements per strategy and uncertainty.
-    #[arg(long, default_value_t = 30)]
+    #[arg(long, default_value_t = 200)]
     trials: u32,
     /// Seed of the trials.
     #[arg(long, default_value_t = 1)]
@@ -274,20 +274,21 @@ pub fn run_orders(
     resumed |= recovered > 0;
     let first = journal.max_cycle_id()? + 1;
     let mut fine_tables = HashMap::new();
-    let mut parts: Vec<&str> = orders
+    // Every part type, not only those of the orders known now: orders submitted later need
+    // their tables too.
+    let ordered: Vec<&str> = orders
         .iter()
         .flat_map(|o| o.items.iter().map(|i| i.part.as_str()))
         .collect();
-    parts.sort();
-    parts.dedup();
-    for p in parts {
-        match FinePositioningTable::load(&cfg.fine_positioning_dir(), p) {
+    for p in cfg.all_part_names()? {
+        match FinePositioningTable::load(&cfg.fine_positioning_dir(), &p) {
             Ok(t) => {
-                fine_tables.insert(p.to_string(), t);
+                fine_tables.insert(p, t);
             }
-            Err(e) => {
+            Err(e) if ordered.contains(&p.as_str()) => {
                 tracing::warn!(error = %e, "placements of this part use the most accurate strategy")
             }
+            Err(e) => tracing::debug!(error = %e, "no fine-positioning table"),
         }
     }
     let runtime::config::ArmSection::Sim(arm_cfg) = &cfg.arm;
