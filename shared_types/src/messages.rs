@@ -485,9 +485,9 @@ pub struct ArmStatus {
     pub gripper_width_m: f64,
     /// Fraction of the current trajectory done, 0..1.
     pub progress: f64,
-    /// Control-loop period p99 over the last report window, ns.
+    /// Control-loop period p99 since the arm stage started, ns.
     pub period_p99_ns: u64,
-    /// Control-loop jitter (|period − nominal|) p99 over the window, ns.
+    /// Control-loop jitter (|period − nominal|) p99 since the arm stage started, ns.
     pub jitter_p99_ns: u64,
     /// Overruns since the arm stage started.
     pub overruns: u64,

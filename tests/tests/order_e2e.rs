@@ -338,7 +338,10 @@ fn orders_are_submitted_to_and_reported_by_the_running_daemon() {
         "{out}"
     );
     // A part of an order submitted later still gets its characterised strategy.
-    assert!(!err.contains("no fine-positioning characterisation"), "{err}");
+    assert!(
+        !err.contains("no fine-positioning characterisation"),
+        "{err}"
+    );
     assert!(err.contains("meets 3.00 mm / 2.00°"), "{err}");
     assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));
     // Without a daemon the client says so instead of waiting.

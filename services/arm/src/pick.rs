@@ -194,3 +194,96 @@ pub fn simulate_pick(scene: &SimScene, gripper: &Gripper, steps: &[Step], part: 
         ),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use hw::part::PartModel;
+    use hw::scene::{BinConfig, PlacedPart};
+    use nalgebra::UnitQuaternion;
+    use std::sync::Arc;
+
+    /// One calibration block (80 × 60 × 40 mm) lying flat at the bin centre, its 60 mm side
+    /// along x.
+    fn scene() -> SimScene {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts");
+        let m = Arc::new(PartModel::load(&dir, "calibration-block").unwrap());
+        let rot = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2);
+        let lo = m
+            .mesh
+            .vertices
+            .iter()
+            .map(|v| (rot * v.coords).z)
+            .fold(f64::INFINITY, f64::min);
+        let pose = Isometry3::from_parts(Translation3::new(0.0, 0.0, -lo + 1e-4), rot);
+        SimScene::from_parts(
+            &BinConfig::default(),
+            vec![m],
+            vec![PlacedPart {
+                model: 0,
+                base_from_part: pose,
+            }],
+        )
+        .unwrap()
+    }
+
+    /// Straight down over (x, 0) to a pad centre at height z, close to 60 mm, lift.
+    fn steps(x: f64, z: f64) -> Vec<Step> {
+        let down = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
+        let at = |zz: f64| Isometry3::from_parts(Translation3::new(x, 0.0, zz), down);
+        let mut v: Vec<Step> = (0..=8)
+            .map(|k| Step {
+                base_from_tool: at(0.2 + (z - 0.2) * k as f64 / 8.0),
+                width_m: 0.08,
+                phase: phase::APPROACH,
+            })
+            .collect();
+        v.push(Step {
+            base_from_tool: at(z),
+            width_m: 0.06,
+            phase: phase::GRASP,
+        });
+        v.extend((1..=6).map(|k| Step {
+            base_from_tool: at(z + 0.18 * k as f64 / 6.0),
+            width_m: 0.06,
+            phase: phase::EXTRACTION,
+        }));
+        v
+    }
+
+    #[test]
+    fn the_world_decides_the_pick() {
+        let s = scene();
+        let g = Gripper::default();
+        let ok = simulate_pick(&s, &g, &steps(0.0, 0.02), "calibration-block");
+        assert_eq!(ok.outcome, outcome::SUCCESS, "{ok:?}");
+        assert_eq!(ok.held, Some(0));
+        // The part hangs below the pad centre, where it was.
+        assert!(
+            (ok.tool_from_part.translation.vector.norm() - 0.0).abs() < 0.005,
+            "{ok:?}"
+        );
+        let beside = simulate_pick(&s, &g, &steps(0.12, 0.02), "calibration-block");
+        assert_eq!(
+            (beside.outcome, beside.failed_phase),
+            (outcome::FAIL_GRASP, phase::GRASP),
+            "{beside:?}"
+        );
+        let deep = simulate_pick(&s, &g, &steps(0.0, 0.005), "calibration-block");
+        assert_eq!(
+            deep.outcome,
+            outcome::FAIL_APPROACH,
+            "fingers into the floor: {deep:?}"
+        );
+        let onto = simulate_pick(&s, &g, &steps(0.045, 0.02), "calibration-block");
+        assert_eq!(
+            onto.outcome,
+            outcome::FAIL_APPROACH,
+            "a finger onto the block: {onto:?}"
+        );
+        let other = simulate_pick(&s, &g, &steps(0.0, 0.02), "shaft");
+        assert_eq!(other.outcome, outcome::FAIL_GRASP, "{other:?}");
+        assert_eq!(other.why, "the fingers closed on a part of another type");
+    }
+}

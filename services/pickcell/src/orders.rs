@@ -218,16 +218,21 @@ pub fn characterize_cmd(c: CharacterizeCmd) -> Result<()> {
             "  Figs. 26–27: drop-off (strategy 2) mean error mm / ° by σ_z (rows, mm) and σ_tilt (columns, °)"
         );
         println!("           3°            5°            8°           10°");
+        let mut csv = String::from(
+            "sigma_z_mm,sigma_tilt_deg,mean_position_error_mm,mean_orientation_error_deg\n",
+        );
         for sz in [5.0, 8.0, 10.0, 12.0, 15.0] {
-            let cells: Vec<String> = [3.0, 5.0, 8.0, 10.0]
-                .iter()
-                .map(|sd| {
-                    let (p, r) = drop_off_error(size, sz, *sd, a.trials.max(30), a.seed, &model);
-                    format!("{p:>5.2} / {r:>4.2}")
-                })
-                .collect();
+            let mut cells = Vec::new();
+            for sd in [3.0, 5.0, 8.0, 10.0] {
+                let (p, r) = drop_off_error(size, sz, sd, a.trials.max(30), a.seed, &model);
+                csv += &format!("{sz},{sd},{p:.4},{r:.4}\n");
+                cells.push(format!("{p:>5.2} / {r:>4.2}"));
+            }
             println!("  {sz:>4} mm  {}", cells.join("  "));
         }
+        let curves = dir.join(format!("{part}-fig26-27.csv"));
+        std::fs::write(&curves, csv).with_context(|| format!("writing {}", curves.display()))?;
+        println!("  curves → {}", curves.display());
     }
     Ok(())
 }
@@ -243,6 +248,7 @@ pub fn run_orders(
 ) -> Result<()> {
     let jpath = cfg.journal_path(cell_name);
     let (journal, mut orders, open) = Journal::open(&jpath)?;
+    let jpath = std::fs::canonicalize(&jpath).unwrap_or(jpath);
     let world_path = cfg.world_path(cell_name);
     let mut resumed = !orders.is_empty();
     if !resumed {

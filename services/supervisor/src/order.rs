@@ -914,11 +914,15 @@ pub fn run_orders(
                     }
                     None => (String::new(), String::new()),
                 };
-                let model = opts
-                    .parts_dir
-                    .join(format!("{}.toml", item.part))
-                    .display()
-                    .to_string();
+                // The part model: its mesh (the settings file if the mesh cannot be named).
+                let model = hw::part::PartModel::load(&opts.parts_dir, &item.part)
+                    .map(|m| m.mesh_path.display().to_string())
+                    .unwrap_or_else(|_| {
+                        opts.parts_dir
+                            .join(format!("{}.toml", item.part))
+                            .display()
+                            .to_string()
+                    });
                 let req = InterventionRequest {
                     cycle_id: t.id,
                     capture_ns: t.capture_ns,
