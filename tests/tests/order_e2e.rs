@@ -351,3 +351,54 @@ fn orders_are_submitted_to_and_reported_by_the_running_daemon() {
         "{err}"
     );
 }
+
+/// The child of `pid` running `pickcell stage NAME`.
+fn stage_pid(pid: u32, name: &str) -> Option<u32> {
+    children_of(pid).into_iter().find(|c| {
+        std::fs::read(format!("/proc/{c}/cmdline"))
+            .map(|b| {
+                let args: Vec<&[u8]> = b.split(|x| *x == 0).collect();
+                args.windows(2)
+                    .any(|w| w[0] == b"stage" && w[1] == name.as_bytes())
+            })
+            .unwrap_or(false)
+    })
+}
+
+#[test]
+fn an_arm_stage_killed_mid_pick_is_restarted_and_the_pick_settled_from_the_world() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = config(d.path(), calibration(), 3, 2, 20, &[]);
+    let cell = unique_cell("armkill");
+    let j = journal(d.path(), &cell);
+    let daemon = spawn_pickcell(&[
+        "run",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--cell",
+        &cell,
+        "--exit-when-idle",
+    ]);
+    let pid = daemon.id();
+    let picking = wait_until(Duration::from_secs(240), || {
+        read_picks(&j)
+            .map(|p| p.iter().any(|x| x.4.is_none()))
+            .unwrap_or(false)
+    });
+    let arm = stage_pid(pid, "arm");
+    if let Some(a) = arm {
+        signal(a, libc::SIGKILL);
+    }
+    let (status, out, err) = wait_output(daemon, Duration::from_secs(300));
+    assert!(
+        picking && arm.is_some(),
+        "no pick under way to interrupt\n{err}"
+    );
+    assert!(status.success(), "{out}\n{err}");
+    assert!(err.contains("stage restarted stage=arm"), "{err}");
+    assert!(err.contains("settled from the world's record"), "{err}");
+    assert!(out.contains("parts delivered        2 of 2"), "{out}");
+    check_deliveries(d.path(), &cell, 2, &out);
+    assert_eq!(world(d.path(), &cell).parts.len(), 1);
+    assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));
+}

@@ -586,8 +586,42 @@ pub fn run_orders(
             let StageEvent::Restarted { stage: s, cause } = ev;
             tracing::warn!(stage = %s, %cause, "stage restarted");
             alive.clear();
-            if matches!(phase, Phase::Cycle(_)) {
-                phase = Phase::Idle;
+            match &phase {
+                Phase::Cycle(_) => phase = Phase::Idle,
+                // The arm died during a command: its outcome will never come. The world's
+                // record says whether the part was delivered before it died.
+                Phase::Executing { cycle_id, .. } if s == "arm" => {
+                    let id = *cycle_id;
+                    if let Some(order) = queue.front_mut() {
+                        let open = [OpenPick {
+                            cycle_id: id,
+                            order_id: order.row.id,
+                            item: order.row.items.get(order.cur).map_or(0, |i| i.idx),
+                        }];
+                        let n = settle_open_picks(
+                            journal,
+                            std::slice::from_mut(&mut order.row),
+                            &open,
+                            opts.world_path.as_deref(),
+                        );
+                        if let Err(e) = journal.sync() {
+                            tracing::error!(error = %e, "journal unavailable");
+                        }
+                        if n > 0 {
+                            order.slot += 1;
+                            summary.parts_delivered += 1;
+                            if let Some(it) = order.row.items.get_mut(order.cur) {
+                                it.attempts = 0;
+                            }
+                        } else {
+                            *summary.pick_failures.entry(outcome::ABORTED).or_default() += 1;
+                        }
+                        summary.recovered += n;
+                    }
+                    phase = Phase::Idle;
+                }
+                Phase::Randomizing { .. } if s == "arm" => phase = Phase::Idle,
+                _ => {}
             }
         }
         while let Ok(Some(s)) = status_sub.receive() {
