@@ -96,7 +96,8 @@ impl Default for DropModel {
     }
 }
 
-fn gauss(rng: &mut impl Rng, sigma: f64) -> f64 {
+/// A draw from N(0, σ²); 0 for σ ≤ 0 or not finite (a switched-off error source).
+pub fn gauss(rng: &mut impl Rng, sigma: f64) -> f64 {
     if sigma > 0.0 && sigma.is_finite() {
         Normal::new(0.0, sigma).map_or(0.0, |n| n.sample(rng))
     } else {

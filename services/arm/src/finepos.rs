@@ -7,10 +7,9 @@
 //! simulated destination ([`hw::placement`]).
 
 use crate::trajectory::{MotionParams, Path, Speed};
-use hw::placement::{DropModel, InHand, PlanarError};
+use hw::placement::{DropModel, InHand, PlanarError, gauss};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
-use rand_distr::{Distribution, Normal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::{Deserialize, Serialize};
 use std::path::{Path as FsPath, PathBuf};
@@ -220,14 +219,6 @@ pub fn place(
     }
 }
 
-fn normal(rng: &mut impl Rng, sigma: f64) -> f64 {
-    if sigma > 0.0 && sigma.is_finite() {
-        Normal::new(0.0, sigma).map_or(0.0, |n| n.sample(rng))
-    } else {
-        0.0
-    }
-}
-
 /// One row of a characterisation: a strategy at one grasp uncertainty.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case", deny_unknown_fields)]
@@ -422,8 +413,8 @@ pub fn characterise(
                     seed ^ ((si as u64) << 40) ^ ((k as u64) << 8),
                 );
                 let held = InHand {
-                    tilt_rad: normal(&mut rng, setup.sigma_tilt_rad),
-                    drop_z_m: normal(&mut rng, setup.sigma_z_m),
+                    tilt_rad: gauss(&mut rng, setup.sigma_tilt_rad),
+                    drop_z_m: gauss(&mut rng, setup.sigma_z_m),
                     ..Default::default()
                 };
                 let p = place(
@@ -480,8 +471,8 @@ pub fn drop_off_error(
     let (mut p, mut r) = (0.0, 0.0);
     for _ in 0..trials.max(1) {
         let held = InHand {
-            tilt_rad: normal(&mut rng, setup.sigma_tilt_rad),
-            drop_z_m: normal(&mut rng, setup.sigma_z_m),
+            tilt_rad: gauss(&mut rng, setup.sigma_tilt_rad),
+            drop_z_m: gauss(&mut rng, setup.sigma_z_m),
             ..Default::default()
         };
         let fall = (setup.release_clearance_m() - held.drop_z_m).max(0.0);

@@ -4,12 +4,11 @@ use crate::finepos::{PlaceSetup, place};
 use crate::pick::{PickTruth, Step, simulate_pick};
 use crate::trajectory::{MotionParams, Path, Speed};
 use hw::geom::iso_from_row_major;
-use hw::placement::{DropModel, InHand, PlanarError};
+use hw::placement::{DropModel, InHand, PlanarError, gauss};
 use hw::scene::SimScene;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use planner::gripper::Gripper;
 use rand::Rng;
-use rand_distr::{Distribution, Normal};
 use shared_types::{ArmCommand, Plan, outcome, phase};
 
 /// What the job will have done once its path has run.
@@ -36,14 +35,6 @@ pub struct Job {
     pub path: Path,
     /// Result once the path has run.
     pub result: JobResult,
-}
-
-fn gauss(rng: &mut impl Rng, sigma: f64) -> f64 {
-    if sigma > 0.0 && sigma.is_finite() {
-        Normal::new(0.0, sigma).map_or(0.0, |n| n.sample(rng))
-    } else {
-        0.0
-    }
 }
 
 /// Simulated slip of a grasped part in the hand (1 σ): along the approach axis (m), about the

@@ -5,9 +5,9 @@
 
 use hw::scene::SimScene;
 use nalgebra::{Isometry3, Translation3, Vector3};
-use parry3d::query;
 use parry3d::shape::{Cuboid, Shape};
 use planner::gripper::Gripper;
+use planner::truth::{TrueWorld, gap};
 use shared_types::{outcome, phase};
 
 /// Contact distance: closer than this counts as touching, m.
@@ -41,33 +41,11 @@ pub struct PickTruth {
     pub why: &'static str,
 }
 
-fn gap(p1: &Isometry3<f64>, s1: &dyn Shape, p2: &Isometry3<f64>, s2: &dyn Shape) -> f64 {
-    query::distance(&p1.cast::<f32>(), s1, &p2.cast::<f32>(), s2).map_or(0.0, |d| d as f64)
-}
-
 /// Executes `steps` in `scene` for a part of type `part`.
 pub fn simulate_pick(scene: &SimScene, gripper: &Gripper, steps: &[Step], part: &str) -> PickTruth {
-    let statics: Vec<(Isometry3<f64>, Cuboid)> = scene
-        .static_boxes()
-        .into_iter()
-        .map(|(iso, h)| (iso, Cuboid::new(h.cast::<f32>())))
-        .collect();
-    let world = |pose: &Isometry3<f64>, shape: &dyn Shape, skip: Option<usize>| -> f64 {
-        let mut c = statics
-            .iter()
-            .map(|(iso, b)| gap(pose, shape, iso, b))
-            .fold(f64::INFINITY, f64::min);
-        for (i, p) in scene.parts.iter().enumerate() {
-            if Some(i) != skip {
-                c = c.min(gap(
-                    pose,
-                    shape,
-                    &p.base_from_part,
-                    scene.shape(p.model).as_ref(),
-                ));
-            }
-        }
-        c
+    let true_world = TrueWorld::new(scene);
+    let world = |pose: &Isometry3<f64>, shape: &dyn Shape, skip: Option<usize>| {
+        true_world.clearance(pose, shape, skip)
     };
     let fail = |o: u32, ph: u32, k: usize, why: &'static str| PickTruth {
         outcome: o,

@@ -7,10 +7,10 @@
 
 use core::time::Duration;
 use hw::geom::{iso_from_row_major, row_major_from_iso};
+use hw::placement::gauss;
 use hw::world::{SharedWorld, WorldState};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
-use rand_distr::{Distribution, Normal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use runtime::config::CellConfig;
 use runtime::{Cell, CellOpenError, Heartbeater, keep_running, monotonic_ns};
@@ -22,14 +22,6 @@ pub enum OperatorStartError {
     /// Shared memory could not be set up.
     #[error(transparent)]
     Cell(#[from] CellOpenError),
-}
-
-fn gauss(rng: &mut impl Rng, sigma: f64) -> f64 {
-    if sigma > 0.0 && sigma.is_finite() {
-        Normal::new(0.0, sigma).map_or(0.0, |n| n.sample(rng))
-    } else {
-        0.0
-    }
 }
 
 /// The answer to `req` in `world`: position noise `noise_m` and rotation noise `noise_rad`

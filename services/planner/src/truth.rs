@@ -26,8 +26,47 @@ fn iso32(i: &Isometry3<f64>) -> Isometry3<f32> {
 }
 
 /// Distance between two shapes, or 0 when parry cannot compute it (counted as contact).
-fn gap(p1: &Isometry3<f64>, s1: &dyn Shape, p2: &Isometry3<f64>, s2: &dyn Shape) -> f64 {
+pub fn gap(p1: &Isometry3<f64>, s1: &dyn Shape, p2: &Isometry3<f64>, s2: &dyn Shape) -> f64 {
     query::distance(&iso32(p1), s1, &iso32(p2), s2).map_or(0.0, |d| d as f64)
+}
+
+/// The true scene as collision geometry: the bin's floor and walls (boxes) and every part's
+/// mesh at its true pose.
+pub struct TrueWorld<'a> {
+    scene: &'a SimScene,
+    statics: Vec<(Isometry3<f64>, Cuboid)>,
+}
+
+impl<'a> TrueWorld<'a> {
+    /// The world of `scene`.
+    pub fn new(scene: &'a SimScene) -> TrueWorld<'a> {
+        let statics = scene
+            .static_boxes()
+            .into_iter()
+            .map(|(iso, h)| (iso, Cuboid::new(h.cast::<f32>())))
+            .collect();
+        TrueWorld { scene, statics }
+    }
+
+    /// Clearance of `shape` at `pose` to the world, leaving out part `skip`.
+    pub fn clearance(&self, pose: &Isometry3<f64>, shape: &dyn Shape, skip: Option<usize>) -> f64 {
+        let mut c = self
+            .statics
+            .iter()
+            .map(|(iso, b)| gap(pose, shape, iso, b))
+            .fold(f64::INFINITY, f64::min);
+        for (i, p) in self.scene.parts.iter().enumerate() {
+            if Some(i) != skip {
+                c = c.min(gap(
+                    pose,
+                    shape,
+                    &p.base_from_part,
+                    self.scene.shape(p.model).as_ref(),
+                ));
+            }
+        }
+        c
+    }
 }
 
 /// Executes `plan` for true part instance `target` of `scene`.
@@ -59,29 +98,9 @@ pub fn execute_in_truth(
                 .total_cmp(&b.rotation.angle_to(&estimate.rotation))
         })
         .unwrap_or(tp.base_from_part);
-    let statics: Vec<(Isometry3<f64>, Cuboid)> = scene
-        .static_boxes()
-        .into_iter()
-        .map(|(iso, h)| (iso, Cuboid::new(h.cast::<f32>())))
-        .collect();
-    // Clearance of a shape at `pose` to the world, without part `skip`.
-    let world = |pose: &Isometry3<f64>, shape: &dyn Shape, skip: Option<usize>| -> f64 {
-        let mut c = statics
-            .iter()
-            .map(|(iso, b)| gap(pose, shape, iso, b))
-            .fold(f64::INFINITY, f64::min);
-        for (i, p) in scene.parts.iter().enumerate() {
-            if Some(i) == skip {
-                continue;
-            }
-            c = c.min(gap(
-                pose,
-                shape,
-                &p.base_from_part,
-                scene.shape(p.model).as_ref(),
-            ));
-        }
-        c
+    let true_world = TrueWorld::new(scene);
+    let world = |pose: &Isometry3<f64>, shape: &dyn Shape, skip: Option<usize>| {
+        true_world.clearance(pose, shape, skip)
     };
     let grasp_inv = plan.base_from_grasp.inverse();
     let lift_start = plan.base_from_grasp.translation.vector.z;

@@ -568,6 +568,27 @@ pub fn run_orders(
             tracing::debug!(error = ?e, "cycle report not sent");
         }
     };
+    // The randomize-bin action (Fig. 7), recorded.
+    let randomize = |id: u64,
+                     order_id: i64,
+                     why: &str,
+                     summary: &mut OrderSummary|
+     -> Result<Phase, SupervisorRunError> {
+        cmd_pub
+            .send_copy(ArmCommand {
+                kind: arm_command::RANDOMIZE,
+                cycle_id: id,
+                ..Default::default()
+            })
+            .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
+        journal.randomized(id, order_id, why);
+        summary.randomizations += 1;
+        tracing::info!(cycle_id = id, %why, "randomizing the bin");
+        Ok(Phase::Randomizing {
+            cycle_id: id,
+            sent_ns: monotonic_ns(),
+        })
+    };
     tracing::info!(
         cell = cell.name(),
         orders = queue.len(),
@@ -981,21 +1002,7 @@ pub fn run_orders(
             } else if let Some(why) = want_randomize {
                 t.report.decision = decision::RANDOMIZE;
                 rec.decision = "randomize".into();
-                let cmd = ArmCommand {
-                    kind: arm_command::RANDOMIZE,
-                    cycle_id: t.id,
-                    ..Default::default()
-                };
-                cmd_pub
-                    .send_copy(cmd)
-                    .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
-                journal.randomized(t.id, order_id, why);
-                summary.randomizations += 1;
-                tracing::info!(%why, "randomizing the bin");
-                phase = Phase::Randomizing {
-                    cycle_id: t.id,
-                    sent_ns: monotonic_ns(),
-                };
+                phase = randomize(t.id, order_id, why, &mut summary)?;
             }
             journal.cycle(rec);
             send(&t.report);
@@ -1111,21 +1118,13 @@ pub fn run_orders(
                     hint = Some(a.base_from_part);
                     phase = Phase::Idle;
                 } else {
-                    let id = a.cycle_id;
                     let order_id = queue.front().map_or(0, |o| o.row.id);
-                    cmd_pub
-                        .send_copy(ArmCommand {
-                            kind: arm_command::RANDOMIZE,
-                            cycle_id: id,
-                            ..Default::default()
-                        })
-                        .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
-                    journal.randomized(id, order_id, "the operator did not find the part");
-                    summary.randomizations += 1;
-                    phase = Phase::Randomizing {
-                        cycle_id: id,
-                        sent_ns: monotonic_ns(),
-                    };
+                    phase = randomize(
+                        a.cycle_id,
+                        order_id,
+                        "the operator did not find the part",
+                        &mut summary,
+                    )?;
                 }
             }
         }
@@ -1138,19 +1137,7 @@ pub fn run_orders(
                 "no operator answer in time; randomizing the bin instead"
             );
             let order_id = queue.front().map_or(0, |o| o.row.id);
-            cmd_pub
-                .send_copy(ArmCommand {
-                    kind: arm_command::RANDOMIZE,
-                    cycle_id: id,
-                    ..Default::default()
-                })
-                .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
-            journal.randomized(id, order_id, "no operator answer in time");
-            summary.randomizations += 1;
-            phase = Phase::Randomizing {
-                cycle_id: id,
-                sent_ns: monotonic_ns(),
-            };
+            phase = randomize(id, order_id, "no operator answer in time", &mut summary)?;
         }
         // Next capture, next item, next order.
         if matches!(phase, Phase::Idle) {
