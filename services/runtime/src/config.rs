@@ -1022,6 +1022,34 @@ mod tests {
     }
 
     #[test]
+    fn order_mode_settings_are_range_checked() {
+        let text =
+            EMBEDDED_CELL_TOML.replace("kind = \"sim\"\ndelay-ms", "kind = \"human\"\ndelay-ms");
+        let e = load(&text).unwrap_err().to_string();
+        assert!(e.contains("operator.kind") && e.contains("\"none\""), "{e}");
+        let text =
+            EMBEDDED_CELL_TOML.replace("coarse-speed-mm-s = 800", "coarse-speed-mm-s = 5000");
+        let e = load(&text).unwrap_err().to_string();
+        assert!(
+            e.contains("motion.coarse-speed-mm-s") && e.contains("1 to 1000"),
+            "{e}"
+        );
+        let text = EMBEDDED_CELL_TOML.replace(
+            "destination-mm = [450, -300, 0]",
+            "destination-mm = [2000, 0, 0]",
+        );
+        let e = load(&text).unwrap_err().to_string();
+        assert!(e.contains("order.destination-mm"), "{e}");
+        let text = EMBEDDED_CELL_TOML.replace("max-attempts = 8", "max-attempts = 0");
+        assert!(
+            load(&text)
+                .unwrap_err()
+                .to_string()
+                .contains("order.max-attempts")
+        );
+    }
+
+    #[test]
     fn unknown_part_fails_at_load() {
         let text = EMBEDDED_CELL_TOML.replacen("name = \"shaft\"", "name = \"sprocket\"", 1);
         let e = load(&text).unwrap_err().to_string();

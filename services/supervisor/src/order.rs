@@ -1220,3 +1220,61 @@ pub fn run_orders(
     summary.orders_left = queue.len();
     Ok(summary)
 }
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    #[test]
+    fn order_files_are_checked_and_every_refusal_says_what_and_where() {
+        let d = tempfile::tempdir().unwrap();
+        let parts = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts");
+        let calib =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/calibration");
+        let check = |text: &str| {
+            let p = d.path().join("o.toml");
+            std::fs::write(&p, text).unwrap();
+            read_order_file(&p, &parts, &calib)
+        };
+        let ok = check("items = [{ part = \"shaft\", count = 2, accuracy-mm = 1.5 }]").unwrap();
+        assert_eq!(
+            (
+                ok[0].part.as_str(),
+                ok[0].count,
+                ok[0].accuracy_mm,
+                ok[0].accuracy_deg
+            ),
+            ("shaft", 2, 1.5, 2.0)
+        );
+        for (text, says) in [
+            ("items = [", "o.toml"),
+            ("items = []", "no items"),
+            (
+                "items = [{ part = \"shaft\", count = 0 }]",
+                "count = 0 is out of range",
+            ),
+            (
+                "items = [{ part = \"shaft\", count = 1, colour = 3 }]",
+                "colour",
+            ),
+            (
+                "items = [{ part = \"sprocket\", count = 1 }]",
+                "unknown part 'sprocket'",
+            ),
+        ] {
+            let e = check(text).unwrap_err();
+            assert!(e.contains(says), "{text}: {e}");
+        }
+        let e = read_order_file(&d.path().join("missing.toml"), &parts, &calib).unwrap_err();
+        assert!(
+            e.contains("cannot read") && e.contains("missing.toml"),
+            "{e}"
+        );
+        let empty = tempfile::tempdir().unwrap();
+        let p = d.path().join("o.toml");
+        std::fs::write(&p, "items = [{ part = \"shaft\", count = 1 }]").unwrap();
+        let e = read_order_file(&p, &parts, empty.path()).unwrap_err();
+        assert!(e.contains("pickcell calibrate --part shaft"), "{e}");
+    }
+}
