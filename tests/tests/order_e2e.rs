@@ -78,18 +78,20 @@ fn config(
     small_config(dir, &refs, "")
 }
 
+/// `pickcell run --exit-when-idle` on `cfg` in cell `cell`.
+fn spawn_order(cfg: &Path, cell: &str) -> std::process::Child {
+    spawn_pickcell(&[
+        "run",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--cell",
+        cell,
+        "--exit-when-idle",
+    ])
+}
+
 fn run_order(cfg: &Path, cell: &str) -> (bool, String) {
-    let (status, out, err) = wait_output(
-        spawn_pickcell(&[
-            "run",
-            "--config",
-            cfg.to_str().unwrap(),
-            "--cell",
-            cell,
-            "--exit-when-idle",
-        ]),
-        Duration::from_secs(300),
-    );
+    let (status, out, err) = wait_output(spawn_order(cfg, cell), Duration::from_secs(300));
     assert!(leftovers(cell).is_empty(), "{:?}", leftovers(cell));
     assert!(!err.contains("journal write failed"), "{err}");
     (status.success(), format!("{out}\n--- stderr ---\n{err}"))
@@ -224,14 +226,7 @@ fn a_daemon_killed_mid_order_resumes_without_losing_or_repeating_a_part() {
     let cfg = config(d.path(), calibration(), 4, 3, 20, &[]);
     let cell = unique_cell("resume");
     let j = journal(d.path(), &cell);
-    let daemon = spawn_pickcell(&[
-        "run",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--cell",
-        &cell,
-        "--exit-when-idle",
-    ]);
+    let daemon = spawn_order(&cfg, &cell);
     let pid = daemon.id();
     // Kill it once the first part is delivered and the next pick is under way (or, failing
     // that, right after the first delivery): any point must be safe.
@@ -258,7 +253,6 @@ fn a_daemon_killed_mid_order_resumes_without_losing_or_repeating_a_part() {
     let (ok, out) = run_order(&cfg, &cell);
     assert!(ok, "{out}");
     assert!(out.contains("order mode, resumed"), "{out}");
-    eprintln!("{out}");
     check_deliveries(d.path(), &cell, 3, &out);
     assert_eq!(world(d.path(), &cell).parts.len(), 1, "{out}");
     // Cycle ids are unique over both runs: the second run's picks come after the first's.
@@ -371,14 +365,7 @@ fn an_arm_stage_killed_mid_pick_is_restarted_and_the_pick_settled_from_the_world
     let cfg = config(d.path(), calibration(), 3, 2, 20, &[]);
     let cell = unique_cell("armkill");
     let j = journal(d.path(), &cell);
-    let daemon = spawn_pickcell(&[
-        "run",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--cell",
-        &cell,
-        "--exit-when-idle",
-    ]);
+    let daemon = spawn_order(&cfg, &cell);
     let pid = daemon.id();
     let picking = wait_until(Duration::from_secs(240), || {
         read_picks(&j)
