@@ -221,19 +221,76 @@ pub fn characterize_cmd(c: CharacterizeCmd) -> Result<()> {
         let mut csv = String::from(
             "sigma_z_mm,sigma_tilt_deg,mean_position_error_mm,mean_orientation_error_deg\n",
         );
-        for sz in [5.0, 8.0, 10.0, 12.0, 15.0] {
+        const SZ: [f64; 5] = [5.0, 8.0, 10.0, 12.0, 15.0];
+        const SD: [f64; 4] = [3.0, 5.0, 8.0, 10.0];
+        // grid[tilt][z] = (mm, °)
+        let mut grid = vec![Vec::new(); SD.len()];
+        for sz in SZ {
             let mut cells = Vec::new();
-            for sd in [3.0, 5.0, 8.0, 10.0] {
-                let (p, r) = drop_off_error(size, sz, sd, a.trials.max(30), a.seed, &model);
+            for (k, sd) in SD.iter().enumerate() {
+                let (p, r) = drop_off_error(size, sz, *sd, a.trials.max(30), a.seed, &model);
                 csv += &format!("{sz},{sd},{p:.4},{r:.4}\n");
                 cells.push(format!("{p:>5.2} / {r:>4.2}"));
+                grid[k].push((p, r));
             }
             println!("  {sz:>4} mm  {}", cells.join("  "));
         }
         let curves = dir.join(format!("{part}-fig26-27.csv"));
         std::fs::write(&curves, csv).with_context(|| format!("writing {}", curves.display()))?;
-        println!("  curves → {}", curves.display());
+        for (fig, pick) in [(26, 0usize), (27, 1)] {
+            let png = dir.join(format!("{part}-fig{fig}.png"));
+            let lines: Vec<Vec<(f64, f64)>> = grid
+                .iter()
+                .map(|row| {
+                    SZ.iter()
+                        .zip(row)
+                        .map(|(z, e)| (*z, if pick == 0 { e.0 } else { e.1 }))
+                        .collect()
+                })
+                .collect();
+            plot_curves(&png, &lines)
+                .map_err(|e| anyhow::anyhow!("plotting {}: {e}", png.display()))?;
+        }
+        println!(
+            "  curves → {} and {part}-fig26.png / -fig27.png (x: σ_z 5–15 mm; y: error from 0, grid 1 mm / 1°; one line per σ_tilt 3, 5, 8, 10°: blue, green, black, magenta)",
+            curves.display()
+        );
     }
+    Ok(())
+}
+
+/// Lines of Figs. 26–27 as a PNG without text (plotters is built without a font backend):
+/// x from 5 to 15, y from 0, grid lines every 1 unit.
+fn plot_curves(
+    path: &std::path::Path,
+    lines: &[Vec<(f64, f64)>],
+) -> Result<(), Box<dyn std::error::Error>> {
+    use plotters::prelude::*;
+    let top = lines
+        .iter()
+        .flatten()
+        .map(|p| p.1)
+        .fold(1.0f64, f64::max)
+        .ceil();
+    let root = BitMapBackend::new(path, (640, 480)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let mut chart = ChartBuilder::on(&root)
+        .margin(30)
+        .build_cartesian_2d(5f64..15f64, 0f64..top)?;
+    let grey = RGBColor(210, 210, 210);
+    for k in 0..=top as usize {
+        chart.draw_series(LineSeries::new([(5.0, k as f64), (15.0, k as f64)], grey))?;
+    }
+    for x in [5.0, 8.0, 10.0, 12.0, 15.0] {
+        chart.draw_series(LineSeries::new([(x, 0.0), (x, top)], grey))?;
+    }
+    for (l, col) in lines
+        .iter()
+        .zip([BLUE, GREEN, BLACK, MAGENTA].iter().cycle())
+    {
+        chart.draw_series(LineSeries::new(l.iter().copied(), col.stroke_width(2)))?;
+    }
+    root.present()?;
     Ok(())
 }
 
@@ -324,7 +381,7 @@ pub fn run_orders(
         slip: (arm_cfg.grasp_slip_mm, arm_cfg.grasp_slip_deg),
         operator: cfg.operator.kind == "sim",
         operator_timeout: Duration::from_secs_f64(cfg.operator.timeout_ms * 1e-3),
-        arm_timeout: Duration::from_secs(300),
+        arm_timeout: Duration::from_secs_f64(cfg.motion.command_timeout_ms * 1e-3),
         intervention_dir: cfg.state_dir().join(format!("{cell_name}-interventions")),
         parts_dir: cfg.parts_dir(),
         calibration_dir: cfg.calibration_dir(),

@@ -268,6 +268,9 @@ pub struct MotionSection {
     /// Finger speed, mm/s.
     #[serde(default = "d_grip_speed")]
     pub gripper_speed_mm_s: f64,
+    /// An arm command with no outcome after this long counts as lost, ms.
+    #[serde(default = "d_cmd_timeout")]
+    pub command_timeout_ms: f64,
     /// Fine-positioning characterisations (`pickcell characterize fine-positioning`), relative
     /// to the config file.
     #[serde(default = "d_fp_dir")]
@@ -291,6 +294,9 @@ fn d_fine_dist() -> f64 {
 fn d_grip_speed() -> f64 {
     150.0
 }
+fn d_cmd_timeout() -> f64 {
+    300_000.0
+}
 fn d_fp_dir() -> String {
     "fine-positioning".into()
 }
@@ -303,6 +309,7 @@ impl Default for MotionSection {
             fine_speed_mm_s: d_fine(),
             fine_distance_mm: d_fine_dist(),
             gripper_speed_mm_s: d_grip_speed(),
+            command_timeout_ms: d_cmd_timeout(),
             fine_positioning_dir: d_fp_dir(),
         }
     }
@@ -878,6 +885,12 @@ impl CellConfig {
             m.gripper_speed_mm_s,
             1.0,
             10_000.0,
+        )?;
+        r(
+            "motion.command-timeout-ms",
+            m.command_timeout_ms,
+            100.0,
+            86_400_000.0,
         )?;
         let op = &self.operator;
         if op.kind != "sim" && op.kind != "none" {

@@ -1,6 +1,9 @@
 //! The cell's journal (SQLite): orders and their items, every cycle's decision and timings,
 //! every pick and its outcome, interventions and randomizations.
 //!
+//! The view `cycle_log` joins each cycle with its pick's outcome: `sqlite3
+//! state/default-journal.sqlite 'SELECT * FROM cycle_log'`.
+//!
 //! One writer thread owns the connection, so the cycle loop only queues records (the write
 //! happens off the hot path). The records an order's progress depends on — a pick about to
 //! start, a pick's outcome — are followed by [`Journal::sync`], which returns once everything
@@ -154,6 +157,11 @@ CREATE TABLE IF NOT EXISTS interventions (
     cloud_path TEXT, asked_unix_s REAL NOT NULL, answered_s REAL, found INTEGER, operator TEXT);
 CREATE TABLE IF NOT EXISTS randomizations (
     cycle_id INTEGER NOT NULL, order_id INTEGER, why TEXT, unix_s REAL NOT NULL);
+CREATE VIEW IF NOT EXISTS cycle_log AS
+    SELECT c.id, c.order_id, c.item, c.part, c.decision, c.reason, c.hinted, c.match_ms,
+           c.gate_ms, c.plan_ms, c.release_ms, c.late_stage, p.strategy, p.outcome,
+           p.placement_error_mm, p.placement_error_deg, p.within_accuracy, p.duration_s
+    FROM cycles c LEFT JOIN picks p ON p.cycle_id = c.id ORDER BY c.id;
 ";
 
 impl Journal {
@@ -608,6 +616,18 @@ mod tests {
         assert!(orders.is_empty());
         assert_eq!(read_picks(&p).unwrap().len(), 2);
         assert_eq!(count_rows(&p, "cycles").unwrap(), 1);
+        let c = Connection::open(&p).unwrap();
+        let (decision, outcome): (String, String) = c
+            .query_row(
+                "SELECT decision, outcome FROM cycle_log WHERE id = 7",
+                [],
+                |r| Ok((r.get(0)?, r.get(1)?)),
+            )
+            .unwrap();
+        assert_eq!(
+            (decision.as_str(), outcome.as_str()),
+            ("released", "success")
+        );
         assert!(count_rows(&p, "cycles; DROP TABLE picks").is_err());
     }
 
