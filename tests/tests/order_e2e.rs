@@ -148,6 +148,23 @@ fn a_small_order_is_delivered_through_every_stage_judged_by_the_simulated_world(
         "{w:?}"
     );
     assert_eq!(count_rows(&journal(d.path(), &cell), "orders").unwrap(), 1);
+    // The journal as a person reads it.
+    let (status, text, err) = wait_output(
+        spawn_pickcell(&[
+            "journal",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--cell",
+            &cell,
+        ]),
+        Duration::from_secs(30),
+    );
+    assert!(status.success(), "{err}");
+    assert!(
+        text.contains("order 1 (done)") && text.contains("2/2 delivered"),
+        "{text}"
+    );
+    assert_eq!(text.matches(" success ").count(), 2, "{text}");
 }
 
 #[test]

@@ -70,6 +70,8 @@ enum Cmd {
     },
     /// Ask a running daemon what it is doing (order, item, progress).
     Status(orders::ClientArgs),
+    /// Print a cell's journal: orders, items, and the last cycles with their outcomes.
+    Journal(orders::JournalArgs),
     /// Characterisations of the cell that feed its decisions.
     Characterize {
         #[command(subcommand)]
@@ -307,6 +309,7 @@ fn main() -> std::process::ExitCode {
             .and_then(|(cfg, cell)| Ok(operator::run(&cfg, &cell).map(|_| ())?)),
         Cmd::Order { command } => orders::order_cmd(command),
         Cmd::Status(a) => orders::status_cmd(a),
+        Cmd::Journal(a) => orders::journal_cmd(a),
         Cmd::Characterize { what } => orders::characterize_cmd(what),
         Cmd::Match(a) => match_cmd(a),
         Cmd::Gate(a) => gate_cmd(a),

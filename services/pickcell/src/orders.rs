@@ -27,6 +27,34 @@ pub struct ClientArgs {
     timeout_s: f64,
 }
 
+#[derive(Args)]
+pub struct JournalArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// Cell name (default: cell.name of the config).
+    #[arg(long, value_name = "NAME")]
+    cell: Option<String>,
+    /// How many of the last cycles to list.
+    #[arg(long, default_value_t = 30)]
+    cycles: usize,
+}
+
+pub fn journal_cmd(a: JournalArgs) -> Result<()> {
+    let cfg = load_config(&a.config)?;
+    let name = a.cell.unwrap_or_else(|| cfg.cell.name.clone());
+    let path = cfg.journal_path(&name);
+    if !path.exists() {
+        bail!(
+            "cell '{name}' has no journal at {} (it is written by `pickcell run` in order mode)",
+            path.display()
+        );
+    }
+    let text = supervisor::journal::describe(&path, a.cycles)
+        .with_context(|| format!("reading the journal {}", path.display()))?;
+    print!("{text}");
+    Ok(())
+}
+
 #[derive(Subcommand)]
 pub enum OrderCmd {
     /// Send an order file (items = [{ part = "shaft", count = 2, accuracy-mm = 2 }]) to the

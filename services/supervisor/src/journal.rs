@@ -532,6 +532,73 @@ pub fn read_picks(path: &Path) -> rusqlite::Result<Vec<PickRow>> {
     .collect()
 }
 
+/// A readable account of a journal: every order with its items, then the last `cycles` cycles
+/// with their decisions, timings and pick outcomes (`pickcell journal`).
+pub fn describe(path: &Path, cycles: usize) -> rusqlite::Result<String> {
+    let c = Connection::open_with_flags(path, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)?;
+    let mut out = String::new();
+    let mut st = c.prepare("SELECT id, source, state FROM orders ORDER BY id")?;
+    let orders: Vec<(i64, String, String)> = st
+        .query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))?
+        .collect::<Result<_, _>>()?;
+    for (id, source, state) in orders {
+        out += &format!("order {id} ({state}) from {source}\n");
+        let mut it = c.prepare(
+            "SELECT part, delivered, count, state, accuracy_mm, accuracy_deg FROM items WHERE order_id = ?1 ORDER BY idx",
+        )?;
+        let rows = it.query_map(params![id], |r| {
+            Ok(format!(
+                "  {:<20} {}/{} delivered  {:<8} accuracy {} mm / {}°\n",
+                r.get::<_, String>(0)?,
+                r.get::<_, u32>(1)?,
+                r.get::<_, u32>(2)?,
+                r.get::<_, String>(3)?,
+                r.get::<_, f64>(4)?,
+                r.get::<_, f64>(5)?
+            ))
+        })?;
+        for row in rows {
+            out += &row?;
+        }
+    }
+    let mut st = c.prepare(
+        // The join of the view `cycle_log`, spelled out so a journal from before the view reads too.
+        "SELECT c.id, c.part, c.decision, c.reason, c.hinted, c.release_ms, p.strategy, p.outcome, p.placement_error_mm, p.placement_error_deg FROM cycles c LEFT JOIN picks p ON p.cycle_id = c.id ORDER BY c.id DESC LIMIT ?1",
+    )?;
+    let f = |v: Option<f64>, unit: &str| v.map_or(String::new(), |x| format!("{x:.2}{unit}"));
+    let mut lines: Vec<String> = st
+        .query_map(params![cycles as i64], |r| {
+            Ok(format!(
+                "  cycle {:>5}  {:<18} {:<16} {:<14} {:<6} {:>10}  {}{} {} {}\n",
+                r.get::<_, i64>(0)?,
+                r.get::<_, Option<String>>(1)?.unwrap_or_default(),
+                r.get::<_, String>(2)?,
+                r.get::<_, Option<String>>(3)?.unwrap_or_default(),
+                if r.get::<_, Option<bool>>(4)?.unwrap_or(false) {
+                    "hinted"
+                } else {
+                    ""
+                },
+                f(r.get(5)?, " ms"),
+                r.get::<_, Option<u32>>(6)?
+                    .map_or(String::new(), |s| format!("strategy {s} ")),
+                r.get::<_, Option<String>>(7)?.unwrap_or_default(),
+                f(r.get(8)?, " mm"),
+                f(r.get(9)?, "°"),
+            ))
+        })?
+        .collect::<Result<_, _>>()?;
+    lines.reverse();
+    out += &format!(
+        "last {} cycles (decision, reason, capture → release, pick):\n",
+        lines.len()
+    );
+    for l in lines {
+        out += &l;
+    }
+    Ok(out)
+}
+
 /// The number of rows of `table` (`cycles`, `interventions`, `randomizations`, …) of a journal.
 pub fn count_rows(path: &Path, table: &str) -> rusqlite::Result<i64> {
     let c = Connection::open(path)?;
@@ -627,6 +694,16 @@ mod tests {
         assert_eq!(
             (decision.as_str(), outcome.as_str()),
             ("released", "success")
+        );
+        let text = describe(&p, 10).unwrap();
+        assert!(text.contains("order 1 (done) from test"), "{text}");
+        assert!(
+            text.contains("shaft                1/2 delivered"),
+            "{text}"
+        );
+        assert!(
+            text.contains("released") && text.contains("strategy 2 success 0.50 mm"),
+            "{text}"
         );
         assert!(count_rows(&p, "cycles; DROP TABLE picks").is_err());
     }
