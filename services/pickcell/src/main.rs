@@ -35,7 +35,10 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Run the cell daemon: start the stage processes, drive cycles, stop cleanly on SIGTERM/SIGINT.
+    /// Run the cell daemon: start the stage processes and work through the configured order and
+    /// those sent with `pickcell order submit` (Fig. 7: pick, fine-position, ask a person,
+    /// randomize the bin), resuming an unfinished order from the journal; stop cleanly on
+    /// SIGTERM/SIGINT. --frames N: a dry run without the arm; --stream HZ: stream mode.
     Run(RunArgs),
     /// Simulated scenes: export a frame and its ground truth.
     Scene {
