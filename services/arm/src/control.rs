@@ -46,6 +46,24 @@ impl LoopStats {
     }
 }
 
+/// Asks for SCHED_FIFO at `priority` (1–99) for the calling thread, as a robot controller's
+/// loop runs; 0 leaves the scheduling alone. Returns the OS error when refused.
+pub fn set_realtime(priority: u32) -> Result<(), std::io::Error> {
+    if priority == 0 {
+        return Ok(());
+    }
+    let p = libc::sched_param {
+        sched_priority: priority.min(99) as i32,
+    };
+    // SAFETY: sched_setscheduler on the calling thread (pid 0) with a valid, initialised param.
+    let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error())
+    }
+}
+
 /// A loop that ticks every `period`.
 pub struct ControlLoop {
     period_ns: u64,

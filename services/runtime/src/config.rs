@@ -271,6 +271,10 @@ pub struct MotionSection {
     /// An arm command with no outcome after this long counts as lost, ms.
     #[serde(default = "d_cmd_timeout")]
     pub command_timeout_ms: f64,
+    /// SCHED_FIFO priority of the control loop (1–99; 0 = normal scheduling). If the system
+    /// refuses it, the loop runs at normal priority and says so.
+    #[serde(default = "d_rt_prio")]
+    pub realtime_priority: u32,
     /// Fine-positioning characterisations (`pickcell characterize fine-positioning`), relative
     /// to the config file.
     #[serde(default = "d_fp_dir")]
@@ -294,6 +298,9 @@ fn d_fine_dist() -> f64 {
 fn d_grip_speed() -> f64 {
     150.0
 }
+fn d_rt_prio() -> u32 {
+    20
+}
 fn d_cmd_timeout() -> f64 {
     300_000.0
 }
@@ -310,6 +317,7 @@ impl Default for MotionSection {
             fine_distance_mm: d_fine_dist(),
             gripper_speed_mm_s: d_grip_speed(),
             command_timeout_ms: d_cmd_timeout(),
+            realtime_priority: d_rt_prio(),
             fine_positioning_dir: d_fp_dir(),
         }
     }
@@ -891,6 +899,12 @@ impl CellConfig {
             m.command_timeout_ms,
             100.0,
             86_400_000.0,
+        )?;
+        r(
+            "motion.realtime-priority",
+            m.realtime_priority as f64,
+            0.0,
+            99.0,
         )?;
         let op = &self.operator;
         if op.kind != "sim" && op.kind != "none" {
