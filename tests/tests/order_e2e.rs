@@ -235,6 +235,14 @@ fn a_part_no_plan_can_reach_ends_in_randomize_and_the_order_gives_up_cleanly() {
         2,
         "the arm re-piled the bin"
     );
+    // Finished, but the journal says it is incomplete; it is not resumed as unfinished.
+    let text = supervisor::journal::describe(&j, 5).unwrap();
+    assert!(
+        text.contains("order 1 (incomplete)") && text.contains("gave-up"),
+        "{text}"
+    );
+    let (_j, unfinished, _) = supervisor::journal::Journal::open(&j).unwrap();
+    assert!(unfinished.is_empty());
 }
 
 #[test]

@@ -386,12 +386,12 @@ impl Journal {
         self.run(Box::new(move |c| update_item(c, order_id, &it).map(|_| ())));
     }
 
-    /// Queues an order's new state ("done" finishes it).
+    /// Queues an order's new state ("done" or "incomplete" — an item was given up — finish it).
     pub fn order_state(&self, order_id: i64, state: &str) {
         let state = state.to_string();
         self.run(Box::new(move |c| {
             c.execute(
-                "UPDATE orders SET state = ?2, finished_unix_s = CASE WHEN ?2 = 'done' THEN ?3 ELSE NULL END WHERE id = ?1",
+                "UPDATE orders SET state = ?2, finished_unix_s = CASE WHEN ?2 IN ('done', 'incomplete') THEN ?3 ELSE NULL END WHERE id = ?1",
                 params![order_id, state, unix_s()],
             )?;
             Ok(())
@@ -460,7 +460,9 @@ fn update_item(c: &Connection, order_id: i64, it: &ItemRow) -> rusqlite::Result<
 }
 
 fn read_unfinished(c: &Connection) -> rusqlite::Result<Vec<OrderRow>> {
-    let mut st = c.prepare("SELECT id, source FROM orders WHERE state != 'done' ORDER BY id")?;
+    let mut st = c.prepare(
+        "SELECT id, source FROM orders WHERE state NOT IN ('done', 'incomplete') ORDER BY id",
+    )?;
     let orders: Vec<(i64, String)> = st
         .query_map([], |r| Ok((r.get(0)?, r.get(1)?)))?
         .collect::<Result<_, _>>()?;

@@ -1149,7 +1149,9 @@ pub fn run_orders(
             };
             order.advance();
             let Some(cur) = order.row.items.get(order.cur).map(|_| order.cur) else {
-                journal.order_state(order.row.id, "done");
+                // Finished either way; "incomplete" says an item was given up.
+                let gave_up = order.row.items.iter().any(|i| i.state == "gave-up");
+                journal.order_state(order.row.id, if gave_up { "incomplete" } else { "done" });
                 let _ = journal.sync();
                 tracing::info!(order = order.row.id, "order finished");
                 summary.orders_done += 1;
