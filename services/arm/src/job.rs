@@ -28,6 +28,20 @@ pub struct JobResult {
     pub why: String,
 }
 
+impl JobResult {
+    /// A result that delivers nothing and has no phase or placement (abort, randomize, home).
+    pub fn plain(outcome: u32, why: impl Into<String>) -> JobResult {
+        JobResult {
+            outcome,
+            failed_phase: 0,
+            waypoint: 0,
+            delivered: None,
+            placement: PlanarError::default(),
+            why: why.into(),
+        }
+    }
+}
+
 /// A job: the path and its result.
 #[derive(Debug, Clone)]
 pub struct Job {
@@ -64,14 +78,7 @@ pub struct JobContext<'a> {
 fn aborted(path: Path, why: String) -> Job {
     Job {
         path,
-        result: JobResult {
-            outcome: outcome::ABORTED,
-            failed_phase: 0,
-            waypoint: 0,
-            delivered: None,
-            placement: PlanarError::default(),
-            why,
-        },
+        result: JobResult::plain(outcome::ABORTED, why),
     }
 }
 
@@ -266,14 +273,7 @@ pub fn randomize(scene: &SimScene, start: (Isometry3<f64>, f64), ctx: &JobContex
     path.to(ctx.home, ctx.gripper.max_opening_m, Speed::Coarse);
     Job {
         path,
-        result: JobResult {
-            outcome: outcome::RANDOMIZED,
-            failed_phase: 0,
-            waypoint: 0,
-            delivered: None,
-            placement: PlanarError::default(),
-            why: "bin re-piled".into(),
-        },
+        result: JobResult::plain(outcome::RANDOMIZED, "bin re-piled"),
     }
 }
 
@@ -283,13 +283,6 @@ pub fn go_home(start: (Isometry3<f64>, f64), ctx: &JobContext) -> Job {
     home_from(&mut path, ctx);
     Job {
         path,
-        result: JobResult {
-            outcome: outcome::SUCCESS,
-            failed_phase: 0,
-            waypoint: 0,
-            delivered: None,
-            placement: PlanarError::default(),
-            why: "home".into(),
-        },
+        result: JobResult::plain(outcome::SUCCESS, "home"),
     }
 }
