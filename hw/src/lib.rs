@@ -1,5 +1,7 @@
 //! Hardware of a pickcell cell: the [`Camera`] and [`Arm`] traits and their implementations.
 //!
+//! - [`partgen`]: part types nobody tuned for (random extrusions, holed plates, stepped blocks),
+//!   written as a parts folder, for benchmarks and tests.
 //! - [`scene`]: the simulated mixed bin (parts at resting poses with ground truth).
 //! - [`sim_camera`]: a pinhole depth camera that renders the simulated bin with a z-buffer,
 //!   Gaussian depth noise and dropout near depth discontinuities.
@@ -18,6 +20,7 @@ pub mod clock;
 pub mod conformance;
 pub mod geom;
 pub mod part;
+pub mod partgen;
 pub mod placement;
 pub mod ply;
 pub mod replay;

@@ -1,10 +1,20 @@
-//! The simulated structured-light depth camera.
+//! The simulated depth camera, with two independent sensor models.
 //!
 //! A pinhole camera renders the simulated bin with a z-buffer rasteriser (one pass over the
-//! triangles, depth interpolated as 1/z, which is affine in screen space), then turns each pixel
-//! into a point: Gaussian depth noise along the viewing ray, and dropout that is much more likely
-//! next to depth discontinuities (where structured light loses the pattern), reported as NaN.
-//! These are the error sources the paper lists in §4.2.
+//! triangles, depth interpolated as 1/z, which is affine in screen space), then a sensor model
+//! turns each pixel into a point (or NaN for no return):
+//!
+//! - **`structured-light`** (the default): Gaussian depth noise of constant σ along the viewing
+//!   ray, and dropout that is much more likely next to depth discontinuities (where structured
+//!   light loses the pattern). These are the error sources the paper lists in §4.2.
+//! - **`active-stereo`** ([`StereoModel`]): an independent model of a projected-texture stereo
+//!   camera such as the paper's Ensenso: depth noise growing with range², lateral jitter, mixed
+//!   ("flying") pixels interpolated between foreground and background across depth jumps,
+//!   dropout rising with the incidence angle, and small specular holes on faces that nearly face
+//!   the camera. Each term is documented at its field with the sensor behaviour it stands for.
+//!
+//! The matcher, gate and planner are measured on both (`cellbench match --noise-model …`), so
+//! nothing is tuned to the quirks of one renderer.
 
 use crate::camera::{Camera, CameraCaptureError, FrameInfo};
 use crate::clock::monotonic_ns;
@@ -56,6 +66,182 @@ pub struct SimCameraConfig {
     /// Seed of the noise (frame k uses seed + k, so runs are reproducible).
     #[serde(default = "d_seed")]
     pub seed: u64,
+    /// Which sensor model turns the rendered depth into points.
+    #[serde(default)]
+    pub noise_model: NoiseModel,
+    /// Settings of the `active-stereo` model (`[camera.stereo]`); ignored by the other model.
+    #[serde(default)]
+    pub stereo: StereoModel,
+}
+
+/// The sensor model of the simulated camera (`camera.noise-model`).
+#[derive(Debug, Clone, Copy, Default, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum NoiseModel {
+    /// Constant Gaussian depth noise, dropout at depth discontinuities (§4.2's error sources).
+    #[default]
+    StructuredLight,
+    /// A projected-texture stereo camera ([`StereoModel`]).
+    ActiveStereo,
+}
+
+impl NoiseModel {
+    /// The config spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            NoiseModel::StructuredLight => "structured-light",
+            NoiseModel::ActiveStereo => "active-stereo",
+        }
+    }
+}
+
+/// The `active-stereo` sensor model (`[camera.stereo]`). Each term stands for a behaviour of
+/// real stereo / structured-light cameras; the defaults are of the order of an industrial
+/// projected-texture stereo camera at about 1 m (e.g. the Ensenso of the paper).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct StereoModel {
+    /// 1-σ depth noise at 1 m range, mm; it grows with range²: triangulation gives
+    /// σ_z = z² σ_d / (f b) for a disparity error σ_d, focal length f and baseline b.
+    #[serde(default = "d_st_noise")]
+    pub depth_noise_mm_at_1m: f64,
+    /// 1-σ lateral jitter of where a point is placed in the image, pixels: the sub-pixel
+    /// correlation peak is found with an error in both image directions, not only in depth.
+    #[serde(default = "d_st_jitter")]
+    pub lateral_jitter_px: f64,
+    /// Probability that a pixel whose correlation window straddles a depth jump returns a
+    /// depth interpolated between foreground and background ("mixed" or "flying" pixels: the
+    /// window sees both surfaces and the matcher settles in between) instead of either surface.
+    #[serde(default = "d_st_mixed")]
+    pub mixed_pixel_probability: f64,
+    /// Half size of the correlation window, pixels: a depth jump within it makes a mixed pixel.
+    #[serde(default = "d_st_window")]
+    pub window_half_px: u32,
+    /// Probability that a pixel at a depth jump returns nothing (the other outcome at a jump;
+    /// it cannot exceed 1 − mixed-pixel-probability).
+    #[serde(default = "d_st_edge_drop")]
+    pub dropout_jump: f64,
+    /// Incidence angle (surface normal vs viewing ray) where dropout starts to rise, degrees:
+    /// at grazing incidence the projected texture is stretched and little light comes back,
+    /// so the stereo match fails more and more often.
+    #[serde(default = "d_st_graze0")]
+    pub grazing_start_deg: f64,
+    /// Incidence angle at which nothing is returned any more, degrees.
+    #[serde(default = "d_st_graze1")]
+    pub grazing_end_deg: f64,
+    /// Faces within this angle of facing the camera can get specular holes, degrees: a shiny
+    /// face that mirrors the projector into the cameras saturates them, and the pattern is lost.
+    #[serde(default = "d_st_spec_angle")]
+    pub specular_angle_deg: f64,
+    /// Holes per such pixel (the seed rate of the holes).
+    #[serde(default = "d_st_spec_rate")]
+    pub specular_hole_rate: f64,
+    /// Largest radius of a specular hole, pixels (radii are uniform in [1, this]).
+    #[serde(default = "d_st_spec_r")]
+    pub specular_hole_radius_px: f64,
+}
+fn d_st_noise() -> f64 {
+    0.35
+}
+fn d_st_jitter() -> f64 {
+    0.3
+}
+fn d_st_mixed() -> f64 {
+    0.6
+}
+fn d_st_window() -> u32 {
+    1
+}
+fn d_st_edge_drop() -> f64 {
+    0.2
+}
+fn d_st_graze0() -> f64 {
+    60.0
+}
+fn d_st_graze1() -> f64 {
+    82.0
+}
+fn d_st_spec_angle() -> f64 {
+    6.0
+}
+fn d_st_spec_rate() -> f64 {
+    0.0015
+}
+fn d_st_spec_r() -> f64 {
+    4.0
+}
+
+impl Default for StereoModel {
+    fn default() -> Self {
+        toml::from_str("").unwrap_or_else(|_| unreachable!("all fields default"))
+    }
+}
+
+impl StereoModel {
+    fn validate(&self) -> Result<(), crate::ParamError> {
+        use crate::check_range as r;
+        r(
+            "camera.stereo.depth-noise-mm-at-1m",
+            self.depth_noise_mm_at_1m,
+            0.0,
+            50.0,
+        )?;
+        r(
+            "camera.stereo.lateral-jitter-px",
+            self.lateral_jitter_px,
+            0.0,
+            5.0,
+        )?;
+        r(
+            "camera.stereo.mixed-pixel-probability",
+            self.mixed_pixel_probability,
+            0.0,
+            1.0,
+        )?;
+        r(
+            "camera.stereo.window-half-px",
+            self.window_half_px as f64,
+            1.0,
+            8.0,
+        )?;
+        r(
+            "camera.stereo.dropout-jump",
+            self.dropout_jump,
+            0.0,
+            1.0 - self.mixed_pixel_probability,
+        )?;
+        r(
+            "camera.stereo.grazing-start-deg",
+            self.grazing_start_deg,
+            0.0,
+            90.0,
+        )?;
+        r(
+            "camera.stereo.grazing-end-deg",
+            self.grazing_end_deg,
+            self.grazing_start_deg,
+            90.0,
+        )?;
+        r(
+            "camera.stereo.specular-angle-deg",
+            self.specular_angle_deg,
+            0.0,
+            45.0,
+        )?;
+        r(
+            "camera.stereo.specular-hole-rate",
+            self.specular_hole_rate,
+            0.0,
+            0.1,
+        )?;
+        r(
+            "camera.stereo.specular-hole-radius-px",
+            self.specular_hole_radius_px,
+            1.0,
+            50.0,
+        )?;
+        Ok(())
+    }
 }
 fn d_w() -> u32 {
     1280
@@ -132,6 +318,7 @@ impl SimCameraConfig {
                 10_000.0,
             )?;
         }
+        self.stereo.validate()?;
         let d = Vector3::from(self.look_at_mm) - Vector3::from(self.position_mm);
         if d.norm() < 1.0 {
             return Err(crate::ParamError {
@@ -179,6 +366,11 @@ pub struct SimCamera {
     scene: SimScene,
     base_from_camera: Isometry3<f64>,
     depth: Vec<f32>,
+    /// Per pixel, the triangle that won the z-test (index into `normals`), for the sensor
+    /// models that depend on the incidence angle; `u32::MAX` where nothing was hit.
+    triangle: Vec<u32>,
+    /// Unit normal of every rasterised triangle, camera frame.
+    normals: Vec<Vector3<f32>>,
     frame: u64,
     last_ns: u64,
 }
@@ -192,6 +384,8 @@ impl SimCamera {
             cfg,
             scene,
             depth: vec![f32::INFINITY; n],
+            triangle: Vec::new(),
+            normals: Vec::new(),
             frame: 0,
             last_ns: 0,
         }
@@ -221,13 +415,27 @@ impl SimCamera {
     /// Renders the noise-free depth image into [`SimCamera::depth`].
     pub fn render_depth(&mut self) {
         self.depth.fill(f32::INFINITY);
+        // Only the active-stereo model needs to know which surface a pixel sees.
+        let track = self.cfg.noise_model == NoiseModel::ActiveStereo;
+        self.normals.clear();
+        if track {
+            self.triangle.clear();
+            self.triangle.resize(self.depth.len(), u32::MAX);
+        }
         let camera_from_base = self.base_from_camera.inverse();
         let k = self.cfg.intrinsics();
         let (w, h) = (self.cfg.width as i64, self.cfg.height as i64);
         let near = (self.cfg.min_range_mm * 1e-3 * 0.5).max(1e-3);
         let depth = &mut self.depth;
+        let triangle = &mut self.triangle;
+        let normals = &mut self.normals;
         let mut raster = |tri: [Point3<f64>; 3]| {
             let c = tri.map(|p| camera_from_base * p);
+            let id = normals.len() as u32;
+            if track {
+                let n = (c[1] - c[0]).cross(&(c[2] - c[0]));
+                normals.push(n.try_normalize(1e-30).unwrap_or_else(Vector3::z).cast());
+            }
             if c.iter().any(|p| p.z < near) {
                 return;
             }
@@ -289,6 +497,9 @@ impl SimCamera {
                         let d = &mut depth[row + u as usize];
                         if z < *d {
                             *d = z;
+                            if track {
+                                triangle[row + u as usize] = id;
+                            }
                         }
                     }
                     b[0] += du[0];
@@ -305,8 +516,17 @@ impl SimCamera {
         }
     }
 
-    /// Turns the depth image into points with noise and dropout, writing every element of `out`.
+    /// Turns the depth image into points with the configured sensor model, writing every element
+    /// of `out`; returns the number of valid points.
     fn points_into(&mut self, out: &mut [PointXyz]) -> u32 {
+        match self.cfg.noise_model {
+            NoiseModel::StructuredLight => self.structured_light(out),
+            NoiseModel::ActiveStereo => self.active_stereo(out),
+        }
+    }
+
+    /// The `structured-light` model: constant Gaussian depth noise, dropout at discontinuities.
+    fn structured_light(&mut self, out: &mut [PointXyz]) -> u32 {
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(self.cfg.seed.wrapping_add(self.frame));
         let k = self.cfg.intrinsics();
         let (w, h) = (self.cfg.width as usize, self.cfg.height as usize);
@@ -352,6 +572,171 @@ impl SimCamera {
                 let n: f32 = rng.sample(StandardNormal);
                 let z = z0 + sigma * n;
                 let pc = Vector3::new((u as f32 - cx) / fx * z, (v as f32 - cy) / fy * z, z);
+                let pb = r * pc + t;
+                *out_i = PointXyz {
+                    x: pb.x,
+                    y: pb.y,
+                    z: pb.z,
+                };
+                valid += 1;
+            }
+        }
+        valid
+    }
+
+    /// The `active-stereo` model ([`StereoModel`]).
+    fn active_stereo(&mut self, out: &mut [PointXyz]) -> u32 {
+        let st = &self.cfg.stereo;
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(self.cfg.seed.wrapping_add(self.frame));
+        let k = self.cfg.intrinsics();
+        let (w, h) = (self.cfg.width as usize, self.cfg.height as usize);
+        let jump = (self.cfg.edge_jump_mm * 1e-3) as f32;
+        let (zmin, zmax) = (
+            (self.cfg.min_range_mm * 1e-3) as f32,
+            (self.cfg.max_range_mm * 1e-3) as f32,
+        );
+        let r = self.base_from_camera.rotation.to_rotation_matrix();
+        let r = r.matrix().cast::<f32>();
+        let t = self.base_from_camera.translation.vector.cast::<f32>();
+        let (fx, fy, cx, cy) = (k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32);
+        let d = &self.depth;
+        // cos of the incidence angle of pixel i (0 where nothing was hit).
+        let incidence_cos = |i: usize| -> f32 {
+            let Some(n) = self.normals.get(self.triangle[i] as usize) else {
+                return 0.0;
+            };
+            let (u, v) = ((i % w) as f32, (i / w) as f32);
+            let ray = Vector3::new((u - cx) / fx, (v - cy) / fy, 1.0);
+            (n.dot(&ray) / ray.norm()).abs()
+        };
+        // Specular holes: seeds on near-facing pixels, each a disc of no return that stays on
+        // the near-facing surface (a highlight does not spill onto a face turned away).
+        let cos_spec = (st.specular_angle_deg.to_radians().cos()) as f32;
+        let cos_spec_spill = ((st.specular_angle_deg + 4.0).min(89.0).to_radians().cos()) as f32;
+        let mut holes = vec![false; w * h];
+        if st.specular_hole_rate > 0.0 {
+            let mut seeds = Vec::new();
+            for (i, z) in d.iter().enumerate() {
+                if z.is_finite()
+                    && incidence_cos(i) >= cos_spec
+                    && rng.random::<f64>() < st.specular_hole_rate
+                {
+                    seeds.push((i, rng.random_range(1.0..=st.specular_hole_radius_px)));
+                }
+            }
+            for (i, rad) in seeds {
+                let (u0, v0) = ((i % w) as i64, (i / w) as i64);
+                let ri = rad.ceil() as i64;
+                for dv in -ri..=ri {
+                    for du in -ri..=ri {
+                        let (u, v) = (u0 + du, v0 + dv);
+                        if u < 0 || v < 0 || u >= w as i64 || v >= h as i64 {
+                            continue;
+                        }
+                        if ((du * du + dv * dv) as f64) > rad * rad {
+                            continue;
+                        }
+                        let j = v as usize * w + u as usize;
+                        if incidence_cos(j) >= cos_spec_spill {
+                            holes[j] = true;
+                        }
+                    }
+                }
+            }
+        }
+        let (c0, c1) = (
+            st.grazing_start_deg.to_radians().cos() as f32,
+            st.grazing_end_deg.to_radians().cos() as f32,
+        );
+        let win = st.window_half_px as usize;
+        let sigma_1m = (st.depth_noise_mm_at_1m * 1e-3) as f32;
+        let jitter = st.lateral_jitter_px as f32;
+        let mut valid = 0u32;
+        for v in 0..h {
+            for u in 0..w {
+                let i = v * w + u;
+                let out_i = &mut out[i];
+                *out_i = PointXyz::NAN;
+                let z0 = d[i];
+                if !(z0 >= zmin && z0 <= zmax) || holes[i] {
+                    continue;
+                }
+                // Nearest and farthest surface in the correlation window, and whether the
+                // window straddles a jump: a second difference across the pixel (zero on any
+                // plane, however steep) larger than the jump threshold, or no surface at all.
+                let (mut lo, mut hi, mut empty) = (z0, z0, false);
+                for vv in v.saturating_sub(win)..(v + win + 1).min(h) {
+                    for uu in u.saturating_sub(win)..(u + win + 1).min(w) {
+                        let z = d[vv * w + uu];
+                        if z.is_finite() {
+                            lo = lo.min(z);
+                            hi = hi.max(z);
+                        } else {
+                            empty = true;
+                        }
+                    }
+                }
+                let straddles = empty
+                    || (u >= win
+                        && v >= win
+                        && u + win < w
+                        && v + win < h
+                        && [
+                            (win, 0),
+                            (0, win * w),
+                            (win * w + win, 0),
+                            (win * w - win, 0),
+                        ]
+                        .iter()
+                        .any(|&(a, b)| {
+                            let step = a + b;
+                            let second = d[i + step] + d[i - step] - 2.0 * z0;
+                            second.abs() > jump
+                        }));
+                let mut z = z0;
+                if straddles {
+                    let x: f64 = rng.random();
+                    if x < st.dropout_jump
+                        || (empty && x < st.dropout_jump + st.mixed_pixel_probability)
+                    {
+                        // Nothing behind to mix with (no return there): the pixel is lost.
+                        continue;
+                    }
+                    if x < st.dropout_jump + st.mixed_pixel_probability {
+                        z = lo + (hi - lo) * rng.random::<f32>();
+                    }
+                } else {
+                    let c = incidence_cos(i);
+                    let p_drop = if c >= c0 {
+                        self.cfg.dropout_base
+                    } else if c <= c1 {
+                        1.0
+                    } else {
+                        let s = ((c0 - c) / (c0 - c1)) as f64;
+                        self.cfg.dropout_base + (1.0 - self.cfg.dropout_base) * s * s
+                    };
+                    if p_drop > 0.0 && rng.random::<f64>() < p_drop {
+                        continue;
+                    }
+                }
+                if !(z >= zmin && z <= zmax) {
+                    continue;
+                }
+                let n: f32 = rng.sample(StandardNormal);
+                let z = z + sigma_1m * z * z * n;
+                let (ju, jv): (f32, f32) = if jitter > 0.0 {
+                    (
+                        jitter * rng.sample::<f32, _>(StandardNormal),
+                        jitter * rng.sample::<f32, _>(StandardNormal),
+                    )
+                } else {
+                    (0.0, 0.0)
+                };
+                let pc = Vector3::new(
+                    (u as f32 + ju - cx) / fx * z,
+                    (v as f32 + jv - cy) / fy * z,
+                    z,
+                );
                 let pb = r * pc + t;
                 *out_i = PointXyz {
                     x: pb.x,
@@ -559,6 +944,204 @@ mod tests {
         );
         // Outside the bin there is nothing (NaN).
         assert!(!out[0].is_valid());
+    }
+
+    /// An empty bin (low walls, so a low camera sees the floor) seen by a stereo camera at
+    /// `pos` (mm) looking at the floor centre.
+    fn stereo_view(pos: [f64; 3], parts: &[(&str, u32)]) -> (SimCamera, Vec<PointXyz>) {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/parts");
+        let models = parts
+            .iter()
+            .map(|(n, _)| Arc::new(PartModel::load(&dir, n).unwrap()))
+            .collect();
+        let counts: Vec<u32> = parts.iter().map(|p| p.1).collect();
+        let bin = BinConfig {
+            wall_height_mm: if parts.is_empty() { 10.0 } else { 150.0 },
+            ..BinConfig::default()
+        };
+        let s = SimScene::generate(&bin, models, &counts, Layout::Separated, 5).unwrap();
+        let cfg = SimCameraConfig {
+            width: 400,
+            height: 320,
+            focal_length_px: 440.0,
+            position_mm: pos,
+            noise_model: NoiseModel::ActiveStereo,
+            ..Default::default()
+        };
+        cfg.validate().unwrap();
+        let mut cam = SimCamera::new(cfg, s);
+        let mut out = vec![PointXyz::NAN; 400 * 320];
+        cam.capture(&mut out).unwrap();
+        (cam, out)
+    }
+
+    /// Floor pixels (noise-free depth, camera frame) away from any depth jump, with the
+    /// observed point (None if dropped) and the distance of the floor point from the centre.
+    fn floor_pixels(cam: &SimCamera, out: &[PointXyz]) -> Vec<(f32, Option<f64>, f64)> {
+        let cfg = cam.config().clone();
+        let (w, h) = (cfg.width as usize, cfg.height as usize);
+        let inv = cfg.base_from_camera().inverse();
+        let k = cfg.intrinsics();
+        let d = cam.depth();
+        let mut v = Vec::new();
+        for j in 2..h - 2 {
+            for i in 2..w - 2 {
+                let z0 = d[j * w + i];
+                if !z0.is_finite() {
+                    continue;
+                }
+                let on_floor = |i: usize, j: usize| {
+                    let z = d[j * w + i] as f64;
+                    let ray = Vector3::new((i as f64 - k.cx) / k.fx, (j as f64 - k.cy) / k.fy, 1.0);
+                    z.is_finite() && (cfg.base_from_camera() * Point3::from(ray * z)).z.abs() < 1e-4
+                };
+                let flat = (j - 2..=j + 2).all(|jj| (i - 2..=i + 2).all(|ii| on_floor(ii, jj)));
+                if !flat {
+                    continue;
+                }
+                let ray = Vector3::new((i as f64 - k.cx) / k.fx, (j as f64 - k.cy) / k.fy, 1.0);
+                let pb = cfg.base_from_camera() * Point3::from(ray * z0 as f64);
+                let p = out[j * w + i];
+                let obs = p
+                    .is_valid()
+                    .then(|| (inv * Point3::new(p.x as f64, p.y as f64, p.z as f64)).z);
+                v.push((z0, obs, (pb.x * pb.x + pb.y * pb.y).sqrt()));
+            }
+        }
+        v
+    }
+
+    #[test]
+    fn stereo_depth_noise_grows_with_range_squared() {
+        let sd = |h: f64| {
+            let (cam, out) = stereo_view([0.0, 0.0, h], &[]);
+            let res: Vec<f64> = floor_pixels(&cam, &out)
+                .iter()
+                .filter_map(|(z0, obs, _)| obs.map(|z| z - *z0 as f64))
+                .collect();
+            let n = res.len() as f64;
+            assert!(n > 10_000.0, "{n}");
+            let mean = res.iter().sum::<f64>() / n;
+            (res.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt()
+        };
+        let (near, far) = (sd(600.0), sd(1200.0));
+        // 0.35 mm at 1 m, times range²; the range varies a little over the image.
+        assert!(
+            (near / (0.35e-3 * 0.36) - 1.0).abs() < 0.1,
+            "σ at 0.6 m = {near}"
+        );
+        assert!((far / near - 4.0).abs() < 0.4, "ratio {}", far / near);
+    }
+
+    #[test]
+    fn stereo_mixed_pixels_lie_between_foreground_and_background() {
+        // Blocks on the floor, straight down. A point more than 3 mm (≫ the noise) off the
+        // surface its pixel sees is a mixed pixel; it must lie between the nearest and farthest
+        // surface of its correlation window.
+        let off_surface = |model: NoiseModel| {
+            let (cam, _) = stereo_view([0.0, 0.0, 900.0], &[("calibration-block", 3)]);
+            let mut cfg = cam.config().clone();
+            cfg.noise_model = model;
+            let mut cam = SimCamera::new(cfg.clone(), cam.scene().clone());
+            let mut out = vec![PointXyz::NAN; 400 * 320];
+            cam.capture(&mut out).unwrap();
+            let inv = cfg.base_from_camera().inverse();
+            let (w, h) = (400usize, 320usize);
+            let d = cam.depth();
+            let mut n = 0;
+            for (i, p) in out.iter().enumerate() {
+                if !p.is_valid() {
+                    continue;
+                }
+                let z = (inv * Point3::new(p.x as f64, p.y as f64, p.z as f64)).z;
+                if (z - d[i] as f64).abs() < 0.003 {
+                    continue;
+                }
+                n += 1;
+                let (u, v) = (i % w, i / w);
+                let (mut lo, mut hi) = (f64::MAX, f64::MIN);
+                for vv in v.saturating_sub(1)..(v + 2).min(h) {
+                    for uu in u.saturating_sub(1)..(u + 2).min(w) {
+                        let zz = d[vv * w + uu] as f64;
+                        if zz.is_finite() {
+                            lo = lo.min(zz);
+                            hi = hi.max(zz);
+                        }
+                    }
+                }
+                assert!(
+                    z > lo - 0.002 && z < hi + 0.002,
+                    "pixel {u},{v}: {z} outside [{lo}, {hi}]"
+                );
+            }
+            n
+        };
+        let (stereo, structured) = (
+            off_surface(NoiseModel::ActiveStereo),
+            off_surface(NoiseModel::StructuredLight),
+        );
+        assert!(
+            stereo > 100 && structured == 0,
+            "points off their surface: stereo {stereo}, structured light {structured}"
+        );
+    }
+
+    #[test]
+    fn stereo_dropout_rises_with_the_incidence_angle() {
+        let dropped = |pos: [f64; 3]| {
+            let (cam, out) = stereo_view(pos, &[]);
+            let px = floor_pixels(&cam, &out);
+            // The centre of the floor, where the incidence angle is about that of the axis.
+            let c: Vec<_> = px.iter().filter(|p| p.2 < 0.05).collect();
+            assert!(c.len() > 200, "{}", c.len());
+            c.iter().filter(|p| p.1.is_none()).count() as f64 / c.len() as f64
+        };
+        // Straight down ~0°; from the side ~73° (between the 60° start and the 82° end).
+        let (steep, grazing) = (
+            dropped([0.0, -150.0, 1000.0]),
+            dropped([0.0, -800.0, 245.0]),
+        );
+        assert!(steep < 0.02, "steep {steep}");
+        assert!(grazing > 0.2 && grazing < 0.7, "grazing {grazing}");
+    }
+
+    #[test]
+    fn stereo_specular_holes_are_small_clusters_on_faces_facing_the_camera() {
+        let (cam, out) = stereo_view([0.0, 0.0, 1000.0], &[]);
+        let w = cam.config().width as usize;
+        let px = floor_pixels(&cam, &out);
+        let rate = |sel: &dyn Fn(f64) -> bool| {
+            let v: Vec<_> = px.iter().filter(|p| sel(p.2)).collect();
+            v.iter().filter(|p| p.1.is_none()).count() as f64 / v.len() as f64
+        };
+        // Within ~5° of the axis the floor faces the camera; beyond ~9° it does not.
+        let (facing, turned) = (rate(&|r| r < 0.08), rate(&|r| r > 0.16));
+        assert!(
+            facing > 0.01 && turned < 0.008,
+            "facing {facing} turned {turned}"
+        );
+        // Holes, not scattered pixels: most dropped central pixels have a dropped neighbour.
+        let d = cam.depth();
+        let (mut lone, mut clustered) = (0, 0);
+        for (i, p) in out.iter().enumerate() {
+            let (u, v) = (i % w, i / w);
+            if p.is_valid() || !d[i].is_finite() || u < 1 || v < 1 || u + 1 >= w || v + 1 >= 320 {
+                continue;
+            }
+            let r = ((u as f64 - 200.0).powi(2) + (v as f64 - 160.0).powi(2)).sqrt();
+            if r > 30.0 {
+                continue;
+            }
+            if [i - 1, i + 1, i - w, i + w]
+                .iter()
+                .any(|&j| !out[j].is_valid())
+            {
+                clustered += 1;
+            } else {
+                lone += 1;
+            }
+        }
+        assert!(clustered > 4 * lone, "clustered {clustered} lone {lone}");
     }
 
     #[test]

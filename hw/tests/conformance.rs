@@ -37,6 +37,15 @@ fn sim_camera_conforms() {
 }
 
 #[test]
+fn sim_camera_with_the_stereo_model_conforms() {
+    let cfg = SimCameraConfig {
+        noise_model: hw::sim_camera::NoiseModel::ActiveStereo,
+        ..small_cam()
+    };
+    camera_suite(SimCamera::new(cfg, scene()), 3);
+}
+
+#[test]
 fn replay_camera_conforms() {
     let d = tempfile::tempdir().unwrap();
     let mut cam = SimCamera::new(small_cam(), scene());

@@ -1077,6 +1077,35 @@ mod tests {
     }
 
     #[test]
+    fn the_stereo_sensor_model_is_chosen_and_checked() {
+        let text = EMBEDDED_CELL_TOML
+            .replace(
+                "noise-model = \"structured-light\"",
+                "noise-model = \"active-stereo\"",
+            )
+            .replace(
+                "seed = 1\n\n[bin]",
+                "seed = 1\n[camera.stereo]\ndepth-noise-mm-at-1m = 0.5\n\n[bin]",
+            );
+        let c = load(&text).unwrap();
+        let CameraSection::Sim(s) = &c.camera else {
+            panic!("not sim")
+        };
+        assert_eq!(s.noise_model, hw::sim_camera::NoiseModel::ActiveStereo);
+        assert_eq!(s.stereo.depth_noise_mm_at_1m, 0.5);
+        assert_eq!(s.stereo.window_half_px, 1);
+        let bad = text.replace("depth-noise-mm-at-1m = 0.5", "depth-noise-mm-at-1m = -1");
+        let e = load(&bad).unwrap_err().to_string();
+        assert!(e.contains("camera.stereo.depth-noise-mm-at-1m"), "{e}");
+        let bad = text.replace("depth-noise-mm-at-1m = 0.5", "glare = 1");
+        let e = load(&bad).unwrap_err().to_string();
+        assert!(e.contains("glare"), "{e}");
+        let bad = text.replace("\"active-stereo\"", "\"lidar\"");
+        let e = load(&bad).unwrap_err().to_string();
+        assert!(e.contains("lidar") && e.contains("active-stereo"), "{e}");
+    }
+
+    #[test]
     fn unknown_part_fails_at_load() {
         let text = EMBEDDED_CELL_TOML.replacen("name = \"shaft\"", "name = \"sprocket\"", 1);
         let e = load(&text).unwrap_err().to_string();

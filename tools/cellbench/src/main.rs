@@ -11,6 +11,7 @@
 //! timed: it is the camera's work, the same for every transport.
 
 mod gate_bench;
+mod match_bench;
 mod plan_bench;
 mod reliability;
 
@@ -60,24 +61,51 @@ enum Cmd {
         #[arg(long, default_value_t = 200)]
         samples: usize,
     },
-    /// Matcher accuracy and speed over generated bins of the paper's three complexity classes.
+    /// Matcher accuracy and speed over generated bins: camera poses, sensor models, shipped and
+    /// generated part types, complexity classes, absent targets, lone parts; optionally the
+    /// FPFH + RANSAC + ICP peer on the same frames.
     Match {
-        /// Bins per class.
+        /// Bins per class and cell.
         #[arg(long, default_value_t = 50)]
         bins: usize,
+        /// Lone-part frames per part type.
+        #[arg(long, default_value_t = 10)]
+        lone: usize,
         /// Image width (height = 0.8 × width).
-        #[arg(long, default_value_t = 640)]
+        #[arg(long, default_value_t = 1280)]
         width: u32,
-        /// Camera centre, mm (default: the cell's camera).
-        #[arg(long, value_delimiter = ',')]
-        camera_mm: Option<Vec<f64>>,
+        /// Camera poses: overhead, oblique (the default cell's), or degrees off vertical.
+        #[arg(long, value_delimiter = ',', default_value = "overhead,15,oblique,35")]
+        poses: Vec<String>,
+        /// Sensor models.
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "structured-light,active-stereo"
+        )]
+        noise_models: Vec<String>,
+        /// Part sets: shipped, generated.
+        #[arg(long, value_delimiter = ',', default_value = "shipped,generated")]
+        parts: Vec<String>,
+        /// Classes: 1 (one type apart), 2 (one type piled), 3 (mixed types piled), absent (the
+        /// target is not in the bin: success = no detection), lone (one part alone).
+        #[arg(long, value_delimiter = ',', default_value = "1,2,3,absent,lone")]
+        classes: Vec<String>,
+        /// Seeds of bins and generated parts start here (tune on one base, report on another).
+        #[arg(long, default_value_t = 100_000)]
+        seed_base: u64,
+        /// Generated part types.
+        #[arg(long, default_value_t = 6)]
+        generated: usize,
+        /// Run the peer (tools/peer, Open3D) on the first N frames of each cell.
+        #[arg(long, default_value_t = 0)]
+        peer_frames: usize,
+        /// Keep the exported frames in this folder.
+        #[arg(long)]
+        export: Option<std::path::PathBuf>,
         /// Match on the valid points only, as an unorganised cloud (no image grid).
         #[arg(long)]
         unorganised: bool,
-        /// Classes to run (1 = one type not touching, 2 = one type overlapping, 3 = mixed types
-        /// overlapping, 4 = the target type absent: success is no detection).
-        #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
-        classes: Vec<u32>,
     },
     /// Confidence gate confusion table over generated bins and adversarial cases (uses the
     /// calibrations in config/calibration, made for the cell's 1280 × 1024 camera).
@@ -121,11 +149,38 @@ fn main() -> Result<()> {
         Cmd::Delivery { sizes_kib, samples } => delivery(&sizes_kib, samples),
         Cmd::Match {
             bins,
+            lone,
             width,
-            camera_mm,
-            unorganised,
+            poses,
+            noise_models,
+            parts,
             classes,
-        } => match_bench(bins, width, camera_mm, unorganised, &classes),
+            seed_base,
+            generated,
+            peer_frames,
+            export,
+            unorganised,
+        } => match_bench::MatchBench {
+            bins,
+            lone,
+            width,
+            poses: poses
+                .iter()
+                .map(|p| match_bench::pose(p))
+                .collect::<Result<_>>()?,
+            models: noise_models
+                .iter()
+                .map(|m| noise_model(m))
+                .collect::<Result<_>>()?,
+            sets: parts,
+            classes,
+            seed_base,
+            generated,
+            peer_frames,
+            export,
+            unorganised,
+        }
+        .run(),
         Cmd::Gate { bins } => gate_bench::gate_bench(bins),
         Cmd::Plan { bins, trials } => plan_bench::plan_bench(bins, trials),
         Cmd::PlanTruth { cases } => reliability::plan_truth(cases),
@@ -476,251 +531,12 @@ pub(crate) fn class_bin(
     }
 }
 
-fn match_bench(
-    bins: usize,
-    width: u32,
-    camera_mm: Option<Vec<f64>>,
-    unorganised: bool,
-    classes: &[u32],
-) -> Result<()> {
-    use hw::part::PartModel;
-    use hw::scene::SimScene;
-    use hw::sim_camera::SimCamera;
-    use std::sync::Arc;
-    let cfg = runtime::CellConfig::embedded()?;
-    let runtime::config::CameraSection::Sim(mut cam_cfg) = cfg.camera.clone() else {
-        bail!("needs the simulated camera")
-    };
-    cam_cfg.focal_length_px *= width as f64 / cam_cfg.width as f64;
-    cam_cfg.width = width;
-    cam_cfg.height = width * 4 / 5;
-    if let Some(c) = camera_mm {
-        if c.len() != 3 {
-            bail!("--camera-mm takes x,y,z");
-        }
-        cam_cfg.position_mm = [c[0], c[1], c[2]];
-    }
-    let names = cfg.all_part_names()?;
-    let parts: Vec<Arc<PartModel>> = names
-        .iter()
-        .map(|n| PartModel::load(&cfg.parts_dir(), n).map(Arc::new))
-        .collect::<Result<_, _>>()?;
-    let mut matchers = Vec::new();
-    for p in &parts {
-        matchers.push(matcher::Matcher::new(p, matcher::stage::params_for(&cfg))?);
-    }
-    println!(
-        "matcher on generated bins, {} x {}{}, camera at {:?} mm, success = best detection within 2 mm and 2° (symmetry-aware)",
-        cam_cfg.width,
-        cam_cfg.height,
-        if unorganised {
-            " (as unorganised clouds)"
-        } else {
-            ""
-        },
-        cam_cfg.position_mm
-    );
-    for &class in classes {
-        let mut ok = 0;
-        let (mut ep, mut er, mut ts) = (Vec::new(), Vec::new(), Vec::new());
-        let mut none = 0;
-        let mut stages = [0.0f64; 6];
-        // (ρ, filtered fraction) of correct and of wrong best detections.
-        let (mut right_stats, mut wrong_stats) = (Vec::new(), Vec::new());
-        // Per target part: (successes, bins, no detection).
-        let mut per_part = vec![(0usize, 0usize, 0usize); parts.len()];
-        for b in 0..bins {
-            let target = b % parts.len();
-            let (models, counts, layout) = class_bin(&parts, class, b);
-            let seed = 1000 * class as u64 + b as u64;
-            let scene = SimScene::generate(&cfg.bin, models, &counts, layout, seed)?;
-            let mut cam = SimCamera::new(cam_cfg.clone(), scene.clone());
-            let mut buf = vec![PointXyz::NAN; (cam_cfg.width * cam_cfg.height) as usize];
-            let info = cam.capture(&mut buf)?;
-            let valid: Vec<PointXyz>;
-            let (view, intrinsics) = if unorganised {
-                valid = buf.iter().copied().filter(|p| p.is_valid()).collect();
-                let view = matcher::features::CloudView {
-                    points: &valid,
-                    width: valid.len(),
-                    height: 1,
-                    camera: matcher::camera_centre(&info.base_from_camera),
-                    pixel_m: 0.0,
-                };
-                (view, shared_types::Intrinsics::default())
-            } else {
-                let view = matcher::features::CloudView {
-                    points: &buf,
-                    width: cam_cfg.width as usize,
-                    height: cam_cfg.height as usize,
-                    camera: matcher::camera_centre(&info.base_from_camera),
-                    pixel_m: 1.0 / info.intrinsics.fx,
-                };
-                (view, info.intrinsics)
-            };
-            let m = &matchers[target];
-            let out = m.find(view, &info.base_from_camera, intrinsics);
-            let t = &out.timings;
-            for (k, v) in [
-                t.normals_s,
-                t.segments_s,
-                t.edges_s,
-                t.tree_s,
-                t.docking_s,
-                t.refine_s,
-            ]
-            .iter()
-            .enumerate()
-            {
-                stages[k] += v;
-            }
-            ts.push((t.total_s * 1e9) as u64);
-            per_part[target].1 += 1;
-            let Some(best) = out.found.first() else {
-                none += 1;
-                per_part[target].2 += 1;
-                if class == 4 {
-                    ok += 1;
-                    per_part[target].0 += 1;
-                }
-                continue;
-            };
-            if class == 4 {
-                wrong_stats.push((
-                    best.rho_m,
-                    best.filtered_fraction,
-                    best.census,
-                    best.overhang,
-                ));
-                if std::env::var_os("CELLBENCH_VERBOSE").is_some() {
-                    let inbin: Vec<&str> = scene.models.iter().map(|m| m.name.as_str()).collect();
-                    eprintln!(
-                        "bin {b} seed {seed}: {} found among {inbin:?} at {:?}: {:?} overhang {:.2} rho {:.3} mm",
-                        parts[target].name,
-                        best.base_from_part.translation.vector,
-                        best.census,
-                        best.overhang,
-                        best.rho_m * 1e3
-                    );
-                }
-                continue;
-            }
-            let err = matcher::nearest_pose_error(
-                &best.base_from_part,
-                scene
-                    .parts
-                    .iter()
-                    .filter(|p| scene.models[p.model].name == parts[target].name)
-                    .map(|p| &p.base_from_part),
-                &m.model.symmetry,
-            )
-            .unwrap_or((f64::INFINITY, f64::INFINITY));
-            if err.0 <= 0.002 && err.1 <= 2f64.to_radians() {
-                ok += 1;
-                per_part[target].0 += 1;
-                right_stats.push((
-                    best.rho_m,
-                    best.filtered_fraction,
-                    best.census,
-                    best.overhang,
-                ));
-            } else {
-                wrong_stats.push((
-                    best.rho_m,
-                    best.filtered_fraction,
-                    best.census,
-                    best.overhang,
-                ));
-            }
-            ep.push((err.0 * 1e9) as u64);
-            er.push((err.1.to_degrees() * 1e6) as u64);
-        }
-        let q = |v: &mut Vec<u64>, p: f64| {
-            if v.is_empty() {
-                return f64::NAN;
-            }
-            v.sort_unstable();
-            v[((v.len() - 1) as f64 * p).round() as usize] as f64
-        };
-        println!(
-            "class {class}: success {ok}/{bins} = {:.0} %  (no detection: {none})  position error median {:.2} mm p95 {:.2} mm  rotation error median {:.2}° p95 {:.2}°  time median {:.0} ms p95 {:.0} ms",
-            100.0 * ok as f64 / bins as f64,
-            q(&mut ep, 0.5) / 1e6,
-            q(&mut ep, 0.95) / 1e6,
-            q(&mut er, 0.5) / 1e6,
-            q(&mut er, 0.95) / 1e6,
-            q(&mut ts, 0.5) / 1e6,
-            q(&mut ts, 0.95) / 1e6,
-        );
-        let by_part: Vec<String> = per_part
-            .iter()
-            .zip(&parts)
-            .filter(|(c, _)| c.1 > 0)
-            .map(|(c, p)| format!("{} {}/{} ({} none)", p.name, c.0, c.1, c.2))
-            .collect();
-        println!("         by part: {}", by_part.join(", "));
-        for (what, st) in [("correct", &mut right_stats), ("wrong", &mut wrong_stats)] {
-            if st.is_empty() {
-                continue;
-            }
-            let mut rho: Vec<u64> = st.iter().map(|s| (s.0 * 1e9) as u64).collect();
-            let mut fil: Vec<u64> = st.iter().map(|s| (s.1 * 1e6) as u64).collect();
-            let front = |c: &matcher::dock::Census| {
-                (c.hidden + c.seen_through + c.consistent).max(1) as f64
-            };
-            let mut shallow: Vec<u64> = st
-                .iter()
-                .map(|s| (s.2.hidden_shallow as f64 / front(&s.2) * 1e6) as u64)
-                .collect();
-            let mut support: Vec<u64> = st
-                .iter()
-                .map(|s| (s.2.supported as f64 / front(&s.2) * 1e6) as u64)
-                .collect();
-            let mut through: Vec<u64> = st
-                .iter()
-                .map(|s| (s.2.seen_through as f64 / front(&s.2) * 1e6) as u64)
-                .collect();
-            println!(
-                "         {what}: of camera-facing points, hidden shallow min {:.2} median {:.2} max {:.2}; supported min {:.2} median {:.2} max {:.2}; seen through min {:.2} median {:.2} max {:.2}",
-                q(&mut shallow, 0.0) / 1e6,
-                q(&mut shallow, 0.5) / 1e6,
-                q(&mut shallow, 1.0) / 1e6,
-                q(&mut support, 0.0) / 1e6,
-                q(&mut support, 0.5) / 1e6,
-                q(&mut support, 1.0) / 1e6,
-                q(&mut through, 0.0) / 1e6,
-                q(&mut through, 0.5) / 1e6,
-                q(&mut through, 1.0) / 1e6,
-            );
-            let mut over: Vec<u64> = st.iter().map(|s| (s.3 * 1e6) as u64).collect();
-            println!(
-                "         {what}: overhang min {:.2} median {:.2} p90 {:.2} max {:.2}",
-                q(&mut over, 0.0) / 1e6,
-                q(&mut over, 0.5) / 1e6,
-                q(&mut over, 0.9) / 1e6,
-                q(&mut over, 1.0) / 1e6
-            );
-            println!(
-                "         {what} detections ({}): rho min {:.3} median {:.3} max {:.3} mm, filtered min {:.2} median {:.2} max {:.2}",
-                st.len(),
-                q(&mut rho, 0.0) / 1e6,
-                q(&mut rho, 0.5) / 1e6,
-                q(&mut rho, 1.0) / 1e6,
-                q(&mut fil, 0.0) / 1e6,
-                q(&mut fil, 0.5) / 1e6,
-                q(&mut fil, 1.0) / 1e6,
-            );
-        }
-        let n = bins as f64;
-        println!(
-            "         mean time per stage: normals {:.1} ms, segments {:.1} ms, edges {:.1} ms, tree {:.1} ms, docking {:.1} ms, refinement {:.1} ms",
-            stages[0] / n * 1e3,
-            stages[1] / n * 1e3,
-            stages[2] / n * 1e3,
-            stages[3] / n * 1e3,
-            stages[4] / n * 1e3,
-            stages[5] / n * 1e3
-        );
-    }
-    Ok(())
+/// A sensor model by its config name.
+pub(crate) fn noise_model(name: &str) -> Result<hw::sim_camera::NoiseModel> {
+    use hw::sim_camera::NoiseModel;
+    Ok(match name {
+        "structured-light" => NoiseModel::StructuredLight,
+        "active-stereo" => NoiseModel::ActiveStereo,
+        other => bail!("unknown sensor model '{other}': structured-light or active-stereo"),
+    })
 }
