@@ -63,6 +63,7 @@ def register(model, model_f, scene):
 
 
 def main():
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     frames = json.load(open(sys.argv[1]))
     models = {}
     for f in frames:

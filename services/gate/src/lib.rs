@@ -350,7 +350,10 @@ pub fn observe(
     let mut dist = Vec::with_capacity(subset.len());
     for &i in subset {
         match point_fate(&scene, model, pose, &cam, i, prm) {
-            PointFate::BackFacing | PointFate::SelfHidden | PointFate::Hidden(_) => {}
+            PointFate::BackFacing
+            | PointFate::Grazing { .. }
+            | PointFate::SelfHidden
+            | PointFate::Hidden(_) => {}
             PointFate::SeenThrough => dist.push(f64::INFINITY),
             PointFate::Seen(d, k) => {
                 // Along the model's normal when the nearest scene point is within a pixel

@@ -9,8 +9,9 @@
 //! something nearer along that pixel's ray) are filtered out; their share is the filtered
 //! fraction of §4.2.
 
+use crate::boundary::BoundaryEdge;
 use crate::features::{CloudView, SceneEdge};
-use crate::model::{Model, ModelEdge};
+use crate::model::{Model, ModelEdge, SilhouetteEdge};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{
     Isometry3, Matrix3, Matrix6, Point3, Rotation3, Translation3, UnitQuaternion, Vector3, Vector6,
@@ -54,6 +55,12 @@ pub struct Score {
 pub struct Census {
     /// Facing away from the camera.
     pub back_facing: usize,
+    /// Seen nearly edge-on (filtered out of ρ).
+    pub grazing: usize,
+    /// Of those, hidden less than `ScoreParams::occluder_min_m` behind an observed surface.
+    pub grazing_shallow: usize,
+    /// Of those, where the camera saw farther than the point.
+    pub grazing_through: usize,
     /// Hidden by the model itself.
     pub self_hidden: usize,
     /// Hidden by something nearer in the scene.
@@ -150,13 +157,26 @@ pub struct ScoreParams {
     pub occluder_min_m: f64,
     /// A consistent point this close to the scene supports the posture, metres.
     pub support_m: f64,
+    /// A model point whose surface the camera sees at a cosine of incidence below this counts as
+    /// not visible (filtered): depth cameras return little, and that little unreliable, from
+    /// surfaces seen nearly edge-on (the side walls of a part under an overhead camera).
+    pub min_incidence_cos: f64,
 }
 
 /// What became of one model point in a posture.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum PointFate {
-    /// Facing away from the camera (or grazing): filtered out.
+    /// Facing away from the camera: filtered out.
     BackFacing,
+    /// Seen nearly edge-on (below `ScoreParams::min_incidence_cos`): filtered out of ρ, but what
+    /// the camera saw along its ray is kept as evidence: hidden behind an observed surface by
+    /// this much (metres), or the camera saw through it.
+    Grazing {
+        /// Hidden behind the observed surface by this much, metres.
+        hidden_gap: Option<f64>,
+        /// The camera saw farther than the point.
+        seen_through: bool,
+    },
     /// Hidden by the model itself: filtered out.
     SelfHidden,
     /// Hidden by something nearer in the scene, this far behind it (metres): filtered out.
@@ -180,7 +200,8 @@ pub fn point_fate(
 ) -> PointFate {
     let q = model.points[i];
     let to_cam = cam_model - q;
-    if model.normals[i].dot(&to_cam) <= 0.02 * to_cam.norm() {
+    let facing = model.normals[i].dot(&to_cam);
+    if facing <= 0.02 * to_cam.norm() {
         return PointFate::BackFacing;
     }
     if prm.self_occlusion {
@@ -193,7 +214,14 @@ pub fn point_fate(
         }
     }
     let p = pose * q;
-    match scene.sight_gap(&p, prm.occlusion_tolerance_m) {
+    let sight = scene.sight_gap(&p, prm.occlusion_tolerance_m);
+    if facing <= prm.min_incidence_cos * to_cam.norm() {
+        return PointFate::Grazing {
+            hidden_gap: (sight.0 == Sight::Hidden).then_some(sight.1),
+            seen_through: sight.0 == Sight::SeenThrough,
+        };
+    }
+    match sight {
         (Sight::Hidden, gap) => PointFate::Hidden(gap),
         (Sight::SeenThrough, _) => PointFate::SeenThrough,
         (Sight::Consistent | Sight::Unknown, _) => {
@@ -223,6 +251,16 @@ pub fn score(
     for &i in subset {
         match point_fate(scene, model, pose, &cam_model, i, prm) {
             PointFate::BackFacing => c.back_facing += 1,
+            PointFate::Grazing {
+                hidden_gap,
+                seen_through,
+            } => {
+                c.grazing += 1;
+                if hidden_gap.is_some_and(|g| g < prm.occluder_min_m) {
+                    c.grazing_shallow += 1;
+                }
+                c.grazing_through += seen_through as usize;
+            }
             PointFate::SelfHidden => c.self_hidden += 1,
             PointFate::Hidden(gap) => {
                 c.hidden += 1;
@@ -324,6 +362,56 @@ pub fn dockings(e: &SceneEdge, m: &ModelEdge, angle_tol: f64) -> Vec<Docking> {
     out
 }
 
+/// The docked posture to search for one (scene boundary edge, model silhouette edge) pair: the
+/// rotation that lays the model face on the scene face with its edge on the line and its outside
+/// towards the drop, and the line-search interval. `None` if the seen face or line cannot be part
+/// of that model face (longer, or reaching farther inwards than it, beyond the tolerances).
+pub fn boundary_docking(e: &BoundaryEdge, m: &SilhouetteEdge) -> Option<Docking> {
+    let len = m.length();
+    if e.length() > len + 0.006 || e.depth > m.depth + 0.004 {
+        return None;
+    }
+    // A seen face much larger than the model's face is another object (coplanar neighbours can
+    // merge into one segment, hence the slack).
+    if e.face_area > 1.5 * m.face_area + 4e-4 {
+        return None;
+    }
+    let rot = align_pairs(&m.normal, &m.outward, &e.normal, &e.outward)?;
+    let dir_m = rot * (m.b - m.a) / len;
+    let sign = dir_m.dot(&e.dir).signum();
+    let (lo, hi) = if sign > 0.0 {
+        e.extent
+    } else {
+        (-e.extent.1, -e.extent.0)
+    };
+    let (a, b) = if hi - len <= lo {
+        (hi - len, lo)
+    } else {
+        ((lo + hi - len) / 2.0, (lo + hi - len) / 2.0)
+    };
+    // The line's direction in the model edge's sense.
+    Some((rot, e.point, e.dir * sign, a, b))
+}
+
+/// Silhouette edges up to the model's symmetry: one representative per orbit.
+pub fn distinct_silhouette_edges(model: &Model) -> Vec<SilhouetteEdge> {
+    let mut keep: Vec<SilhouetteEdge> = Vec::new();
+    let same = |x: &Point3<f64>, y: &Point3<f64>| (x - y).norm() < 1e-6;
+    for e in &model.silhouette_edges {
+        let dup = keep.iter().any(|k| {
+            model.symmetry.iter().any(|g| {
+                let (a, b) = (g * e.a, g * e.b);
+                ((same(&a, &k.a) && same(&b, &k.b)) || (same(&a, &k.b) && same(&b, &k.a)))
+                    && (g * e.normal - k.normal).norm() < 1e-6
+            })
+        });
+        if !dup {
+            keep.push(*e);
+        }
+    }
+    keep
+}
+
 /// The pose for start offset `s` of a docking.
 pub fn docked_pose(
     rot: &UnitQuaternion<f64>,
@@ -337,8 +425,15 @@ pub fn docked_pose(
     Isometry3::from_parts(Translation3::from(t), *rot)
 }
 
-/// Point-to-plane ICP from `pose`; returns the refined pose, the residual σ (m) and the 6 × 6
-/// information matrix JᵀJ (rotation first, then translation).
+/// Weight of the tangential (point-to-point) part of an ICP residual relative to its
+/// point-to-plane part. Point-to-plane alone leaves a single seen face free to slide and turn in
+/// its plane (a part lying flat under an overhead camera shows one face): the weak tangential
+/// pull of the face's outline holds it, and barely moves a pose the planes already fix.
+pub const ICP_TANGENTIAL_WEIGHT: f64 = 0.3;
+
+/// Point-to-plane ICP from `pose`, with a weak point-to-point term in the plane
+/// ([`ICP_TANGENTIAL_WEIGHT`]); returns the refined pose, the point-to-plane residual σ (m) and
+/// the 6 × 6 information matrix JᵀJ (rotation first, then translation).
 pub fn refine(
     scene: &ScoreScene,
     model: &Model,
@@ -360,7 +455,8 @@ pub fn refine(
         let mut n = 0usize;
         for &i in subset {
             let q = model.points[i];
-            if model.normals[i].dot(&(cam_model - q)) <= 0.0 {
+            let to_cam = cam_model - q;
+            if model.normals[i].dot(&to_cam) <= prm.min_incidence_cos * to_cam.norm() {
                 continue;
             }
             let p = pose * q;
@@ -368,22 +464,46 @@ pub fn refine(
                 continue;
             }
             let (d, k) = scene.nearest(&p);
-            let nq = scene.tree_normals[k];
-            if d > gate || nq.norm_squared() < 0.5 {
+            if d > gate {
                 continue;
             }
+            // The scene's normal where it has one; within a normal baseline of a jump it has
+            // none, and the model's own normal stands in (the points there hold the outline).
+            let ns = scene.tree_normals[k];
+            let nq = if ns.norm_squared() >= 0.5 {
+                ns
+            } else {
+                pose.rotation * model.normals[i]
+            };
             let tp = scene.tree_points[k];
             let s = Vector3::new(tp[0] as f64, tp[1] as f64, tp[2] as f64);
-            let r = (s - p.coords).dot(&nq);
-            let j = Vector6::from_iterator(
-                p.coords
-                    .cross(&nq)
-                    .iter()
-                    .copied()
-                    .chain(nq.iter().copied()),
-            );
+            let diff = s - p.coords;
+            let r = diff.dot(&nq);
+            let row = |dir: &Vector3<f64>| {
+                Vector6::from_iterator(
+                    p.coords
+                        .cross(dir)
+                        .iter()
+                        .copied()
+                        .chain(dir.iter().copied()),
+                )
+            };
+            let j = row(&nq);
             jtj += j * j.transpose();
             jtr += j * r;
+            let t1 = nq
+                .cross(&if nq.x.abs() < 0.9 {
+                    Vector3::x()
+                } else {
+                    Vector3::y()
+                })
+                .normalize();
+            let t2 = nq.cross(&t1);
+            for t in [t1, t2] {
+                let jt = row(&t) * ICP_TANGENTIAL_WEIGHT;
+                jtj += jt * jt.transpose();
+                jtr += jt * (diff.dot(&t) * ICP_TANGENTIAL_WEIGHT);
+            }
             sr2 += r * r;
             n += 1;
         }

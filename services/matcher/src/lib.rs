@@ -2,21 +2,27 @@
 //! unorganised) cloud and estimates each pose with its uncertainty.
 //!
 //! Steps: normals → planar segments (region growing on the Gauss map with spatial connectivity)
-//! → oriented edges where two segments meet → for every compatible (scene edge, model edge)
-//! pair, dock the model and line-search the translation along the edge for the lowest ρ (mean
-//! nearest-neighbour distance of the visible model points) → beyond the paper: point-to-plane ICP
+//! → oriented edges where two segments meet, and one-plane boundary edges where a face ends at a
+//! drop (`boundary`: so a camera looking straight down, parts lying flat and thin plates work) →
+//! for every compatible (scene edge, model edge) pair, dock the model and line-search the
+//! translation along the edge for the lowest ρ (mean nearest-neighbour distance of the visible
+//! model points), both kinds ranked by the same score → beyond the paper: point-to-plane ICP
 //! refinement of the best candidates, several distinct instances (non-maximum suppression), and
 //! a per-detection pose uncertainty from the ICP residual and information matrix.
 //!
 //! Everything here runs in-process on a [`features::CloudView`]; the stage process wiring is in
 //! the `stage` module.
 
+pub mod boundary;
 pub mod dock;
 pub mod features;
 pub mod model;
 pub mod stage;
 
-use dock::{ScoreParams, ScoreScene, distinct_edges, docked_pose, dockings, refine, score};
+use dock::{
+    ScoreParams, ScoreScene, boundary_docking, distinct_edges, distinct_silhouette_edges,
+    docked_pose, dockings, refine, score,
+};
 use features::{CloudView, FeatureParams, par_map};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use model::Model;
@@ -29,6 +35,8 @@ use std::time::Instant;
 pub struct MatcherParams {
     /// Scene feature extraction.
     pub features: FeatureParams,
+    /// One-plane boundary edges (`None`: two-plane edges only, as in the paper).
+    pub boundary: Option<boundary::BoundaryParams>,
     /// Model surface sampling spacing, metres.
     pub model_spacing_m: f64,
     /// Model points used in the coarse line search.
@@ -49,6 +57,8 @@ pub struct MatcherParams {
     pub max_rho_m: f64,
     /// …and at most this fraction of the model filtered out.
     pub max_filtered: f64,
+    /// An observed point this far inside the posture's solid contradicts it, metres.
+    pub inside_depth_m: f64,
     /// Instances closer than this (centre distance) are the same instance, metres.
     pub nms_distance_m: f64,
     /// Most instances returned.
@@ -84,6 +94,7 @@ impl Default for MatcherParams {
     fn default() -> Self {
         Self {
             features: FeatureParams::default(),
+            boundary: Some(boundary::BoundaryParams::default()),
             model_spacing_m: 0.002,
             coarse_points: 160,
             fine_points: 1200,
@@ -94,6 +105,7 @@ impl Default for MatcherParams {
             icp_iterations: 20,
             max_rho_m: 0.0025,
             max_filtered: 0.9,
+            inside_depth_m: 0.003,
             nms_distance_m: 0.02,
             max_instances: shared_types::MAX_DETECTIONS,
             tree_spacing_m: 0.0012,
@@ -106,6 +118,7 @@ impl Default for MatcherParams {
                 self_occlusion: true,
                 occluder_min_m: 0.008,
                 support_m: 0.0015,
+                min_incidence_cos: 0.1,
             },
             threads: 2,
             filtered_penalty_m: 0.004,
@@ -133,6 +146,9 @@ pub struct Found {
     /// Worst share of a supporting scene plane beyond the model's outline (see
     /// `MatcherParams::max_overhang`).
     pub overhang: f64,
+    /// Observed scene points inside the solid (deeper than `MatcherParams::inside_depth_m`),
+    /// as a fraction of the visible model points: the camera cannot see into a solid part.
+    pub inside: f64,
 }
 
 /// Where the time went, seconds.
@@ -142,7 +158,7 @@ pub struct Timings {
     pub normals_s: f64,
     /// Segments.
     pub segments_s: f64,
-    /// Edges.
+    /// Edges (two-plane and boundary).
     pub edges_s: f64,
     /// KD-tree build.
     pub tree_s: f64,
@@ -155,7 +171,7 @@ pub struct Timings {
 }
 
 /// The matcher's answer for one cloud.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct MatchOutput {
     /// Instances, best first.
     pub found: Vec<Found>,
@@ -167,8 +183,10 @@ pub struct MatchOutput {
     pub candidates: u32,
     /// Scene segments and edges found.
     pub segments: usize,
-    /// Scene edges.
+    /// Scene edges (two-plane).
     pub edges: usize,
+    /// Scene boundary edges (one-plane).
+    pub boundary_edges: usize,
     /// Timings.
     pub timings: Timings,
     /// The search stopped at its deadline.
@@ -309,6 +327,38 @@ impl Matcher {
         worst
     }
 
+    /// Observed points inside the solid at `pose` (deeper than `inside_depth_m`), as a
+    /// fraction of `visible` (the posture's visible model points). A real part's surface is all
+    /// the camera can see of it; points inside mean the posture claims matter where the camera
+    /// saw through (a wrong part type whose one seen face happens to fit).
+    fn inside(&self, pose: &Isometry3<f64>, scene: &ScoreScene, visible: usize) -> f64 {
+        let c = pose.translation.vector;
+        let r = self.model.radius as f32;
+        let near = scene
+            .tree
+            .query(&[c.x as f32, c.y as f32, c.z as f32])
+            .within::<SquaredEuclidean<f32>>(r * r)
+            .execute();
+        let part_from_base = pose.inverse();
+        let depth = self.params.inside_depth_m as f32;
+        let mut inside = 0usize;
+        for n in near {
+            let t = scene.tree_points[n.item as usize];
+            let q = part_from_base * Point3::new(t[0] as f64, t[1] as f64, t[2] as f64);
+            let q = q.cast::<f32>();
+            let (proj, _) =
+                parry3d::query::PointQueryWithLocation::project_local_point_and_get_location(
+                    &self.model.mesh,
+                    &q,
+                    false,
+                );
+            if proj.is_inside && (proj.point - q).norm() > depth {
+                inside += 1;
+            }
+        }
+        inside as f64 / visible.max(1) as f64
+    }
+
     /// Finds instances of the part in `view`. `base_from_camera` and `intrinsics` describe the
     /// camera (intrinsics with fx = 0 for an unorganised cloud).
     pub fn find(
@@ -365,6 +415,7 @@ impl Matcher {
                     candidates: 0,
                     segments,
                     edges,
+                    boundary_edges: 0,
                     timings: tm,
                     truncated: false,
                 }
@@ -483,13 +534,25 @@ impl Matcher {
         }
         let t = Instant::now();
         let edges = features::edges(&fview, &segs, &label, &prm.features);
+        let inside_bin = |p: &Point3<f64>| {
+            prm.bin_half_extent_m
+                .is_none_or(|[hx, hy]| p.x.abs() <= hx && p.y.abs() <= hy)
+        };
+        let bedges: Vec<boundary::BoundaryEdge> = match (&prm.boundary, hint) {
+            (Some(bp), None) => boundary::boundary_edges(&fview, &segs, &label, bp)
+                .into_iter()
+                // A face ending outside the bin (a wall's top) is not a part's.
+                .filter(|e| inside_bin(&e.point))
+                .collect(),
+            _ => Vec::new(),
+        };
         tm.edges_s = t.elapsed().as_secs_f64();
-        if edges.is_empty() && hint.is_none() {
+        if edges.is_empty() && bedges.is_empty() && hint.is_none() {
             tm.total_s = t0.elapsed().as_secs_f64();
             return none(
                 reason::NO_FEATURES,
                 format!(
-                    "{} planar segments but no edge between two of them",
+                    "{} planar segments but no edge between two of them and no face ending at a drop",
                     segs.len()
                 ),
                 tm,
@@ -540,11 +603,26 @@ impl Matcher {
                 }
             }
         }
+        let sedges = distinct_silhouette_edges(&self.model);
+        for e in &bedges {
+            tracing::debug!(
+                at_mm = ?(e.point.coords * 1e3).as_slice(),
+                length_mm = e.length() * 1e3,
+                depth_mm = e.depth * 1e3,
+                "scene boundary edge"
+            );
+            for m in &sedges {
+                if let Some(d) = boundary_docking(e, m) {
+                    jobs.push((d, m.a));
+                }
+            }
+        }
         let coarse_prm = ScoreParams {
             self_occlusion: false,
             ..prm.score
         };
         let threads = prm.threads.max(1);
+        let quick_pts: Vec<usize> = self.coarse.iter().copied().step_by(4).collect();
         let chunk = jobs.len().div_ceil(threads).max(1);
         let mut cands: Vec<(f64, Isometry3<f64>)> = Vec::new();
         let mut evaluated = 0u32;
@@ -554,6 +632,7 @@ impl Matcher {
                 .map(|part| {
                     let scene = &scene;
                     let coarse = &self.coarse;
+                    let quick_pts = &quick_pts;
                     let model = &self.model;
                     s.spawn(move |_| {
                         let mut out = Vec::new();
@@ -562,22 +641,39 @@ impl Matcher {
                             if late() {
                                 break;
                             }
-                            let mut best = (f64::INFINITY, Isometry3::identity());
                             let steps = ((hi - lo) / prm.step_m).ceil().max(0.0) as usize;
-                            for k in 0..=steps {
+                            let poses = (0..=steps).filter_map(|k| {
                                 let sv = (lo + k as f64 * prm.step_m).min(*hi);
                                 let pose = docked_pose(rot, on_line, dir, a, sv);
-                                if !self.plausible(&pose) {
-                                    continue;
-                                }
-                                let sc = score(scene, model, &pose, coarse, &coarse_prm);
-                                n += 1;
-                                let r = sc.rho + prm.filtered_penalty_m * sc.filtered;
-                                if r < best.0 && sc.filtered < prm.max_filtered {
-                                    best = (r, pose);
-                                }
-                            }
-                            if best.0.is_finite() {
+                                self.plausible(&pose).then_some(pose)
+                            });
+                            let cost = |pose: &Isometry3<f64>, pts: &[usize]| {
+                                let sc = score(scene, model, pose, pts, &coarse_prm);
+                                (sc.filtered < prm.max_filtered)
+                                    .then_some(sc.rho + prm.filtered_penalty_m * sc.filtered)
+                            };
+                            // A long search is screened with a quarter of the points; the best
+                            // two offsets are then scored like every short search.
+                            let finalists: Vec<Isometry3<f64>> = if steps > 3 {
+                                let mut quick: Vec<(f64, Isometry3<f64>)> = poses
+                                    .filter_map(|p| {
+                                        n += 1;
+                                        cost(&p, quick_pts).map(|c| (c, p))
+                                    })
+                                    .collect();
+                                quick.sort_by(|x, y| x.0.total_cmp(&y.0));
+                                quick.into_iter().take(2).map(|q| q.1).collect()
+                            } else {
+                                poses.collect()
+                            };
+                            let best = finalists
+                                .iter()
+                                .filter_map(|p| {
+                                    n += 1;
+                                    cost(p, coarse).map(|c| (c, *p))
+                                })
+                                .min_by(|x, y| x.0.total_cmp(&y.0));
+                            if let Some(best) = best {
                                 out.push(best);
                             }
                         }
@@ -598,6 +694,9 @@ impl Matcher {
         }
         cands.sort_by(|a, b| a.0.total_cmp(&b.0));
         tm.docking_s = t.elapsed().as_secs_f64();
+        for (c, p) in cands.iter().take(30) {
+            tracing::trace!(cost_mm = c * 1e3, at_mm = ?(p.translation.vector * 1e3).as_slice(), "coarse candidate");
+        }
 
         // Refine the best distinct candidates, split over the worker threads.
         let t = Instant::now();
@@ -662,7 +761,9 @@ impl Matcher {
             let sc = score(&scene, &self.model, &pose, &self.all, &prm.score);
             let (sp, sr) = uncertainty(sigma, &info);
             Some(Found {
-                overhang: 0.0, // measured below, only for the postures that get that far
+                // Measured below, only for the postures that get that far.
+                overhang: 0.0,
+                inside: 0.0,
                 base_from_part: pose,
                 rho_m: sc.rho,
                 filtered_fraction: sc.filtered,
@@ -674,6 +775,9 @@ impl Matcher {
         let polished = par_map(&polish, threads, polish_one);
         truncated |= polished.iter().any(Option::is_none);
         let mut refined: Vec<Found> = polished.into_iter().flatten().collect();
+        for f in &refined {
+            tracing::trace!(rho_mm = f.rho_m * 1e3, filtered = f.filtered_fraction, at_mm = ?(f.base_from_part.translation.vector * 1e3).as_slice(), "polished");
+        }
         let cost = |f: &Found| f.rho_m + prm.filtered_penalty_m * f.filtered_fraction;
         refined.sort_by(|a, b| cost(a).total_cmp(&cost(b)));
         let mut found: Vec<Found> = Vec::new();
@@ -703,6 +807,11 @@ impl Matcher {
                 continue;
             }
             f.overhang = self.overhang(&f.base_from_part, &scene, &feat);
+            f.inside = self.inside(
+                &f.base_from_part,
+                &scene,
+                f.census.consistent + f.census.seen_through,
+            );
             if f.overhang > prm.max_overhang {
                 beyond_outline += 1;
                 continue;
@@ -717,8 +826,9 @@ impl Matcher {
         let (reason, explanation) = if found.is_empty() {
             let text = if evaluated == 0 {
                 format!(
-                    "no scene edge ({} found) is compatible with an edge of '{}' (angle, convexity, length): nothing to dock",
+                    "no scene edge ({} two-plane, {} boundary found) is compatible with an edge of '{}' (angle, convexity, length, face extent): nothing to dock",
                     edges.len(),
+                    bedges.len(),
                     self.model.name
                 )
             } else {
@@ -766,6 +876,7 @@ impl Matcher {
             candidates: evaluated,
             segments: segs.len(),
             edges: edges.len(),
+            boundary_edges: bedges.len(),
             timings: tm,
             truncated,
         }

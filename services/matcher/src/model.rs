@@ -33,6 +33,32 @@ impl ModelEdge {
     }
 }
 
+/// A convex edge of the model with one of its two faces: where that face ends. Seen from a
+/// camera that does not see the other face, the face ends at a drop along this line (a one-plane
+/// boundary edge of the scene, [`crate::boundary`]).
+#[derive(Debug, Clone, Copy)]
+pub struct SilhouetteEdge {
+    /// Start point.
+    pub a: Point3<f64>,
+    /// End point.
+    pub b: Point3<f64>,
+    /// Outward normal of the face.
+    pub normal: Vector3<f64>,
+    /// In the face's plane, perpendicular to the edge, pointing out of the face.
+    pub outward: Vector3<f64>,
+    /// How far the (planar) face reaches inwards from the edge, metres.
+    pub depth: f64,
+    /// Area of the planar face, m².
+    pub face_area: f64,
+}
+
+impl SilhouetteEdge {
+    /// Length, metres.
+    pub fn length(&self) -> f64 {
+        (self.b - self.a).norm()
+    }
+}
+
 /// The matcher's view of a part type.
 pub struct Model {
     /// Part name.
@@ -43,6 +69,8 @@ pub struct Model {
     pub normals: Vec<Vector3<f64>>,
     /// Sharp edges.
     pub edges: Vec<ModelEdge>,
+    /// Convex edges with the face on either side, for docking on one-plane boundary edges.
+    pub silhouette_edges: Vec<SilhouetteEdge>,
     /// Collision mesh (f32) for self-occlusion.
     pub mesh: TriMesh,
     /// Symmetry rotations (identity included).
@@ -105,11 +133,17 @@ impl Model {
             return Err(ModelPrepareError::NoEdges(part.name.clone()));
         }
         let verts: Vec<_> = mesh.vertices.iter().map(|p| p.cast::<f32>()).collect();
-        let tri =
-            TriMesh::new(verts, mesh.triangles.clone()).map_err(|e| ModelPrepareError::Mesh {
-                part: part.name.clone(),
-                message: e.to_string(),
-            })?;
+        // Oriented: pseudo-normals tell inside from outside (the free-space test of observed
+        // points against the solid).
+        let tri = TriMesh::with_flags(
+            verts,
+            mesh.triangles.clone(),
+            parry3d::shape::TriMeshFlags::ORIENTED,
+        )
+        .map_err(|e| ModelPrepareError::Mesh {
+            part: part.name.clone(),
+            message: e.to_string(),
+        })?;
         let radius = mesh
             .vertices
             .iter()
@@ -119,6 +153,7 @@ impl Model {
             name: part.name.clone(),
             points,
             normals,
+            silhouette_edges: silhouette_edges(part),
             edges,
             mesh: tri,
             symmetry: part.symmetry_rotations(),
@@ -172,6 +207,106 @@ fn sharp_edges(part: &PartModel) -> Vec<ModelEdge> {
     out
 }
 
+/// Planar faces of the mesh: each triangle's face id (triangles sharing an edge whose normals
+/// agree within 1° are one face).
+fn planar_faces(part: &PartModel) -> Vec<usize> {
+    let mesh = &part.mesh;
+    let n = mesh.triangles.len();
+    let mut parent: Vec<usize> = (0..n).collect();
+    fn find(p: &mut [usize], mut i: usize) -> usize {
+        while p[i] != i {
+            p[i] = p[p[i]];
+            i = p[i];
+        }
+        i
+    }
+    let normal = |ti: usize| {
+        let [a, b, c] = mesh.corners(&mesh.triangles[ti]);
+        (b - a).cross(&(c - a)).normalize()
+    };
+    let mut by_edge: HashMap<(u32, u32), Vec<usize>> = HashMap::new();
+    for (ti, t) in mesh.triangles.iter().enumerate() {
+        for k in 0..3 {
+            let (a, b) = (t[k], t[(k + 1) % 3]);
+            by_edge.entry((a.min(b), a.max(b))).or_default().push(ti);
+        }
+    }
+    let mut keys: Vec<_> = by_edge.keys().copied().collect();
+    keys.sort_unstable();
+    for k in keys {
+        let ts = &by_edge[&k];
+        if ts.len() == 2 && normal(ts[0]).angle(&normal(ts[1])) < 1f64.to_radians() {
+            let (ra, rb) = (find(&mut parent, ts[0]), find(&mut parent, ts[1]));
+            parent[ra] = rb;
+        }
+    }
+    (0..n).map(|i| find(&mut parent, i)).collect()
+}
+
+fn silhouette_edges(part: &PartModel) -> Vec<SilhouetteEdge> {
+    let mesh = &part.mesh;
+    let face = planar_faces(part);
+    let mut area: HashMap<usize, f64> = HashMap::new();
+    let mut verts: HashMap<usize, Vec<u32>> = HashMap::new();
+    for (ti, t) in mesh.triangles.iter().enumerate() {
+        let [a, b, c] = mesh.corners(t);
+        *area.entry(face[ti]).or_default() += (b - a).cross(&(c - a)).norm() / 2.0;
+        verts.entry(face[ti]).or_default().extend(t);
+    }
+    let normal = |ti: usize| {
+        let [a, b, c] = mesh.corners(&mesh.triangles[ti]);
+        (b - a).cross(&(c - a)).normalize()
+    };
+    let centroid = |ti: usize| {
+        let [a, b, c] = mesh.corners(&mesh.triangles[ti]);
+        Point3::from((a.coords + b.coords + c.coords) / 3.0)
+    };
+    let mut by_edge: HashMap<(u32, u32), Vec<usize>> = HashMap::new();
+    for (ti, t) in mesh.triangles.iter().enumerate() {
+        for k in 0..3 {
+            let (a, b) = (t[k], t[(k + 1) % 3]);
+            by_edge.entry((a.min(b), a.max(b))).or_default().push(ti);
+        }
+    }
+    let mut keys: Vec<_> = by_edge.keys().copied().collect();
+    keys.sort_unstable();
+    let mut out = Vec::new();
+    for key in keys {
+        let tris = &by_edge[&key];
+        if tris.len() != 2 {
+            continue;
+        }
+        let (n1, n2) = (normal(tris[0]), normal(tris[1]));
+        let a = mesh.vertices[key.0 as usize];
+        let b = mesh.vertices[key.1 as usize];
+        let convex = (centroid(tris[1]) - a).dot(&n1) < -1e-9;
+        if n1.angle(&n2) < 20f64.to_radians() || !convex {
+            continue;
+        }
+        let e = (b - a).normalize();
+        for t in [tris[0], tris[1]] {
+            let n = normal(t);
+            let mut outward = e.cross(&n);
+            if outward.dot(&(centroid(t) - a)) > 0.0 {
+                outward = -outward;
+            }
+            let depth = verts[&face[t]]
+                .iter()
+                .map(|&v| -(mesh.vertices[v as usize] - a).dot(&outward))
+                .fold(0.0, f64::max);
+            out.push(SilhouetteEdge {
+                a,
+                b,
+                normal: n,
+                outward,
+                depth,
+                face_area: area[&face[t]],
+            });
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -204,6 +339,29 @@ mod tests {
                 || (p.y.abs() - 0.03).abs() < 1e-9
                 || (p.z.abs() - 0.02).abs() < 1e-9;
             assert!(on, "{p}");
+        }
+    }
+
+    #[test]
+    fn cuboid_faces_end_at_every_edge_with_their_extent_inwards() {
+        let m = Model::new(&part("calibration-block"), 0.002).unwrap();
+        // 12 edges × the face on either side.
+        assert_eq!(m.silhouette_edges.len(), 24);
+        for s in &m.silhouette_edges {
+            assert!(s.normal.dot(&s.outward).abs() < 1e-9);
+            assert!(s.outward.dot(&(s.b - s.a)).abs() < 1e-9);
+            // The face's centre lies inwards, at half its depth.
+            let centre = Point3::from(s.normal.component_mul(&Vector3::new(0.04, 0.03, 0.02)));
+            let inward = -(centre - s.a).dot(&s.outward);
+            assert!((inward - s.depth / 2.0).abs() < 1e-9, "{s:?}");
+            let dims = [0.08, 0.06, 0.04];
+            assert!(dims.iter().any(|d| (s.depth - d).abs() < 1e-9));
+            let area = s.face_area;
+            assert!(
+                [0.08 * 0.06, 0.08 * 0.04, 0.06 * 0.04]
+                    .iter()
+                    .any(|a| (area - a).abs() < 1e-9)
+            );
         }
     }
 

@@ -854,16 +854,7 @@ fn offline_match(a: &MatchArgs, cfg: &CellConfig) -> Result<Offline> {
         intrinsics,
         pixel_m,
         matcher: m,
-        out: matcher::MatchOutput {
-            found: Vec::new(),
-            reason: 0,
-            explanation: String::new(),
-            candidates: 0,
-            segments: 0,
-            edges: 0,
-            timings: Default::default(),
-            truncated: false,
-        },
+        out: matcher::MatchOutput::default(),
         errors: Vec::new(),
     };
     off.out = off.matcher.find(off.view(), &off.pose, off.intrinsics);

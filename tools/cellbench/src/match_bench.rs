@@ -426,6 +426,63 @@ impl MatchBench {
                     }
                 }
             }
+            if std::env::var_os("CELLBENCH_VERBOSE").is_some() && class_no == 4 {
+                for f in &out.found {
+                    let c = f.base_from_part.translation.vector;
+                    let near = scene
+                        .parts
+                        .iter()
+                        .map(|p| {
+                            let d = (p.base_from_part.translation.vector - c).norm();
+                            (d, &scene.models[p.model].name, p.base_from_part)
+                        })
+                        .min_by(|a, b| a.0.total_cmp(&b.0));
+                    if let Some((d, n, pp)) = near {
+                        let up_found = f.base_from_part.rotation.inverse() * nalgebra::Vector3::z();
+                        let up_true = pp.rotation.inverse() * nalgebra::Vector3::z();
+                        eprintln!(
+                            "  absent {name} found at {:.0?} mm (model up {:.2?}); nearest true part {n} {:.0} mm away at {:.0?} (its up {:.2?}), inside {:.3}, filtered {:.2}",
+                            (c * 1e3).as_slice(),
+                            up_found.as_slice(),
+                            d * 1e3,
+                            (pp.translation.vector * 1e3).as_slice(),
+                            up_true.as_slice(),
+                            f.inside,
+                            f.filtered_fraction
+                        );
+                    }
+                }
+            }
+            if std::env::var_os("CELLBENCH_VERBOSE").is_some() {
+                eprintln!(
+                    "class {class} bin {b} seed {seed} target {name}: {} found, first error {:.2} mm {:.1}°, {} edges {} boundary edges {} candidates; {}; found: {:?}",
+                    out.found.len(),
+                    r.pos_err_m * 1e3,
+                    r.rot_err_rad.to_degrees(),
+                    out.edges,
+                    out.boundary_edges,
+                    out.candidates,
+                    out.explanation,
+                    out.found
+                        .iter()
+                        .map(|f| {
+                            let e = matcher::nearest_pose_error(&f.base_from_part, &truths, &m.model.symmetry)
+                                .unwrap_or((f64::NAN, f64::NAN));
+                            let c = &f.census;
+                            format!(
+                                "rho {:.2} filt {:.2} over {:.2} inside {:.3} err {:.1}mm/{:.0}° [back {} graz {} g-shallow {} g-through {} self {} hid {} shallow {} through {} cons {} supp {}]",
+                                f.rho_m * 1e3,
+                                f.filtered_fraction,
+                                f.overhang,
+                                f.inside,
+                                e.0 * 1e3,
+                                e.1.to_degrees(),
+                                c.back_facing, c.grazing, c.grazing_shallow, c.grazing_through, c.self_hidden, c.hidden, c.hidden_shallow, c.seen_through, c.consistent, c.supported
+                            )
+                        })
+                        .collect::<Vec<_>>()
+                );
+            }
             let e = t.by_part.entry(name.clone()).or_default();
             e.0 += r.correct as usize;
             e.1 += 1;
@@ -487,7 +544,11 @@ fn run_peer(dir: &Path, frames: &[Exported], parts: &[Arc<PartModel>]) -> Result
         );
     }
     let mut res = Vec::new();
-    for line in String::from_utf8_lossy(&out.stdout).lines() {
+    // Open3D may print its own messages on stdout; the results are the JSON lines.
+    for line in String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter(|l| l.starts_with('{'))
+    {
         let v: serde_json::Value = serde_json::from_str(line)
             .with_context(|| format!("peer output line is not JSON: {line}"))?;
         let id = v["id"].as_str().unwrap_or_default();
