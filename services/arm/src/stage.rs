@@ -390,7 +390,7 @@ pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<ArmSummary, ArmStartError> {
                 }
             }
         }
-        let st = arm.advance(dt);
+        let st = arm.advance(dt * cfg.motion.time_scale);
         if !st.moving
             && matches!(now_doing, Stage::Moving { .. })
             && let Stage::Moving {

@@ -279,6 +279,14 @@ pub struct MotionSection {
     /// to the config file.
     #[serde(default = "d_fp_dir")]
     pub fine_positioning_dir: String,
+    /// Simulated arm only: its motion runs this many times faster than real time (a control
+    /// tick advances it by the measured period × this). 1 for anything that stands for a real
+    /// cell; benchmarks of many orders use more.
+    #[serde(default = "d_time_scale")]
+    pub time_scale: f64,
+}
+fn d_time_scale() -> f64 {
+    1.0
 }
 fn d_control_hz() -> f64 {
     500.0
@@ -319,6 +327,7 @@ impl Default for MotionSection {
             command_timeout_ms: d_cmd_timeout(),
             realtime_priority: d_rt_prio(),
             fine_positioning_dir: d_fp_dir(),
+            time_scale: d_time_scale(),
         }
     }
 }
@@ -888,6 +897,7 @@ impl CellConfig {
             m.coarse_speed_mm_s,
         )?;
         r("motion.fine-distance-mm", m.fine_distance_mm, 0.0, 500.0)?;
+        r("motion.time-scale", m.time_scale, 0.1, 1000.0)?;
         r(
             "motion.gripper-speed-mm-s",
             m.gripper_speed_mm_s,

@@ -10,6 +10,7 @@
 //! subscriber has the frame (for the socket: has read its last byte). Filling the frame is not
 //! timed: it is the camera's work, the same for every transport.
 
+mod autonomy;
 mod gate_bench;
 mod match_bench;
 mod plan_bench;
@@ -129,6 +130,51 @@ enum Cmd {
         #[arg(long, default_value_t = 200)]
         cases: usize,
     },
+    /// The whole cell end to end on many bins (pickcell run --exit-when-idle, every stage
+    /// process, fast simulated arm, simulated operator): parts delivered without a person,
+    /// wrong parts, interventions, randomizes, failed picks, time per part, latency.
+    Autonomy {
+        /// Orders per setup.
+        #[arg(long, default_value_t = 10)]
+        orders: usize,
+        /// Parts per order.
+        #[arg(long, default_value_t = 5)]
+        parts: usize,
+        /// Camera poses: overhead, oblique, or degrees off vertical.
+        #[arg(long, value_delimiter = ',', default_value = "oblique,overhead")]
+        poses: Vec<String>,
+        /// Sensor models.
+        #[arg(long, value_delimiter = ',', default_value = "structured-light,active-stereo")]
+        noise_models: Vec<String>,
+        /// Part sets: shipped (the default cell's bin), generated (four generated types).
+        #[arg(long, value_delimiter = ',', default_value = "shipped")]
+        parts_set: Vec<String>,
+        /// Bin seeds start here.
+        #[arg(long, default_value_t = 200_000)]
+        seed_base: u64,
+        /// Camera width (height 0.8 ×).
+        #[arg(long, default_value_t = 1280)]
+        width: u32,
+        /// The simulated arm's motion runs this many times faster than real time.
+        #[arg(long, default_value_t = 20.0)]
+        time_scale: f64,
+        /// Reference clouds per part type for the gate calibration of each setup.
+        #[arg(long, default_value_t = 60)]
+        calibration_samples: usize,
+        /// Extra config settings for every run, as section.key=value (TOML value).
+        #[arg(long)]
+        set: Vec<String>,
+        /// The pickcell binary (default: beside this one).
+        #[arg(long)]
+        pickcell: Option<std::path::PathBuf>,
+        /// Keep every run's config, journal and log in this folder.
+        #[arg(long)]
+        keep: Option<std::path::PathBuf>,
+        /// A small setting for tests: 1 order of 2 parts, oblique camera, structured light,
+        /// 640 × 512, 20 calibration clouds.
+        #[arg(long)]
+        quick: bool,
+    },
     /// (internal) The subscriber side of `delivery`, run as a separate process.
     #[command(hide = true)]
     Sub {
@@ -184,6 +230,61 @@ fn main() -> Result<()> {
         Cmd::Gate { bins } => gate_bench::gate_bench(bins),
         Cmd::Plan { bins, trials } => plan_bench::plan_bench(bins, trials),
         Cmd::PlanTruth { cases } => reliability::plan_truth(cases),
+        Cmd::Autonomy {
+            orders,
+            parts,
+            poses,
+            noise_models,
+            parts_set,
+            seed_base,
+            width,
+            time_scale,
+            calibration_samples,
+            set,
+            pickcell,
+            keep,
+            quick,
+        } => {
+            let pickcell = match pickcell {
+                Some(p) => p,
+                None => std::env::current_exe()?
+                    .parent()
+                    .context("no folder of the running binary")?
+                    .join("pickcell"),
+            };
+            let a = if quick {
+                autonomy::Autonomy {
+                    orders: 1,
+                    parts: 2,
+                    poses: vec!["oblique".into()],
+                    models: vec!["structured-light".into()],
+                    sets: vec!["shipped".into()],
+                    seed_base,
+                    width: 640,
+                    time_scale: 50.0,
+                    calibration_samples: 20,
+                    set,
+                    pickcell,
+                    keep,
+                }
+            } else {
+                autonomy::Autonomy {
+                    orders,
+                    parts,
+                    poses,
+                    models: noise_models,
+                    sets: parts_set,
+                    seed_base,
+                    width,
+                    time_scale,
+                    calibration_samples,
+                    set,
+                    pickcell,
+                    keep,
+                }
+            };
+            a.run().map(|_| ())
+        }
         Cmd::Sub {
             transport,
             name,
