@@ -5,6 +5,7 @@
 //! - [`scene`]: the simulated mixed bin (parts at resting poses with ground truth).
 //! - [`sim_camera`]: a pinhole depth camera that renders the simulated bin with a z-buffer,
 //!   Gaussian depth noise and dropout near depth discontinuities.
+//! - [`recording`]: a recorded frame with known poses (the scene-export format) read back.
 //! - [`replay`]: a camera that replays recorded clouds from PLY files.
 //! - [`arm`]: the arm trait and a kinematic Cartesian simulated arm holding the simulated scene.
 //! - [`world`]: the simulated world file the simulated camera and arm share (the bin's state).
@@ -23,6 +24,7 @@ pub mod part;
 pub mod partgen;
 pub mod placement;
 pub mod ply;
+pub mod recording;
 pub mod replay;
 pub mod scene;
 pub mod sim_camera;

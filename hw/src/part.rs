@@ -312,6 +312,16 @@ impl PartModel {
         })
     }
 
+    /// The same part type with its mesh scaled by `s` about the part origin (a part made too
+    /// large or too small: the gate must refuse it as the nominal part).
+    pub fn scaled(&self, s: f64) -> PartModel {
+        let mut q = self.clone();
+        for v in &mut q.mesh.vertices {
+            v.coords *= s;
+        }
+        q
+    }
+
     /// The rotations of the part's symmetry group (including identity), closed under composition.
     pub fn symmetry_rotations(&self) -> Vec<nalgebra::UnitQuaternion<f64>> {
         let gens: Vec<_> = self

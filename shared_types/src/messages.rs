@@ -246,6 +246,8 @@ pub mod reason {
     pub const NO_PLAN: u32 = 8;
     /// The part has no calibration file.
     pub const NOT_CALIBRATED: u32 = 9;
+    /// The gate's probability that the match is right is below the accept level.
+    pub const LOW_PROBABILITY: u32 = 10;
 }
 
 /// The matcher's output for one cycle.
@@ -313,8 +315,11 @@ pub struct Verdict {
     pub judged: u32,
     /// Of those, accepted.
     pub accepted: u32,
+    /// The gate's probability that the detection is right, 0..1 (the supervisor accepts at
+    /// `gate.accept-probability` and above).
+    pub probability: f64,
 }
-layout!(Verdict, 32 + 32 + 8 + 168 + 8 + 16 + 8, 8);
+layout!(Verdict, 32 + 32 + 8 + 168 + 8 + 16 + 8 + 8, 8);
 
 /// Maximum waypoints in a [`Plan`].
 pub const MAX_WAYPOINTS: usize = 64;

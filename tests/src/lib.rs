@@ -56,8 +56,8 @@ pub fn small_config(dir: &Path, replace: &[(&str, &str)], extra: &str) -> PathBu
         // The shipped gate calibrations are for the full-size camera: tests that want the
         // gate switch it on and calibrate for their frame size.
         .replace(
-            "enabled = true\nband-sigmas",
-            "enabled = false\nband-sigmas",
+            "enabled = true\naccept-probability",
+            "enabled = false\naccept-probability",
         )
         .replace("state-dir = \"../state\"", "state-dir = \"state\"")
         .replace(

@@ -28,8 +28,8 @@ fn config(
                 "{ part = \"calibration-block\", count = 2, accuracy-mm = 2.0 },",
             ),
             (
-                "enabled = false\nband-sigmas",
-                "enabled = true\nband-sigmas",
+                "enabled = false\naccept-probability",
+                "enabled = true\naccept-probability",
             ),
             (
                 &format!(

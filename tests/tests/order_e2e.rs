@@ -60,7 +60,7 @@ fn config(
             "{ part = \"shaft\", count = 2, accuracy-mm = 2.0 },\n    { part = \"l-bracket\", count = 1, accuracy-mm = 2.0 },".into(),
             format!("{{ part = \"calibration-block\", count = {wanted}, accuracy-mm = 2.0 }},"),
         ),
-        ("enabled = false\nband-sigmas".into(), "enabled = true\nband-sigmas".into()),
+        ("enabled = false\naccept-probability".into(), "enabled = true\naccept-probability".into()),
         (
             format!("calibration-dir = \"{}\"", repo().join("config/calibration").display()),
             format!("calibration-dir = \"{}\"", calib_root.join("calibration").display()),

@@ -1,22 +1,32 @@
-//! Calibration of the gate (§4.2): the ideal signature from a cuboid, and the per-part normal
-//! model of dissimilarity from synthetic reference clouds.
+//! Calibration of the gate (§4.2 and beyond): the ideal signature, the paper's per-part model
+//! of dissimilarity, and the classifier that turns all the evidence of a match into the
+//! probability that it is right.
 //!
-//! Reference clouds are made the way the paper makes them: the part alone in a simulated scene,
-//! resting in a random stable posture at the working distance, seen by the cell's simulated
-//! camera with its depth noise and its dropout that prefers depth discontinuities. The matcher
-//! runs on each; the correct matches (within 2 mm and 2° of the truth, symmetry-aware) give the
-//! dissimilarities whose mean and standard deviation are μ and σ, and the pose errors whose RMS
-//! per axis are σ_p and σ_o. Everything derives from one seed, so a calibration is reproducible.
+//! Labelled matches come from the matcher itself, run on frames whose truth is known:
+//! - **synthetic** (the cold start): the part alone in a random stable posture (the paper's
+//!   reference clouds), piled with other part types, other part types without it (every
+//!   detection is wrong), and the part made 20 % smaller and larger (every detection of the
+//!   nominal model is wrong), all rendered with the cell's simulated camera;
+//! - **recordings** of the cell's own camera (scene exports: cloud + camera + truth);
+//! - the cell's **journal** (answered interventions and singulated picks, with their frames).
+//!
+//! Every correct detection also gives a wrong one nearby (its pose moved 3–8 mm or turned 3–8°),
+//! so the classifier learns what a near miss looks like. The ideal signature comes from the
+//! part itself (point-to-mesh distances of the scene around its correct matches), or from the
+//! calibration object the config names. Everything derives from one seed, so a calibration is
+//! reproducible from its inputs; the file records what data it came from.
 
-use crate::{Grid, observe, signature};
+use crate::classifier::Logistic;
+use crate::{FEATURES, Grid, observe, signature};
 use hw::Camera;
 use hw::part::PartModel;
 use hw::scene::{Layout, SimScene};
 use hw::sim_camera::{SimCamera, SimCameraConfig};
 use matcher::features::CloudView;
-use matcher::{Matcher, camera_centre, pose_error};
-use nalgebra::Point3;
+use matcher::{Matcher, camera_centre};
+use nalgebra::{Isometry3, Point3, Vector3};
 use parry3d::query::PointQuery;
+use rand::SeedableRng;
 use runtime::config::{CameraSection, CellConfig};
 use serde::{Deserialize, Serialize};
 use shared_types::PointXyz;
@@ -33,18 +43,88 @@ pub struct CalibratedCamera {
     pub height: u32,
     /// Focal length, pixels.
     pub focal_length_px: f64,
-    /// Depth noise (1 σ), mm.
+    /// Depth noise (1 σ), mm (structured-light model).
     pub depth_noise_mm: f64,
     /// Camera centre, mm (base frame).
     pub position_mm: [f64; 3],
+    /// Point the camera looks at, mm (base frame).
+    pub look_at_mm: [f64; 3],
+    /// Sensor model (`camera.noise-model`), or "recorded" for a real camera's recordings.
+    pub noise_model: String,
 }
+
+impl CalibratedCamera {
+    /// The description of a simulated camera.
+    pub fn of(c: &SimCameraConfig) -> CalibratedCamera {
+        CalibratedCamera {
+            width: c.width,
+            height: c.height,
+            focal_length_px: c.focal_length_px,
+            depth_noise_mm: c.depth_noise_mm,
+            position_mm: c.position_mm,
+            look_at_mm: c.look_at_mm,
+            noise_model: c.noise_model.name().into(),
+        }
+    }
+
+    /// How `cam` differs from this one, if it does in a way that matters to the gate (pose,
+    /// resolution, focal length, sensor model); `None` if it is the same camera.
+    pub fn mismatch(&self, cam: &SimCameraConfig) -> Option<String> {
+        let mut d = Vec::new();
+        if self.noise_model != "recorded" && self.noise_model != cam.noise_model.name() {
+            d.push(format!(
+                "sensor model {} (calibrated: {})",
+                cam.noise_model.name(),
+                self.noise_model
+            ));
+        }
+        if (self.width, self.height) != (cam.width, cam.height) {
+            d.push(format!(
+                "{} × {} (calibrated: {} × {})",
+                cam.width, cam.height, self.width, self.height
+            ));
+        }
+        if (self.focal_length_px - cam.focal_length_px).abs() > 1.0 {
+            d.push(format!(
+                "focal length {} px (calibrated: {})",
+                cam.focal_length_px, self.focal_length_px
+            ));
+        }
+        let far = |a: [f64; 3], b: [f64; 3]| {
+            a.iter()
+                .zip(&b)
+                .map(|(x, y)| (x - y).powi(2))
+                .sum::<f64>()
+                .sqrt()
+                > 20.0
+        };
+        if far(self.position_mm, cam.position_mm) || far(self.look_at_mm, cam.look_at_mm) {
+            d.push(format!(
+                "camera at {:?} looking at {:?} mm (calibrated: {:?} → {:?})",
+                cam.position_mm, cam.look_at_mm, self.position_mm, self.look_at_mm
+            ));
+        }
+        (!d.is_empty()).then(|| d.join(", "))
+    }
+}
+
+/// Version of the calibration file format (2: classifier over the evidence).
+pub const FORMAT_VERSION: u32 = 2;
 
 /// A part's gate calibration (`<calibration-dir>/<part>.toml`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case", deny_unknown_fields)]
 pub struct Calibration {
+    /// [`FORMAT_VERSION`].
+    pub format_version: u32,
     /// Part type.
     pub part: String,
+    /// What data it was made from, one line per source.
+    pub made_from: Vec<String>,
+    /// Right and wrong matches the classifier was fitted on.
+    pub examples_right: usize,
+    /// Wrong matches.
+    pub examples_wrong: usize,
     /// Seed the reference clouds derive from.
     pub seed: u64,
     /// Reference clouds generated.
@@ -75,8 +155,10 @@ pub struct Calibration {
     pub sigma_rotation_deg: f64,
     /// Mean filtered fraction of the matches.
     pub mean_filtered_fraction: f64,
-    /// Every dissimilarity, for histograms.
+    /// Every dissimilarity of right matches, for histograms.
     pub dissimilarities: Vec<f64>,
+    /// The classifier: P(right | evidence), with each feature's weight.
+    pub classifier: Logistic,
 }
 
 /// Errors reading a calibration file.
@@ -144,11 +226,40 @@ pub enum CalibrateError {
         /// Minimum needed.
         needed: usize,
     },
-    /// The cuboid was never matched, so there is no ideal signature.
+    /// The ideal signature's object was never matched correctly, so there is no ideal.
     #[error(
-        "the calibration cuboid '{0}' was not matched in any of its frames: no ideal signature"
+        "'{0}' was not matched correctly in any of its frames: no ideal signature (is the camera able to see it?)"
     )]
     NoIdeal(String),
+    /// The classifier could not be fitted.
+    #[error(transparent)]
+    Fit(#[from] crate::classifier::ClassifierFitError),
+    /// A recording could not be read.
+    #[error(transparent)]
+    Recording(#[from] hw::recording::RecordingReadError),
+    /// A recording's contents are unusable.
+    #[error("recording {dir}: {message}")]
+    BadRecording {
+        /// The recording.
+        dir: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// `--recordings` without a folder.
+    #[error("no recordings given: pass one or more scene-export folders after --recordings")]
+    NoRecordings,
+    /// None of the recordings shows the part.
+    #[error(
+        "none of the {recordings} recordings contains part '{part}' (their truth has: {seen}); record frames with the part in the bin"
+    )]
+    PartNotRecorded {
+        /// Part.
+        part: String,
+        /// Recordings given.
+        recordings: usize,
+        /// Part types they contain.
+        seen: String,
+    },
     /// Writing the file failed.
     #[error("cannot write {path}: {source}")]
     Write {
@@ -162,18 +273,22 @@ pub enum CalibrateError {
 /// How to calibrate.
 #[derive(Debug, Clone)]
 pub struct CalibrateOptions {
-    /// Reference clouds.
+    /// Lone-part reference clouds; the piled, absent and rescaled frames scale with it
+    /// (½, ¼ and ¼ per scale).
     pub samples: usize,
     /// Seed.
     pub seed: u64,
     /// Signature grid.
     pub grid: Grid,
-    /// Frames of the cuboid for the ideal signature.
+    /// Frames of the calibration object for the ideal signature.
     pub ideal_frames: usize,
-    /// The cuboid part type (three orthogonal planes exposed, like the paper's object).
-    pub cuboid: String,
+    /// The calibration object of the ideal signature (`gate.calibration-object`); `None`: the
+    /// part itself.
+    pub calibration_object: Option<String>,
     /// Override the camera resolution (width; height keeps the aspect), for quick runs.
     pub width: Option<u32>,
+    /// L2 penalty of the classifier fit.
+    pub l2: f64,
 }
 
 impl Default for CalibrateOptions {
@@ -183,8 +298,9 @@ impl Default for CalibrateOptions {
             seed: 1,
             grid: Grid::DEFAULT,
             ideal_frames: 6,
-            cuboid: "calibration-block".into(),
+            calibration_object: None,
             width: None,
+            l2: 1.0,
         }
     }
 }
@@ -247,6 +363,19 @@ impl Calibration {
         if c.ideal.iter().any(|v| !(0.0..=1.0).contains(v)) {
             return Err(bad("ideal values must lie in [0, 1]".into()));
         }
+        if c.format_version != FORMAT_VERSION {
+            return Err(bad(format!(
+                "format-version {} (this pickcell reads {FORMAT_VERSION})",
+                c.format_version
+            )));
+        }
+        c.classifier.check().map_err(bad)?;
+        if c.classifier.features != FEATURES {
+            return Err(bad(format!(
+                "the classifier's features {:?} are not this gate's {:?}",
+                c.classifier.features, FEATURES
+            )));
+        }
         Ok(c)
     }
 
@@ -262,9 +391,18 @@ impl Calibration {
             path: path.display().to_string(),
             source: std::io::Error::other(e.to_string()),
         })?;
+        let weights: Vec<String> = self
+            .classifier
+            .features
+            .iter()
+            .zip(&self.classifier.weights)
+            .map(|(f, w)| format!("#   {f:24} {w:+.3}"))
+            .collect();
         let text = format!(
-            "# Gate calibration of '{}' (Kaipa et al. §4.2), written by `pickcell calibrate --part {} --samples {} --seed {}`.\n# Reproducible from the seed with the same camera settings; re-run rather than edit.\n{body}",
-            self.part, self.part, self.samples, self.seed
+            "# Gate calibration of '{}' (Kaipa et al. §4.2 and a classifier over all the evidence), written by `pickcell calibrate`.\n# Made from: {}.\n# Classifier weights (log-odds per standard deviation of each feature):\n{}\n# Reproducible from its inputs; re-run rather than edit.\n{body}",
+            self.part,
+            self.made_from.join("; "),
+            weights.join("\n")
         );
         std::fs::write(&path, text).map_err(write_err)?;
         Ok(path)
@@ -311,116 +449,224 @@ fn view_of<'a>(buf: &'a [PointXyz], cam: &SimCameraConfig, info: &hw::FrameInfo)
     }
 }
 
-/// The ideal signature (§4.2, Fig. 12): the cuboid matched in `frames` reference frames, and the
-/// point-to-plane distances of the scene points on its faces to the matched model's planes (the
-/// model is the mesh itself: a cuboid's faces are exact planes), pooled. Points within 3 mm of
-/// the floor are left out (they belong to the floor as much as to the block).
-pub fn ideal_signature(
-    cfg: &CellConfig,
-    opts: &CalibrateOptions,
-) -> Result<Vec<f64>, CalibrateError> {
-    let cam = camera_of(cfg, opts.width)?;
-    let cuboid = Arc::new(PartModel::load(&cfg.parts_dir(), &opts.cuboid)?);
-    let m = Matcher::new(&cuboid, matcher::stage::params_for(cfg))?;
-    let mut dist = Vec::new();
-    for f in 0..opts.ideal_frames {
-        let (scene, buf, info) =
-            reference_frame(cfg, &cam, &cuboid, opts.seed.wrapping_mul(7919) + f as u64)?;
-        let out = m.find(
-            view_of(&buf, &cam, &info),
-            &info.base_from_camera,
-            info.intrinsics,
+/// A labelled match: the evidence of one posture and whether it is right.
+#[derive(Debug, Clone)]
+pub struct Example {
+    /// The feature vector ([`FEATURES`]).
+    pub features: Vec<f64>,
+    /// Right part within 2 mm and 2° of a true instance.
+    pub right: bool,
+    /// Its signature dissimilarity.
+    pub dissimilarity: f64,
+    /// Its filtered fraction.
+    pub filtered: f64,
+    /// Position and rotation error against the nearest true instance (right matches only).
+    pub error: Option<(f64, f64)>,
+}
+
+/// What the evidence needs of a frame.
+pub struct FrameRef<'a> {
+    /// The cloud.
+    pub view: CloudView<'a>,
+    /// Camera pose.
+    pub base_from_camera: Isometry3<f64>,
+    /// Intrinsics (fx = 0 for an unorganised cloud).
+    pub intrinsics: shared_types::Intrinsics,
+}
+
+/// Within 2 mm and 2° of a true instance (up to the part's symmetry).
+fn is_right(
+    pose: &Isometry3<f64>,
+    truths: &[Isometry3<f64>],
+    sym: &[nalgebra::UnitQuaternion<f64>],
+) -> Option<(f64, f64)> {
+    matcher::nearest_pose_error(pose, truths, sym)
+        .filter(|e| e.0 <= 0.002 && e.1 <= 2f64.to_radians())
+}
+
+/// The evidence of `pose` in `frame` for `model` (every model point), against `ideal`.
+pub fn evidence_at(
+    model: &matcher::model::Model,
+    frame: &FrameRef,
+    pose: &Isometry3<f64>,
+    sigma_p_m: f64,
+    grid: &Grid,
+    ideal: &[f64],
+) -> (crate::Evidence, crate::Observation) {
+    let all: Vec<usize> = (0..model.points.len()).collect();
+    let score = matcher::MatcherParams::default().score;
+    let obs = observe(
+        model,
+        &all,
+        frame.view,
+        &frame.base_from_camera,
+        frame.intrinsics,
+        pose,
+        grid,
+        ideal,
+        &score,
+    );
+    (obs.evidence(sigma_p_m), obs)
+}
+
+/// Labels every detection in one frame against `truths`, and adds a near miss (the pose moved
+/// 3–8 mm or turned 3–8°) for every right one.
+pub fn frame_examples(
+    model: &matcher::model::Model,
+    frame: &FrameRef,
+    found: &[matcher::Found],
+    truths: &[Isometry3<f64>],
+    grid: &Grid,
+    ideal: &[f64],
+    rng: &mut impl rand::Rng,
+) -> Vec<Example> {
+    let mut out = Vec::new();
+    for f in found {
+        let err = is_right(&f.base_from_part, truths, &model.symmetry);
+        let (e, obs) = evidence_at(
+            model,
+            frame,
+            &f.base_from_part,
+            f.sigma_position_m,
+            grid,
+            ideal,
         );
-        let Some(best) = out.found.first() else {
-            continue;
-        };
-        let Some(truth) = scene.parts.first() else {
-            continue;
-        };
-        let (ep, er) = pose_error(
-            &best.base_from_part,
-            &truth.base_from_part,
-            &m.model.symmetry,
-        );
-        if ep > 0.002 || er > 2f64.to_radians() {
+        out.push(Example {
+            features: e.features(),
+            right: err.is_some(),
+            dissimilarity: obs.dissimilarity,
+            filtered: obs.filtered_fraction,
+            error: err,
+        });
+        if err.is_none() {
             continue;
         }
-        let part_from_base = best.base_from_part.inverse();
-        for p in buf.iter().filter(|p| p.is_valid() && p.z > 0.003) {
+        let unit = |rng: &mut dyn rand::RngCore| {
+            let v = Vector3::new(
+                rand::Rng::random_range(rng, -1.0..1.0f64),
+                rand::Rng::random_range(rng, -1.0..1.0f64),
+                rand::Rng::random_range(rng, -1.0..1.0f64),
+            );
+            v.try_normalize(1e-9).unwrap_or_else(Vector3::x)
+        };
+        let near = if rng.random_bool(0.5) {
+            let t = unit(rng) * rng.random_range(0.003..0.008);
+            Isometry3::from_parts(nalgebra::Translation3::from(t), Default::default())
+                * f.base_from_part
+        } else {
+            let axis = nalgebra::Unit::new_normalize(unit(rng));
+            let r = nalgebra::UnitQuaternion::from_axis_angle(
+                &axis,
+                rng.random_range(3.0f64..8.0).to_radians(),
+            );
+            let c = f.base_from_part.translation.vector;
+            Isometry3::from_parts(
+                nalgebra::Translation3::from(c),
+                r * f.base_from_part.rotation,
+            )
+        };
+        // A near miss is wrong only if it is beyond 2 mm / 2° of every instance.
+        if is_right(&near, truths, &model.symmetry).is_none() {
+            let (e, obs) = evidence_at(model, frame, &near, f.sigma_position_m, grid, ideal);
+            out.push(Example {
+                features: e.features(),
+                right: false,
+                dissimilarity: obs.dissimilarity,
+                filtered: obs.filtered_fraction,
+                error: None,
+            });
+        }
+    }
+    out
+}
+
+/// Point-to-mesh distances (≤ 3 mm) of the scene points around a right match, more than 3 mm
+/// above the floor: sensor noise only, the ideal signature's data (§4.2, Fig. 12).
+pub fn ideal_distances(
+    model: &matcher::model::Model,
+    pose: &Isometry3<f64>,
+    points: &[PointXyz],
+    floor_z_m: f64,
+) -> Vec<f64> {
+    let part_from_base = pose.inverse();
+    let c = pose.translation.vector;
+    let r2 = (model.radius + 0.005).powi(2);
+    points
+        .iter()
+        .filter(|p| p.is_valid() && (p.z as f64) > floor_z_m + 0.003)
+        .filter(|p| {
+            let d = Vector3::new(p.x as f64, p.y as f64, p.z as f64) - c;
+            d.norm_squared() <= r2
+        })
+        .filter_map(|p| {
             let q = part_from_base * Point3::new(p.x as f64, p.y as f64, p.z as f64);
-            let proj = m
-                .model
+            let proj = model
                 .mesh
                 .project_local_point(&q.cast::<f32>(), false)
                 .point;
             let d = (proj.cast::<f64>() - q).norm();
-            if d <= 0.003 {
-                dist.push(d);
-            }
+            (d <= 0.003).then_some(d)
+        })
+        .collect()
+}
+
+/// The ideal signature from the calibration object `object` (the cuboid method): matched in
+/// `opts.ideal_frames` reference frames.
+fn object_ideal(
+    cfg: &CellConfig,
+    cam: &SimCameraConfig,
+    object: &str,
+    opts: &CalibrateOptions,
+) -> Result<Vec<f64>, CalibrateError> {
+    let part = Arc::new(PartModel::load(&cfg.parts_dir(), object)?);
+    let m = Matcher::new(&part, matcher::stage::params_for(cfg))?;
+    let mut dist = Vec::new();
+    for f in 0..opts.ideal_frames {
+        let (scene, buf, info) =
+            reference_frame(cfg, cam, &part, opts.seed.wrapping_mul(7919) + f as u64)?;
+        let out = m.find(
+            view_of(&buf, cam, &info),
+            &info.base_from_camera,
+            info.intrinsics,
+        );
+        let truths: Vec<_> = scene.parts.iter().map(|p| p.base_from_part).collect();
+        if let Some(best) = out.found.first()
+            && is_right(&best.base_from_part, &truths, &m.model.symmetry).is_some()
+        {
+            dist.extend(ideal_distances(&m.model, &best.base_from_part, &buf, 0.0));
         }
     }
     if dist.is_empty() {
-        return Err(CalibrateError::NoIdeal(opts.cuboid.clone()));
+        return Err(CalibrateError::NoIdeal(object.to_string()));
     }
     Ok(signature(&dist, &opts.grid))
 }
 
-/// Calibrates `part`: `progress(done, total)` is called after every reference cloud.
-pub fn calibrate(
-    cfg: &CellConfig,
+/// Fits the calibration of `part` from labelled examples.
+#[allow(clippy::too_many_arguments)]
+pub fn fit(
     part: &str,
+    examples: &[Example],
+    ideal: Vec<f64>,
+    camera: CalibratedCamera,
+    made_from: Vec<String>,
+    samples: usize,
     opts: &CalibrateOptions,
-    progress: &mut dyn FnMut(usize, usize),
 ) -> Result<Calibration, CalibrateError> {
-    let cam = camera_of(cfg, opts.width)?;
-    let ideal = ideal_signature(cfg, opts)?;
-    let model = Arc::new(PartModel::load(&cfg.parts_dir(), part)?);
-    let m = Matcher::new(&model, matcher::stage::params_for(cfg))?;
-    let all: Vec<usize> = (0..m.model.points.len()).collect();
-    let score = matcher::MatcherParams::default().score;
-    let (mut ds, mut ep2, mut er2, mut filt) = (Vec::new(), 0.0, 0.0, 0.0);
-    for s in 0..opts.samples {
-        let seed = opts.seed.wrapping_mul(1_000_003).wrapping_add(s as u64);
-        let (scene, buf, info) = reference_frame(cfg, &cam, &model, seed)?;
-        let view = view_of(&buf, &cam, &info);
-        let out = m.find(view, &info.base_from_camera, info.intrinsics);
-        progress(s + 1, opts.samples);
-        let (Some(best), Some(truth)) = (out.found.first(), scene.parts.first()) else {
-            continue;
-        };
-        let (ep, er) = pose_error(
-            &best.base_from_part,
-            &truth.base_from_part,
-            &m.model.symmetry,
-        );
-        if ep > 0.002 || er > 2f64.to_radians() {
-            continue;
-        }
-        let obs = observe(
-            &m.model,
-            &all,
-            view,
-            &info.base_from_camera,
-            info.intrinsics,
-            &best.base_from_part,
-            &opts.grid,
-            &ideal,
-            &score,
-        );
-        ds.push(obs.dissimilarity);
-        filt += obs.filtered_fraction;
-        ep2 += ep * ep;
-        er2 += er * er;
-    }
-    let needed = 5.min(opts.samples).max(3);
-    if ds.len() < needed {
+    let right: Vec<&Example> = examples.iter().filter(|e| e.right).collect();
+    let needed = 5;
+    if right.len() < needed {
         return Err(CalibrateError::TooFewMatches {
             part: part.into(),
-            matched: ds.len(),
-            samples: opts.samples,
+            matched: right.len(),
+            samples,
             needed,
         });
     }
+    let x: Vec<Vec<f64>> = examples.iter().map(|e| e.features.clone()).collect();
+    let y: Vec<bool> = examples.iter().map(|e| e.right).collect();
+    let classifier = Logistic::fit(&FEATURES, &x, &y, opts.l2)?;
+    let ds: Vec<f64> = right.iter().map(|e| e.dissimilarity).collect();
     let n = ds.len() as f64;
     let mean = ds.iter().sum::<f64>() / n;
     let std_dev = (ds.iter().map(|d| (d - mean) * (d - mean)).sum::<f64>() / (n - 1.0)).sqrt();
@@ -435,18 +681,20 @@ pub fn calibrate(
     };
     let mu = median(&mut ds.clone());
     let sigma = 1.4826 * median(&mut ds.iter().map(|d| (d - mu).abs()).collect());
+    let (ep2, er2) = right
+        .iter()
+        .filter_map(|e| e.error)
+        .fold((0.0, 0.0), |a, (p, r)| (a.0 + p * p, a.1 + r * r));
     Ok(Calibration {
+        format_version: FORMAT_VERSION,
         part: part.into(),
+        made_from,
+        examples_right: right.len(),
+        examples_wrong: examples.len() - right.len(),
         seed: opts.seed,
-        samples: opts.samples,
-        matched: ds.len(),
-        camera: CalibratedCamera {
-            width: cam.width,
-            height: cam.height,
-            focal_length_px: cam.focal_length_px,
-            depth_noise_mm: cam.depth_noise_mm,
-            position_mm: cam.position_mm,
-        },
+        samples,
+        matched: right.len(),
+        camera,
         grid_max_mm: opts.grid.max_m * 1e3,
         grid_steps: opts.grid.steps,
         ideal,
@@ -457,7 +705,296 @@ pub fn calibrate(
         std_dev,
         sigma_position_mm: (ep2 / (3.0 * n)).sqrt() * 1e3,
         sigma_rotation_deg: (er2 / (3.0 * n)).sqrt().to_degrees(),
-        mean_filtered_fraction: filt / n,
+        mean_filtered_fraction: right.iter().map(|e| e.filtered).sum::<f64>() / n,
         dissimilarities: ds,
+        classifier,
     })
+}
+
+/// The synthetic frames of a calibration: (kind, part types with their counts, layout, the
+/// model instances that count as the target).
+enum Kind {
+    Lone,
+    Piled,
+    Absent,
+    Scaled(f64),
+}
+
+/// Calibrates `part` from synthetic frames of the cell's simulated camera (the cold start):
+/// `progress(done, total)` is called after every frame.
+pub fn calibrate(
+    cfg: &CellConfig,
+    part: &str,
+    opts: &CalibrateOptions,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<Calibration, CalibrateError> {
+    let cam = camera_of(cfg, opts.width)?;
+    let model = Arc::new(PartModel::load(&cfg.parts_dir(), part)?);
+    let m = Matcher::new(&model, matcher::stage::params_for(cfg))?;
+    let others: Vec<Arc<PartModel>> = cfg
+        .all_part_names()?
+        .into_iter()
+        .filter(|n| n != part)
+        .filter_map(|n| PartModel::load(&cfg.parts_dir(), &n).ok())
+        .map(Arc::new)
+        .collect();
+    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(opts.seed ^ 0xCA11_B8A7E);
+    // The ideal signature first: the named calibration object, or the part's own right matches.
+    let ideal = match &opts.calibration_object {
+        Some(obj) => object_ideal(cfg, &cam, obj, opts)?,
+        None => {
+            let mut dist = Vec::new();
+            for f in 0..opts.ideal_frames.max(1) * 2 {
+                let (scene, buf, info) =
+                    reference_frame(cfg, &cam, &model, opts.seed.wrapping_mul(7919) + f as u64)?;
+                let out = m.find(
+                    view_of(&buf, &cam, &info),
+                    &info.base_from_camera,
+                    info.intrinsics,
+                );
+                let truths: Vec<_> = scene.parts.iter().map(|p| p.base_from_part).collect();
+                if let Some(best) = out.found.first()
+                    && is_right(&best.base_from_part, &truths, &m.model.symmetry).is_some()
+                {
+                    dist.extend(ideal_distances(&m.model, &best.base_from_part, &buf, 0.0));
+                }
+            }
+            if dist.is_empty() {
+                return Err(CalibrateError::NoIdeal(part.to_string()));
+            }
+            signature(&dist, &opts.grid)
+        }
+    };
+    let n = opts.samples;
+    let mut plan: Vec<Kind> = Vec::new();
+    plan.extend((0..n).map(|_| Kind::Lone));
+    plan.extend((0..n / 2).map(|_| Kind::Piled));
+    if !others.is_empty() {
+        plan.extend((0..n / 4).map(|_| Kind::Absent));
+    }
+    plan.extend((0..n / 4).map(|_| Kind::Scaled(0.8)));
+    plan.extend((0..n / 4).map(|_| Kind::Scaled(1.2)));
+    let total = plan.len();
+    let mut examples = Vec::new();
+    let mut counts = [0usize; 4];
+    for (k, kind) in plan.iter().enumerate() {
+        let seed = opts.seed.wrapping_mul(1_000_003).wrapping_add(k as u64);
+        let other = |i: usize| others[(seed as usize + i) % others.len().max(1)].clone();
+        let (models, counts_k, layout, target_is_right) = match kind {
+            Kind::Lone => (vec![model.clone()], vec![1], Layout::Separated, true),
+            Kind::Piled if others.is_empty() => (vec![model.clone()], vec![4], Layout::Piled, true),
+            Kind::Piled => (
+                vec![model.clone(), other(0), other(1)],
+                vec![2, 2, 1],
+                Layout::Piled,
+                true,
+            ),
+            Kind::Absent => (vec![other(0), other(2)], vec![2, 2], Layout::Piled, false),
+            Kind::Scaled(s) => {
+                let mut v = vec![Arc::new(model.scaled(*s))];
+                let mut c = vec![2];
+                if !others.is_empty() {
+                    v.push(other(0));
+                    c.push(2);
+                }
+                (v, c, Layout::Piled, false)
+            }
+        };
+        counts[match kind {
+            Kind::Lone => 0,
+            Kind::Piled => 1,
+            Kind::Absent => 2,
+            Kind::Scaled(_) => 3,
+        }] += 1;
+        // A bin that cannot be generated (too full) is skipped, not an error.
+        let Ok(scene) = SimScene::generate(&cfg.bin, models, &counts_k, layout, seed) else {
+            progress(k + 1, total);
+            continue;
+        };
+        let mut c = cam.clone();
+        c.seed = seed;
+        let mut camera = SimCamera::new(c, scene.clone());
+        let mut buf = vec![PointXyz::NAN; (cam.width * cam.height) as usize];
+        let info = camera.capture(&mut buf)?;
+        let view = view_of(&buf, &cam, &info);
+        let out = m.find(view, &info.base_from_camera, info.intrinsics);
+        let truths: Vec<Isometry3<f64>> = if target_is_right {
+            scene
+                .parts
+                .iter()
+                .filter(|p| scene.models[p.model].name == part && p.model == 0)
+                .map(|p| p.base_from_part)
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let frame = FrameRef {
+            view,
+            base_from_camera: info.base_from_camera,
+            intrinsics: info.intrinsics,
+        };
+        examples.extend(frame_examples(
+            &m.model, &frame, &out.found, &truths, &opts.grid, &ideal, &mut rng,
+        ));
+        progress(k + 1, total);
+    }
+    let made_from = vec![format!(
+        "synthetic: {} lone, {} piled, {} absent-part and {} rescaled (80 %, 120 %) frames of the simulated camera ({} model, {} × {}, at {:?} mm), seed {}; ideal signature from {}",
+        counts[0],
+        counts[1],
+        counts[2],
+        counts[3],
+        cam.noise_model.name(),
+        cam.width,
+        cam.height,
+        cam.position_mm,
+        opts.seed,
+        opts.calibration_object
+            .as_deref()
+            .unwrap_or("the part itself")
+    )];
+    fit(
+        part,
+        &examples,
+        ideal,
+        CalibratedCamera::of(&cam),
+        made_from,
+        n,
+        opts,
+    )
+}
+
+/// The frame of a recording as the evidence needs it.
+pub fn recording_frame(r: &hw::recording::Recording) -> Result<FrameRef<'_>, CalibrateError> {
+    let pose = r
+        .camera
+        .pose()
+        .map_err(|message| CalibrateError::BadRecording {
+            dir: r.dir.display().to_string(),
+            message,
+        })?;
+    let organised = r.cloud.organised && r.cloud.height > 1;
+    let intrinsics = if organised {
+        r.camera.intrinsics()
+    } else {
+        shared_types::Intrinsics::default()
+    };
+    let view = CloudView {
+        points: &r.cloud.points,
+        width: if organised {
+            r.cloud.width as usize
+        } else {
+            r.cloud.points.len()
+        },
+        height: if organised {
+            r.cloud.height as usize
+        } else {
+            1
+        },
+        camera: camera_centre(&pose),
+        pixel_m: if organised { 1.0 / r.camera.fx } else { 0.0 },
+    };
+    Ok(FrameRef {
+        view,
+        base_from_camera: pose,
+        intrinsics,
+    })
+}
+
+/// Calibrates `part` from recorded frames with known poses (scene exports of the cell's own
+/// camera: `cloud.ply`, `truth.toml`): every detection labelled by the truth, with a near miss
+/// for each right one. Recordings without the part give wrong matches only.
+pub fn calibrate_from_recordings(
+    cfg: &CellConfig,
+    part: &str,
+    dirs: &[PathBuf],
+    opts: &CalibrateOptions,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<Calibration, CalibrateError> {
+    if dirs.is_empty() {
+        return Err(CalibrateError::NoRecordings);
+    }
+    let model = Arc::new(PartModel::load(&cfg.parts_dir(), part)?);
+    let m = Matcher::new(&model, matcher::stage::params_for(cfg))?;
+    let max_points = cfg.max_frame_points().max(1 << 22);
+    let mut recs = Vec::new();
+    for d in dirs {
+        recs.push(hw::recording::Recording::read(d, max_points)?);
+    }
+    if recs.iter().all(|r| r.truths(part).is_empty()) {
+        let seen: std::collections::BTreeSet<&str> = recs
+            .iter()
+            .flat_map(|r| r.parts.iter().map(|p| p.0.as_str()))
+            .collect();
+        return Err(CalibrateError::PartNotRecorded {
+            part: part.into(),
+            recordings: recs.len(),
+            seen: seen.into_iter().collect::<Vec<_>>().join(", "),
+        });
+    }
+    // The ideal: the calibration object's, or the part's own right matches in the recordings.
+    let mut found = Vec::new();
+    let mut dist = Vec::new();
+    for (k, r) in recs.iter().enumerate() {
+        let frame = recording_frame(r)?;
+        let out = m.find(frame.view, &frame.base_from_camera, frame.intrinsics);
+        let truths = r.truths(part);
+        for f in &out.found {
+            if is_right(&f.base_from_part, &truths, &m.model.symmetry).is_some() {
+                dist.extend(ideal_distances(
+                    &m.model,
+                    &f.base_from_part,
+                    &r.cloud.points,
+                    0.0,
+                ));
+            }
+        }
+        found.push(out.found);
+        progress(k + 1, recs.len() * 2);
+    }
+    let ideal = match &opts.calibration_object {
+        Some(obj) => {
+            let cam = camera_of(cfg, opts.width)?;
+            object_ideal(cfg, &cam, obj, opts)?
+        }
+        None if dist.is_empty() => return Err(CalibrateError::NoIdeal(part.to_string())),
+        None => signature(&dist, &opts.grid),
+    };
+    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(opts.seed ^ 0x005E_C04D);
+    let mut examples = Vec::new();
+    for (k, (r, f)) in recs.iter().zip(&found).enumerate() {
+        let frame = recording_frame(r)?;
+        examples.extend(frame_examples(
+            &m.model,
+            &frame,
+            f,
+            &r.truths(part),
+            &opts.grid,
+            &ideal,
+            &mut rng,
+        ));
+        progress(recs.len() + k + 1, recs.len() * 2);
+    }
+    let first = &recs[0];
+    let pose = first.camera.pose().unwrap_or_default();
+    let centre = camera_centre(&pose);
+    let ahead = pose * Point3::new(0.0, 0.0, 1.0);
+    let camera = CalibratedCamera {
+        width: first.camera.width,
+        height: first.camera.height,
+        focal_length_px: first.camera.fx,
+        depth_noise_mm: 0.0,
+        position_mm: (centre.coords * 1e3).into(),
+        look_at_mm: (ahead.coords * 1e3).into(),
+        noise_model: "recorded".into(),
+    };
+    let made_from = vec![format!(
+        "recordings ({}): {}",
+        recs.len(),
+        dirs.iter()
+            .map(|d| d.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    )];
+    fit(part, &examples, ideal, camera, made_from, recs.len(), opts)
 }

@@ -12,9 +12,12 @@
 //! fraction is at most the limit (70 % in the paper), and says why otherwise.
 
 pub mod calibrate;
+pub mod classifier;
+pub mod evidence;
 pub mod stage;
 
 pub use calibrate::{Calibration, CalibrationLoadError};
+pub use evidence::{Evidence, FEATURES};
 
 use kiddo::ImmutableKdTree;
 use matcher::dock::{PointFate, ScoreParams, ScoreScene, camera_in_part, point_fate};
@@ -80,7 +83,7 @@ pub fn dissimilarity(observed: &[f64], ideal: &[f64], grid: &Grid) -> f64 {
 }
 
 /// What the gate computed for one posture.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct Observation {
     /// ξ over the grid.
     pub signature: Vec<f64>,
@@ -91,22 +94,72 @@ pub struct Observation {
     pub filtered_fraction: f64,
     /// Visible model points the signature is over.
     pub visible: usize,
+    /// Of those, where the camera saw farther than the model (free space where it claims
+    /// surface).
+    pub seen_through: usize,
+    /// Camera-facing model points hidden less than `occluder_min_m` behind an observed surface.
+    pub hidden_shallow: usize,
+    /// Camera-facing model points (visible or hidden by the scene).
+    pub facing: usize,
+    /// Of those, within [`SUPPORT_M`] of the scene.
+    pub supported: usize,
+    /// Mean |cos| between model and scene normals at supported points (1 if none measured).
+    pub normal_agreement: f64,
+    /// The outline continuation ([`evidence::continuation`]).
+    pub continuation: f64,
+    /// Observed points inside the solid per visible point ([`evidence::inside`]).
+    pub inside: f64,
+    /// ρ of the visible points (distances as in the signature, truncated at 10 mm; free space
+    /// where the model claims surface counts as 10 mm), metres.
+    pub rho_m: f64,
+    /// ξ(0.5 mm).
+    pub xi_05: f64,
 }
+
+impl Observation {
+    /// The evidence vector of this observation for a detection whose own position uncertainty
+    /// is `sigma_p_m`.
+    pub fn evidence(&self, sigma_p_m: f64) -> Evidence {
+        let v = self.visible.max(1) as f64;
+        Evidence {
+            dissimilarity: self.dissimilarity,
+            rho_mm: self.rho_m * 1e3,
+            filtered: self.filtered_fraction,
+            hidden_shallow: self.hidden_shallow as f64 / self.facing.max(1) as f64,
+            seen_through: self.seen_through as f64 / v,
+            supported: self.supported as f64 / v,
+            continuation: self.continuation,
+            normal_disagreement: 1.0 - self.normal_agreement,
+            inside: self.inside,
+            xi_05: self.xi_05,
+            sigma_position_mm: if sigma_p_m.is_finite() {
+                sigma_p_m * 1e3
+            } else {
+                100.0
+            },
+            visible: self.visible,
+        }
+    }
+}
+
+/// A visible model point within this of the scene supports the match, metres.
+pub const SUPPORT_M: f64 = 0.001;
 
 /// Settings of the gate.
 #[derive(Debug, Clone, Copy)]
 pub struct GateParams {
-    /// Accept D within μ ± this many σ.
-    pub band_sigmas: f64,
-    /// Refuse more than this fraction filtered out.
+    /// Accept a match whose probability of being right is at least this.
+    pub accept_probability: f64,
+    /// Refuse outright when more than this fraction of the model is filtered out (too little
+    /// is seen for any evidence to mean much).
     pub max_filtered: f64,
 }
 
 impl Default for GateParams {
     fn default() -> Self {
         Self {
-            band_sigmas: 3.0,
-            max_filtered: 0.7,
+            accept_probability: 0.7,
+            max_filtered: 0.97,
         }
     }
 }
@@ -115,7 +168,7 @@ impl GateParams {
     /// The cell's `[gate]` settings.
     pub fn from_config(cfg: &runtime::config::CellConfig) -> GateParams {
         GateParams {
-            band_sigmas: cfg.gate.band_sigmas,
+            accept_probability: cfg.gate.accept_probability,
             max_filtered: cfg.gate.max_filtered,
         }
     }
@@ -124,11 +177,17 @@ impl GateParams {
 /// The gate's judgement of one detection.
 #[derive(Debug, Clone)]
 pub struct Judgement {
-    /// Signature, dissimilarity, filtered fraction.
+    /// Signature, dissimilarity, filtered fraction and the other measurements.
     pub observation: Observation,
-    /// Trusted.
+    /// The evidence the classifier weighed.
+    pub evidence: Evidence,
+    /// Probability that the match is right.
+    pub probability: f64,
+    /// What each feature ([`FEATURES`]) added to the log-odds.
+    pub contributions: Vec<f64>,
+    /// Trusted: probability at least the accept level (and not hidden beyond the limit).
     pub accept: bool,
-    /// `reason::NONE`, `reason::DISSIMILARITY` or `reason::OCCLUDED`.
+    /// `reason::NONE`, `reason::LOW_PROBABILITY` or `reason::OCCLUDED`.
     pub reason: u32,
     /// A sentence for people.
     pub explanation: String,
@@ -246,8 +305,19 @@ impl Gate {
     ) -> Judgement {
         let obs = self.observe(view, base_from_camera, intrinsics, pose);
         let c = &self.calibration;
-        let k = self.params.band_sigmas;
-        let (lo, hi) = (c.mu - k * c.sigma, c.mu + k * c.sigma);
+        let evidence = obs.evidence(sigma_p);
+        let x = evidence.features();
+        let probability = c.classifier.probability(&x);
+        let contributions = c.classifier.contributions(&x);
+        let level = self.params.accept_probability;
+        // The features that spoke loudest, for people.
+        let mut loud: Vec<(usize, f64)> = contributions.iter().copied().enumerate().collect();
+        loud.sort_by(|a, b| b.1.abs().total_cmp(&a.1.abs()));
+        let said: Vec<String> = loud
+            .iter()
+            .take(3)
+            .map(|(k, v)| format!("{} {:.3} ({:+.1})", FEATURES[*k], x[*k], v))
+            .collect();
         let (accept, reason, explanation) = if obs.filtered_fraction > self.params.max_filtered {
             (
                 false,
@@ -258,13 +328,13 @@ impl Gate {
                     self.params.max_filtered * 100.0
                 ),
             )
-        } else if !(lo..=hi).contains(&obs.dissimilarity) {
+        } else if probability < level {
             (
                 false,
-                reason::DISSIMILARITY,
+                reason::LOW_PROBABILITY,
                 format!(
-                    "signature dissimilarity {:.4} is outside μ ± {k}σ = [{lo:.4}, {hi:.4}] of the calibration",
-                    obs.dissimilarity
+                    "the match is right with probability {probability:.3}, below the accept level {level}: {}",
+                    said.join(", ")
                 ),
             )
         } else {
@@ -272,14 +342,17 @@ impl Gate {
                 true,
                 reason::NONE,
                 format!(
-                    "dissimilarity {:.4} within [{lo:.4}, {hi:.4}]",
-                    obs.dissimilarity
+                    "right with probability {probability:.3} (accept level {level}): {}",
+                    said.join(", ")
                 ),
             )
         };
         let finite_max = |a: f64, b: f64| if b.is_finite() { a.max(b) } else { a };
         Judgement {
             observation: obs,
+            evidence,
+            probability,
+            contributions,
             accept,
             reason,
             explanation,
@@ -327,16 +400,16 @@ pub fn observe(
         .collect();
     let empty = |filtered: f64| Observation {
         signature: vec![0.0; grid.steps],
-        dissimilarity: 0.0,
         filtered_fraction: filtered,
-        visible: 0,
-    };
-    let Ok(tree) = ImmutableKdTree::<f32, 3>::new_from_slice(&near) else {
-        return empty(1.0);
+        normal_agreement: 1.0,
+        ..Default::default()
     };
     if near.is_empty() {
         return empty(1.0);
     }
+    let Ok(tree) = ImmutableKdTree::<f32, 3>::new_from_slice(&near) else {
+        return empty(1.0);
+    };
     let scene = ScoreScene {
         view,
         tree,
@@ -348,25 +421,65 @@ pub fn observe(
     };
     let cam = camera_in_part(&scene, pose);
     let mut dist = Vec::with_capacity(subset.len());
+    // The part's image footprint (visible and edge-on model points) and the surface points
+    // with their normals (the planes the outline test compares the ring with).
+    let mut footprint = Vec::new();
+    let mut surface = Vec::new();
+    let (mut seen_through, mut supported) = (0usize, 0usize);
+    let (mut facing, mut hidden_shallow) = (0usize, 0usize);
+    let (mut agree, mut agree_n) = (0.0, 0usize);
+    let k_normal = view.px(0.002).max(1);
     for &i in subset {
-        match point_fate(&scene, model, pose, &cam, i, prm) {
-            PointFate::BackFacing
-            | PointFate::Grazing { .. }
-            | PointFate::SelfHidden
-            | PointFate::Hidden(_) => {}
-            PointFate::SeenThrough => dist.push(f64::INFINITY),
+        let fate = point_fate(&scene, model, pose, &cam, i, prm);
+        let p = pose * model.points[i];
+        let n = pose.rotation * model.normals[i];
+        match fate {
+            // Hidden points stay out of the footprint: what hides them may be the larger
+            // object whose faces carry on (an occluder in front is rarely on the part's planes).
+            PointFate::BackFacing | PointFate::SelfHidden => {}
+            PointFate::Hidden(gap) => {
+                facing += 1;
+                hidden_shallow += usize::from(gap < prm.occluder_min_m);
+            }
+            PointFate::Grazing { hidden_gap, .. } => {
+                facing += 1;
+                hidden_shallow += usize::from(hidden_gap.is_some_and(|g| g < prm.occluder_min_m));
+                footprint.push(p);
+                surface.push((p, n));
+            }
+            PointFate::SeenThrough => {
+                facing += 1;
+                footprint.push(p);
+                surface.push((p, n));
+                seen_through += 1;
+                dist.push(f64::INFINITY);
+            }
             PointFate::Seen(d, k) => {
+                facing += 1;
+                footprint.push(p);
+                surface.push((p, n));
                 // Along the model's normal when the nearest scene point is within a pixel
                 // footprint sideways: the lateral part of a point-to-point distance is the
                 // scene's sampling (it varies with the viewing angle), not a fit error, and
                 // the ideal signature has none (point-to-plane, §4.2).
                 let t = scene.tree_points[k];
-                let off = Vector3::new(t[0] as f64, t[1] as f64, t[2] as f64)
-                    - (pose * model.points[i]).coords;
-                let n = pose.rotation * model.normals[i];
+                let off = Vector3::new(t[0] as f64, t[1] as f64, t[2] as f64) - p.coords;
                 let along = off.dot(&n);
                 let lateral = (off - n * along).norm();
-                dist.push(if lateral <= LATERAL_M { along.abs() } else { d });
+                let dd = if lateral <= LATERAL_M { along.abs() } else { d };
+                if dd <= SUPPORT_M {
+                    supported += 1;
+                    // Normals on every third supported point: enough for a mean.
+                    if supported % 3 == 0
+                        && let Some((u, v)) =
+                            evidence::pixel(&view, &intrinsics, &scene.camera_from_base, &p)
+                        && let Some(ns) = evidence::scene_normal(&view, u, v, k_normal)
+                    {
+                        agree += ns.dot(&n).abs();
+                        agree_n += 1;
+                    }
+                }
+                dist.push(dd);
             }
         }
     }
@@ -375,11 +488,46 @@ pub fn observe(
         return empty(filtered);
     }
     let sig = signature(&dist, grid);
+    let continuation = if scene.intrinsics.is_some() {
+        evidence::continuation(
+            &view,
+            &intrinsics,
+            &scene.camera_from_base,
+            &footprint,
+            &surface,
+            &evidence::Ring {
+                width_m: 0.004,
+                behind_m: 0.0015,
+                in_front_m: prm.occluder_min_m,
+            },
+        )
+    } else {
+        0.0
+    };
+    let rho_m = dist.iter().map(|d| d.min(0.01)).sum::<f64>() / dist.len() as f64;
+    let xi_05 = {
+        let mut d: Vec<f64> = dist.clone();
+        d.sort_by(f64::total_cmp);
+        d.partition_point(|&x| x <= 0.0005) as f64 / d.len() as f64
+    };
     Observation {
+        rho_m,
+        xi_05,
         dissimilarity: dissimilarity(&sig, ideal, grid),
         signature: sig,
         filtered_fraction: filtered,
         visible: dist.len(),
+        seen_through,
+        hidden_shallow,
+        facing,
+        supported,
+        normal_agreement: if agree_n > 0 {
+            agree / agree_n as f64
+        } else {
+            1.0
+        },
+        continuation,
+        inside: evidence::inside(model, pose, &scene.tree_points, dist.len(), 0.003),
     }
 }
 

@@ -43,18 +43,19 @@ pub fn no_verdict(set: &DetectionSet, start_ns: u64, reason: u32) -> Verdict {
     }
 }
 
-/// The cycle's verdict from the judgements of its detections (in the matcher's order): the
-/// first accepted one, else the first one with its reason.
+/// The cycle's verdict from the judgements of its detections: the one most likely right (the
+/// matcher's order breaks ties), accepted or not.
 pub fn cycle_verdict(
     set: &DetectionSet,
     start_ns: u64,
     judged: &[(Detection, Judgement)],
 ) -> Verdict {
     let accepted = judged.iter().filter(|(_, j)| j.accept).count() as u32;
-    let pick = judged
-        .iter()
-        .find(|(_, j)| j.accept)
-        .or_else(|| judged.first());
+    let pick = judged.iter().rev().max_by(|a, b| {
+        (a.1.accept, a.1.probability)
+            .partial_cmp(&(b.1.accept, b.1.probability))
+            .unwrap_or(std::cmp::Ordering::Equal)
+    });
     let Some((d, j)) = pick else {
         return no_verdict(set, start_ns, set.reason);
     };
@@ -67,6 +68,7 @@ pub fn cycle_verdict(
         reason: j.reason,
         detection: *d,
         dissimilarity: j.observation.dissimilarity,
+        probability: j.probability,
         sigma_position_m: j.sigma_position_m,
         sigma_rotation_rad: j.sigma_rotation_rad,
         judged: judged.len() as u32,
@@ -161,7 +163,18 @@ pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, GateStartError> {
             no_verdict(&set, start_ns, set.reason)
         } else {
             let g = gates.entry(part.clone()).or_insert_with(|| {
-                Gate::for_part(cfg, &part).map_err(|e: GatePrepareError| e.to_string())
+                let g = Gate::for_part(cfg, &part).map_err(|e: GatePrepareError| e.to_string());
+                if let (Ok(g), runtime::config::CameraSection::Sim(cam)) = (&g, &cfg.camera)
+                    && let Some(d) = g.calibration.camera.mismatch(cam)
+                {
+                    tracing::warn!(
+                        part = %part,
+                        difference = %d,
+                        fix = %format!("pickcell calibrate --part {part}"),
+                        "gate calibration made for another camera"
+                    );
+                }
+                g
             });
             match (g, frame) {
                 (Err(e), _) => {
@@ -179,8 +192,12 @@ pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, GateStartError> {
                     tracing::info!(
                         judged = judged.len(),
                         accepted = v.accepted,
+                        probability = v.probability,
                         dissimilarity = v.dissimilarity,
-                        why = %judged.first().map_or("", |(_, j)| j.explanation.as_str()),
+                        why = %judged
+                            .iter()
+                            .find(|(d, _)| *d == v.detection)
+                            .map_or("", |(_, j)| j.explanation.as_str()),
                         "verdict"
                     );
                     v

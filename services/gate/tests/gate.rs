@@ -187,13 +187,16 @@ fn the_right_part_is_accepted_and_wrong_or_rescaled_parts_are_refused() {
                 "seed {seed}: a block scaled to {scale} accepted: {}",
                 j.explanation
             );
-            assert!(matches!(j.reason, reason::DISSIMILARITY | reason::OCCLUDED));
+            assert!(matches!(
+                j.reason,
+                reason::LOW_PROBABILITY | reason::OCCLUDED
+            ));
         }
     }
 }
 
 #[test]
-fn a_mostly_hidden_part_is_refused_for_occlusion() {
+fn a_mostly_hidden_part_is_refused() {
     let block = gate("calibration-block");
     let (scene, mut buf, info) = frame("calibration-block", 1.0, 11);
     let truth = scene.parts[0].base_from_part;
@@ -215,8 +218,12 @@ fn a_mostly_hidden_part_is_refused_for_occlusion() {
         }
     }
     let j = judge(&block, &buf, &info, &truth);
-    assert!(!j.accept);
-    assert_eq!(j.reason, reason::OCCLUDED, "{}", j.explanation);
+    assert!(!j.accept, "{}", j.explanation);
+    assert!(
+        matches!(j.reason, reason::OCCLUDED | reason::LOW_PROBABILITY),
+        "{}",
+        j.explanation
+    );
     assert!(j.observation.filtered_fraction > 0.7);
 }
 

@@ -190,6 +190,10 @@ struct CalibrateArgs {
     /// Write into this folder instead of the configured calibration folder.
     #[arg(long, value_name = "DIR")]
     out: Option<PathBuf>,
+    /// Calibrate from recorded frames with known poses (scene-export folders: cloud.ply,
+    /// truth.toml) instead of synthetic clouds.
+    #[arg(long, value_name = "DIR", num_args = 1.., conflicts_with = "all")]
+    recordings: Vec<PathBuf>,
 }
 
 #[derive(Subcommand)]
@@ -424,7 +428,18 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
     if gate_on {
         // Refuse to start a cell whose order asks for a part the gate cannot judge.
         for item in &cfg.order.items {
-            gate::Calibration::load(&cfg.calibration_dir(), &item.part)?;
+            let c = gate::Calibration::load(&cfg.calibration_dir(), &item.part)?;
+            // A calibration for another camera judges with the wrong idea of a right match.
+            if let CameraSection::Sim(cam) = &cfg.camera
+                && let Some(d) = c.camera.mismatch(cam)
+            {
+                tracing::warn!(
+                    part = %item.part,
+                    difference = %d,
+                    fix = %format!("pickcell calibrate --part {} --config {}", item.part, cfg.path.display()),
+                    "the gate calibration was made for another camera; the gate will misjudge until it is recalibrated"
+                );
+            }
         }
         specs.push(stage_spec(
             "gate",
@@ -481,6 +496,7 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
         await_plans: planner_on,
         active_generation: 1,
         low_sigma_m: cfg.planner.low_sigma_mm * 1e-3,
+        accept_probability: cfg.gate.accept_probability,
     };
     let result = supervisor::run_cell(&cell, stages, &opts);
     cell.remove_leftovers();
@@ -638,29 +654,49 @@ fn calibrate_cmd(a: CalibrateArgs) -> Result<()> {
         samples: a.samples,
         seed: a.seed,
         width: a.width,
+        calibration_object: (!cfg.gate.calibration_object.is_empty())
+            .then(|| cfg.gate.calibration_object.clone()),
         ..Default::default()
     };
     for part in parts {
         let t = std::time::Instant::now();
         let mut progress = |done: usize, total: usize| {
             if done == total || done.is_multiple_of((total / 20).max(1)) {
-                eprint!("\rcalibrate {part}: reference cloud {done}/{total}");
+                eprint!("\rcalibrate {part}: frame {done}/{total}");
                 let _ = std::io::stderr().flush();
             }
         };
-        let c = gate::calibrate::calibrate(&cfg, &part, &opts, &mut progress)?;
+        let c = if a.recordings.is_empty() {
+            gate::calibrate::calibrate(&cfg, &part, &opts, &mut progress)?
+        } else {
+            gate::calibrate::calibrate_from_recordings(
+                &cfg,
+                &part,
+                &a.recordings,
+                &opts,
+                &mut progress,
+            )?
+        };
         eprintln!();
         let path = c.save(&dir)?;
+        let weights: Vec<String> = c
+            .classifier
+            .features
+            .iter()
+            .zip(&c.classifier.weights)
+            .map(|(f, w)| format!("{f} {w:+.2}"))
+            .collect();
         println!(
-            "{part}: μ = {:.4}, σ = {:.4} (median, 1.4826 MAD; mean {:.4}, std dev {:.4}), σ_p = {:.3} mm, σ_o = {:.3}° ({} of {} matched, {:.0} s) → {}",
+            "{part}: classifier of {} right and {} wrong matches (weights: {}); D of right matches μ = {:.4}, σ = {:.4} (median, 1.4826 MAD; mean {:.4}, std dev {:.4}), σ_p = {:.3} mm, σ_o = {:.3}°, {:.0} s → {}",
+            c.examples_right,
+            c.examples_wrong,
+            weights.join(", "),
             c.mu,
             c.sigma,
             c.mean,
             c.std_dev,
             c.sigma_position_mm,
             c.sigma_rotation_deg,
-            c.matched,
-            c.samples,
             t.elapsed().as_secs_f64(),
             path.display()
         );
@@ -722,14 +758,29 @@ fn export(a: ExportArgs) -> Result<()> {
     let info = camera.capture(&mut cloud)?;
     std::fs::create_dir_all(a.out.join("parts"))
         .with_context(|| format!("creating {}", a.out.display()))?;
-    hw::ply::write_cloud(&a.out.join("cloud.ply"), &cloud, w, h).context("writing cloud.ply")?;
-    write_truth(
-        &a.out.join("truth.toml"),
+    let parts: Vec<(String, nalgebra::Isometry3<f64>)> = scene
+        .parts
+        .iter()
+        .map(|p| (scene.models[p.model].name.clone(), p.base_from_part))
+        .collect();
+    let layout_name = if layout == Layout::Piled {
+        "piled"
+    } else {
+        "separated"
+    };
+    hw::recording::write(
+        &a.out,
+        &cloud,
+        w,
+        h,
         &CameraInfo::from_frame(&info),
-        &scene,
-        a.seed,
-        layout,
-    )?;
+        &parts,
+        &[
+            format!("seed = {}", a.seed),
+            format!("layout = \"{layout_name}\""),
+        ],
+    )
+    .with_context(|| format!("writing the recording to {}", a.out.display()))?;
     for m in &models {
         let settings = cfg.parts_dir().join(format!("{}.toml", m.name));
         copy_into(&settings, &a.out.join("parts"))?;
@@ -749,57 +800,6 @@ fn export(a: ExportArgs) -> Result<()> {
 fn copy_into(file: &Path, dir: &Path) -> Result<()> {
     let name = file.file_name().context("file without a name")?;
     std::fs::copy(file, dir.join(name)).with_context(|| format!("copying {}", file.display()))?;
-    Ok(())
-}
-
-fn write_truth(
-    path: &Path,
-    cam: &CameraInfo,
-    scene: &SimScene,
-    seed: u64,
-    layout: Layout,
-) -> Result<()> {
-    use std::fmt::Write;
-    let mut s = String::new();
-    let mat = |m: &[f64; 16]| {
-        m.iter()
-            .map(|v| format!("{v:.9}"))
-            .collect::<Vec<_>>()
-            .join(", ")
-    };
-    writeln!(
-        s,
-        "# pickcell scene export: ground truth of cloud.ply. Format: docs/scene-export.md"
-    )?;
-    writeln!(s, "format-version = 1")?;
-    writeln!(s, "seed = {seed}")?;
-    writeln!(
-        s,
-        "layout = \"{}\"",
-        if layout == Layout::Piled {
-            "piled"
-        } else {
-            "separated"
-        }
-    )?;
-    writeln!(s, "\n[camera]")?;
-    writeln!(s, "base-from-camera = [{}]", mat(&cam.base_from_camera))?;
-    writeln!(s, "width = {}\nheight = {}", cam.width, cam.height)?;
-    writeln!(
-        s,
-        "fx = {:?}\nfy = {:?}\ncx = {:?}\ncy = {:?}",
-        cam.fx, cam.fy, cam.cx, cam.cy
-    )?;
-    for p in &scene.parts {
-        writeln!(s, "\n[[part]]")?;
-        writeln!(s, "name = \"{}\"", scene.models[p.model].name)?;
-        writeln!(
-            s,
-            "base-from-part = [{}]",
-            mat(&row_major_from_iso(&p.base_from_part))
-        )?;
-    }
-    std::fs::write(path, s).with_context(|| format!("writing {}", path.display()))?;
     Ok(())
 }
 
@@ -911,9 +911,16 @@ fn gate_cmd(a: MatchArgs) -> Result<()> {
                     "base-from-part": row_major_from_iso(&f.base_from_part),
                     "verdict": verdict(j),
                     "reason": if j.accept { String::new() } else { j.explanation.clone() },
+                    "probability": j.probability,
+                    "accept-probability": gate.params.accept_probability,
+                    "features": gate::FEATURES
+                        .iter()
+                        .zip(j.evidence.features())
+                        .zip(&j.contributions)
+                        .map(|((n, v), c)| (n.to_string(), serde_json::json!({"value": v, "log-odds": c})))
+                        .collect::<serde_json::Map<String, serde_json::Value>>(),
                     "dissimilarity": j.observation.dissimilarity,
                     "filtered-fraction": j.observation.filtered_fraction,
-                    "band": [c.mu - gate.params.band_sigmas * c.sigma, c.mu + gate.params.band_sigmas * c.sigma],
                     "signature": j.observation.signature,
                     "signature-d-t-m": (0..grid.steps).map(|k| grid.threshold(k)).collect::<Vec<_>>(),
                     "rho-m": f.rho_m,
@@ -933,16 +940,25 @@ fn gate_cmd(a: MatchArgs) -> Result<()> {
         return Ok(());
     }
     println!(
-        "{}: {} detection(s); calibration μ = {:.4}, σ = {:.4} → band [{:.4}, {:.4}], filtered ≤ {:.0} %; gate {:.1} ms per detection",
+        "{}: {} detection(s); accepted at probability ≥ {} (classifier of {} right and {} wrong matches; made from {}); D of right matches μ = {:.4}, σ = {:.4}; gate {:.1} ms per detection",
         a.part,
         off.out.found.len(),
+        gate.params.accept_probability,
+        c.examples_right,
+        c.examples_wrong,
+        c.made_from.join("; "),
         c.mu,
         c.sigma,
-        c.mu - gate.params.band_sigmas * c.sigma,
-        c.mu + gate.params.band_sigmas * c.sigma,
-        gate.params.max_filtered * 100.0,
         gate_s * 1e3 / judged.len().max(1) as f64
     );
+    if let CameraSection::Sim(cam) = &cfg.camera
+        && let Some(d) = c.camera.mismatch(cam)
+    {
+        println!(
+            "warning: the calibration of '{}' was made for another camera: {d}; recalibrate with `pickcell calibrate --part {}`",
+            a.part, a.part
+        );
+    }
     if off.out.found.is_empty() {
         println!("no detection: {}", off.out.explanation);
     }
@@ -969,6 +985,13 @@ fn gate_cmd(a: MatchArgs) -> Result<()> {
                 er.to_degrees()
             ))
         );
+        let ev: Vec<String> = gate::FEATURES
+            .iter()
+            .zip(j.evidence.features())
+            .zip(&j.contributions)
+            .map(|((n, v), c)| format!("{n} {v:.3} ({c:+.2})"))
+            .collect();
+        println!("       evidence (value, log-odds): {}", ev.join(", "));
         let pick = [0.1e-3, 0.25e-3, 0.5e-3, 1e-3, 2e-3, 3e-3];
         let sig: Vec<String> = pick
             .iter()

@@ -397,6 +397,7 @@ pub fn run_orders(
     let opts = OrderOptions {
         cycle_deadline: Duration::from_secs_f64(cfg.cell.cycle_deadline_ms * 1e-3),
         low_sigma_m: cfg.planner.low_sigma_mm * 1e-3,
+        accept_probability: cfg.gate.accept_probability,
         max_attempts: o.max_attempts,
         active_generation: 1,
         exit_when_idle,

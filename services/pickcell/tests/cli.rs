@@ -54,8 +54,8 @@ fn small_config(dir: &Path, extra_replace: &[(&str, &str)]) -> std::path::PathBu
         )
         // The shipped gate calibrations are for the full-size camera, not these small frames.
         .replace(
-            "enabled = true\nband-sigmas",
-            "enabled = false\nband-sigmas",
+            "enabled = true\naccept-probability",
+            "enabled = false\naccept-probability",
         );
     for (a, b) in extra_replace {
         assert!(t.contains(a), "{a}");

@@ -153,7 +153,7 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
                 continue;
             }
         };
-        if v.verdict != verdict::ACCEPT {
+        if v.verdict != verdict::ACCEPT || v.probability < cfg.gate.accept_probability {
             continue;
         }
         let start_ns = monotonic_ns();

@@ -436,25 +436,30 @@ pub struct GateSection {
     /// Run the gate stage (needs the matcher).
     #[serde(default = "d_true")]
     pub enabled: bool,
-    /// Accept a dissimilarity within μ ± this many σ of the part's calibration.
-    #[serde(default = "d_band")]
-    pub band_sigmas: f64,
-    /// Refuse a match with more than this fraction of the model filtered out (hidden, facing
-    /// away or outside the view), 0–1.
+    /// Accept a match whose probability of being right (the part's classifier over all the
+    /// evidence) is at least this, 0–1.
+    #[serde(default = "d_accept_p")]
+    pub accept_probability: f64,
+    /// Refuse a match outright with more than this fraction of the model filtered out
+    /// (hidden, facing away or seen edge-on), 0–1.
     #[serde(default = "d_gate_filtered")]
     pub max_filtered: f64,
     /// Folder of the per-part calibration files (relative to this file's folder).
     #[serde(default = "d_calibration_dir")]
     pub calibration_dir: String,
+    /// Part type whose planar faces give the ideal signature (like the paper's calibration
+    /// block); "" = each part's own faces.
+    #[serde(default)]
+    pub calibration_object: String,
     /// A detection set older than this (from capture) when the gate gets to it is shed, ms.
     #[serde(default = "d_budget")]
     pub budget_ms: f64,
 }
-fn d_band() -> f64 {
-    3.0
+fn d_accept_p() -> f64 {
+    0.7
 }
 fn d_gate_filtered() -> f64 {
-    0.7
+    0.97
 }
 fn d_calibration_dir() -> String {
     "calibration".into()
@@ -463,9 +468,10 @@ impl Default for GateSection {
     fn default() -> Self {
         Self {
             enabled: true,
-            band_sigmas: d_band(),
+            accept_probability: d_accept_p(),
             max_filtered: d_gate_filtered(),
             calibration_dir: d_calibration_dir(),
+            calibration_object: String::new(),
             budget_ms: d_budget(),
         }
     }
@@ -795,7 +801,12 @@ impl CellConfig {
         r("ingest.stream-hz", self.ingest.stream_hz, 0.0, 1000.0)?;
         r("matcher.budget-ms", self.matcher.budget_ms, 1.0, 600_000.0)?;
         r("matcher.threads", self.matcher.threads as f64, 1.0, 64.0)?;
-        r("gate.band-sigmas", self.gate.band_sigmas, 0.1, 100.0)?;
+        r(
+            "gate.accept-probability",
+            self.gate.accept_probability,
+            0.0,
+            1.0,
+        )?;
         r("gate.max-filtered", self.gate.max_filtered, 0.0, 1.0)?;
         r("gate.budget-ms", self.gate.budget_ms, 1.0, 600_000.0)?;
         let g = &self.gripper;

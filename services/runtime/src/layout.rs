@@ -67,8 +67,9 @@ pub fn messages() -> Vec<Message> {
         message!(DetectionSet, "pickcell::DetectionSet", [stamp: "pickcell::StageStamp", ""; part: "u8[32]", "UTF-8, NUL-padded";
             count: "u32", "valid detections"; reason: "u32", "reason code when count = 0"; detections: "pickcell::Detection[8]", "best first"]),
         message!(Verdict, "pickcell::Verdict", [stamp: "pickcell::StageStamp", ""; part: "u8[32]", "UTF-8"; verdict: "u32", "1 accept, 2 low confidence";
-            reason: "u32", "reason code"; detection: "pickcell::Detection", "best accepted, else best"; dissimilarity: "f64", "signature dissimilarity";
-            sigma_position_m: "f64", "m, for the planner"; sigma_rotation_rad: "f64", "rad, for the planner"; judged: "u32", "detections judged"; accepted: "u32", "of those accepted"]),
+            reason: "u32", "reason code"; detection: "pickcell::Detection", "the most likely right"; dissimilarity: "f64", "signature dissimilarity";
+            sigma_position_m: "f64", "m, for the planner"; sigma_rotation_rad: "f64", "rad, for the planner"; judged: "u32", "detections judged"; accepted: "u32", "of those accepted";
+            probability: "f64", "P(match right), 0..1"]),
         message!(Waypoint, "pickcell::Waypoint", [base_from_tool: "f64[16]", "row-major 4x4, m"; t_s: "f64", "s from start";
             gripper_width_m: "f64", "m"; phase: "u32", "1 approach, 2 grasp, 3 extraction, 4 transfer"; reserved: "u32", "0"]),
         message!(Plan, "pickcell::Plan", [stamp: "pickcell::StageStamp", ""; part: "u8[32]", "UTF-8"; planner_id: "u32", "";

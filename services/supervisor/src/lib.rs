@@ -307,6 +307,8 @@ pub struct RunOptions {
     pub active_generation: u64,
     /// "No plan" with position σ at or below this → randomize the bin, above → a person, m.
     pub low_sigma_m: f64,
+    /// A verdict is accepted when the gate accepted it and its probability is at least this.
+    pub accept_probability: f64,
 }
 
 /// What a run did.
@@ -552,7 +554,7 @@ fn drive(
             r.stage_end_ns[stage::GATE as usize] = v.stamp.end_ns;
             let latency = now.saturating_sub(v.stamp.capture_ns);
             summary.capture_to_verdict_ns.push(latency);
-            if v.verdict == verdict::ACCEPT {
+            if v.verdict == verdict::ACCEPT && v.probability >= opts.accept_probability {
                 summary.accepted += 1;
                 r.decision = decision::ACCEPTED;
             } else {

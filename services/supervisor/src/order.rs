@@ -37,6 +37,8 @@ pub struct OrderOptions {
     pub cycle_deadline: Duration,
     /// "No plan" with position σ at or below this → randomize, above → a person, m.
     pub low_sigma_m: f64,
+    /// A verdict is accepted when the gate accepted it and its probability is at least this.
+    pub accept_probability: f64,
     /// Captures per part (since the item's previous delivery) before the item is given up.
     pub max_attempts: u32,
     /// Planner generation whose plans may be released.
@@ -788,7 +790,7 @@ pub fn run_orders(
             }
             let now = monotonic_ns();
             if let Some(v) = t.verdict {
-                if v.verdict != verdict::ACCEPT {
+                if v.verdict != verdict::ACCEPT || v.probability < opts.accept_probability {
                     end = Some(End::LowConfidence(v.reason, v));
                 } else if let Some((generation, rcode, end_ns, planner_id, sigma, capture_ns)) =
                     plan_in

@@ -132,7 +132,10 @@ impl Autonomy {
             let mut it = name.splitn(3, '-');
             let pose = it.next().unwrap_or_default();
             let rest: Vec<&str> = name[pose.len() + 1..].rsplitn(2, '-').collect();
-            let (set, model) = (rest.first().copied().unwrap_or(""), rest.get(1).copied().unwrap_or(""));
+            let (set, model) = (
+                rest.first().copied().unwrap_or(""),
+                rest.get(1).copied().unwrap_or(""),
+            );
             let per = |x: u64| x as f64 / t.asked.max(1) as f64;
             println!(
                 "| {pose} | {model} | {set} | {}/{} ({:.0} %) | {}/{} ({:.0} %) | {} | {:.2} | {:.2} | {} of {} | {} | {:.1} | {:.1} | {:.0} / {:.0} |",
@@ -201,22 +204,46 @@ impl Autonomy {
         set(&mut t, "cell.name", toml::Value::String(cell.into()));
         set(&mut t, "cell.parts-dir", s(parts_dir));
         set(&mut t, "cell.state-dir", s(&dir.join("state")));
-        set(&mut t, "camera.position-mm", toml::Value::try_from(pos.to_vec())?);
-        set(&mut t, "camera.noise-model", toml::Value::String(model.into()));
-        set(&mut t, "camera.width", toml::Value::Integer(self.width as i64));
-        set(&mut t, "camera.height", toml::Value::Integer((self.width * 4 / 5) as i64));
+        set(
+            &mut t,
+            "camera.position-mm",
+            toml::Value::try_from(pos.to_vec())?,
+        );
+        set(
+            &mut t,
+            "camera.noise-model",
+            toml::Value::String(model.into()),
+        );
+        set(
+            &mut t,
+            "camera.width",
+            toml::Value::Integer(self.width as i64),
+        );
+        set(
+            &mut t,
+            "camera.height",
+            toml::Value::Integer((self.width * 4 / 5) as i64),
+        );
         set(
             &mut t,
             "camera.focal-length-px",
             toml::Value::Float(1400.0 * self.width as f64 / 1280.0),
         );
-        set(&mut t, "gate.calibration-dir", s(&dir.parent().unwrap_or(dir).join("calibration")));
+        set(
+            &mut t,
+            "gate.calibration-dir",
+            s(&dir.parent().unwrap_or(dir).join("calibration")),
+        );
         set(
             &mut t,
             "motion.fine-positioning-dir",
             s(&repo_config.join("fine-positioning")),
         );
-        set(&mut t, "motion.time-scale", toml::Value::Float(self.time_scale));
+        set(
+            &mut t,
+            "motion.time-scale",
+            toml::Value::Float(self.time_scale),
+        );
         if let Some((seed, items)) = order {
             set(&mut t, "scene.seed", toml::Value::Integer(seed as i64));
             let items: Vec<toml::Value> = items
@@ -262,7 +289,11 @@ impl Autonomy {
         let mix: Vec<(String, u32)> = match set {
             "shipped" => {
                 let cfg = runtime::CellConfig::embedded()?;
-                cfg.scene.parts.iter().map(|p| (p.name.clone(), p.count)).collect()
+                cfg.scene
+                    .parts
+                    .iter()
+                    .map(|p| (p.name.clone(), p.count))
+                    .collect()
             }
             "generated" => hw::partgen::write_set(&parts_dir, self.seed_base + 1, 4)?
                 .into_iter()
@@ -272,7 +303,14 @@ impl Autonomy {
         };
         let cell_base = format!("ab{}x{k}", std::process::id());
         // Calibrate the gate for this camera, as a user would.
-        let cal_cfg = self.config(&dir.join("calibrate"), pose, model, &parts_dir, &cell_base, None)?;
+        let cal_cfg = self.config(
+            &dir.join("calibrate"),
+            pose,
+            model,
+            &parts_dir,
+            &cell_base,
+            None,
+        )?;
         let t0 = Instant::now();
         let mut cal_parts: Vec<&str> = mix.iter().map(|m| m.0.as_str()).collect();
         cal_parts.sort();
@@ -281,7 +319,12 @@ impl Autonomy {
             let out = Command::new(&self.pickcell)
                 .args(["calibrate", "--config"])
                 .arg(&cal_cfg)
-                .args(["--part", p, "--samples", &self.calibration_samples.to_string()])
+                .args([
+                    "--part",
+                    p,
+                    "--samples",
+                    &self.calibration_samples.to_string(),
+                ])
                 .output()?;
             if !out.status.success() {
                 bail!(
@@ -327,10 +370,12 @@ impl Autonomy {
                 std::thread::sleep(Duration::from_millis(100));
             };
             match status {
-                None => tally.broken.push(format!("order {i}: no end after {} s", limit.as_secs())),
-                Some(s) if !s.success() && s.code() != Some(1) => {
-                    tally.broken.push(format!("order {i}: pickcell exited with {s}"))
-                }
+                None => tally
+                    .broken
+                    .push(format!("order {i}: no end after {} s", limit.as_secs())),
+                Some(s) if !s.success() && s.code() != Some(1) => tally
+                    .broken
+                    .push(format!("order {i}: pickcell exited with {s}")),
                 _ => {}
             }
             let journal = odir.join("state").join(format!("{cell}-journal.sqlite"));
@@ -369,7 +414,8 @@ fn order_items(mix: &[(String, u32)], n: usize, seed: u64) -> Vec<(String, u32)>
 
 /// Adds what one order's journal (and world file) says to `t`.
 fn read_journal(journal: &Path, world: &Path, t: &mut Tally) -> Result<()> {
-    let c = rusqlite::Connection::open_with_flags(journal, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)?;
+    let c =
+        rusqlite::Connection::open_with_flags(journal, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)?;
     let mut items: BTreeMap<(i64, i64), String> = BTreeMap::new();
     {
         let mut st = c.prepare("SELECT order_id, idx, part, count, delivered, state FROM items")?;
@@ -398,7 +444,9 @@ fn read_journal(journal: &Path, world: &Path, t: &mut Tally) -> Result<()> {
             .collect::<Result<_, _>>()?
     };
     t.interventions += interventions.len() as u64;
-    t.randomizes += c.query_row("SELECT COUNT(*) FROM randomizations", [], |r| r.get::<_, i64>(0))? as u64;
+    t.randomizes += c.query_row("SELECT COUNT(*) FROM randomizations", [], |r| {
+        r.get::<_, i64>(0)
+    })? as u64;
     let mut asked_since: BTreeMap<(i64, i64), bool> = BTreeMap::new();
     let mut st = c.prepare(
         "SELECT c.id, c.order_id, c.item, c.decision, c.release_ms, p.outcome, p.duration_s FROM cycles c LEFT JOIN picks p ON p.cycle_id = c.id ORDER BY c.id",

@@ -1,206 +1,364 @@
 //! `cellbench gate`: the confidence gate's confusion table over generated bins and adversarial
-//! cases (§4.2, Fig. 13).
+//! cases (§4.2, Fig. 13), per camera pose, sensor model and part set, with the gate calibrated
+//! for that camera (`--calibrate-on same`) or for the *other* sensor model (`--calibrate-on
+//! other`: calibrate on one, judge on the other, without refitting).
+//!
+//! Calibration frames derive from `--calibration-seed`; the judged bins from `--seed-base`, so
+//! the classifier never sees a judged frame. The generated part types come from
+//! `seed_base + 1` (the same set `cellbench match` uses with that base).
 
 use crate::class_bin;
 use anyhow::{Result, bail};
 use hw::Camera;
 use hw::part::PartModel;
 use hw::scene::{Layout, SimScene};
-use hw::sim_camera::SimCamera;
+use hw::sim_camera::{NoiseModel, SimCamera, SimCameraConfig};
+use runtime::config::CameraSection;
 use shared_types::PointXyz;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+/// Settings of one run.
+pub struct GateBench {
+    /// Bins per category.
+    pub bins: usize,
+    /// Camera poses.
+    pub poses: Vec<String>,
+    /// Sensor models the frames are judged with.
+    pub models: Vec<NoiseModel>,
+    /// Part sets.
+    pub sets: Vec<String>,
+    /// "same" (calibrated for the judged sensor) or "other" (for the other one).
+    pub calibrate_on: Vec<String>,
+    /// Calibration lone-part samples per part type.
+    pub samples: usize,
+    /// Calibration seed.
+    pub calibration_seed: u64,
+    /// Judged bins' seed base.
+    pub seed_base: u64,
+    /// Generated part types.
+    pub generated: usize,
+    /// Keep calibrations here (reused when present: delete to recalibrate).
+    pub keep: Option<PathBuf>,
+}
+
 /// One judged detection.
+#[derive(Clone, Copy)]
 struct Case {
-    correct: bool,
-    accept: bool,
-    /// Refused because of the filtered-fraction limit (not the dissimilarity).
-    occlusion_refusal: bool,
+    right: bool,
+    probability: f64,
+    occluded: bool,
 }
 
-#[derive(Default)]
-struct Tally {
-    /// [correct, incorrect] × [accepted, refused]
-    m: [[usize; 2]; 2],
-    refused_for_occlusion_correct: usize,
-    bins: usize,
-}
+const LEVELS: [f64; 9] = [0.2, 0.3, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.98];
 
-impl Tally {
-    fn add(&mut self, c: &Case) {
-        self.m[usize::from(!c.correct)][usize::from(!c.accept)] += 1;
-        if c.correct && !c.accept && c.occlusion_refusal {
-            self.refused_for_occlusion_correct += 1;
-        }
+fn other(m: NoiseModel) -> NoiseModel {
+    match m {
+        NoiseModel::StructuredLight => NoiseModel::ActiveStereo,
+        NoiseModel::ActiveStereo => NoiseModel::StructuredLight,
     }
 }
 
-fn scaled(p: &PartModel, s: f64) -> PartModel {
-    let mut q = p.clone();
-    for v in &mut q.mesh.vertices {
-        v.coords *= s;
-    }
-    q
-}
-
-/// Runs the benchmark: `bins` bins per category.
-pub fn gate_bench(bins: usize) -> Result<()> {
-    let cfg = runtime::CellConfig::embedded()?;
-    let runtime::config::CameraSection::Sim(cam_cfg) = cfg.camera.clone() else {
-        bail!("needs the simulated camera")
-    };
-    let names = cfg.all_part_names()?;
-    let parts: Vec<Arc<PartModel>> = names
-        .iter()
-        .map(|n| PartModel::load(&cfg.parts_dir(), n).map(Arc::new))
-        .collect::<Result<_, _>>()?;
-    let mut matchers = Vec::new();
-    let mut gates = Vec::new();
-    for p in &parts {
-        matchers.push(matcher::Matcher::new(p, matcher::stage::params_for(&cfg))?);
-        gates.push(gate::Gate::for_part(&cfg, &p.name)?);
-    }
-    println!(
-        "gate on generated bins, {} x {}: every detection the matcher returns is judged; correct = right part within 2 mm / 2° of a true instance",
-        cam_cfg.width, cam_cfg.height
-    );
-    let categories = [
-        ("class 1 (one type, apart)", 1u32, 1.0),
-        ("class 2 (one type, piled)", 2, 1.0),
-        ("class 3 (mixed, piled)", 3, 1.0),
-        ("wrong part (target absent)", 4, 1.0),
-        ("target scaled to 80 %", 1, 0.8),
-        ("target scaled to 120 %", 1, 1.2),
-        ("heavy occlusion (12 of one type piled)", 5, 1.0),
-    ];
-    let mut total = Tally::default();
-    let mut gate_ns: Vec<u64> = Vec::new();
-    // (correct, |D − μ| / σ, filtered fraction) of every judged detection, for the band sweep.
-    let mut sweep: Vec<(bool, f64, f64)> = Vec::new();
-    for (label, class, scale) in categories {
-        let mut t = Tally::default();
-        for b in 0..bins {
-            let target = b % parts.len();
-            let (mut models, counts, layout) = if class == 5 {
-                (vec![parts[target].clone()], vec![12], Layout::Piled)
-            } else {
-                class_bin(&parts, class, b)
-            };
-            if scale != 1.0 {
-                models = models.iter().map(|m| Arc::new(scaled(m, scale))).collect();
+impl GateBench {
+    /// Runs every setup and prints the tables.
+    pub fn run(&self) -> Result<()> {
+        let base = runtime::CellConfig::embedded()?;
+        let CameraSection::Sim(base_cam) = base.camera.clone() else {
+            bail!("needs the simulated camera")
+        };
+        let root = match &self.keep {
+            Some(p) => p.clone(),
+            None => std::env::temp_dir().join(format!("cellbench-gate-{}", std::process::id())),
+        };
+        // Parts folders: shipped, and shipped + generated (the generated set's bins mix only
+        // generated types, but the calibration's absent and piled frames may draw on all).
+        let gen_dir = root.join("parts-generated");
+        let shipped_dir = base.parts_dir();
+        std::fs::create_dir_all(&gen_dir)?;
+        for e in std::fs::read_dir(&shipped_dir)? {
+            let p = e?.path();
+            if let Some(n) = p.file_name() {
+                std::fs::copy(&p, gen_dir.join(n))?;
             }
-            let seed = 7000 + 1000 * class as u64 + b as u64 + (scale * 100.0) as u64 * 100_000;
-            let Ok(scene) = SimScene::generate(&cfg.bin, models, &counts, layout, seed) else {
-                continue;
-            };
-            t.bins += 1;
-            let mut cam = SimCamera::new(cam_cfg.clone(), scene.clone());
-            let mut buf = vec![PointXyz::NAN; (cam_cfg.width * cam_cfg.height) as usize];
-            let info = cam.capture(&mut buf)?;
-            let view = matcher::features::CloudView {
-                points: &buf,
-                width: cam_cfg.width as usize,
-                height: cam_cfg.height as usize,
-                camera: matcher::camera_centre(&info.base_from_camera),
-                pixel_m: 1.0 / info.intrinsics.fx,
-            };
-            let m = &matchers[target];
-            let out = m.find(view, &info.base_from_camera, info.intrinsics);
-            for f in &out.found {
-                let t0 = std::time::Instant::now();
-                let j = gates[target].judge(
-                    view,
-                    &info.base_from_camera,
-                    info.intrinsics,
-                    &f.base_from_part,
-                    f.sigma_position_m,
-                    f.sigma_rotation_rad,
-                );
-                gate_ns.push(t0.elapsed().as_nanos() as u64);
-                let err = matcher::nearest_pose_error(
-                    &f.base_from_part,
-                    scene
-                        .parts
-                        .iter()
-                        .filter(|p| scene.models[p.model].name == parts[target].name)
-                        .map(|p| &p.base_from_part),
-                    &m.model.symmetry,
-                )
-                .unwrap_or((f64::INFINITY, f64::INFINITY));
-                let correct = scale == 1.0 && err.0 <= 0.002 && err.1 <= 2f64.to_radians();
-                if !correct && j.accept && std::env::var_os("CELLBENCH_VERBOSE").is_some() {
-                    eprintln!(
-                        "false accept: {label}, bin {b}, {}: error {:.2} mm / {:.2}°, D {:.3}, filtered {:.2}, overhang {:.2}, rho {:.2} mm",
-                        parts[target].name,
-                        err.0 * 1e3,
-                        err.1.to_degrees(),
-                        j.observation.dissimilarity,
-                        j.observation.filtered_fraction,
-                        f.overhang,
-                        f.rho_m * 1e3
-                    );
-                }
-                let cal = &gates[target].calibration;
-                sweep.push((
-                    correct,
-                    (j.observation.dissimilarity - cal.mu).abs() / cal.sigma,
-                    j.observation.filtered_fraction,
-                ));
-                let c = Case {
-                    correct,
-                    accept: j.accept,
-                    occlusion_refusal: j.reason == shared_types::reason::OCCLUDED,
+        }
+        let gen_names = hw::partgen::write_set(&gen_dir, self.seed_base + 1, self.generated)?;
+        let level = base.gate.accept_probability;
+        println!(
+            "gate on generated bins: every detection the matcher returns is judged; right = right part within 2 mm / 2° of a true instance; accept level {level}; calibration: {} lone samples per part type, seed {}; judged bins from seed {}",
+            self.samples, self.calibration_seed, self.seed_base
+        );
+        println!();
+        println!(
+            "| camera | judged on | calibrated on | parts | detections | right accepted | right refused | wrong accepted | wrong refused | false accepts | false rejects | of which 120 % accepted |"
+        );
+        println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+        let mut sweeps = Vec::new();
+        let mut cats = Vec::new();
+        for pose in &self.poses {
+            let position_mm = crate::match_bench::pose(pose)?.position_mm;
+            for set in &self.sets {
+                let (parts_dir, names): (PathBuf, Vec<String>) = match set.as_str() {
+                    "shipped" => (shipped_dir.clone(), base.all_part_names()?),
+                    "generated" => (gen_dir.clone(), gen_names.clone()),
+                    o => bail!("unknown part set '{o}'"),
                 };
-                t.add(&c);
-                total.add(&c);
+                let parts: Vec<Arc<PartModel>> = names
+                    .iter()
+                    .map(|n| PartModel::load(&parts_dir, n).map(Arc::new))
+                    .collect::<Result<_, _>>()?;
+                for &judged_on in &self.models {
+                    for cal in &self.calibrate_on {
+                        let cal_model = match cal.as_str() {
+                            "same" => judged_on,
+                            "other" => other(judged_on),
+                            o => bail!("--calibrate-on {o}: same or other"),
+                        };
+                        let cam = SimCameraConfig {
+                            noise_model: judged_on,
+                            position_mm,
+                            ..base_cam.clone()
+                        };
+                        let cal_dir = root.join(format!("cal-{pose}-{}-{set}", cal_model.name()));
+                        let cfg = self.calibrated(
+                            &base,
+                            &SimCameraConfig {
+                                noise_model: cal_model,
+                                ..cam.clone()
+                            },
+                            &parts_dir,
+                            &cal_dir,
+                            &names,
+                        )?;
+                        let (cases, by_cat) = self.judge_all(&cfg, &cam, &parts)?;
+                        let n = cases.len();
+                        let (ra, rr, wa, wr) = cases.iter().fold((0, 0, 0, 0), |t, c| {
+                            let acc = c.probability >= level && !c.occluded;
+                            match (c.right, acc) {
+                                (true, true) => (t.0 + 1, t.1, t.2, t.3),
+                                (true, false) => (t.0, t.1 + 1, t.2, t.3),
+                                (false, true) => (t.0, t.1, t.2 + 1, t.3),
+                                (false, false) => (t.0, t.1, t.2, t.3 + 1),
+                            }
+                        });
+                        let big = by_cat
+                            .iter()
+                            .find(|(l, _)| l.contains("120"))
+                            .map(|(_, c)| {
+                                c.iter()
+                                    .filter(|c| c.probability >= level && !c.occluded)
+                                    .count()
+                            })
+                            .unwrap_or(0);
+                        println!(
+                            "| {pose} | {} | {} | {set} | {n} | {ra} | {rr} | {wa} | {wr} | **{:.1} %** | **{:.1} %** | {big} |",
+                            judged_on.name(),
+                            cal_model.name(),
+                            100.0 * wa as f64 / n.max(1) as f64,
+                            100.0 * rr as f64 / (ra + rr).max(1) as f64,
+                        );
+                        let tag = format!(
+                            "{pose} / {} / calibrated {} / {set}",
+                            judged_on.name(),
+                            cal_model.name()
+                        );
+                        sweeps.push((tag.clone(), cases));
+                        cats.push((tag, by_cat));
+                    }
+                }
             }
         }
-        print_row(label, &t);
-        total.bins += t.bins;
+        println!();
+        println!("accept-level sweep (false accepts / false rejects, %):");
+        println!();
+        let head: Vec<String> = LEVELS.iter().map(|l| format!("{l}")).collect();
+        println!("| setup | {} |", head.join(" | "));
+        println!("|---|{}", "---|".repeat(LEVELS.len()));
+        for (tag, cases) in &sweeps {
+            let cells: Vec<String> = LEVELS
+                .iter()
+                .map(|&l| {
+                    let acc = |c: &&Case| c.probability >= l && !c.occluded;
+                    let wa = cases.iter().filter(|c| !c.right).filter(acc).count();
+                    let right = cases.iter().filter(|c| c.right).count();
+                    let rr = right - cases.iter().filter(|c| c.right).filter(acc).count();
+                    format!(
+                        "{:.1} / {:.1}",
+                        100.0 * wa as f64 / cases.len().max(1) as f64,
+                        100.0 * rr as f64 / right.max(1) as f64
+                    )
+                })
+                .collect();
+            println!("| {tag} | {} |", cells.join(" | "));
+        }
+        println!();
+        println!("by category (right accepted / right refused / wrong accepted / wrong refused):");
+        for (tag, by_cat) in &cats {
+            let cells: Vec<String> = by_cat
+                .iter()
+                .map(|(l, cs)| {
+                    let acc = |c: &&Case| c.probability >= level && !c.occluded;
+                    let ra = cs.iter().filter(|c| c.right).filter(acc).count();
+                    let r = cs.iter().filter(|c| c.right).count();
+                    let wa = cs.iter().filter(|c| !c.right).filter(acc).count();
+                    let w = cs.len() - r;
+                    format!("{l} {ra}/{}/{wa}/{}", r - ra, w - wa)
+                })
+                .collect();
+            println!("  {tag}: {}", cells.join("; "));
+        }
+        if self.keep.is_none() {
+            let _ = std::fs::remove_dir_all(&root);
+        }
+        Ok(())
     }
-    print_row("all", &total);
-    let [[ca, cr], [ia, _]] = total.m;
-    let judged: usize = total.m.iter().flatten().sum();
-    println!(
-        "false accepts {ia} of {judged} detections = {:.1} % (accepted but not correct); false rejects {cr} of {} correct = {:.1} % ({} of them for occlusion); accepted and correct {ca}",
-        100.0 * ia as f64 / judged.max(1) as f64,
-        ca + cr,
-        100.0 * cr as f64 / (ca + cr).max(1) as f64,
-        total.refused_for_occlusion_correct
-    );
-    let max_filtered = gates.first().map_or(0.7, |g| g.params.max_filtered);
-    println!("band sweep (accept when |D − μ| ≤ kσ and filtered ≤ {max_filtered}):");
-    for k in [2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0] {
-        let acc = |s: &&(bool, f64, f64)| s.1 <= k && s.2 <= max_filtered;
-        let fa = sweep.iter().filter(|s| !s.0).filter(acc).count();
-        let correct = sweep.iter().filter(|s| s.0).count();
-        let fr = correct - sweep.iter().filter(|s| s.0).filter(acc).count();
-        println!(
-            "  k = {k:4.1}: false accepts {fa:3} / {} = {:5.1} %   false rejects {fr:3} / {correct} = {:5.1} %",
-            sweep.len(),
-            100.0 * fa as f64 / sweep.len().max(1) as f64,
-            100.0 * fr as f64 / correct.max(1) as f64
-        );
-    }
-    gate_ns.sort_unstable();
-    if !gate_ns.is_empty() {
-        let q = |p: f64| gate_ns[((gate_ns.len() - 1) as f64 * p).round() as usize] as f64 / 1e6;
-        println!(
-            "gate time per detection at {} x {}: median {:.2} ms, p95 {:.2} ms ({} detections)",
-            cam_cfg.width,
-            cam_cfg.height,
-            q(0.5),
-            q(0.95),
-            gate_ns.len()
-        );
-    }
-    Ok(())
-}
 
-fn print_row(label: &str, t: &Tally) {
-    let [[ca, cr], [ia, ir]] = t.m;
-    println!(
-        "{label:42} bins {:3}  correct: {ca:3} accepted {cr:3} refused ({} for occlusion)   incorrect: {ia:3} accepted {ir:3} refused",
-        t.bins, t.refused_for_occlusion_correct
-    );
+    /// The cell config for `cam`, with every part of `names` calibrated for it in `dir`
+    /// (reused if the files are there and were made for this camera).
+    fn calibrated(
+        &self,
+        base: &runtime::CellConfig,
+        cam: &SimCameraConfig,
+        parts_dir: &Path,
+        dir: &Path,
+        names: &[String],
+    ) -> Result<runtime::CellConfig> {
+        let mut cfg = base.clone();
+        cfg.camera = CameraSection::Sim(cam.clone());
+        cfg.cell.parts_dir = parts_dir.to_path_buf();
+        cfg.gate.calibration_dir = dir.display().to_string();
+        let opts = gate::calibrate::CalibrateOptions {
+            samples: self.samples,
+            seed: self.calibration_seed,
+            ..Default::default()
+        };
+        for n in names {
+            if gate::Calibration::load(dir, n).is_ok_and(|c| c.camera.mismatch(cam).is_none()) {
+                continue;
+            }
+            let t = std::time::Instant::now();
+            let c = gate::calibrate::calibrate(&cfg, n, &opts, &mut |_, _| {})?;
+            c.save(dir)?;
+            eprintln!(
+                "calibrated {n} for {} at {:?} in {:.0} s ({} right, {} wrong examples)",
+                cam.noise_model.name(),
+                cam.position_mm,
+                t.elapsed().as_secs_f64(),
+                c.examples_right,
+                c.examples_wrong
+            );
+        }
+        Ok(cfg)
+    }
+
+    /// Judges every detection of every category's bins.
+    #[allow(clippy::type_complexity)]
+    fn judge_all(
+        &self,
+        cfg: &runtime::CellConfig,
+        cam: &SimCameraConfig,
+        parts: &[Arc<PartModel>],
+    ) -> Result<(Vec<Case>, Vec<(String, Vec<Case>)>)> {
+        let mut matchers = Vec::new();
+        let mut gates = Vec::new();
+        for p in parts {
+            matchers.push(matcher::Matcher::new(p, matcher::stage::params_for(cfg))?);
+            gates.push(gate::Gate::for_part(cfg, &p.name)?);
+        }
+        let categories = [
+            ("class 1", 1u32, 1.0),
+            ("class 2", 2, 1.0),
+            ("class 3", 3, 1.0),
+            ("absent", 4, 1.0),
+            ("80 %", 1, 0.8),
+            ("120 %", 1, 1.2),
+            ("occluded", 5, 1.0),
+        ];
+        let mut all = Vec::new();
+        let mut by_cat = Vec::new();
+        for (label, class, scale) in categories {
+            let mut cs = Vec::new();
+            for b in 0..self.bins {
+                let target = b % parts.len();
+                let (mut models, counts, layout) = if class == 5 {
+                    (vec![parts[target].clone()], vec![12], Layout::Piled)
+                } else {
+                    class_bin(parts, class, b)
+                };
+                if scale != 1.0 {
+                    models = models.iter().map(|m| Arc::new(m.scaled(scale))).collect();
+                }
+                let seed = self.seed_base
+                    + 1000 * class as u64
+                    + b as u64
+                    + (scale * 100.0) as u64 * 100_000;
+                let Ok(scene) = SimScene::generate(&cfg.bin, models, &counts, layout, seed) else {
+                    continue;
+                };
+                let mut camera = SimCamera::new(
+                    SimCameraConfig {
+                        seed,
+                        ..cam.clone()
+                    },
+                    scene.clone(),
+                );
+                let mut buf = vec![PointXyz::NAN; (cam.width * cam.height) as usize];
+                let info = camera.capture(&mut buf)?;
+                let view = matcher::features::CloudView {
+                    points: &buf,
+                    width: cam.width as usize,
+                    height: cam.height as usize,
+                    camera: matcher::camera_centre(&info.base_from_camera),
+                    pixel_m: 1.0 / info.intrinsics.fx,
+                };
+                let m = &matchers[target];
+                let out = m.find(view, &info.base_from_camera, info.intrinsics);
+                let truths: Vec<_> = scene
+                    .parts
+                    .iter()
+                    .filter(|p| scene.models[p.model].name == parts[target].name)
+                    .map(|p| p.base_from_part)
+                    .collect();
+                for f in &out.found {
+                    let j = gates[target].judge(
+                        view,
+                        &info.base_from_camera,
+                        info.intrinsics,
+                        &f.base_from_part,
+                        f.sigma_position_m,
+                        f.sigma_rotation_rad,
+                    );
+                    let right = scale == 1.0
+                        && matcher::nearest_pose_error(
+                            &f.base_from_part,
+                            &truths,
+                            &m.model.symmetry,
+                        )
+                        .is_some_and(|e| e.0 <= 0.002 && e.1 <= 2f64.to_radians());
+                    if std::env::var_os("CELLBENCH_VERBOSE").is_some()
+                        && right != (j.probability >= cfg.gate.accept_probability)
+                    {
+                        eprintln!(
+                            "{} {label} bin {b} {}: p = {:.3}; {}",
+                            if right {
+                                "false reject"
+                            } else {
+                                "false accept"
+                            },
+                            parts[target].name,
+                            j.probability,
+                            j.explanation
+                        );
+                    }
+                    cs.push(Case {
+                        right,
+                        probability: j.probability,
+                        occluded: j.reason == shared_types::reason::OCCLUDED,
+                    });
+                }
+            }
+            all.extend(cs.iter().copied());
+            by_cat.push((label.to_string(), cs));
+        }
+        Ok((all, by_cat))
+    }
 }

@@ -108,12 +108,43 @@ enum Cmd {
         #[arg(long)]
         unorganised: bool,
     },
-    /// Confidence gate confusion table over generated bins and adversarial cases (uses the
-    /// calibrations in config/calibration, made for the cell's 1280 × 1024 camera).
+    /// Confidence gate confusion table over generated bins and adversarial cases, per camera
+    /// pose, sensor model and part set, calibrated for the same sensor or the other one.
     Gate {
         /// Bins per category.
-        #[arg(long, default_value_t = 50)]
+        #[arg(long, default_value_t = 30)]
         bins: usize,
+        /// Camera poses: overhead, oblique, or degrees off vertical.
+        #[arg(long, value_delimiter = ',', default_value = "oblique,overhead")]
+        poses: Vec<String>,
+        /// Sensor models the bins are judged with.
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "structured-light,active-stereo"
+        )]
+        noise_models: Vec<String>,
+        /// Part sets: shipped, generated.
+        #[arg(long, value_delimiter = ',', default_value = "shipped,generated")]
+        parts: Vec<String>,
+        /// Calibrate for the judged sensor model ("same") and/or the other one ("other").
+        #[arg(long, value_delimiter = ',', default_value = "same,other")]
+        calibrate_on: Vec<String>,
+        /// Lone-part calibration frames per part type.
+        #[arg(long, default_value_t = 40)]
+        samples: usize,
+        /// Seed of the calibration frames.
+        #[arg(long, default_value_t = 1)]
+        calibration_seed: u64,
+        /// Seeds of the judged bins (and the generated part types) start here.
+        #[arg(long, default_value_t = 300_000)]
+        seed_base: u64,
+        /// Generated part types.
+        #[arg(long, default_value_t = 6)]
+        generated: usize,
+        /// Keep (and reuse) the calibrations in this folder.
+        #[arg(long)]
+        keep: Option<std::path::PathBuf>,
     },
     /// Planner timing: grasp synthesis, scene preparation, Monte-Carlo evaluation per plan.
     Plan {
@@ -144,7 +175,11 @@ enum Cmd {
         #[arg(long, value_delimiter = ',', default_value = "oblique,overhead")]
         poses: Vec<String>,
         /// Sensor models.
-        #[arg(long, value_delimiter = ',', default_value = "structured-light,active-stereo")]
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "structured-light,active-stereo"
+        )]
         noise_models: Vec<String>,
         /// Part sets: shipped (the default cell's bin), generated (four generated types).
         #[arg(long, value_delimiter = ',', default_value = "shipped")]
@@ -227,7 +262,33 @@ fn main() -> Result<()> {
             unorganised,
         }
         .run(),
-        Cmd::Gate { bins } => gate_bench::gate_bench(bins),
+        Cmd::Gate {
+            bins,
+            poses,
+            noise_models,
+            parts,
+            calibrate_on,
+            samples,
+            calibration_seed,
+            seed_base,
+            generated,
+            keep,
+        } => gate_bench::GateBench {
+            bins,
+            poses,
+            models: noise_models
+                .iter()
+                .map(|m| noise_model(m))
+                .collect::<Result<_>>()?,
+            sets: parts,
+            calibrate_on,
+            samples,
+            calibration_seed,
+            seed_base,
+            generated,
+            keep,
+        }
+        .run(),
         Cmd::Plan { bins, trials } => plan_bench::plan_bench(bins, trials),
         Cmd::PlanTruth { cases } => reliability::plan_truth(cases),
         Cmd::Autonomy {
