@@ -318,8 +318,13 @@ pub struct Verdict {
     /// The gate's probability that the detection is right, 0..1 (the supervisor accepts at
     /// `gate.accept-probability` and above).
     pub probability: f64,
+    /// Bit i set: detection i of the cycle's `DetectionSet` was accepted (the planner may plan
+    /// for any of them).
+    pub accepted_mask: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
 }
-layout!(Verdict, 32 + 32 + 8 + 168 + 8 + 16 + 8 + 8, 8);
+layout!(Verdict, 32 + 32 + 8 + 168 + 8 + 16 + 8 + 8 + 8, 8);
 
 /// Maximum waypoints in a [`Plan`].
 pub const MAX_WAYPOINTS: usize = 64;
@@ -393,14 +398,17 @@ pub struct Plan {
     pub sigma_rotation_rad: f64,
     /// Valid entries in `waypoints`.
     pub waypoint_count: u32,
-    /// Reserved, zero.
-    pub reserved: u32,
+    /// Index of the detection (in the cycle's `DetectionSet`) the plan picks.
+    pub detection: u32,
     /// Waypoints in time order.
     pub waypoints: [Waypoint; MAX_WAYPOINTS],
+    /// The part's estimated pose the plan was made for (the detection's), base frame,
+    /// row-major 4 × 4, metres.
+    pub base_from_part: [f64; 16],
 }
 layout!(
     Plan,
-    32 + 32 + 8 + 8 + 8 + 8 + 16 + 8 + 152 * MAX_WAYPOINTS,
+    32 + 32 + 8 + 8 + 8 + 8 + 16 + 8 + 152 * MAX_WAYPOINTS + 128,
     8
 );
 

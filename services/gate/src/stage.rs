@@ -51,6 +51,14 @@ pub fn cycle_verdict(
     judged: &[(Detection, Judgement)],
 ) -> Verdict {
     let accepted = judged.iter().filter(|(_, j)| j.accept).count() as u32;
+    // Detections are judged in the set's order; bit i is the set's detection i.
+    let accepted_mask = set
+        .detections
+        .iter()
+        .take(set.count as usize)
+        .enumerate()
+        .filter(|(_, d)| judged.iter().any(|(jd, j)| j.accept && jd == *d))
+        .fold(0u32, |m, (i, _)| m | (1 << i));
     let pick = judged.iter().rev().max_by(|a, b| {
         (a.1.accept, a.1.probability)
             .partial_cmp(&(b.1.accept, b.1.probability))
@@ -73,11 +81,13 @@ pub fn cycle_verdict(
         sigma_rotation_rad: j.sigma_rotation_rad,
         judged: judged.len() as u32,
         accepted,
+        accepted_mask,
         ..no_verdict(set, start_ns, j.reason)
     }
 }
 
-/// Judges every detection of `set` in the cloud (`h`, `points`).
+/// Judges every detection of `set` in the cloud (`h`, `points`), in the set's order (a
+/// detection whose pose is not a rigid transform is judged refused).
 pub fn judge_set(
     gate: &Gate,
     set: &DetectionSet,

@@ -32,6 +32,32 @@ pub struct PlanScene {
     points: Vec<[f32; 3]>,
 }
 
+/// The valid points of a frame thinned to one per voxel: made once per frame and shared by every
+/// detection planned in it (only the removal of the part differs between them).
+pub struct FrameVoxels {
+    points: Vec<[f32; 3]>,
+}
+
+impl FrameVoxels {
+    /// One point per `voxel_m` cube of the valid points of `cloud` (the first seen).
+    pub fn new(cloud: &[PointXyz], voxel_m: f64) -> FrameVoxels {
+        let v = voxel_m.max(1e-4);
+        let mut seen: HashMap<(i32, i32, i32), ()> = HashMap::new();
+        let mut points = Vec::new();
+        for p in cloud.iter().filter(|p| p.is_valid()) {
+            let key = (
+                (p.x as f64 / v).floor() as i32,
+                (p.y as f64 / v).floor() as i32,
+                (p.z as f64 / v).floor() as i32,
+            );
+            if seen.insert(key, ()).is_none() {
+                points.push([p.x, p.y, p.z]);
+            }
+        }
+        FrameVoxels { points }
+    }
+}
+
 impl PlanScene {
     /// The valid points of `cloud` thinned to one per `voxel_m` cube, without those within
     /// `remove_m` of the part `model` at `base_from_part`.
@@ -42,6 +68,22 @@ impl PlanScene {
         remove_m: f64,
         voxel_m: f64,
     ) -> PlanScene {
+        Self::from_voxels(
+            &FrameVoxels::new(cloud, voxel_m),
+            model,
+            base_from_part,
+            remove_m,
+        )
+    }
+
+    /// The frame's voxels without those within `remove_m` of the part `model` at
+    /// `base_from_part`: the bin without the part.
+    pub fn from_voxels(
+        voxels: &FrameVoxels,
+        model: &Model,
+        base_from_part: &Isometry3<f64>,
+        remove_m: f64,
+    ) -> PlanScene {
         let mp: Vec<[f32; 3]> = model
             .points
             .iter()
@@ -51,33 +93,27 @@ impl PlanScene {
         let centre = base_from_part * Point3::origin();
         let inv = base_from_part.inverse();
         let r2 = (model.radius + remove_m).powi(2);
-        let mut seen: HashMap<(i32, i32, i32), ()> = HashMap::new();
-        let mut points = Vec::new();
-        let v = voxel_m.max(1e-4);
-        for p in cloud.iter().filter(|p| p.is_valid()) {
-            let q = Point3::new(p.x as f64, p.y as f64, p.z as f64);
-            if (q - centre).norm_squared() <= r2
-                && let Some(t) = &model_tree
-            {
+        let points: Vec<[f32; 3]> = voxels
+            .points
+            .iter()
+            .copied()
+            .filter(|p| {
+                let q = Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                if (q - centre).norm_squared() > r2 {
+                    return true;
+                }
+                let Some(t) = &model_tree else {
+                    return true;
+                };
                 let m = inv * q;
                 let d2 = t
                     .query(&[m.x as f32, m.y as f32, m.z as f32])
                     .nearest_one::<SquaredEuclidean<f32>>()
                     .execute()
                     .distance;
-                if (d2 as f64) <= remove_m * remove_m {
-                    continue; // the part itself
-                }
-            }
-            let key = (
-                (q.x / v).floor() as i32,
-                (q.y / v).floor() as i32,
-                (q.z / v).floor() as i32,
-            );
-            if seen.insert(key, ()).is_none() {
-                points.push([p.x, p.y, p.z]);
-            }
-        }
+                (d2 as f64) > remove_m * remove_m
+            })
+            .collect();
         let tree = ImmutableKdTree::<f32, 3>::new_from_slice(&points).ok();
         PlanScene { tree, points }
     }
@@ -112,6 +148,33 @@ impl PlanScene {
             }
         }
         top
+    }
+
+    /// The horizontal direction away from the neighbours around a part at `base_from_part`:
+    /// the opposite of the mean horizontal offset of the bin points within `radius`
+    /// (horizontally) that are not below the part's centre by more than 10 mm; `None` if they
+    /// balance out (or there are none).
+    pub fn away_from_neighbours(
+        &self,
+        base_from_part: &Isometry3<f64>,
+        radius: f64,
+    ) -> Option<[f64; 2]> {
+        let c = base_from_part.translation.vector;
+        let (mut sx, mut sy, mut n) = (0.0, 0.0, 0usize);
+        for q in &self.points {
+            let (dx, dy) = (q[0] as f64 - c.x, q[1] as f64 - c.y);
+            if dx * dx + dy * dy <= radius * radius && (q[2] as f64) > c.z - 0.01 {
+                sx += dx;
+                sy += dy;
+                n += 1;
+            }
+        }
+        if n < 10 {
+            return None;
+        }
+        let (mx, my) = (sx / n as f64, sy / n as f64);
+        let norm = (mx * mx + my * my).sqrt();
+        (norm > 0.002).then(|| [-mx / norm, -my / norm])
     }
 
     /// Distance from `p` to the nearest bin point (∞ for an empty scene).
@@ -418,39 +481,55 @@ pub fn evaluate(
         None
     };
     let threads = prm.threads.max(1);
-    let per = n.div_ceil(threads);
+    // τ_s is out of reach once more trials failed than n (1 − τ_s) allows.
+    let allowed = ((1.0 - prm.success_threshold) * n as f64 + 1e-9).floor() as usize;
     let mut failures = [0usize; 3];
-    let _ = crossbeam::scope(|s| {
-        let handles: Vec<_> = (0..threads)
-            .map(|t| {
-                let run = &run;
-                s.spawn(move |_| {
-                    let mut f = [0usize; 3];
-                    for i in (t * per)..((t + 1) * per).min(n) {
-                        if let Some(k) = run(i) {
-                            f[k] += 1;
+    let mut done = 0usize;
+    // Batches of trials, every batch run in full whatever the threads: the stop decision (and
+    // so the result) depends only on the seed.
+    let batch = if prm.sequential { BATCH } else { n };
+    while done < n {
+        let hi = (done + batch).min(n);
+        let per = (hi - done).div_ceil(threads);
+        let _ = crossbeam::scope(|s| {
+            let handles: Vec<_> = (0..threads)
+                .map(|t| {
+                    let run = &run;
+                    s.spawn(move |_| {
+                        let mut f = [0usize; 3];
+                        for i in (done + t * per)..(done + (t + 1) * per).min(hi) {
+                            if let Some(k) = run(i) {
+                                f[k] += 1;
+                            }
                         }
-                    }
-                    f
+                        f
+                    })
                 })
-            })
-            .collect();
-        for h in handles {
-            if let Ok(f) = h.join() {
-                for k in 0..3 {
-                    failures[k] += f[k];
+                .collect();
+            for h in handles {
+                if let Ok(f) = h.join() {
+                    for k in 0..3 {
+                        failures[k] += f[k];
+                    }
                 }
             }
+        });
+        done = hi;
+        if prm.sequential && failures.iter().sum::<usize>() > allowed {
+            break;
         }
-    });
+    }
     Evaluation {
-        p_fail: failures.iter().sum::<usize>() as f64 / n as f64,
-        trials: n,
+        p_fail: failures.iter().sum::<usize>() as f64 / done.max(1) as f64,
+        trials: done,
         failures,
         bin_clearance_m,
         blocked_at: None,
     }
 }
+
+/// Trials per batch of the sequential stop.
+pub const BATCH: usize = 10;
 
 /// The carried part's clearance to the bin at one lift waypoint, for the estimated pose.
 enum Lift {

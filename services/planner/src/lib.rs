@@ -18,14 +18,44 @@ pub mod plan;
 pub mod stage;
 pub mod truth;
 
-pub use evaluate::{Evaluation, PlanScene, evaluate};
+pub use evaluate::{Evaluation, FrameVoxels, PlanScene, evaluate};
 pub use grasp::{Grasp, SynthesisParams, force_closure, synthesize};
 pub use gripper::Gripper;
 pub use plan::{CandidatePlan, PlanWaypoint, candidate_plans};
 
 use matcher::model::Model;
 use nalgebra::Isometry3;
+use rand::SeedableRng;
 use std::time::Instant;
+
+/// Which slot of [`PlanOutcome::why`] an evaluation counts in.
+fn why_slot(e: &Evaluation) -> usize {
+    if e.blocked_at.is_some() {
+        0
+    } else if e.failures.iter().sum::<usize>() == 0 {
+        4
+    } else {
+        // The phase that failed most.
+        1 + (0..3).max_by_key(|&k| e.failures[k]).unwrap_or(0)
+    }
+}
+
+fn why_text(w: &[usize; 5]) -> String {
+    let names = [
+        "gripper meets the pile whatever the pose",
+        "approach (gripper against the part)",
+        "grasp (part off the pads)",
+        "extraction (carried part against the pile)",
+        "none",
+    ];
+    let v: Vec<String> = w
+        .iter()
+        .zip(names)
+        .filter(|(n, _)| **n > 0)
+        .map(|(n, s)| format!("{n} × {s}"))
+        .collect();
+    v.join(", ")
+}
 
 /// Planner settings.
 #[derive(Debug, Clone, Copy)]
@@ -53,6 +83,14 @@ pub struct PlannerParams {
     pub seed: u64,
     /// Worker threads for the trials.
     pub threads: usize,
+    /// Approach with the fingers fully open (the paper's choice: a position error then does not
+    /// put a finger on the part), else the grasp width plus `open_margin_m` on each side.
+    pub wide_approach: bool,
+    /// Drop a plan as soon as its failures make τ_s unreachable (trials run in batches of
+    /// [`evaluate::BATCH`], so the result does not depend on the thread split).
+    pub sequential: bool,
+    /// Grasps screened for clearance before any Monte Carlo (in quality order).
+    pub screened: usize,
 }
 
 impl Default for PlannerParams {
@@ -69,6 +107,9 @@ impl Default for PlannerParams {
             steps: [6, 4, 8],
             seed: 1,
             threads: 2,
+            wide_approach: false,
+            sequential: true,
+            screened: 400,
         }
     }
 }
@@ -97,6 +138,9 @@ pub struct PlanOutcome {
     pub trials_run: usize,
     /// Why nothing was released, for people (empty when released).
     pub explanation: String,
+    /// Plans by what ended them: gripper blocked by the pile whatever the pose, approach,
+    /// grasp (the part off the pads), extraction, or none (reached τ_s).
+    pub why: [usize; 5],
     /// The deadline cut the search short.
     pub truncated: bool,
     /// Seconds spent.
@@ -121,6 +165,7 @@ pub fn plan_pick(
         plans_evaluated: 0,
         trials_run: 0,
         explanation: String::new(),
+        why: [0; 5],
         truncated: false,
         time_s: 0.0,
     };
@@ -135,74 +180,130 @@ pub fn plan_pick(
         );
         return out;
     }
-    // Grasps whose fingers, open at the grasp pose, already meet the bin cannot work whatever the
-    // other key postures are: screen them out cheaply (in quality order, until there are enough)
-    // so the candidates are not all spent on one blocked family.
-    let usable: Vec<Grasp> = grasps
+    // Cheap geometric screens before any Monte Carlo: of the reachable grasps (approach within
+    // the tilt cone), those whose finger tips at the grasp pose, or whose gripper at the
+    // pre-grasp pose, come closer to the pile than the clearance cannot work whatever the part's
+    // pose. The rest are ranked by how much room they leave (capped), then by quality, so the
+    // candidates do not all share one blocked approach.
+    let room_cap = 0.012;
+    let mut ranked: Vec<(f64, Grasp)> = grasps
         .iter()
-        .filter(|g| {
-            let z = (estimate.base_from_part * g.part_from_tool).rotation * nalgebra::Vector3::z();
-            z.z <= -prm.max_tilt_rad.cos()
-        })
-        .take(600)
-        .filter(|g| {
-            let nominal = estimate.base_from_part * g.part_from_tool;
-            let z = nominal.rotation * nalgebra::Vector3::z();
-            let pose = nalgebra::Isometry3::from_parts(
-                nalgebra::Translation3::from(
-                    nominal.translation.vector - z * 0.15 * gripper.pad_length_m,
-                ),
-                nominal.rotation,
-            );
-            let open = (g.width_m + 2.0 * prm.open_margin_m).min(gripper.max_opening_m);
-            // Only the finger tips (the pads), the part of the gripper that reaches deepest into
-            // the pile: a cheap screen; the candidates are then evaluated in full.
+        .filter(|g| plan::reachable(g, gripper, &estimate.base_from_part, prm))
+        .take(prm.screened.max(1))
+        .filter_map(|g| {
+            let grasp = plan::grasp_pose(g, gripper, &estimate.base_from_part, 0.15);
+            let open = plan::approach_opening(g, gripper, prm);
+            // The finger tips (the pads), the part of the gripper that reaches deepest.
             let [_, f1, f2] = gripper.boxes(open);
-            [f1, f2].iter().all(|f| {
-                let mut tip = *f;
-                tip.half.z = gripper.pad_length_m / 2.0;
-                tip.tool_from_box.translation.z = 0.0;
-                scene.box_clearance(&tip, &pose, prm.clearance_m) >= prm.clearance_m
-            })
+            let tips = [f1, f2]
+                .iter()
+                .map(|f| {
+                    let mut tip = *f;
+                    tip.half.z = gripper.pad_length_m / 2.0;
+                    tip.tool_from_box.translation.z = 0.0;
+                    scene.box_clearance(&tip, &grasp, room_cap)
+                })
+                .fold(f64::INFINITY, f64::min);
+            if tips < prm.clearance_m {
+                return None;
+            }
+            let z = grasp.rotation * nalgebra::Vector3::z();
+            let pre = Isometry3::from_parts(
+                nalgebra::Translation3::from(grasp.translation.vector - z * prm.pre_grasp_m),
+                grasp.rotation,
+            );
+            let whole = gripper
+                .boxes(open)
+                .iter()
+                .map(|b| scene.box_clearance(b, &pre, room_cap))
+                .fold(f64::INFINITY, f64::min);
+            if whole < prm.clearance_m {
+                return None;
+            }
+            Some((tips.min(whole).min(room_cap), *g))
         })
-        .take(2 * prm.candidates.max(1))
-        .copied()
         .collect();
-    let pool = if usable.is_empty() {
-        grasps
-    } else {
-        &usable[..]
-    };
+    // Most room first (in 2 mm steps, so quality still orders grasps of about equal room).
+    ranked.sort_by(|a, b| {
+        let (ra, rb) = ((a.0 / 0.002).floor(), (b.0 / 0.002).floor());
+        rb.total_cmp(&ra).then(b.1.quality.total_cmp(&a.1.quality))
+    });
+    // Distinct grasps: not the same contacts approached from nearly the same direction.
+    let mut chosen: Vec<Grasp> = Vec::new();
+    for (_, g) in &ranked {
+        if chosen.len() >= prm.candidates.max(1) {
+            break;
+        }
+        let same = chosen.iter().any(|c| {
+            let dc = (c.contacts[0] - g.contacts[0])
+                .norm()
+                .min((c.contacts[0] - g.contacts[1]).norm());
+            let za = c.part_from_tool.rotation * nalgebra::Vector3::z();
+            let zb = g.part_from_tool.rotation * nalgebra::Vector3::z();
+            dc < 0.006 && za.angle(&zb) < 20f64.to_radians()
+        });
+        if !same {
+            chosen.push(*g);
+        }
+    }
     tracing::debug!(
-        usable = usable.len(),
+        screened = ranked.len(),
+        chosen = chosen.len(),
         ms = t0.elapsed().as_secs_f64() * 1e3,
         "grasps screened"
     );
-    let cands = candidate_plans(pool, gripper, &estimate.base_from_part, prm);
-    if cands.is_empty() {
-        out.explanation = format!(
-            "no reachable grasp: none of the {} grasps of '{}' can be approached within {:.0}° of straight down at this pose",
-            grasps.len(),
-            model.name,
-            prm.max_tilt_rad.to_degrees()
-        );
+    if chosen.is_empty() {
+        let any = grasps
+            .iter()
+            .any(|g| plan::reachable(g, gripper, &estimate.base_from_part, prm));
+        out.explanation = if any {
+            format!(
+                "every grasp of '{}' within {:.0}° of straight down meets the pile at the grasp or pre-grasp (clearance < {:.0} mm) whatever the part's pose",
+                model.name,
+                prm.max_tilt_rad.to_degrees(),
+                prm.clearance_m * 1e3
+            )
+        } else {
+            format!(
+                "no reachable grasp: none of the {} grasps of '{}' can be approached within {:.0}° of straight down at this pose",
+                grasps.len(),
+                model.name,
+                prm.max_tilt_rad.to_degrees()
+            )
+        };
         out.time_s = t0.elapsed().as_secs_f64();
         return out;
     }
-    for (k, c) in cands.into_iter().enumerate() {
-        if deadline.is_some_and(|d| Instant::now() > d) {
-            out.truncated = true;
-            break;
+    // Each grasp leaves straight up, back along its approach, and away from its neighbours.
+    let away = scene.away_from_neighbours(&estimate.base_from_part, model.radius + 0.03);
+    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(prm.seed ^ 0x5eed_91a7);
+    let mut k = 0u64;
+    'search: for g in &chosen {
+        let mut ways = vec![plan::Extraction::Up, plan::Extraction::Back];
+        if let Some(a) = away {
+            ways.push(plan::Extraction::Away(a));
         }
-        let e = evaluate(&c, scene, model, gripper, estimate, prm, k as u64);
-        out.plans_evaluated += 1;
-        out.trials_run += e.trials;
-        let better = out.best.as_ref().is_none_or(|(_, b)| e.p_fail < b.p_fail);
-        if better {
-            out.best = Some((c, e));
-        }
-        if out.best.as_ref().is_some_and(|(_, b)| b.p_fail == 0.0) {
-            break; // nothing beats a plan that never failed
+        for way in ways {
+            if deadline.is_some_and(|d| Instant::now() > d) {
+                out.truncated = true;
+                break 'search;
+            }
+            let c = plan::build_plan(g, gripper, &estimate.base_from_part, way, prm, &mut rng);
+            let e = evaluate(&c, scene, model, gripper, estimate, prm, k);
+            k += 1;
+            out.plans_evaluated += 1;
+            out.trials_run += e.trials;
+            out.why[why_slot(&e)] += 1;
+            let better = out.best.as_ref().is_none_or(|(_, b)| e.p_fail < b.p_fail);
+            if better {
+                out.best = Some((c, e));
+            }
+            // Anytime: release the first plan that reaches τ_s.
+            if out.best.as_ref().is_some_and(|(_, b)| {
+                b.trials >= prm.trials && 1.0 - b.p_fail >= prm.success_threshold
+            }) {
+                break 'search;
+            }
         }
     }
     if let Some((p, e)) = &out.best {
@@ -219,14 +320,16 @@ pub fn plan_pick(
                 )
             });
             out.explanation = format!(
-                "best of {} plans succeeds in {:.1} % of {} trials (needs {:.1} %); failures: approach {}, grasp {}, extraction {}{blocked}",
+                "best of {} plans succeeds in {:.1} % of {} trials (needs {:.1} %); failures: approach {}, grasp {}, extraction {}{blocked}; what killed the {} plans: {}",
                 out.plans_evaluated,
                 100.0 * (1.0 - e.p_fail),
                 e.trials,
                 100.0 * prm.success_threshold,
                 e.failures[0],
                 e.failures[1],
-                e.failures[2]
+                e.failures[2],
+                out.plans_evaluated,
+                why_text(&out.why)
             );
         }
     } else {

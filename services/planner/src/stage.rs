@@ -10,7 +10,8 @@ use matcher::model::Model;
 use runtime::config::CellConfig;
 use runtime::{Cell, CellOpenError, Heartbeater, keep_running, monotonic_ns};
 use shared_types::{
-    MAX_WAYPOINTS, Plan, StageStamp, Verdict, Waypoint, catalogue, reason, stage, verdict,
+    DetectionSet, MAX_WAYPOINTS, Plan, StageStamp, Verdict, Waypoint, catalogue, reason, stage,
+    verdict,
 };
 use std::collections::HashMap;
 use std::time::Instant;
@@ -47,6 +48,10 @@ pub fn params_for(cfg: &CellConfig) -> PlannerParams {
         candidates: p.candidates as usize,
         seed: p.seed,
         threads: p.threads as usize,
+        max_tilt_rad: p.max_tilt_deg.to_radians(),
+        screened: p.screened_grasps as usize,
+        sequential: p.sequential_stop,
+        wide_approach: cfg.gripper.approach == "wide",
         ..Default::default()
     }
 }
@@ -55,13 +60,15 @@ pub fn params_for(cfg: &CellConfig) -> PlannerParams {
 const TOOL_SPEED_M_S: f64 = 0.25;
 const CLOSE_S: f64 = 0.5;
 
-/// The `Plan` message of an outcome.
+/// The `Plan` message of an outcome for detection `detection` (its pose and σ in `est`).
 pub fn plan_message(
     v: &Verdict,
     start_ns: u64,
     out: &PlanOutcome,
     planner_id: u32,
     generation: u64,
+    detection: u32,
+    est: Option<&Estimate>,
 ) -> Plan {
     let mut m = Plan {
         stamp: StageStamp {
@@ -81,8 +88,12 @@ pub fn plan_message(
         p_fail: out.best.as_ref().map_or(1.0, |(_, e)| e.p_fail),
         trials: out.trials_run as u32,
         plans_evaluated: out.plans_evaluated as u32,
-        sigma_position_m: v.sigma_position_m,
-        sigma_rotation_rad: v.sigma_rotation_rad,
+        sigma_position_m: est.map_or(v.sigma_position_m, |e| e.sigma_position_m),
+        sigma_rotation_rad: est.map_or(v.sigma_rotation_rad, |e| e.sigma_rotation_rad),
+        detection,
+        base_from_part: est.map_or(v.detection.base_from_part, |e| {
+            row_major_from_iso(&e.base_from_part)
+        }),
         ..Default::default()
     };
     if let Some((p, _)) = &out.best {
@@ -123,6 +134,9 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
     let node = cell.node("planner")?;
     let clouds = cell.cloud_subscriber(&node)?;
     let verdicts = cell.subscriber::<Verdict>(&node, &catalogue::VERDICTS)?;
+    let detections = cell.subscriber::<DetectionSet>(&node, &catalogue::DETECTIONS)?;
+    // The last few cycles' detection sets: a verdict names the accepted ones by index.
+    let mut sets: std::collections::VecDeque<DetectionSet> = std::collections::VecDeque::new();
     let publisher = cell.publisher::<Plan>(&node, &catalogue::PLANS)?;
     let mut heartbeat = Heartbeater::new(
         cell,
@@ -145,6 +159,12 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
     tracing::info!(generation, planner_id, "planner ready");
     while keep_running(&node, Duration::from_millis(1)) {
         heartbeat.tick(last_cycle);
+        while let Ok(Some(d)) = detections.receive() {
+            sets.push_back(*d.payload());
+            if sets.len() > 8 {
+                sets.pop_front();
+            }
+        }
         let v = match verdicts.receive() {
             Ok(Some(s)) => *s.payload(),
             Ok(None) => continue,
@@ -185,47 +205,130 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
             );
             Ok(Prepared { model, grasps })
         });
-        let pose = iso_from_row_major(&v.detection.base_from_part, 1e-4);
-        let msg = match (prepared, held.for_cycle(&clouds, c), pose) {
-            (Err(e), _, _) => {
-                tracing::error!(part = %part, error = %e, "cannot plan for this part");
-                plan_message(&v, start_ns, &empty_outcome(), planner_id, generation)
-            }
-            (_, None, _) => {
-                tracing::warn!("the cloud of this cycle is no longer available; no plan");
-                plan_message(&v, start_ns, &empty_outcome(), planner_id, generation)
-            }
-            (_, _, Err(e)) => {
-                tracing::warn!(error = %e, "the verdict's pose is not a rigid transform; no plan");
-                plan_message(&v, start_ns, &empty_outcome(), planner_id, generation)
-            }
-            (Ok(pr), Some(s), Ok(pose)) => {
-                let scene = PlanScene::new(s.payload(), &pr.model, &pose, 0.004, 0.002);
-                let est = Estimate {
+        // The accepted detections of the cycle (least occluded first), else the verdict's own.
+        let set = sets.iter().find(|d| d.stamp.cycle_id == c);
+        let mut estimates: Vec<(u32, f64, Estimate)> = set
+            .map(|d| {
+                d.detections
+                    .iter()
+                    .take(d.count as usize)
+                    .enumerate()
+                    .filter(|(i, _)| v.accepted_mask & (1 << i) != 0)
+                    .filter_map(|(i, det)| {
+                        let pose = iso_from_row_major(&det.base_from_part, 1e-4).ok()?;
+                        // The gate's σ for the verdict's detection; for the others the larger
+                        // of it and their own estimate.
+                        let own = *det == v.detection;
+                        Some((
+                            i as u32,
+                            det.filtered_fraction,
+                            Estimate {
+                                base_from_part: pose,
+                                sigma_position_m: if own {
+                                    v.sigma_position_m
+                                } else {
+                                    v.sigma_position_m.max(det.sigma_position_m)
+                                },
+                                sigma_rotation_rad: if own {
+                                    v.sigma_rotation_rad
+                                } else {
+                                    v.sigma_rotation_rad.max(det.sigma_rotation_rad)
+                                },
+                            },
+                        ))
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        if estimates.is_empty()
+            && let Ok(pose) = iso_from_row_major(&v.detection.base_from_part, 1e-4)
+        {
+            estimates.push((
+                0,
+                v.detection.filtered_fraction,
+                Estimate {
                     base_from_part: pose,
                     sigma_position_m: v.sigma_position_m,
                     sigma_rotation_rad: v.sigma_rotation_rad,
-                };
-                let out = crate::plan_pick(
-                    &pr.model,
-                    &pr.grasps,
-                    &gripper,
-                    &scene,
-                    &est,
-                    &prm,
-                    Some(deadline),
-                );
-                tracing::info!(
-                    released = out.released,
-                    p_fail = out.best.as_ref().map(|(_, e)| e.p_fail),
-                    plans = out.plans_evaluated,
-                    trials = out.trials_run,
-                    truncated = out.truncated,
-                    why = %out.explanation,
-                    ms = out.time_s * 1e3,
-                    "plan"
-                );
-                plan_message(&v, start_ns, &out, planner_id, generation)
+                },
+            ));
+        }
+        estimates.sort_by(|a, b| a.1.total_cmp(&b.1));
+        let none = |why: &str| {
+            tracing::warn!("{why}; no plan");
+            plan_message(
+                &v,
+                start_ns,
+                &empty_outcome(),
+                planner_id,
+                generation,
+                0,
+                None,
+            )
+        };
+        let msg = match (prepared, held.for_cycle(&clouds, c)) {
+            (Err(e), _) => {
+                tracing::error!(part = %part, error = %e, "cannot plan for this part");
+                plan_message(
+                    &v,
+                    start_ns,
+                    &empty_outcome(),
+                    planner_id,
+                    generation,
+                    0,
+                    None,
+                )
+            }
+            (_, None) => none("the cloud of this cycle is no longer available"),
+            (_, _) if estimates.is_empty() => none("the verdict's pose is not a rigid transform"),
+            (Ok(pr), Some(s)) => {
+                // One voxel pass over the frame for every detection planned in it.
+                let voxels = crate::FrameVoxels::new(s.payload(), 0.002);
+                let mut best: Option<(u32, Estimate, PlanOutcome)> = None;
+                for (i, _, est) in &estimates {
+                    if Instant::now() > deadline {
+                        break;
+                    }
+                    let scene =
+                        PlanScene::from_voxels(&voxels, &pr.model, &est.base_from_part, 0.004);
+                    let out = crate::plan_pick(
+                        &pr.model,
+                        &pr.grasps,
+                        &gripper,
+                        &scene,
+                        est,
+                        &prm,
+                        Some(deadline),
+                    );
+                    tracing::info!(
+                        detection = i,
+                        released = out.released,
+                        p_fail = out.best.as_ref().map(|(_, e)| e.p_fail),
+                        plans = out.plans_evaluated,
+                        trials = out.trials_run,
+                        truncated = out.truncated,
+                        why = %out.explanation,
+                        ms = out.time_s * 1e3,
+                        "plan"
+                    );
+                    let released = out.released;
+                    let better = best.as_ref().is_none_or(|(_, _, b)| {
+                        let pf = |o: &PlanOutcome| o.best.as_ref().map_or(1.0, |(_, e)| e.p_fail);
+                        released || pf(&out) < pf(b)
+                    });
+                    if better {
+                        best = Some((*i, *est, out));
+                    }
+                    if released {
+                        break;
+                    }
+                }
+                match &best {
+                    Some((i, est, out)) => {
+                        plan_message(&v, start_ns, out, planner_id, generation, *i, Some(est))
+                    }
+                    None => none("the budget ran out before any detection was planned"),
+                }
             }
         };
         if let Err(e) = publisher.send_copy(msg) {
@@ -244,6 +347,7 @@ fn empty_outcome() -> PlanOutcome {
         plans_evaluated: 0,
         trials_run: 0,
         explanation: String::new(),
+        why: [0; 5],
         truncated: false,
         time_s: 0.0,
     }

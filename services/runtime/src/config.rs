@@ -502,6 +502,14 @@ pub struct GripperSection {
     /// Coulomb friction coefficient between pads and parts.
     #[serde(default = "d_friction")]
     pub friction: f64,
+    /// Finger opening while approaching: "wide" (fully open, as the paper does: a position
+    /// error then does not put a finger on the part) or "tight" (the grasp width plus 10 mm a
+    /// side: fits between close neighbours).
+    #[serde(default = "d_approach")]
+    pub approach: String,
+}
+fn d_approach() -> String {
+    "tight".into()
 }
 fn d_open() -> f64 {
     85.0
@@ -534,6 +542,7 @@ impl Default for GripperSection {
             pad_length_mm: d_pad(),
             palm_mm: d_palm(),
             friction: d_friction(),
+            approach: d_approach(),
         }
     }
 }
@@ -577,6 +586,21 @@ pub struct PlannerSection {
     /// the system's temporary folder.
     #[serde(default)]
     pub grasp_cache_dir: String,
+    /// Steepest approach, degrees off straight down (the cone candidate grasps come from).
+    #[serde(default = "d_tilt")]
+    pub max_tilt_deg: f64,
+    /// Grasps screened for room to the pile before any Monte Carlo (in quality order).
+    #[serde(default = "d_screened")]
+    pub screened_grasps: u32,
+    /// Drop a plan as soon as its failures make the success threshold unreachable.
+    #[serde(default = "d_true")]
+    pub sequential_stop: bool,
+}
+fn d_tilt() -> f64 {
+    50.0
+}
+fn d_screened() -> u32 {
+    400
 }
 fn d_trials() -> u32 {
     100
@@ -616,6 +640,9 @@ impl Default for PlannerSection {
             budget_ms: d_plan_budget(),
             low_sigma_mm: d_sigma_split(),
             grasp_cache_dir: String::new(),
+            max_tilt_deg: d_tilt(),
+            screened_grasps: d_screened(),
+            sequential_stop: true,
         }
     }
 }
@@ -832,12 +859,26 @@ impl CellConfig {
             r(&format!("gripper.palm-mm[{i}]"), *v, 1.0, 1000.0)?;
         }
         r("gripper.friction", g.friction, 0.0, 5.0)?;
+        if !matches!(g.approach.as_str(), "wide" | "tight") {
+            return Err(hw::ParamError {
+                key: "gripper.approach".into(),
+                value: format!("{:?}", g.approach),
+                allowed: "\"wide\" (fully open) or \"tight\" (grasp width + 10 mm a side)".into(),
+            });
+        }
         let p = &self.planner;
         r("planner.trials", p.trials as f64, 1.0, 1e6)?;
         r("planner.success-threshold", p.success_threshold, 0.0, 1.0)?;
         r("planner.clearance-mm", p.clearance_mm, 0.0, 100.0)?;
         r("planner.safe-height-mm", p.safe_height_mm, 1.0, 2000.0)?;
         r("planner.candidates", p.candidates as f64, 1.0, 10_000.0)?;
+        r("planner.max-tilt-deg", p.max_tilt_deg, 0.0, 89.0)?;
+        r(
+            "planner.screened-grasps",
+            p.screened_grasps as f64,
+            1.0,
+            100_000.0,
+        )?;
         r("planner.threads", p.threads as f64, 1.0, 64.0)?;
         r("planner.budget-ms", p.budget_ms, 1.0, 600_000.0)?;
         r("planner.low-sigma-mm", p.low_sigma_mm, 0.0, 1000.0)?;

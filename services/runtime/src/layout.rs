@@ -69,13 +69,14 @@ pub fn messages() -> Vec<Message> {
         message!(Verdict, "pickcell::Verdict", [stamp: "pickcell::StageStamp", ""; part: "u8[32]", "UTF-8"; verdict: "u32", "1 accept, 2 low confidence";
             reason: "u32", "reason code"; detection: "pickcell::Detection", "the most likely right"; dissimilarity: "f64", "signature dissimilarity";
             sigma_position_m: "f64", "m, for the planner"; sigma_rotation_rad: "f64", "rad, for the planner"; judged: "u32", "detections judged"; accepted: "u32", "of those accepted";
-            probability: "f64", "P(match right), 0..1"]),
+            probability: "f64", "P(match right), 0..1"; accepted_mask: "u32", "bit i: detection i accepted"; reserved: "u32", "0"]),
         message!(Waypoint, "pickcell::Waypoint", [base_from_tool: "f64[16]", "row-major 4x4, m"; t_s: "f64", "s from start";
             gripper_width_m: "f64", "m"; phase: "u32", "1 approach, 2 grasp, 3 extraction, 4 transfer"; reserved: "u32", "0"]),
         message!(Plan, "pickcell::Plan", [stamp: "pickcell::StageStamp", ""; part: "u8[32]", "UTF-8"; planner_id: "u32", "";
             reason: "u32", "0 = plan, 8 = no plan"; generation: "u64", "planner generation"; p_fail: "f64", "P_f = m / n";
             trials: "u32", "Monte-Carlo trials"; plans_evaluated: "u32", ""; sigma_position_m: "f64", "m"; sigma_rotation_rad: "f64", "rad";
-            waypoint_count: "u32", ""; reserved: "u32", "0"; waypoints: "pickcell::Waypoint[64]", ""]),
+            waypoint_count: "u32", ""; detection: "u32", "index in the cycle's DetectionSet"; waypoints: "pickcell::Waypoint[64]", "";
+            base_from_part: "f64[16]", "the estimate planned for, row-major 4x4, m"]),
         message!(Release, "pickcell::Release", [cycle_id: "u64", ""; capture_ns: "u64", "ns"; release_ns: "u64", "ns";
             generation: "u64", ""; planner_id: "u32", ""; reserved: "u32", "0"]),
         message!(ArmCommand, "pickcell::ArmCommand", [kind: "u32", "1 execute, 2 randomize, 3 halt, 4 home"; strategy: "u32", "fine-positioning strategy";

@@ -763,7 +763,9 @@ pub fn run_orders(
                 t.verdict = Some(*v);
             }
         }
-        let mut plan_in: Option<(u64, u32, u64, u32, f64, u64)> = None;
+        // (generation, reason, end, planner id, σ_p, capture, the plan's estimate and σ_o).
+        type PlanIn = (u64, u32, u64, u32, f64, u64, [f64; 16], f64);
+        let mut plan_in: Option<PlanIn> = None;
         while let Ok(Some(p)) = plan_sub.receive() {
             if let Phase::Cycle(t) = &phase
                 && p.stamp.cycle_id == t.id
@@ -775,6 +777,8 @@ pub fn run_orders(
                     p.planner_id,
                     p.sigma_position_m,
                     p.stamp.capture_ns,
+                    p.base_from_part,
+                    p.sigma_rotation_rad,
                 ));
             }
         }
@@ -792,8 +796,16 @@ pub fn run_orders(
             if let Some(v) = t.verdict {
                 if v.verdict != verdict::ACCEPT || v.probability < opts.accept_probability {
                     end = Some(End::LowConfidence(v.reason, v));
-                } else if let Some((generation, rcode, end_ns, planner_id, sigma, capture_ns)) =
-                    plan_in
+                } else if let Some((
+                    generation,
+                    rcode,
+                    end_ns,
+                    planner_id,
+                    sigma,
+                    capture_ns,
+                    planned_pose,
+                    sigma_rot,
+                )) = plan_in
                 {
                     t.report.stage_end_ns[stage::PLANNER as usize] = end_ns;
                     if generation != opts.active_generation {
@@ -804,6 +816,14 @@ pub fn run_orders(
                     } else if now.saturating_sub(capture_ns) > deadline_ns {
                         end = Some(End::Deadline(stage::PLANNER));
                     } else if rcode == reason::NONE {
+                        // The plan may pick another accepted detection than the verdict's: the
+                        // arm must get the estimate the plan was made for.
+                        let mut v = v;
+                        if hw::geom::iso_from_row_major(&planned_pose, 1e-4).is_ok() {
+                            v.detection.base_from_part = planned_pose;
+                            v.sigma_position_m = sigma;
+                            v.sigma_rotation_rad = sigma_rot;
+                        }
                         end = Some(End::Released(
                             Release {
                                 cycle_id: t.id,

@@ -315,6 +315,7 @@ impl Autonomy {
         let mut cal_parts: Vec<&str> = mix.iter().map(|m| m.0.as_str()).collect();
         cal_parts.sort();
         cal_parts.dedup();
+        let mut tally = Tally::default();
         for p in &cal_parts {
             let out = Command::new(&self.pickcell)
                 .args(["calibrate", "--config"])
@@ -327,10 +328,20 @@ impl Autonomy {
                 ])
                 .output()?;
             if !out.status.success() {
-                bail!(
-                    "pickcell calibrate --part {p} failed: {}",
-                    String::from_utf8_lossy(&out.stderr)
-                );
+                // A cell that cannot be calibrated for this camera does not start: every part
+                // of every order is undelivered.
+                let err = String::from_utf8_lossy(&out.stderr);
+                let why = err
+                    .split(['\n', '\r'])
+                    .rfind(|l| l.starts_with("error"))
+                    .unwrap_or("calibration failed")
+                    .to_string();
+                tally.broken.push(format!(
+                    "calibrating '{p}' failed, the cell cannot start: {why}"
+                ));
+                tally.asked = (self.orders * self.parts) as u64;
+                eprintln!("{pose} / {model} / {set}: calibrating {p} failed: {why}");
+                return Ok(tally);
             }
         }
         eprintln!(
@@ -338,7 +349,6 @@ impl Autonomy {
             cal_parts.len(),
             t0.elapsed().as_secs_f64()
         );
-        let mut tally = Tally::default();
         for i in 0..self.orders {
             let seed = self.seed_base + 10 * i as u64 + 7;
             let items = order_items(&mix, self.parts, seed);

@@ -40,6 +40,8 @@ pub fn plan_truth(cases: usize) -> Result<()> {
     let edges = [0.0, 0.5, 0.8, 0.95, 0.99, 1.0 + 1e-9];
     let mut buckets = vec![(0usize, 0usize); edges.len() - 1];
     let (mut released, mut released_ok, mut no_plan) = (0usize, 0usize, 0usize);
+    let (mut admitted, mut admitted_released) = (0usize, 0usize);
+    let mut plan_s: Vec<f64> = Vec::new();
     let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(77);
     let small = (cam_cfg.width / 2, cam_cfg.height / 2);
     let mut cam_small = cam_cfg.clone();
@@ -90,14 +92,50 @@ pub fn plan_truth(cases: usize) -> Result<()> {
             sigma_position_m: sp,
             sigma_rotation_rad: sr,
         };
+        // Does the true scene admit a singulating plan? The planner at the true pose with a
+        // tiny σ (an oracle's estimate), its best plan executed in the true scene.
+        let oracle_est = planner::Estimate {
+            base_from_part: truth,
+            sigma_position_m: 0.0005,
+            sigma_rotation_rad: 0.5f64.to_radians(),
+        };
+        let oracle_ps = planner::PlanScene::new(&buf, &models[t], &truth, 0.004, 0.002);
+        let oracle = planner::plan_pick(
+            &models[t],
+            &grasps[t],
+            &gripper,
+            &oracle_ps,
+            &oracle_est,
+            &prm,
+            None,
+        );
+        let admits = oracle.best.as_ref().is_some_and(|(p, _)| {
+            planner::truth::execute_in_truth(&scene, ti, p, &gripper, prm.clearance_m).success
+        });
+        let t0 = std::time::Instant::now();
         let out = planner::plan_pick(&models[t], &grasps[t], &gripper, &ps, &est, &prm, None);
+        plan_s.push(t0.elapsed().as_secs_f64());
+        if admits {
+            admitted += 1;
+            admitted_released += usize::from(out.released);
+        }
         let Some((plan, e)) = &out.best else {
             no_plan += 1;
             continue;
         };
         let ok =
             planner::truth::execute_in_truth(&scene, ti, plan, &gripper, prm.clearance_m).success;
-        let pred = 1.0 - e.p_fail;
+        // The prediction of the best plan over every trial (a plan the sequential stop dropped
+        // early has only a few behind its estimate).
+        let full = planner::PlannerParams {
+            sequential: false,
+            ..prm
+        };
+        let pred = if e.trials >= prm.trials {
+            1.0 - e.p_fail
+        } else {
+            1.0 - planner::evaluate(plan, &ps, &models[t], &gripper, &est, &full, 0).p_fail
+        };
         if let Some(k) = (0..buckets.len()).find(|&k| pred >= edges[k] && pred < edges[k + 1]) {
             buckets[k].0 += 1;
             buckets[k].1 += usize::from(ok);
@@ -131,5 +169,19 @@ pub fn plan_truth(cases: usize) -> Result<()> {
             "–".into()
         }
     );
+    println!(
+        "  cases whose true scene admits a singulating plan (oracle planner at the true pose, checked in the true scene): {admitted}; released for {admitted_released} of them = {:.1} %",
+        100.0 * admitted_released as f64 / admitted.max(1) as f64
+    );
+    plan_s.sort_by(f64::total_cmp);
+    if !plan_s.is_empty() {
+        let q = |p: f64| plan_s[((plan_s.len() - 1) as f64 * p).round() as usize] * 1e3;
+        println!(
+            "  planning time per case (plan_pick, {} threads, no deadline): median {:.0} ms, p95 {:.0} ms",
+            prm.threads,
+            q(0.5),
+            q(0.95)
+        );
+    }
     Ok(())
 }
