@@ -24,12 +24,151 @@ use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use shared_types::{PointXyz, phase};
-use std::collections::HashMap;
 
 /// The bin without the part, as a KD-tree.
 pub struct PlanScene {
     tree: Option<ImmutableKdTree<f32, 3>>,
     points: Vec<[f32; 3]>,
+    /// Lower bounds of the distance to the nearest point, to skip most KD-tree queries.
+    bounds: DistanceBounds,
+}
+
+/// A coarse grid of Chebyshev cell distances to the nearest occupied cell, capped at
+/// [`DistanceBounds::MAX_CELLS`]. Two points whose cells are k cells apart along some axis are
+/// more than (k − 1) cells apart, so the grid gives a lower bound of the distance to the nearest
+/// point for any query point with one lookup; the planner's clearance checks only need the exact
+/// distance where that bound is below the threshold (near the pile), which is where few queries
+/// fall.
+struct DistanceBounds {
+    origin: [f32; 3],
+    cell_m: f32,
+    dims: [usize; 3],
+    cells: Vec<u8>,
+}
+
+impl DistanceBounds {
+    /// Cap of the stored distance, in cells (the grid reaches this far beyond the points).
+    const MAX_CELLS: usize = 5;
+
+    fn new(points: &[[f32; 3]], cell_m: f32) -> DistanceBounds {
+        let k = Self::MAX_CELLS;
+        let mut lo = [f32::INFINITY; 3];
+        let mut hi = [f32::NEG_INFINITY; 3];
+        for p in points {
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+        }
+        if points.is_empty() || cell_m.is_nan() || cell_m <= 0.0 {
+            return DistanceBounds {
+                origin: [0.0; 3],
+                cell_m: 1.0,
+                dims: [0; 3],
+                cells: Vec::new(),
+            };
+        }
+        let origin = [
+            lo[0] - k as f32 * cell_m,
+            lo[1] - k as f32 * cell_m,
+            lo[2] - k as f32 * cell_m,
+        ];
+        let dims = [0, 1, 2].map(|a| ((hi[a] - lo[a]) / cell_m) as usize + 2 * k + 1);
+        let cap = k as u8;
+        let idx = |x: usize, y: usize, z: usize| (z * dims[1] + y) * dims[0] + x;
+        let mut occ = vec![false; dims[0] * dims[1] * dims[2]];
+        for p in points {
+            let c = [0, 1, 2].map(|a| (((p[a] - origin[a]) / cell_m) as usize).min(dims[a] - 1));
+            occ[idx(c[0], c[1], c[2])] = true;
+        }
+        // Along x: the exact 1-D distance to the nearest occupied cell (two sweeps).
+        let mut g = vec![cap; occ.len()];
+        for z in 0..dims[2] {
+            for y in 0..dims[1] {
+                let mut d = cap;
+                for x in 0..dims[0] {
+                    let i = idx(x, y, z);
+                    d = if occ[i] {
+                        0
+                    } else {
+                        d.saturating_add(1).min(cap)
+                    };
+                    g[i] = d;
+                }
+                let mut d = cap;
+                for x in (0..dims[0]).rev() {
+                    let i = idx(x, y, z);
+                    d = if occ[i] {
+                        0
+                    } else {
+                        d.saturating_add(1).min(cap)
+                    };
+                    g[i] = g[i].min(d);
+                }
+            }
+        }
+        // Along y, then z: r(j) = min over |o| ≤ cap of max(|o|, g(j + o)), which composes the
+        // axes into the Chebyshev distance.
+        let mut line = Vec::new();
+        for axis in [1usize, 2] {
+            let (n_axis, stride) = if axis == 1 {
+                (dims[1], dims[0])
+            } else {
+                (dims[2], dims[0] * dims[1])
+            };
+            let others: Vec<usize> = if axis == 1 {
+                (0..dims[2])
+                    .flat_map(|z| (0..dims[0]).map(move |x| idx(x, 0, z)))
+                    .collect()
+            } else {
+                (0..dims[1])
+                    .flat_map(|y| (0..dims[0]).map(move |x| idx(x, y, 0)))
+                    .collect()
+            };
+            for base in others {
+                line.clear();
+                line.extend((0..n_axis).map(|j| g[base + j * stride]));
+                for j in 0..n_axis {
+                    let mut r = line[j];
+                    for o in 1..=k.min(r as usize) {
+                        let o8 = o as u8;
+                        if j >= o {
+                            r = r.min(o8.max(line[j - o]));
+                        }
+                        if j + o < n_axis {
+                            r = r.min(o8.max(line[j + o]));
+                        }
+                    }
+                    g[base + j * stride] = r;
+                }
+            }
+        }
+        DistanceBounds {
+            origin,
+            cell_m,
+            dims,
+            cells: g,
+        }
+    }
+
+    /// A lower bound of the distance from `p` to the nearest point (0 near the points).
+    fn lower_bound(&self, p: &Point3<f64>) -> f64 {
+        let far = (Self::MAX_CELLS - 1) as f64 * self.cell_m as f64;
+        if self.cells.is_empty() {
+            return f64::INFINITY;
+        }
+        let mut c = [0usize; 3];
+        for (a, v) in [p.x, p.y, p.z].into_iter().enumerate() {
+            let f = (v as f32 - self.origin[a]) / self.cell_m;
+            if f.is_nan() || f < 0.0 || f as usize >= self.dims[a] {
+                // Outside the grid: at least MAX_CELLS cells from every point.
+                return far;
+            }
+            c[a] = f as usize;
+        }
+        let k = self.cells[(c[2] * self.dims[1] + c[1]) * self.dims[0] + c[0]];
+        (k.max(1) - 1) as f64 * self.cell_m as f64
+    }
 }
 
 /// The valid points of a frame thinned to one per voxel: made once per frame and shared by every
@@ -42,16 +181,48 @@ impl FrameVoxels {
     /// One point per `voxel_m` cube of the valid points of `cloud` (the first seen).
     pub fn new(cloud: &[PointXyz], voxel_m: f64) -> FrameVoxels {
         let v = voxel_m.max(1e-4);
-        let mut seen: HashMap<(i32, i32, i32), ()> = HashMap::new();
-        let mut points = Vec::new();
+        let key = |p: &PointXyz| {
+            [
+                (p.x as f64 / v).floor() as i64,
+                (p.y as f64 / v).floor() as i64,
+                (p.z as f64 / v).floor() as i64,
+            ]
+        };
+        let mut lo = [i64::MAX; 3];
+        let mut hi = [i64::MIN; 3];
         for p in cloud.iter().filter(|p| p.is_valid()) {
-            let key = (
-                (p.x as f64 / v).floor() as i32,
-                (p.y as f64 / v).floor() as i32,
-                (p.z as f64 / v).floor() as i32,
-            );
-            if seen.insert(key, ()).is_none() {
-                points.push([p.x, p.y, p.z]);
+            let k = key(p);
+            for a in 0..3 {
+                lo[a] = lo[a].min(k[a]);
+                hi[a] = hi[a].max(k[a]);
+            }
+        }
+        let mut points = Vec::new();
+        if lo[0] > hi[0] {
+            return FrameVoxels { points };
+        }
+        let dims = [0, 1, 2].map(|a| (hi[a] - lo[a] + 1) as u64);
+        let cells = dims[0].saturating_mul(dims[1]).saturating_mul(dims[2]);
+        if cells <= 1 << 28 {
+            // A bit per cell of the cloud's box: a frame of a bin is a few million cells.
+            let mut seen = vec![0u64; cells.div_ceil(64) as usize];
+            for p in cloud.iter().filter(|p| p.is_valid()) {
+                let k = key(p);
+                let i = (((k[2] - lo[2]) as u64 * dims[1] + (k[1] - lo[1]) as u64) * dims[0]
+                    + (k[0] - lo[0]) as u64) as usize;
+                let (w, b) = (i / 64, 1u64 << (i % 64));
+                if seen[w] & b == 0 {
+                    seen[w] |= b;
+                    points.push([p.x, p.y, p.z]);
+                }
+            }
+        } else {
+            // Far-flung outliers make the box huge: hash the occupied cells instead.
+            let mut seen = std::collections::HashSet::new();
+            for p in cloud.iter().filter(|p| p.is_valid()) {
+                if seen.insert(key(p)) {
+                    points.push([p.x, p.y, p.z]);
+                }
             }
         }
         FrameVoxels { points }
@@ -115,7 +286,24 @@ impl PlanScene {
             })
             .collect();
         let tree = ImmutableKdTree::<f32, 3>::new_from_slice(&points).ok();
-        PlanScene { tree, points }
+        let bounds = DistanceBounds::new(&points, BOUND_CELL_M);
+        PlanScene {
+            tree,
+            points,
+            bounds,
+        }
+    }
+
+    /// True if a bin point lies closer than `r` to `p`.
+    pub fn closer_than(&self, p: &Point3<f64>, r: f64) -> bool {
+        self.bounds.lower_bound(p) < r && self.nearest(p) < r
+    }
+
+    /// The distance from `p` to the nearest bin point where it is below `r`, else a lower bound
+    /// of it that is at least `r` (cheap far from the pile).
+    pub fn nearest_below(&self, p: &Point3<f64>, r: f64) -> f64 {
+        let lb = self.bounds.lower_bound(p);
+        if lb >= r { lb } else { self.nearest(p) }
     }
 
     /// Points kept.
@@ -365,7 +553,7 @@ pub fn evaluate(
                 Lift::Points(
                     subset
                         .iter()
-                        .map(|&k| scene.nearest(&(carried * model.points[k])))
+                        .map(|&k| scene.nearest_below(&(carried * model.points[k]), clr))
                         .collect(),
                 )
             })
@@ -471,7 +659,7 @@ pub fn evaluate(
                         if near_estimate(j) - disp >= clr {
                             continue;
                         }
-                        if scene.nearest(&(base_from_carried * model.points[k])) < clr {
+                        if scene.closer_than(&(base_from_carried * model.points[k]), clr) {
                             return Some(2);
                         }
                     }
@@ -528,6 +716,10 @@ pub fn evaluate(
     }
 }
 
+/// Cell of the distance-bound grid: 5 mm, so a point two cells from the pile is ≥ 5 mm clear
+/// (above the 3 mm default clearance).
+const BOUND_CELL_M: f32 = 0.005;
+
 /// Trials per batch of the sequential stop.
 pub const BATCH: usize = 10;
 
@@ -544,5 +736,54 @@ fn phase_slot(p: u32) -> usize {
         phase::APPROACH => 0,
         phase::GRASP => 1,
         _ => 2,
+    }
+}
+
+#[cfg(test)]
+mod bound_tests {
+    use super::*;
+    use rand::Rng;
+
+    /// The grid's bound never exceeds the exact distance, and is useful (non-zero) far away.
+    #[test]
+    fn distance_bound_is_a_lower_bound() {
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(7);
+        let points: Vec<[f32; 3]> = (0..3000)
+            .map(|_| {
+                [
+                    rng.random_range(-0.1..0.1f32),
+                    rng.random_range(-0.05..0.05f32),
+                    rng.random_range(0.0..0.02f32),
+                ]
+            })
+            .collect();
+        let tree = ImmutableKdTree::<f32, 3>::new_from_slice(&points).ok();
+        let scene = PlanScene {
+            tree,
+            bounds: DistanceBounds::new(&points, BOUND_CELL_M),
+            points,
+        };
+        let mut useful = 0;
+        for _ in 0..20_000 {
+            let p = Point3::new(
+                rng.random_range(-0.2..0.2),
+                rng.random_range(-0.15..0.15),
+                rng.random_range(-0.05..0.1),
+            );
+            let exact = scene.nearest(&p);
+            let lb = scene.bounds.lower_bound(&p);
+            assert!(
+                lb <= exact + 1e-6,
+                "bound {lb} above exact {exact} at {p:?}"
+            );
+            assert_eq!(scene.closer_than(&p, 0.003), exact < 0.003);
+            if lb >= 0.003 {
+                useful += 1;
+            }
+        }
+        assert!(
+            useful > 5_000,
+            "the bound skipped only {useful} of 20000 queries"
+        );
     }
 }
