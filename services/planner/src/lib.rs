@@ -147,6 +147,9 @@ pub struct PlanOutcome {
     pub time_s: f64,
 }
 
+/// Offset of the trial streams of confirmation runs (no plan index comes near it).
+const CONFIRM_STREAM: u64 = 1 << 32;
+
 /// Plans a pick of `model` at `estimate` among the bin points of `scene`, stopping at
 /// `deadline` with the best plan so far.
 pub fn plan_pick(
@@ -294,20 +297,30 @@ pub fn plan_pick(
             out.plans_evaluated += 1;
             out.trials_run += e.trials;
             out.why[why_slot(&e)] += 1;
+            let mut e = e;
+            // Anytime: release the first plan that reaches τ_s, after a confirmation on fresh
+            // trials: the best of many plans judged on one sample each is over-rated by that
+            // sample (the winner's curse), the confirmation is not.
+            let mut confirmed = false;
+            if e.trials >= prm.trials && 1.0 - e.p_fail >= prm.success_threshold {
+                let again = evaluate(&c, scene, model, gripper, estimate, prm, k + CONFIRM_STREAM);
+                out.trials_run += again.trials;
+                confirmed =
+                    again.trials >= prm.trials && 1.0 - again.p_fail >= prm.success_threshold;
+                e = again;
+            }
             let better = out.best.as_ref().is_none_or(|(_, b)| e.p_fail < b.p_fail);
-            if better {
+            if better || confirmed {
                 out.best = Some((c, e));
             }
-            // Anytime: release the first plan that reaches τ_s.
-            if out.best.as_ref().is_some_and(|(_, b)| {
-                b.trials >= prm.trials && 1.0 - b.p_fail >= prm.success_threshold
-            }) {
+            if confirmed {
                 break 'search;
             }
         }
     }
     if let Some((p, e)) = &out.best {
-        out.released = 1.0 - e.p_fail >= prm.success_threshold;
+        // Only a confirmed plan (full trials on the confirmation stream) gets here above τ_s.
+        out.released = e.trials >= prm.trials && 1.0 - e.p_fail >= prm.success_threshold;
         if !out.released {
             let blocked = e.blocked_at.map_or(String::new(), |i| {
                 let w = &p.waypoints[i];

@@ -39,9 +39,14 @@ pub fn plan_truth(cases: usize) -> Result<()> {
     // Buckets of predicted success: [lo, hi) → (cases, true successes).
     let edges = [0.0, 0.5, 0.8, 0.95, 0.99, 1.0 + 1e-9];
     let mut buckets = vec![(0usize, 0usize); edges.len() - 1];
+    let mut pred_sum = vec![0.0f64; edges.len() - 1];
     let (mut released, mut released_ok, mut no_plan) = (0usize, 0usize, 0usize);
     let (mut admitted, mut admitted_released) = (0usize, 0usize);
     let mut plan_s: Vec<f64> = Vec::new();
+    // Per σ level: (cases admitting a plan, released for them, released, released that failed).
+    let mut per_sigma = [(0usize, 0usize, 0usize, 0usize); 4];
+    // Released plans that failed in the true scene, by (failed phase, extraction).
+    let mut failed: std::collections::BTreeMap<String, usize> = Default::default();
     let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(77);
     let small = (cam_cfg.width / 2, cam_cfg.height / 2);
     let mut cam_small = cam_cfg.clone();
@@ -115,16 +120,19 @@ pub fn plan_truth(cases: usize) -> Result<()> {
         let t0 = std::time::Instant::now();
         let out = planner::plan_pick(&models[t], &grasps[t], &gripper, &ps, &est, &prm, None);
         plan_s.push(t0.elapsed().as_secs_f64());
+        let level = c % sigmas.len();
         if admits {
             admitted += 1;
             admitted_released += usize::from(out.released);
+            per_sigma[level].0 += 1;
+            per_sigma[level].1 += usize::from(out.released);
         }
         let Some((plan, e)) = &out.best else {
             no_plan += 1;
             continue;
         };
-        let ok =
-            planner::truth::execute_in_truth(&scene, ti, plan, &gripper, prm.clearance_m).success;
+        let outcome = planner::truth::execute_in_truth(&scene, ti, plan, &gripper, prm.clearance_m);
+        let ok = outcome.success;
         // The prediction of the best plan over every trial (a plan the sequential stop dropped
         // early has only a few behind its estimate).
         let full = planner::PlannerParams {
@@ -139,21 +147,50 @@ pub fn plan_truth(cases: usize) -> Result<()> {
         if let Some(k) = (0..buckets.len()).find(|&k| pred >= edges[k] && pred < edges[k + 1]) {
             buckets[k].0 += 1;
             buckets[k].1 += usize::from(ok);
+            pred_sum[k] += pred;
         }
         if out.released {
             released += 1;
             released_ok += usize::from(ok);
+            per_sigma[level].2 += 1;
+            if !ok {
+                per_sigma[level].3 += 1;
+                let phase = match outcome.failed_phase {
+                    Some(shared_types::phase::APPROACH) => "approach",
+                    Some(shared_types::phase::GRASP) => "grasp",
+                    Some(_) => "extraction",
+                    None => "unknown",
+                };
+                *failed
+                    .entry(format!("{phase} / {:?}", plan.extraction))
+                    .or_default() += 1;
+                if std::env::var_os("CELLBENCH_VERBOSE").is_some() {
+                    eprintln!(
+                        "case {c} ({}, σ {:.0} mm): released at {:.3}, failed in {phase}, extraction {:?}, min clearance {:.2} mm",
+                        names[t],
+                        sp * 1e3,
+                        1.0 - e.p_fail,
+                        plan.extraction,
+                        outcome.min_clearance_m * 1e3
+                    );
+                }
+            }
         }
     }
     println!(
         "planner calibration over {cases} cases (σ cycled over 1 mm/1°, 3 mm/2°, 6 mm/3°, 10 mm/4°; the estimate disturbed by that σ):"
     );
-    println!("  predicted success   cases   truly singulated");
+    println!("  predicted success   cases   mean predicted   truly singulated");
     for (k, (n, ok)) in buckets.iter().enumerate() {
         println!(
-            "  [{:.2}, {:.2})        {n:5}   {ok:5} = {}",
+            "  [{:.2}, {:.2})        {n:5}   {:>14}   {ok:5} = {}",
             edges[k],
             edges[k + 1].min(1.0),
+            if *n > 0 {
+                format!("{:.1} %", 100.0 * pred_sum[k] / *n as f64)
+            } else {
+                "–".into()
+            },
             if *n > 0 {
                 format!("{:.1} %", 100.0 * *ok as f64 / *n as f64)
             } else {
@@ -173,6 +210,17 @@ pub fn plan_truth(cases: usize) -> Result<()> {
         "  cases whose true scene admits a singulating plan (oracle planner at the true pose, checked in the true scene): {admitted}; released for {admitted_released} of them = {:.1} %",
         100.0 * admitted_released as f64 / admitted.max(1) as f64
     );
+    for (k, (adm, adm_rel, rel, rel_bad)) in per_sigma.iter().enumerate() {
+        println!(
+            "  σ {:.0} mm / {:.0}°: released for {adm_rel} of {adm} cases admitting a plan ({:.1} %); {rel} released, {rel_bad} failed in the true scene",
+            sigmas[k].0 * 1e3,
+            sigmas[k].1,
+            100.0 * *adm_rel as f64 / (*adm).max(1) as f64
+        );
+    }
+    if !failed.is_empty() {
+        println!("  released plans that failed, by phase / extraction: {failed:?}");
+    }
     plan_s.sort_by(f64::total_cmp);
     if !plan_s.is_empty() {
         let q = |p: f64| plan_s[((plan_s.len() - 1) as f64 * p).round() as usize] * 1e3;
