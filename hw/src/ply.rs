@@ -46,9 +46,9 @@ pub enum CloudReadError {
         /// File.
         path: PathBuf,
     },
-    /// More points than the cell accepts.
+    /// More points than the caller accepts.
     #[error(
-        "PLY cloud {path} has {points} points, more than the cell's maximum of {max}; downsample it or raise camera.width × camera.height"
+        "PLY cloud {path} has {points} points, more than the {max} allowed for this input; downsample it (a replay camera's limit is camera.max-points)"
     )]
     Oversized {
         /// File.
@@ -57,6 +57,18 @@ pub enum CloudReadError {
         points: usize,
         /// Maximum.
         max: usize,
+    },
+    /// The header claims more points than the file's bytes can hold.
+    #[error(
+        "PLY cloud {path}: the header claims {points} points but the file has only {bytes} bytes: it is truncated (an interrupted copy or recording) or its header is wrong; export it again"
+    )]
+    Truncated {
+        /// File.
+        path: PathBuf,
+        /// Points the header claims.
+        points: usize,
+        /// The file's size.
+        bytes: u64,
     },
     /// A point with an infinite coordinate, or a mix of NaN and numbers.
     #[error(
@@ -179,7 +191,14 @@ pub fn read_cloud(path: &Path, max_points: usize) -> Result<Cloud, CloudReadErro
         });
     }
     // Refuse before allocating: a corrupt header must not make us reserve gigabytes.
-    if count > max_points || count as u64 > file_len {
+    if count as u64 > file_len {
+        return Err(CloudReadError::Truncated {
+            path: path.to_path_buf(),
+            points: count,
+            bytes: file_len,
+        });
+    }
+    if count > max_points {
         return Err(CloudReadError::Oversized {
             path: path.to_path_buf(),
             points: count,
@@ -338,6 +357,21 @@ mod tests {
         std::fs::write(&f, &bytes[..bytes.len() - 50]).unwrap();
         let e = read_cloud(&f, 1000).unwrap_err();
         assert!(matches!(e, CloudReadError::Malformed { .. }), "{e}");
+        // A header that claims far more points than the file holds: truncated, not oversized.
+        let text = String::from_utf8_lossy(&bytes).into_owned();
+        let big = text.replacen("element vertex 100", "element vertex 1300000", 1);
+        std::fs::write(&f, big.as_bytes()).unwrap();
+        let e = read_cloud(&f, 64 << 20).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                CloudReadError::Truncated {
+                    points: 1_300_000,
+                    ..
+                }
+            ) && e.to_string().contains("truncated"),
+            "{e}"
+        );
         // Truncated header.
         std::fs::write(&f, &bytes[..30]).unwrap();
         assert!(matches!(
@@ -390,7 +424,7 @@ mod tests {
         std::fs::write(&f, "ply\nformat binary_little_endian 1.0\nelement vertex 4000000000\nproperty float x\nproperty float y\nproperty float z\nend_header\n").unwrap();
         assert!(matches!(
             read_cloud(&f, usize::MAX).unwrap_err(),
-            CloudReadError::Oversized { .. }
+            CloudReadError::Truncated { .. }
         ));
         // Dimensions that do not match.
         std::fs::write(&f, "ply\nformat ascii 1.0\nobj_info width 3\nobj_info height 3\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 1 1\n").unwrap();

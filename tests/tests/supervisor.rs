@@ -115,9 +115,41 @@ fn a_crashing_stage_is_restarted_then_the_cell_gives_up() {
         "{err}"
     );
     assert!(
-        err.contains("stage 'ingest' failed 2 times (last: exit code 3)"),
+        err.contains("stage 'ingest' failed 3 times within 600 s (last: exit code 3)"),
         "{err}"
     );
+    assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));
+}
+
+#[test]
+fn restarts_older_than_the_window_no_longer_count() {
+    let d = tempfile::tempdir().unwrap();
+    // A crash every 1.5 s of a stage's life, a budget of one restart per second: however slow
+    // the machine, no two restarts fall in one window, so the cell never gives up.
+    let cfg = fault_config(
+        d.path(),
+        &["--crash-after-ms", "1500"],
+        &[
+            ("max-restarts = 3", "max-restarts = 1"),
+            ("restart-window-s = 600", "restart-window-s = 1"),
+        ],
+    );
+    let cell = unique_cell("window");
+    let child = spawn_pickcell(&["run", "--config", cfg.to_str().unwrap(), "--cell", &cell]);
+    let pid = child.id();
+    // Wait for a few crashes (each ≥ 1.5 s apart), then stop the cell.
+    std::thread::sleep(Duration::from_millis(5200));
+    assert!(
+        alive(pid),
+        "the cell gave up although every restart was outside the window"
+    );
+    sigterm(pid);
+    let (_status, _out, err) = wait_output(child, Duration::from_secs(20));
+    assert!(
+        err.matches("fault_stage crashing on purpose").count() >= 2,
+        "{err}"
+    );
+    assert!(!err.contains("the cell stopped"), "{err}");
     assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));
 }
 

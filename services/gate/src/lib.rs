@@ -13,6 +13,7 @@
 
 pub mod calibrate;
 pub mod classifier;
+pub mod dataset;
 pub mod evidence;
 pub mod stage;
 

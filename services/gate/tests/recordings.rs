@@ -192,3 +192,44 @@ fn bad_recordings_get_a_clear_error() {
         Err(CalibrateError::NoRecordings)
     ));
 }
+
+#[test]
+fn the_gate_is_evaluated_on_held_out_recordings() {
+    let d = tempfile::tempdir().unwrap();
+    let mut cfg = config(&user_parts(d.path()));
+    let recs = record(&cfg, d.path(), 7);
+    let cal = d.path().join("cal");
+    calibrate_from_recordings(&cfg, "wedge", &recs[..5], &opts(), &mut |_, _| {})
+        .unwrap()
+        .save(&cal)
+        .unwrap();
+    cfg.gate.calibration_dir = cal.display().to_string();
+    // The two frames the calibration never saw, given as a folder of recordings.
+    let held_out = d.path().join("held-out");
+    std::fs::create_dir_all(&held_out).unwrap();
+    for r in &recs[5..] {
+        std::fs::rename(r, held_out.join(r.file_name().unwrap())).unwrap();
+    }
+    let dirs = gate::dataset::recording_dirs(std::slice::from_ref(&held_out)).unwrap();
+    assert_eq!(dirs.len(), 2);
+    let judged =
+        gate::dataset::evaluate(&cfg, &dirs, &["wedge".to_string()], &mut |_, _| {}).unwrap();
+    assert!(!judged.is_empty());
+    assert!(
+        judged
+            .iter()
+            .all(|j| (0.0..=1.0).contains(&j.probability) && j.part == "wedge")
+    );
+    let c = gate::dataset::Confusion::of(&judged, |j| j.accepted);
+    assert_eq!(
+        c.right_accepted + c.right_refused + c.wrong_accepted + c.wrong_refused,
+        judged.len()
+    );
+    // Two wedges lie apart in each frame: the matcher finds some, the gate trusts some of those.
+    assert!(c.right_accepted >= 1, "{c:?}");
+    // A part without a calibration is a clear error, not a silent skip.
+    let e = gate::dataset::evaluate(&cfg, &dirs, &["l-bracket".to_string()], &mut |_, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("l-bracket"), "{e}");
+}

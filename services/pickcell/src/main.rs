@@ -84,6 +84,35 @@ enum Cmd {
     Parts(ConfigArgs),
     /// Print the service catalogue and every message's field layout (Markdown), for clients in other languages.
     Services,
+    /// How a stage does on labelled data of any origin.
+    Evaluate {
+        #[command(subcommand)]
+        what: EvaluateCmd,
+    },
+}
+
+#[derive(Subcommand)]
+enum EvaluateCmd {
+    /// The gate on recorded frames with known poses: every detection of every part judged with
+    /// the configured calibrations and labelled by the truth; prints the confusion table and the
+    /// accept-level sweep (false accepts vs false rejects).
+    Gate(EvaluateGateArgs),
+}
+
+#[derive(Args)]
+struct EvaluateGateArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// Scene-export folders (cloud.ply + truth.toml), or folders of them.
+    #[arg(long, value_name = "DIR", num_args = 1.., required = true)]
+    dataset: Vec<PathBuf>,
+    /// Part types to search for in every frame (default: every part type of the parts folder;
+    /// a part absent from a frame makes each of its detections wrong).
+    #[arg(long, value_delimiter = ',')]
+    part: Vec<String>,
+    /// Also print one JSON object per detection.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args, Clone)]
@@ -330,6 +359,9 @@ fn main() -> std::process::ExitCode {
             print!("{}", runtime::layout::services_markdown());
             Ok(())
         }
+        Cmd::Evaluate {
+            what: EvaluateCmd::Gate(a),
+        } => evaluate_gate(a),
     };
     match r {
         Ok(()) => std::process::ExitCode::SUCCESS,
@@ -475,6 +507,7 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
         let liveness = supervisor::Liveness {
             heartbeat_timeout: Duration::from_secs_f64(cfg.cell.heartbeat_timeout_ms * 1e-3),
             max_restarts: cfg.cell.max_restarts,
+            restart_window: Duration::from_secs_f64(cfg.cell.restart_window_s),
             shutdown_grace: Duration::from_secs_f64(cfg.cell.shutdown_grace_ms * 1e-3),
         };
         return orders::run_orders(&cfg, &cell, &cell_name, specs, liveness, a.exit_when_idle);
@@ -482,6 +515,7 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
     let liveness = supervisor::Liveness {
         heartbeat_timeout: Duration::from_secs_f64(cfg.cell.heartbeat_timeout_ms * 1e-3),
         max_restarts: cfg.cell.max_restarts,
+        restart_window: Duration::from_secs_f64(cfg.cell.restart_window_s),
         shutdown_grace: Duration::from_secs_f64(cfg.cell.shutdown_grace_ms * 1e-3),
     };
     let stages = supervisor::Stages::start(specs, liveness)?;
@@ -637,6 +671,66 @@ fn reason_name(r: u32) -> &'static str {
         R::NOT_CALIBRATED => "not calibrated",
         _ => "other",
     }
+}
+
+fn evaluate_gate(a: EvaluateGateArgs) -> Result<()> {
+    use gate::dataset::Confusion;
+    use std::io::Write;
+    let cfg = load_config(&a.config)?;
+    let parts = if a.part.is_empty() {
+        cfg.all_part_names()?
+    } else {
+        a.part.clone()
+    };
+    let dirs = gate::dataset::recording_dirs(&a.dataset)?;
+    let mut progress = |done: usize, total: usize| {
+        eprint!("\revaluate gate: recording {done}/{total}");
+        let _ = std::io::stderr().flush();
+    };
+    let judged = gate::dataset::evaluate(&cfg, &dirs, &parts, &mut progress)?;
+    eprintln!();
+    if a.json {
+        for j in &judged {
+            println!(
+                "{}",
+                serde_json::json!({
+                    "recording": j.recording.display().to_string(),
+                    "part": j.part,
+                    "probability": j.probability,
+                    "accepted": j.accepted,
+                    "occluded": j.occluded,
+                    "right": j.right,
+                })
+            );
+        }
+    }
+    let c = Confusion::of(&judged, |j| j.accepted);
+    println!(
+        "gate on {} recordings, {} part types, {} detections (accept level {:.2}, filtered limit {:.2}):",
+        dirs.len(),
+        parts.len(),
+        judged.len(),
+        cfg.gate.accept_probability,
+        cfg.gate.max_filtered
+    );
+    println!("               accepted   refused");
+    println!("  right       {:9} {:9}", c.right_accepted, c.right_refused);
+    println!("  wrong       {:9} {:9}", c.wrong_accepted, c.wrong_refused);
+    println!(
+        "  false accepts {:.1} % of detections, false rejects {:.1} % of right detections",
+        100.0 * c.false_accept_rate(),
+        100.0 * c.false_reject_rate()
+    );
+    println!("  accept-level sweep (the filtered limit kept):");
+    for level in [0.3, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99] {
+        let s = Confusion::of(&judged, |j| !j.occluded && j.probability >= level);
+        println!(
+            "    {level:.2}: false accepts {:5.1} %, false rejects {:5.1} %",
+            100.0 * s.false_accept_rate(),
+            100.0 * s.false_reject_rate()
+        );
+    }
+    Ok(())
 }
 
 fn calibrate_cmd(a: CalibrateArgs) -> Result<()> {

@@ -75,9 +75,12 @@ pub struct CellSection {
     /// After SIGTERM, how long a stage gets before SIGKILL, ms.
     #[serde(default = "d_grace")]
     pub shutdown_grace_ms: f64,
-    /// Restarts of one stage allowed before the cell gives up.
+    /// Restarts of one stage allowed within `restart-window-s` before the cell gives up.
     #[serde(default = "d_restarts")]
     pub max_restarts: u32,
+    /// Restarts older than this many seconds no longer count against `max-restarts`.
+    #[serde(default = "d_restart_window")]
+    pub restart_window_s: f64,
     /// Folder of the cell's durable state (journal, simulated world, intervention files),
     /// relative to the config file.
     #[serde(default = "d_state")]
@@ -103,6 +106,9 @@ fn d_hb_timeout() -> f64 {
 }
 fn d_grace() -> f64 {
     3000.0
+}
+fn d_restart_window() -> f64 {
+    600.0
 }
 fn d_restarts() -> u32 {
     3
@@ -790,12 +796,7 @@ impl CellConfig {
     fn validate(&self) -> Result<(), hw::ParamError> {
         use hw::check_range as r;
         let c = &self.cell;
-        let name_ok = !c.name.is_empty()
-            && c.name.len() <= 32
-            && c.name
-                .chars()
-                .all(|ch| ch.is_ascii_alphanumeric() || ch == '-');
-        if !name_ok {
+        if crate::cell_name_problem(&c.name).is_some() {
             return Err(hw::ParamError {
                 key: "cell.name".into(),
                 value: format!("{:?}", c.name),
@@ -817,6 +818,7 @@ impl CellConfig {
         )?;
         r("cell.shutdown-grace-ms", c.shutdown_grace_ms, 0.0, 60_000.0)?;
         r("cell.max-restarts", c.max_restarts as f64, 0.0, 100.0)?;
+        r("cell.restart-window-s", c.restart_window_s, 1.0, 86_400.0)?;
         match &self.camera {
             CameraSection::Sim(s) => s.validate()?,
             CameraSection::Replay(rp) => r("camera.max-points", rp.max_points as f64, 1.0, 64e6)?,

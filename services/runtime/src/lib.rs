@@ -131,7 +131,23 @@ pub struct Cell {
     iox: iceoryx2::config::Config,
 }
 
-/// The shared-memory file prefix of cell `name`.
+/// Why a cell name is refused, or `None` for a good one: 1 to 32 characters of a-z, A-Z, 0-9 and
+/// '-'. No '_': it ends the cell's prefix in /dev/shm, so with it one cell's prefix could be the
+/// start of another's (`a` and `a_b`) and one cell's cleanup could remove the other's files.
+pub fn cell_name_problem(name: &str) -> Option<String> {
+    let ok = !name.is_empty()
+        && name.len() <= 32
+        && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-');
+    (!ok).then(|| {
+        format!(
+            "a cell name has 1 to 32 characters of a-z, A-Z, 0-9 and '-' (got {} characters{}); no '_': it separates the cell prefix in /dev/shm",
+            name.chars().count(),
+            if name.contains('_') { ", with '_'" } else { "" }
+        )
+    })
+}
+
+/// The iceoryx2 file prefix of cell `name`.
 pub fn cell_prefix(name: &str) -> String {
     format!("iox2_pc_{name}_")
 }
@@ -139,6 +155,13 @@ pub fn cell_prefix(name: &str) -> String {
 impl Cell {
     /// The cell `name`, with `config/iceoryx2.toml` from the working directory if present.
     pub fn new(name: &str) -> Result<Cell, CellOpenError> {
+        // Every way a name enters (config, --cell, clients, tests) comes through here.
+        if let Some(message) = cell_name_problem(name) {
+            return Err(CellOpenError::Name {
+                name: name.to_string(),
+                message,
+            });
+        }
         let file = Path::new("config/iceoryx2.toml");
         let mut iox = if file.exists() {
             let path = FilePath::new(file.to_string_lossy().as_bytes()).map_err(|e| {
@@ -507,6 +530,17 @@ pub fn init_tracing(json: bool) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn bad_cell_names_are_refused_wherever_they_come_from() {
+        for bad in ["a_b", "", &"x".repeat(60), "a b", "a/b"] {
+            let e = Cell::new(bad).unwrap_err().to_string();
+            assert!(e.contains("1 to 32 characters"), "{bad:?}: {e}");
+        }
+        assert!(Cell::new("a-b").is_ok());
+        // No good name's prefix is the start of another good name's prefix.
+        assert!(!cell_prefix("a-b").starts_with(&cell_prefix("a")));
+    }
 
     #[test]
     fn cells_are_isolated_and_clean_up() {

@@ -36,13 +36,15 @@ pub enum SupervisorRunError {
     },
     /// A stage kept failing.
     #[error(
-        "stage '{stage}' failed {restarts} times (last: {last}); the cell stopped. See the stage's log above"
+        "stage '{stage}' failed {failures} times within {window_s:.0} s (last: {last}); the cell stopped. See the stage's log above; cell.max-restarts and cell.restart-window-s set the budget"
     )]
     GaveUp {
         /// Stage name.
         stage: String,
-        /// Restarts done.
-        restarts: u32,
+        /// Failures within the window, the last one included.
+        failures: u32,
+        /// The window, seconds.
+        window_s: f64,
         /// Last failure.
         last: String,
     },
@@ -73,6 +75,8 @@ struct Running {
     started_ns: u64,
     last_heartbeat_ns: u64,
     restarts: u32,
+    /// When each restart within the window happened.
+    recent_restarts_ns: std::collections::VecDeque<u64>,
 }
 
 /// Something that happened to a stage.
@@ -92,8 +96,10 @@ pub enum StageEvent {
 pub struct Liveness {
     /// A stage with no heartbeat for this long is hung.
     pub heartbeat_timeout: Duration,
-    /// Restarts allowed per stage.
+    /// Restarts allowed per stage within `restart_window`.
     pub max_restarts: u32,
+    /// Restarts older than this no longer count against the budget.
+    pub restart_window: Duration,
     /// SIGTERM → SIGKILL grace on shutdown.
     pub shutdown_grace: Duration,
 }
@@ -161,6 +167,7 @@ impl Stages {
                 started_ns: now,
                 last_heartbeat_ns: now,
                 restarts: 0,
+                recent_restarts_ns: Default::default(),
             });
         }
         Ok(Stages { running, liveness })
@@ -211,13 +218,23 @@ impl Stages {
             let Some(cause) = cause else { continue };
             r.child = None;
             let cleaned = cell.cleanup_dead_nodes();
-            if r.restarts >= self.liveness.max_restarts {
+            let window_ns = self.liveness.restart_window.as_nanos() as u64;
+            while r
+                .recent_restarts_ns
+                .front()
+                .is_some_and(|t| now.saturating_sub(*t) > window_ns)
+            {
+                r.recent_restarts_ns.pop_front();
+            }
+            if r.recent_restarts_ns.len() as u32 >= self.liveness.max_restarts {
                 return Err(SupervisorRunError::GaveUp {
                     stage: r.spec.name.clone(),
-                    restarts: r.restarts,
+                    failures: r.recent_restarts_ns.len() as u32 + 1,
+                    window_s: self.liveness.restart_window.as_secs_f64(),
                     last: cause,
                 });
             }
+            r.recent_restarts_ns.push_back(now);
             r.restarts += 1;
             tracing::warn!(stage = %r.spec.name, %cause, restart = r.restarts, cleaned_nodes = cleaned, "stage died; restarting");
             let child = spawn(&r.spec)?;

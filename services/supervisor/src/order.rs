@@ -82,6 +82,9 @@ pub struct OrderSummary {
     pub picks: u64,
     /// Picks that failed, by outcome code.
     pub pick_failures: HashMap<u32, u64>,
+    /// Picks under way when the daemon stopped: their outcome is unknown here and is settled
+    /// from the world's record on the next start.
+    pub picks_interrupted: u64,
     /// Deliveries within the required accuracy.
     pub within_accuracy: u64,
     /// Placement errors of deliveries, mm and degrees.
@@ -126,16 +129,25 @@ impl OrderSummary {
             "  parts delivered        {} of {} ordered ({} orders finished)\n",
             self.parts_delivered, self.parts_wanted, self.orders_done
         );
+        let finished = self.picks.saturating_sub(self.picks_interrupted);
         s += &format!(
-            "  picks                  {} executed, {} singulated ({:.1} %), {} failed{}\n",
+            "  picks                  {} executed, {} singulated ({:.1} % of finished), {} failed{}{}\n",
             self.picks,
-            self.picks.saturating_sub(fails),
-            if self.picks > 0 {
-                100.0 * (self.picks - fails) as f64 / self.picks as f64
+            finished.saturating_sub(fails),
+            if finished > 0 {
+                100.0 * finished.saturating_sub(fails) as f64 / finished as f64
             } else {
                 0.0
             },
             fails,
+            if self.picks_interrupted > 0 {
+                format!(
+                    ", {} interrupted by the stop (settled from the world's record at the next start)",
+                    self.picks_interrupted
+                )
+            } else {
+                String::new()
+            },
             if fails > 0 {
                 let mut v: Vec<String> = self
                     .pick_failures
@@ -347,6 +359,18 @@ pub fn read_order_file(
                 path.display(),
                 it.count
             ));
+        }
+        // The same ranges as the config's order (a NaN fails both comparisons and is refused).
+        for (key, v, hi) in [
+            ("accuracy-mm", it.accuracy_mm, 100.0),
+            ("accuracy-deg", it.accuracy_deg, 180.0),
+        ] {
+            if !(0.01..=hi).contains(&v) {
+                return Err(format!(
+                    "{}: items[{i}].{key} = {v} is out of range; allowed: 0.01 to {hi}",
+                    path.display()
+                ));
+            }
         }
         if !calibration_dir.join(format!("{}.toml", it.part)).exists() {
             return Err(format!(
@@ -1240,6 +1264,9 @@ pub fn run_orders(
         }
     }
     let _ = journal.sync();
+    if matches!(phase, Phase::Executing { .. }) {
+        summary.picks_interrupted += 1;
+    }
     summary.restarts = stages.restarts();
     summary.orders_left = queue.len();
     Ok(summary)
@@ -1249,6 +1276,20 @@ pub fn run_orders(
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
+
+    #[test]
+    fn a_pick_interrupted_by_the_stop_is_not_counted_as_singulated() {
+        let s = OrderSummary {
+            picks: 3,
+            picks_interrupted: 1,
+            ..Default::default()
+        };
+        let r = s.report();
+        assert!(
+            r.contains("3 executed, 2 singulated (100.0 % of finished), 0 failed, 1 interrupted"),
+            "{r}"
+        );
+    }
 
     #[test]
     fn order_files_are_checked_and_every_refusal_says_what_and_where() {
@@ -1285,6 +1326,18 @@ mod tests {
             (
                 "items = [{ part = \"sprocket\", count = 1 }]",
                 "unknown part 'sprocket'",
+            ),
+            (
+                "items = [{ part = \"shaft\", count = 1, accuracy-mm = -3 }]",
+                "items[0].accuracy-mm = -3 is out of range",
+            ),
+            (
+                "items = [{ part = \"shaft\", count = 1, accuracy-mm = nan }]",
+                "items[0].accuracy-mm = NaN is out of range",
+            ),
+            (
+                "items = [{ part = \"shaft\", count = 1, accuracy-deg = inf }]",
+                "items[0].accuracy-deg = inf is out of range",
             ),
         ] {
             let e = check(text).unwrap_err();
