@@ -1151,8 +1151,11 @@ fn sweep_uncertainty(a: SweepArgs) -> Result<()> {
         };
         let out = planner::plan_pick(&model, &grasps, &gripper, &ps, &est(0.005), &base, None);
         let Some((plan, _)) = out.best else { continue };
+        // Every trial of every point: the curve is the plan's success, not the sequential
+        // stop's early verdict on its first batches.
         let prm = planner::PlannerParams {
             trials: a.trials,
+            sequential: false,
             ..base
         };
         if planner::evaluate(&plan, &ps, &model, &gripper, &est(0.0), &prm, 0).p_fail > 0.0 {

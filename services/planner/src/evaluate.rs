@@ -504,6 +504,11 @@ pub fn evaluate(
         };
     }
     let subset = part_subset(model);
+    // Each subset point's distance from the part's origin (fixed in the part's frame).
+    let radii: Vec<f64> = subset
+        .iter()
+        .map(|&k| model.points[k].coords.norm())
+        .collect();
     // How far any gripper point can be from the tool origin.
     let reach = gripper
         .boxes(gripper.max_opening_m)
@@ -612,13 +617,26 @@ pub fn evaluate(
                     let t = w.base_from_tool.translation.vector;
                     let moved = last_app.map_or(f64::INFINITY, |l| (t - l).norm());
                     last_app = Some(t);
-                    for (slot, &k) in known_app.iter_mut().zip(&subset) {
+                    // A point ρ from the part's origin is at least (distance of the origin to
+                    // the gripper) − ρ from it: most points need no box distance at all.
+                    let centre_clear = near
+                        .iter()
+                        .map(|b| b.distance(&c))
+                        .fold(f64::INFINITY, f64::min);
+                    for ((slot, &k), rho) in known_app.iter_mut().zip(&subset).zip(&radii) {
                         *slot -= moved;
                         if *slot >= clr {
                             continue;
                         }
+                        let lb = centre_clear - rho;
+                        if lb >= clr {
+                            *slot = lb;
+                            continue;
+                        }
                         let q = tool_from_part * model.points[k];
-                        let d = boxes
+                        // Boxes whose bounding sphere is out of reach of the part cannot come
+                        // within the clearance of any of its points.
+                        let d = near
                             .iter()
                             .map(|b| b.distance(&q))
                             .fold(f64::INFINITY, f64::min);

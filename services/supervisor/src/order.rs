@@ -317,6 +317,25 @@ enum End {
     LowConfidence(u32, Verdict),
     NoPlan(f64),
     Deadline(u32),
+    /// A plan for a pose where a pick of the same part failed since the last re-pile.
+    Repeat,
+}
+
+/// Translation of a row-major 4 × 4 pose.
+fn position_of(m: &[f64; 16]) -> [f64; 3] {
+    [m[3], m[7], m[11]]
+}
+
+/// Within this of a failed pick's estimate, a detection is taken to be the same one.
+const REPEAT_RADIUS_M: f64 = 0.01;
+
+fn repeats(failed: &[(String, [f64; 3])], part: &str, pose: &[f64; 16]) -> bool {
+    let p = position_of(pose);
+    failed.iter().any(|(n, q)| {
+        n == part
+            && ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
+                < REPEAT_RADIUS_M
+    })
 }
 
 fn ms_since(capture_ns: u64, t_ns: u64) -> f64 {
@@ -620,6 +639,9 @@ pub fn run_orders(
         orders = queue.len(),
         "cell running (order mode)"
     );
+    // Picks that failed since the last re-pile (part, estimated position), and the one under way.
+    let mut failed_picks: Vec<(String, [f64; 3])> = Vec::new();
+    let mut picking: Option<(String, [f64; 3])> = None;
     loop {
         if !keep_running(&node, Duration::from_millis(1)) {
             summary.interrupted = true;
@@ -886,6 +908,22 @@ pub fn run_orders(
             let Phase::Cycle(t) = std::mem::replace(&mut phase, Phase::Idle) else {
                 continue;
             };
+            // A failed pick leaves the bin as it was, so the same match and plan come back; a
+            // second try of the same thing would fail the same way (e.g. a wrong match the gate
+            // trusted), so re-pile instead.
+            let e = match e {
+                End::Released(_, ref v)
+                    if queue
+                        .front()
+                        .and_then(|o| o.row.items.get(o.cur))
+                        .is_some_and(|it| {
+                            repeats(&failed_picks, &it.part, &v.detection.base_from_part)
+                        }) =>
+                {
+                    End::Repeat
+                }
+                e => e,
+            };
             let mut t = *t;
             summary.cycles += 1;
             let Some(order) = queue.front_mut() else {
@@ -948,6 +986,7 @@ pub fn run_orders(
                         .send_copy(cmd)
                         .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
                     summary.picks += 1;
+                    picking = Some((item.part.clone(), position_of(&v.detection.base_from_part)));
                     phase = Phase::Executing {
                         cycle_id: t.id,
                         sent_ns: monotonic_ns(),
@@ -989,6 +1028,14 @@ pub fn run_orders(
                         want_randomize = Some("no plan even from the operator's pose");
                     }
                     tracing::info!(sigma_mm = sigma * 1e3, "no plan");
+                }
+                End::Repeat => {
+                    rec.decision = "randomize".into();
+                    rec.reason = "repeat-of-failed-pick".into();
+                    tracing::warn!("a pick of this part at this pose failed already");
+                    want_randomize = Some(
+                        "a pick of this part at this pose failed already: re-piling instead of repeating it",
+                    );
                 }
                 End::Deadline(late) => {
                     t.report.decision = decision::DEADLINE_MISSED;
@@ -1094,7 +1141,11 @@ pub fn run_orders(
                         item_clock_ns = now;
                     } else {
                         *summary.pick_failures.entry(o.outcome).or_default() += 1;
+                        if let Some(p) = picking.take() {
+                            failed_picks.push(p);
+                        }
                     }
+                    picking = None;
                     tracing::info!(
                         outcome = outcome_name(o.outcome),
                         placement_error_mm = emm,
@@ -1123,6 +1174,7 @@ pub fn run_orders(
                 }
                 Phase::Randomizing { cycle_id, .. } if *cycle_id == o.stamp.cycle_id => {
                     tracing::info!(world_version = o.world_version, "bin re-piled");
+                    failed_picks.clear();
                     phase = Phase::Idle;
                 }
                 _ => tracing::debug!(
@@ -1276,6 +1328,19 @@ pub fn run_orders(
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
+
+    #[test]
+    fn a_detection_where_a_pick_failed_is_recognised() {
+        let mut pose = shared_types::IDENTITY_4X4;
+        pose[3] = 0.1;
+        pose[7] = 0.02;
+        pose[11] = 0.03;
+        let failed = vec![("shaft".to_string(), [0.105, 0.02, 0.03])];
+        assert!(repeats(&failed, "shaft", &pose));
+        assert!(!repeats(&failed, "wedge", &pose));
+        pose[3] = 0.12;
+        assert!(!repeats(&failed, "shaft", &pose));
+    }
 
     #[test]
     fn a_pick_interrupted_by_the_stop_is_not_counted_as_singulated() {

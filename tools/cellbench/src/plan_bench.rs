@@ -23,6 +23,7 @@ pub fn plan_bench(bins: usize, trials: usize) -> Result<()> {
         cam_cfg.width, cam_cfg.height
     );
     let (mut one, mut two, mut setup) = (Vec::new(), Vec::new(), Vec::new());
+    let mut seq = Vec::new();
     let mut released = 0usize;
     for (pi, name) in names.iter().enumerate() {
         let part = Arc::new(PartModel::load(&cfg.parts_dir(), name)?);
@@ -64,10 +65,17 @@ pub fn plan_bench(bins: usize, trials: usize) -> Result<()> {
                 sigma_position_m: 0.001,
                 sigma_rotation_rad: 0.5f64.to_radians(),
             };
-            for (threads, acc) in [(1usize, &mut one), (2, &mut two)] {
+            for (threads, sequential, acc) in [
+                (1usize, false, &mut one),
+                (2, false, &mut two),
+                (1, true, &mut seq),
+            ] {
+                // Every trial of every plan: the cost of a full evaluation (the sequential stop
+                // ends failing plans after a batch or two; measured apart).
                 let prm = planner::PlannerParams {
                     trials,
                     threads,
+                    sequential,
                     ..Default::default()
                 };
                 let cands = planner::candidate_plans(&grasps, &gripper, &pose, &prm);
@@ -75,7 +83,7 @@ pub fn plan_bench(bins: usize, trials: usize) -> Result<()> {
                     let t = Instant::now();
                     let e = planner::evaluate(c, &ps, &model, &gripper, &est, &prm, k as u64);
                     acc.push(t.elapsed().as_secs_f64());
-                    if threads == 1 && 1.0 - e.p_fail >= prm.success_threshold {
+                    if threads == 1 && !sequential && 1.0 - e.p_fail >= prm.success_threshold {
                         released += 1;
                     }
                 }
@@ -99,6 +107,11 @@ pub fn plan_bench(bins: usize, trials: usize) -> Result<()> {
         "evaluate one plan × {trials} trials, 1 thread: median {:.2} ms, p95 {:.2} ms ({n} plans; {released} would be released)",
         q(&mut one, 0.5),
         q(&mut one, 0.95)
+    );
+    println!(
+        "evaluate one plan with the sequential stop (as the planner runs), 1 thread: median {:.2} ms, p95 {:.2} ms",
+        q(&mut seq, 0.5),
+        q(&mut seq, 0.95)
     );
     let m2 = q(&mut two, 0.5);
     println!(
