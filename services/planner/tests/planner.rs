@@ -398,3 +398,55 @@ fn grasps_are_cached_per_part_and_rebuilt_when_the_gripper_changes() {
     assert_eq!(s4, planner::cache::Source::Synthesised);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn an_obstacle_straight_above_is_passed_with_a_tilted_approach() {
+    let (m, grasps, g, pose) = setup();
+    let top = m
+        .vertices
+        .iter()
+        .map(|v| (pose * v).z)
+        .fold(f64::NEG_INFINITY, f64::max);
+    // A shelf 90 mm over the block's top, 60 mm wide across x and 160 mm along y: every
+    // straight-down gripper over the block drives into it; one tilted in from +x or −x does not.
+    let mut pts = floor(None);
+    for i in -15..=15 {
+        for j in -40..=40 {
+            pts.push(PointXyz {
+                x: i as f32 * 0.002,
+                y: j as f32 * 0.002,
+                z: (top + 0.09) as f32,
+            });
+        }
+    }
+    let scene = PlanScene::new(&pts, &m, &pose, 0.002, 0.002);
+    let e = est(pose, 0.0005, 0.5f64.to_radians());
+    let straight = PlannerParams {
+        max_tilt_rad: 5f64.to_radians(),
+        ..Default::default()
+    };
+    let out = plan_pick(&m, &grasps, &g, &scene, &e, &straight, None);
+    assert!(
+        !out.released,
+        "a straight-down plan passed the shelf: {:?}",
+        out.best.map(|b| b.1.failures)
+    );
+    let tilted = PlannerParams {
+        max_tilt_rad: 50f64.to_radians(),
+        ..Default::default()
+    };
+    let out = plan_pick(&m, &grasps, &g, &scene, &e, &tilted, None);
+    assert!(out.released, "{}", out.explanation);
+    let (plan, _) = out.best.unwrap();
+    let down = plan.base_from_grasp.rotation * Vector3::z();
+    let tilt = down.angle(&-Vector3::z()).to_degrees();
+    assert!(tilt > 10.0, "released plan tilted only {tilt:.1}°");
+    // Every trial on another stream (no sequential stop) agrees: the anytime release with its
+    // confirmation did not let through a plan a full evaluation refuses.
+    let full = PlannerParams {
+        sequential: false,
+        ..tilted
+    };
+    let again = evaluate(&plan, &scene, &m, &g, &e, &full, 7);
+    assert!(1.0 - again.p_fail >= 0.97, "{:?}", again.failures);
+}

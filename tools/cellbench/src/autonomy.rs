@@ -14,6 +14,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+/// Part types with counts: an order's items, or the bin's mix.
+type Parts<'a> = &'a [(String, u32)];
+
 /// Settings of one run.
 pub struct Autonomy {
     /// Orders per setup.
@@ -183,7 +186,7 @@ impl Autonomy {
         model: &str,
         parts_dir: &Path,
         cell: &str,
-        order: Option<(u64, &[(String, u32)])>,
+        order: Option<(u64, Parts<'_>, Parts<'_>)>,
     ) -> Result<PathBuf> {
         let mut t: toml::Table = toml::from_str(runtime::config::EMBEDDED_CELL_TOML)?;
         let repo_config = Path::new(runtime::config::EMBEDDED_CONFIG_DIR);
@@ -244,8 +247,19 @@ impl Autonomy {
             "motion.time-scale",
             toml::Value::Float(self.time_scale),
         );
-        if let Some((seed, items)) = order {
+        if let Some((seed, items, mix)) = order {
             set(&mut t, "scene.seed", toml::Value::Integer(seed as i64));
+            // The bin holds the setup's part set (the default config's is the shipped one).
+            let parts: Vec<toml::Value> = mix
+                .iter()
+                .map(|(p, n)| {
+                    let mut it = toml::Table::new();
+                    it.insert("name".into(), toml::Value::String(p.clone()));
+                    it.insert("count".into(), toml::Value::Integer(*n as i64));
+                    toml::Value::Table(it)
+                })
+                .collect();
+            set(&mut t, "scene.parts", toml::Value::Array(parts));
             let items: Vec<toml::Value> = items
                 .iter()
                 .map(|(p, n)| {
@@ -354,7 +368,14 @@ impl Autonomy {
             let items = order_items(&mix, self.parts, seed);
             let odir = dir.join(format!("order-{i:02}"));
             let cell = format!("{cell_base}o{i}");
-            let cfg = self.config(&odir, pose, model, &parts_dir, &cell, Some((seed, &items)))?;
+            let cfg = self.config(
+                &odir,
+                pose,
+                model,
+                &parts_dir,
+                &cell,
+                Some((seed, &items, &mix)),
+            )?;
             let t = Instant::now();
             let log = std::fs::File::create(odir.join("run.log"))?;
             let mut child = Command::new(&self.pickcell)
