@@ -1161,12 +1161,32 @@ fn sweep_uncertainty(a: SweepArgs) -> Result<()> {
         if planner::evaluate(&plan, &ps, &model, &gripper, &est(0.0), &prm, 0).p_fail > 0.0 {
             continue; // not a good plan even when the position is known
         }
-        let col: Vec<f64> = sigmas
+        let evals: Vec<planner::Evaluation> = sigmas
             .iter()
-            .map(|&sp| {
-                1.0 - planner::evaluate(&plan, &ps, &model, &gripper, &est(sp), &prm, 0).p_fail
+            .map(|&sp| planner::evaluate(&plan, &ps, &model, &gripper, &est(sp), &prm, 0))
+            .collect();
+        let col: Vec<f64> = evals.iter().map(|e| 1.0 - e.p_fail).collect();
+        // Which rule the failures break, where the curve bends: the reason for the knee.
+        let phases: Vec<String> = sigmas
+            .iter()
+            .zip(&evals)
+            .filter(|(sp, _)| [0.003, 0.005, 0.009].iter().any(|k| (*sp - k).abs() < 1e-9))
+            .map(|(sp, e)| {
+                format!(
+                    "σ {:.0} mm: approach {} / grasp {} / extraction {}",
+                    sp * 1e3,
+                    e.failures[0],
+                    e.failures[1],
+                    e.failures[2]
+                )
             })
             .collect();
+        println!(
+            "bin seed {}: failed trials by phase (of {}): {}",
+            seed - 1,
+            a.trials,
+            phases.join("; ")
+        );
         bins_used.push(seed - 1);
         columns.push(col);
     }
