@@ -450,3 +450,60 @@ fn an_obstacle_straight_above_is_passed_with_a_tilted_approach() {
     let again = evaluate(&plan, &scene, &m, &g, &e, &full, 7);
     assert!(1.0 - again.p_fail >= 0.97, "{:?}", again.failures);
 }
+
+#[test]
+fn a_part_under_an_overhang_leaves_sideways() {
+    let (m, grasps, g, pose) = setup();
+    let top = m
+        .vertices
+        .iter()
+        .map(|v| (pose * v).z)
+        .fold(f64::NEG_INFINITY, f64::max);
+    // A plate 40 mm over the block's top, over its −x end (x from −60 to −20 mm): lifted straight
+    // up, the block's −x end hits it; moved up and away from it (+x), the block clears it.
+    let mut pts = floor(None);
+    for i in -30..=-10 {
+        for j in -50..=50 {
+            pts.push(PointXyz {
+                x: i as f32 * 0.002,
+                y: j as f32 * 0.002,
+                z: (top + 0.04) as f32,
+            });
+        }
+    }
+    let scene = PlanScene::new(&pts, &m, &pose, 0.002, 0.002);
+    let e = est(pose, 0.0005, 0.5f64.to_radians());
+    let prm = PlannerParams::default();
+    let out = plan_pick(&m, &grasps, &g, &scene, &e, &prm, None);
+    assert!(out.released, "{}", out.explanation);
+    let (plan, _) = out.best.unwrap();
+    assert_ne!(
+        plan.extraction,
+        plan::Extraction::Up,
+        "{:?}",
+        plan.extraction
+    );
+    let last = plan
+        .waypoints
+        .last()
+        .unwrap()
+        .base_from_tool
+        .translation
+        .vector;
+    let start = plan.base_from_grasp.translation.vector;
+    assert!(
+        last.x - start.x > 0.02,
+        "the extraction did not leave away from the plate: {start:?} → {last:?}"
+    );
+    // Straight up only, the same bin has no plan.
+    let up = plan::build_plan(
+        &plan.grasp,
+        &g,
+        &pose,
+        plan::Extraction::Up,
+        &prm,
+        &mut <rand_xoshiro::Xoshiro256PlusPlus as rand::SeedableRng>::seed_from_u64(3),
+    );
+    let ev = evaluate(&up, &scene, &m, &g, &e, &prm, 0);
+    assert!(ev.p_fail > 0.5, "{:?}", ev.failures);
+}
