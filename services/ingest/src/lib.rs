@@ -305,6 +305,16 @@ impl CloudPublisher {
     }
 }
 
+/// The first stream-mode cycle id of an ingest started at `now_ns` (CLOCK_MONOTONIC): at least
+/// `first`, and past every id an earlier ingest of the cell can have used. Ids count frames from
+/// the microseconds since boot at start: a stream runs at most 1000 Hz (config limit), so an
+/// ingest's ids grow at most one per millisecond and stay behind the clock, and a restarted
+/// ingest starts beyond them. (Counting from 1 again made the stages hold the old frame and
+/// withhold verdicts until the new ids passed the old ones.)
+pub fn stream_first_cycle_id(first: u64, now_ns: u64) -> u64 {
+    first.max(now_ns / 1_000)
+}
+
 /// Options of the ingest process.
 #[derive(Debug, Clone)]
 pub struct IngestOptions {
@@ -361,7 +371,10 @@ pub fn run(
         Mode::Stream(hz) => Some(StreamClock::new(hz, monotonic_ns())),
         Mode::Order => None,
     };
-    let mut next_cycle = opts.first_cycle_id;
+    let mut next_cycle = match opts.mode {
+        Mode::Stream(_) => stream_first_cycle_id(opts.first_cycle_id, monotonic_ns()),
+        Mode::Order => opts.first_cycle_id,
+    };
     let mut last_cycle = 0;
     let mut exhausted = false;
     let done = |s: &IngestSummary| opts.frames.is_some_and(|n| s.published + s.failed >= n);
@@ -476,6 +489,18 @@ mod tests {
         );
         assert_eq!(h.base_from_camera[11], 1.0);
         assert_eq!(h.intrinsics.cy, 4.0);
+    }
+
+    #[test]
+    fn a_restarted_stream_never_reuses_a_cycle_id() {
+        // An ingest started at 5 s ran 3 s at the 1000 Hz limit; its successor starts then.
+        let t0 = 5_000_000_000u64;
+        let first = stream_first_cycle_id(1, t0);
+        let last_used = first + 3 * 1000 - 1;
+        let again = stream_first_cycle_id(1, t0 + 3_000_000_000);
+        assert!(again > last_used, "{again} ≤ {last_used}");
+        // An explicit first id above the clock is kept.
+        assert_eq!(stream_first_cycle_id(u64::MAX / 2, t0), u64::MAX / 2);
     }
 
     #[test]
