@@ -154,7 +154,10 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
     let planner_id = std::process::id();
     let budget = Duration::from_secs_f64(cfg.planner.budget_ms * 1e-3);
     let mut parts: HashMap<String, Result<Prepared, String>> = HashMap::new();
-    let mut held = runtime::HeldCloud::default();
+    // Each frame thinned to voxels when it arrives, for the last few cycles: the cloud service
+    // keeps only the newest frame, and by the time a cycle's verdict comes (after the matcher and
+    // the gate) the camera may have sent the next ones (stream mode).
+    let mut frames: std::collections::VecDeque<(u64, crate::FrameVoxels)> = Default::default();
     let (mut last_cycle, mut done) = (0u64, 0u64);
     tracing::info!(generation, planner_id, "planner ready");
     while keep_running(&node, Duration::from_millis(1)) {
@@ -163,6 +166,13 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
             sets.push_back(*d.payload());
             if sets.len() > 8 {
                 sets.pop_front();
+            }
+        }
+        while let Ok(Some(f)) = clouds.receive() {
+            let id = f.user_header().cycle_id;
+            frames.push_back((id, crate::FrameVoxels::new(f.payload(), 0.002)));
+            if frames.len() > FRAMES_KEPT {
+                frames.pop_front();
             }
         }
         let v = match verdicts.receive() {
@@ -266,7 +276,8 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
                 None,
             )
         };
-        let msg = match (prepared, held.for_cycle(&clouds, c)) {
+        let frame = frames.iter().find(|(id, _)| *id == c).map(|(_, v)| v);
+        let msg = match (prepared, frame) {
             (Err(e), _) => {
                 tracing::error!(part = %part, error = %e, "cannot plan for this part");
                 plan_message(
@@ -281,16 +292,15 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
             }
             (_, None) => none("the cloud of this cycle is no longer available"),
             (_, _) if estimates.is_empty() => none("the verdict's pose is not a rigid transform"),
-            (Ok(pr), Some(s)) => {
-                // One voxel pass over the frame for every detection planned in it.
-                let voxels = crate::FrameVoxels::new(s.payload(), 0.002);
+            (Ok(pr), Some(voxels)) => {
+                // One voxel pass over the frame (made when it arrived) for every detection.
                 let mut best: Option<(u32, Estimate, PlanOutcome)> = None;
                 for (i, _, est) in &estimates {
                     if Instant::now() > deadline {
                         break;
                     }
                     let scene =
-                        PlanScene::from_voxels(&voxels, &pr.model, &est.base_from_part, 0.004);
+                        PlanScene::from_voxels(voxels, &pr.model, &est.base_from_part, 0.004);
                     let out = crate::plan_pick(
                         &pr.model,
                         &pr.grasps,
@@ -339,6 +349,9 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
     tracing::info!(cycles = done, "planner stopped");
     Ok(done)
 }
+
+/// Frames (as voxels) kept for cycles whose verdict is still to come.
+const FRAMES_KEPT: usize = 8;
 
 fn empty_outcome() -> PlanOutcome {
     PlanOutcome {
