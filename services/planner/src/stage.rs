@@ -158,6 +158,7 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
     // keeps only the newest frame, and by the time a cycle's verdict comes (after the matcher and
     // the gate) the camera may have sent the next ones (stream mode).
     let mut frames: std::collections::VecDeque<(u64, crate::FrameVoxels)> = Default::default();
+    let mut pending: Option<runtime::CloudSample> = None;
     let (mut last_cycle, mut done) = (0u64, 0u64);
     tracing::info!(generation, planner_id, "planner ready");
     while keep_running(&node, Duration::from_millis(1)) {
@@ -168,11 +169,15 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
                 sets.pop_front();
             }
         }
-        while let Ok(Some(f)) = clouds.receive() {
-            let id = f.user_header().cycle_id;
-            frames.push_back((id, crate::FrameVoxels::new(f.payload(), 0.002)));
-            if frames.len() > FRAMES_KEPT {
-                frames.pop_front();
+        // The newest frame is held as it came; only when a newer one arrives (stream mode) is
+        // it thinned and kept, so in order mode the voxel pass stays off the matcher's time.
+        while clouds.has_samples().unwrap_or(false) {
+            if let Some(old) = pending.take() {
+                keep_frame(&mut frames, &old);
+            }
+            match clouds.receive() {
+                Ok(Some(f)) => pending = Some(f),
+                _ => break,
             }
         }
         let v = match verdicts.receive() {
@@ -276,6 +281,13 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
                 None,
             )
         };
+        if pending
+            .as_ref()
+            .is_some_and(|p| p.user_header().cycle_id == c)
+            && let Some(p) = pending.take()
+        {
+            keep_frame(&mut frames, &p);
+        }
         let frame = frames.iter().find(|(id, _)| *id == c).map(|(_, v)| v);
         let msg = match (prepared, frame) {
             (Err(e), _) => {
@@ -352,6 +364,18 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
 
 /// Frames (as voxels) kept for cycles whose verdict is still to come.
 const FRAMES_KEPT: usize = 8;
+
+/// Thins `sample` to 2 mm voxels and keeps it among the last [`FRAMES_KEPT`] frames.
+fn keep_frame(
+    frames: &mut std::collections::VecDeque<(u64, crate::FrameVoxels)>,
+    sample: &runtime::CloudSample,
+) {
+    let id = sample.user_header().cycle_id;
+    frames.push_back((id, crate::FrameVoxels::new(sample.payload(), 0.002)));
+    if frames.len() > FRAMES_KEPT {
+        frames.pop_front();
+    }
+}
 
 fn empty_outcome() -> PlanOutcome {
     PlanOutcome {
