@@ -19,7 +19,7 @@ pub enum DatasetEvaluateError {
     )]
     NoRecordings(String),
     /// A folder could not be listed.
-    #[error("cannot list {dir}: {source}")]
+    #[error("cannot list {dir}")]
     List {
         /// The folder.
         dir: String,
