@@ -93,32 +93,7 @@ impl Recording {
                 cloud.width, cloud.height, camera.width, camera.height
             )));
         }
-        let text = std::fs::read_to_string(&truth_path).map_err(|e| truth_err(e.to_string()))?;
-        let t: toml::Table = toml::from_str(&text).map_err(|e| truth_err(e.to_string()))?;
-        let mut parts = Vec::new();
-        for (i, p) in t
-            .get("part")
-            .and_then(|v| v.as_array())
-            .into_iter()
-            .flatten()
-            .enumerate()
-        {
-            let name = p
-                .get("name")
-                .and_then(|v| v.as_str())
-                .ok_or_else(|| truth_err(format!("part[{i}] has no name")))?;
-            let m: Vec<f64> = p
-                .get("base-from-part")
-                .and_then(|v| v.as_array())
-                .map(|a| a.iter().filter_map(|x| x.as_float()).collect())
-                .unwrap_or_default();
-            let arr: [f64; 16] = m
-                .try_into()
-                .map_err(|_| truth_err(format!("part[{i}].base-from-part must have 16 numbers")))?;
-            let pose = iso_from_row_major(&arr, 1e-6)
-                .map_err(|e| truth_err(format!("part[{i}].base-from-part: {e}")))?;
-            parts.push((name.to_string(), pose));
-        }
+        let parts = read_truth(&truth_path)?;
         Ok(Recording {
             dir: dir.to_path_buf(),
             cloud,
@@ -135,6 +110,42 @@ impl Recording {
             .map(|(_, p)| *p)
             .collect()
     }
+}
+
+/// Every part instance of a `truth.toml` (a scene export's ground truth): (part type, pose).
+pub fn read_truth(truth_path: &Path) -> Result<Vec<(String, Isometry3<f64>)>, RecordingReadError> {
+    let dir = truth_path.parent().unwrap_or(Path::new("."));
+    let truth_err = |message: String| RecordingReadError::Truth {
+        dir: dir.to_path_buf(),
+        message,
+    };
+    let text = std::fs::read_to_string(truth_path).map_err(|e| truth_err(e.to_string()))?;
+    let t: toml::Table = toml::from_str(&text).map_err(|e| truth_err(e.to_string()))?;
+    let mut parts = Vec::new();
+    for (i, p) in t
+        .get("part")
+        .and_then(|v| v.as_array())
+        .into_iter()
+        .flatten()
+        .enumerate()
+    {
+        let name = p
+            .get("name")
+            .and_then(|v| v.as_str())
+            .ok_or_else(|| truth_err(format!("part[{i}] has no name")))?;
+        let m: Vec<f64> = p
+            .get("base-from-part")
+            .and_then(|v| v.as_array())
+            .map(|a| a.iter().filter_map(|x| x.as_float()).collect())
+            .unwrap_or_default();
+        let arr: [f64; 16] = m
+            .try_into()
+            .map_err(|_| truth_err(format!("part[{i}].base-from-part must have 16 numbers")))?;
+        let pose = iso_from_row_major(&arr, 1e-6)
+            .map_err(|e| truth_err(format!("part[{i}].base-from-part: {e}")))?;
+        parts.push((name.to_string(), pose));
+    }
+    Ok(parts)
 }
 
 /// Writes a recording into `dir` (created): `cloud.ply` (organised `width × height`, base

@@ -620,10 +620,23 @@ fn object_ideal(
 ) -> Result<Vec<f64>, CalibrateError> {
     let part = Arc::new(PartModel::load(&cfg.parts_dir(), object)?);
     let m = Matcher::new(&part, matcher::stage::params_for(cfg))?;
+    lone_ideal(cfg, cam, &part, &m, opts.ideal_frames, opts)
+}
+
+/// The ideal signature from `frames` lone-part reference frames of `part`: the point-to-mesh
+/// distances around each frame's first detection when it is right (sensor noise only).
+fn lone_ideal(
+    cfg: &CellConfig,
+    cam: &SimCameraConfig,
+    part: &Arc<PartModel>,
+    m: &Matcher,
+    frames: usize,
+    opts: &CalibrateOptions,
+) -> Result<Vec<f64>, CalibrateError> {
     let mut dist = Vec::new();
-    for f in 0..opts.ideal_frames {
+    for f in 0..frames {
         let (scene, buf, info) =
-            reference_frame(cfg, cam, &part, opts.seed.wrapping_mul(7919) + f as u64)?;
+            reference_frame(cfg, cam, part, opts.seed.wrapping_mul(7919) + f as u64)?;
         let out = m.find(
             view_of(&buf, cam, &info),
             &info.base_from_camera,
@@ -637,7 +650,7 @@ fn object_ideal(
         }
     }
     if dist.is_empty() {
-        return Err(CalibrateError::NoIdeal(object.to_string()));
+        return Err(CalibrateError::NoIdeal(part.name.clone()));
     }
     Ok(signature(&dist, &opts.grid))
 }
@@ -742,28 +755,7 @@ pub fn calibrate(
     // The ideal signature first: the named calibration object, or the part's own right matches.
     let ideal = match &opts.calibration_object {
         Some(obj) => object_ideal(cfg, &cam, obj, opts)?,
-        None => {
-            let mut dist = Vec::new();
-            for f in 0..opts.ideal_frames.max(1) * 2 {
-                let (scene, buf, info) =
-                    reference_frame(cfg, &cam, &model, opts.seed.wrapping_mul(7919) + f as u64)?;
-                let out = m.find(
-                    view_of(&buf, &cam, &info),
-                    &info.base_from_camera,
-                    info.intrinsics,
-                );
-                let truths: Vec<_> = scene.parts.iter().map(|p| p.base_from_part).collect();
-                if let Some(best) = out.found.first()
-                    && is_right(&best.base_from_part, &truths, &m.model.symmetry).is_some()
-                {
-                    dist.extend(ideal_distances(&m.model, &best.base_from_part, &buf, 0.0));
-                }
-            }
-            if dist.is_empty() {
-                return Err(CalibrateError::NoIdeal(part.to_string()));
-            }
-            signature(&dist, &opts.grid)
-        }
+        None => lone_ideal(cfg, &cam, &model, &m, opts.ideal_frames.max(1) * 2, opts)?,
     };
     let n = opts.samples;
     let mut plan: Vec<Kind> = Vec::new();

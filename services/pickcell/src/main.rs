@@ -1534,36 +1534,5 @@ fn read_truth(path: &Path, part: &str) -> Result<Vec<nalgebra::Isometry3<f64>>> 
 
 /// Every part instance of a `truth.toml`: (part type, pose).
 fn read_truth_all(path: &Path) -> Result<Vec<(String, nalgebra::Isometry3<f64>)>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let t: toml::Table =
-        toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
-    let mut out = Vec::new();
-    for (i, p) in t
-        .get("part")
-        .and_then(|v| v.as_array())
-        .into_iter()
-        .flatten()
-        .enumerate()
-    {
-        let name = p
-            .get("name")
-            .and_then(|v| v.as_str())
-            .with_context(|| format!("{}: part[{i}] has no name", path.display()))?;
-        let m: Vec<f64> = p
-            .get("base-from-part")
-            .and_then(|v| v.as_array())
-            .map(|a| a.iter().filter_map(|x| x.as_float()).collect())
-            .unwrap_or_default();
-        let arr: [f64; 16] = m.try_into().map_err(|_| {
-            anyhow::anyhow!(
-                "{}: part[{i}].base-from-part must have 16 numbers",
-                path.display()
-            )
-        })?;
-        let pose = hw::geom::iso_from_row_major(&arr, 1e-6)
-            .map_err(|e| anyhow::anyhow!("{}: part[{i}].base-from-part: {e}", path.display()))?;
-        out.push((name.to_string(), pose));
-    }
-    Ok(out)
+    Ok(hw::recording::read_truth(path)?)
 }

@@ -269,8 +269,7 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
             ));
         }
         estimates.sort_by(|a, b| a.1.total_cmp(&b.1));
-        let none = |why: &str| {
-            tracing::warn!("{why}; no plan");
+        let no_plan = || {
             plan_message(
                 &v,
                 start_ns,
@@ -280,6 +279,10 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
                 0,
                 None,
             )
+        };
+        let none = |why: &str| {
+            tracing::warn!("{why}; no plan");
+            no_plan()
         };
         if pending
             .as_ref()
@@ -292,15 +295,7 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
         let msg = match (prepared, frame) {
             (Err(e), _) => {
                 tracing::error!(part = %part, error = %e, "cannot plan for this part");
-                plan_message(
-                    &v,
-                    start_ns,
-                    &empty_outcome(),
-                    planner_id,
-                    generation,
-                    0,
-                    None,
-                )
+                no_plan()
             }
             (_, None) => none("the cloud of this cycle is no longer available"),
             (_, _) if estimates.is_empty() => none("the verdict's pose is not a rigid transform"),
