@@ -59,6 +59,10 @@ pub struct Recording {
     pub camera: CameraInfo,
     /// Every part instance: (part type, true pose).
     pub parts: Vec<(String, Isometry3<f64>)>,
+    /// Only the listed instances are known (`labels = "partial"`: a frame the cell kept, where
+    /// a pick or a person confirmed one part); a match elsewhere in the frame is not known to be
+    /// wrong.
+    pub partial: bool,
 }
 
 impl Recording {
@@ -94,11 +98,13 @@ impl Recording {
             )));
         }
         let parts = read_truth(&truth_path)?;
+        let partial = labels_of(&truth_path)? == Labels::Partial;
         Ok(Recording {
             dir: dir.to_path_buf(),
             cloud,
             camera,
             parts,
+            partial,
         })
     }
 
@@ -109,6 +115,33 @@ impl Recording {
             .filter(|(n, _)| n == part)
             .map(|(_, p)| *p)
             .collect()
+    }
+}
+
+/// How complete a recording's truth is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Labels {
+    /// Every part instance in the frame is listed (a scene export).
+    Complete,
+    /// Only the listed instances are known.
+    Partial,
+}
+
+/// The `labels` key of a `truth.toml` ("complete" when absent).
+pub fn labels_of(truth_path: &Path) -> Result<Labels, RecordingReadError> {
+    let dir = truth_path.parent().unwrap_or(Path::new("."));
+    let truth_err = |message: String| RecordingReadError::Truth {
+        dir: dir.to_path_buf(),
+        message,
+    };
+    let text = std::fs::read_to_string(truth_path).map_err(|e| truth_err(e.to_string()))?;
+    let t: toml::Table = toml::from_str(&text).map_err(|e| truth_err(e.to_string()))?;
+    match t.get("labels").map(|v| v.as_str()) {
+        None | Some(Some("complete")) => Ok(Labels::Complete),
+        Some(Some("partial")) => Ok(Labels::Partial),
+        Some(v) => Err(truth_err(format!(
+            "labels = {v:?}: use \"complete\" (every instance listed) or \"partial\""
+        ))),
     }
 }
 

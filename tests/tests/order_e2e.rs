@@ -207,6 +207,131 @@ fn a_part_the_matcher_cannot_find_goes_through_the_simulated_operator() {
     );
 }
 
+/// `pickcell evaluate gate --json` on `dataset`: (probability, accepted, right) per detection.
+fn evaluate(cfg: &Path, dataset: &Path) -> Vec<(f64, bool, bool)> {
+    let (status, out, err) = wait_output(
+        spawn_pickcell(&[
+            "evaluate",
+            "gate",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--dataset",
+            dataset.to_str().unwrap(),
+            "--part",
+            "calibration-block",
+            "--json",
+        ]),
+        Duration::from_secs(300),
+    );
+    assert!(status.success(), "{out}\n{err}");
+    out.lines()
+        .filter(|l| l.starts_with('{'))
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            (
+                v["probability"].as_f64().unwrap(),
+                v["accepted"].as_bool().unwrap(),
+                v["right"].as_bool().unwrap(),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn a_refit_from_the_journal_learns_the_frames_an_operator_answered() {
+    let d = tempfile::tempdir().unwrap();
+    let calib = d.path().join("calibration");
+    std::fs::create_dir_all(&calib).unwrap();
+    std::fs::copy(
+        calibration().join("calibration/calibration-block.toml"),
+        calib.join("calibration-block.toml"),
+    )
+    .unwrap();
+    // Calibrated on the structured-light model, run on the active-stereo one at a strict accept
+    // level, with every part located by a person first (no automatic search): the gate doubts
+    // the pose the operator gave (refined by the matcher) until it learns from that frame.
+    let cfg = config(
+        d.path(),
+        d.path(),
+        2,
+        1,
+        6,
+        &[
+            ("automatic = true", "automatic = false"),
+            (
+                "noise-model = \"structured-light\"",
+                "noise-model = \"active-stereo\"",
+            ),
+            ("accept-probability = 0.7", "accept-probability = 0.95"),
+        ],
+    );
+    let cell = unique_cell("refit");
+    let (_ok, out) = run_order(&cfg, &cell);
+    assert!(out.contains("answered with a pose"), "{out}");
+    let kept = d.path().join("state").join(format!("{cell}-examples"));
+    let frames = supervisor::examples::kept_frames(&kept);
+    assert!(
+        !frames.is_empty(),
+        "the cell kept the answered frames\n{out}"
+    );
+    let before = evaluate(&cfg, &kept);
+    assert!(
+        !before.is_empty() && before.iter().all(|j| j.2 && !j.1),
+        "the gate refused every pose the operator gave: {before:?}\n{out}"
+    );
+    let (status, text, err) = wait_output(
+        spawn_pickcell(&[
+            "calibrate",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--part",
+            "calibration-block",
+            "--samples",
+            "8",
+            "--from-journal",
+            "--cell",
+            &cell,
+        ]),
+        Duration::from_secs(600),
+    );
+    assert!(status.success(), "{text}\n{err}");
+    let file = std::fs::read_to_string(calib.join("calibration-block.toml")).unwrap();
+    assert!(file.contains("the cell's kept frames"), "{file}");
+    let after = evaluate(&cfg, &kept);
+    assert_eq!(before.len(), after.len(), "{before:?} {after:?}");
+    // Every kept frame looks likelier right than before, and a frame refused before is now
+    // accepted at the same level.
+    assert!(
+        before.iter().zip(&after).all(|(b, a)| a.2 && a.0 > b.0),
+        "{before:?} → {after:?}"
+    );
+    assert!(after.iter().any(|a| a.1), "{before:?} → {after:?}");
+    // Refitting is reproducible from its inputs.
+    let again = d.path().join("again");
+    let (status, _, err) = wait_output(
+        spawn_pickcell(&[
+            "calibrate",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--part",
+            "calibration-block",
+            "--samples",
+            "8",
+            "--from-journal",
+            "--cell",
+            &cell,
+            "--out",
+            again.to_str().unwrap(),
+        ]),
+        Duration::from_secs(600),
+    );
+    assert!(status.success(), "{err}");
+    assert_eq!(
+        file,
+        std::fs::read_to_string(again.join("calibration-block.toml")).unwrap()
+    );
+}
+
 #[test]
 fn a_part_no_plan_can_reach_ends_in_randomize_and_the_order_gives_up_cleanly() {
     let d = tempfile::tempdir().unwrap();

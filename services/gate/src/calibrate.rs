@@ -474,8 +474,54 @@ pub struct FrameRef<'a> {
     pub intrinsics: shared_types::Intrinsics,
 }
 
+/// Whether `pose` lies within `radius` of a listed instance's origin: a wrong pose of a known
+/// part rather than a match somewhere a partial label says nothing about.
+pub fn near_a_label(pose: &Isometry3<f64>, truths: &[Isometry3<f64>], radius: f64) -> bool {
+    truths
+        .iter()
+        .any(|t| (t.translation.vector - pose.translation.vector).norm() <= radius)
+}
+
+/// What a matcher gives for one recorded frame: its detections, and where a partial label has
+/// none of them right, the refinement of the label (the pose a person gave, refined, is a
+/// detection the search alone may not return).
+pub fn detections_of(
+    m: &Matcher,
+    frame: &FrameRef,
+    truths: &[Isometry3<f64>],
+    partial: bool,
+) -> Vec<matcher::Found> {
+    let mut found = m
+        .find(frame.view, &frame.base_from_camera, frame.intrinsics)
+        .found;
+    if partial {
+        for t in truths {
+            let have = found.iter().any(|f| {
+                is_right(
+                    &f.base_from_part,
+                    std::slice::from_ref(t),
+                    &m.model.symmetry,
+                )
+                .is_some()
+            });
+            if have {
+                continue;
+            }
+            let r = m.refine_from(
+                frame.view,
+                &frame.base_from_camera,
+                frame.intrinsics,
+                t,
+                None,
+            );
+            found.extend(r.found.into_iter().take(1));
+        }
+    }
+    found
+}
+
 /// Within 2 mm and 2° of a true instance (up to the part's symmetry).
-fn is_right(
+pub fn is_right(
     pose: &Isometry3<f64>,
     truths: &[Isometry3<f64>],
     sym: &[nalgebra::UnitQuaternion<f64>],
@@ -511,11 +557,15 @@ pub fn evidence_at(
 
 /// Labels every detection in one frame against `truths`, and adds a near miss (the pose moved
 /// 3–8 mm or turned 3–8°) for every right one.
+/// With `partial` labels a detection that is not right and lies beyond the part's radius of
+/// every listed instance is skipped (nothing is known about that part of the frame).
+#[allow(clippy::too_many_arguments)]
 pub fn frame_examples(
     model: &matcher::model::Model,
     frame: &FrameRef,
     found: &[matcher::Found],
     truths: &[Isometry3<f64>],
+    partial: bool,
     grid: &Grid,
     ideal: &[f64],
     rng: &mut impl rand::Rng,
@@ -523,6 +573,9 @@ pub fn frame_examples(
     let mut out = Vec::new();
     for f in found {
         let err = is_right(&f.base_from_part, truths, &model.symmetry);
+        if err.is_none() && partial && !near_a_label(&f.base_from_part, truths, model.radius) {
+            continue;
+        }
         let (e, obs) = evidence_at(
             model,
             frame,
@@ -741,6 +794,36 @@ pub fn calibrate(
     opts: &CalibrateOptions,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<Calibration, CalibrateError> {
+    let s = synthetic_examples(cfg, part, opts, None, progress)?;
+    fit(
+        part,
+        &s.examples,
+        s.ideal,
+        s.camera,
+        vec![s.made_from],
+        s.samples,
+        opts,
+    )
+}
+
+/// The labelled matches of the synthetic frames, with the ideal signature they were judged by.
+struct Synthetic {
+    examples: Vec<Example>,
+    ideal: Vec<f64>,
+    camera: CalibratedCamera,
+    made_from: String,
+    samples: usize,
+}
+
+/// `ideal`: the ideal signature to judge by (else the calibration object's, or the part's own
+/// on the simulated camera).
+fn synthetic_examples(
+    cfg: &CellConfig,
+    part: &str,
+    opts: &CalibrateOptions,
+    ideal: Option<(Vec<f64>, &str)>,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<Synthetic, CalibrateError> {
     let cam = camera_of(cfg, opts.width)?;
     let model = Arc::new(PartModel::load(&cfg.parts_dir(), part)?);
     let m = Matcher::new(&model, matcher::stage::params_for(cfg))?;
@@ -753,9 +836,13 @@ pub fn calibrate(
         .collect();
     let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(opts.seed ^ 0xCA11_B8A7E);
     // The ideal signature first: the named calibration object, or the part's own right matches.
-    let ideal = match &opts.calibration_object {
-        Some(obj) => object_ideal(cfg, &cam, obj, opts)?,
-        None => lone_ideal(cfg, &cam, &model, &m, opts.ideal_frames.max(1) * 2, opts)?,
+    let (ideal, ideal_from) = match (ideal, &opts.calibration_object) {
+        (Some((v, from)), _) => (v, from.to_string()),
+        (None, Some(obj)) => (object_ideal(cfg, &cam, obj, opts)?, obj.clone()),
+        (None, None) => (
+            lone_ideal(cfg, &cam, &model, &m, opts.ideal_frames.max(1) * 2, opts)?,
+            "the part itself".to_string(),
+        ),
     };
     let n = opts.samples;
     let mut plan: Vec<Kind> = Vec::new();
@@ -826,11 +913,11 @@ pub fn calibrate(
             intrinsics: info.intrinsics,
         };
         examples.extend(frame_examples(
-            &m.model, &frame, &out.found, &truths, &opts.grid, &ideal, &mut rng,
+            &m.model, &frame, &out.found, &truths, false, &opts.grid, &ideal, &mut rng,
         ));
         progress(k + 1, total);
     }
-    let made_from = vec![format!(
+    let made_from = format!(
         "synthetic: {} lone, {} piled, {} absent-part and {} rescaled (80 %, 120 %) frames of the simulated camera ({} model, {} × {}, at {:?} mm), seed {}; ideal signature from {}",
         counts[0],
         counts[1],
@@ -841,19 +928,15 @@ pub fn calibrate(
         cam.height,
         cam.position_mm,
         opts.seed,
-        opts.calibration_object
-            .as_deref()
-            .unwrap_or("the part itself")
-    )];
-    fit(
-        part,
-        &examples,
+        ideal_from
+    );
+    Ok(Synthetic {
+        examples,
         ideal,
-        CalibratedCamera::of(&cam),
+        camera: CalibratedCamera::of(&cam),
         made_from,
-        n,
-        opts,
-    )
+        samples: n,
+    })
 }
 
 /// The frame of a recording as the evidence needs it.
@@ -893,21 +976,15 @@ pub fn recording_frame(r: &hw::recording::Recording) -> Result<FrameRef<'_>, Cal
     })
 }
 
-/// Calibrates `part` from recorded frames with known poses (scene exports of the cell's own
-/// camera: `cloud.ply`, `truth.toml`): every detection labelled by the truth, with a near miss
-/// for each right one. Recordings without the part give wrong matches only.
-pub fn calibrate_from_recordings(
+/// Reads the recordings of `dirs` and checks that at least one shows `part`.
+fn read_recordings(
     cfg: &CellConfig,
     part: &str,
     dirs: &[PathBuf],
-    opts: &CalibrateOptions,
-    progress: &mut dyn FnMut(usize, usize),
-) -> Result<Calibration, CalibrateError> {
+) -> Result<Vec<hw::recording::Recording>, CalibrateError> {
     if dirs.is_empty() {
         return Err(CalibrateError::NoRecordings);
     }
-    let model = Arc::new(PartModel::load(&cfg.parts_dir(), part)?);
-    let m = Matcher::new(&model, matcher::stage::params_for(cfg))?;
     let max_points = cfg.max_frame_points().max(1 << 22);
     let mut recs = Vec::new();
     for d in dirs {
@@ -924,14 +1001,83 @@ pub fn calibrate_from_recordings(
             seen: seen.into_iter().collect::<Vec<_>>().join(", "),
         });
     }
+    Ok(recs)
+}
+
+/// The labelled matches of recorded frames against `ideal` (`progress` counts frames from
+/// `done0`).
+fn recording_examples(
+    m: &Matcher,
+    part: &str,
+    recs: &[hw::recording::Recording],
+    found: &[Vec<matcher::Found>],
+    ideal: &[f64],
+    opts: &CalibrateOptions,
+    progress: &mut dyn FnMut(usize),
+) -> Result<Vec<Example>, CalibrateError> {
+    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(opts.seed ^ 0x005E_C04D);
+    let mut examples = Vec::new();
+    for (k, (r, f)) in recs.iter().zip(found).enumerate() {
+        let frame = recording_frame(r)?;
+        examples.extend(frame_examples(
+            &m.model,
+            &frame,
+            f,
+            &r.truths(part),
+            r.partial,
+            &opts.grid,
+            ideal,
+            &mut rng,
+        ));
+        progress(k + 1);
+    }
+    Ok(examples)
+}
+
+/// The camera of the first recording, as a calibration records it.
+fn recorded_camera(first: &hw::recording::Recording) -> CalibratedCamera {
+    let pose = first.camera.pose().unwrap_or_default();
+    let centre = camera_centre(&pose);
+    let ahead = pose * Point3::new(0.0, 0.0, 1.0);
+    CalibratedCamera {
+        width: first.camera.width,
+        height: first.camera.height,
+        focal_length_px: first.camera.fx,
+        depth_noise_mm: 0.0,
+        position_mm: (centre.coords * 1e3).into(),
+        look_at_mm: (ahead.coords * 1e3).into(),
+        noise_model: "recorded".into(),
+    }
+}
+
+fn listing(dirs: &[PathBuf]) -> String {
+    dirs.iter()
+        .map(|d| d.display().to_string())
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// Calibrates `part` from recorded frames with known poses (scene exports of the cell's own
+/// camera: `cloud.ply`, `truth.toml`): every detection labelled by the truth, with a near miss
+/// for each right one. Recordings without the part give wrong matches only.
+pub fn calibrate_from_recordings(
+    cfg: &CellConfig,
+    part: &str,
+    dirs: &[PathBuf],
+    opts: &CalibrateOptions,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<Calibration, CalibrateError> {
+    let model = Arc::new(PartModel::load(&cfg.parts_dir(), part)?);
+    let m = Matcher::new(&model, matcher::stage::params_for(cfg))?;
+    let recs = read_recordings(cfg, part, dirs)?;
     // The ideal: the calibration object's, or the part's own right matches in the recordings.
     let mut found = Vec::new();
     let mut dist = Vec::new();
     for (k, r) in recs.iter().enumerate() {
         let frame = recording_frame(r)?;
-        let out = m.find(frame.view, &frame.base_from_camera, frame.intrinsics);
         let truths = r.truths(part);
-        for f in &out.found {
+        let out = detections_of(&m, &frame, &truths, r.partial);
+        for f in &out {
             if is_right(&f.base_from_part, &truths, &m.model.symmetry).is_some() {
                 dist.extend(ideal_distances(
                     &m.model,
@@ -941,7 +1087,7 @@ pub fn calibrate_from_recordings(
                 ));
             }
         }
-        found.push(out.found);
+        found.push(out);
         progress(k + 1, recs.len() * 2);
     }
     let ideal = match &opts.calibration_object {
@@ -952,41 +1098,99 @@ pub fn calibrate_from_recordings(
         None if dist.is_empty() => return Err(CalibrateError::NoIdeal(part.to_string())),
         None => signature(&dist, &opts.grid),
     };
-    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(opts.seed ^ 0x005E_C04D);
-    let mut examples = Vec::new();
-    for (k, (r, f)) in recs.iter().zip(&found).enumerate() {
-        let frame = recording_frame(r)?;
-        examples.extend(frame_examples(
-            &m.model,
-            &frame,
-            f,
-            &r.truths(part),
-            &opts.grid,
-            &ideal,
-            &mut rng,
-        ));
-        progress(recs.len() + k + 1, recs.len() * 2);
-    }
-    let first = &recs[0];
-    let pose = first.camera.pose().unwrap_or_default();
-    let centre = camera_centre(&pose);
-    let ahead = pose * Point3::new(0.0, 0.0, 1.0);
-    let camera = CalibratedCamera {
-        width: first.camera.width,
-        height: first.camera.height,
-        focal_length_px: first.camera.fx,
-        depth_noise_mm: 0.0,
-        position_mm: (centre.coords * 1e3).into(),
-        look_at_mm: (ahead.coords * 1e3).into(),
-        noise_model: "recorded".into(),
-    };
-    let made_from = vec![format!(
-        "recordings ({}): {}",
+    let n = recs.len();
+    let examples = recording_examples(&m, part, &recs, &found, &ideal, opts, &mut |k| {
+        progress(n + k, n * 2)
+    })?;
+    let made_from = vec![format!("recordings ({}): {}", recs.len(), listing(dirs))];
+    fit(
+        part,
+        &examples,
+        ideal,
+        recorded_camera(&recs[0]),
+        made_from,
         recs.len(),
-        dirs.iter()
-            .map(|d| d.display().to_string())
-            .collect::<Vec<_>>()
-            .join(", ")
-    )];
-    fit(part, &examples, ideal, camera, made_from, recs.len(), opts)
+        opts,
+    )
+}
+
+/// Refits `part` from what the cell saw (`pickcell calibrate --from-journal`): the synthetic
+/// cold start of the configured camera (it holds the wrong matches: other part types, rescaled
+/// parts) plus the frames the cell kept with a confirmed pose (partial labels: a singulated pick,
+/// an operator's pose the matcher refined). The kept frames weigh as much together as the
+/// synthetic right matches (each repeated up to 10 times), so a handful of frames of the real
+/// camera moves the classifier.
+pub fn calibrate_from_journal(
+    cfg: &CellConfig,
+    part: &str,
+    dirs: &[PathBuf],
+    opts: &CalibrateOptions,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<Calibration, CalibrateError> {
+    let model = Arc::new(PartModel::load(&cfg.parts_dir(), part)?);
+    let m = Matcher::new(&model, matcher::stage::params_for(cfg))?;
+    let recs = read_recordings(cfg, part, dirs)?;
+    let recs: Vec<_> = recs
+        .into_iter()
+        .filter(|r| !r.truths(part).is_empty())
+        .collect();
+    let n = recs.len();
+    let total = opts.samples * 2 + n * 2;
+    // The ideal signature from the confirmed matches of the real camera (its own sensor
+    // noise), unless a calibration object is named.
+    let mut found = Vec::new();
+    let mut dist = Vec::new();
+    for (k, r) in recs.iter().enumerate() {
+        let frame = recording_frame(r)?;
+        let truths = r.truths(part);
+        let f = detections_of(&m, &frame, &truths, r.partial);
+        for d in f
+            .iter()
+            .filter(|d| is_right(&d.base_from_part, &truths, &m.model.symmetry).is_some())
+        {
+            dist.extend(ideal_distances(
+                &m.model,
+                &d.base_from_part,
+                &r.cloud.points,
+                0.0,
+            ));
+        }
+        found.push(f);
+        progress(k + 1, total);
+    }
+    let ideal = (opts.calibration_object.is_none() && !dist.is_empty()).then(|| {
+        (
+            signature(&dist, &opts.grid),
+            "the kept frames' confirmed matches",
+        )
+    });
+    let mut p = |k: usize, t: usize| progress(n + k * opts.samples * 2 / t.max(1), total);
+    let base = synthetic_examples(cfg, part, opts, ideal, &mut p)?;
+    let kept = recording_examples(&m, part, &recs, &found, &base.ideal, opts, &mut |k| {
+        progress(n + opts.samples * 2 + k, total)
+    })?;
+    let synth_right = base.examples.iter().filter(|e| e.right).count();
+    let kept_right = kept.iter().filter(|e| e.right).count();
+    let repeat = (synth_right / kept_right.max(1)).clamp(1, 10);
+    let mut examples = base.examples;
+    for _ in 0..repeat {
+        examples.extend(kept.iter().cloned());
+    }
+    let made_from = vec![
+        base.made_from,
+        format!(
+            "the cell's kept frames ({n}; {kept_right} confirmed matches and {} wrong or near-miss poses, each counted {repeat} times): {}",
+            kept.len() - kept_right,
+            listing(&recs.iter().map(|r| r.dir.clone()).collect::<Vec<_>>())
+        ),
+    ];
+    fit(
+        part,
+        &examples,
+        base.ideal,
+        base.camera,
+        made_from,
+        base.samples + n,
+        opts,
+    )
 }

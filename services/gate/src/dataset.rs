@@ -92,7 +92,8 @@ pub fn recording_dirs(args: &[PathBuf]) -> Result<Vec<PathBuf>, DatasetEvaluateE
 }
 
 /// Judges every detection of every part in `parts` in every recording of `dirs`. A part absent
-/// from a recording makes every detection of it wrong (the absent-part case).
+/// from a recording makes every detection of it wrong (the absent-part case); in a recording with
+/// partial labels (a frame the cell kept) only detections at a listed instance are judged.
 pub fn evaluate(
     cfg: &runtime::config::CellConfig,
     dirs: &[PathBuf],
@@ -125,8 +126,17 @@ fn judge_recording(
     let mut out = Vec::new();
     for (part, m, gate) in tools {
         let truths = r.truths(part);
-        let found = m.find(frame.view, &frame.base_from_camera, frame.intrinsics);
-        for f in &found.found {
+        let found = crate::calibrate::detections_of(m, &frame, &truths, r.partial);
+        for f in &found {
+            let right =
+                crate::calibrate::is_right(&f.base_from_part, &truths, &m.model.symmetry).is_some();
+            // A partial label says nothing about the rest of the frame.
+            if !right
+                && r.partial
+                && !crate::calibrate::near_a_label(&f.base_from_part, &truths, m.model.radius)
+            {
+                continue;
+            }
             let j = gate.judge(
                 frame.view,
                 &frame.base_from_camera,
@@ -135,8 +145,6 @@ fn judge_recording(
                 f.sigma_position_m,
                 f.sigma_rotation_rad,
             );
-            let right = matcher::nearest_pose_error(&f.base_from_part, &truths, &m.model.symmetry)
-                .is_some_and(|e| e.0 <= 0.002 && e.1 <= 2f64.to_radians());
             out.push(Judged {
                 recording: dir.to_path_buf(),
                 part: part.clone(),

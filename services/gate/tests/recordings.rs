@@ -233,3 +233,64 @@ fn the_gate_is_evaluated_on_held_out_recordings() {
         .to_string();
     assert!(e.contains("l-bracket"), "{e}");
 }
+
+#[test]
+fn partial_labels_judge_only_the_listed_instance() {
+    use gate::calibrate::{detections_of, frame_examples, recording_frame};
+    use rand::SeedableRng;
+    let d = tempfile::tempdir().unwrap();
+    let cfg = config(&user_parts(d.path()));
+    let model = Arc::new(PartModel::load(&cfg.parts_dir(), "wedge").unwrap());
+    let m = matcher::Matcher::new(&model, matcher::stage::params_for(&cfg)).unwrap();
+    let o = opts();
+    let ideal = vec![0.5; o.grid.steps];
+    let label =
+        |frame: &gate::calibrate::FrameRef, partial: bool, truths: &[nalgebra::Isometry3<f64>]| {
+            let found = detections_of(&m, frame, truths, partial);
+            let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(1);
+            let ex = frame_examples(
+                &m.model, frame, &found, truths, partial, &o.grid, &ideal, &mut rng,
+            );
+            (
+                ex.iter().filter(|e| e.right).count(),
+                ex.iter().filter(|e| !e.right).count(),
+            )
+        };
+    // A frame where the search finds both wedges at their poses.
+    let recs = record(&cfg, d.path(), 4);
+    let (rec, r) = recs
+        .iter()
+        .map(|p| (p, hw::recording::Recording::read(p, 1 << 22).unwrap()))
+        .find(|(_, r)| label(&recording_frame(r).unwrap(), false, &r.truths("wedge")).0 == 2)
+        .expect("a frame with both wedges found");
+    assert!(!r.partial);
+    let frame = recording_frame(&r).unwrap();
+    let wedges = r.truths("wedge");
+    let (_, wrong_all) = label(&frame, false, &wedges);
+    // Only the first wedge listed: with complete labels the second wedge's right match would
+    // count as wrong; with partial labels nothing is said about it.
+    let first = &wedges[..1];
+    let (right_c, wrong_c) = label(&frame, false, first);
+    let (right_p, wrong_p) = label(&frame, true, first);
+    assert_eq!((right_c, right_p), (1, 1));
+    assert_eq!(
+        wrong_c,
+        wrong_p + 1,
+        "complete {wrong_c}, partial {wrong_p}"
+    );
+    assert!(wrong_p < wrong_all, "{wrong_p} {wrong_all}");
+    // The truth file says which it is, and a bad value is a clear error.
+    let t = rec.join("truth.toml");
+    let text = std::fs::read_to_string(&t).unwrap();
+    std::fs::write(&t, format!("labels = \"partial\"\n{text}")).unwrap();
+    assert!(
+        hw::recording::Recording::read(rec, 1 << 22)
+            .unwrap()
+            .partial
+    );
+    std::fs::write(&t, format!("labels = \"some\"\n{text}")).unwrap();
+    let e = hw::recording::Recording::read(rec, 1 << 22)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("labels") && e.contains("partial"), "{e}");
+}

@@ -204,7 +204,8 @@ struct CalibrateArgs {
     /// Part type to calibrate.
     #[arg(long, required_unless_present = "all", conflicts_with = "all")]
     part: Option<String>,
-    /// Calibrate every part type of the parts folder.
+    /// Calibrate every part type of the parts folder (with --from-journal: every one the cell
+    /// kept frames of).
     #[arg(long)]
     all: bool,
     /// Synthetic reference clouds per part.
@@ -223,6 +224,13 @@ struct CalibrateArgs {
     /// truth.toml) instead of synthetic clouds.
     #[arg(long, value_name = "DIR", num_args = 1.., conflicts_with = "all")]
     recordings: Vec<PathBuf>,
+    /// Refit from what the cell saw: the synthetic cold start plus the frames the cell kept
+    /// (singulated picks, operator poses the matcher confirmed; gate.keep-examples-mb).
+    #[arg(long, conflicts_with = "recordings")]
+    from_journal: bool,
+    /// The cell whose kept frames --from-journal reads (default: cell.name).
+    #[arg(long, value_name = "NAME", requires = "from_journal")]
+    cell: Option<String>,
 }
 
 #[derive(Subcommand)]
@@ -760,7 +768,32 @@ fn calibrate_cmd(a: CalibrateArgs) -> Result<()> {
                 let _ = std::io::stderr().flush();
             }
         };
-        let c = if a.recordings.is_empty() {
+        let c = if a.from_journal {
+            let cell = a.cell.clone().unwrap_or_else(|| cfg.cell.name.clone());
+            let dir = cfg.examples_dir(&cell);
+            let frames: Vec<PathBuf> = supervisor::examples::kept_frames(&dir)
+                .into_iter()
+                .map(|f| f.1)
+                .filter(|d| {
+                    hw::recording::read_truth(&d.join("truth.toml"))
+                        .is_ok_and(|t| t.iter().any(|(n, _)| *n == part))
+                })
+                .collect();
+            if frames.is_empty() {
+                if a.part.is_none() {
+                    eprintln!(
+                        "calibrate {part}: no kept frame of it in {}; calibration unchanged",
+                        dir.display()
+                    );
+                    continue;
+                }
+                bail!(
+                    "no kept frame of '{part}' in {} (cell '{cell}'): the cell keeps the frames of singulated picks and of operator poses it confirmed while gate.keep-examples-mb > 0; run orders with this part first, or name the cell with --cell",
+                    dir.display()
+                );
+            }
+            gate::calibrate::calibrate_from_journal(&cfg, &part, &frames, &opts, &mut progress)?
+        } else if a.recordings.is_empty() {
             gate::calibrate::calibrate(&cfg, &part, &opts, &mut progress)?
         } else {
             gate::calibrate::calibrate_from_recordings(

@@ -416,6 +416,10 @@ pub fn run_orders(
         calibration_dir: cfg.calibration_dir(),
         world_path: Some(world_path),
         needed,
+        examples: (
+            cfg.examples_dir(cell_name),
+            (cfg.gate.keep_examples_mb * 1e6) as u64,
+        ),
     };
     let mut stages = supervisor::Stages::start(specs, liveness)?;
     let result = supervisor::order::run_orders(cell, &mut stages, &opts, &journal, orders, first);

@@ -460,6 +460,14 @@ pub struct GateSection {
     /// A detection set older than this (from capture) when the gate gets to it is shed, ms.
     #[serde(default = "d_budget")]
     pub budget_ms: f64,
+    /// Disk the cell may fill with labelled frames for `pickcell calibrate --from-journal`
+    /// (frames of singulated picks and of operator-confirmed poses), MB; the oldest go first.
+    /// 0 keeps none.
+    #[serde(default = "d_keep_examples")]
+    pub keep_examples_mb: f64,
+}
+fn d_keep_examples() -> f64 {
+    1000.0
 }
 fn d_accept_p() -> f64 {
     0.7
@@ -479,6 +487,7 @@ impl Default for GateSection {
             calibration_dir: d_calibration_dir(),
             calibration_object: String::new(),
             budget_ms: d_budget(),
+            keep_examples_mb: d_keep_examples(),
         }
     }
 }
@@ -838,6 +847,12 @@ impl CellConfig {
         )?;
         r("gate.max-filtered", self.gate.max_filtered, 0.0, 1.0)?;
         r("gate.budget-ms", self.gate.budget_ms, 1.0, 600_000.0)?;
+        r(
+            "gate.keep-examples-mb",
+            self.gate.keep_examples_mb,
+            0.0,
+            10_000_000.0,
+        )?;
         let g = &self.gripper;
         let arm_open = match &self.arm {
             ArmSection::Sim(a) => a.max_opening_mm,
@@ -990,6 +1005,11 @@ impl CellConfig {
     /// The cell's durable-state folder (journal, simulated world).
     pub fn state_dir(&self) -> PathBuf {
         self.dir.join(&self.cell.state_dir)
+    }
+
+    /// The labelled frames cell `cell` kept for `pickcell calibrate --from-journal`.
+    pub fn examples_dir(&self, cell: &str) -> PathBuf {
+        self.state_dir().join(format!("{cell}-examples"))
     }
 
     /// The journal of cell `cell` (SQLite).

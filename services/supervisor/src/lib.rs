@@ -8,6 +8,7 @@
 //!   for the frame within the cycle deadline; in stream mode it observes the free-running frames.
 //!   Later stages (matcher, gate, planner, arm) plug into the same loop.
 
+pub mod examples;
 pub mod journal;
 pub mod order;
 

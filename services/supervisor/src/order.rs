@@ -67,6 +67,9 @@ pub struct OrderOptions {
     pub world_path: Option<PathBuf>,
     /// Stage kinds that must be alive before a capture.
     pub needed: Vec<u32>,
+    /// Where labelled frames are kept for `pickcell calibrate --from-journal`, and how many
+    /// bytes they may take (0: none kept).
+    pub examples: (PathBuf, u64),
 }
 
 /// What order mode did.
@@ -297,6 +300,8 @@ impl Active {
 struct Track {
     id: u64,
     hinted: bool,
+    /// The operator's pose this cycle refines, and who gave it.
+    hint: Option<([f64; 16], String)>,
     trigger_ns: u64,
     capture_ns: u64,
     report: CycleReport,
@@ -336,6 +341,19 @@ fn repeats(failed: &[(String, [f64; 3])], part: &str, pose: &[f64; 16]) -> bool 
             && ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
                 < REPEAT_RADIUS_M
     })
+}
+
+/// The matcher's refinement stayed near the pose a person gave (10 mm, 10°): it confirms it,
+/// rather than having slid onto something else.
+fn confirms(given: &[f64; 16], refined: &[f64; 16]) -> bool {
+    let (Ok(a), Ok(b)) = (
+        hw::geom::iso_from_row_major(given, 1e-3),
+        hw::geom::iso_from_row_major(refined, 1e-4),
+    ) else {
+        return false;
+    };
+    let d = (a.translation.vector - b.translation.vector).norm();
+    d <= 0.010 && a.rotation.angle_to(&b.rotation) <= 10f64.to_radians()
 }
 
 fn ms_since(capture_ns: u64, t_ns: u64) -> f64 {
@@ -605,7 +623,10 @@ pub fn run_orders(
     let mut phase = Phase::Idle;
     let mut held = HeldCloud::default();
     let mut alive: HashMap<u32, u32> = HashMap::new();
-    let mut hint: Option<[f64; 16]> = None;
+    let mut hint: Option<([f64; 16], String)> = None;
+    let kept = crate::examples::ExampleStore::new(opts.examples.0.clone(), opts.examples.1);
+    // The frame of the pick under way, kept as a labelled example if the pick singulates.
+    let mut pick_frame: Option<crate::examples::Kept> = None;
     let mut item_clock_ns = monotonic_ns();
     let deadline_ns = opts.cycle_deadline.as_nanos() as u64;
     let send = |r: &CycleReport| {
@@ -948,6 +969,44 @@ pub fn run_orders(
             };
             let span = tracing::info_span!("cycle", cycle_id = t.id, part = %item.part);
             let _g = span.enter();
+            // Labelled frames for the journal refit: the matcher's refinement of an operator's
+            // pose (when it stayed near what the person gave, whatever the gate said), and the
+            // frame of a released pick (kept if it singulates).
+            let mut frame_copy = |label: [f64; 16], source: String| {
+                let pose = hw::geom::iso_from_row_major(&label, 1e-4).ok()?;
+                let s = held.for_cycle(&cloud_sub, t.id)?;
+                Some(crate::examples::Kept {
+                    cycle_id: t.id,
+                    header: *s.user_header(),
+                    points: s.payload().to_vec(),
+                    part: item.part.clone(),
+                    base_from_part: pose,
+                    source,
+                })
+            };
+            let mut operator_kept = false;
+            if kept.enabled()
+                && let (Some((given, who)), Some(v)) = (&t.hint, &t.verdict)
+                && v.judged > 0
+                && confirms(given, &v.detection.base_from_part)
+                && let Some(k) = frame_copy(
+                    v.detection.base_from_part,
+                    format!("operator {who}: the pose given, refined by the matcher"),
+                )
+            {
+                kept.keep(k);
+                operator_kept = true;
+            }
+            pick_frame = None;
+            if kept.enabled()
+                && !operator_kept
+                && let End::Released(_, v) = &e
+            {
+                pick_frame = frame_copy(
+                    v.detection.base_from_part,
+                    "a pick at this pose singulated".into(),
+                );
+            }
             // What to do next (Fig. 7).
             let mut want_operator: Option<(u32, [f64; 16])> = None;
             let mut want_randomize: Option<&'static str> = None;
@@ -1139,12 +1198,18 @@ pub fn run_orders(
                             .time_per_part_s
                             .push(now.saturating_sub(item_clock_ns) as f64 * 1e-9);
                         item_clock_ns = now;
+                        if let Some(k) = pick_frame.take()
+                            && k.cycle_id == o.stamp.cycle_id
+                        {
+                            kept.keep(k);
+                        }
                     } else {
                         *summary.pick_failures.entry(o.outcome).or_default() += 1;
                         if let Some(p) = picking.take() {
                             failed_picks.push(p);
                         }
                     }
+                    pick_frame = None;
                     picking = None;
                     tracing::info!(
                         outcome = outcome_name(o.outcome),
@@ -1213,7 +1278,7 @@ pub fn run_orders(
                 );
                 if valid {
                     summary.interventions.1 += 1;
-                    hint = Some(a.base_from_part);
+                    hint = Some((a.base_from_part, a.operator.as_str().to_string()));
                     phase = Phase::Idle;
                 } else {
                     let order_id = queue.front().map_or(0, |o| o.row.id);
@@ -1280,7 +1345,8 @@ pub fn run_orders(
             summary.last_cycle_id = id;
             let part = Name32::new(&it.part);
             let hinted = hint.is_some();
-            if let Some(pose) = hint.take() {
+            let hint_kept = hint.clone();
+            if let Some((pose, _)) = hint.take() {
                 hint_pub
                     .send_copy(PoseHint {
                         cycle_id: id,
@@ -1303,6 +1369,7 @@ pub fn run_orders(
             phase = Phase::Cycle(Box::new(Track {
                 id,
                 hinted,
+                hint: hint_kept,
                 trigger_ns: t.trigger_ns,
                 capture_ns: 0,
                 report: CycleReport {
