@@ -649,6 +649,10 @@ pub mod decision {
     pub const ACCEPTED: u32 = 6;
     /// The gate trusted no detection (the cycle ends here while no intervention path runs).
     pub const LOW_CONFIDENCE: u32 = 7;
+    /// A stage answered a newer cycle without answering this one (`late_stage` names it).
+    pub const SHED: u32 = 8;
+    /// A stage died with the cycle in flight (`late_stage` names it; 0: another process).
+    pub const STAGE_LOST: u32 = 9;
 }
 
 /// The supervisor's summary of one cycle.

@@ -605,6 +605,28 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
         );
     }
     println!("  deadline misses        {}", s.deadline_misses);
+    if !s.shed.is_empty() || s.lost > 0 {
+        let mut by: Vec<(u32, u64)> = s.shed.iter().map(|(k, n)| (*k, *n)).collect();
+        by.sort();
+        let names = [
+            "",
+            "ingest",
+            "matcher",
+            "gate",
+            "planner",
+            "arm",
+            "supervisor",
+        ];
+        println!(
+            "  shed                   {} (a stage took a newer cycle: {}), {} lost with a stage that died",
+            s.shed.values().sum::<u64>(),
+            by.iter()
+                .map(|(k, n)| format!("{} {n}", names.get(*k as usize).unwrap_or(&"?")))
+                .collect::<Vec<_>>()
+                .join(", "),
+            s.lost
+        );
+    }
     println!("  stage restarts         {}", s.restarts);
     println!(
         "  capture → supervisor   p50 {:.2} ms   p99 {:.2} ms   max {:.2} ms",

@@ -8,6 +8,7 @@
 //!   for the frame within the cycle deadline; in stream mode it observes the free-running frames.
 //!   Later stages (matcher, gate, planner, arm) plug into the same loop.
 
+pub mod cycle;
 pub mod examples;
 pub mod journal;
 pub mod order;
@@ -16,7 +17,7 @@ use core::time::Duration;
 use runtime::{Cell, CellOpenError, keep_running, monotonic_ns};
 use shared_types::{
     CaptureTrigger, CycleReport, DetectionSet, Heartbeat, Plan, Release, Verdict, catalogue,
-    decision, reason, stage, verdict,
+    decision, stage, verdict,
 };
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -362,6 +363,10 @@ pub struct RunSummary {
     pub stale_generation: u64,
     /// Capture → release latency of each released plan, ns.
     pub capture_to_release_ns: Vec<u64>,
+    /// Cycles a stage skipped for a newer one (stream mode sheds by design), by stage kind.
+    pub shed: HashMap<u32, u64>,
+    /// Cycles lost because a stage died with them in flight.
+    pub lost: u64,
     /// Ended by SIGTERM/SIGINT (rather than by reaching `frames`).
     pub interrupted: bool,
 }
@@ -411,11 +416,20 @@ fn drive(
 
     let mut summary = RunSummary::default();
     let mut next_cycle = opts.first_cycle_id;
-    // Order mode: the cycle in flight, its trigger time, and whether its frame arrived.
-    let mut pending: Option<(u64, u64, bool)> = None;
-    // Reports of cycles whose frame arrived and whose detections are awaited.
-    let mut open: HashMap<u64, CycleReport> = HashMap::new();
-    let deadline_ns = opts.cycle_deadline.as_nanos() as u64;
+    // Order mode: the cycle in flight.
+    let mut pending: Option<u64> = None;
+    let mut cycles = cycle::Cycles::new(
+        cycle::Rules {
+            deadline_ns: opts.cycle_deadline.as_nanos() as u64,
+            accept_probability: opts.accept_probability,
+            active_generation: opts.active_generation,
+            await_detections: opts.await_detections,
+            await_verdict: opts.await_verdicts,
+            await_plan: opts.await_plans,
+            triggered: !opts.stream,
+        },
+        opts.first_cycle_id,
+    );
     // Stage kinds whose heartbeat was seen since the last restart, by pid.
     let mut alive: HashMap<u32, u32> = HashMap::new();
     let mode = if opts.stream { "stream" } else { "order" };
@@ -425,11 +439,6 @@ fn drive(
         part = opts.part.as_str(),
         "cell running"
     );
-    let send_report = |r: &CycleReport| {
-        if let Err(e) = report_pub.send_copy(*r) {
-            tracing::warn!(error = ?e, "cycle report not sent");
-        }
-    };
     loop {
         if opts.frames.is_some_and(|n| summary.cycles >= n) {
             break;
@@ -442,10 +451,16 @@ fn drive(
             alive.insert(h.pid, h.stage);
             stages.heartbeat(&h);
         }
+        let mut ended = Vec::new();
         for ev in stages.poll(cell)? {
             let StageEvent::Restarted { stage, cause } = ev;
             tracing::warn!(%stage, %cause, "stage restarted; cycle in flight retried");
-            pending = None;
+            ended.extend(cycles.on(
+                cycle::Event::StageRestarted {
+                    stage: order::stage_kind(&stage),
+                },
+                monotonic_ns(),
+            ));
             alive.clear();
         }
         let ready = alive.values().any(|k| *k == stage::INGEST)
@@ -459,7 +474,14 @@ fn drive(
                 part: opts.part,
             };
             trig_pub.send_copy(t).map_err(port_err)?;
-            pending = Some((next_cycle, t.trigger_ns, false));
+            ended.extend(cycles.on(
+                cycle::Event::Triggered {
+                    cycle_id: next_cycle,
+                    hinted: false,
+                },
+                t.trigger_ns,
+            ));
+            pending = Some(next_cycle);
             next_cycle += 1;
         }
         while let Ok(Some(s)) = cloud_sub.receive() {
@@ -468,24 +490,14 @@ fn drive(
             let now = monotonic_ns();
             let span = tracing::info_span!("cycle", cycle_id = h.cycle_id);
             let _g = span.enter();
-            if let Some((id, t0, _)) = pending {
-                if h.cycle_id != id {
-                    tracing::debug!(got = h.cycle_id, want = id, "stale frame ignored");
-                    continue;
-                }
-                pending = Some((id, t0, true));
+            if pending.is_some_and(|id| id != h.cycle_id) {
+                tracing::debug!(got = h.cycle_id, "stale frame ignored");
+                continue;
             }
             summary.frames += 1;
             summary
                 .capture_to_receipt_ns
                 .push(now.saturating_sub(h.capture_ns));
-            let mut r = CycleReport {
-                cycle_id: h.cycle_id,
-                capture_ns: h.capture_ns,
-                decision: decision::CAPTURED,
-                ..Default::default()
-            };
-            r.stage_end_ns[stage::INGEST as usize] = h.publish_ns;
             tracing::info!(
                 valid_points = h.valid_points,
                 width = h.width,
@@ -493,15 +505,14 @@ fn drive(
                 capture_to_receipt_us = (now.saturating_sub(h.capture_ns)) / 1000,
                 "frame"
             );
-            if opts.await_detections {
-                open.insert(h.cycle_id, r);
-            } else {
-                summary.cycles += 1;
-                if !opts.stream {
-                    pending = None;
-                }
-                send_report(&r);
-            }
+            ended.extend(cycles.on(
+                cycle::Event::Frame {
+                    cycle_id: h.cycle_id,
+                    capture_ns: h.capture_ns,
+                    publish_ns: h.publish_ns,
+                },
+                now,
+            ));
         }
         while let Ok(Some(d)) = det_sub.receive() {
             let set = *d;
@@ -510,24 +521,17 @@ fn drive(
             let id = set.stamp.cycle_id;
             let span = tracing::info_span!("cycle", cycle_id = id);
             let _g = span.enter();
-            let Some(mut r) = open.remove(&id) else {
+            if !cycles.is_open(id) {
                 tracing::debug!(
                     cycle_id = id,
                     "detections of an unknown or finished cycle ignored"
                 );
                 continue;
-            };
-            r.stage_end_ns[stage::MATCHER as usize] = set.stamp.end_ns;
+            }
             let latency = now.saturating_sub(set.stamp.capture_ns);
             summary.capture_to_detection_ns.push(latency);
             if set.count > 0 {
                 summary.detected += 1;
-            }
-            if latency > deadline_ns {
-                r.decision = decision::DEADLINE_MISSED;
-                r.late_stage = stage::MATCHER;
-                summary.deadline_misses += 1;
-                tracing::warn!(late_ms = latency / 1_000_000, "cycle missed its deadline");
             }
             let best = set.detections[0];
             tracing::info!(
@@ -546,15 +550,14 @@ fn drive(
                 capture_to_detection_ms = latency as f64 / 1e6,
                 "detections"
             );
-            if opts.await_verdicts && r.decision != decision::DEADLINE_MISSED {
-                open.insert(id, r);
-                continue;
-            }
-            summary.cycles += 1;
-            if pending.is_some_and(|p| p.0 == id) {
-                pending = None;
-            }
-            send_report(&r);
+            ended.extend(cycles.on(
+                cycle::Event::Detections {
+                    cycle_id: id,
+                    end_ns: set.stamp.end_ns,
+                    found: set.count,
+                },
+                now,
+            ));
         }
         while let Ok(Some(v)) = verdict_sub.receive() {
             let v = *v;
@@ -562,30 +565,20 @@ fn drive(
             let id = v.stamp.cycle_id;
             let span = tracing::info_span!("cycle", cycle_id = id);
             let _g = span.enter();
-            let Some(mut r) = open.remove(&id) else {
+            if !cycles.is_open(id) {
                 tracing::debug!(
                     cycle_id = id,
                     "verdict of an unknown or finished cycle ignored"
                 );
                 continue;
-            };
-            r.stage_end_ns[stage::GATE as usize] = v.stamp.end_ns;
+            }
             let latency = now.saturating_sub(v.stamp.capture_ns);
             summary.capture_to_verdict_ns.push(latency);
-            if v.verdict == verdict::ACCEPT && v.probability >= opts.accept_probability {
+            if cycle::trusted(&v, opts.accept_probability) {
                 summary.accepted += 1;
-                r.decision = decision::ACCEPTED;
             } else {
                 *summary.low_confidence.entry(v.reason).or_default() += 1;
-                r.decision = decision::LOW_CONFIDENCE;
             }
-            if latency > deadline_ns {
-                r.decision = decision::DEADLINE_MISSED;
-                r.late_stage = stage::GATE;
-                summary.deadline_misses += 1;
-                tracing::warn!(late_ms = latency / 1_000_000, "cycle missed its deadline");
-            }
-            let wait_plan = opts.await_plans && r.decision == decision::ACCEPTED;
             tracing::info!(
                 verdict = if v.verdict == verdict::ACCEPT {
                     "accept"
@@ -600,147 +593,95 @@ fn drive(
                 capture_to_verdict_ms = latency as f64 / 1e6,
                 "verdict"
             );
-            if wait_plan {
-                open.insert(id, r);
-                continue;
-            }
-            summary.cycles += 1;
-            if pending.is_some_and(|p| p.0 == id) {
-                pending = None;
-            }
-            send_report(&r);
+            ended.extend(cycles.on(cycle::Event::Verdict(v), now));
         }
         while let Ok(Some(p)) = plan_sub.receive() {
             let now = monotonic_ns();
-            let (
-                id,
-                reason_code,
-                generation,
-                planner_id,
-                sigma,
+            let plan = cycle::PlanIn::from(&*p);
+            let (p_fail, trials, start_ns) = (p.p_fail, p.trials, p.stamp.start_ns);
+            drop(p);
+            let span = tracing::info_span!("cycle", cycle_id = plan.cycle_id);
+            let _g = span.enter();
+            tracing::info!(
+                reason = plan.reason,
                 p_fail,
                 trials,
-                capture_ns,
-                end_ns,
-                start_ns,
-            ) = (
-                p.stamp.cycle_id,
-                p.reason,
-                p.generation,
-                p.planner_id,
-                p.sigma_position_m,
-                p.p_fail,
-                p.trials,
-                p.stamp.capture_ns,
-                p.stamp.end_ns,
-                p.stamp.start_ns,
+                generation = plan.generation,
+                sigma_mm = plan.sigma_position_m * 1e3,
+                plan_ms = plan.end_ns.saturating_sub(start_ns) as f64 / 1e6,
+                capture_to_plan_ms = now.saturating_sub(plan.capture_ns) as f64 / 1e6,
+                "plan"
             );
-            drop(p);
-            let span = tracing::info_span!("cycle", cycle_id = id);
-            let _g = span.enter();
-            let Some(mut r) = open.remove(&id) else {
-                tracing::debug!(
-                    cycle_id = id,
-                    "plan of an unknown or finished cycle ignored"
-                );
-                continue;
-            };
-            r.stage_end_ns[stage::PLANNER as usize] = end_ns;
-            let latency = now.saturating_sub(capture_ns);
-            if generation != opts.active_generation {
+            let stale = cycles.stale_generation;
+            ended.extend(cycles.on(cycle::Event::Plan(plan), now));
+            if cycles.stale_generation > stale {
                 // Never released: a planner of another generation made it.
                 summary.stale_generation += 1;
                 tracing::warn!(
-                    generation,
+                    generation = plan.generation,
                     active = opts.active_generation,
                     "plan of an inactive planner generation not released"
                 );
-                open.insert(id, r);
-                continue;
             }
-            if latency > deadline_ns {
-                r.decision = decision::DEADLINE_MISSED;
-                r.late_stage = stage::PLANNER;
-                summary.deadline_misses += 1;
-                tracing::warn!(
-                    late_ms = latency / 1_000_000,
-                    "plan arrived after the cycle's deadline; not released"
-                );
-            } else if reason_code == reason::NONE {
-                let rel = Release {
-                    cycle_id: id,
-                    capture_ns,
-                    release_ns: monotonic_ns(),
-                    generation,
-                    planner_id,
-                    reserved: 0,
-                };
-                release_pub.send_copy(rel).map_err(port_err)?;
-                r.release_ns = rel.release_ns;
-                r.decision = decision::RELEASED;
-                summary.released += 1;
-                summary
-                    .capture_to_release_ns
-                    .push(rel.release_ns.saturating_sub(capture_ns));
-            } else if sigma <= opts.low_sigma_m {
-                r.decision = decision::RANDOMIZE;
-                summary.randomize += 1;
-            } else {
-                r.decision = decision::INTERVENTION;
-                summary.no_plan_intervention += 1;
+        }
+        ended.extend(cycles.on(cycle::Event::Tick, monotonic_ns()));
+        for e in ended {
+            let mut r = e.report;
+            let span = tracing::info_span!("cycle", cycle_id = e.cycle_id);
+            let _g = span.enter();
+            match e.end {
+                cycle::End::Released(p, _) => {
+                    let rel = Release {
+                        cycle_id: e.cycle_id,
+                        capture_ns: p.capture_ns,
+                        release_ns: r.release_ns,
+                        generation: p.generation,
+                        planner_id: p.planner_id,
+                        reserved: 0,
+                    };
+                    release_pub.send_copy(rel).map_err(port_err)?;
+                    summary.released += 1;
+                    summary
+                        .capture_to_release_ns
+                        .push(rel.release_ns.saturating_sub(p.capture_ns));
+                }
+                cycle::End::NoPlan(p, _) => {
+                    if p.sigma_position_m <= opts.low_sigma_m {
+                        r.decision = decision::RANDOMIZE;
+                        summary.randomize += 1;
+                    } else {
+                        r.decision = decision::INTERVENTION;
+                        summary.no_plan_intervention += 1;
+                    }
+                }
+                cycle::End::Missed {
+                    late_stage,
+                    over_ns,
+                } => {
+                    summary.deadline_misses += 1;
+                    tracing::warn!(
+                        late_stage,
+                        late_by_ms = over_ns as f64 / 1e6,
+                        "cycle missed its deadline"
+                    );
+                }
+                cycle::End::Shed { stage } => {
+                    *summary.shed.entry(stage).or_default() += 1;
+                    tracing::debug!(stage, "cycle shed by a stage that moved on");
+                }
+                cycle::End::Lost { stage } => {
+                    summary.lost += 1;
+                    tracing::warn!(stage, "cycle lost with a stage that died");
+                }
+                _ => {}
             }
-            tracing::info!(
-                decision = r.decision,
-                p_fail,
-                trials,
-                sigma_mm = sigma * 1e3,
-                plan_ms = end_ns.saturating_sub(start_ns) as f64 / 1e6,
-                capture_to_plan_ms = latency as f64 / 1e6,
-                "plan"
-            );
             summary.cycles += 1;
-            if pending.is_some_and(|q| q.0 == id) {
+            if pending == Some(e.cycle_id) {
                 pending = None;
             }
-            send_report(&r);
-        }
-        if let Some((id, t0, framed)) = pending
-            && monotonic_ns().saturating_sub(t0) > deadline_ns
-        {
-            // The stage that still owed its output: the frame, else the detections (matcher),
-            // else the verdict (gate).
-            let ended = |k: u32| {
-                open.get(&id)
-                    .is_some_and(|r| r.stage_end_ns[k as usize] > 0)
-            };
-            let late = if !framed {
-                stage::INGEST
-            } else if opts.await_plans && ended(stage::GATE) {
-                stage::PLANNER
-            } else if opts.await_verdicts && ended(stage::MATCHER) {
-                stage::GATE
-            } else {
-                stage::MATCHER
-            };
-            tracing::warn!(
-                cycle_id = id,
-                late_stage = late,
-                "cycle not done within its deadline; retrying"
-            );
-            summary.deadline_misses += 1;
-            open.remove(&id);
-            send_report(&CycleReport {
-                cycle_id: id,
-                decision: decision::DEADLINE_MISSED,
-                late_stage: late,
-                ..Default::default()
-            });
-            pending = None;
-        }
-        // Stream mode: forget cycles whose detections never came (shed by overflow).
-        if open.len() > 64 {
-            let oldest = open.keys().copied().min().unwrap_or(0);
-            open.remove(&oldest);
+            if let Err(err) = report_pub.send_copy(r) {
+                tracing::warn!(error = ?err, "cycle report not sent");
+            }
         }
     }
     Ok(summary)

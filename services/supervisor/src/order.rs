@@ -25,7 +25,7 @@ use shared_types::{
     ArmCommand, ArmStatus, CaptureTrigger, ControlRequest, ControlResponse, CycleReport,
     DetectionSet, Heartbeat, InterventionAnswer, InterventionRequest, Name32, PickOutcome, Plan,
     PoseHint, Release, Text256, Verdict, arm_command, catalogue, control, decision, hint_source,
-    outcome, reason, stage, verdict,
+    outcome, reason, stage,
 };
 use std::collections::{HashMap, VecDeque};
 use std::path::PathBuf;
@@ -302,11 +302,8 @@ struct Track {
     hinted: bool,
     /// The operator's pose this cycle refines, and who gave it.
     hint: Option<([f64; 16], String)>,
-    trigger_ns: u64,
-    capture_ns: u64,
-    report: CycleReport,
-    detections: Option<DetectionSet>,
-    verdict: Option<Verdict>,
+    /// Its frame reached the cycle tracker.
+    framed: bool,
 }
 
 enum Phase {
@@ -317,13 +314,17 @@ enum Phase {
     Operator { cycle_id: u64, asked_ns: u64 },
 }
 
-enum End {
-    Released(Release, Verdict),
-    LowConfidence(u32, Verdict),
-    NoPlan(f64),
-    Deadline(u32),
-    /// A plan for a pose where a pick of the same part failed since the last re-pile.
-    Repeat,
+/// The stage kind of a stage process's name (0: not a pipeline stage).
+pub fn stage_kind(name: &str) -> u32 {
+    match name {
+        "ingest" => stage::INGEST,
+        "matcher" => stage::MATCHER,
+        "gate" => stage::GATE,
+        "planner" => stage::PLANNER,
+        "arm" => stage::ARM,
+        "operator" => stage::OPERATOR,
+        _ => 0,
+    }
 }
 
 /// Translation of a row-major 4 × 4 pose.
@@ -628,7 +629,20 @@ pub fn run_orders(
     // The frame of the pick under way, kept as a labelled example if the pick singulates.
     let mut pick_frame: Option<crate::examples::Kept> = None;
     let mut item_clock_ns = monotonic_ns();
-    let deadline_ns = opts.cycle_deadline.as_nanos() as u64;
+    // Every cycle's progress and end: the state machine of crate::cycle.
+    let mut cycles = crate::cycle::Cycles::new(
+        crate::cycle::Rules {
+            deadline_ns: opts.cycle_deadline.as_nanos() as u64,
+            accept_probability: opts.accept_probability,
+            active_generation: opts.active_generation,
+            await_detections: true,
+            await_verdict: true,
+            await_plan: true,
+            triggered: true,
+        },
+        first_cycle_id,
+    );
+    let mut ended: Vec<crate::cycle::Ended> = Vec::new();
     let send = |r: &CycleReport| {
         if let Err(e) = report_pub.send_copy(*r) {
             tracing::debug!(error = ?e, "cycle report not sent");
@@ -677,7 +691,12 @@ pub fn run_orders(
             tracing::warn!(stage = %s, %cause, "stage restarted");
             alive.clear();
             match &phase {
-                Phase::Cycle(_) => phase = Phase::Idle,
+                Phase::Cycle(_) => ended.extend(cycles.on(
+                    crate::cycle::Event::StageRestarted {
+                        stage: stage_kind(&s),
+                    },
+                    monotonic_ns(),
+                )),
                 // The arm died during a command: its outcome will never come. The world's
                 // record says whether the part was delivered before it died.
                 Phase::Executing { cycle_id, .. } if s == "arm" => {
@@ -813,139 +832,59 @@ pub fn run_orders(
         if summary.interrupted {
             break;
         }
-        // Results of the cycle in flight.
+        // Results of the cycle in flight, through the cycle state machine (crate::cycle).
+        use crate::cycle::{Action, End, Event};
+        let now = monotonic_ns();
+        if let Phase::Cycle(t) = &mut phase
+            && !t.framed
+            && let Some(s) = held.for_cycle(&cloud_sub, t.id)
+        {
+            let h = s.user_header();
+            t.framed = true;
+            ended.extend(cycles.on(
+                Event::Frame {
+                    cycle_id: h.cycle_id,
+                    capture_ns: h.capture_ns,
+                    publish_ns: h.publish_ns,
+                },
+                now,
+            ));
+        }
         while let Ok(Some(d)) = det_sub.receive() {
-            if let Phase::Cycle(t) = &mut phase
-                && d.stamp.cycle_id == t.id
-            {
-                t.report.stage_end_ns[stage::MATCHER as usize] = d.stamp.end_ns;
-                t.detections = Some(*d);
-            }
+            ended.extend(cycles.on(
+                Event::Detections {
+                    cycle_id: d.stamp.cycle_id,
+                    end_ns: d.stamp.end_ns,
+                    found: d.count,
+                },
+                now,
+            ));
         }
         while let Ok(Some(v)) = verdict_sub.receive() {
-            if let Phase::Cycle(t) = &mut phase
-                && v.stamp.cycle_id == t.id
-            {
-                t.report.stage_end_ns[stage::GATE as usize] = v.stamp.end_ns;
-                t.verdict = Some(*v);
-            }
+            ended.extend(cycles.on(Event::Verdict(*v), now));
         }
-        // (generation, reason, end, planner id, σ_p, capture, the plan's estimate and σ_o).
-        type PlanIn = (u64, u32, u64, u32, f64, u64, [f64; 16], f64);
-        let mut plan_in: Option<PlanIn> = None;
         while let Ok(Some(p)) = plan_sub.receive() {
-            if let Phase::Cycle(t) = &phase
-                && p.stamp.cycle_id == t.id
-            {
-                plan_in = Some((
-                    p.generation,
-                    p.reason,
-                    p.stamp.end_ns,
-                    p.planner_id,
-                    p.sigma_position_m,
-                    p.stamp.capture_ns,
-                    p.base_from_part,
-                    p.sigma_rotation_rad,
-                ));
+            let stale = cycles.stale_generation;
+            ended.extend(cycles.on(Event::Plan(crate::cycle::PlanIn::from(&*p)), now));
+            if cycles.stale_generation > stale {
+                tracing::warn!(
+                    generation = p.generation,
+                    "plan of an inactive planner generation not released"
+                );
             }
         }
-        let mut end: Option<End> = None;
-        if let Phase::Cycle(t) = &mut phase {
-            if t.capture_ns == 0
-                && let Some(s) = held.for_cycle(&cloud_sub, t.id)
-            {
-                let h = s.user_header();
-                t.capture_ns = h.capture_ns;
-                t.report.capture_ns = h.capture_ns;
-                t.report.stage_end_ns[stage::INGEST as usize] = h.publish_ns;
+        ended.extend(cycles.on(Event::Tick, monotonic_ns()));
+        for e in std::mem::take(&mut ended) {
+            // Only the cycle in flight has an order item to decide for.
+            let Phase::Cycle(t) = &phase else { continue };
+            if t.id != e.cycle_id {
+                continue;
             }
-            let now = monotonic_ns();
-            if let Some(v) = t.verdict {
-                if v.verdict != verdict::ACCEPT || v.probability < opts.accept_probability {
-                    end = Some(End::LowConfidence(v.reason, v));
-                } else if let Some((
-                    generation,
-                    rcode,
-                    end_ns,
-                    planner_id,
-                    sigma,
-                    capture_ns,
-                    planned_pose,
-                    sigma_rot,
-                )) = plan_in
-                {
-                    t.report.stage_end_ns[stage::PLANNER as usize] = end_ns;
-                    if generation != opts.active_generation {
-                        tracing::warn!(
-                            generation,
-                            "plan of an inactive planner generation not released"
-                        );
-                    } else if now.saturating_sub(capture_ns) > deadline_ns {
-                        end = Some(End::Deadline(stage::PLANNER));
-                    } else if rcode == reason::NONE {
-                        // The plan may pick another accepted detection than the verdict's: the
-                        // arm must get the estimate the plan was made for.
-                        let mut v = v;
-                        if hw::geom::iso_from_row_major(&planned_pose, 1e-4).is_ok() {
-                            v.detection.base_from_part = planned_pose;
-                            v.sigma_position_m = sigma;
-                            v.sigma_rotation_rad = sigma_rot;
-                        }
-                        end = Some(End::Released(
-                            Release {
-                                cycle_id: t.id,
-                                capture_ns,
-                                release_ns: monotonic_ns(),
-                                generation,
-                                planner_id,
-                                reserved: 0,
-                            },
-                            v,
-                        ));
-                    } else {
-                        end = Some(End::NoPlan(sigma));
-                    }
-                }
-            }
-            let since = if t.capture_ns > 0 {
-                t.capture_ns
-            } else {
-                t.trigger_ns
-            };
-            if end.is_none() && now.saturating_sub(since) > deadline_ns {
-                let late = if t.capture_ns == 0 {
-                    stage::INGEST
-                } else if t.detections.is_none() {
-                    stage::MATCHER
-                } else if t.verdict.is_none() {
-                    stage::GATE
-                } else {
-                    stage::PLANNER
-                };
-                end = Some(End::Deadline(late));
-            }
-        }
-        if let Some(e) = end {
             let Phase::Cycle(t) = std::mem::replace(&mut phase, Phase::Idle) else {
                 continue;
             };
-            // A failed pick leaves the bin as it was, so the same match and plan come back; a
-            // second try of the same thing would fail the same way (e.g. a wrong match the gate
-            // trusted), so re-pile instead.
-            let e = match e {
-                End::Released(_, ref v)
-                    if queue
-                        .front()
-                        .and_then(|o| o.row.items.get(o.cur))
-                        .is_some_and(|it| {
-                            repeats(&failed_picks, &it.part, &v.detection.base_from_part)
-                        }) =>
-                {
-                    End::Repeat
-                }
-                e => e,
-            };
-            let mut t = *t;
+            let t = *t;
+            let mut report = e.report;
             summary.cycles += 1;
             let Some(order) = queue.front_mut() else {
                 continue;
@@ -955,20 +894,36 @@ pub fn run_orders(
                 continue;
             };
             let item = order.row.items[order.cur].clone();
+            let capture_ns = report.capture_ns;
             let mut rec = CycleRecord {
                 cycle_id: t.id,
                 order_id,
                 item: idx,
                 part: item.part.clone(),
                 hinted: t.hinted,
-                match_ms: ms_since(t.capture_ns, t.report.stage_end_ns[stage::MATCHER as usize]),
-                gate_ms: ms_since(t.capture_ns, t.report.stage_end_ns[stage::GATE as usize]),
-                plan_ms: ms_since(t.capture_ns, t.report.stage_end_ns[stage::PLANNER as usize]),
+                match_ms: ms_since(capture_ns, report.stage_end_ns[stage::MATCHER as usize]),
+                gate_ms: ms_since(capture_ns, report.stage_end_ns[stage::GATE as usize]),
+                plan_ms: ms_since(capture_ns, report.stage_end_ns[stage::PLANNER as usize]),
                 release_ms: f64::NAN,
                 ..Default::default()
             };
             let span = tracing::info_span!("cycle", cycle_id = t.id, part = %item.part);
             let _g = span.enter();
+            // The verdict the arm gets: a plan may pick another accepted detection than the
+            // verdict's, and the arm must get the estimate the plan was made for.
+            let verdict_of = |end: &End| match *end {
+                End::Released(p, mut v) => {
+                    if hw::geom::iso_from_row_major(&p.base_from_part, 1e-4).is_ok() {
+                        v.detection.base_from_part = p.base_from_part;
+                        v.sigma_position_m = p.sigma_position_m;
+                        v.sigma_rotation_rad = p.sigma_rotation_rad;
+                    }
+                    Some(v)
+                }
+                End::Refused(v) | End::Accepted(v) | End::NoPlan(_, v) => Some(v),
+                _ => None,
+            };
+            let v_end = verdict_of(&e.end);
             // Labelled frames for the journal refit: the matcher's refinement of an operator's
             // pose (when it stayed near what the person gave, whatever the gate said), and the
             // frame of a released pick (kept if it singulates).
@@ -986,7 +941,7 @@ pub fn run_orders(
             };
             let mut operator_kept = false;
             if kept.enabled()
-                && let (Some((given, who)), Some(v)) = (&t.hint, &t.verdict)
+                && let (Some((given, who)), Some(v)) = (&t.hint, &v_end)
                 && v.judged > 0
                 && confirms(given, &v.detection.base_from_part)
                 && let Some(k) = frame_copy(
@@ -1000,26 +955,90 @@ pub fn run_orders(
             pick_frame = None;
             if kept.enabled()
                 && !operator_kept
-                && let End::Released(_, v) = &e
+                && let (End::Released(..), Some(v)) = (&e.end, &v_end)
             {
                 pick_frame = frame_copy(
                     v.detection.base_from_part,
                     "a pick at this pose singulated".into(),
                 );
             }
-            // What to do next (Fig. 7).
+            // What to do next (Fig. 7, crate::cycle::decide). A failed pick leaves the bin as
+            // it was, so the same match and plan come back; a second try of the same thing
+            // would fail the same way (e.g. a wrong match the gate trusted): re-pile instead.
+            let ctx = crate::cycle::Context {
+                operator: opts.operator || !opts.operator_timeout.is_zero(),
+                low_sigma_m: opts.low_sigma_m,
+                repeats_failed_pick: matches!(e.end, End::Released(..))
+                    && v_end.is_some_and(|v| {
+                        repeats(&failed_picks, &item.part, &v.detection.base_from_part)
+                    }),
+            };
+            let action = crate::cycle::decide(&e, &ctx);
+            rec.decision = match e.end {
+                End::Released(..) => "released",
+                End::Refused(_) => "low-confidence",
+                End::NoPlan(..) => "no-plan",
+                End::Missed { .. } => "deadline-missed",
+                End::Shed { .. } => "shed",
+                End::Lost { .. } => "stage-lost",
+                End::Captured | End::Detected { .. } | End::Accepted(_) => "perceived",
+            }
+            .into();
+            match e.end {
+                End::Refused(v) => {
+                    rec.reason = reason_name(v.reason).into();
+                    tracing::info!(
+                        reason = reason_name(v.reason),
+                        hinted = t.hinted,
+                        "low confidence"
+                    );
+                }
+                End::NoPlan(p, _) => {
+                    rec.reason = "no-plan".into();
+                    tracing::info!(sigma_mm = p.sigma_position_m * 1e3, "no plan");
+                }
+                End::Missed {
+                    late_stage,
+                    over_ns,
+                } => {
+                    rec.late_stage = late_stage;
+                    summary.deadline_misses += 1;
+                    tracing::warn!(
+                        late_stage,
+                        late_by_ms = over_ns as f64 / 1e6,
+                        "cycle missed its deadline; retrying"
+                    );
+                }
+                End::Lost { stage } => {
+                    rec.late_stage = stage;
+                    tracing::warn!(stage, "a stage died with the cycle in flight; retrying");
+                }
+                End::Shed { stage } => {
+                    rec.late_stage = stage;
+                    tracing::warn!(stage, "a stage skipped the cycle in flight; retrying");
+                }
+                _ => {}
+            }
             let mut want_operator: Option<(u32, [f64; 16])> = None;
             let mut want_randomize: Option<&'static str> = None;
-            match e {
-                End::Released(rel, v) => {
+            match action {
+                Action::Pick => {
+                    let (End::Released(p, _), Some(v)) = (e.end, v_end) else {
+                        continue;
+                    };
+                    let rel = Release {
+                        cycle_id: t.id,
+                        capture_ns: p.capture_ns,
+                        release_ns: report.release_ns,
+                        generation: p.generation,
+                        planner_id: p.planner_id,
+                        reserved: 0,
+                    };
                     release_pub
                         .send_copy(rel)
                         .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
-                    t.report.release_ns = rel.release_ns;
-                    t.report.decision = decision::RELEASED;
                     let lat = rel.release_ns.saturating_sub(rel.capture_ns);
                     summary.capture_to_release_ns.push(lat);
-                    rec.decision = "released".into();
                     rec.release_ms = lat as f64 / 1e6;
                     let (strategy, why) = pick_strategy(opts, &item.part, &v, &item);
                     tracing::info!(capture_to_release_ms = lat as f64 / 1e6, strategy, %why, slot = order.slot, "plan released; picking");
@@ -1028,7 +1047,7 @@ pub fn run_orders(
                     // The pick must be on record before the arm moves.
                     if let Err(e) = journal.sync() {
                         tracing::error!(error = %e, "journal unavailable; the pick is not executed");
-                        send(&t.report);
+                        send(&report);
                         continue;
                     }
                     let cmd = ArmCommand {
@@ -1050,67 +1069,28 @@ pub fn run_orders(
                         cycle_id: t.id,
                         sent_ns: monotonic_ns(),
                     };
-                    send(&t.report);
+                    send(&report);
                     continue;
                 }
-                End::LowConfidence(r, v) => {
-                    t.report.decision = decision::LOW_CONFIDENCE;
-                    rec.decision = "low-confidence".into();
-                    rec.reason = reason_name(r).into();
-                    let guess = if v.judged > 0 {
-                        v.detection.base_from_part
-                    } else {
-                        shared_types::IDENTITY_4X4
+                Action::AskOperator { reason: r } => {
+                    let guess = match v_end {
+                        Some(v) if v.judged > 0 => v.detection.base_from_part,
+                        _ => shared_types::IDENTITY_4X4,
                     };
-                    tracing::info!(reason = reason_name(r), hinted = t.hinted, "low confidence");
-                    if t.hinted {
-                        want_randomize = Some("the operator's pose did not pass the gate either");
-                    } else {
-                        want_operator = Some((r, guess));
+                    want_operator = Some((r, guess));
+                }
+                Action::Randomize(why) => {
+                    if why == crate::cycle::Why::RepeatOfFailedPick {
+                        rec.decision = "randomize".into();
+                        rec.reason = "repeat-of-failed-pick".into();
+                        tracing::warn!("a pick of this part at this pose failed already");
                     }
+                    want_randomize = Some(why.text());
                 }
-                End::NoPlan(sigma) => {
-                    rec.decision = "no-plan".into();
-                    rec.reason = "no-plan".into();
-                    if sigma <= opts.low_sigma_m {
-                        t.report.decision = decision::RANDOMIZE;
-                        want_randomize =
-                            Some("no plan for a well-located part (difficult posture)");
-                    } else if !t.hinted {
-                        t.report.decision = decision::INTERVENTION;
-                        let guess = t
-                            .verdict
-                            .map_or(shared_types::IDENTITY_4X4, |v| v.detection.base_from_part);
-                        want_operator = Some((reason::NO_PLAN, guess));
-                    } else {
-                        t.report.decision = decision::RANDOMIZE;
-                        want_randomize = Some("no plan even from the operator's pose");
-                    }
-                    tracing::info!(sigma_mm = sigma * 1e3, "no plan");
-                }
-                End::Repeat => {
-                    rec.decision = "randomize".into();
-                    rec.reason = "repeat-of-failed-pick".into();
-                    tracing::warn!("a pick of this part at this pose failed already");
-                    want_randomize = Some(
-                        "a pick of this part at this pose failed already: re-piling instead of repeating it",
-                    );
-                }
-                End::Deadline(late) => {
-                    t.report.decision = decision::DEADLINE_MISSED;
-                    t.report.late_stage = late;
-                    summary.deadline_misses += 1;
-                    rec.decision = "deadline-missed".into();
-                    rec.late_stage = late;
-                    tracing::warn!(late_stage = late, "cycle missed its deadline; retrying");
-                }
-            }
-            if want_operator.is_some() && !opts.operator && opts.operator_timeout.is_zero() {
-                want_operator = None;
-                want_randomize = Some("no operator");
+                Action::Retry => {}
             }
             if let Some((r, guess)) = want_operator {
-                t.report.decision = decision::INTERVENTION;
+                report.decision = decision::INTERVENTION;
                 rec.decision = "intervention".into();
                 let (image, cloud) = match held.for_cycle(&cloud_sub, t.id) {
                     Some(s) => {
@@ -1132,7 +1112,7 @@ pub fn run_orders(
                     });
                 let req = InterventionRequest {
                     cycle_id: t.id,
-                    capture_ns: t.capture_ns,
+                    capture_ns,
                     part: Name32::new(&item.part),
                     reason: r,
                     reserved: 0,
@@ -1152,13 +1132,12 @@ pub fn run_orders(
                     asked_ns: monotonic_ns(),
                 };
             } else if let Some(why) = want_randomize {
-                t.report.decision = decision::RANDOMIZE;
+                report.decision = decision::RANDOMIZE;
                 rec.decision = "randomize".into();
                 phase = randomize(t.id, order_id, why, &mut summary)?;
             }
             journal.cycle(rec);
-            send(&t.report);
-            continue;
+            send(&report);
         }
         // The arm.
         while let Ok(Some(o)) = outcome_sub.receive() {
@@ -1366,19 +1345,18 @@ pub fn run_orders(
                 .send_copy(t)
                 .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
             tracing::debug!(cycle_id = id, part = %it.part, attempt = it.attempts, hinted, "capture");
+            ended.extend(cycles.on(
+                crate::cycle::Event::Triggered {
+                    cycle_id: id,
+                    hinted,
+                },
+                t.trigger_ns,
+            ));
             phase = Phase::Cycle(Box::new(Track {
                 id,
                 hinted,
                 hint: hint_kept,
-                trigger_ns: t.trigger_ns,
-                capture_ns: 0,
-                report: CycleReport {
-                    cycle_id: id,
-                    decision: decision::CAPTURED,
-                    ..Default::default()
-                },
-                detections: None,
-                verdict: None,
+                framed: false,
             }));
         }
     }
