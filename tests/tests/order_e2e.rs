@@ -533,7 +533,10 @@ fn an_arm_stage_killed_mid_pick_is_restarted_and_the_pick_settled_from_the_world
     );
     assert!(status.success(), "{out}\n{err}");
     assert!(err.contains("stage restarted stage=arm"), "{err}");
-    assert!(err.contains("settled from the world's record"), "{err}");
+    assert!(
+        err.contains("pick interrupted by the arm stage's death; settled from the world's record"),
+        "{err}"
+    );
     assert!(out.contains("parts delivered        2 of 2"), "{out}");
     check_deliveries(d.path(), &cell, 2, &out);
     assert_eq!(world(d.path(), &cell).parts.len(), 1);

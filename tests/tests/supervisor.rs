@@ -230,3 +230,17 @@ fn after_a_sigkilled_daemon_the_next_run_starts_and_cleans_up() {
     assert!(out.contains("frames                 2"), "{out}");
     assert!(leftovers(&cell).is_empty(), "{:?}\n{err}", leftovers(&cell));
 }
+
+#[test]
+fn a_missing_config_is_reported_once_with_its_cause() {
+    let (status, _out, err) = wait_output(
+        spawn_pickcell(&["run", "--config", "/nonexistent/cell.toml"]),
+        Duration::from_secs(30),
+    );
+    assert!(!status.success());
+    assert!(
+        err.contains("cannot read config /nonexistent/cell.toml"),
+        "{err}"
+    );
+    assert_eq!(err.matches("os error 2").count(), 1, "{err}");
+}

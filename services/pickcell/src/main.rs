@@ -374,10 +374,27 @@ fn main() -> std::process::ExitCode {
     match r {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", error_text(&e));
             std::process::ExitCode::FAILURE
         }
     }
+}
+
+/// An error with its causes, each said once: the library errors already name their cause in
+/// their own text, so a cause that the text before it contains is not repeated.
+fn error_text(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let s = cause.to_string();
+        if out.contains(&s) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&s);
+    }
+    out
 }
 
 fn check_hz(hz: f64) -> Result<f64> {
@@ -1590,4 +1607,27 @@ fn read_truth(path: &Path, part: &str) -> Result<Vec<nalgebra::Isometry3<f64>>> 
 /// Every part instance of a `truth.toml`: (part type, pose).
 fn read_truth_all(path: &Path) -> Result<Vec<(String, nalgebra::Isometry3<f64>)>> {
     Ok(hw::recording::read_truth(path)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_error_says_each_cause_once() {
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "No such file (os error 2)");
+        let e = runtime::config::ConfigLoadError::Read {
+            path: "/x.toml".into(),
+            source: io,
+        };
+        let text = error_text(&anyhow::Error::new(e).context("loading the cell"));
+        assert_eq!(text.matches("os error 2").count(), 1, "{text}");
+        assert!(
+            text.starts_with("loading the cell: cannot read config /x.toml"),
+            "{text}"
+        );
+        // A cause its error does not name is still said.
+        let plain = anyhow::anyhow!("inner").context("outer");
+        assert_eq!(error_text(&plain), "outer: inner");
+    }
 }

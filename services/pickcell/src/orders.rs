@@ -353,7 +353,13 @@ pub fn run_orders(
             orders.push(OrderRow { id, source, items });
         }
     }
-    let recovered = settle_open_picks(&journal, &mut orders, &open, Some(&world_path));
+    let recovered = settle_open_picks(
+        &journal,
+        &mut orders,
+        &open,
+        Some(&world_path),
+        "a daemon stop",
+    );
     journal.sync()?;
     if resumed {
         tracing::info!(

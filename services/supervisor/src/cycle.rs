@@ -99,6 +99,8 @@ pub enum Event {
         end_ns: u64,
         /// Detections in the set.
         found: u32,
+        /// `reason::SHED_STALE`: the matcher skipped the frame as too old.
+        reason: u32,
     },
     /// The gate's verdict.
     Verdict(Verdict),
@@ -294,6 +296,7 @@ impl Cycles {
                 cycle_id,
                 end_ns,
                 found,
+                reason: why,
             } => {
                 self.shed_before(cycle_id, stage::MATCHER, now_ns, &mut out);
                 if let Some(o) = self.open.get_mut(&cycle_id)
@@ -302,7 +305,10 @@ impl Cycles {
                 {
                     o.detected = true;
                     o.report.stage_end_ns[stage::MATCHER as usize] = end_ns;
-                    if !r.await_verdict {
+                    if why == reason::SHED_STALE {
+                        let stage = stage::MATCHER;
+                        self.close(cycle_id, End::Shed { stage }, now_ns, &mut out);
+                    } else if !r.await_verdict {
                         self.close(cycle_id, End::Detected { found }, now_ns, &mut out);
                     }
                 }
@@ -316,7 +322,10 @@ impl Cycles {
                 {
                     o.verdict = Some(v);
                     o.report.stage_end_ns[stage::GATE as usize] = v.stamp.end_ns;
-                    if !trusted(&v, r.accept_probability) {
+                    if v.reason == reason::SHED_STALE {
+                        let stage = stage::GATE;
+                        self.close(id, End::Shed { stage }, now_ns, &mut out);
+                    } else if !trusted(&v, r.accept_probability) {
                         self.close(id, End::Refused(v), now_ns, &mut out);
                     } else if !r.await_plan {
                         self.close(id, End::Accepted(v), now_ns, &mut out);
@@ -396,6 +405,9 @@ impl Cycles {
                 now_ns,
                 out,
             );
+        } else if p.reason == reason::SHED_STALE {
+            let stage = stage::PLANNER;
+            self.close(p.cycle_id, End::Shed { stage }, now_ns, out);
         } else if p.reason == reason::NONE && p.cycle_id > self.last_released {
             self.last_released = p.cycle_id;
             if let Some(o) = self.open.get_mut(&p.cycle_id)
@@ -619,6 +631,7 @@ mod tests {
             cycle_id: id,
             end_ns: at,
             found: 1,
+            reason: reason::NONE,
         }
     }
 
@@ -843,6 +856,26 @@ mod tests {
                 stage: stage::MATCHER
             }));
         assert_eq!(e[0].report.decision, decision::SHED);
+        // A stage that says it skipped a cycle as stale sheds it too.
+        c.on(frame(4, 450 * MS), 451 * MS);
+        let e = c.on(
+            Event::Detections {
+                cycle_id: 4,
+                end_ns: 460 * MS,
+                found: 0,
+                reason: reason::SHED_STALE,
+            },
+            461 * MS,
+        );
+        assert_eq!(
+            e.iter().map(|x| (x.cycle_id, x.end)).collect::<Vec<_>>(),
+            vec![(
+                4,
+                End::Shed {
+                    stage: stage::MATCHER
+                }
+            )]
+        );
         // A frame older than one already open does not open a cycle.
         assert!(c.on(frame(2, 200 * MS), 402 * MS).is_empty());
         assert_eq!(c.open_count(), 1);

@@ -308,7 +308,7 @@ impl Drop for Stages {
 pub struct RunOptions {
     /// Stream mode (ingest free-runs); otherwise order mode (supervisor triggers).
     pub stream: bool,
-    /// Stop after this many frames.
+    /// Stop after this many frames (once the cycles they opened have ended).
     pub frames: Option<u64>,
     /// Capture → release deadline.
     pub cycle_deadline: Duration,
@@ -440,7 +440,9 @@ fn drive(
         "cell running"
     );
     loop {
-        if opts.frames.is_some_and(|n| summary.cycles >= n) {
+        // `frames` frames taken, and every cycle they opened ended.
+        let enough = opts.frames.is_some_and(|n| summary.frames >= n);
+        if enough && cycles.open_count() == 0 {
             break;
         }
         if !keep_running(&node, Duration::from_millis(1)) {
@@ -467,7 +469,7 @@ fn drive(
             && (!opts.await_detections || alive.values().any(|k| *k == stage::MATCHER))
             && (!opts.await_verdicts || alive.values().any(|k| *k == stage::GATE))
             && (!opts.await_plans || alive.values().any(|k| *k == stage::PLANNER));
-        if !opts.stream && pending.is_none() && ready {
+        if !opts.stream && pending.is_none() && ready && !enough {
             let t = CaptureTrigger {
                 cycle_id: next_cycle,
                 trigger_ns: monotonic_ns(),
@@ -492,6 +494,9 @@ fn drive(
             let _g = span.enter();
             if pending.is_some_and(|id| id != h.cycle_id) {
                 tracing::debug!(got = h.cycle_id, "stale frame ignored");
+                continue;
+            }
+            if opts.frames.is_some_and(|n| summary.frames >= n) {
                 continue;
             }
             summary.frames += 1;
@@ -555,6 +560,7 @@ fn drive(
                     cycle_id: id,
                     end_ns: set.stamp.end_ns,
                     found: set.count,
+                    reason: set.reason,
                 },
                 now,
             ));

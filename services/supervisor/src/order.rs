@@ -440,11 +440,14 @@ pub fn item_row(idx: u32, it: &runtime::config::OrderItem) -> ItemRow {
 
 /// Settles picks a crash interrupted: a pick the simulated world records as delivered counts as
 /// done, any other as interrupted. Returns how many were delivered.
+/// `interrupted_by`: what stopped the pick, for the log ("a daemon stop", "the arm stage's
+/// death").
 pub fn settle_open_picks(
     journal: &Journal,
     orders: &mut [OrderRow],
     open: &[OpenPick],
     world_path: Option<&std::path::Path>,
+    interrupted_by: &str,
 ) -> u64 {
     let delivered: Vec<u64> = world_path
         .and_then(|p| hw::world::SharedWorld::new(p).read().ok().flatten())
@@ -470,7 +473,7 @@ pub fn settle_open_picks(
         tracing::warn!(
             cycle_id = p.cycle_id,
             delivered = done,
-            "pick interrupted by a daemon stop; settled from the world's record"
+            "pick interrupted by {interrupted_by}; settled from the world's record"
         );
         journal.pick_finished(
             p.cycle_id,
@@ -712,6 +715,7 @@ pub fn run_orders(
                             std::slice::from_mut(&mut order.row),
                             &open,
                             opts.world_path.as_deref(),
+                            "the arm stage's death",
                         );
                         if let Err(e) = journal.sync() {
                             tracing::error!(error = %e, "journal unavailable");
@@ -856,6 +860,7 @@ pub fn run_orders(
                     cycle_id: d.stamp.cycle_id,
                     end_ns: d.stamp.end_ns,
                     found: d.count,
+                    reason: d.reason,
                 },
                 now,
             ));
