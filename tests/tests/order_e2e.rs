@@ -542,3 +542,55 @@ fn an_arm_stage_killed_mid_pick_is_restarted_and_the_pick_settled_from_the_world
     assert_eq!(world(d.path(), &cell).parts.len(), 1);
     assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));
 }
+
+#[test]
+fn a_stage_over_its_restart_budget_holds_the_cell_and_status_says_why() {
+    let d = tempfile::tempdir().unwrap();
+    // The arm process crashes 200 ms after each start: after three deaths the cell holds.
+    let fault = format!(
+        "[stages]\narm = {{ command = [\"{}\", \"--crash-after-ms\", \"200\"] }}\n# [stages]",
+        env!("CARGO_BIN_EXE_fault_stage")
+    );
+    let cfg = config(
+        d.path(),
+        calibration(),
+        3,
+        1,
+        20,
+        &[
+            (
+                "items = [\n    { part = \"calibration-block\", count = 1, accuracy-mm = 2.0 },\n]",
+                "items = []",
+            ),
+            ("max-restarts = 3", "max-restarts = 2"),
+            ("# [stages]", fault.as_str()),
+        ],
+    );
+    let cell = unique_cell("hold");
+    let c = cfg.to_str().unwrap();
+    let daemon = start_cell(&cell, &["--config", c], 4);
+    let pid = daemon.id();
+    let status = || {
+        wait_output(
+            spawn_pickcell(&["status", "--config", c, "--cell", &cell]),
+            Duration::from_secs(30),
+        )
+        .1
+    };
+    let held = wait_until(Duration::from_secs(60), || status().contains("HOLD"));
+    let text = status();
+    assert!(held, "{text}");
+    assert!(
+        text.contains("stage 'arm' failed 3 times") && text.contains("the cell holds"),
+        "{text}"
+    );
+    assert!(alive(pid), "the daemon holds instead of exiting");
+    signal(pid, libc::SIGTERM);
+    let (code, out, err) = wait_output(daemon, Duration::from_secs(60));
+    assert!(!code.success(), "{out}\n{err}");
+    assert!(
+        out.contains("HOLD") && out.contains("parts delivered"),
+        "{out}"
+    );
+    assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));
+}

@@ -98,7 +98,7 @@ fn order_mode_runs_the_requested_frames_and_exits_clean() {
 }
 
 #[test]
-fn a_crashing_stage_is_restarted_then_the_cell_gives_up() {
+fn a_crashing_stage_is_restarted_with_backoff_then_the_cell_holds() {
     let d = tempfile::tempdir().unwrap();
     let cfg = fault_config(
         d.path(),
@@ -107,18 +107,55 @@ fn a_crashing_stage_is_restarted_then_the_cell_gives_up() {
     );
     let cell = unique_cell("crash");
     let child = spawn_pickcell(&["run", "--config", cfg.to_str().unwrap(), "--cell", &cell]);
-    let (status, _out, err) = wait_output(child, Duration::from_secs(30));
-    assert!(!status.success());
+    let pid = child.id();
+    // Three deaths (200 ms of life each, restarts after 200 then 400 ms) take about 1.5 s;
+    // the hold is checked well after.
+    std::thread::sleep(Duration::from_secs(6));
+    assert!(
+        !alive_child_stage(pid),
+        "the crashing stage was not left dead"
+    );
+    assert!(alive(pid), "the daemon holds instead of exiting");
+    sigterm(pid);
+    let (status, out, err) = wait_output(child, Duration::from_secs(30));
+    assert!(!status.success(), "a held cell ends with an error");
     assert_eq!(
         err.matches("fault_stage crashing on purpose").count(),
         3,
         "{err}"
     );
     assert!(
-        err.contains("stage 'ingest' failed 3 times within 600 s (last: exit code 3)"),
+        err.contains("stage 'ingest' failed 3 times within 600 s (last: exit code 3); it is not restarted and the cell holds"),
         "{err}"
     );
+    assert!(
+        err.contains("backoff_ms=400"),
+        "the second restart waited twice as long\n{err}"
+    );
+    // The summary is printed, with the hold.
+    assert!(out.contains("frames") && out.contains("HOLD"), "{out}");
     assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));
+}
+
+/// Whether a child process of `pid` runs the fault stage.
+fn alive_child_stage(pid: u32) -> bool {
+    std::fs::read_dir("/proc")
+        .into_iter()
+        .flatten()
+        .flatten()
+        .any(|e| {
+            let p = e.path();
+            let stat = std::fs::read_to_string(p.join("stat")).unwrap_or_default();
+            let ppid = stat
+                .rsplit(')')
+                .next()
+                .and_then(|r| r.split_whitespace().nth(1))
+                .and_then(|x| x.parse::<u32>().ok());
+            ppid == Some(pid)
+                && std::fs::read_to_string(p.join("cmdline"))
+                    .unwrap_or_default()
+                    .contains("fault_stage")
+        })
 }
 
 #[test]
@@ -166,8 +203,14 @@ fn a_hung_stage_is_killed_and_restarted() {
     );
     let cell = unique_cell("hang");
     let child = spawn_pickcell(&["run", "--config", cfg.to_str().unwrap(), "--cell", &cell]);
+    let pid = child.id();
+    // Two hangs (killed 400 ms after the last heartbeat each) take about 1.5 s; then it holds.
+    std::thread::sleep(Duration::from_secs(5));
+    assert!(alive(pid), "the daemon holds instead of exiting");
+    sigterm(pid);
     let (status, _out, err) = wait_output(child, Duration::from_secs(30));
     assert!(!status.success());
+    assert!(err.contains("the cell holds"), "{err}");
     assert_eq!(
         err.matches("fault_stage hanging on purpose").count(),
         2,

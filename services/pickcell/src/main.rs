@@ -533,6 +533,7 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
             heartbeat_timeout: Duration::from_secs_f64(cfg.cell.heartbeat_timeout_ms * 1e-3),
             max_restarts: cfg.cell.max_restarts,
             restart_window: Duration::from_secs_f64(cfg.cell.restart_window_s),
+            restart_backoff: Duration::from_secs_f64(cfg.cell.restart_backoff_ms * 1e-3),
             shutdown_grace: Duration::from_secs_f64(cfg.cell.shutdown_grace_ms * 1e-3),
         };
         return orders::run_orders(&cfg, &cell, &cell_name, specs, liveness, a.exit_when_idle);
@@ -541,6 +542,7 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
         heartbeat_timeout: Duration::from_secs_f64(cfg.cell.heartbeat_timeout_ms * 1e-3),
         max_restarts: cfg.cell.max_restarts,
         restart_window: Duration::from_secs_f64(cfg.cell.restart_window_s),
+        restart_backoff: Duration::from_secs_f64(cfg.cell.restart_backoff_ms * 1e-3),
         shutdown_grace: Duration::from_secs_f64(cfg.cell.shutdown_grace_ms * 1e-3),
     };
     let stages = supervisor::Stages::start(specs, liveness)?;
@@ -653,6 +655,10 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
     );
     if s.interrupted {
         println!("  stopped by signal");
+    }
+    if let Some(why) = &s.held {
+        println!("  HOLD                   {why}");
+        bail!("the cell held: {why}");
     }
     Ok(())
 }

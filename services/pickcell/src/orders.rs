@@ -440,6 +440,9 @@ pub fn run_orders(
         jpath.display()
     );
     print!("{}", s.report());
+    if let Some(why) = &s.held {
+        bail!("the cell held: {why}");
+    }
     if !s.gave_up.is_empty() {
         bail!(
             "{} order item(s) given up after {} attempts each; see GAVE UP above and the journal",

@@ -81,6 +81,11 @@ pub struct CellSection {
     /// Restarts older than this many seconds no longer count against `max-restarts`.
     #[serde(default = "d_restart_window")]
     pub restart_window_s: f64,
+    /// Wait before restarting a stage that died, doubled for each further death within the
+    /// window (at most 32 times this), ms: a stage that dies at once is not restarted in a
+    /// tight loop.
+    #[serde(default = "d_backoff")]
+    pub restart_backoff_ms: f64,
     /// Folder of the cell's durable state (journal, simulated world, intervention files),
     /// relative to the config file.
     #[serde(default = "d_state")]
@@ -106,6 +111,9 @@ fn d_hb_timeout() -> f64 {
 }
 fn d_grace() -> f64 {
     3000.0
+}
+fn d_backoff() -> f64 {
+    200.0
 }
 fn d_restart_window() -> f64 {
     600.0
@@ -828,6 +836,12 @@ impl CellConfig {
         r("cell.shutdown-grace-ms", c.shutdown_grace_ms, 0.0, 60_000.0)?;
         r("cell.max-restarts", c.max_restarts as f64, 0.0, 100.0)?;
         r("cell.restart-window-s", c.restart_window_s, 1.0, 86_400.0)?;
+        r(
+            "cell.restart-backoff-ms",
+            c.restart_backoff_ms,
+            0.0,
+            600_000.0,
+        )?;
         match &self.camera {
             CameraSection::Sim(s) => s.validate()?,
             CameraSection::Replay(rp) => r("camera.max-points", rp.max_points as f64, 1.0, 64e6)?,

@@ -36,20 +36,6 @@ pub enum SupervisorRunError {
         /// Cause.
         source: std::io::Error,
     },
-    /// A stage kept failing.
-    #[error(
-        "stage '{stage}' failed {failures} times within {window_s:.0} s (last: {last}); the cell stopped. See the stage's log above; cell.max-restarts and cell.restart-window-s set the budget"
-    )]
-    GaveUp {
-        /// Stage name.
-        stage: String,
-        /// Failures within the window, the last one included.
-        failures: u32,
-        /// The window, seconds.
-        window_s: f64,
-        /// Last failure.
-        last: String,
-    },
     /// Shared memory could not be set up.
     #[error(transparent)]
     Cell(#[from] CellOpenError),
@@ -79,17 +65,27 @@ struct Running {
     restarts: u32,
     /// When each restart within the window happened.
     recent_restarts_ns: std::collections::VecDeque<u64>,
+    /// Dead, to be started again at this time (the backoff).
+    restart_at_ns: Option<u64>,
 }
 
 /// Something that happened to a stage.
 #[derive(Debug, Clone, PartialEq)]
 pub enum StageEvent {
-    /// The stage exited on its own; it was restarted.
+    /// The stage died (exited, or hung and was killed); it starts again after a backoff.
     Restarted {
         /// Stage.
         stage: String,
         /// Why.
         cause: String,
+    },
+    /// The stage died once more than the restart budget allows: it is not restarted and the
+    /// cell holds (no new cycle; a person must look).
+    Held {
+        /// Stage.
+        stage: String,
+        /// Why, with the budget and how to change it.
+        why: String,
     },
 }
 
@@ -102,6 +98,8 @@ pub struct Liveness {
     pub max_restarts: u32,
     /// Restarts older than this no longer count against the budget.
     pub restart_window: Duration,
+    /// First restart's wait, doubled per further death within the window (at most 32×).
+    pub restart_backoff: Duration,
     /// SIGTERM → SIGKILL grace on shutdown.
     pub shutdown_grace: Duration,
 }
@@ -110,6 +108,7 @@ pub struct Liveness {
 pub struct Stages {
     running: Vec<Running>,
     liveness: Liveness,
+    held: Option<String>,
 }
 
 fn spawn(spec: &StageSpec) -> Result<Child, SupervisorRunError> {
@@ -170,9 +169,14 @@ impl Stages {
                 last_heartbeat_ns: now,
                 restarts: 0,
                 recent_restarts_ns: Default::default(),
+                restart_at_ns: None,
             });
         }
-        Ok(Stages { running, liveness })
+        Ok(Stages {
+            running,
+            liveness,
+            held: None,
+        })
     }
 
     /// OS process ids of the running stages.
@@ -194,13 +198,31 @@ impl Stages {
         }
     }
 
-    /// Reaps exited stages and kills hung ones, restarting both; `cell` cleans the dead nodes'
-    /// shared memory before a restart.
+    /// Why the cell holds (a stage over its restart budget), if it does.
+    pub fn held(&self) -> Option<&str> {
+        self.held.as_deref()
+    }
+
+    /// Reaps exited stages and kills hung ones, restarting both after a backoff (doubling per
+    /// death within the restart window); a stage over its budget is left dead and the cell
+    /// holds. `cell` cleans the dead nodes' shared memory before a restart.
     pub fn poll(&mut self, cell: &Cell) -> Result<Vec<StageEvent>, SupervisorRunError> {
         let mut events = Vec::new();
         let now = monotonic_ns();
         let timeout_ns = self.liveness.heartbeat_timeout.as_nanos() as u64;
+        let window_ns = self.liveness.restart_window.as_nanos() as u64;
         for r in &mut self.running {
+            if let Some(at) = r.restart_at_ns
+                && now >= at
+            {
+                r.restart_at_ns = None;
+                let child = spawn(&r.spec)?;
+                tracing::info!(stage = %r.spec.name, pid = child.id(), restart = r.restarts, "stage restarted");
+                r.started_ns = monotonic_ns();
+                r.last_heartbeat_ns = r.started_ns;
+                r.child = Some(child);
+                continue;
+            }
             let Some(child) = r.child.as_mut() else {
                 continue;
             };
@@ -220,7 +242,6 @@ impl Stages {
             let Some(cause) = cause else { continue };
             r.child = None;
             let cleaned = cell.cleanup_dead_nodes();
-            let window_ns = self.liveness.restart_window.as_nanos() as u64;
             while r
                 .recent_restarts_ns
                 .front()
@@ -228,21 +249,29 @@ impl Stages {
             {
                 r.recent_restarts_ns.pop_front();
             }
-            if r.recent_restarts_ns.len() as u32 >= self.liveness.max_restarts {
-                return Err(SupervisorRunError::GaveUp {
+            let recent = r.recent_restarts_ns.len() as u32;
+            if recent >= self.liveness.max_restarts {
+                let why = format!(
+                    "stage '{}' failed {} times within {:.0} s (last: {cause}); it is not restarted and the cell holds. See the stage's log above, fix the cause and start the cell again; cell.max-restarts and cell.restart-window-s set the budget",
+                    r.spec.name,
+                    recent + 1,
+                    self.liveness.restart_window.as_secs_f64(),
+                );
+                tracing::error!(stage = %r.spec.name, %cause, "{why}");
+                if self.held.is_none() {
+                    self.held = Some(why.clone());
+                }
+                events.push(StageEvent::Held {
                     stage: r.spec.name.clone(),
-                    failures: r.recent_restarts_ns.len() as u32 + 1,
-                    window_s: self.liveness.restart_window.as_secs_f64(),
-                    last: cause,
+                    why,
                 });
+                continue;
             }
             r.recent_restarts_ns.push_back(now);
             r.restarts += 1;
-            tracing::warn!(stage = %r.spec.name, %cause, restart = r.restarts, cleaned_nodes = cleaned, "stage died; restarting");
-            let child = spawn(&r.spec)?;
-            r.started_ns = monotonic_ns();
-            r.last_heartbeat_ns = r.started_ns;
-            r.child = Some(child);
+            let backoff = self.liveness.restart_backoff.as_nanos() as u64 * (1u64 << recent.min(5));
+            r.restart_at_ns = Some(now + backoff);
+            tracing::warn!(stage = %r.spec.name, %cause, restart = r.restarts, backoff_ms = backoff / 1_000_000, cleaned_nodes = cleaned, "stage died; restarting");
             events.push(StageEvent::Restarted {
                 stage: r.spec.name.clone(),
                 cause,
@@ -367,6 +396,8 @@ pub struct RunSummary {
     pub shed: HashMap<u32, u64>,
     /// Cycles lost because a stage died with them in flight.
     pub lost: u64,
+    /// Why the cell held (a stage over its restart budget), if it did.
+    pub held: Option<String>,
     /// Ended by SIGTERM/SIGINT (rather than by reaching `frames`).
     pub interrupted: bool,
 }
@@ -453,10 +484,24 @@ fn drive(
             alive.insert(h.pid, h.stage);
             stages.heartbeat(&h);
         }
+        if summary.held.is_some() {
+            // Holding: nothing starts; the daemon waits to be stopped (a run with an end,
+            // `frames`, ends instead).
+            if opts.frames.is_some() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+            continue;
+        }
         let mut ended = Vec::new();
         for ev in stages.poll(cell)? {
-            let StageEvent::Restarted { stage, cause } = ev;
-            tracing::warn!(%stage, %cause, "stage restarted; cycle in flight retried");
+            let stage = match ev {
+                StageEvent::Restarted { stage, .. } => stage,
+                StageEvent::Held { stage, why } => {
+                    summary.held = Some(why);
+                    stage
+                }
+            };
             ended.extend(cycles.on(
                 cycle::Event::StageRestarted {
                     stage: order::stage_kind(&stage),

@@ -75,6 +75,8 @@ pub struct OrderOptions {
 /// What order mode did.
 #[derive(Debug, Clone, Default)]
 pub struct OrderSummary {
+    /// Why the cell held (a stage over its restart budget), if it did.
+    pub held: Option<String>,
     /// Orders finished.
     pub orders_done: u64,
     /// Parts asked for by the orders worked on.
@@ -128,6 +130,9 @@ impl OrderSummary {
         let mut s = String::new();
         let ms = |ns: u64| ns as f64 / 1e6;
         let fails: u64 = self.pick_failures.values().sum();
+        if let Some(why) = &self.held {
+            s += &format!("  HOLD                   {why}\n");
+        }
         s += &format!(
             "  parts delivered        {} of {} ordered ({} orders finished)\n",
             self.parts_delivered, self.parts_wanted, self.orders_done
@@ -690,8 +695,13 @@ pub fn run_orders(
             stages.heartbeat(&h);
         }
         for ev in stages.poll(cell)? {
-            let StageEvent::Restarted { stage: s, cause } = ev;
-            tracing::warn!(stage = %s, %cause, "stage restarted");
+            let s = match ev {
+                StageEvent::Restarted { stage, .. } => stage,
+                StageEvent::Held { stage, why } => {
+                    summary.held = Some(why);
+                    stage
+                }
+            };
             alive.clear();
             match &phase {
                 Phase::Cycle(_) => ended.extend(cycles.on(
@@ -758,6 +768,11 @@ pub fn run_orders(
                 ..Default::default()
             };
             let text = match r.kind {
+                control::STATUS if summary.held.is_some() => format!(
+                    "HOLD: {}; {} parts delivered this run",
+                    summary.held.as_deref().unwrap_or_default(),
+                    summary.parts_delivered
+                ),
                 control::STATUS => {
                     let now = match &phase {
                         Phase::Idle => "idle",
@@ -1285,6 +1300,13 @@ pub fn run_orders(
             );
             let order_id = queue.front().map_or(0, |o| o.row.id);
             phase = randomize(id, order_id, "no operator answer in time", &mut summary)?;
+        }
+        // Holding: the pick or re-pile under way finishes, nothing new starts.
+        if summary.held.is_some() && matches!(phase, Phase::Idle) {
+            if opts.exit_when_idle {
+                break;
+            }
+            continue;
         }
         // Next capture, next item, next order.
         if matches!(phase, Phase::Idle) {
