@@ -60,6 +60,14 @@ echo "== refit from the journal (cold start of this camera + kept frames)"
 $PC calibrate --config "$CFG" --all --samples 60 --from-journal --cell refit 2>/dev/null | cut -c1-160
 echo "== after the refit"
 $PC evaluate gate --config "$CFG" --dataset "$OUT/eval" 2>/dev/null | grep -v '^{' | head -20
+echo "== refit on a structured-light cold start (the simulator's model is not the camera)"
+mkdir -p "$OUT/cal-slbase"
+cp config/calibration/*.toml "$OUT/cal-slbase/"
+make_cfg 7 "$OUT/cal-slbase"
+sed -i 's/noise-model = "active-stereo"/noise-model = "structured-light"/' "$CFG"
+$PC calibrate --config "$CFG" --all --samples 60 --from-journal --cell refit >/dev/null 2>&1
+make_cfg 7 "$OUT/cal-slbase"
+$PC evaluate gate --config "$CFG" --dataset "$OUT/eval" 2>/dev/null | grep -v '^{' | head -20
 echo "== beside: synthetic calibration made for the stereo camera (no kept frames)"
 make_cfg 7 "$OUT/stereo-cal"
 $PC calibrate --config "$CFG" --all --samples 60 >/dev/null 2>&1
