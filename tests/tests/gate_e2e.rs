@@ -96,6 +96,24 @@ fn the_gate_accepts_and_the_planner_plans_an_easy_bin_and_a_bin_without_the_part
     // The planner stage plans both accepted blocks, and the supervisor releases the plans.
     assert!(out.contains("plans                  2 released"), "{out}");
 
+    // Another planner process in its place (the cycle-stage skeleton, a trivially simple
+    // straight-down planner): the same cycles, its plans released.
+    let other_dir = d.path().join("other-planner");
+    std::fs::create_dir_all(&other_dir).unwrap();
+    let other = other_dir.join("cell.toml");
+    std::fs::write(
+        &other,
+        format!(
+            "{}\n[stages]\nplanner = {{ command = [\"{}\"] }}\n",
+            std::fs::read_to_string(&easy).unwrap(),
+            env!("CARGO_BIN_EXE_straight_down_planner")
+        ),
+    )
+    .unwrap();
+    let out = run_two_frames(&other, "otherplanner");
+    assert!(out.contains("plans                  2 released"), "{out}");
+    assert_eq!(out.matches("straight-down plan").count(), 2, "{out}");
+
     let out = run_two_frames(&wrong, "gatewrong");
     assert!(
         out.contains("verdicts               0 accepted, 2 low confidence"),

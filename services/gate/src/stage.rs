@@ -12,12 +12,11 @@ use core::time::Duration;
 use hw::geom::iso_from_row_major;
 use matcher::features::CloudView;
 use runtime::config::CellConfig;
-use runtime::{Cell, CellOpenError, Heartbeater, keep_running, monotonic_ns};
+use runtime::{Cell, CellOpenError, monotonic_ns};
 use shared_types::{
     CloudHeader, Detection, DetectionSet, PointXyz, StageStamp, Verdict, catalogue, reason, stage,
     verdict,
 };
-use std::collections::HashMap;
 
 /// Errors starting the gate stage.
 #[derive(Debug, thiserror::Error)]
@@ -128,103 +127,91 @@ pub fn judge_set(
         .collect()
 }
 
-/// The stage loop; runs until SIGTERM/SIGINT.
-pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, GateStartError> {
-    let node = cell.node("gate")?;
-    let clouds = cell.cloud_subscriber(&node)?;
-    let dets = cell.subscriber::<DetectionSet>(&node, &catalogue::DETECTIONS)?;
-    let publisher = cell.publisher::<Verdict>(&node, &catalogue::VERDICTS)?;
-    let mut heartbeat = Heartbeater::new(
-        cell,
-        &node,
-        stage::GATE,
-        "gate",
-        Duration::from_secs_f64(cfg.cell.heartbeat_ms * 1e-3),
-    )?;
-    let budget_ns = (cfg.gate.budget_ms * 1e6) as u64;
-    let mut gates: HashMap<String, Result<Gate, String>> = HashMap::new();
-    let mut held = runtime::HeldCloud::default();
-    let (mut last_cycle, mut done) = (0u64, 0u64);
-    tracing::info!("gate ready");
-    while keep_running(&node, Duration::from_millis(1)) {
-        heartbeat.tick(last_cycle);
-        let set = match dets.receive() {
-            Ok(Some(s)) => *s.payload(),
-            Ok(None) => continue,
-            Err(e) => {
-                tracing::warn!(error = ?e, "detections not received");
-                continue;
-            }
-        };
-        let start_ns = monotonic_ns();
-        let c = set.stamp.cycle_id;
-        last_cycle = c;
-        let span = tracing::info_span!("cycle", cycle_id = c, stage = "gate");
-        let _g = span.enter();
-        let frame = held.for_cycle(&clouds, c);
-        let part = set.part.as_str().to_string();
-        let v = if start_ns.saturating_sub(set.stamp.capture_ns) > budget_ns {
-            tracing::warn!(
-                age_ms = (start_ns - set.stamp.capture_ns) / 1_000_000,
-                "detections older than the gate budget; shed"
-            );
-            no_verdict(&set, start_ns, reason::SHED_STALE)
-        } else if set.count == 0 {
-            no_verdict(&set, start_ns, set.reason)
-        } else {
-            let g = gates.entry(part.clone()).or_insert_with(|| {
-                let g = Gate::for_part(cfg, &part).map_err(|e: GatePrepareError| e.to_string());
-                if let (Ok(g), runtime::config::CameraSection::Sim(cam)) = (&g, &cfg.camera)
-                    && let Some(d) = g.calibration.camera.mismatch(cam)
-                {
-                    tracing::warn!(
-                        part = %part,
-                        difference = %d,
-                        fix = %format!("pickcell calibrate --part {part}"),
-                        "gate calibration made for another camera"
-                    );
-                }
-                g
-            });
-            match (g, frame) {
-                (Err(e), _) => {
-                    tracing::error!(part = %part, error = %e, "cannot gate this part");
-                    let why = if e.contains("no gate calibration") {
-                        reason::NOT_CALIBRATED
-                    } else {
-                        reason::UNKNOWN_PART
-                    };
-                    no_verdict(&set, start_ns, why)
-                }
-                (Ok(gate), Some(s)) => {
-                    let judged = judge_set(gate, &set, s.user_header(), s.payload());
-                    let v = cycle_verdict(&set, start_ns, &judged);
-                    tracing::info!(
-                        judged = judged.len(),
-                        accepted = v.accepted,
-                        probability = v.probability,
-                        dissimilarity = v.dissimilarity,
-                        why = %judged
-                            .iter()
-                            .find(|(d, _)| *d == v.detection)
-                            .map_or("", |(_, j)| j.explanation.as_str()),
-                        "verdict"
-                    );
-                    v
-                }
-                (Ok(_), _) => {
-                    tracing::warn!(
-                        "the cloud of this cycle is no longer available; verdict withheld"
-                    );
-                    no_verdict(&set, start_ns, reason::SHED_STALE)
-                }
-            }
-        };
-        if let Err(e) = publisher.send_copy(v) {
-            tracing::warn!(error = ?e, "verdict not sent");
-        }
-        done += 1;
+/// The gate as a cycle stage: detections in, a verdict out, one [`Gate`] per part type.
+pub struct GateStage<'a> {
+    cfg: &'a CellConfig,
+}
+
+impl runtime::stage::CycleStage for GateStage<'_> {
+    type In = DetectionSet;
+    type Out = Verdict;
+    type Part = Gate;
+    const KIND: u32 = stage::GATE;
+    const NAME: &'static str = "gate";
+
+    fn input(&self) -> &'static shared_types::catalogue::ServiceSpec {
+        &catalogue::DETECTIONS
     }
-    tracing::info!(cycles = done, "gate stopped");
-    Ok(done)
+
+    fn output(&self) -> &'static shared_types::catalogue::ServiceSpec {
+        &catalogue::VERDICTS
+    }
+
+    fn budget_ns(&self) -> u64 {
+        (self.cfg.gate.budget_ms * 1e6) as u64
+    }
+
+    fn prepare(&mut self, part: &str) -> Result<Gate, String> {
+        let g = Gate::for_part(self.cfg, part).map_err(|e: GatePrepareError| e.to_string())?;
+        if let runtime::config::CameraSection::Sim(cam) = &self.cfg.camera
+            && let Some(d) = g.calibration.camera.mismatch(cam)
+        {
+            tracing::warn!(
+                part = %part,
+                difference = %d,
+                fix = %format!("pickcell calibrate --part {part}"),
+                "gate calibration made for another camera"
+            );
+        }
+        Ok(g)
+    }
+
+    fn answer(
+        &mut self,
+        set: &DetectionSet,
+        frame: Option<&runtime::CloudSample>,
+        gate: &mut Gate,
+        start_ns: u64,
+    ) -> Verdict {
+        if set.count == 0 {
+            return no_verdict(set, start_ns, set.reason);
+        }
+        let Some(s) = frame else {
+            tracing::warn!("the cloud of this cycle is no longer available; verdict withheld");
+            return no_verdict(set, start_ns, reason::SHED_STALE);
+        };
+        let judged = judge_set(gate, set, s.user_header(), s.payload());
+        let v = cycle_verdict(set, start_ns, &judged);
+        tracing::info!(
+            judged = judged.len(),
+            accepted = v.accepted,
+            probability = v.probability,
+            dissimilarity = v.dissimilarity,
+            why = %judged
+                .iter()
+                .find(|(d, _)| *d == v.detection)
+                .map_or("", |(_, j)| j.explanation.as_str()),
+            "verdict"
+        );
+        v
+    }
+
+    fn refuse(&mut self, set: &DetectionSet, why: Option<&str>, start_ns: u64) -> Verdict {
+        let code = match why {
+            None => reason::SHED_STALE,
+            Some(e) if e.contains("no gate calibration") => reason::NOT_CALIBRATED,
+            Some(_) => reason::UNKNOWN_PART,
+        };
+        no_verdict(set, start_ns, code)
+    }
+}
+
+/// The stage loop (the cycle-stage skeleton of `runtime::stage`); runs until SIGTERM/SIGINT.
+pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, GateStartError> {
+    let mut st = GateStage { cfg };
+    Ok(runtime::stage::run(
+        &mut st,
+        cell,
+        Duration::from_secs_f64(cfg.cell.heartbeat_ms * 1e-3),
+    )?)
 }

@@ -8,6 +8,7 @@
 
 pub mod config;
 pub mod layout;
+pub mod stage;
 
 use core::fmt::Debug;
 use core::time::Duration;

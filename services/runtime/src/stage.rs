@@ -1,0 +1,205 @@
+//! One skeleton for the stages that answer each cycle's message with one of their own (the gate,
+//! any planner): it owns the ports, the heartbeat, shutdown, the cycle span, the cycle's frame
+//! (held from the cloud service as [`HeldCloud`] does) and a typed per-part cache; a stage is its
+//! algorithm plus a [`CycleStage`] impl.
+//!
+//! ```text
+//! input (catalogue service) ──► shed if older than the budget ──► part cache ──► answer ──► output
+//!                                     the cycle's frame (HeldCloud) ──┘
+//! ```
+
+use crate::{Cell, CellOpenError, CloudSample, Heartbeater, HeldCloud, keep_running, monotonic_ns};
+use core::fmt::Debug;
+use core::time::Duration;
+use iceoryx2::prelude::ZeroCopySend;
+use shared_types::catalogue::ServiceSpec;
+use shared_types::{DetectionSet, Name32, Verdict};
+use std::collections::HashMap;
+
+/// A message that belongs to one cycle.
+pub trait CycleMessage {
+    /// Its cycle.
+    fn cycle_id(&self) -> u64;
+    /// Capture time of the cycle's frame, ns.
+    fn capture_ns(&self) -> u64;
+    /// The part type the cycle looks for.
+    fn part(&self) -> &Name32;
+}
+
+impl CycleMessage for DetectionSet {
+    fn cycle_id(&self) -> u64 {
+        self.stamp.cycle_id
+    }
+    fn capture_ns(&self) -> u64 {
+        self.stamp.capture_ns
+    }
+    fn part(&self) -> &Name32 {
+        &self.part
+    }
+}
+
+impl CycleMessage for Verdict {
+    fn cycle_id(&self) -> u64 {
+        self.stamp.cycle_id
+    }
+    fn capture_ns(&self) -> u64 {
+        self.stamp.capture_ns
+    }
+    fn part(&self) -> &Name32 {
+        &self.part
+    }
+}
+
+/// What one stage does with one cycle.
+pub trait CycleStage {
+    /// The message it answers (one per cycle).
+    type In: CycleMessage + Debug + Copy + ZeroCopySend + 'static;
+    /// Its answer.
+    type Out: Debug + Copy + ZeroCopySend + 'static;
+    /// What it prepares once per part type (a calibration, a grasp set).
+    type Part;
+
+    /// Its stage kind (`shared_types::stage`).
+    const KIND: u32;
+    /// Its name in logs and heartbeats.
+    const NAME: &'static str;
+
+    /// The service it reads.
+    fn input(&self) -> &'static ServiceSpec;
+    /// The service it publishes on.
+    fn output(&self) -> &'static ServiceSpec;
+    /// An input older than this from capture is shed, ns.
+    fn budget_ns(&self) -> u64;
+    /// Prepares part type `part` (called once per part type per process); the error is said to
+    /// a person once and then answered with [`CycleStage::refuse`] for every cycle of that part.
+    fn prepare(&mut self, part: &str) -> Result<Self::Part, String>;
+    /// The answer to `input` with the cycle's frame (`None`: a newer frame replaced it).
+    fn answer(
+        &mut self,
+        input: &Self::In,
+        frame: Option<&CloudSample>,
+        part: &mut Self::Part,
+        start_ns: u64,
+    ) -> Self::Out;
+    /// The answer when the input is too old (shed) or its part cannot be prepared (`why` is the
+    /// preparation error, `None` for shedding).
+    fn refuse(&mut self, input: &Self::In, why: Option<&str>, start_ns: u64) -> Self::Out;
+}
+
+/// Per-part state, prepared once: the part's result or why it could not be prepared.
+pub struct PartCache<P> {
+    parts: HashMap<String, Result<P, String>>,
+}
+
+impl<P> Default for PartCache<P> {
+    fn default() -> Self {
+        PartCache {
+            parts: HashMap::new(),
+        }
+    }
+}
+
+impl<P> PartCache<P> {
+    /// The part's state, prepared by `prepare` on first use; an error is logged once.
+    pub fn get(
+        &mut self,
+        part: &str,
+        prepare: impl FnOnce(&str) -> Result<P, String>,
+    ) -> Result<&mut P, &str> {
+        let e = self.parts.entry(part.to_string()).or_insert_with(|| {
+            let r = prepare(part);
+            if let Err(why) = &r {
+                tracing::error!(part, error = %why, "cannot prepare this part type");
+            }
+            r
+        });
+        match e {
+            Ok(p) => Ok(p),
+            Err(why) => Err(why.as_str()),
+        }
+    }
+}
+
+/// Runs `stage` until SIGTERM/SIGINT; returns the cycles answered.
+pub fn run<S: CycleStage>(
+    stage: &mut S,
+    cell: &Cell,
+    heartbeat_period: Duration,
+) -> Result<u64, CellOpenError> {
+    let node = cell.node(S::NAME)?;
+    let clouds = cell.cloud_subscriber(&node)?;
+    let input = cell.subscriber::<S::In>(&node, stage.input())?;
+    let output = cell.publisher::<S::Out>(&node, stage.output())?;
+    let mut heartbeat = Heartbeater::new(cell, &node, S::KIND, S::NAME, heartbeat_period)?;
+    let mut parts: PartCache<S::Part> = PartCache::default();
+    let mut held = HeldCloud::default();
+    let (mut last_cycle, mut done) = (0u64, 0u64);
+    tracing::info!(stage = S::NAME, "stage ready");
+    while keep_running(&node, Duration::from_millis(1)) {
+        heartbeat.tick(last_cycle);
+        let msg = match input.receive() {
+            Ok(Some(s)) => *s.payload(),
+            Ok(None) => continue,
+            Err(e) => {
+                tracing::warn!(error = ?e, "input not received");
+                continue;
+            }
+        };
+        let start_ns = monotonic_ns();
+        let c = msg.cycle_id();
+        last_cycle = c;
+        let span = tracing::info_span!("cycle", cycle_id = c, stage = S::NAME);
+        let _g = span.enter();
+        let frame = held.for_cycle(&clouds, c);
+        let out = if start_ns.saturating_sub(msg.capture_ns()) > stage.budget_ns() {
+            tracing::warn!(
+                age_ms = (start_ns - msg.capture_ns()) / 1_000_000,
+                "input older than the stage's budget; shed"
+            );
+            stage.refuse(&msg, None, start_ns)
+        } else {
+            let part = msg.part().as_str().to_string();
+            match parts.get(&part, |p| stage.prepare(p)) {
+                Ok(p) => stage.answer(&msg, frame, p, start_ns),
+                Err(why) => {
+                    let why = why.to_string();
+                    stage.refuse(&msg, Some(&why), start_ns)
+                }
+            }
+        };
+        if let Err(e) = output.send_copy(out) {
+            tracing::warn!(error = ?e, "output not sent");
+        }
+        done += 1;
+    }
+    tracing::info!(stage = S::NAME, cycles = done, "stage stopped");
+    Ok(done)
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    #[test]
+    fn a_part_is_prepared_once_and_its_error_kept() {
+        let mut c: PartCache<u32> = PartCache::default();
+        let mut calls = 0;
+        for _ in 0..3 {
+            let v = c
+                .get("wedge", |_| {
+                    calls += 1;
+                    Ok(7)
+                })
+                .map(|v| *v);
+            assert_eq!(v, Ok(7));
+        }
+        assert_eq!(calls, 1);
+        for _ in 0..2 {
+            let e = c.get("sprocket", |p| Err(format!("unknown part '{p}'")));
+            assert_eq!(e.err(), Some("unknown part 'sprocket'"));
+        }
+        *c.get("wedge", |_| Ok(0)).unwrap() += 1;
+        assert_eq!(c.get("wedge", |_| Ok(0)).map(|v| *v), Ok(8));
+    }
+}
