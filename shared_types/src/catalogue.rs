@@ -110,7 +110,11 @@ pub const PICK_OUTCOMES: ServiceSpec = pubsub("pick-outcomes", "pickcell::PickOu
 /// Heartbeats of every stage.
 pub const HEARTBEAT: ServiceSpec = pubsub("heartbeat", "pickcell::Heartbeat", 12, 4, 32);
 /// Cycle reports, supervisor → probes and journal.
-pub const CYCLE_REPORTS: ServiceSpec = pubsub("cycle-reports", "pickcell::CycleReport", 1, 6, 32);
+/// The last 32 are kept for a probe that attaches late.
+pub const CYCLE_REPORTS: ServiceSpec = ServiceSpec {
+    history: 32,
+    ..pubsub("cycle-reports", "pickcell::CycleReport", 1, 6, 32)
+};
 /// Human intervention requests.
 pub const INTERVENTION_REQUESTS: ServiceSpec = pubsub(
     "intervention-requests",

@@ -287,3 +287,84 @@ fn a_missing_config_is_reported_once_with_its_cause() {
     );
     assert_eq!(err.matches("os error 2").count(), 1, "{err}");
 }
+
+/// The number after `label` on a line of a run summary.
+fn summary_number(out: &str, label: &str) -> u64 {
+    out.lines()
+        .find(|l| l.trim_start().starts_with(label))
+        .and_then(|l| l.trim_start()[label.len()..].split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no '{label}' in\n{out}"))
+}
+
+#[test]
+fn the_probe_attaches_to_a_running_cell_and_agrees_with_its_reports() {
+    // No such cell: said clearly.
+    let (status, _, err) = wait_output(
+        spawn_pickcell(&[
+            "probe",
+            "--cell",
+            &unique_cell("noprobe"),
+            "--duration",
+            "1",
+        ]),
+        Duration::from_secs(30),
+    );
+    assert!(!status.success());
+    assert!(err.contains("no cell named"), "{err}");
+    // A bounded stream run (ingest and matcher at 20 Hz, 40 frames); the probe attaches once
+    // the cell is up (the service keeps the last 32 reports for it) and stays until it stops.
+    let d = tempfile::tempdir().unwrap();
+    let cfg = small_config(d.path(), &[], "");
+    let cell = unique_cell("probe");
+    let daemon = start_cell(
+        &cell,
+        &[
+            "--config",
+            cfg.to_str().unwrap(),
+            "--stream",
+            "20",
+            "--frames",
+            "40",
+        ],
+        4,
+    );
+    let probe = spawn_pickcell(&["probe", "--cell", &cell, "--json"]);
+    let (status, out, err) = wait_output(daemon, Duration::from_secs(60));
+    assert!(status.success(), "{err}");
+    let (pstatus, pout, perr) = wait_output(probe, Duration::from_secs(30));
+    assert!(pstatus.success(), "{perr}");
+    let last: serde_json::Value =
+        serde_json::from_str(pout.lines().last().unwrap_or_default()).unwrap();
+    assert_eq!(last["cell-stopped"], true, "{pout}");
+    let s = &last["summary"];
+    // The same cycles the supervisor counted, each once.
+    let cycles = summary_number(&out, "cycles");
+    assert_eq!(s["cycles"].as_u64(), Some(cycles), "{s}\n{out}");
+    assert_eq!(
+        s["last-cycle-id"].as_u64().unwrap() - s["first-cycle-id"].as_u64().unwrap() + 1,
+        cycles,
+        "{s}"
+    );
+    let total = |by: &serde_json::Value| -> u64 {
+        by.as_object()
+            .unwrap()
+            .values()
+            .filter_map(|v| v.as_u64())
+            .sum()
+    };
+    let misses = summary_number(&out, "deadline misses");
+    assert_eq!(total(&s["missed-by-stage"]), misses, "{s}\n{out}");
+    let shed = total(&s["shed-by-stage"]);
+    let said_shed = if out.contains("  shed ") {
+        summary_number(&out, "shed")
+    } else {
+        0
+    };
+    assert_eq!(shed, said_shed, "{s}\n{out}");
+    assert!(
+        s["stage-end-ms"]["matcher"]["n"].as_u64().unwrap() > 0,
+        "{s}"
+    );
+    assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));
+}

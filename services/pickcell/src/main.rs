@@ -2,6 +2,7 @@
 //! (`pickcell stage ingest …` is spawned by the daemon as a separate OS process).
 
 mod orders;
+mod probe;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
@@ -73,6 +74,9 @@ enum Cmd {
     },
     /// Ask a running daemon what it is doing (order, item, progress).
     Status(orders::ClientArgs),
+    /// Attach a passive latency probe to a running cell: per-stage and capture → release
+    /// latency, cycle rate, shed cycles, deadline misses by stage, restarts, refreshed live.
+    Probe(ProbeArgs),
     /// Print a cell's journal: orders, items, and the last cycles with their outcomes.
     Journal(orders::JournalArgs),
     /// Characterisations of the cell that feed its decisions.
@@ -89,6 +93,24 @@ enum Cmd {
         #[command(subcommand)]
         what: EvaluateCmd,
     },
+}
+
+#[derive(Args)]
+struct ProbeArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// The cell (default: cell.name of the config).
+    #[arg(long, value_name = "NAME")]
+    cell: Option<String>,
+    /// Exit with a summary after this many seconds (else: when the cell stops, or on Ctrl-C).
+    #[arg(long, value_name = "S")]
+    duration: Option<f64>,
+    /// One JSON object per second, and the summary as JSON.
+    #[arg(long)]
+    json: bool,
+    /// The sliding window, cycles.
+    #[arg(long, default_value_t = 300)]
+    window: usize,
 }
 
 #[derive(Subcommand)]
@@ -363,6 +385,7 @@ fn main() -> std::process::ExitCode {
             what: SweepCmd::Uncertainty(a),
         } => sweep_uncertainty(a),
         Cmd::Parts(a) => parts(a),
+        Cmd::Probe(a) => probe_cmd(a),
         Cmd::Services => {
             print!("{}", runtime::layout::services_markdown());
             Ok(())
@@ -395,6 +418,18 @@ fn error_text(e: &anyhow::Error) -> String {
         out.push_str(&s);
     }
     out
+}
+
+fn probe_cmd(a: ProbeArgs) -> Result<()> {
+    let cfg = load_config(&a.config)?;
+    let cell = a.cell.clone().unwrap_or_else(|| cfg.cell.name.clone());
+    if a.duration.is_some_and(|d| !(d > 0.0 && d.is_finite())) {
+        bail!(
+            "--duration {:?}: give a positive number of seconds",
+            a.duration
+        );
+    }
+    probe::probe(&cell, a.duration, a.json, a.window)
 }
 
 fn check_hz(hz: f64) -> Result<f64> {

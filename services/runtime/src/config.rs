@@ -81,9 +81,9 @@ pub struct CellSection {
     /// Restarts older than this many seconds no longer count against `max-restarts`.
     #[serde(default = "d_restart_window")]
     pub restart_window_s: f64,
-    /// Wait before restarting a stage that died, doubled for each further death within the
-    /// window (at most 32 times this), ms: a stage that dies at once is not restarted in a
-    /// tight loop.
+    /// Wait before restarting a stage that died, doubled for each further death in a row of a
+    /// stage that ran less than 10 s (at most 32 times this), ms: a stage that dies at once is
+    /// not restarted in a tight loop, one that ran a while comes back after this again.
     #[serde(default = "d_backoff")]
     pub restart_backoff_ms: f64,
     /// Folder of the cell's durable state (journal, simulated world, intervention files),

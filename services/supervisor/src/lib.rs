@@ -67,7 +67,13 @@ struct Running {
     recent_restarts_ns: std::collections::VecDeque<u64>,
     /// Dead, to be started again at this time (the backoff).
     restart_at_ns: Option<u64>,
+    /// Deaths in a row, each within [`STABLE_NS`] of its start (the backoff's exponent).
+    quick_deaths: u32,
 }
+
+/// A stage that ran this long before it died is restarted after the base backoff again: the
+/// backoff grows only for a crash loop, not for separate faults.
+const STABLE_NS: u64 = 10_000_000_000;
 
 /// Something that happened to a stage.
 #[derive(Debug, Clone, PartialEq)]
@@ -170,6 +176,7 @@ impl Stages {
                 restarts: 0,
                 recent_restarts_ns: Default::default(),
                 restart_at_ns: None,
+                quick_deaths: 0,
             });
         }
         Ok(Stages {
@@ -269,7 +276,12 @@ impl Stages {
             }
             r.recent_restarts_ns.push_back(now);
             r.restarts += 1;
-            let backoff = self.liveness.restart_backoff.as_nanos() as u64 * (1u64 << recent.min(5));
+            if now.saturating_sub(r.started_ns) >= STABLE_NS {
+                r.quick_deaths = 0;
+            }
+            let backoff =
+                self.liveness.restart_backoff.as_nanos() as u64 * (1u64 << r.quick_deaths.min(5));
+            r.quick_deaths += 1;
             r.restart_at_ns = Some(now + backoff);
             tracing::warn!(stage = %r.spec.name, %cause, restart = r.restarts, backoff_ms = backoff / 1_000_000, cleaned_nodes = cleaned, "stage died; restarting");
             events.push(StageEvent::Restarted {

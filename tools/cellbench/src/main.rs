@@ -11,6 +11,7 @@
 //! timed: it is the camera's work, the same for every transport.
 
 mod autonomy;
+mod faults;
 mod gate_bench;
 mod match_bench;
 mod plan_bench;
@@ -161,6 +162,22 @@ enum Cmd {
         #[arg(long, default_value_t = 200)]
         cases: usize,
     },
+    /// Fault injection: SIGKILL each stage of a streaming cell many times; recovery times and
+    /// the cell's own accounting.
+    Faults {
+        /// Kills per stage (ingest, matcher, gate, planner in turn).
+        #[arg(long, default_value_t = 20)]
+        kills: usize,
+        /// Stream rate, Hz.
+        #[arg(long, default_value_t = 10.0)]
+        hz: f64,
+        /// Seed of the kill times.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// The pickcell binary (default: beside this one).
+        #[arg(long)]
+        pickcell: Option<std::path::PathBuf>,
+    },
     /// The whole cell end to end on many bins (pickcell run --exit-when-idle, every stage
     /// process, fast simulated arm, simulated operator): parts delivered without a person,
     /// wrong parts, interventions, randomizes, failed picks, time per part, latency.
@@ -217,6 +234,17 @@ enum Cmd {
         name: String,
         bytes: usize,
     },
+}
+
+/// The pickcell binary given, else the one beside this benchmark's.
+fn pickcell_or_beside(given: Option<std::path::PathBuf>) -> Result<std::path::PathBuf> {
+    match given {
+        Some(p) => Ok(p),
+        None => Ok(std::env::current_exe()?
+            .parent()
+            .context("no folder of the running binary")?
+            .join("pickcell")),
+    }
 }
 
 fn main() -> Result<()> {
@@ -291,6 +319,15 @@ fn main() -> Result<()> {
         .run(),
         Cmd::Plan { bins, trials } => plan_bench::plan_bench(bins, trials),
         Cmd::PlanTruth { cases } => reliability::plan_truth(cases),
+        Cmd::Faults {
+            kills,
+            hz,
+            seed,
+            pickcell,
+        } => {
+            let pickcell = pickcell_or_beside(pickcell)?;
+            faults::faults(&pickcell, kills, hz, seed)
+        }
         Cmd::Autonomy {
             orders,
             parts,
@@ -306,13 +343,7 @@ fn main() -> Result<()> {
             keep,
             quick,
         } => {
-            let pickcell = match pickcell {
-                Some(p) => p,
-                None => std::env::current_exe()?
-                    .parent()
-                    .context("no folder of the running binary")?
-                    .join("pickcell"),
-            };
+            let pickcell = pickcell_or_beside(pickcell)?;
             let a = if quick {
                 autonomy::Autonomy {
                     orders: 1,

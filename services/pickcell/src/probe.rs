@@ -1,0 +1,303 @@
+//! `pickcell probe`: a passive latency probe on a running cell. It subscribes to the cycle
+//! reports (a spare subscriber slot of the catalogue; the service keeps the last 32 reports for
+//! a late subscriber, overflows safely, and the probe copies each report out at once, so it
+//! never holds a sample or blocks the supervisor) and to the heartbeats (restarts: a stage kind
+//! whose process id changes), and shows over a sliding window: per-stage and capture → release
+//! latency p50 / p90 / p99 / max, cycle rate, shed cycles, deadline misses by stage, lost cycles,
+//! restarts.
+
+use anyhow::{Result, bail};
+use runtime::Cell;
+use shared_types::{CycleReport, Heartbeat, catalogue, decision, stage};
+use std::collections::{HashMap, VecDeque};
+use std::io::{IsTerminal, Write};
+use std::time::{Duration, Instant};
+
+const STAGES: [(u32, &str); 4] = [
+    (stage::INGEST, "ingest"),
+    (stage::MATCHER, "matcher"),
+    (stage::GATE, "gate"),
+    (stage::PLANNER, "planner"),
+];
+
+fn stage_name(k: u32) -> &'static str {
+    match k {
+        stage::INGEST => "ingest",
+        stage::MATCHER => "matcher",
+        stage::GATE => "gate",
+        stage::PLANNER => "planner",
+        stage::ARM => "arm",
+        _ => "other",
+    }
+}
+
+/// Percentiles of a set of latencies, ms.
+fn pct(v: &[f64]) -> serde_json::Value {
+    if v.is_empty() {
+        return serde_json::Value::Null;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    let q = |p: f64| s[((s.len() - 1) as f64 * p).round() as usize];
+    serde_json::json!({"n": s.len(), "p50": q(0.5), "p90": q(0.9), "p99": q(0.99), "max": s[s.len() - 1]})
+}
+
+/// What the probe has seen.
+#[derive(Default)]
+pub struct Window {
+    /// The last reports (at most `size`), with when the probe got them.
+    reports: VecDeque<(Instant, CycleReport)>,
+    size: usize,
+    /// Totals since the probe attached.
+    total: u64,
+    first_cycle: Option<u64>,
+    last_cycle: u64,
+    restarts: u64,
+    pids: HashMap<u32, u32>,
+}
+
+impl Window {
+    /// A window of the last `size` cycles.
+    pub fn new(size: usize) -> Window {
+        Window {
+            size: size.max(1),
+            ..Default::default()
+        }
+    }
+
+    /// Adds a report (a report already seen, from the service's history, is ignored).
+    pub fn add(&mut self, at: Instant, r: CycleReport) {
+        if self.reports.iter().any(|(_, x)| x.cycle_id == r.cycle_id) {
+            return;
+        }
+        self.total += 1;
+        self.first_cycle = Some(self.first_cycle.map_or(r.cycle_id, |f| f.min(r.cycle_id)));
+        self.last_cycle = self.last_cycle.max(r.cycle_id);
+        self.reports.push_back((at, r));
+        while self.reports.len() > self.size {
+            self.reports.pop_front();
+        }
+    }
+
+    /// A heartbeat: a stage kind with a new process id was restarted.
+    pub fn heartbeat(&mut self, h: &Heartbeat) {
+        if let Some(old) = self.pids.insert(h.stage, h.pid)
+            && old != h.pid
+        {
+            self.restarts += 1;
+        }
+    }
+
+    /// The window's figures.
+    pub fn figures(&self) -> serde_json::Value {
+        let ms = |a: u64, b: u64| (b.saturating_sub(a)) as f64 / 1e6;
+        let mut per_stage = serde_json::Map::new();
+        for (k, name) in STAGES {
+            let v: Vec<f64> = self
+                .reports
+                .iter()
+                .map(|(_, r)| (r.capture_ns, r.stage_end_ns[k as usize]))
+                .filter(|(c, e)| *c > 0 && *e > 0)
+                .map(|(c, e)| ms(c, e))
+                .collect();
+            per_stage.insert(name.into(), pct(&v));
+        }
+        let release: Vec<f64> = self
+            .reports
+            .iter()
+            .filter(|(_, r)| r.decision == decision::RELEASED && r.release_ns > 0)
+            .map(|(_, r)| ms(r.capture_ns, r.release_ns))
+            .collect();
+        let count = |d: u32| {
+            let mut by: serde_json::Map<String, serde_json::Value> = Default::default();
+            for (_, r) in self.reports.iter().filter(|(_, r)| r.decision == d) {
+                let e = by
+                    .entry(stage_name(r.late_stage).to_string())
+                    .or_insert(0.into());
+                *e = (e.as_u64().unwrap_or(0) + 1).into();
+            }
+            by
+        };
+        let span_s = match (self.reports.front(), self.reports.back()) {
+            (Some(a), Some(b)) if self.reports.len() > 1 => {
+                b.0.duration_since(a.0).as_secs_f64().max(1e-3)
+            }
+            _ => 0.0,
+        };
+        serde_json::json!({
+            "window-cycles": self.reports.len(),
+            "cycles": self.total,
+            "first-cycle-id": self.first_cycle,
+            "last-cycle-id": self.last_cycle,
+            "cycles-per-s": if span_s > 0.0 { (self.reports.len() - 1) as f64 / span_s } else { 0.0 },
+            "stage-end-ms": per_stage,
+            "capture-to-release-ms": pct(&release),
+            "released": release.len(),
+            "shed-by-stage": count(decision::SHED),
+            "missed-by-stage": count(decision::DEADLINE_MISSED),
+            "lost": self.reports.iter().filter(|(_, r)| r.decision == decision::STAGE_LOST).count(),
+            "restarts": self.restarts,
+        })
+    }
+}
+
+fn show(f: &serde_json::Value, cell: &str) -> String {
+    let line = |name: &str, v: &serde_json::Value| {
+        if v.is_null() {
+            format!("  {name:<22} –\n")
+        } else {
+            format!(
+                "  {name:<22} p50 {:7.1}  p90 {:7.1}  p99 {:7.1}  max {:7.1} ms  (n {})\n",
+                v["p50"].as_f64().unwrap_or(0.0),
+                v["p90"].as_f64().unwrap_or(0.0),
+                v["p99"].as_f64().unwrap_or(0.0),
+                v["max"].as_f64().unwrap_or(0.0),
+                v["n"]
+            )
+        }
+    };
+    let mut s = format!(
+        "pickcell probe: cell '{cell}', last {} cycles ({:.1} per s), {} since attach (ids {}–{})\n",
+        f["window-cycles"],
+        f["cycles-per-s"].as_f64().unwrap_or(0.0),
+        f["cycles"],
+        f["first-cycle-id"],
+        f["last-cycle-id"]
+    );
+    s += "  capture → stage end:\n";
+    for (_, name) in STAGES {
+        s += &line(&format!("  {name}"), &f["stage-end-ms"][name]);
+    }
+    s += &line("capture → release", &f["capture-to-release-ms"]);
+    s += &format!(
+        "  shed {}  missed {}  lost {}  restarts {}\n",
+        f["shed-by-stage"], f["missed-by-stage"], f["lost"], f["restarts"]
+    );
+    s
+}
+
+/// Attaches to `cell` and reports until `duration` passes or the cell stops.
+pub fn probe(cell_name: &str, duration: Option<f64>, json: bool, window: usize) -> Result<()> {
+    let cell = Cell::new(cell_name)?;
+    if cell.alive_nodes() == 0 {
+        bail!(
+            "no cell named '{cell_name}' runs on this host: start it with `pickcell run --cell {cell_name}` or name a running one with --cell"
+        );
+    }
+    let node = cell.node(&format!("probe-{}", std::process::id()))?;
+    let reports = cell
+        .subscriber::<CycleReport>(&node, &catalogue::CYCLE_REPORTS)
+        .map_err(|e| anyhow::anyhow!("{e} (every probe slot of the cell may be taken)"))?;
+    let beats = cell
+        .subscriber::<Heartbeat>(&node, &catalogue::HEARTBEAT)
+        .ok();
+    let mut w = Window::new(window);
+    let t0 = Instant::now();
+    let mut next_show = t0 + Duration::from_secs(1);
+    let tty = std::io::stdout().is_terminal() && !json;
+    let mut stopped = false;
+    loop {
+        if !runtime::keep_running(&node, Duration::from_millis(10)) {
+            break;
+        }
+        while let Ok(Some(r)) = reports.receive() {
+            let r = *r.payload();
+            w.add(Instant::now(), r);
+        }
+        if let Some(b) = &beats {
+            while let Ok(Some(h)) = b.receive() {
+                w.heartbeat(h.payload());
+            }
+        }
+        let now = Instant::now();
+        if now >= next_show {
+            next_show = now + Duration::from_secs(1);
+            let f = w.figures();
+            if json {
+                println!("{f}");
+            } else if tty {
+                print!("\x1b[2J\x1b[H{}", show(&f, cell_name));
+                let _ = std::io::stdout().flush();
+            }
+            // The cell's own nodes, without this probe's.
+            if cell.alive_nodes() <= 1 {
+                stopped = true;
+                break;
+            }
+        }
+        if duration.is_some_and(|d| t0.elapsed().as_secs_f64() >= d) {
+            break;
+        }
+    }
+    drop(beats);
+    drop(reports);
+    drop(node);
+    // The last one out of a stopped cell removes what iceoryx2 keeps per cell (the node
+    // counter); nothing is touched while any node of the cell is listed.
+    if stopped {
+        cell.cleanup_dead_nodes();
+        cell.remove_leftovers();
+    }
+    let f = w.figures();
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({"summary": f, "cell-stopped": stopped})
+        );
+    } else {
+        print!("{}", show(&f, cell_name));
+        if stopped {
+            println!("  the cell stopped");
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn report(id: u64, decision: u32, late: u32) -> CycleReport {
+        let mut r = CycleReport {
+            cycle_id: id,
+            capture_ns: 1_000_000_000,
+            decision,
+            late_stage: late,
+            ..Default::default()
+        };
+        r.stage_end_ns[stage::MATCHER as usize] = 1_000_000_000 + id * 10_000_000;
+        if decision == decision::RELEASED {
+            r.release_ns = 1_000_000_000 + 300_000_000;
+        }
+        r
+    }
+
+    #[test]
+    fn the_window_counts_what_the_reports_say() {
+        let mut w = Window::new(3);
+        let t = Instant::now();
+        w.add(t, report(1, decision::RELEASED, 0));
+        w.add(t, report(2, decision::SHED, stage::MATCHER));
+        w.add(t, report(2, decision::SHED, stage::MATCHER));
+        w.add(t, report(3, decision::DEADLINE_MISSED, stage::GATE));
+        w.add(t, report(4, decision::RELEASED, 0));
+        let f = w.figures();
+        assert_eq!(f["cycles"], 4, "a report seen twice counts once: {f}");
+        assert_eq!(f["window-cycles"], 3);
+        assert_eq!(f["released"], 1, "cycle 1 left the window: {f}");
+        assert_eq!(f["shed-by-stage"]["matcher"], 1);
+        assert_eq!(f["missed-by-stage"]["gate"], 1);
+        assert_eq!(f["capture-to-release-ms"]["p50"], 300.0);
+        assert_eq!(f["stage-end-ms"]["matcher"]["max"], 40.0);
+        let mut h = Heartbeat {
+            stage: stage::GATE,
+            pid: 10,
+            ..Default::default()
+        };
+        w.heartbeat(&h);
+        w.heartbeat(&h);
+        h.pid = 11;
+        w.heartbeat(&h);
+        assert_eq!(w.figures()["restarts"], 1);
+    }
+}
