@@ -118,10 +118,15 @@ impl Window {
             }
             by
         };
-        let span_s = match (self.reports.front(), self.reports.back()) {
-            (Some(a), Some(b)) if self.reports.len() > 1 => {
-                b.0.duration_since(a.0).as_secs_f64().max(1e-3)
-            }
+        // From the capture times: reports of the service's history arrive all at once.
+        let caps: Vec<u64> = self
+            .reports
+            .iter()
+            .map(|(_, r)| r.capture_ns)
+            .filter(|c| *c > 0)
+            .collect();
+        let span_s = match (caps.iter().min(), caps.iter().max()) {
+            (Some(a), Some(b)) if b > a => (b - a) as f64 * 1e-9,
             _ => 0.0,
         };
         serde_json::json!({
@@ -129,7 +134,7 @@ impl Window {
             "cycles": self.total,
             "first-cycle-id": self.first_cycle,
             "last-cycle-id": self.last_cycle,
-            "cycles-per-s": if span_s > 0.0 { (self.reports.len() - 1) as f64 / span_s } else { 0.0 },
+            "cycles-per-s": if span_s > 0.0 { (caps.len() - 1) as f64 / span_s } else { 0.0 },
             "stage-end-ms": per_stage,
             "capture-to-release-ms": pct(&release),
             "released": release.len(),
