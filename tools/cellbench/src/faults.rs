@@ -216,3 +216,176 @@ pub fn faults(pickcell: &Path, kills: usize, hz: f64, seed: u64) -> Result<()> {
     println!("not recovered: {failed}\n\nthe cell's summary:\n{summary}");
     Ok(())
 }
+
+/// Order mode under faults (`cellbench faults --order`): the default cell (fast simulated arm)
+/// delivers an order of `parts` parts while one stage process (ingest, matcher, gate, planner,
+/// arm, at random) is SIGKILLed every 2–5 s; then the world's record of deliveries is compared
+/// with the journal: parts lost (delivered by the world, not journaled, or the reverse) and parts
+/// picked twice (a cycle delivering twice, a destination slot used twice).
+pub fn faults_order(pickcell: &Path, seed: u64, rounds: usize) -> Result<()> {
+    println!(
+        "faults --order: {rounds} rounds of an 8-part order (default cell: oblique, structured light, fast arm; bin seeds 7..), a random stage SIGKILLed every 1–3 s"
+    );
+    let mut totals = [0usize; 5];
+    let mut kills_all: std::collections::BTreeMap<&str, u32> = Default::default();
+    for r in 0..rounds {
+        let (t, k) = order_round(pickcell, seed + r as u64, 7 + r as u64)?;
+        for (a, b) in totals.iter_mut().zip(t) {
+            *a += b;
+        }
+        for (n, c) in k {
+            *kills_all.entry(n).or_default() += c;
+        }
+    }
+    println!(
+        "\nall rounds: {} kills ({}); {} of {} parts delivered by the world, {} journaled; lost {}, picked twice {}",
+        kills_all.values().sum::<u32>(),
+        kills_all
+            .iter()
+            .map(|(k, n)| format!("{k} {n}"))
+            .collect::<Vec<_>>()
+            .join(", "),
+        totals[0],
+        8 * rounds,
+        totals[1],
+        totals[2],
+        totals[3]
+    );
+    Ok(())
+}
+
+/// One order under faults: (delivered by the world, journaled, lost, twice, kills), kills by stage.
+fn order_round(
+    pickcell: &Path,
+    seed: u64,
+    bin_seed: u64,
+) -> Result<([usize; 5], std::collections::BTreeMap<&'static str, u32>)> {
+    let cell = format!("forder{}x{bin_seed}", std::process::id());
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let state = std::env::temp_dir().join(format!("{cell}-state"));
+    let _ = std::fs::remove_dir_all(&state);
+    let base = std::fs::read_to_string(repo.join("config/cell.toml"))?;
+    let items = "items = [\n    { part = \"shaft\", count = 2, accuracy-mm = 2.0 },\n    { part = \"l-bracket\", count = 2, accuracy-mm = 2.0 },\n    { part = \"hex-prism\", count = 2, accuracy-mm = 2.0 },\n    { part = \"u-channel\", count = 1, accuracy-mm = 2.0 },\n    { part = \"calibration-block\", count = 1, accuracy-mm = 2.0 },\n]";
+    let mut text = base.clone();
+    for (from, to) in [
+        ("max-restarts = 3", "max-restarts = 100".to_string()),
+        (
+            "state-dir = \"../state\"",
+            format!("state-dir = \"{}\"", state.display()),
+        ),
+        (
+            "items = [\n    { part = \"shaft\", count = 2, accuracy-mm = 2.0 },\n    { part = \"l-bracket\", count = 1, accuracy-mm = 2.0 },\n]",
+            items.to_string(),
+        ),
+        ("time-scale = 1\n", "time-scale = 20\n".to_string()),
+        ("seed = 7\n", format!("seed = {bin_seed}\n")),
+    ] {
+        if !text.contains(from) {
+            bail!("config/cell.toml has no {from:?} to replace");
+        }
+        text = text.replace(from, &to);
+    }
+    let cfg = repo.join(format!("config/zz-{cell}.toml"));
+    std::fs::write(&cfg, text)?;
+    struct Remove(std::path::PathBuf);
+    impl Drop for Remove {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_file(&self.0);
+        }
+    }
+    let _guard = Remove(cfg.clone());
+    let mut child = Command::new(pickcell)
+        .args([
+            "run",
+            "--config",
+            cfg.to_str().context("config path")?,
+            "--cell",
+            &cell,
+            "--exit-when-idle",
+        ])
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .with_context(|| format!("starting {}", pickcell.display()))?;
+    let daemon = child.id();
+    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(seed);
+    let stages = ["ingest", "matcher", "gate", "planner", "arm"];
+    let mut kills: std::collections::BTreeMap<&'static str, u32> = Default::default();
+    let t0 = Instant::now();
+    loop {
+        let wait = Duration::from_millis(rng.random_range(1000..3000));
+        let until = Instant::now() + wait;
+        let mut done = false;
+        while Instant::now() < until {
+            if child.try_wait()?.is_some() {
+                done = true;
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        if done || t0.elapsed() > Duration::from_secs(900) {
+            break;
+        }
+        let name = stages[rng.random_range(0..stages.len())];
+        if let Some(pid) = stage_pid(daemon, name) {
+            // SAFETY: a signal to a process id just read from /proc.
+            unsafe {
+                libc::kill(pid as i32, libc::SIGKILL);
+            }
+            *kills.entry(name).or_default() += 1;
+        }
+    }
+    if child.try_wait()?.is_none() {
+        // SAFETY: SIGINT to the daemon this bench started.
+        unsafe {
+            libc::kill(daemon as i32, libc::SIGINT);
+        }
+    }
+    let out = child.wait_with_output()?;
+    let summary = String::from_utf8_lossy(&out.stdout);
+    let world = hw::world::SharedWorld::new(state.join(format!("{cell}-world.json")))
+        .read()
+        .ok()
+        .flatten()
+        .context("no world file")?;
+    let c = rusqlite::Connection::open_with_flags(
+        state.join(format!("{cell}-journal.sqlite")),
+        rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY,
+    )?;
+    let mut st = c.prepare("SELECT cycle_id, slot FROM picks WHERE outcome = 'success'")?;
+    let journaled: Vec<(u64, i64)> = st
+        .query_map([], |r| {
+            Ok((r.get::<_, i64>(0)? as u64, r.get::<_, i64>(1)?))
+        })?
+        .collect::<Result<_, _>>()?;
+    let delivered: Vec<u64> = world.deliveries.iter().map(|d| d.cycle_id).collect();
+    let j: std::collections::BTreeSet<u64> = journaled.iter().map(|x| x.0).collect();
+    let w: std::collections::BTreeSet<u64> = delivered.iter().copied().collect();
+    let slots: std::collections::BTreeSet<i64> = journaled.iter().map(|x| x.1).collect();
+    let lost = w.symmetric_difference(&j).count();
+    let twice = (delivered.len() - w.len()) + (journaled.len() - slots.len());
+    println!(
+        "  bin {bin_seed}: {} kills, {} delivered by the world, {} journaled, lost {lost}, twice {twice}, {:.0} s{}",
+        kills.values().sum::<u32>(),
+        delivered.len(),
+        journaled.len(),
+        t0.elapsed().as_secs_f64(),
+        summary
+            .lines()
+            .find(|l| l.contains("parts delivered"))
+            .map(|l| format!(" ({})", l.trim()))
+            .unwrap_or_default()
+    );
+    let _ = std::fs::remove_dir_all(&state);
+    Ok((
+        [
+            delivered.len(),
+            journaled.len(),
+            lost,
+            twice,
+            kills.values().sum::<u32>() as usize,
+        ],
+        kills,
+    ))
+}

@@ -177,6 +177,12 @@ enum Cmd {
         /// The pickcell binary (default: beside this one).
         #[arg(long)]
         pickcell: Option<std::path::PathBuf>,
+        /// Order mode instead: deliver an order while stages are killed; parts lost or twice.
+        #[arg(long)]
+        order: bool,
+        /// Order mode: orders (each on its own bin).
+        #[arg(long, default_value_t = 5)]
+        rounds: usize,
     },
     /// The whole cell end to end on many bins (pickcell run --exit-when-idle, every stage
     /// process, fast simulated arm, simulated operator): parts delivered without a person,
@@ -324,9 +330,15 @@ fn main() -> Result<()> {
             hz,
             seed,
             pickcell,
+            order,
+            rounds,
         } => {
             let pickcell = pickcell_or_beside(pickcell)?;
-            faults::faults(&pickcell, kills, hz, seed)
+            if order {
+                faults::faults_order(&pickcell, seed, rounds)
+            } else {
+                faults::faults(&pickcell, kills, hz, seed)
+            }
         }
         Cmd::Autonomy {
             orders,
