@@ -199,6 +199,8 @@ fn a_hung_stage_is_killed_and_restarted() {
         &[
             ("max-restarts = 3", "max-restarts = 1"),
             ("heartbeat-timeout-ms = 3000", "heartbeat-timeout-ms = 400"),
+            // A matcher may search up to its budget between heartbeats: below the timeout.
+            ("budget-ms = 1000", "budget-ms = 300"),
         ],
     );
     let cell = unique_cell("hang");

@@ -1013,6 +1013,35 @@ impl CellConfig {
         r("operator.noise-mm", op.noise_mm, 0.0, 100.0)?;
         r("operator.noise-deg", op.noise_deg, 0.0, 90.0)?;
         r("operator.timeout-ms", op.timeout_ms, 1.0, 86_400_000.0)?;
+        // Stage budgets against the cycle: a stage allowed more than the whole cycle would only
+        // ever answer late, and a matcher searching longer than the heartbeat timeout would be
+        // killed as hung mid-search.
+        let deadline = c.cycle_deadline_ms;
+        for (key, v) in [
+            ("matcher.budget-ms", self.matcher.budget_ms),
+            ("gate.budget-ms", self.gate.budget_ms),
+            ("planner.budget-ms", self.planner.budget_ms),
+        ] {
+            if v > deadline {
+                return Err(hw::ParamError {
+                    key: key.into(),
+                    value: v.to_string(),
+                    allowed: format!(
+                        "at most cell.cycle-deadline-ms ({deadline}): lower it or raise the deadline"
+                    ),
+                });
+            }
+        }
+        if self.matcher.budget_ms >= c.heartbeat_timeout_ms {
+            return Err(hw::ParamError {
+                key: "matcher.budget-ms".into(),
+                value: self.matcher.budget_ms.to_string(),
+                allowed: format!(
+                    "below cell.heartbeat-timeout-ms ({}): a longer search would be taken for a hang",
+                    c.heartbeat_timeout_ms
+                ),
+            });
+        }
         Ok(())
     }
 
@@ -1144,6 +1173,25 @@ mod tests {
         );
         let text = EMBEDDED_CELL_TOML.replace("name = \"default\"", "name = \"bad name!\"");
         assert!(load(&text).unwrap_err().to_string().contains("cell.name"));
+    }
+
+    #[test]
+    fn stage_budgets_are_checked_against_the_cycle() {
+        let text =
+            EMBEDDED_CELL_TOML.replace("cycle-deadline-ms = 2000", "cycle-deadline-ms = 500");
+        let e = load(&text).unwrap_err().to_string();
+        assert!(
+            e.contains("matcher.budget-ms = 1000")
+                && e.contains("at most cell.cycle-deadline-ms (500)"),
+            "{e}"
+        );
+        let text =
+            EMBEDDED_CELL_TOML.replace("heartbeat-timeout-ms = 3000", "heartbeat-timeout-ms = 900");
+        let e = load(&text).unwrap_err().to_string();
+        assert!(
+            e.contains("matcher.budget-ms") && e.contains("below cell.heartbeat-timeout-ms (900)"),
+            "{e}"
+        );
     }
 
     #[test]
