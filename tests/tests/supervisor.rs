@@ -370,3 +370,40 @@ fn the_probe_attaches_to_a_running_cell_and_agrees_with_its_reports() {
     );
     assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));
 }
+
+#[test]
+fn after_an_ingest_restart_in_stream_mode_cycle_ids_keep_increasing() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = small_config(d.path(), &[], "");
+    let cell = unique_cell("ids");
+    let daemon = streaming_cell(&cell, &cfg);
+    let pid = daemon.id();
+    let probe = spawn_pickcell(&["probe", "--cell", &cell, "--json"]);
+    std::thread::sleep(Duration::from_millis(1500));
+    let ingest = children_of(pid)
+        .into_iter()
+        .find(|k| {
+            std::fs::read_to_string(format!("/proc/{k}/cmdline"))
+                .unwrap_or_default()
+                .contains("ingest")
+        })
+        .expect("an ingest process");
+    signal(ingest, libc::SIGKILL);
+    // The restarted ingest streams again (200 ms backoff), for a while.
+    std::thread::sleep(Duration::from_millis(2500));
+    sigterm(pid);
+    let (status, out, err) = wait_output(daemon, Duration::from_secs(30));
+    assert!(status.success(), "{err}");
+    assert!(err.contains("stage died; restarting"), "{err}");
+    let (_, pout, perr) = wait_output(probe, Duration::from_secs(30));
+    let last: serde_json::Value = serde_json::from_str(pout.lines().last().unwrap_or_default())
+        .unwrap_or_else(|e| panic!("{e}: {pout}\n{perr}"));
+    let s = &last["summary"];
+    assert!(s["restarts"].as_u64().unwrap() >= 1, "{s}");
+    assert_eq!(
+        s["ids-not-increasing"], 0,
+        "a cycle id came again: {s}\n{out}"
+    );
+    assert!(s["cycles"].as_u64().unwrap() > 10, "{s}");
+    assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));
+}

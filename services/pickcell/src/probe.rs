@@ -54,6 +54,9 @@ pub struct Window {
     last_cycle: u64,
     restarts: u64,
     pids: HashMap<u32, u32>,
+    /// Reports whose cycle id was not above every id before it (cycles end in id order, so
+    /// this counts ids reused after a restart).
+    not_increasing: u64,
 }
 
 impl Window {
@@ -71,6 +74,9 @@ impl Window {
             return;
         }
         self.total += 1;
+        if self.first_cycle.is_some() && r.cycle_id <= self.last_cycle {
+            self.not_increasing += 1;
+        }
         self.first_cycle = Some(self.first_cycle.map_or(r.cycle_id, |f| f.min(r.cycle_id)));
         self.last_cycle = self.last_cycle.max(r.cycle_id);
         self.reports.push_back((at, r));
@@ -142,6 +148,7 @@ impl Window {
             "missed-by-stage": count(decision::DEADLINE_MISSED),
             "lost": self.reports.iter().filter(|(_, r)| r.decision == decision::STAGE_LOST).count(),
             "restarts": self.restarts,
+            "ids-not-increasing": self.not_increasing,
         })
     }
 }
@@ -287,6 +294,7 @@ mod tests {
         w.add(t, report(3, decision::DEADLINE_MISSED, stage::GATE));
         w.add(t, report(4, decision::RELEASED, 0));
         let f = w.figures();
+        assert_eq!(f["ids-not-increasing"], 0);
         assert_eq!(f["cycles"], 4, "a report seen twice counts once: {f}");
         assert_eq!(f["window-cycles"], 3);
         assert_eq!(f["released"], 1, "cycle 1 left the window: {f}");
@@ -304,5 +312,8 @@ mod tests {
         h.pid = 11;
         w.heartbeat(&h);
         assert_eq!(w.figures()["restarts"], 1);
+        // An id reused (a counter that started again) is counted.
+        w.add(t, report(1, decision::SHED, stage::MATCHER));
+        assert_eq!(w.figures()["ids-not-increasing"], 1);
     }
 }
