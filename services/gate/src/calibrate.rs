@@ -289,6 +289,9 @@ pub struct CalibrateOptions {
     pub width: Option<u32>,
     /// L2 penalty of the classifier fit.
     pub l2: f64,
+    /// `--from-journal`: the kept frames' right matches weigh this many times the synthetic
+    /// right matches together (each kept example repeated, at most 10 × this).
+    pub journal_weight: f64,
 }
 
 impl Default for CalibrateOptions {
@@ -301,6 +304,7 @@ impl Default for CalibrateOptions {
             calibration_object: None,
             width: None,
             l2: 1.0,
+            journal_weight: 1.0,
         }
     }
 }
@@ -1171,7 +1175,9 @@ pub fn calibrate_from_journal(
     })?;
     let synth_right = base.examples.iter().filter(|e| e.right).count();
     let kept_right = kept.iter().filter(|e| e.right).count();
-    let repeat = (synth_right / kept_right.max(1)).clamp(1, 10);
+    let w = opts.journal_weight.max(0.0);
+    let repeat = ((w * synth_right as f64 / kept_right.max(1) as f64).round() as usize)
+        .clamp(1, (10.0 * w.max(1.0)) as usize);
     let mut examples = base.examples;
     for _ in 0..repeat {
         examples.extend(kept.iter().cloned());

@@ -253,6 +253,10 @@ struct CalibrateArgs {
     /// The cell whose kept frames --from-journal reads (default: cell.name).
     #[arg(long, value_name = "NAME", requires = "from_journal")]
     cell: Option<String>,
+    /// --from-journal: how much the kept frames' right matches weigh against the synthetic
+    /// ones (1: as much as all of them together).
+    #[arg(long, default_value_t = 1.0, requires = "from_journal")]
+    journal_weight: f64,
 }
 
 #[derive(Subcommand)]
@@ -838,6 +842,7 @@ fn calibrate_cmd(a: CalibrateArgs) -> Result<()> {
         width: a.width,
         calibration_object: (!cfg.gate.calibration_object.is_empty())
             .then(|| cfg.gate.calibration_object.clone()),
+        journal_weight: a.journal_weight,
         ..Default::default()
     };
     for part in parts {
