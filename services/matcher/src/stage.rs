@@ -125,7 +125,7 @@ pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, MatcherStartError> {
     )?;
     let budget_ns = (cfg.matcher.budget_ms * 1e6) as u64;
     let params = params_for(cfg);
-    let mut matchers: HashMap<String, Result<Matcher, String>> = HashMap::new();
+    let mut matchers: runtime::stage::PartCache<Matcher> = Default::default();
     let mut last_cycle = 0;
     let mut done = 0u64;
     tracing::info!("matcher ready");
@@ -171,8 +171,8 @@ pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, MatcherStartError> {
             );
             no_detection(&h, start_ns, start_ns, reason::SHED_STALE)
         } else {
-            let m = matchers.entry(part.clone()).or_insert_with(|| {
-                PartModel::load(&cfg.parts_dir(), &part)
+            let m = matchers.get(&part, |part| {
+                PartModel::load(&cfg.parts_dir(), part)
                     .map_err(|e| e.to_string())
                     .and_then(|p| Matcher::new(&p, params.clone()).map_err(|e| e.to_string()))
             });
@@ -196,7 +196,8 @@ pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, MatcherStartError> {
                     detection_set(&h, start_ns, &out)
                 }
                 Err(e) => {
-                    tracing::error!(part = %part, error = %e, "cannot match this part");
+                    // Said once at error level when the part failed to prepare.
+                    tracing::debug!(part = %part, error = %e, "cannot match this part");
                     no_detection(&h, start_ns, monotonic_ns(), reason::UNKNOWN_PART)
                 }
             }

@@ -13,7 +13,6 @@ use shared_types::{
     DetectionSet, MAX_WAYPOINTS, Plan, StageStamp, Verdict, Waypoint, catalogue, reason, stage,
     verdict,
 };
-use std::collections::HashMap;
 use std::time::Instant;
 
 /// Errors starting the planner stage.
@@ -153,7 +152,7 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
     };
     let planner_id = std::process::id();
     let budget = Duration::from_secs_f64(cfg.planner.budget_ms * 1e-3);
-    let mut parts: HashMap<String, Result<Prepared, String>> = HashMap::new();
+    let mut parts: runtime::stage::PartCache<Prepared> = Default::default();
     // Each frame thinned to voxels when it arrives, for the last few cycles: the cloud service
     // keeps only the newest frame, and by the time a cycle's verdict comes (after the matcher and
     // the gate) the camera may have sent the next ones (stream mode).
@@ -198,9 +197,8 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
         let span = tracing::info_span!("cycle", cycle_id = c, stage = "planner");
         let _g = span.enter();
         let part = v.part.as_str().to_string();
-        let prepared = parts.entry(part.clone()).or_insert_with(|| {
-            let p =
-                hw::part::PartModel::load(&cfg.parts_dir(), &part).map_err(|e| e.to_string())?;
+        let prepared = parts.get(&part, |part| {
+            let p = hw::part::PartModel::load(&cfg.parts_dir(), part).map_err(|e| e.to_string())?;
             let model = Model::new(&p, 0.002).map_err(|e| e.to_string())?;
             let t = Instant::now();
             let (grasps, source) = crate::cache::grasps_for(
@@ -294,7 +292,8 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
         let frame = frames.iter().find(|(id, _)| *id == c).map(|(_, v)| v);
         let msg = match (prepared, frame) {
             (Err(e), _) => {
-                tracing::error!(part = %part, error = %e, "cannot plan for this part");
+                // Said once at error level when the part failed to prepare.
+                tracing::debug!(part = %part, error = %e, "cannot plan for this part");
                 no_plan()
             }
             (_, None) => none("the cloud of this cycle is no longer available"),
