@@ -127,15 +127,23 @@ pub enum Labels {
     Partial,
 }
 
-/// The `labels` key of a `truth.toml` ("complete" when absent).
-pub fn labels_of(truth_path: &Path) -> Result<Labels, RecordingReadError> {
-    let dir = truth_path.parent().unwrap_or(Path::new("."));
-    let truth_err = |message: String| RecordingReadError::Truth {
-        dir: dir.to_path_buf(),
+/// A `truth.toml` parsed, and the error maker naming its recording.
+fn truth_table(
+    truth_path: &Path,
+) -> Result<(toml::Table, impl Fn(String) -> RecordingReadError), RecordingReadError> {
+    let dir = truth_path.parent().unwrap_or(Path::new(".")).to_path_buf();
+    let truth_err = move |message: String| RecordingReadError::Truth {
+        dir: dir.clone(),
         message,
     };
     let text = std::fs::read_to_string(truth_path).map_err(|e| truth_err(e.to_string()))?;
     let t: toml::Table = toml::from_str(&text).map_err(|e| truth_err(e.to_string()))?;
+    Ok((t, truth_err))
+}
+
+/// The `labels` key of a `truth.toml` ("complete" when absent).
+pub fn labels_of(truth_path: &Path) -> Result<Labels, RecordingReadError> {
+    let (t, truth_err) = truth_table(truth_path)?;
     match t.get("labels").map(|v| v.as_str()) {
         None | Some(Some("complete")) => Ok(Labels::Complete),
         Some(Some("partial")) => Ok(Labels::Partial),
@@ -147,13 +155,7 @@ pub fn labels_of(truth_path: &Path) -> Result<Labels, RecordingReadError> {
 
 /// Every part instance of a `truth.toml` (a scene export's ground truth): (part type, pose).
 pub fn read_truth(truth_path: &Path) -> Result<Vec<(String, Isometry3<f64>)>, RecordingReadError> {
-    let dir = truth_path.parent().unwrap_or(Path::new("."));
-    let truth_err = |message: String| RecordingReadError::Truth {
-        dir: dir.to_path_buf(),
-        message,
-    };
-    let text = std::fs::read_to_string(truth_path).map_err(|e| truth_err(e.to_string()))?;
-    let t: toml::Table = toml::from_str(&text).map_err(|e| truth_err(e.to_string()))?;
+    let (t, truth_err) = truth_table(truth_path)?;
     let mut parts = Vec::new();
     for (i, p) in t
         .get("part")

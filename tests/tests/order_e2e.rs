@@ -279,8 +279,9 @@ fn a_refit_from_the_journal_learns_the_frames_an_operator_answered() {
         !before.is_empty() && before.iter().all(|j| j.2 && !j.1),
         "the gate refused every pose the operator gave: {before:?}\n{out}"
     );
-    let (status, text, err) = wait_output(
-        spawn_pickcell(&[
+    // `pickcell calibrate --from-journal` of this cell, into `out` (default: its calibrations).
+    let refit = |out: Option<&Path>| {
+        let mut args = vec![
             "calibrate",
             "--config",
             cfg.to_str().unwrap(),
@@ -291,10 +292,14 @@ fn a_refit_from_the_journal_learns_the_frames_an_operator_answered() {
             "--from-journal",
             "--cell",
             &cell,
-        ]),
-        Duration::from_secs(600),
-    );
-    assert!(status.success(), "{text}\n{err}");
+        ];
+        if let Some(o) = out {
+            args.extend(["--out", o.to_str().unwrap()]);
+        }
+        let (status, text, err) = wait_output(spawn_pickcell(&args), Duration::from_secs(600));
+        assert!(status.success(), "{text}\n{err}");
+    };
+    refit(None);
     let file = std::fs::read_to_string(calib.join("calibration-block.toml")).unwrap();
     assert!(file.contains("the cell's kept frames"), "{file}");
     let after = evaluate(&cfg, &kept);
@@ -308,24 +313,7 @@ fn a_refit_from_the_journal_learns_the_frames_an_operator_answered() {
     assert!(after.iter().any(|a| a.1), "{before:?} → {after:?}");
     // Refitting is reproducible from its inputs.
     let again = d.path().join("again");
-    let (status, _, err) = wait_output(
-        spawn_pickcell(&[
-            "calibrate",
-            "--config",
-            cfg.to_str().unwrap(),
-            "--part",
-            "calibration-block",
-            "--samples",
-            "8",
-            "--from-journal",
-            "--cell",
-            &cell,
-            "--out",
-            again.to_str().unwrap(),
-        ]),
-        Duration::from_secs(600),
-    );
-    assert!(status.success(), "{err}");
+    refit(Some(&again));
     assert_eq!(
         file,
         std::fs::read_to_string(again.join("calibration-block.toml")).unwrap()

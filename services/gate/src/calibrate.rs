@@ -1038,6 +1038,38 @@ fn recording_examples(
     Ok(examples)
 }
 
+/// The detections of every recording, and the point-to-mesh distances around its right ones
+/// (the data of an ideal signature); `progress(k)` after the k-th recording.
+#[allow(clippy::type_complexity)]
+fn recorded_detections(
+    m: &Matcher,
+    part: &str,
+    recs: &[hw::recording::Recording],
+    progress: &mut dyn FnMut(usize),
+) -> Result<(Vec<Vec<matcher::Found>>, Vec<f64>), CalibrateError> {
+    let mut found = Vec::new();
+    let mut dist = Vec::new();
+    for (k, r) in recs.iter().enumerate() {
+        let frame = recording_frame(r)?;
+        let truths = r.truths(part);
+        let f = detections_of(m, &frame, &truths, r.partial);
+        for d in f
+            .iter()
+            .filter(|d| is_right(&d.base_from_part, &truths, &m.model.symmetry).is_some())
+        {
+            dist.extend(ideal_distances(
+                &m.model,
+                &d.base_from_part,
+                &r.cloud.points,
+                0.0,
+            ));
+        }
+        found.push(f);
+        progress(k + 1);
+    }
+    Ok((found, dist))
+}
+
 /// The camera of the first recording, as a calibration records it.
 fn recorded_camera(first: &hw::recording::Recording) -> CalibratedCamera {
     let pose = first.camera.pose().unwrap_or_default();
@@ -1075,25 +1107,8 @@ pub fn calibrate_from_recordings(
     let m = Matcher::new(&model, matcher::stage::params_for(cfg))?;
     let recs = read_recordings(cfg, part, dirs)?;
     // The ideal: the calibration object's, or the part's own right matches in the recordings.
-    let mut found = Vec::new();
-    let mut dist = Vec::new();
-    for (k, r) in recs.iter().enumerate() {
-        let frame = recording_frame(r)?;
-        let truths = r.truths(part);
-        let out = detections_of(&m, &frame, &truths, r.partial);
-        for f in &out {
-            if is_right(&f.base_from_part, &truths, &m.model.symmetry).is_some() {
-                dist.extend(ideal_distances(
-                    &m.model,
-                    &f.base_from_part,
-                    &r.cloud.points,
-                    0.0,
-                ));
-            }
-        }
-        found.push(out);
-        progress(k + 1, recs.len() * 2);
-    }
+    let n2 = recs.len() * 2;
+    let (found, dist) = recorded_detections(&m, part, &recs, &mut |k| progress(k, n2))?;
     let ideal = match &opts.calibration_object {
         Some(obj) => {
             let cam = camera_of(cfg, opts.width)?;
@@ -1142,26 +1157,7 @@ pub fn calibrate_from_journal(
     let total = opts.samples * 2 + n * 2;
     // The ideal signature from the confirmed matches of the real camera (its own sensor
     // noise), unless a calibration object is named.
-    let mut found = Vec::new();
-    let mut dist = Vec::new();
-    for (k, r) in recs.iter().enumerate() {
-        let frame = recording_frame(r)?;
-        let truths = r.truths(part);
-        let f = detections_of(&m, &frame, &truths, r.partial);
-        for d in f
-            .iter()
-            .filter(|d| is_right(&d.base_from_part, &truths, &m.model.symmetry).is_some())
-        {
-            dist.extend(ideal_distances(
-                &m.model,
-                &d.base_from_part,
-                &r.cloud.points,
-                0.0,
-            ));
-        }
-        found.push(f);
-        progress(k + 1, total);
-    }
+    let (found, dist) = recorded_detections(&m, part, &recs, &mut |k| progress(k, total))?;
     let ideal = (opts.calibration_object.is_none() && !dist.is_empty()).then(|| {
         (
             signature(&dist, &opts.grid),

@@ -45,8 +45,8 @@ fn pct(v: &[f64]) -> serde_json::Value {
 /// What the probe has seen.
 #[derive(Default)]
 pub struct Window {
-    /// The last reports (at most `size`), with when the probe got them.
-    reports: VecDeque<(Instant, CycleReport)>,
+    /// The last reports (at most `size`).
+    reports: VecDeque<CycleReport>,
     size: usize,
     /// Totals since the probe attached.
     total: u64,
@@ -69,8 +69,8 @@ impl Window {
     }
 
     /// Adds a report (a report already seen, from the service's history, is ignored).
-    pub fn add(&mut self, at: Instant, r: CycleReport) {
-        if self.reports.iter().any(|(_, x)| x.cycle_id == r.cycle_id) {
+    pub fn add(&mut self, r: CycleReport) {
+        if self.reports.iter().any(|x| x.cycle_id == r.cycle_id) {
             return;
         }
         self.total += 1;
@@ -79,7 +79,7 @@ impl Window {
         }
         self.first_cycle = Some(self.first_cycle.map_or(r.cycle_id, |f| f.min(r.cycle_id)));
         self.last_cycle = self.last_cycle.max(r.cycle_id);
-        self.reports.push_back((at, r));
+        self.reports.push_back(r);
         while self.reports.len() > self.size {
             self.reports.pop_front();
         }
@@ -102,7 +102,7 @@ impl Window {
             let v: Vec<f64> = self
                 .reports
                 .iter()
-                .map(|(_, r)| (r.capture_ns, r.stage_end_ns[k as usize]))
+                .map(|r| (r.capture_ns, r.stage_end_ns[k as usize]))
                 .filter(|(c, e)| *c > 0 && *e > 0)
                 .map(|(c, e)| ms(c, e))
                 .collect();
@@ -111,12 +111,12 @@ impl Window {
         let release: Vec<f64> = self
             .reports
             .iter()
-            .filter(|(_, r)| r.decision == decision::RELEASED && r.release_ns > 0)
-            .map(|(_, r)| ms(r.capture_ns, r.release_ns))
+            .filter(|r| r.decision == decision::RELEASED && r.release_ns > 0)
+            .map(|r| ms(r.capture_ns, r.release_ns))
             .collect();
         let count = |d: u32| {
             let mut by: serde_json::Map<String, serde_json::Value> = Default::default();
-            for (_, r) in self.reports.iter().filter(|(_, r)| r.decision == d) {
+            for r in self.reports.iter().filter(|r| r.decision == d) {
                 let e = by
                     .entry(stage_name(r.late_stage).to_string())
                     .or_insert(0.into());
@@ -128,7 +128,7 @@ impl Window {
         let caps: Vec<u64> = self
             .reports
             .iter()
-            .map(|(_, r)| r.capture_ns)
+            .map(|r| r.capture_ns)
             .filter(|c| *c > 0)
             .collect();
         let span_s = match (caps.iter().min(), caps.iter().max()) {
@@ -146,7 +146,7 @@ impl Window {
             "released": release.len(),
             "shed-by-stage": count(decision::SHED),
             "missed-by-stage": count(decision::DEADLINE_MISSED),
-            "lost": self.reports.iter().filter(|(_, r)| r.decision == decision::STAGE_LOST).count(),
+            "lost": self.reports.iter().filter(|r| r.decision == decision::STAGE_LOST).count(),
             "restarts": self.restarts,
             "ids-not-increasing": self.not_increasing,
         })
@@ -214,7 +214,7 @@ pub fn probe(cell_name: &str, duration: Option<f64>, json: bool, window: usize) 
         }
         while let Ok(Some(r)) = reports.receive() {
             let r = *r.payload();
-            w.add(Instant::now(), r);
+            w.add(r);
         }
         if let Some(b) = &beats {
             while let Ok(Some(h)) = b.receive() {
@@ -287,12 +287,11 @@ mod tests {
     #[test]
     fn the_window_counts_what_the_reports_say() {
         let mut w = Window::new(3);
-        let t = Instant::now();
-        w.add(t, report(1, decision::RELEASED, 0));
-        w.add(t, report(2, decision::SHED, stage::MATCHER));
-        w.add(t, report(2, decision::SHED, stage::MATCHER));
-        w.add(t, report(3, decision::DEADLINE_MISSED, stage::GATE));
-        w.add(t, report(4, decision::RELEASED, 0));
+        w.add(report(1, decision::RELEASED, 0));
+        w.add(report(2, decision::SHED, stage::MATCHER));
+        w.add(report(2, decision::SHED, stage::MATCHER));
+        w.add(report(3, decision::DEADLINE_MISSED, stage::GATE));
+        w.add(report(4, decision::RELEASED, 0));
         let f = w.figures();
         assert_eq!(f["ids-not-increasing"], 0);
         assert_eq!(f["cycles"], 4, "a report seen twice counts once: {f}");
@@ -313,7 +312,7 @@ mod tests {
         w.heartbeat(&h);
         assert_eq!(w.figures()["restarts"], 1);
         // An id reused (a counter that started again) is counted.
-        w.add(t, report(1, decision::SHED, stage::MATCHER));
+        w.add(report(1, decision::SHED, stage::MATCHER));
         assert_eq!(w.figures()["ids-not-increasing"], 1);
     }
 }

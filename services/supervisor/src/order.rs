@@ -946,7 +946,8 @@ pub fn run_orders(
             let v_end = verdict_of(&e.end);
             // Labelled frames for the journal refit: the matcher's refinement of an operator's
             // pose (when it stayed near what the person gave, whatever the gate said), and the
-            // frame of a released pick (kept if it singulates).
+            // frame of a released pick (copied once the arm has its command, kept if it
+            // singulates).
             let mut frame_copy = |label: [f64; 16], source: String| {
                 let pose = hw::geom::iso_from_row_major(&label, 1e-4).ok()?;
                 let s = held.for_cycle(&cloud_sub, t.id)?;
@@ -973,15 +974,6 @@ pub fn run_orders(
                 operator_kept = true;
             }
             pick_frame = None;
-            if kept.enabled()
-                && !operator_kept
-                && let (End::Released(..), Some(v)) = (&e.end, &v_end)
-            {
-                pick_frame = frame_copy(
-                    v.detection.base_from_part,
-                    "a pick at this pose singulated".into(),
-                );
-            }
             // What to do next (Fig. 7, crate::cycle::decide). A failed pick leaves the bin as
             // it was, so the same match and plan come back; a second try of the same thing
             // would fail the same way (e.g. a wrong match the gate trusted): re-pile instead.
@@ -1084,6 +1076,13 @@ pub fn run_orders(
                         .send_copy(cmd)
                         .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
                     summary.picks += 1;
+                    // Copied after the command is out: the copy is not on the release path.
+                    if kept.enabled() && !operator_kept {
+                        pick_frame = frame_copy(
+                            v.detection.base_from_part,
+                            "a pick at this pose singulated".into(),
+                        );
+                    }
                     picking = Some((item.part.clone(), position_of(&v.detection.base_from_part)));
                     phase = Phase::Executing {
                         cycle_id: t.id,
