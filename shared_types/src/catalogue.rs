@@ -75,14 +75,15 @@ const fn pubsub(
 /// Organised point clouds, `[PointXyz]` with a `CloudHeader`. Each subscriber may queue one
 /// frame and hold one: a stage works on the newest frame and sheds older ones, so a deep queue
 /// would only waste shared memory (a full-size frame is 15 MiB). Four consumers (matcher, gate,
-/// planner, supervisor) plus two spare slots for a probe and an external client.
+/// planner, supervisor), two for a planner swap (the new planner in shadow and the old one
+/// finishing its cycles), plus two spare slots for a probe and an external client.
 pub const CLOUD: ServiceSpec = ServiceSpec {
     name: "cloud",
     pattern: Pattern::PublishSubscribe,
     payload: "pickcell::PointXyz",
     header_or_response: "pickcell::CloudHeader",
     max_publishers: 1,
-    max_subscribers: 6,
+    max_subscribers: 8,
     subscriber_buffer: 1,
     subscriber_borrowed: 1,
     history: 0,
@@ -96,9 +97,10 @@ pub const CAPTURE_TRIGGER: ServiceSpec =
 /// Matcher output.
 pub const DETECTIONS: ServiceSpec = pubsub("detections", "pickcell::DetectionSet", 2, 6, 4);
 /// Gate output.
-pub const VERDICTS: ServiceSpec = pubsub("verdicts", "pickcell::Verdict", 2, 6, 8);
-/// Planner output; two publishers so a new planner generation can start before the old stops.
-pub const PLANS: ServiceSpec = pubsub("plans", "pickcell::Plan", 2, 6, 4);
+pub const VERDICTS: ServiceSpec = pubsub("verdicts", "pickcell::Verdict", 2, 8, 8);
+/// Planner output; three publishers: the active planner, a new one in shadow, and an old one
+/// still exiting after a swap.
+pub const PLANS: ServiceSpec = pubsub("plans", "pickcell::Plan", 3, 6, 4);
 /// Releases, supervisor → arm.
 pub const RELEASES: ServiceSpec = pubsub("releases", "pickcell::Release", 1, 4, 4);
 /// Arm commands, supervisor → arm.

@@ -725,10 +725,29 @@ pub mod control {
     pub const STATUS: u32 = 1;
     /// Submit the order file named in `argument`.
     pub const SUBMIT_ORDER: u32 = 2;
-    /// Swap in the planner executable named in `argument`.
+    /// Start a planner swap; `argument` holds lines `exe=PATH`, `config=FILE`, `set=KEY=VALUE`
+    /// (each optional, `set` repeatable), or the single line `rollback`. The response's
+    /// `swap_generation` is the generation it will become.
     pub const SWAP_PLANNER: u32 = 3;
     /// Stop the cell cleanly.
     pub const SHUTDOWN: u32 = 4;
+    /// The state of the swap to the generation in `argument` (decimal) as `swap_state`, with
+    /// its reasons in `message`.
+    pub const SWAP_STATUS: u32 = 5;
+}
+
+/// The state of a planner swap ([`ControlResponse::swap_state`]).
+pub mod swap_state {
+    /// No swap asked for (or an unknown generation).
+    pub const NONE: u32 = 0;
+    /// The new planner runs in shadow: its plans are checked, not released.
+    pub const SHADOW: u32 = 1;
+    /// The new planner is active; the old one finishes the cycles opened before the swap.
+    pub const DRAINING: u32 = 2;
+    /// The new planner is active and the old one was told to exit.
+    pub const DONE: u32 = 3;
+    /// The swap was aborted; the old planner stays active (`message` says why).
+    pub const ABORTED: u32 = 4;
 }
 
 /// A request to the running daemon (request-response).
@@ -762,10 +781,16 @@ pub struct ControlResponse {
     pub parts_done: u32,
     /// Parts in the current order.
     pub parts_total: u32,
+    /// Generation of the latest planner swap (0: none).
+    pub swap_generation: u64,
+    /// Its state ([`swap_state`]).
+    pub swap_state: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
     /// Human-readable status or error.
     pub message: Text256,
 }
-layout!(ControlResponse, 8 + 16 + 8 + 256, 8);
+layout!(ControlResponse, 8 + 16 + 8 + 16 + 256, 8);
 
 macro_rules! zeroed_default {
     ($($t:ty),*) => {$(

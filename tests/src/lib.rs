@@ -223,3 +223,14 @@ pub fn signal(pid: u32, sig: i32) {
     // SAFETY: kill(2) on a process this test started and has not reaped.
     unsafe { libc::kill(pid as i32, sig) };
 }
+
+/// Reads `child`'s stderr on a thread until it closes, so a long-running process that logs a lot
+/// never blocks on a full pipe; join the handle for the text.
+pub fn drain_stderr(child: &mut Child) -> std::thread::JoinHandle<String> {
+    let mut err = child.stderr.take().expect("stderr is piped");
+    std::thread::spawn(move || {
+        let mut s = String::new();
+        let _ = std::io::Read::read_to_string(&mut err, &mut s);
+        s
+    })
+}

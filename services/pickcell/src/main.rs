@@ -3,6 +3,7 @@
 
 mod orders;
 mod probe;
+mod swap;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
@@ -72,8 +73,13 @@ enum Cmd {
         #[command(subcommand)]
         command: orders::OrderCmd,
     },
-    /// Ask a running daemon what it is doing (order, item, progress).
+    /// Ask a running daemon what it is doing (order, item, progress, planner generation).
     Status(orders::ClientArgs),
+    /// Swap a running cell's planner process (shadow, then active at a cycle boundary).
+    Swap {
+        #[command(subcommand)]
+        what: swap::SwapCmd,
+    },
     /// Attach a passive latency probe to a running cell: per-stage and capture → release
     /// latency, cycle rate, shed cycles, deadline misses by stage, restarts, refreshed live.
     Probe(ProbeArgs),
@@ -142,6 +148,10 @@ struct ConfigArgs {
     /// Cell configuration file (default: ./config/cell.toml, else the embedded default).
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
+    /// Set one config key over the file, `section.key=VALUE` (repeatable; the result is
+    /// checked like the file), e.g. `--set planner.trials=50`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
 }
 
 #[derive(Args)]
@@ -341,10 +351,7 @@ struct IngestArgs {
 }
 
 fn load_config(a: &ConfigArgs) -> Result<CellConfig> {
-    Ok(match &a.config {
-        Some(p) => CellConfig::load(p)?,
-        None => CellConfig::default_location()?,
-    })
+    Ok(CellConfig::load_with(a.config.as_deref(), &a.set)?)
 }
 
 fn main() -> std::process::ExitCode {
@@ -379,6 +386,7 @@ fn main() -> std::process::ExitCode {
             .and_then(|(cfg, cell)| Ok(operator::run(&cfg, &cell).map(|_| ())?)),
         Cmd::Order { command } => orders::order_cmd(command),
         Cmd::Status(a) => orders::status_cmd(a),
+        Cmd::Swap { what } => swap::swap_cmd(what),
         Cmd::Journal(a) => orders::journal_cmd(a),
         Cmd::Characterize { what } => orders::characterize_cmd(what),
         Cmd::Match(a) => match_cmd(a),
@@ -465,6 +473,9 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
             .with_context(|| format!("resolving {}", cfg.path.display()))?;
         child_args.extend(["--config".to_string(), abs.display().to_string()]);
     }
+    for s in &a.config.set {
+        child_args.extend(["--set".to_string(), s.clone()]);
+    }
     if json_logs {
         child_args.push("--json-logs".into());
     }
@@ -506,6 +517,16 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
     if order_mode {
         ingest_args.push("--shared-world".into());
     }
+    let swap = supervisor::swap::SwapSetup {
+        rules: supervisor::swap::SwapRules {
+            shadow_cycles: cfg.planner.swap_shadow_cycles,
+            timeout_ns: (cfg.planner.swap_timeout_s * 1e9) as u64,
+            deadline_ns: (cfg.cell.cycle_deadline_ms * 1e6) as u64,
+            budget_ns: (cfg.planner.budget_ms * 1e6) as u64,
+        },
+        pickcell: exe.clone(),
+        cell_args: child_args.clone(),
+    };
     let mut specs = vec![stage_spec(
         "ingest",
         shared_types::stage::INGEST,
@@ -575,7 +596,15 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
             restart_backoff: Duration::from_secs_f64(cfg.cell.restart_backoff_ms * 1e-3),
             shutdown_grace: Duration::from_secs_f64(cfg.cell.shutdown_grace_ms * 1e-3),
         };
-        return orders::run_orders(&cfg, &cell, &cell_name, specs, liveness, a.exit_when_idle);
+        return orders::run_orders(
+            &cfg,
+            &cell,
+            &cell_name,
+            specs,
+            liveness,
+            a.exit_when_idle,
+            swap,
+        );
     }
     let liveness = supervisor::Liveness {
         heartbeat_timeout: Duration::from_secs_f64(cfg.cell.heartbeat_timeout_ms * 1e-3),
@@ -597,6 +626,8 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
         active_generation: 1,
         low_sigma_m: cfg.planner.low_sigma_mm * 1e-3,
         accept_probability: cfg.gate.accept_probability,
+        swap,
+        journal_path: Some(cfg.journal_path(&cell_name)),
     };
     let result = supervisor::run_cell(&cell, stages, &opts);
     cell.remove_leftovers();
@@ -686,6 +717,7 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
         );
     }
     println!("  stage restarts         {}", s.restarts);
+    print!("{}", supervisor::swap::report_lines(&s.swaps));
     println!(
         "  capture → supervisor   p50 {:.2} ms   p99 {:.2} ms   max {:.2} ms",
         ms(supervisor::quantile(&s.capture_to_receipt_ns, 0.5)),

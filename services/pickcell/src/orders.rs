@@ -100,40 +100,70 @@ pub struct FineArgs {
 /// strategies are characterised.
 pub const SIGMAS: [f64; 5] = [1.0, 2.0, 5.0, 10.0, 15.0];
 
+/// A control client of a running daemon.
+pub struct Control {
+    name: String,
+    // Dropped before the node it was made on.
+    client: runtime::ControlClient,
+    _node: runtime::CellNode,
+}
+
+impl Control {
+    /// Connects to the daemon of cell `name`; says so if none runs.
+    pub fn connect(name: &str) -> Result<Control> {
+        let cell = Cell::new(name)?;
+        if cell.alive_nodes() == 0 {
+            bail!(
+                "no daemon is running on cell '{name}'; start it with `pickcell run` (or name the cell with --cell)"
+            );
+        }
+        let node = cell.node(&format!("ctl-{}", std::process::id()))?;
+        let svc = cell.control(&node)?;
+        let client = svc
+            .client_builder()
+            .create()
+            .map_err(|e| anyhow::anyhow!("control client on cell '{name}': {e:?}"))?;
+        Ok(Control {
+            name: name.to_string(),
+            client,
+            _node: node,
+        })
+    }
+
+    /// Sends one request and waits up to `timeout_s` for the answer.
+    pub fn ask(
+        &self,
+        kind: u32,
+        argument: &str,
+        timeout_s: f64,
+    ) -> Result<shared_types::ControlResponse> {
+        let name = &self.name;
+        let pending = self
+            .client
+            .send_copy(ControlRequest {
+                kind,
+                reserved: 0,
+                argument: Text256::new(argument),
+            })
+            .map_err(|e| anyhow::anyhow!("control request to cell '{name}' not sent: {e:?}"))?;
+        let t0 = std::time::Instant::now();
+        while t0.elapsed() < Duration::from_secs_f64(timeout_s.max(0.1)) {
+            match pending.receive() {
+                Ok(Some(r)) => return Ok(*r.payload()),
+                Ok(None) => std::thread::sleep(Duration::from_millis(2)),
+                Err(e) => bail!("control response from cell '{name}': {e:?}"),
+            }
+        }
+        bail!(
+            "the daemon of cell '{name}' did not answer within {timeout_s} s (a `--frames` dry run or a stage-only cell may still be starting; is the cell name right?)"
+        )
+    }
+}
+
 fn send(args: &ClientArgs, kind: u32, argument: &str) -> Result<shared_types::ControlResponse> {
     let cfg = load_config(&args.config)?;
     let name = args.cell.clone().unwrap_or_else(|| cfg.cell.name.clone());
-    let cell = Cell::new(&name)?;
-    if cell.alive_nodes() == 0 {
-        bail!(
-            "no daemon is running on cell '{name}'; start it with `pickcell run` (or name the cell with --cell)"
-        );
-    }
-    let node = cell.node(&format!("ctl-{}", std::process::id()))?;
-    let svc = cell.control(&node)?;
-    let client = svc
-        .client_builder()
-        .create()
-        .map_err(|e| anyhow::anyhow!("control client on cell '{name}': {e:?}"))?;
-    let pending = client
-        .send_copy(ControlRequest {
-            kind,
-            reserved: 0,
-            argument: Text256::new(argument),
-        })
-        .map_err(|e| anyhow::anyhow!("control request to cell '{name}' not sent: {e:?}"))?;
-    let t0 = std::time::Instant::now();
-    while t0.elapsed() < Duration::from_secs_f64(args.timeout_s.max(0.1)) {
-        match pending.receive() {
-            Ok(Some(r)) => return Ok(*r.payload()),
-            Ok(None) => std::thread::sleep(Duration::from_millis(5)),
-            Err(e) => bail!("control response from cell '{name}': {e:?}"),
-        }
-    }
-    bail!(
-        "the daemon of cell '{name}' did not answer within {} s (is it in order mode? stream mode and --frames runs take no orders)",
-        args.timeout_s
-    )
+    Control::connect(&name)?.ask(kind, argument, args.timeout_s)
 }
 
 pub fn order_cmd(c: OrderCmd) -> Result<()> {
@@ -330,6 +360,7 @@ pub fn run_orders(
     specs: Vec<supervisor::StageSpec>,
     liveness: supervisor::Liveness,
     exit_when_idle: bool,
+    swap: supervisor::swap::SwapSetup,
 ) -> Result<()> {
     let jpath = cfg.journal_path(cell_name);
     let (journal, mut orders, open) = Journal::open(&jpath)?;
@@ -406,6 +437,7 @@ pub fn run_orders(
         accept_probability: cfg.gate.accept_probability,
         max_attempts: o.max_attempts,
         active_generation: 1,
+        swap,
         exit_when_idle,
         destination: (
             o.destination_mm.map(|v| v * 1e-3),

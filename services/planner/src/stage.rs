@@ -128,6 +128,28 @@ struct Prepared {
     grasps: Vec<crate::Grasp>,
 }
 
+/// A part's model and grasps (from the grasp cache when it has them).
+fn prepare(
+    cfg: &CellConfig,
+    part: &str,
+    gripper: &Gripper,
+    synth: &SynthesisParams,
+) -> Result<Prepared, String> {
+    let p = hw::part::PartModel::load(&cfg.parts_dir(), part).map_err(|e| e.to_string())?;
+    let model = Model::new(&p, 0.002).map_err(|e| e.to_string())?;
+    let t = Instant::now();
+    let (grasps, source) =
+        crate::cache::grasps_for(&p, &model, 0.002, gripper, synth, &cfg.grasp_cache_dir());
+    tracing::info!(
+        part = %part,
+        grasps = grasps.len(),
+        from = ?source,
+        ms = t.elapsed().as_secs_f64() * 1e3,
+        "grasps ready"
+    );
+    Ok(Prepared { model, grasps })
+}
+
 /// The stage loop; runs until SIGTERM/SIGINT.
 pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, PlannerStartError> {
     let node = cell.node("planner")?;
@@ -137,6 +159,17 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
     // The last few cycles' detection sets: a verdict names the accepted ones by index.
     let mut sets: std::collections::VecDeque<DetectionSet> = std::collections::VecDeque::new();
     let publisher = cell.publisher::<Plan>(&node, &catalogue::PLANS)?;
+    let gripper = gripper_for(cfg);
+    let synth = SynthesisParams {
+        friction: cfg.gripper.friction,
+        ..Default::default()
+    };
+    // The ordered parts are prepared before the first heartbeat, so a planner that says it is
+    // up (a swapped-in one in shadow above all) plans them within its budget from the start.
+    let mut parts: runtime::stage::PartCache<Prepared> = Default::default();
+    for item in &cfg.order.items {
+        let _ = parts.get(&item.part, |part| prepare(cfg, part, &gripper, &synth));
+    }
     let mut heartbeat = Heartbeater::new(
         cell,
         &node,
@@ -144,15 +177,9 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
         "planner",
         Duration::from_secs_f64(cfg.cell.heartbeat_ms * 1e-3),
     )?;
-    let gripper = gripper_for(cfg);
     let prm = params_for(cfg);
-    let synth = SynthesisParams {
-        friction: cfg.gripper.friction,
-        ..Default::default()
-    };
     let planner_id = std::process::id();
     let budget = Duration::from_secs_f64(cfg.planner.budget_ms * 1e-3);
-    let mut parts: runtime::stage::PartCache<Prepared> = Default::default();
     // Each frame thinned to voxels when it arrives, for the last few cycles: the cloud service
     // keeps only the newest frame, and by the time a cycle's verdict comes (after the matcher and
     // the gate) the camera may have sent the next ones (stream mode).
@@ -197,27 +224,7 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
         let span = tracing::info_span!("cycle", cycle_id = c, stage = "planner");
         let _g = span.enter();
         let part = v.part.as_str().to_string();
-        let prepared = parts.get(&part, |part| {
-            let p = hw::part::PartModel::load(&cfg.parts_dir(), part).map_err(|e| e.to_string())?;
-            let model = Model::new(&p, 0.002).map_err(|e| e.to_string())?;
-            let t = Instant::now();
-            let (grasps, source) = crate::cache::grasps_for(
-                &p,
-                &model,
-                0.002,
-                &gripper,
-                &synth,
-                &cfg.grasp_cache_dir(),
-            );
-            tracing::info!(
-                part = %part,
-                grasps = grasps.len(),
-                from = ?source,
-                ms = t.elapsed().as_secs_f64() * 1e3,
-                "grasps ready"
-            );
-            Ok(Prepared { model, grasps })
-        });
+        let prepared = parts.get(&part, |part| prepare(cfg, part, &gripper, &synth));
         // The accepted detections of the cycle (least occluded first), else the verdict's own.
         let set = sets.iter().find(|d| d.stamp.cycle_id == c);
         let mut estimates: Vec<(u32, f64, Estimate)> = set
@@ -301,8 +308,12 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
             (Ok(pr), Some(voxels)) => {
                 // One voxel pass over the frame (made when it arrived) for every detection.
                 let mut best: Option<(u32, Estimate, PlanOutcome)> = None;
+                // The screens before Monte Carlo do not look at the clock, so a detection is
+                // started only if one as long as the last still ends within the budget.
+                let mut last = Duration::ZERO;
                 for (i, _, est) in &estimates {
-                    if Instant::now() > deadline {
+                    let t_det = Instant::now();
+                    if t_det + last > deadline {
                         break;
                     }
                     let scene =
@@ -338,6 +349,7 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
                     if released {
                         break;
                     }
+                    last = t_det.elapsed();
                 }
                 match &best {
                     Some((i, est, out)) => {

@@ -43,6 +43,14 @@ pub enum ConfigLoadError {
         /// Key, value and allowed range.
         source: hw::ParamError,
     },
+    /// A `--set KEY=VALUE` setting is malformed or names no key of the file's form.
+    #[error("setting '{setting}': {message}")]
+    Setting {
+        /// The setting as given.
+        setting: String,
+        /// What is wrong and how to write it.
+        message: String,
+    },
     /// A part named in the config cannot be loaded.
     #[error("config {path}: {source}")]
     Part {
@@ -618,6 +626,19 @@ pub struct PlannerSection {
     /// Drop a plan as soon as its failures make the success threshold unreachable.
     #[serde(default = "d_true")]
     pub sequential_stop: bool,
+    /// A planner swapped in (`pickcell swap planner`) becomes active after planning this many
+    /// cycles in a row in shadow within the budget and the cycle deadline.
+    #[serde(default = "d_shadow_cycles")]
+    pub swap_shadow_cycles: u32,
+    /// A swap whose new planner has not qualified this long after the request is aborted, s.
+    #[serde(default = "d_swap_timeout")]
+    pub swap_timeout_s: f64,
+}
+fn d_shadow_cycles() -> u32 {
+    5
+}
+fn d_swap_timeout() -> f64 {
+    60.0
 }
 fn d_tilt() -> f64 {
     50.0
@@ -666,6 +687,8 @@ impl Default for PlannerSection {
             max_tilt_deg: d_tilt(),
             screened_grasps: d_screened(),
             sequential_stop: true,
+            swap_shadow_cycles: d_shadow_cycles(),
+            swap_timeout_s: d_swap_timeout(),
         }
     }
 }
@@ -748,6 +771,59 @@ pub struct CellConfig {
     #[serde(skip)]
     pub path: PathBuf,
 }
+/// `text` with each `section.key=value` of `settings` set (tables created as needed).
+pub fn apply_settings(
+    text: &str,
+    path: &Path,
+    settings: &[String],
+) -> Result<String, ConfigLoadError> {
+    let mut doc: toml::Table = toml::from_str(text).map_err(|e| ConfigLoadError::Parse {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    for setting in settings {
+        let bad = |message: String| ConfigLoadError::Setting {
+            setting: setting.clone(),
+            message,
+        };
+        let Some((key, value)) = setting.split_once('=') else {
+            return Err(bad(
+                "expected KEY=VALUE, e.g. planner.trials=50 or camera.noise-model=active-stereo"
+                    .into(),
+            ));
+        };
+        let keys: Vec<&str> = key.trim().split('.').map(str::trim).collect();
+        if keys.iter().any(|k| k.is_empty()) {
+            return Err(bad(format!(
+                "'{key}' is not a key path; write section.key, e.g. planner.trials"
+            )));
+        }
+        let value = value.trim();
+        // A TOML value if it parses as one, else the text itself (camera.noise-model=active-stereo).
+        let parsed: toml::Value = match toml::from_str::<toml::Table>(&format!("v = {value}")) {
+            Ok(mut t) => t.remove("v").unwrap_or(toml::Value::String(value.into())),
+            Err(_) => toml::Value::String(value.into()),
+        };
+        let (last, parents) = keys.split_last().ok_or_else(|| bad("empty key".into()))?;
+        let mut table = &mut doc;
+        for k in parents {
+            let entry = table
+                .entry(k.to_string())
+                .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+            table = entry.as_table_mut().ok_or_else(|| {
+                bad(format!(
+                    "'{k}' is a value in the config, not a section; it has no key '{last}'"
+                ))
+            })?;
+        }
+        table.insert(last.to_string(), parsed);
+    }
+    toml::to_string(&doc).map_err(|e| ConfigLoadError::Parse {
+        path: path.to_path_buf(),
+        message: format!("the config with the settings applied cannot be written back: {e}"),
+    })
+}
+
 fn d_ingest() -> IngestSection {
     IngestSection { stream_hz: 0.0 }
 }
@@ -761,6 +837,47 @@ impl CellConfig {
         })?;
         let dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
         Self::from_str(&text, path, &dir)
+    }
+
+    /// Loads `path` (or, for `None`, [`CellConfig::default_location`]) with `settings`
+    /// (`section.key=value`, a TOML value; a bare word is a string) applied over the file, then
+    /// validates the result as a whole: the settings meet the same checks as the file.
+    pub fn load_with(
+        path: Option<&Path>,
+        settings: &[String],
+    ) -> Result<CellConfig, ConfigLoadError> {
+        if settings.is_empty() {
+            return match path {
+                Some(p) => Self::load(p),
+                None => Self::default_location(),
+            };
+        }
+        let local = Path::new("config/cell.toml");
+        let (text, path, dir) = match path {
+            Some(p) => (
+                std::fs::read_to_string(p).map_err(|source| ConfigLoadError::Read {
+                    path: p.to_path_buf(),
+                    source,
+                })?,
+                p.to_path_buf(),
+                p.parent().map(Path::to_path_buf).unwrap_or_default(),
+            ),
+            None if local.exists() => (
+                std::fs::read_to_string(local).map_err(|source| ConfigLoadError::Read {
+                    path: local.to_path_buf(),
+                    source,
+                })?,
+                local.to_path_buf(),
+                PathBuf::from("config"),
+            ),
+            None => (
+                EMBEDDED_CELL_TOML.to_string(),
+                PathBuf::from("<embedded config/cell.toml>"),
+                PathBuf::from(EMBEDDED_CONFIG_DIR),
+            ),
+        };
+        let text = apply_settings(&text, &path, settings)?;
+        Self::from_str(&text, &path, &dir)
     }
 
     /// The built-in default (`config/cell.toml` as compiled in).
@@ -913,6 +1030,13 @@ impl CellConfig {
         r("planner.threads", p.threads as f64, 1.0, 64.0)?;
         r("planner.budget-ms", p.budget_ms, 1.0, 600_000.0)?;
         r("planner.low-sigma-mm", p.low_sigma_mm, 0.0, 1000.0)?;
+        r(
+            "planner.swap-shadow-cycles",
+            p.swap_shadow_cycles as f64,
+            1.0,
+            10_000.0,
+        )?;
+        r("planner.swap-timeout-s", p.swap_timeout_s, 1.0, 86_400.0)?;
         for (i, p) in self.scene.parts.iter().enumerate() {
             r(
                 &format!("scene.parts[{i}].count"),
@@ -1136,6 +1260,33 @@ mod tests {
 
     fn load(text: &str) -> Result<CellConfig, ConfigLoadError> {
         CellConfig::from_str(text, Path::new("test.toml"), Path::new(EMBEDDED_CONFIG_DIR))
+    }
+
+    #[test]
+    fn settings_override_the_file_and_meet_its_checks() {
+        let with = |settings: &[&str]| {
+            let s: Vec<String> = settings.iter().map(|s| s.to_string()).collect();
+            let text = apply_settings(EMBEDDED_CELL_TOML, Path::new("cell.toml"), &s)?;
+            load(&text)
+        };
+        let c = with(&["planner.trials=37", "camera.noise-model=active-stereo"]).unwrap();
+        assert_eq!(c.planner.trials, 37);
+        let base = with(&[]).unwrap();
+        assert_eq!(
+            base.planner.trials,
+            CellConfig::embedded().unwrap().planner.trials
+        );
+        // A key the section does not have, a value out of range, a value under a value.
+        let e = with(&["planner.trialz=5"]).unwrap_err().to_string();
+        assert!(e.contains("trialz"), "{e}");
+        let e = with(&["planner.success-threshold=1.5"])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("success-threshold"), "{e}");
+        let e = with(&["planner.trials.x=1"]).unwrap_err().to_string();
+        assert!(e.contains("not a section"), "{e}");
+        let e = with(&["planner.trials"]).unwrap_err().to_string();
+        assert!(e.contains("KEY=VALUE"), "{e}");
     }
 
     #[test]

@@ -104,7 +104,8 @@ pub fn messages() -> Vec<Message> {
         message!(ControlRequest, "pickcell::ControlRequest", [kind: "u32", "1 status, 2 submit order, 3 swap planner, 4 shutdown";
             reserved: "u32", "0"; argument: "u8[256]", "UTF-8"]),
         message!(ControlResponse, "pickcell::ControlResponse", [code: "u32", "0 = ok"; mode: "u32", "1 order, 2 stream";
-            last_cycle_id: "u64", ""; planner_generation: "u64", ""; parts_done: "u32", ""; parts_total: "u32", ""; message: "u8[256]", "UTF-8"]),
+            last_cycle_id: "u64", ""; planner_generation: "u64", ""; parts_done: "u32", ""; parts_total: "u32", "";
+            swap_generation: "u64", "latest planner swap"; swap_state: "u32", "0 none, 1 shadow, 2 draining, 3 done, 4 aborted"; reserved: "u32", "0"; message: "u8[256]", "UTF-8"]),
     ]
 }
 

@@ -36,6 +36,16 @@ pub type ControlService = iceoryx2::service::port_factory::request_response::Por
     shared_types::ControlResponse,
     (),
 >;
+/// A client of the daemon's control service.
+pub type ControlClient = iceoryx2::port::client::Client<
+    Ipc,
+    shared_types::ControlRequest,
+    (),
+    shared_types::ControlResponse,
+    (),
+>;
+/// A node of the cell's iceoryx2 service type.
+pub type CellNode = iceoryx2::node::Node<Ipc>;
 /// A subscriber of the cloud service.
 pub type CloudSubscriber = iceoryx2::port::subscriber::Subscriber<Ipc, [PointXyz], CloudHeader>;
 /// A received cloud sample (read in place in shared memory).

@@ -45,6 +45,8 @@ pub struct PlanIn {
     pub reason: u32,
     /// Capture time of the frame it was made from, ns.
     pub capture_ns: u64,
+    /// When the planner took the verdict, ns.
+    pub start_ns: u64,
     /// When the planner finished, ns.
     pub end_ns: u64,
     /// Position σ of the estimate it was made for, m.
@@ -63,6 +65,7 @@ impl From<&Plan> for PlanIn {
             planner_id: p.planner_id,
             reason: p.reason,
             capture_ns: p.stamp.capture_ns,
+            start_ns: p.stamp.start_ns,
             end_ns: p.stamp.end_ns,
             sigma_position_m: p.sigma_position_m,
             sigma_rotation_rad: p.sigma_rotation_rad,
@@ -220,6 +223,9 @@ pub struct Cycles {
     last_released: u64,
     /// Plans of another generation seen (never released).
     pub stale_generation: u64,
+    /// The generation before the last promotion and the first cycle of the active one: cycles
+    /// before it are still the old planner's to finish.
+    previous: Option<(u64, u64)>,
 }
 
 /// A verdict the cell trusts.
@@ -236,7 +242,30 @@ impl Cycles {
             newest: first_cycle_id.saturating_sub(1),
             last_released: 0,
             stale_generation: 0,
+            previous: None,
         }
+    }
+
+    /// The planner generation whose plan may be released for `cycle_id`.
+    pub fn generation_for(&self, cycle_id: u64) -> u64 {
+        match self.previous {
+            Some((old, boundary)) if cycle_id < boundary => old,
+            _ => self.rules.active_generation,
+        }
+    }
+
+    /// Makes `generation` the active planner generation from the next cycle on (a cycle
+    /// boundary: the cycles already open stay the old generation's). Returns that first cycle.
+    pub fn promote(&mut self, generation: u64) -> u64 {
+        let boundary = self.newest + 1;
+        self.previous = Some((self.rules.active_generation, boundary));
+        self.rules.active_generation = generation;
+        boundary
+    }
+
+    /// Whether a cycle before `cycle_id` is still open.
+    pub fn open_before(&self, cycle_id: u64) -> bool {
+        self.open.keys().next().is_some_and(|id| *id < cycle_id)
     }
 
     /// The rules.
@@ -335,7 +364,7 @@ impl Cycles {
                 }
             }
             Event::Plan(p) => {
-                if p.generation != r.active_generation {
+                if p.generation != self.generation_for(p.cycle_id) {
                     self.stale_generation += 1;
                 } else {
                     self.shed_before(p.cycle_id, stage::PLANNER, now_ns, &mut out);
@@ -657,6 +686,7 @@ mod tests {
             cycle_id: id,
             generation,
             planner_id: 1,
+            start_ns: capture,
             reason: if found { reason::NONE } else { reason::NO_PLAN },
             capture_ns: capture,
             end_ns: capture + 300 * MS,
@@ -925,6 +955,8 @@ mod tests {
         /// Time passes; the supervisor may not look before the next event comes.
         Wait(u16, bool),
         Restart,
+        /// A planner swap: the next generation becomes active at the next cycle.
+        Promote,
     }
 
     fn step() -> impl Strategy<Value = Step> {
@@ -937,14 +969,16 @@ mod tests {
                 .prop_map(|(a, g, f)| Step::Plan(a, g, f)),
             1 => (0u16..3000, any::<bool>()).prop_map(|(ms, tick)| Step::Wait(ms, tick)),
             1 => Just(Step::Restart),
+            1 => Just(Step::Promote),
         ]
     }
 
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(1000))]
-        /// Whatever the order, timing and repetition of stage outputs: every cycle ends at
-        /// most once; nothing is released after its deadline, for a closed cycle, from an
-        /// inactive generation, or for a frame older than the last released.
+        /// Whatever the order, timing and repetition of stage outputs and planner swaps: every
+        /// cycle ends at most once; nothing is released after its deadline, for a closed cycle,
+        /// from another generation than the one active when the cycle opened, or for a frame
+        /// older than the last released.
         #[test]
         fn invariants_hold_for_any_event_sequence(
             triggered in any::<bool>(),
@@ -958,6 +992,9 @@ mod tests {
             let mut captures: std::collections::HashMap<u64, u64> = Default::default();
             let mut ended: std::collections::HashSet<u64> = Default::default();
             let mut last_released = 0u64;
+            // The generation active now, and when each cycle opened.
+            let mut active_gen = r.active_generation;
+            let mut opened_gen: std::collections::HashMap<u64, u64> = Default::default();
             // Mostly the newest cycle, sometimes the one before.
             let pick = |cur: u64, k: u8| if k % 3 == 2 { cur.saturating_sub(1) } else { cur };
             for s in steps {
@@ -965,6 +1002,9 @@ mod tests {
                 let ev = match s {
                     Step::Trigger => {
                         cur += 1;
+                        if triggered {
+                            opened_gen.insert(cur, active_gen);
+                        }
                         Event::Triggered { cycle_id: cur, hinted: false }
                     }
                     Step::Frame(k) => {
@@ -972,6 +1012,10 @@ mod tests {
                             cur += 1;
                         }
                         let id = if triggered { pick(cur, k) } else { cur };
+                        if !triggered {
+                            // A stream cycle opens with its frame.
+                            opened_gen.entry(id).or_insert(active_gen);
+                        }
                         let cap = *captures.entry(id).or_insert(now);
                         frame(id, cap)
                     }
@@ -979,7 +1023,9 @@ mod tests {
                     Step::Verdict(k, a) => verdict_of(pick(cur, k), a, if a { 0.9 } else { 0.1 }),
                     Step::Plan(k, g, f) => {
                         let id = pick(cur, k);
-                        plan(id, g as u64, f, captures.get(&id).copied().unwrap_or(now), 0.001)
+                        // The active generation, mostly; else the one before or after.
+                        let g = match g { 1 => active_gen, _ if f => active_gen + 1, _ => active_gen.saturating_sub(1) };
+                        plan(id, g, f, captures.get(&id).copied().unwrap_or(now), 0.001)
                     }
                     Step::Wait(ms, tick) => {
                         now += ms as u64 * MS;
@@ -989,11 +1035,16 @@ mod tests {
                         Event::Tick
                     }
                     Step::Restart => Event::StageRestarted { stage: stage::GATE },
+                    Step::Promote => {
+                        active_gen += 1;
+                        c.promote(active_gen);
+                        continue;
+                    }
                 };
                 for e in c.on(ev, now) {
                     prop_assert!(ended.insert(e.cycle_id), "cycle {} ended twice", e.cycle_id);
                     if let End::Released(p, _) = e.end {
-                        prop_assert_eq!(p.generation, r.active_generation);
+                        prop_assert_eq!(Some(&p.generation), opened_gen.get(&e.cycle_id));
                         prop_assert!(e.cycle_id > last_released, "released {} after {}", e.cycle_id, last_released);
                         last_released = e.cycle_id;
                         let cap = e.report.capture_ns;

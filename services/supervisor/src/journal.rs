@@ -157,6 +157,9 @@ CREATE TABLE IF NOT EXISTS interventions (
     cloud_path TEXT, asked_unix_s REAL NOT NULL, answered_s REAL, found INTEGER, operator TEXT);
 CREATE TABLE IF NOT EXISTS randomizations (
     cycle_id INTEGER NOT NULL, order_id INTEGER, why TEXT, unix_s REAL NOT NULL);
+CREATE TABLE IF NOT EXISTS swaps (
+    unix_s REAL NOT NULL, from_generation INTEGER NOT NULL, to_generation INTEGER NOT NULL,
+    what TEXT NOT NULL, outcome TEXT NOT NULL, why TEXT NOT NULL, after_ms REAL NOT NULL);
 CREATE VIEW IF NOT EXISTS cycle_log AS
     SELECT c.id, c.order_id, c.item, c.part, c.decision, c.reason, c.hinted, c.match_ms,
            c.gate_ms, c.plan_ms, c.release_ms, c.late_stage, p.strategy, p.outcome,
@@ -435,6 +438,26 @@ impl Journal {
         }));
     }
 
+    /// Queues a planner swap's outcome (became active, or aborted and why).
+    pub fn swap(&self, r: &crate::swap::SwapRecord) {
+        let r = r.clone();
+        self.run(Box::new(move |c| {
+            c.execute(
+                "INSERT INTO swaps VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+                params![
+                    unix_s(),
+                    r.from as i64,
+                    r.to as i64,
+                    r.what,
+                    r.outcome,
+                    r.why,
+                    r.after_ms
+                ],
+            )?;
+            Ok(())
+        }));
+    }
+
     /// Queues a randomize-bin record.
     pub fn randomized(&self, cycle_id: u64, order_id: i64, why: &str) {
         let why = why.to_string();
@@ -598,7 +621,70 @@ pub fn describe(path: &Path, cycles: usize) -> rusqlite::Result<String> {
     for l in lines {
         out += &l;
     }
+    let swaps = read_swaps(path)?;
+    if !swaps.is_empty() {
+        out += "planner swaps (from → to, outcome, request → outcome):\n";
+        for s in swaps {
+            out += &format!(
+                "  generation {} → {}  {:<8} {:>8.0} ms  {}{}\n",
+                s.from,
+                s.to,
+                s.outcome,
+                s.after_ms,
+                s.what,
+                if s.why.is_empty() {
+                    String::new()
+                } else {
+                    format!(": {}", s.why)
+                }
+            );
+        }
+    }
     Ok(out)
+}
+
+/// A journaled planner swap.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SwapRow {
+    /// Generation replaced.
+    pub from: u64,
+    /// Generation started.
+    pub to: u64,
+    /// What was asked for.
+    pub what: String,
+    /// "active" or "aborted".
+    pub outcome: String,
+    /// Why it was aborted.
+    pub why: String,
+    /// Request → outcome, ms.
+    pub after_ms: f64,
+}
+
+/// Every planner swap of a journal, oldest first (none for a journal from before swaps).
+pub fn read_swaps(path: &Path) -> rusqlite::Result<Vec<SwapRow>> {
+    let c = Connection::open_with_flags(path, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)?;
+    let has: i64 = c.query_row(
+        "SELECT count(*) FROM sqlite_master WHERE type = 'table' AND name = 'swaps'",
+        [],
+        |r| r.get(0),
+    )?;
+    if has == 0 {
+        return Ok(Vec::new());
+    }
+    let mut st = c.prepare(
+        "SELECT from_generation, to_generation, what, outcome, why, after_ms FROM swaps ORDER BY rowid",
+    )?;
+    st.query_map([], |r| {
+        Ok(SwapRow {
+            from: r.get::<_, i64>(0)? as u64,
+            to: r.get::<_, i64>(1)? as u64,
+            what: r.get(2)?,
+            outcome: r.get(3)?,
+            why: r.get(4)?,
+            after_ms: r.get(5)?,
+        })
+    })?
+    .collect()
 }
 
 /// The number of rows of `table` (`cycles`, `interventions`, `randomizations`, …) of a journal.
@@ -612,6 +698,7 @@ pub fn count_rows(path: &Path, table: &str) -> rusqlite::Result<i64> {
         "picks",
         "interventions",
         "randomizations",
+        "swaps",
     ];
     if !allowed.contains(&table) {
         return Err(rusqlite::Error::InvalidParameterName(table.into()));

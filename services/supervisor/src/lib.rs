@@ -12,12 +12,13 @@ pub mod cycle;
 pub mod examples;
 pub mod journal;
 pub mod order;
+pub mod swap;
 
 use core::time::Duration;
 use runtime::{Cell, CellOpenError, keep_running, monotonic_ns};
 use shared_types::{
-    CaptureTrigger, CycleReport, DetectionSet, Heartbeat, Plan, Release, Verdict, catalogue,
-    decision, stage, verdict,
+    CaptureTrigger, ControlRequest, ControlResponse, CycleReport, DetectionSet, Heartbeat, Plan,
+    Release, Text256, Verdict, catalogue, control, decision, stage, verdict,
 };
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -69,6 +70,15 @@ struct Running {
     restart_at_ns: Option<u64>,
     /// Deaths in a row, each within [`STABLE_NS`] of its start (the backoff's exponent).
     quick_deaths: u32,
+    /// Restarted when it dies; a trial (a planner in shadow) or a retiring process is not.
+    restart: bool,
+}
+
+/// A process told to exit (SIGTERM), SIGKILLed at `kill_at_ns` if it has not.
+struct Retiring {
+    name: String,
+    child: Child,
+    kill_at_ns: u64,
 }
 
 /// A stage that ran this long before it died is restarted after the base backoff again: the
@@ -93,6 +103,20 @@ pub enum StageEvent {
         /// Why, with the budget and how to change it.
         why: String,
     },
+    /// A process that is not restarted (a trial) died or hung and was killed.
+    Exited {
+        /// Its name.
+        stage: String,
+        /// Why.
+        cause: String,
+    },
+    /// A retired process is gone (reaped).
+    Retired {
+        /// Its name.
+        stage: String,
+        /// How it ended (its exit status; "killed after the grace" if it ignored SIGTERM).
+        how: String,
+    },
 }
 
 /// Liveness thresholds.
@@ -113,6 +137,7 @@ pub struct Liveness {
 /// The stage processes of a cell.
 pub struct Stages {
     running: Vec<Running>,
+    retiring: Vec<Retiring>,
     liveness: Liveness,
     held: Option<String>,
 }
@@ -163,34 +188,126 @@ fn signal(child: &Child, sig: i32) {
 impl Stages {
     /// Starts every stage.
     pub fn start(specs: Vec<StageSpec>, liveness: Liveness) -> Result<Stages, SupervisorRunError> {
-        let mut running = Vec::new();
-        let now = monotonic_ns();
-        for spec in specs {
-            let child = spawn(&spec)?;
-            tracing::info!(stage = %spec.name, pid = child.id(), "stage started");
-            running.push(Running {
-                spec,
-                child: Some(child),
-                started_ns: now,
-                last_heartbeat_ns: now,
-                restarts: 0,
-                recent_restarts_ns: Default::default(),
-                restart_at_ns: None,
-                quick_deaths: 0,
-            });
-        }
-        Ok(Stages {
-            running,
+        let mut stages = Stages {
+            running: Vec::new(),
+            retiring: Vec::new(),
             liveness,
             held: None,
-        })
+        };
+        for spec in specs {
+            stages.add(spec, true)?;
+        }
+        Ok(stages)
     }
 
-    /// OS process ids of the running stages.
+    fn add(&mut self, spec: StageSpec, restart: bool) -> Result<u32, SupervisorRunError> {
+        let child = spawn(&spec)?;
+        let pid = child.id();
+        tracing::info!(stage = %spec.name, pid, restart, "stage started");
+        let now = monotonic_ns();
+        self.running.push(Running {
+            spec,
+            child: Some(child),
+            started_ns: now,
+            last_heartbeat_ns: now,
+            restarts: 0,
+            recent_restarts_ns: Default::default(),
+            restart_at_ns: None,
+            quick_deaths: 0,
+            restart,
+        });
+        Ok(pid)
+    }
+
+    /// Starts a trial process (e.g. a planner in shadow): watched for exits and hangs like a
+    /// stage, but not restarted; its death is reported as [`StageEvent::Exited`]. Returns its pid.
+    pub fn start_trial(&mut self, spec: StageSpec) -> Result<u32, SupervisorRunError> {
+        self.add(spec, false)
+    }
+
+    /// How stage `name` is started, if there is one.
+    pub fn spec_of(&self, name: &str) -> Option<&StageSpec> {
+        self.running
+            .iter()
+            .find(|r| r.spec.name == name)
+            .map(|r| &r.spec)
+    }
+
+    /// The pid of stage `name`, if it runs now.
+    pub fn pid_of(&self, name: &str) -> Option<u32> {
+        self.running
+            .iter()
+            .find(|r| r.spec.name == name)
+            .and_then(|r| r.child.as_ref().map(|c| c.id()))
+    }
+
+    /// Renames stage `name` and sets whether it is restarted when it dies (a trial becomes
+    /// the stage; the stage it replaces becomes a process that only finishes its work).
+    /// Returns false if there is no such stage.
+    pub fn rename(&mut self, name: &str, new_name: &str, restart: bool) -> bool {
+        match self.running.iter_mut().find(|r| r.spec.name == name) {
+            Some(r) => {
+                r.spec.name = new_name.to_string();
+                r.restart = restart;
+                true
+            }
+            None => false,
+        }
+    }
+
+    /// Tells stage `name` to exit (SIGTERM) and stops watching it as a stage: it is SIGKILLed
+    /// if still there after the shutdown grace, and reaped by [`Stages::poll`], which reports
+    /// [`StageEvent::Retired`]. Returns false if there is no such stage.
+    pub fn retire(&mut self, name: &str) -> bool {
+        let Some(i) = self.running.iter().position(|r| r.spec.name == name) else {
+            return false;
+        };
+        let r = self.running.remove(i);
+        if let Some(child) = r.child {
+            signal(&child, libc::SIGTERM);
+            tracing::info!(stage = name, pid = child.id(), "stage told to exit");
+            self.retiring.push(Retiring {
+                name: r.spec.name,
+                child,
+                kill_at_ns: monotonic_ns() + self.liveness.shutdown_grace.as_nanos() as u64,
+            });
+        }
+        true
+    }
+
+    fn reap_retiring(&mut self, events: &mut Vec<StageEvent>) {
+        let now = monotonic_ns();
+        let mut i = 0;
+        while i < self.retiring.len() {
+            let r = &mut self.retiring[i];
+            let how = match r.child.try_wait() {
+                Ok(Some(status)) => Some(describe(status)),
+                Ok(None) if now >= r.kill_at_ns => {
+                    tracing::warn!(stage = %r.name, pid = r.child.id(), "retired stage ignored SIGTERM; killing it");
+                    let _ = r.child.kill();
+                    let _ = r.child.wait();
+                    Some("killed after the grace (it ignored SIGTERM)".to_string())
+                }
+                Ok(None) => None,
+                Err(e) => Some(format!("wait failed: {e}")),
+            };
+            match how {
+                Some(how) => {
+                    let r = self.retiring.swap_remove(i);
+                    tracing::info!(stage = %r.name, %how, "retired stage gone");
+                    events.push(StageEvent::Retired { stage: r.name, how });
+                }
+                None => i += 1,
+            }
+        }
+    }
+
+    /// OS process ids of the running stages (trials and retiring processes included).
     pub fn pids(&self) -> Vec<u32> {
         self.running
             .iter()
             .filter_map(|r| r.child.as_ref().map(|c| c.id()))
+            .chain(self.retiring.iter().map(|r| r.child.id()))
             .collect()
     }
 
@@ -215,6 +332,7 @@ impl Stages {
     /// holds. `cell` cleans the dead nodes' shared memory before a restart.
     pub fn poll(&mut self, cell: &Cell) -> Result<Vec<StageEvent>, SupervisorRunError> {
         let mut events = Vec::new();
+        self.reap_retiring(&mut events);
         let now = monotonic_ns();
         let timeout_ns = self.liveness.heartbeat_timeout.as_nanos() as u64;
         let window_ns = self.liveness.restart_window.as_nanos() as u64;
@@ -249,6 +367,14 @@ impl Stages {
             let Some(cause) = cause else { continue };
             r.child = None;
             let cleaned = cell.cleanup_dead_nodes();
+            if !r.restart {
+                tracing::warn!(stage = %r.spec.name, %cause, cleaned_nodes = cleaned, "process died (not restarted)");
+                events.push(StageEvent::Exited {
+                    stage: r.spec.name.clone(),
+                    cause,
+                });
+                continue;
+            }
             while r
                 .recent_restarts_ns
                 .front()
@@ -289,11 +415,32 @@ impl Stages {
                 cause,
             });
         }
+        self.running
+            .retain(|r| r.restart || r.child.is_some() || r.restart_at_ns.is_some());
         Ok(events)
     }
 
     /// SIGTERM to every stage, wait up to the grace period, SIGKILL the rest, reap all.
     pub fn shutdown(&mut self) {
+        for r in self.retiring.drain(..) {
+            // Already told to exit: they count as stages for the grace below.
+            self.running.push(Running {
+                spec: StageSpec {
+                    name: r.name,
+                    kind: 0,
+                    program: PathBuf::new(),
+                    args: Vec::new(),
+                },
+                child: Some(r.child),
+                started_ns: 0,
+                last_heartbeat_ns: 0,
+                restarts: 0,
+                recent_restarts_ns: Default::default(),
+                restart_at_ns: None,
+                quick_deaths: 0,
+                restart: false,
+            });
+        }
         for r in &self.running {
             if let Some(c) = &r.child {
                 signal(c, libc::SIGTERM);
@@ -338,7 +485,7 @@ impl Stages {
 
 impl Drop for Stages {
     fn drop(&mut self) {
-        if self.running.iter().any(|r| r.child.is_some()) {
+        if self.running.iter().any(|r| r.child.is_some()) || !self.retiring.is_empty() {
             self.shutdown();
         }
     }
@@ -369,6 +516,10 @@ pub struct RunOptions {
     pub low_sigma_m: f64,
     /// A verdict is accepted when the gate accepted it and its probability is at least this.
     pub accept_probability: f64,
+    /// How planner swaps are carried out.
+    pub swap: swap::SwapSetup,
+    /// The journal that records swaps (opened at the first swap).
+    pub journal_path: Option<PathBuf>,
 }
 
 /// What a run did.
@@ -410,8 +561,10 @@ pub struct RunSummary {
     pub lost: u64,
     /// Why the cell held (a stage over its restart budget), if it did.
     pub held: Option<String>,
-    /// Ended by SIGTERM/SIGINT (rather than by reaching `frames`).
+    /// Ended by SIGTERM/SIGINT or a shutdown request (rather than by reaching `frames`).
     pub interrupted: bool,
+    /// Planner swaps that ended (became active or aborted).
+    pub swaps: Vec<swap::SwapRecord>,
 }
 
 fn port_err(e: impl core::fmt::Debug) -> SupervisorRunError {
@@ -456,6 +609,13 @@ fn drive(
     let release_pub = releases.publisher_builder().create().map_err(port_err)?;
     let reports = cell.pubsub::<CycleReport>(&node, &catalogue::CYCLE_REPORTS)?;
     let report_pub = reports.publisher_builder().create().map_err(port_err)?;
+    let server = cell
+        .control(&node)?
+        .server_builder()
+        .create()
+        .map_err(|e| SupervisorRunError::Port(format!("control server: {e:?}")))?;
+    let mut swapper = swap::Swapper::new(&opts.swap, stages.spec_of("planner").cloned());
+    let mut journal: Option<journal::Journal> = None;
 
     let mut summary = RunSummary::default();
     let mut next_cycle = opts.first_cycle_id;
@@ -495,6 +655,48 @@ fn drive(
         while let Ok(Some(h)) = hb_sub.receive() {
             alive.insert(h.pid, h.stage);
             stages.heartbeat(&h);
+            swapper.on_heartbeat(h.pid, stages, monotonic_ns());
+        }
+        while let Ok(Some(req)) = server.receive() {
+            let r: ControlRequest = *req.payload();
+            let mut resp = ControlResponse {
+                mode: if opts.stream { 2 } else { 1 },
+                last_cycle_id: next_cycle.saturating_sub(1).max(cycles.last_released()),
+                ..Default::default()
+            };
+            swapper.fill(&mut resp);
+            let text = match swapper.control(&r, stages, &mut resp, monotonic_ns()) {
+                Some(t) => t,
+                None => match r.kind {
+                    control::STATUS => format!(
+                        "{}{mode} mode: {} frames, {} cycles, {} released, {} deadline misses; {}",
+                        summary
+                            .held
+                            .as_deref()
+                            .map_or(String::new(), |h| format!("HOLD: {h}; ")),
+                        summary.frames,
+                        summary.cycles,
+                        summary.released,
+                        summary.deadline_misses,
+                        swapper.status_line()
+                    ),
+                    control::SHUTDOWN => {
+                        summary.interrupted = true;
+                        "shutting down".into()
+                    }
+                    k => {
+                        resp.code = 2;
+                        format!("request kind {k} is not supported in {mode} mode")
+                    }
+                },
+            };
+            resp.message = Text256::new(&text);
+            if let Err(e) = req.send_copy(resp) {
+                tracing::warn!(error = ?e, "control response not sent");
+            }
+        }
+        if summary.interrupted {
+            break;
         }
         if summary.held.is_some() {
             // Holding: nothing starts; the daemon waits to be stopped (a run with an end,
@@ -507,12 +709,16 @@ fn drive(
         }
         let mut ended = Vec::new();
         for ev in stages.poll(cell)? {
+            if swapper.on_stage_event(&ev, stages, &mut cycles, monotonic_ns()) {
+                continue;
+            }
             let stage = match ev {
                 StageEvent::Restarted { stage, .. } => stage,
                 StageEvent::Held { stage, why } => {
                     summary.held = Some(why);
                     stage
                 }
+                StageEvent::Exited { stage, .. } | StageEvent::Retired { stage, .. } => stage,
             };
             ended.extend(cycles.on(
                 cycle::Event::StageRestarted {
@@ -637,6 +843,7 @@ fn drive(
             }
             let latency = now.saturating_sub(v.stamp.capture_ns);
             summary.capture_to_verdict_ns.push(latency);
+            swapper.on_verdict(&v, cycle::trusted(&v, opts.accept_probability));
             if cycle::trusted(&v, opts.accept_probability) {
                 summary.accepted += 1;
             } else {
@@ -663,6 +870,14 @@ fn drive(
             let plan = cycle::PlanIn::from(&*p);
             let (p_fail, trials, start_ns) = (p.p_fail, p.trials, p.stamp.start_ns);
             drop(p);
+            if swapper.take_plan(&plan, stages, &mut cycles, now) {
+                tracing::debug!(
+                    cycle_id = plan.cycle_id,
+                    generation = plan.generation,
+                    "plan of the planner in shadow checked"
+                );
+                continue;
+            }
             let span = tracing::info_span!("cycle", cycle_id = plan.cycle_id);
             let _g = span.enter();
             tracing::info!(
@@ -680,12 +895,31 @@ fn drive(
             if cycles.stale_generation > stale {
                 // Never released: a planner of another generation made it.
                 summary.stale_generation += 1;
-                tracing::warn!(
-                    generation = plan.generation,
-                    active = opts.active_generation,
-                    "plan of an inactive planner generation not released"
-                );
+                if !swapper.knows(plan.generation) {
+                    tracing::warn!(
+                        generation = plan.generation,
+                        active = swapper.active_generation(),
+                        "plan of an inactive planner generation not released"
+                    );
+                }
             }
+        }
+        swapper.tick(stages, &mut cycles, monotonic_ns());
+        for r in swapper.take_records() {
+            if journal.is_none()
+                && let Some(path) = &opts.journal_path
+            {
+                match journal::Journal::open(path) {
+                    Ok((j, _, _)) => journal = Some(j),
+                    Err(e) => {
+                        tracing::warn!(error = %e, "journal unavailable; planner swap not recorded")
+                    }
+                }
+            }
+            if let Some(j) = &journal {
+                j.swap(&r);
+            }
+            summary.swaps.push(r);
         }
         ended.extend(cycles.on(cycle::Event::Tick, monotonic_ns()));
         for e in ended {

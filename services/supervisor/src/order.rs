@@ -43,6 +43,8 @@ pub struct OrderOptions {
     pub max_attempts: u32,
     /// Planner generation whose plans may be released.
     pub active_generation: u64,
+    /// How planner swaps are carried out.
+    pub swap: crate::swap::SwapSetup,
     /// Stop when no order is left (else wait for `pickcell order submit`).
     pub exit_when_idle: bool,
     /// Destinations: first slot, step between slots (m) and yaw (rad).
@@ -122,6 +124,8 @@ pub struct OrderSummary {
     pub orders_left: usize,
     /// Last cycle id used.
     pub last_cycle_id: u64,
+    /// Planner swaps that ended (became active or aborted).
+    pub swaps: Vec<crate::swap::SwapRecord>,
 }
 
 impl OrderSummary {
@@ -240,6 +244,7 @@ impl OrderSummary {
             );
         }
         s += &format!("  stage restarts         {}\n", self.restarts);
+        s += &crate::swap::report_lines(&self.swaps);
         if self.interrupted && self.orders_left > 0 {
             s += &format!(
                 "  stopped with {} unfinished orders (signal or shutdown request); `pickcell run` resumes them\n",
@@ -651,6 +656,7 @@ pub fn run_orders(
         first_cycle_id,
     );
     let mut ended: Vec<crate::cycle::Ended> = Vec::new();
+    let mut swapper = crate::swap::Swapper::new(&opts.swap, stages.spec_of("planner").cloned());
     let send = |r: &CycleReport| {
         if let Err(e) = report_pub.send_copy(*r) {
             tracing::debug!(error = ?e, "cycle report not sent");
@@ -693,14 +699,19 @@ pub fn run_orders(
         while let Ok(Some(h)) = hb_sub.receive() {
             alive.insert(h.pid, h.stage);
             stages.heartbeat(&h);
+            swapper.on_heartbeat(h.pid, stages, monotonic_ns());
         }
         for ev in stages.poll(cell)? {
+            if swapper.on_stage_event(&ev, stages, &mut cycles, monotonic_ns()) {
+                continue;
+            }
             let s = match ev {
                 StageEvent::Restarted { stage, .. } => stage,
                 StageEvent::Held { stage, why } => {
                     summary.held = Some(why);
                     stage
                 }
+                StageEvent::Exited { stage, .. } | StageEvent::Retired { stage, .. } => stage,
             };
             alive.clear();
             match &phase {
@@ -762,12 +773,14 @@ pub fn run_orders(
             let mut resp = ControlResponse {
                 mode: 1,
                 last_cycle_id: summary.last_cycle_id,
-                planner_generation: opts.active_generation,
                 parts_done: done,
                 parts_total: total,
                 ..Default::default()
             };
+            swapper.fill(&mut resp);
+            let swap_answer = swapper.control(&r, stages, &mut resp, monotonic_ns());
             let text = match r.kind {
+                _ if swap_answer.is_some() => swap_answer.unwrap_or_default(),
                 control::STATUS if summary.held.is_some() => format!(
                     "HOLD: {}; {} parts delivered this run",
                     summary.held.as_deref().unwrap_or_default(),
@@ -781,7 +794,7 @@ pub fn run_orders(
                         Phase::Randomizing { .. } => "randomizing the bin",
                         Phase::Operator { .. } => "waiting for an operator",
                     };
-                    match queue.front().and_then(|a| a.item().map(|i| (a.row.id, i))) {
+                    let order = match queue.front().and_then(|a| a.item().map(|i| (a.row.id, i))) {
                         Some((id, i)) => format!(
                             "order {id}: '{}' {}/{} delivered, attempt {}; {now}; {} orders queued; {} parts delivered this run",
                             i.part,
@@ -795,7 +808,8 @@ pub fn run_orders(
                             "no order; {now}; {} parts delivered this run",
                             summary.parts_delivered
                         ),
-                    }
+                    };
+                    format!("{order}; {}", swapper.status_line())
                 }
                 control::SUBMIT_ORDER => {
                     match read_order_file(
@@ -881,17 +895,28 @@ pub fn run_orders(
             ));
         }
         while let Ok(Some(v)) = verdict_sub.receive() {
+            swapper.on_verdict(&v, crate::cycle::trusted(&v, opts.accept_probability));
             ended.extend(cycles.on(Event::Verdict(*v), now));
         }
         while let Ok(Some(p)) = plan_sub.receive() {
+            let plan = crate::cycle::PlanIn::from(&*p);
+            drop(p);
+            if swapper.take_plan(&plan, stages, &mut cycles, now) {
+                continue;
+            }
             let stale = cycles.stale_generation;
-            ended.extend(cycles.on(Event::Plan(crate::cycle::PlanIn::from(&*p)), now));
-            if cycles.stale_generation > stale {
+            ended.extend(cycles.on(Event::Plan(plan), now));
+            if cycles.stale_generation > stale && !swapper.knows(plan.generation) {
                 tracing::warn!(
-                    generation = p.generation,
+                    generation = plan.generation,
                     "plan of an inactive planner generation not released"
                 );
             }
+        }
+        swapper.tick(stages, &mut cycles, monotonic_ns());
+        for r in swapper.take_records() {
+            journal.swap(&r);
+            summary.swaps.push(r);
         }
         ended.extend(cycles.on(Event::Tick, monotonic_ns()));
         for e in std::mem::take(&mut ended) {

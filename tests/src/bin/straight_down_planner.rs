@@ -5,8 +5,9 @@
 //! (`trials = 0`, `p_fail` NaN: it claims nothing about success). A refused verdict gets "no
 //! plan".
 //!
-//! `straight_down_planner --cell NAME [--config FILE] [--generation G]` (the supervisor appends
-//! the cell, config and generation arguments).
+//! `straight_down_planner [--delay-ms N] --cell NAME [--config FILE] [--generation G]` (the
+//! supervisor appends the cell, config and generation arguments). `--delay-ms` makes it a planner
+//! that takes N ms per plan (a swap test's planner that misses the budget).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use core::time::Duration;
@@ -23,6 +24,7 @@ fn arg(args: &[String], name: &str) -> Option<String> {
 
 struct StraightDown {
     generation: u64,
+    delay: Duration,
 }
 
 impl StraightDown {
@@ -77,6 +79,7 @@ impl CycleStage for StraightDown {
         _part: &mut (),
         start_ns: u64,
     ) -> Plan {
+        std::thread::sleep(self.delay);
         if v.verdict != verdict::ACCEPT {
             return self.plan(v, start_ns, reason::NO_PLAN);
         }
@@ -115,6 +118,7 @@ fn main() {
     let args: Vec<String> = std::env::args().collect();
     let cell = runtime::Cell::new(&arg(&args, "--cell").expect("--cell")).unwrap();
     let generation = arg(&args, "--generation").map_or(1, |g| g.parse().unwrap());
-    let mut st = StraightDown { generation };
+    let delay = Duration::from_millis(arg(&args, "--delay-ms").map_or(0, |d| d.parse().unwrap()));
+    let mut st = StraightDown { generation, delay };
     runtime::stage::run(&mut st, &cell, Duration::from_millis(100)).unwrap();
 }
