@@ -1,6 +1,7 @@
 //! Planner hot-swap with real processes: `pickcell swap planner` against a running cell, in
 //! stream mode (20 swaps in a row alternating two settings; swaps to a planner that crashes, one
-//! that is too slow, one that does not exist, then a good one and a rollback) and in order mode
+//! that is too slow, one that does not exist, then a good one, a rollback, the Python client's
+//! minimal planner and a rollback again) and in order mode
 //! (a swap mid-order delivers every part exactly once). Every swap is journaled and no planner
 //! process is left behind.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
@@ -39,6 +40,8 @@ fn config(dir: &Path, shadow: u32, blocks: u32) -> PathBuf {
                 &format!("swap-shadow-cycles = {shadow}"),
             ),
             ("trials = 100", "trials = 30"),
+            // Debug builds on a loaded 2-core machine: room for a plan to take its time.
+            ("budget-ms = 300", "budget-ms = 800"),
         ],
         "",
     )
@@ -182,7 +185,7 @@ fn swaps_to_a_crashing_a_slow_or_a_missing_planner_are_aborted_and_the_old_one_s
         d.path(),
         "slow-planner",
         &format!(
-            "{} --delay-ms 900",
+            "{} --delay-ms 1500",
             env!("CARGO_BIN_EXE_straight_down_planner")
         ),
     );
@@ -198,8 +201,11 @@ fn swaps_to_a_crashing_a_slow_or_a_missing_planner_are_aborted_and_the_old_one_s
     );
     let (ok, out) = swap(&cell, &["--exe", slow.to_str().unwrap()]);
     assert!(!ok, "{out}");
+    // Over its budget, or (with verdicts queueing behind its slow plans) past the deadline.
     assert!(
-        out.contains("aborted") && out.contains("over the planner budget of 300 ms"),
+        out.contains("aborted")
+            && (out.contains("over the planner budget of 800 ms")
+                || out.contains("within the cycle deadline of 2000 ms")),
         "{out}"
     );
     // Refused before anything starts: a file that is not there, a key the planner has not.
@@ -228,9 +234,18 @@ fn swaps_to_a_crashing_a_slow_or_a_missing_planner_are_aborted_and_the_old_one_s
         s.contains("planner generation 5 (rollback to generation 1: pickcell's planner"),
         "{s}"
     );
+    // The Python client's minimal planner, in and out.
+    let py = repo().join("tools/py_client/minimal_planner.py");
+    let (ok, out) = swap(&cell, &["--exe", py.to_str().unwrap()]);
+    assert!(ok, "{out}");
+    assert!(status(&cell).contains("planner generation 6 ("), "{out}");
+    assert!(status(&cell).contains("minimal_planner.py"));
+    let (ok, out) = swap(&cell, &["--rollback"]);
+    assert!(ok, "{out}");
+    assert!(status(&cell).contains("planner generation 7 (rollback to generation 5"));
     let out = stop(run);
     assert!(
-        out.contains("planner swaps          2 active") && out.contains("2 aborted"),
+        out.contains("planner swaps          4 active") && out.contains("2 aborted"),
         "{out}"
     );
     let journal = d
@@ -241,7 +256,14 @@ fn swaps_to_a_crashing_a_slow_or_a_missing_planner_are_aborted_and_the_old_one_s
     let outcomes: Vec<(u64, &str)> = rows.iter().map(|r| (r.to, r.outcome.as_str())).collect();
     assert_eq!(
         outcomes,
-        [(2, "aborted"), (3, "aborted"), (4, "active"), (5, "active")]
+        [
+            (2, "aborted"),
+            (3, "aborted"),
+            (4, "active"),
+            (5, "active"),
+            (6, "active"),
+            (7, "active")
+        ]
     );
     assert!(processes_of(&cell).is_empty(), "{:?}", processes_of(&cell));
     assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));

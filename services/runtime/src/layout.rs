@@ -179,12 +179,41 @@ pub fn services_markdown() -> String {
     );
     let _ = writeln!(
         s,
-        "touched only as samples are used. Subscriber slots beyond the four stages (matcher, gate, planner, supervisor) are spare for"
+        "touched only as samples are used. Of its subscriber slots, four are the stages' (matcher, gate, planner, supervisor), two a"
     );
     let _ = writeln!(
         s,
-        "a probe and an external client. Every other service is a fixed-size message of a few KiB at most.\n"
+        "planner swap's (the new planner in shadow, the old one finishing), two spare for a probe and an external client. Every"
     );
+    let _ = writeln!(
+        s,
+        "other service is a fixed-size message of a few KiB at most.\n"
+    );
+    let _ = writeln!(
+        s,
+        "## A planner process (what `pickcell swap planner --exe` needs)\n"
+    );
+    for line in [
+        "Any executable can be the planner stage (`[stages] planner = { command = [...] }`, or swapped in while the cell runs",
+        "with `pickcell swap planner --exe PATH`). It is started with the arguments `--cell NAME --config FILE [--set KEY=VALUE …]",
+        "--generation G` appended, and it must:",
+        "",
+        "- open the cell's services with the iceoryx2 prefix `iox2_pc_<cell>_` (the cell's `config/iceoryx2.toml` if present);",
+        "- publish a `Heartbeat` (`stage` = 4, planner) on `heartbeat` at least every `cell.heartbeat-ms`; it counts as up",
+        "  from its first heartbeat, and one silent for `cell.heartbeat-timeout-ms` is killed;",
+        "- subscribe `verdicts` (and `cloud`, `detections` if it needs them) and publish one `Plan` on `plans` per verdict it",
+        "  takes: `stamp` copied from the verdict with `start_ns` / `end_ns` its own, `generation` = G, `planner_id` = its",
+        "  pid, `reason` 0 with waypoints for a plan, 8 for no plan, 4 for a verdict it skipped as stale;",
+        "- exit on SIGTERM (it is SIGKILLed after `cell.shutdown-grace-ms`).",
+        "",
+        "Swapped in, it runs in shadow: its plans are checked, never released, until it has planned",
+        "`planner.swap-shadow-cycles` trusted verdicts in a row within `planner.budget-ms` (a quarter over at most) and the",
+        "cycle deadline; then it is active from the next cycle. `tests/src/bin/straight_down_planner.rs` (Rust, on the",
+        "cycle-stage skeleton) is a minimal example.",
+        "",
+    ] {
+        let _ = writeln!(s, "{line}");
+    }
     let _ = writeln!(s, "## Messages\n");
     for m in messages() {
         let _ = writeln!(

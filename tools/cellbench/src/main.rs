@@ -13,6 +13,7 @@
 mod autonomy;
 mod faults;
 mod gate_bench;
+mod live;
 mod match_bench;
 mod plan_bench;
 mod reliability;
@@ -184,6 +185,38 @@ enum Cmd {
         #[arg(long, default_value_t = 5)]
         rounds: usize,
     },
+    /// Planner hot-swaps on a streaming cell: command → active, releases of an inactive
+    /// generation (from the bench's own subscription), cycles missed or lost.
+    Swap {
+        /// Swaps (alternating planner.trials 80 and 100).
+        #[arg(long, default_value_t = 20)]
+        swaps: usize,
+        /// Stream rate, Hz.
+        #[arg(long, default_value_t = 10.0)]
+        hz: f64,
+        /// The pickcell binary (default: beside this one).
+        #[arg(long)]
+        pickcell: Option<std::path::PathBuf>,
+    },
+    /// Probe overhead: capture → release p99 with and without `pickcell probe` attached, in one
+    /// streaming run (alternating windows), then repeated attach/detach.
+    Probe {
+        /// Stream rate, Hz.
+        #[arg(long, default_value_t = 10.0)]
+        hz: f64,
+        /// Length of each window, s.
+        #[arg(long, default_value_t = 20.0)]
+        window_s: f64,
+        /// Windows of each kind.
+        #[arg(long, default_value_t = 3)]
+        rounds: usize,
+        /// Attach/detach cycles at the end.
+        #[arg(long, default_value_t = 20)]
+        attaches: usize,
+        /// The pickcell binary (default: beside this one).
+        #[arg(long)]
+        pickcell: Option<std::path::PathBuf>,
+    },
     /// The whole cell end to end on many bins (pickcell run --exit-when-idle, every stage
     /// process, fast simulated arm, simulated operator): parts delivered without a person,
     /// wrong parts, interventions, randomizes, failed picks, time per part, latency.
@@ -340,6 +373,24 @@ fn main() -> Result<()> {
                 faults::faults(&pickcell, kills, hz, seed)
             }
         }
+        Cmd::Swap {
+            swaps,
+            hz,
+            pickcell,
+        } => live::swaps(&pickcell_or_beside(pickcell)?, swaps, hz),
+        Cmd::Probe {
+            hz,
+            window_s,
+            rounds,
+            attaches,
+            pickcell,
+        } => live::probe_overhead(
+            &pickcell_or_beside(pickcell)?,
+            hz,
+            window_s,
+            rounds,
+            attaches,
+        ),
         Cmd::Autonomy {
             orders,
             parts,
