@@ -103,7 +103,7 @@ pub fn swaps(pickcell: &Path, n: usize, hz: f64) -> Result<()> {
     let node = c.node("swapbench")?;
     let releases = c.subscriber::<Release>(&node, &catalogue::RELEASES)?;
     let mut seen: Vec<Release> = Vec::new();
-    let mut drain = |seen: &mut Vec<Release>| {
+    let drain = |seen: &mut Vec<Release>| {
         while let Ok(Some(r)) = releases.receive() {
             seen.push(*r);
         }
@@ -298,15 +298,15 @@ pub fn probe_overhead(
                 }
                 _ => true,
             });
-            if probes.is_empty() && churn_ok + probes.len() < attaches {
-                if let Ok(p) = Command::new(pickcell)
+            if probes.is_empty()
+                && churn_ok < attaches
+                && let Ok(p) = Command::new(pickcell)
                     .args(["probe", "--cell", &cell.name, "--json", "--duration", "1"])
                     .stdout(Stdio::null())
                     .stderr(Stdio::null())
                     .spawn()
-                {
-                    probes.push(p);
-                }
+            {
+                probes.push(p);
             }
         },
     );
