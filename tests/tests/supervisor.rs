@@ -331,11 +331,22 @@ fn the_probe_attaches_to_a_running_cell_and_agrees_with_its_reports() {
         ],
         4,
     );
-    let probe = spawn_pickcell(&["probe", "--cell", &cell, "--json"]);
+    let hist = d.path().join("latency.png");
+    let probe = spawn_pickcell(&[
+        "probe",
+        "--cell",
+        &cell,
+        "--json",
+        "--histogram",
+        hist.to_str().unwrap(),
+    ]);
     let (status, out, err) = wait_output(daemon, Duration::from_secs(60));
     assert!(status.success(), "{err}");
     let (pstatus, pout, perr) = wait_output(probe, Duration::from_secs(30));
     assert!(pstatus.success(), "{perr}");
+    // The latency histograms were written when it detached.
+    let png = std::fs::read(&hist).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
     let last: serde_json::Value =
         serde_json::from_str(pout.lines().last().unwrap_or_default()).unwrap();
     assert_eq!(last["cell-stopped"], true, "{pout}");

@@ -117,6 +117,10 @@ struct ProbeArgs {
     /// The sliding window, cycles.
     #[arg(long, default_value_t = 300)]
     window: usize,
+    /// On exit, write the window's latency histograms (per stage and capture → release) to
+    /// this PNG, labelled.
+    #[arg(long, value_name = "FILE.png")]
+    histogram: Option<PathBuf>,
 }
 
 #[derive(Subcommand)]
@@ -441,7 +445,7 @@ fn probe_cmd(a: ProbeArgs) -> Result<()> {
             a.duration
         );
     }
-    probe::probe(&cell, a.duration, a.json, a.window)
+    probe::probe(&cell, a.duration, a.json, a.window, a.histogram.as_deref())
 }
 
 fn check_hz(hz: f64) -> Result<f64> {
@@ -1363,7 +1367,7 @@ fn sweep_uncertainty(a: SweepArgs) -> Result<()> {
     std::fs::write(&a.out, &csv).with_context(|| format!("writing {}", a.out.display()))?;
     print!("{csv}");
     let png = a.out.with_extension("png");
-    plot_sweep(&png, &sigmas, &columns, base.success_threshold)
+    plot_sweep(&png, &sigmas, &columns, &bins_used, base.success_threshold)
         .map_err(|e| anyhow::anyhow!("drawing {}: {e}", png.display()))?;
     for (b, c) in bins_used.iter().zip(&columns) {
         let drop = sigmas
@@ -1383,40 +1387,37 @@ fn sweep_uncertainty(a: SweepArgs) -> Result<()> {
     Ok(())
 }
 
-/// The Fig. 22 plot: x = positional σ 0–20 mm (grid every 5 mm), y = success 0–1 (grid every
-/// 0.2), one line per bin, the release threshold τ_s in red. No text: plotters is built without
-/// a font backend (the CSV has the numbers and the column names).
+/// The Fig. 22 plot: success rate of a fixed plan vs positional σ, one line per bin, the
+/// release threshold τ_s in red.
 fn plot_sweep(
     path: &Path,
     sigmas: &[f64],
     columns: &[Vec<f64>],
+    bins: &[u64],
     tau: f64,
-) -> Result<(), Box<dyn std::error::Error>> {
-    use plotters::prelude::*;
-    let root = BitMapBackend::new(path, (800, 500)).into_drawing_area();
-    root.fill(&WHITE)?;
-    let mut chart = ChartBuilder::on(&root)
-        .margin(30)
-        .build_cartesian_2d(0f64..20f64, 0f64..1.02f64)?;
-    let grey = RGBColor(210, 210, 210);
-    for k in 0..=4 {
-        let x = k as f64 * 5.0;
-        chart.draw_series(LineSeries::new([(x, 0.0), (x, 1.02)], grey))?;
-    }
-    for k in 0..=5 {
-        let y = k as f64 * 0.2;
-        chart.draw_series(LineSeries::new([(0.0, y), (20.0, y)], grey))?;
-    }
-    chart.draw_series(LineSeries::new([(0.0, tau), (20.0, tau)], RED))?;
-    let colours = [BLUE, GREEN, BLACK, MAGENTA];
-    for (c, col) in columns.iter().zip(colours.iter().cycle()) {
-        chart.draw_series(LineSeries::new(
-            sigmas.iter().zip(c).map(|(s, p)| (s * 1e3, *p)),
-            col.stroke_width(2),
-        ))?;
-    }
-    root.present()?;
-    Ok(())
+) -> Result<(), String> {
+    runtime::figure::line_plot(
+        path,
+        (800, 500),
+        &runtime::figure::LinePlot {
+            title: "Fig. 22: success of a fixed plan vs pose uncertainty",
+            x_label: "position σ of the estimate (mm)",
+            y_label: "singulation success rate",
+            x: 0.0..20.0,
+            y: 0.0..1.02,
+            lines: columns
+                .iter()
+                .zip(bins)
+                .map(|(c, b)| {
+                    (
+                        format!("bin seed {b}"),
+                        sigmas.iter().zip(c).map(|(s, p)| (s * 1e3, *p)).collect(),
+                    )
+                })
+                .collect(),
+            levels: vec![(format!("release threshold τ = {tau}"), tau)],
+        },
+    )
 }
 
 fn plan_cmd(a: PlanArgs) -> Result<()> {

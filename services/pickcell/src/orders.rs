@@ -280,7 +280,6 @@ pub fn characterize_cmd(c: CharacterizeCmd) -> Result<()> {
             "sigma_z_mm,sigma_tilt_deg,mean_position_error_mm,mean_orientation_error_deg\n",
         );
         const SZ: [f64; 5] = [5.0, 8.0, 10.0, 12.0, 15.0];
-        const SD: [f64; 4] = [3.0, 5.0, 8.0, 10.0];
         // grid[tilt][z] = (mm, °)
         let mut grid = vec![Vec::new(); SD.len()];
         for sz in SZ {
@@ -306,50 +305,55 @@ pub fn characterize_cmd(c: CharacterizeCmd) -> Result<()> {
                         .collect()
                 })
                 .collect();
-            plot_curves(&png, &lines)
+            plot_curves(&png, &part, fig, &lines)
                 .map_err(|e| anyhow::anyhow!("plotting {}: {e}", png.display()))?;
         }
         println!(
-            "  curves → {} and {part}-fig26.png / -fig27.png (x: σ_z 5–15 mm; y: error from 0, grid 1 mm / 1°; one line per σ_tilt 3, 5, 8, 10°: blue, green, black, magenta)",
+            "  curves → {} and {part}-fig26.png / -fig27.png (error vs σ_z, one line per σ_tilt)",
             curves.display()
         );
     }
     Ok(())
 }
 
-/// Lines of Figs. 26–27 as a PNG without text (plotters is built without a font backend):
-/// x from 5 to 15, y from 0, grid lines every 1 unit.
+/// σ_tilt of the Figs. 26–27 lines, degrees.
+const SD: [f64; 4] = [3.0, 5.0, 8.0, 10.0];
+
+/// Figs. 26–27: drop-off error vs σ_z, one line per σ_tilt.
 fn plot_curves(
     path: &std::path::Path,
+    part: &str,
+    fig: u32,
     lines: &[Vec<(f64, f64)>],
-) -> Result<(), Box<dyn std::error::Error>> {
-    use plotters::prelude::*;
+) -> Result<(), String> {
     let top = lines
         .iter()
         .flatten()
         .map(|p| p.1)
         .fold(1.0f64, f64::max)
         .ceil();
-    let root = BitMapBackend::new(path, (640, 480)).into_drawing_area();
-    root.fill(&WHITE)?;
-    let mut chart = ChartBuilder::on(&root)
-        .margin(30)
-        .build_cartesian_2d(5f64..15f64, 0f64..top)?;
-    let grey = RGBColor(210, 210, 210);
-    for k in 0..=top as usize {
-        chart.draw_series(LineSeries::new([(5.0, k as f64), (15.0, k as f64)], grey))?;
-    }
-    for x in [5.0, 8.0, 10.0, 12.0, 15.0] {
-        chart.draw_series(LineSeries::new([(x, 0.0), (x, top)], grey))?;
-    }
-    for (l, col) in lines
-        .iter()
-        .zip([BLUE, GREEN, BLACK, MAGENTA].iter().cycle())
-    {
-        chart.draw_series(LineSeries::new(l.iter().copied(), col.stroke_width(2)))?;
-    }
-    root.present()?;
-    Ok(())
+    let (what, unit) = if fig == 26 {
+        ("position", "mm")
+    } else {
+        ("orientation", "°")
+    };
+    runtime::figure::line_plot(
+        path,
+        (640, 480),
+        &runtime::figure::LinePlot {
+            title: &format!("Fig. {fig}: drop-off {what} error, '{part}'"),
+            x_label: "σ_z of the release height (mm)",
+            y_label: &format!("mean {what} error ({unit})"),
+            x: 5.0..15.0,
+            y: 0.0..top,
+            lines: lines
+                .iter()
+                .zip(SD)
+                .map(|(l, sd)| (format!("σ_tilt {sd}°"), l.clone()))
+                .collect(),
+            levels: Vec::new(),
+        },
+    )
 }
 
 /// `pickcell run` in order mode.

@@ -94,26 +94,49 @@ impl Window {
         }
     }
 
-    /// The window's figures.
-    pub fn figures(&self) -> serde_json::Value {
-        let ms = |a: u64, b: u64| (b.saturating_sub(a)) as f64 / 1e6;
-        let mut per_stage = serde_json::Map::new();
-        for (k, name) in STAGES {
-            let v: Vec<f64> = self
-                .reports
-                .iter()
-                .map(|r| (r.capture_ns, r.stage_end_ns[k as usize]))
-                .filter(|(c, e)| *c > 0 && *e > 0)
-                .map(|(c, e)| ms(c, e))
-                .collect();
-            per_stage.insert(name.into(), pct(&v));
-        }
-        let release: Vec<f64> = self
-            .reports
+    /// Capture → end of stage `k` of every cycle of the window that reached it, ms.
+    fn stage_ms(&self, k: u32) -> Vec<f64> {
+        self.reports
+            .iter()
+            .map(|r| (r.capture_ns, r.stage_end_ns[k as usize]))
+            .filter(|(c, e)| *c > 0 && *e > 0)
+            .map(|(c, e)| e.saturating_sub(c) as f64 / 1e6)
+            .collect()
+    }
+
+    /// Capture → release of every released cycle of the window, ms.
+    fn release_ms(&self) -> Vec<f64> {
+        self.reports
             .iter()
             .filter(|r| r.decision == decision::RELEASED && r.release_ns > 0)
-            .map(|r| ms(r.capture_ns, r.release_ns))
+            .map(|r| r.release_ns.saturating_sub(r.capture_ns) as f64 / 1e6)
+            .collect()
+    }
+
+    /// The window's latencies as labelled histograms (`--histogram`).
+    pub fn histograms(&self, path: &std::path::Path, cell: &str) -> Result<(), String> {
+        let mut panels: Vec<(String, Vec<f64>)> = STAGES
+            .iter()
+            .map(|(k, name)| (format!("capture → {name} done"), self.stage_ms(*k)))
             .collect();
+        panels.push(("capture → release".into(), self.release_ms()));
+        runtime::figure::histograms(
+            path,
+            &format!(
+                "pickcell probe: cell '{cell}', last {} cycles",
+                self.reports.len()
+            ),
+            &panels,
+        )
+    }
+
+    /// The window's figures.
+    pub fn figures(&self) -> serde_json::Value {
+        let mut per_stage = serde_json::Map::new();
+        for (k, name) in STAGES {
+            per_stage.insert(name.into(), pct(&self.stage_ms(k)));
+        }
+        let release = self.release_ms();
         let count = |d: u32| {
             let mut by: serde_json::Map<String, serde_json::Value> = Default::default();
             for r in self.reports.iter().filter(|r| r.decision == d) {
@@ -189,7 +212,13 @@ fn show(f: &serde_json::Value, cell: &str) -> String {
 }
 
 /// Attaches to `cell` and reports until `duration` passes or the cell stops.
-pub fn probe(cell_name: &str, duration: Option<f64>, json: bool, window: usize) -> Result<()> {
+pub fn probe(
+    cell_name: &str,
+    duration: Option<f64>,
+    json: bool,
+    window: usize,
+    histogram: Option<&std::path::Path>,
+) -> Result<()> {
     let cell = Cell::new(cell_name)?;
     if cell.alive_nodes() == 0 {
         bail!(
@@ -249,6 +278,13 @@ pub fn probe(cell_name: &str, duration: Option<f64>, json: bool, window: usize) 
     if stopped {
         cell.cleanup_dead_nodes();
         cell.remove_leftovers();
+    }
+    if let Some(path) = histogram {
+        w.histograms(path, cell_name)
+            .map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))?;
+        if !json {
+            println!("latency histograms → {}", path.display());
+        }
     }
     let f = w.figures();
     if json {

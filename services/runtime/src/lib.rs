@@ -7,6 +7,7 @@
 //! stage's loop ends, its ports and node drop, and its shared memory is released.
 
 pub mod config;
+pub mod figure;
 pub mod layout;
 pub mod stage;
 

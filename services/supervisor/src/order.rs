@@ -499,10 +499,16 @@ pub fn settle_open_picks(
     n
 }
 
+/// The files of an intervention request: the cloud as PLY and a height image (brighter =
+/// higher, black = no return) under a title that says what is asked and how to read it, with
+/// the cell's best guess ringed in red.
 fn render_intervention(
     dir: &std::path::Path,
     cycle: u64,
     sample: &runtime::CloudSample,
+    part: &str,
+    why: &str,
+    guess: Option<[f64; 3]>,
 ) -> Result<(String, String), String> {
     std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     let h = *sample.user_header();
@@ -511,7 +517,6 @@ fn render_intervention(
     let pts = sample.payload();
     hw::ply::write_cloud(&ply, pts, h.width, pts.len() as u32 / h.width.max(1))
         .map_err(|e| format!("{}: {e}", ply.display()))?;
-    // A height image: what the camera saw, brighter = higher, black = no return.
     let (w, hgt) = (h.width, pts.len() as u32 / h.width.max(1));
     let (lo, hi) = pts
         .iter()
@@ -519,20 +524,58 @@ fn render_intervention(
         .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), p| {
             (a.min(p.z), b.max(p.z))
         });
+    // The pixel whose point is horizontally nearest the guess (the cloud is organised).
+    let ring = guess.and_then(|g| {
+        pts.iter()
+            .enumerate()
+            .filter(|(_, p)| p.is_valid())
+            .map(|(i, p)| (i, (p.x as f64 - g[0]).powi(2) + (p.y as f64 - g[1]).powi(2)))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .filter(|(_, d2)| *d2 < 0.05f64.powi(2))
+            .map(|(i, _)| ((i as u32 % w) as i32, (i as u32 / w) as i32))
+    });
+    let band = 44u32;
     {
         use plotters::prelude::*;
-        let root = BitMapBackend::new(&png, (w, hgt)).into_drawing_area();
-        root.fill(&BLACK).map_err(|e| e.to_string())?;
+        let e = |e: plotters::drawing::DrawingAreaErrorKind<_>| e.to_string();
+        runtime::figure::font();
+        let root = BitMapBackend::new(&png, (w, hgt + band)).into_drawing_area();
+        root.fill(&WHITE).map_err(e)?;
+        let (title, img) = root.split_vertically(band);
+        let text = (runtime::figure::FAMILY, 15).into_font().color(&BLACK);
+        title
+            .draw_text(
+                &format!("cycle {cycle}: where is the '{part}'? ({why})"),
+                &text,
+                (6, 4),
+            )
+            .map_err(e)?;
+        title
+            .draw_text(
+                &format!(
+                    "height image, brighter = higher ({:.0}–{:.0} mm above the base), black = no return; red ring: the cell's best guess",
+                    lo * 1e3,
+                    hi * 1e3
+                ),
+                &(runtime::figure::FAMILY, 12).into_font().color(&BLACK),
+                (6, 24),
+            )
+            .map_err(e)?;
+        img.fill(&BLACK).map_err(e)?;
         for (i, p) in pts.iter().enumerate() {
             if !p.is_valid() {
                 continue;
             }
             let v = ((p.z - lo) / (hi - lo).max(1e-6) * 215.0 + 40.0) as u8;
             let (u, vv) = ((i as u32 % w) as i32, (i as u32 / w) as i32);
-            root.draw_pixel((u, vv), &RGBColor(v, v, v))
-                .map_err(|e| e.to_string())?;
+            img.draw_pixel((u, vv), &RGBColor(v, v, v)).map_err(e)?;
         }
-        root.present().map_err(|e| e.to_string())?;
+        if let Some(c) = ring {
+            let r = (w / 40).max(6) as i32;
+            img.draw(&Circle::new(c, r, RED.stroke_width(3)))
+                .map_err(e)?;
+        }
+        root.present().map_err(e)?;
     }
     Ok((png.display().to_string(), ply.display().to_string()))
 }
@@ -1138,7 +1181,16 @@ pub fn run_orders(
                 rec.decision = "intervention".into();
                 let (image, cloud) = match held.for_cycle(&cloud_sub, t.id) {
                     Some(s) => {
-                        render_intervention(&opts.intervention_dir, t.id, s).unwrap_or_else(|e| {
+                        let at = (guess != shared_types::IDENTITY_4X4).then(|| position_of(&guess));
+                        render_intervention(
+                            &opts.intervention_dir,
+                            t.id,
+                            s,
+                            &item.part,
+                            reason_name(r),
+                            at,
+                        )
+                        .unwrap_or_else(|e| {
                             tracing::warn!(error = %e, "intervention files not written");
                             (String::new(), String::new())
                         })
