@@ -117,14 +117,18 @@ pub const CYCLE_REPORTS: ServiceSpec = ServiceSpec {
     history: 32,
     ..pubsub("cycle-reports", "pickcell::CycleReport", 1, 6, 32)
 };
-/// Human intervention requests.
-pub const INTERVENTION_REQUESTS: ServiceSpec = pubsub(
-    "intervention-requests",
-    "pickcell::InterventionRequest",
-    1,
-    4,
-    4,
-);
+/// Human intervention requests; the last 4 are kept for an operator station that attaches
+/// while a request is open.
+pub const INTERVENTION_REQUESTS: ServiceSpec = ServiceSpec {
+    history: 4,
+    ..pubsub(
+        "intervention-requests",
+        "pickcell::InterventionRequest",
+        1,
+        4,
+        4,
+    )
+};
 /// Human intervention answers.
 pub const INTERVENTION_ANSWERS: ServiceSpec = pubsub(
     "intervention-answers",

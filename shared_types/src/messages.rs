@@ -672,8 +672,11 @@ pub struct CycleReport {
     pub decision: u32,
     /// Stage kind that caused a missed deadline (0 = none).
     pub late_stage: u32,
+    /// The planner generation whose plan this cycle could release (the active one when it
+    /// opened).
+    pub planner_generation: u64,
 }
-layout!(CycleReport, 16 + 8 * stage::COUNT + 8 + 8, 8);
+layout!(CycleReport, 16 + 8 * stage::COUNT + 8 + 8 + 8, 8);
 
 /// A request for a person (or the simulated operator) to locate a part (§7).
 #[repr(C)]

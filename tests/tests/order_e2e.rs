@@ -582,3 +582,157 @@ fn a_stage_over_its_restart_budget_holds_the_cell_and_status_says_why() {
     );
     assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));
 }
+
+/// The station's address from its first line of output ("operator station: URL").
+fn station_url(child: &mut std::process::Child) -> String {
+    use std::io::BufRead;
+    let out = child.stdout.take().unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(out).read_line(&mut line).unwrap();
+    line.trim()
+        .strip_prefix("operator station: ")
+        .unwrap_or_else(|| panic!("no address in {line:?}"))
+        .to_string()
+}
+
+/// The answer a person gives for the instance of `part` nearest `near` (or the first): its
+/// position, resting face and yaw, as the page's controls hold them.
+fn true_answer(w: &hw::world::WorldState, part: &str, parts_dir: &Path) -> serde_json::Value {
+    let p = w.parts.iter().find(|p| p.part == part).unwrap();
+    let iso = hw::geom::iso_from_row_major(&p.base_from_part, 1e-6).unwrap();
+    let model = hw::part::PartModel::load(parts_dir, part).unwrap();
+    let mut faces = hw::scene::stable_orientations(&model);
+    faces.sort_by(|a, b| b.1.total_cmp(&a.1));
+    let faces: Vec<_> = faces.into_iter().map(|f| f.0).collect();
+    let (face, yaw, _) = operator::desk::face_and_yaw(&iso.rotation, &faces).unwrap();
+    let t = iso.translation.vector * 1e3;
+    serde_json::json!({"found": true, "x_mm": t.x, "y_mm": t.y, "z_mm": t.z, "yaw_deg": yaw, "face": face})
+}
+
+#[test]
+fn a_person_answers_through_the_operator_station_and_the_order_completes() {
+    let d = tempfile::tempdir().unwrap();
+    // No simulated operator and no automatic search: the first look asks a person, and only
+    // the station can answer.
+    let cfg = config(
+        d.path(),
+        calibration(),
+        2,
+        1,
+        8,
+        &[
+            ("automatic = true", "automatic = false"),
+            ("kind = \"sim\"\ndelay-ms", "kind = \"none\"\ndelay-ms"),
+        ],
+    );
+    let cell = unique_cell("station");
+    let mut station = spawn_pickcell(&[
+        "operator-station",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--bind",
+        "127.0.0.1:0",
+    ]);
+    let url = station_url(&mut station);
+    let base = url.split("/?").next().unwrap().to_string();
+    let token = url.split("token=").nth(1).unwrap().to_string();
+    // Without the token the page and its API refuse.
+    assert_eq!(http("GET", &format!("{base}/"), "").0, 401);
+    assert_eq!(http("GET", &format!("{base}/api/state"), "").0, 401);
+    assert_eq!(
+        http("GET", &format!("{base}/api/state?token=wrong{token}"), "").0,
+        401
+    );
+    let (code, page) = http("GET", &url, "");
+    assert_eq!(code, 200);
+    assert!(page.contains("pickcell operator station"));
+
+    let run = spawn_order(&cfg, &cell);
+    let state = |t: &str| {
+        let (c, b) = http("GET", &format!("{base}/api/state?token={t}"), "");
+        assert_eq!(c, 200, "{b}");
+        serde_json::from_str::<serde_json::Value>(&b).unwrap()
+    };
+    let mut req = serde_json::Value::Null;
+    let seen = wait_until(Duration::from_secs(120), || {
+        let s = state(&token);
+        match s["requests"]
+            .as_array()
+            .and_then(|r| r.iter().find(|q| q["cell"] == cell.as_str()))
+        {
+            Some(q) => {
+                req = q.clone();
+                true
+            }
+            None => {
+                std::thread::sleep(Duration::from_millis(200));
+                false
+            }
+        }
+    });
+    assert!(seen, "no request reached the station");
+    assert_eq!(req["part"], "calibration-block");
+    assert!(req["faces"].as_u64().unwrap() >= 1, "{req}");
+    let cycle = req["cycle"].as_u64().unwrap();
+    // The image is served.
+    let (c, _) = http(
+        "GET",
+        &format!("{base}/api/image?cell={cell}&cycle={cycle}&token={token}"),
+        "",
+    );
+    assert_eq!(c, 200);
+    // A bad answer is refused and the request stays open.
+    let post = |v: &serde_json::Value| {
+        http(
+            "POST",
+            &format!("{base}/api/answer?token={token}"),
+            &v.to_string(),
+        )
+    };
+    let mut bad = true_answer(
+        &world(d.path(), &cell),
+        "calibration-block",
+        &repo().join("config/parts"),
+    );
+    bad["cell"] = cell.as_str().into();
+    bad["cycle"] = cycle.into();
+    let mut far = bad.clone();
+    far["x_mm"] = 5000.0.into();
+    let (c, b) = post(&far);
+    assert_eq!(c, 409, "{b}");
+    assert!(b.contains("outside the arm's workspace"), "{b}");
+    // The person's answer: the part where it lies, face and yaw as a person sets them.
+    let (c, b) = post(&bad);
+    assert_eq!(c, 200, "{b}");
+    // The same answer again: the request is closed.
+    let (c, b) = post(&bad);
+    assert_eq!(c, 409, "{b}");
+    assert!(b.contains("closed (answered by web:127.0.0.1)"), "{b}");
+
+    let (status, out, err) = wait_output(run, Duration::from_secs(300));
+    assert!(status.success(), "{out}\n{err}");
+    assert!(out.contains("parts delivered        1 of 1"), "{out}");
+    assert!(
+        out.contains("interventions          1 asked, 1 answered with a pose"),
+        "{out}"
+    );
+    // The journal says who answered.
+    let who = supervisor::journal::intervention_operators(&journal(d.path(), &cell)).unwrap();
+    assert_eq!(who, ["web:127.0.0.1"]);
+    // The station notices the cell stopped, detaches and cleans up after it.
+    let c = runtime::Cell::new(&cell).unwrap();
+    assert!(
+        wait_until(Duration::from_secs(10), || leftovers(&cell).is_empty()),
+        "alive {:?} {:?}",
+        c.alive_node_names(),
+        leftovers(&cell),
+    );
+    signal(station.id(), libc::SIGTERM);
+    let (st, _, serr) = wait_output(station, Duration::from_secs(30));
+    assert!(st.success(), "{serr}");
+    assert!(
+        leftovers(&cell).is_empty(),
+        "{:?}\n{serr}",
+        leftovers(&cell)
+    );
+}

@@ -5,6 +5,8 @@
 //! model by eye and joystick would. A real operator interface answers the same
 //! `InterventionAnswer` on the same service.
 
+pub mod desk;
+
 use core::time::Duration;
 use hw::geom::{iso_from_row_major, row_major_from_iso};
 use hw::placement::gauss;

@@ -3,6 +3,7 @@
 
 mod orders;
 mod probe;
+mod station;
 mod swap;
 
 use anyhow::{Context, Result, bail};
@@ -75,6 +76,9 @@ enum Cmd {
     },
     /// Ask a running daemon what it is doing (order, item, progress, planner generation).
     Status(orders::ClientArgs),
+    /// The web operator station (§7): answers the intervention requests of every cell on this
+    /// host from a browser (loopback, behind a token printed at start).
+    OperatorStation(StationArgs),
     /// Swap a running cell's planner process (shadow, then active at a cycle boundary).
     Swap {
         #[command(subcommand)]
@@ -99,6 +103,19 @@ enum Cmd {
         #[command(subcommand)]
         what: EvaluateCmd,
     },
+}
+
+#[derive(Args)]
+struct StationArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// Address to listen on (loopback by default: put a proxy with TLS in front to serve
+    /// another machine).
+    #[arg(long, default_value = "127.0.0.1:8470")]
+    bind: String,
+    /// The token every page and API call must carry (default: a random one, printed).
+    #[arg(long)]
+    token: Option<String>,
 }
 
 #[derive(Args)]
@@ -391,6 +408,9 @@ fn main() -> std::process::ExitCode {
         Cmd::Order { command } => orders::order_cmd(command),
         Cmd::Status(a) => orders::status_cmd(a),
         Cmd::Swap { what } => swap::swap_cmd(what),
+        Cmd::OperatorStation(a) => {
+            load_config(&a.config).and_then(|cfg| station::run(&a.bind, a.token, &cfg))
+        }
         Cmd::Journal(a) => orders::journal_cmd(a),
         Cmd::Characterize { what } => orders::characterize_cmd(what),
         Cmd::Match(a) => match_cmd(a),

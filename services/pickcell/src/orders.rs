@@ -183,6 +183,12 @@ pub fn order_cmd(c: OrderCmd) -> Result<()> {
 }
 
 pub fn status_cmd(a: ClientArgs) -> Result<()> {
+    // An operator station of this host, if one runs.
+    if let Ok(cfg) = load_config(&a.config)
+        && let Ok(url) = std::fs::read_to_string(crate::station::url_file(&cfg))
+    {
+        println!("operator station: {url}");
+    }
     let r = send(&a, control::STATUS, "")?;
     println!("{}", r.message.as_str());
     println!(

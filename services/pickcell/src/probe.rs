@@ -54,6 +54,10 @@ pub struct Window {
     last_cycle: u64,
     restarts: u64,
     pids: HashMap<u32, u32>,
+    /// Every process's last heartbeat time, by pid: (stage kind, t_ns).
+    beats: HashMap<u32, (u32, u64)>,
+    /// The newest heartbeat time seen.
+    now_ns: u64,
     /// Reports whose cycle id was not above every id before it (cycles end in id order, so
     /// this counts ids reused after a restart).
     not_increasing: u64,
@@ -85,13 +89,32 @@ impl Window {
         }
     }
 
-    /// A heartbeat: a stage kind with a new process id was restarted.
+    /// A heartbeat: a stage kind with a new process id was restarted, unless the old process
+    /// still beats (a planner swapped in runs beside the active one).
     pub fn heartbeat(&mut self, h: &Heartbeat) {
+        self.now_ns = self.now_ns.max(h.t_ns);
+        self.beats.insert(h.pid, (h.stage, h.t_ns));
         if let Some(old) = self.pids.insert(h.stage, h.pid)
             && old != h.pid
+            && !self.beating(old)
         {
             self.restarts += 1;
         }
+    }
+
+    /// Whether process `pid` sent a heartbeat within the last second.
+    fn beating(&self, pid: u32) -> bool {
+        self.beats
+            .get(&pid)
+            .is_some_and(|(_, t)| self.now_ns.saturating_sub(*t) < 1_000_000_000)
+    }
+
+    /// Planner processes beating now (two during a swap).
+    fn planners(&self) -> usize {
+        self.beats
+            .iter()
+            .filter(|(pid, (k, _))| *k == stage::PLANNER && self.beating(**pid))
+            .count()
     }
 
     /// Capture → end of stage `k` of every cycle of the window that reached it, ms.
@@ -172,6 +195,8 @@ impl Window {
             "lost": self.reports.iter().filter(|r| r.decision == decision::STAGE_LOST).count(),
             "restarts": self.restarts,
             "ids-not-increasing": self.not_increasing,
+            "planner-generation": self.reports.back().map(|r| r.planner_generation),
+            "planner-processes": self.planners(),
         })
     }
 }
@@ -207,6 +232,18 @@ fn show(f: &serde_json::Value, cell: &str) -> String {
     s += &format!(
         "  shed {}  missed {}  lost {}  restarts {}\n",
         f["shed-by-stage"], f["missed-by-stage"], f["lost"], f["restarts"]
+    );
+    s += &format!(
+        "  planner generation {}{}\n",
+        f["planner-generation"],
+        if f["planner-processes"].as_u64().unwrap_or(0) > 1 {
+            format!(
+                ", {} planner processes (a swap is under way)",
+                f["planner-processes"]
+            )
+        } else {
+            String::new()
+        }
     );
     s
 }
@@ -318,6 +355,32 @@ mod tests {
             r.release_ns = 1_000_000_000 + 300_000_000;
         }
         r
+    }
+
+    #[test]
+    fn a_planner_beside_the_active_one_is_a_swap_not_a_restart() {
+        let beat = |pid: u32, k: u32, t_ms: u64| Heartbeat {
+            pid,
+            stage: k,
+            t_ns: t_ms * 1_000_000,
+            ..Default::default()
+        };
+        let mut w = Window::new(10);
+        w.heartbeat(&beat(10, stage::PLANNER, 0));
+        w.heartbeat(&beat(20, stage::INGEST, 0));
+        // A second planner while the first still beats: a swap under way.
+        w.heartbeat(&beat(11, stage::PLANNER, 100));
+        w.heartbeat(&beat(10, stage::PLANNER, 150));
+        w.heartbeat(&beat(11, stage::PLANNER, 200));
+        let f = w.figures();
+        assert_eq!(f["restarts"], 0, "{f}");
+        assert_eq!(f["planner-processes"], 2, "{f}");
+        // The ingest's process replaced after the old one went silent: a restart.
+        w.heartbeat(&beat(21, stage::INGEST, 1500));
+        w.heartbeat(&beat(11, stage::PLANNER, 1500));
+        let f = w.figures();
+        assert_eq!(f["restarts"], 1, "{f}");
+        assert_eq!(f["planner-processes"], 1, "{f}");
     }
 
     #[test]

@@ -95,7 +95,8 @@ pub fn messages() -> Vec<Message> {
         message!(CaptureTrigger, "pickcell::CaptureTrigger", [cycle_id: "u64", "id the frame must carry"; trigger_ns: "u64", "ns";
             part: "u8[32]", "part type sought, UTF-8"]),
         message!(CycleReport, "pickcell::CycleReport", [cycle_id: "u64", ""; capture_ns: "u64", "ns"; stage_end_ns: "u64[7]", "ns, by stage kind";
-            release_ns: "u64", "ns"; decision: "u32", "decision code"; late_stage: "u32", "stage kind, 0 = none"]),
+            release_ns: "u64", "ns"; decision: "u32", "decision code"; late_stage: "u32", "stage kind, 0 = none";
+            planner_generation: "u64", "generation whose plan it could release"]),
         message!(InterventionRequest, "pickcell::InterventionRequest", [cycle_id: "u64", ""; capture_ns: "u64", "ns"; part: "u8[32]", "UTF-8";
             reason: "u32", ""; reserved: "u32", "0"; image_path: "u8[256]", "PNG path"; cloud_path: "u8[256]", "PLY path";
             model_path: "u8[256]", "mesh path"; base_from_part_guess: "f64[16]", "row-major 4x4, m"]),

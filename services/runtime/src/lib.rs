@@ -429,6 +429,36 @@ impl Cell {
         Ok(removed)
     }
 
+    /// Names of the live nodes of this cell (for diagnostics).
+    pub fn alive_node_names(&self) -> Vec<String> {
+        use iceoryx2::node::NodeView;
+        let mut v = Vec::new();
+        let _ = Node::<Ipc>::list(&self.iox, |state| {
+            if let NodeState::Alive(view) = state {
+                v.push(
+                    view.details()
+                        .as_ref()
+                        .map_or("?".to_string(), |d| d.name().to_string()),
+                );
+            }
+            CallbackProgression::Continue
+        });
+        v
+    }
+
+    /// Live nodes of the cell's own processes (supervisor and stages), not of the observers that
+    /// attach to it (`probe-…`, `station-…`, `ctl-…`).
+    pub fn cell_nodes_alive(&self) -> usize {
+        self.alive_node_names()
+            .iter()
+            .filter(|n| {
+                !["probe-", "station-", "ctl-"]
+                    .iter()
+                    .any(|p| n.starts_with(p))
+            })
+            .count()
+    }
+
     /// Number of nodes of this cell that iceoryx2 still lists (alive or not).
     pub fn node_count(&self) -> usize {
         let mut n = 0;

@@ -479,6 +479,7 @@ impl Cycles {
             return;
         };
         let mut report = o.report;
+        report.planner_generation = self.generation_for(id);
         report.decision = match end {
             End::Captured | End::Detected { .. } => decision::CAPTURED,
             End::Accepted(_) => decision::ACCEPTED,

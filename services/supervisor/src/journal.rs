@@ -643,6 +643,16 @@ pub fn describe(path: &Path, cycles: usize) -> rusqlite::Result<String> {
     Ok(out)
 }
 
+/// Who answered each intervention, oldest first ("" for one not answered).
+pub fn intervention_operators(path: &Path) -> rusqlite::Result<Vec<String>> {
+    let c = Connection::open_with_flags(path, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)?;
+    let mut st = c.prepare("SELECT operator FROM interventions ORDER BY rowid")?;
+    st.query_map([], |r| {
+        Ok(r.get::<_, Option<String>>(0)?.unwrap_or_default())
+    })?
+    .collect()
+}
+
 /// A journaled planner swap.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SwapRow {

@@ -269,6 +269,26 @@ pub fn outcome_name(k: u32) -> &'static str {
     }
 }
 
+/// Name of a cycle decision code.
+pub fn decision_name(d: u32) -> &'static str {
+    match d {
+        decision::CAPTURED => "captured",
+        decision::RELEASED => "released",
+        decision::INTERVENTION => "intervention",
+        decision::RANDOMIZE => "randomize",
+        decision::DEADLINE_MISSED => "deadline missed",
+        decision::ACCEPTED => "accepted",
+        decision::LOW_CONFIDENCE => "low confidence",
+        decision::SHED => "shed",
+        decision::STAGE_LOST => "lost with a stage",
+        _ => "other",
+    }
+}
+
+/// Height of the title band above an intervention image's pixels (the image's row v is the
+/// cloud's row v − this).
+pub const INTERVENTION_TITLE_PX: u32 = 44;
+
 fn reason_name(r: u32) -> &'static str {
     match r {
         reason::NONE => "",
@@ -534,7 +554,7 @@ fn render_intervention(
             .filter(|(_, d2)| *d2 < 0.05f64.powi(2))
             .map(|(i, _)| ((i as u32 % w) as i32, (i as u32 / w) as i32))
     });
-    let band = 44u32;
+    let band = INTERVENTION_TITLE_PX;
     {
         use plotters::prelude::*;
         let e = |e: plotters::drawing::DrawingAreaErrorKind<_>| e.to_string();
@@ -803,6 +823,13 @@ pub fn run_orders(
         }
         while let Ok(Some(s)) = status_sub.receive() {
             summary.arm_loop = (s.period_p99_ns, s.jitter_p99_ns, s.overruns);
+        }
+        // A subscriber that attached since (a probe, an operator station) gets the kept history
+        // now, not at the next send: an open request may wait a long time for one.
+        {
+            use iceoryx2::port::update_connections::UpdateConnections;
+            let _ = ask_pub.update_connections();
+            let _ = report_pub.update_connections();
         }
         // Control requests: status, order submission, shutdown.
         while let Ok(Some(req)) = server.receive() {

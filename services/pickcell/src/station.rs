@@ -1,0 +1,474 @@
+//! `pickcell operator-station`: the web page where a person answers the cells of this host
+//! (§7). One process, one thread: it serves HTTP (tiny_http, loopback by default, every request
+//! behind a token printed at start) and between requests reads the intervention requests, cycle
+//! reports and verdicts of every cell it finds running; answers go out on the cell's
+//! `intervention-answers` service like the simulated operator's. The queue and the checks are
+//! `operator::desk`.
+
+use anyhow::{Context, Result, bail};
+use operator::desk::{Answer, Desk};
+use runtime::{Cell, CellNode, Ipc, monotonic_ns};
+use shared_types::{CycleReport, InterventionAnswer, InterventionRequest, Verdict, catalogue};
+use std::collections::{BTreeMap, VecDeque};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+type Sub<T> = iceoryx2::port::subscriber::Subscriber<Ipc, T, ()>;
+type Pub<T> = iceoryx2::port::publisher::Publisher<Ipc, T, ()>;
+
+/// One cell the station is attached to.
+struct Attached {
+    cell: Cell,
+    requests: Sub<InterventionRequest>,
+    reports: Sub<CycleReport>,
+    verdicts: Sub<Verdict>,
+    answers: Pub<InterventionAnswer>,
+    /// The last cycles (newest last).
+    cycles: VecDeque<CycleReport>,
+    /// The last verdicts (newest last).
+    last_verdicts: VecDeque<Verdict>,
+    // Ports are dropped before the node they were made on.
+    _node: CellNode,
+}
+
+impl Attached {
+    /// Drops the station's ports and node; the last one out of a stopped cell removes what
+    /// iceoryx2 keeps for it (as the probe does), so nothing of the cell is left in /dev/shm.
+    fn detach(self) {
+        let Attached {
+            cell,
+            requests,
+            reports,
+            verdicts,
+            answers,
+            _node,
+            ..
+        } = self;
+        drop((requests, reports, verdicts, answers));
+        drop(_node);
+        cell.cleanup_dead_nodes();
+        // No process of the cell left: remove what it and the station left behind, as a new
+        // `pickcell run` of the cell would.
+        let _ = cell.reset_stale();
+    }
+
+    fn open(name: &str) -> Result<Attached> {
+        let cell = Cell::new(name)?;
+        let node = cell.node(&format!("station-{}", std::process::id()))?;
+        Ok(Attached {
+            requests: cell.subscriber(&node, &catalogue::INTERVENTION_REQUESTS)?,
+            reports: cell.subscriber(&node, &catalogue::CYCLE_REPORTS)?,
+            verdicts: cell.subscriber(&node, &catalogue::VERDICTS)?,
+            answers: cell.publisher(&node, &catalogue::INTERVENTION_ANSWERS)?,
+            cycles: VecDeque::new(),
+            last_verdicts: VecDeque::new(),
+            _node: node,
+            cell,
+        })
+    }
+}
+
+/// The names of the cells with shared memory on this host.
+fn cells_on_host() -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir("/dev/shm")
+        .map(|rd| {
+            rd.flatten()
+                .filter_map(|e| {
+                    let f = e.file_name().to_string_lossy().into_owned();
+                    let rest = f.strip_prefix("iox2_pc_")?;
+                    Some(rest.split('_').next()?.to_string())
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort();
+    v.dedup();
+    v.retain(|n| runtime::cell_name_problem(n).is_none());
+    v
+}
+
+/// The station's state: the desk and the cells.
+struct Station {
+    desk: Desk,
+    cells: BTreeMap<String, Attached>,
+    /// When the host was last scanned for cells.
+    scanned: Option<Instant>,
+    /// First time each request was served to a page (request → page latency).
+    shown_ns: BTreeMap<(String, u64), u64>,
+    /// Resting orientations by part type, most likely first (the page's "face" choice).
+    faces: BTreeMap<String, Vec<nalgebra::UnitQuaternion<f64>>>,
+    parts_dir: PathBuf,
+}
+
+impl Station {
+    /// The resting orientations of `part` (none if its model cannot be loaded).
+    fn faces_of(&mut self, part: &str) -> &[nalgebra::UnitQuaternion<f64>] {
+        let dir = self.parts_dir.clone();
+        self.faces.entry(part.to_string()).or_insert_with(|| {
+            match hw::part::PartModel::load(&dir, part) {
+                Ok(m) => {
+                    let mut f = hw::scene::stable_orientations(&m);
+                    f.sort_by(|a, b| b.1.total_cmp(&a.1));
+                    f.into_iter().map(|(q, _)| q).collect()
+                }
+                Err(e) => {
+                    tracing::warn!(part, error = %e, "part model not loaded: no resting faces to offer");
+                    Vec::new()
+                }
+            }
+        })
+    }
+
+    /// Attaches to new cells, detaches from stopped ones (so a restarted cell is never blocked
+    /// by the station's node), reads every cell's services.
+    fn poll(&mut self) {
+        if self
+            .scanned
+            .is_none_or(|t| t.elapsed() > Duration::from_secs(1))
+        {
+            self.scanned = Some(Instant::now());
+            // Only observers' nodes left (this station's, other stations', probes'): the cell
+            // stopped.
+            let stopped: Vec<String> = self
+                .cells
+                .iter()
+                .filter(|(_, a)| a.cell.cell_nodes_alive() == 0)
+                .map(|(n, _)| n.clone())
+                .collect();
+            for name in stopped {
+                if let Some(a) = self.cells.remove(&name) {
+                    a.detach();
+                    tracing::info!(cell = %name, "cell stopped; detached");
+                }
+            }
+            for name in cells_on_host() {
+                if self.cells.contains_key(&name) {
+                    continue;
+                }
+                let Ok(c) = Cell::new(&name) else { continue };
+                if c.cell_nodes_alive() == 0 {
+                    continue;
+                }
+                match Attached::open(&name) {
+                    Ok(a) => {
+                        tracing::info!(cell = %name, "attached");
+                        self.cells.insert(name, a);
+                    }
+                    Err(e) => tracing::debug!(cell = %name, error = %e, "not attached (yet)"),
+                }
+            }
+        }
+        let now = monotonic_ns();
+        for (name, a) in &mut self.cells {
+            while let Ok(Some(r)) = a.requests.receive() {
+                tracing::info!(cell = %name, cycle = r.cycle_id, part = r.part.as_str(), "intervention request");
+                self.desk.on_request(name, *r, now);
+            }
+            while let Ok(Some(r)) = a.reports.receive() {
+                self.desk.on_cycle(name, r.cycle_id);
+                a.cycles.push_back(*r);
+                if a.cycles.len() > 20 {
+                    a.cycles.pop_front();
+                }
+            }
+            while let Ok(Some(v)) = a.verdicts.receive() {
+                a.last_verdicts.push_back(*v);
+                if a.last_verdicts.len() > 20 {
+                    a.last_verdicts.pop_front();
+                }
+            }
+        }
+    }
+
+    fn state_json(&mut self) -> serde_json::Value {
+        let now = monotonic_ns();
+        let mut requests = Vec::new();
+        let parts: Vec<String> = self
+            .desk
+            .all()
+            .map(|o| o.request.part.as_str().to_string())
+            .collect();
+        let faces: BTreeMap<String, usize> = parts
+            .iter()
+            .map(|p| (p.clone(), self.faces_of(p).len()))
+            .collect();
+        for o in self.desk.all() {
+            let r = &o.request;
+            let g = &r.base_from_part_guess;
+            let key = (o.cell.clone(), r.cycle_id);
+            self.shown_ns.entry(key).or_insert(now);
+            // After an answer: the cell's next verdict (its gate on the refined pose).
+            let verdict = self.cells.get(&o.cell).and_then(|a| {
+                a.last_verdicts
+                    .iter()
+                    .find(|v| o.answer.is_some() && v.stamp.cycle_id > r.cycle_id)
+            });
+            requests.push(serde_json::json!({
+                "cell": o.cell,
+                "cycle": r.cycle_id,
+                "part": r.part.as_str(),
+                "reason": r.reason,
+                "age_s": now.saturating_sub(o.seen_ns) as f64 / 1e9,
+                "guess_mm": [g[3] * 1e3, g[7] * 1e3, g[11] * 1e3],
+                "has_image": !r.image_path.as_str().is_empty(),
+                "faces": faces.get(r.part.as_str()).copied().unwrap_or(0),
+                "closed": o.closed,
+                "verdict": verdict.map(|v| serde_json::json!({
+                    "cycle": v.stamp.cycle_id,
+                    "accepted": v.verdict == shared_types::verdict::ACCEPT,
+                    "probability": v.probability,
+                    "refined_mm": [
+                        v.detection.base_from_part[3] * 1e3,
+                        v.detection.base_from_part[7] * 1e3,
+                        v.detection.base_from_part[11] * 1e3
+                    ],
+                })),
+            }));
+        }
+        let cells: Vec<serde_json::Value> = self
+            .cells
+            .iter()
+            .map(|(name, a)| {
+                serde_json::json!({
+                    "cell": name,
+                    "cycles": a.cycles.iter().rev().map(|c| serde_json::json!({
+                        "cycle": c.cycle_id,
+                        "decision": supervisor::order::decision_name(c.decision),
+                        "release_ms": if c.release_ns > 0 {
+                            Some(c.release_ns.saturating_sub(c.capture_ns) as f64 / 1e6)
+                        } else { None },
+                    })).collect::<Vec<_>>(),
+                })
+            })
+            .collect();
+        serde_json::json!({ "requests": requests, "cells": cells })
+    }
+
+    /// The base-frame point (mm) at pixel (u, v) of a request's cloud, or the nearest valid
+    /// one within 10 px.
+    fn point(&self, cell: &str, cycle: u64, u: i64, v: i64) -> Result<[f64; 3], String> {
+        let o = self
+            .desk
+            .get(cell, cycle)
+            .ok_or_else(|| format!("no request of cell '{cell}' for cycle {cycle}"))?;
+        let path = o.request.cloud_path.as_str();
+        let c = hw::ply::read_cloud(Path::new(path), 1 << 26).map_err(|e| e.to_string())?;
+        let (w, h) = (c.width as i64, c.height as i64);
+        let mut best: Option<(i64, [f64; 3])> = None;
+        for dv in -10..=10i64 {
+            for du in -10..=10i64 {
+                let (x, y) = (u + du, v + dv);
+                if x < 0 || y < 0 || x >= w || y >= h {
+                    continue;
+                }
+                let p = c.points[(y * w + x) as usize];
+                let d = du * du + dv * dv;
+                if p.is_valid() && best.is_none_or(|b| d < b.0) {
+                    best = Some((d, [p.x as f64 * 1e3, p.y as f64 * 1e3, p.z as f64 * 1e3]));
+                }
+            }
+        }
+        best.map(|b| b.1)
+            .ok_or_else(|| format!("no point of the cloud near pixel ({u}, {v})"))
+    }
+}
+
+fn query(url: &str) -> BTreeMap<String, String> {
+    url.split_once('?')
+        .map(|(_, q)| {
+            q.split('&')
+                .filter_map(|kv| kv.split_once('='))
+                .map(|(k, v)| (k.to_string(), v.replace("%20", " ")))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+fn respond(req: tiny_http::Request, code: u16, kind: &str, body: Vec<u8>) {
+    let header = tiny_http::Header::from_bytes(&b"Content-Type"[..], kind.as_bytes());
+    let mut r = tiny_http::Response::from_data(body).with_status_code(code);
+    if let Ok(h) = header {
+        r = r.with_header(h);
+    }
+    if let Err(e) = req.respond(r) {
+        tracing::debug!(error = %e, "response not sent");
+    }
+}
+
+fn json(req: tiny_http::Request, code: u16, v: serde_json::Value) {
+    respond(req, code, "application/json", v.to_string().into_bytes());
+}
+
+fn random_token() -> String {
+    let mut b = [0u8; 16];
+    if let Ok(mut f) = std::fs::File::open("/dev/urandom") {
+        let _ = std::io::Read::read_exact(&mut f, &mut b);
+    }
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+const PAGE: &str = include_str!("station.html");
+
+/// Serves the station on `bind` until SIGTERM/SIGINT; `url_file` gets the page's address with
+/// the token (for `pickcell status`).
+pub fn run(bind: &str, token: Option<String>, cfg: &runtime::CellConfig) -> Result<()> {
+    let server = tiny_http::Server::http(bind).map_err(|e| {
+        anyhow::anyhow!(
+            "cannot listen on {bind}: {e} (another station running? pick another --bind)"
+        )
+    })?;
+    let token = token.unwrap_or_else(random_token);
+    if token.len() < 8 {
+        bail!("--token must have at least 8 characters");
+    }
+    let addr = server
+        .server_addr()
+        .to_ip()
+        .map_or(bind.to_string(), |a| a.to_string());
+    let url = format!("http://{addr}/?token={token}");
+    let url_file = url_file(cfg);
+    std::fs::create_dir_all(cfg.state_dir()).ok();
+    std::fs::write(&url_file, &url).with_context(|| format!("writing {}", url_file.display()))?;
+    println!("operator station: {url}");
+    let runtime::config::ArmSection::Sim(arm) = &cfg.arm;
+    let mut st = Station {
+        desk: Desk::new(arm.workspace_min_mm, arm.workspace_max_mm),
+        cells: BTreeMap::new(),
+        scanned: None,
+        shown_ns: BTreeMap::new(),
+        faces: BTreeMap::new(),
+        parts_dir: cfg.parts_dir(),
+    };
+    for sig in [libc::SIGTERM, libc::SIGINT] {
+        // SAFETY: the handler only stores to an atomic flag (async-signal-safe).
+        unsafe {
+            libc::signal(sig, on_signal as *const () as libc::sighandler_t);
+        }
+    }
+    while !STOP.load(std::sync::atomic::Ordering::Relaxed) {
+        st.poll();
+        let Ok(Some(mut req)) = server.recv_timeout(Duration::from_millis(20)) else {
+            continue;
+        };
+        let url_s = req.url().to_string();
+        let q = query(&url_s);
+        let path = url_s.split('?').next().unwrap_or("").to_string();
+        if q.get("token") != Some(&token) {
+            json(
+                req,
+                401,
+                serde_json::json!({"error": "missing or wrong token: open the address the station printed at start (also in `pickcell status`)"}),
+            );
+            continue;
+        }
+        match (req.method(), path.as_str()) {
+            (tiny_http::Method::Get, "/") => respond(
+                req,
+                200,
+                "text/html; charset=utf-8",
+                PAGE.as_bytes().to_vec(),
+            ),
+            (tiny_http::Method::Get, "/api/state") => {
+                let s = st.state_json();
+                json(req, 200, s)
+            }
+            (tiny_http::Method::Get, "/api/image") => {
+                let key = (
+                    q.get("cell").cloned().unwrap_or_default(),
+                    q.get("cycle").and_then(|c| c.parse().ok()).unwrap_or(0),
+                );
+                match st
+                    .desk
+                    .get(&key.0, key.1)
+                    .map(|o| o.request.image_path.as_str().to_string())
+                {
+                    Some(p) => match std::fs::read(&p) {
+                        Ok(b) => respond(req, 200, "image/png", b),
+                        Err(e) => json(req, 404, serde_json::json!({"error": format!("{p}: {e}")})),
+                    },
+                    None => json(req, 404, serde_json::json!({"error": "no such request"})),
+                }
+            }
+            (tiny_http::Method::Get, "/api/point") => {
+                let n = |k: &str| q.get(k).and_then(|v| v.parse::<i64>().ok()).unwrap_or(-1);
+                let cell = q.get("cell").cloned().unwrap_or_default();
+                match st.point(
+                    &cell,
+                    n("cycle").max(0) as u64,
+                    n("u"),
+                    n("v") - supervisor::order::INTERVENTION_TITLE_PX as i64,
+                ) {
+                    Ok(p) => json(req, 200, serde_json::json!({"point_mm": p})),
+                    Err(e) => json(req, 400, serde_json::json!({"error": e})),
+                }
+            }
+            (tiny_http::Method::Post, "/api/answer") => {
+                let mut body = String::new();
+                let _ = std::io::Read::read_to_string(req.as_reader(), &mut body);
+                let who = format!(
+                    "web:{}",
+                    req.remote_addr()
+                        .map_or("?".to_string(), |a| a.ip().to_string())
+                );
+                let v: serde_json::Value = serde_json::from_str(&body).unwrap_or_default();
+                let f = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+                let cell = v["cell"].as_str().unwrap_or_default().to_string();
+                let cycle = v["cycle"].as_u64().unwrap_or(0);
+                let a = Answer {
+                    found: v["found"].as_bool().unwrap_or(true),
+                    position_mm: [f("x_mm"), f("y_mm"), f("z_mm")],
+                    yaw_deg: f("yaw_deg"),
+                    face: v["face"].as_u64().map(|k| k as usize),
+                };
+                let part = st
+                    .desk
+                    .get(&cell, cycle)
+                    .map(|o| o.request.part.as_str().to_string())
+                    .unwrap_or_default();
+                let faces = st.faces_of(&part).to_vec();
+                let sent = st
+                    .desk
+                    .answer(&cell, cycle, &a, &faces, &who)
+                    .map_err(|e| e.to_string())
+                    .and_then(|m| {
+                        let att = st
+                            .cells
+                            .get(&cell)
+                            .ok_or_else(|| format!("cell '{cell}' is not running"))?;
+                        att.answers
+                            .send_copy(m)
+                            .map_err(|e| format!("answer not sent: {e:?}"))?;
+                        Ok(m)
+                    });
+                match sent {
+                    Ok(_) => {
+                        tracing::info!(cell = %cell, cycle, who = %who, found = a.found, "answer sent");
+                        json(
+                            req,
+                            200,
+                            serde_json::json!({"ok": true, "message": format!("answer for cycle {cycle} sent to cell '{cell}'")}),
+                        )
+                    }
+                    Err(e) => json(req, 409, serde_json::json!({"ok": false, "error": e})),
+                }
+            }
+            _ => json(req, 404, serde_json::json!({"error": "no such page"})),
+        }
+    }
+    let _ = std::fs::remove_file(&url_file);
+    for (_, a) in std::mem::take(&mut st.cells) {
+        a.detach();
+    }
+    Ok(())
+}
+
+static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    STOP.store(true, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// Where a running station's address is, for `pickcell status`.
+pub fn url_file(cfg: &runtime::CellConfig) -> PathBuf {
+    cfg.state_dir().join("operator-station.url")
+}
