@@ -235,31 +235,51 @@ pub fn drain_stderr(child: &mut Child) -> std::thread::JoinHandle<String> {
     })
 }
 
-/// One HTTP/1.1 request to `url` (`http://host:port/path?query`): (status code, body).
+/// One HTTP/1.1 request to `url` (`http://host:port/path?query`): (status code, body). The body
+/// is read up to its Content-Length (a server may keep the connection open).
 pub fn http(method: &str, url: &str, body: &str) -> (u16, String) {
-    use std::io::{Read, Write};
+    use std::io::{BufRead, Read, Write};
     let rest = url.strip_prefix("http://").expect("an http:// address");
     let (host, path) = rest
         .split_once('/')
         .map_or((rest, "/".to_string()), |(h, p)| (h, format!("/{p}")));
     let mut s = std::net::TcpStream::connect(host).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(120))).unwrap();
     write!(
         s,
         "{method} {path} HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
         body.len()
     )
     .unwrap();
-    let mut raw = Vec::new();
-    let _ = s.read_to_end(&mut raw);
-    let text = String::from_utf8_lossy(&raw).into_owned();
-    let code = text
+    let mut r = std::io::BufReader::new(s);
+    let mut status = String::new();
+    r.read_line(&mut status).unwrap();
+    let code = status
         .split_whitespace()
         .nth(1)
         .and_then(|c| c.parse().ok())
         .unwrap_or(0);
-    let body = text
-        .split_once("\r\n\r\n")
-        .map_or(String::new(), |(_, b)| b.to_string());
-    (code, body)
+    let mut len: Option<usize> = None;
+    loop {
+        let mut h = String::new();
+        if r.read_line(&mut h).unwrap_or(0) == 0 || h == "\r\n" {
+            break;
+        }
+        if let Some((k, v)) = h.split_once(':')
+            && k.eq_ignore_ascii_case("content-length")
+        {
+            len = v.trim().parse().ok();
+        }
+    }
+    let mut raw = Vec::new();
+    match len {
+        Some(n) => {
+            raw.resize(n, 0);
+            let _ = r.read_exact(&mut raw);
+        }
+        None => {
+            let _ = r.read_to_end(&mut raw);
+        }
+    }
+    (code, String::from_utf8_lossy(&raw).into_owned())
 }

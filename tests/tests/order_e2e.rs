@@ -736,3 +736,335 @@ fn a_person_answers_through_the_operator_station_and_the_order_completes() {
         leftovers(&cell)
     );
 }
+
+/// A WebDriver session of a headless Chromium (Debian's chromium and chromium-driver, installed by
+/// `tools/setup.sh`), spoken to over plain HTTP.
+struct Browser {
+    driver: std::process::Child,
+    base: String,
+}
+
+impl Browser {
+    fn start() -> Browser {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let driver = std::process::Command::new("chromedriver")
+            .arg(format!("--port={port}"))
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .expect("chromedriver (run tools/setup.sh: it installs chromium and chromium-driver)");
+        let url = format!("http://127.0.0.1:{port}");
+        assert!(
+            wait_until(Duration::from_secs(20), || std::net::TcpStream::connect(
+                format!("127.0.0.1:{port}")
+            )
+            .is_ok()),
+            "chromedriver did not start"
+        );
+        let caps = serde_json::json!({"capabilities": {"alwaysMatch": {"goog:chromeOptions": {
+            "args": ["--headless=new", "--no-sandbox", "--disable-gpu", "--window-size=1400,1100"]}}}});
+        let (c, b) = http("POST", &format!("{url}/session"), &caps.to_string());
+        assert_eq!(c, 200, "{b}");
+        let v: serde_json::Value = serde_json::from_str(&b).unwrap();
+        let id = v["value"]["sessionId"].as_str().unwrap().to_string();
+        Browser {
+            driver,
+            base: format!("{url}/session/{id}"),
+        }
+    }
+
+    fn call(&self, method: &str, path: &str, body: serde_json::Value) -> serde_json::Value {
+        let body = if body.is_null() {
+            String::new()
+        } else {
+            body.to_string()
+        };
+        let (c, b) = http(method, &format!("{}{path}", self.base), &body);
+        assert_eq!(c, 200, "{method} {path}: {b}");
+        serde_json::from_str::<serde_json::Value>(&b).unwrap()["value"].clone()
+    }
+
+    fn go(&self, url: &str) {
+        self.call("POST", "/url", serde_json::json!({ "url": url }));
+    }
+
+    /// The element matching CSS `sel`, once there.
+    fn find(&self, sel: &str) -> String {
+        let mut id = None;
+        wait_until(Duration::from_secs(60), || {
+            let (c, b) = http(
+                "POST",
+                &format!("{}/element", self.base),
+                &serde_json::json!({"using": "css selector", "value": sel}).to_string(),
+            );
+            if c == 200 {
+                let v: serde_json::Value = serde_json::from_str(&b).unwrap();
+                id = v["value"]
+                    .as_object()
+                    .and_then(|o| o.values().next())
+                    .and_then(|e| e.as_str())
+                    .map(str::to_string);
+            }
+            id.is_some()
+        });
+        id.unwrap_or_else(|| panic!("no element {sel}"))
+    }
+
+    fn click(&self, el: &str) {
+        self.call(
+            "POST",
+            &format!("/element/{el}/click"),
+            serde_json::json!({}),
+        );
+    }
+
+    /// Clicks what matches CSS `sel` (found again if the page re-drew it in between).
+    fn click_css(&self, sel: &str) {
+        let mut last = String::new();
+        let ok = wait_until(Duration::from_secs(30), || {
+            let el = self.find(sel);
+            let (c, b) = http("POST", &format!("{}/element/{el}/click", self.base), "{}");
+            last = b;
+            c == 200
+        });
+        assert!(ok, "could not click {sel}: {last}");
+    }
+
+    fn text(&self, el: &str) -> String {
+        self.call(
+            "GET",
+            &format!("/element/{el}/text"),
+            serde_json::Value::Null,
+        )
+        .as_str()
+        .unwrap_or_default()
+        .to_string()
+    }
+
+    fn script(&self, js: &str) -> serde_json::Value {
+        self.call(
+            "POST",
+            "/execute/sync",
+            serde_json::json!({"script": js, "args": []}),
+        )
+    }
+
+    /// A real pointer click at (x, y) CSS pixels from the top-left corner of element `el`.
+    fn click_at(&self, el: &str, x: f64, y: f64) {
+        let r = self.call(
+            "GET",
+            &format!("/element/{el}/rect"),
+            serde_json::Value::Null,
+        );
+        let (w, h) = (r["width"].as_f64().unwrap(), r["height"].as_f64().unwrap());
+        // W3C actions: offsets from the element's centre.
+        let (dx, dy) = ((x - w / 2.0).round() as i64, (y - h / 2.0).round() as i64);
+        let origin = serde_json::json!({"element-6066-11e4-a52e-4f735466cecf": el});
+        self.call(
+            "POST",
+            "/actions",
+            serde_json::json!({"actions": [{"type": "pointer", "id": "mouse", "parameters": {"pointerType": "mouse"},
+                "actions": [
+                    {"type": "pointerMove", "origin": origin, "x": dx, "y": dy},
+                    {"type": "pointerDown", "button": 0},
+                    {"type": "pointerUp", "button": 0}]}]}),
+        );
+    }
+
+    fn screenshot(&self, path: &Path) {
+        let v = self.call("GET", "/screenshot", serde_json::Value::Null);
+        let b64 = v.as_str().unwrap();
+        std::fs::write(path, base64_decode(b64)).unwrap();
+    }
+}
+
+impl Drop for Browser {
+    fn drop(&mut self) {
+        let _ = http("DELETE", &self.base, "");
+        let _ = self.driver.kill();
+        let _ = self.driver.wait();
+    }
+}
+
+fn base64_decode(s: &str) -> Vec<u8> {
+    let val = |c: u8| match c {
+        b'A'..=b'Z' => c - b'A',
+        b'a'..=b'z' => c - b'a' + 26,
+        b'0'..=b'9' => c - b'0' + 52,
+        b'+' => 62,
+        _ => 63,
+    };
+    let bytes: Vec<u8> = s
+        .bytes()
+        .filter(|c| *c != b'=' && !c.is_ascii_whitespace())
+        .collect();
+    let mut out = Vec::new();
+    for chunk in bytes.chunks(4) {
+        let mut n = 0u32;
+        for (i, c) in chunk.iter().enumerate() {
+            n |= (val(*c) as u32) << (18 - 6 * i);
+        }
+        for i in 0..chunk.len().saturating_sub(1) {
+            out.push((n >> (16 - 8 * i)) as u8);
+        }
+    }
+    out
+}
+
+/// The pixel (u, v) of the organised cloud `ply` whose point is horizontally nearest `at` (m).
+fn pixel_of(ply: &Path, at: [f64; 3]) -> (u32, u32) {
+    let c = hw::ply::read_cloud(ply, 1 << 26).unwrap();
+    let (i, _) = c
+        .points
+        .iter()
+        .enumerate()
+        .filter(|(_, p)| p.is_valid())
+        .map(|(i, p)| {
+            (
+                i,
+                (p.x as f64 - at[0]).powi(2) + (p.y as f64 - at[1]).powi(2),
+            )
+        })
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .unwrap();
+    (i as u32 % c.width, i as u32 / c.width)
+}
+
+#[test]
+fn in_a_real_browser_a_person_places_the_part_and_the_order_completes() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = config(
+        d.path(),
+        calibration(),
+        2,
+        1,
+        8,
+        &[
+            ("automatic = true", "automatic = false"),
+            ("kind = \"sim\"\ndelay-ms", "kind = \"none\"\ndelay-ms"),
+        ],
+    );
+    let cell = unique_cell("browser");
+    let mut station = spawn_pickcell(&[
+        "operator-station",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--bind",
+        "127.0.0.1:0",
+    ]);
+    let url = station_url(&mut station);
+    let base = url.split("/?").next().unwrap().to_string();
+    let browser = Browser::start();
+    // Without the token the page refuses.
+    browser.go(&format!("{base}/"));
+    let body = browser.script("return document.body.innerText;");
+    assert!(
+        body.as_str()
+            .unwrap_or_default()
+            .contains("missing or wrong token"),
+        "{body}"
+    );
+    browser.go(&url);
+    let run = spawn_order(&cfg, &cell);
+    let t_run = std::time::Instant::now();
+    // The request appears in the queue; the person opens it.
+    let row = format!("tr.req[data-cell='{cell}']");
+    browser.find(&row);
+    let shown_s = t_run.elapsed().as_secs_f64();
+    browser.click_css(&row);
+    let img = browser.find("#img");
+    assert!(wait_until(Duration::from_secs(30), || {
+        browser
+        .script("return document.getElementById('img').complete && document.getElementById('img').naturalWidth > 0;")
+        .as_bool()
+        .unwrap_or(false)
+    }));
+    // Where the part is: the person sees it in the image; the test knows it from the truth.
+    let w = world(d.path(), &cell);
+    let truth = true_answer(&w, "calibration-block", &repo().join("config/parts"));
+    let at = [
+        truth["x_mm"].as_f64().unwrap() * 1e-3,
+        truth["y_mm"].as_f64().unwrap() * 1e-3,
+        truth["z_mm"].as_f64().unwrap() * 1e-3,
+    ];
+    let cycle: u64 = browser
+        .script(&format!(
+            "return document.querySelector(\"tr.req[data-cell='{cell}']\").dataset.cycle;"
+        ))
+        .as_str()
+        .unwrap()
+        .parse()
+        .unwrap();
+    let ply = d
+        .path()
+        .join("state")
+        .join(format!("{cell}-interventions"))
+        .join(format!("cycle-{cycle}.ply"));
+    let (u, v) = pixel_of(&ply, at);
+    let scale = browser
+        .script("const i = document.getElementById('img'); return i.clientWidth / i.naturalWidth;")
+        .as_f64()
+        .unwrap();
+    let title = supervisor::order::INTERVENTION_TITLE_PX as f64;
+    browser.click_at(
+        &img,
+        (u as f64 + 0.5) * scale,
+        (v as f64 + title + 0.5) * scale,
+    );
+    let msg = browser.find("#msg");
+    assert!(
+        wait_until(Duration::from_secs(10), || browser
+            .text(&msg)
+            .contains("placed at pixel")),
+        "{}",
+        browser.text(&msg)
+    );
+    // The page now holds the point under the click; the person sets face and yaw.
+    let x: f64 = browser
+        .script("return Number(document.getElementById('x').value);")
+        .as_f64()
+        .unwrap();
+    assert!(
+        (x - truth["x_mm"].as_f64().unwrap()).abs() < 30.0,
+        "{x} vs {truth}"
+    );
+    browser.script(&format!(
+        "document.getElementById('face').value = '{}'; document.getElementById('yaw').value = '{:.0}';",
+        truth["face"], truth["yaw_deg"].as_f64().unwrap()
+    ));
+    if let Ok(dir) = std::env::var("PICKCELL_SCREENSHOTS") {
+        browser.screenshot(&Path::new(&dir).join("operator-station-request.png"));
+    }
+    browser.click(&browser.find("#send"));
+    assert!(
+        wait_until(Duration::from_secs(10), || browser
+            .text(&msg)
+            .contains("sent to cell")),
+        "{}",
+        browser.text(&msg)
+    );
+    let (status, out, err) = wait_output(run, Duration::from_secs(300));
+    assert!(status.success(), "{out}\n{err}");
+    assert!(out.contains("parts delivered        1 of 1"), "{out}");
+    assert!(
+        out.contains("interventions          1 asked, 1 answered with a pose"),
+        "{out}"
+    );
+    if let Ok(dir) = std::env::var("PICKCELL_SCREENSHOTS") {
+        browser.screenshot(&Path::new(&dir).join("operator-station-cell.png"));
+    }
+    eprintln!("request shown in the page {shown_s:.2} s after the cell started");
+    drop(browser);
+    signal(station.id(), libc::SIGTERM);
+    let (st, _, serr) = wait_output(station, Duration::from_secs(30));
+    assert!(st.success(), "{serr}");
+    assert!(
+        wait_until(Duration::from_secs(10), || leftovers(&cell).is_empty()),
+        "{:?}",
+        leftovers(&cell)
+    );
+}

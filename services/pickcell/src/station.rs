@@ -101,6 +101,16 @@ struct Station {
 }
 
 impl Station {
+    /// How far the part's highest point is above its origin when it lies in orientation `q`, m.
+    fn top_above_origin(&self, part: &str, q: &nalgebra::UnitQuaternion<f64>) -> Option<f64> {
+        let m = hw::part::PartModel::load(&self.parts_dir, part).ok()?;
+        m.mesh
+            .vertices
+            .iter()
+            .map(|p| (q * p.coords).z)
+            .max_by(f64::total_cmp)
+    }
+
     /// The resting orientations of `part` (none if its model cannot be loaded).
     fn faces_of(&mut self, part: &str) -> &[nalgebra::UnitQuaternion<f64>] {
         let dir = self.parts_dir.clone();
@@ -414,7 +424,7 @@ pub fn run(bind: &str, token: Option<String>, cfg: &runtime::CellConfig) -> Resu
                 let f = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
                 let cell = v["cell"].as_str().unwrap_or_default().to_string();
                 let cycle = v["cycle"].as_u64().unwrap_or(0);
-                let a = Answer {
+                let mut a = Answer {
                     found: v["found"].as_bool().unwrap_or(true),
                     position_mm: [f("x_mm"), f("y_mm"), f("z_mm")],
                     yaw_deg: f("yaw_deg"),
@@ -426,6 +436,13 @@ pub fn run(bind: &str, token: Option<String>, cfg: &runtime::CellConfig) -> Resu
                     .map(|o| o.request.part.as_str().to_string())
                     .unwrap_or_default();
                 let faces = st.faces_of(&part).to_vec();
+                // A click lands on the part's top: its origin is that far below for this face.
+                if v["z_is_top"].as_bool().unwrap_or(false)
+                    && let Some(q) = a.face.and_then(|k| faces.get(k))
+                    && let Some(top) = st.top_above_origin(&part, q)
+                {
+                    a.position_mm[2] -= top * 1e3;
+                }
                 let sent = st
                     .desk
                     .answer(&cell, cycle, &a, &faces, &who)
