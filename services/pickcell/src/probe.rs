@@ -53,7 +53,9 @@ pub struct Window {
     first_cycle: Option<u64>,
     last_cycle: u64,
     restarts: u64,
-    pids: HashMap<u32, u32>,
+    /// The process of each (stage kind, heartbeat name): a new pid under the same name is a
+    /// restart; a planner swapped in beats under another name (its generation).
+    pids: HashMap<(u32, String), u32>,
     /// Every process's last heartbeat time, by pid: (stage kind, t_ns).
     beats: HashMap<u32, (u32, u64)>,
     /// The newest heartbeat time seen.
@@ -89,20 +91,20 @@ impl Window {
         }
     }
 
-    /// A heartbeat: a stage kind with a new process id was restarted, unless the old process
-    /// still beats (a planner swapped in runs beside the active one).
+    /// A heartbeat: a stage with a new process id under the same name was restarted (a planner
+    /// swapped in beats under its own generation's name beside the active one).
     pub fn heartbeat(&mut self, h: &Heartbeat) {
         self.now_ns = self.now_ns.max(h.t_ns);
         self.beats.insert(h.pid, (h.stage, h.t_ns));
-        if let Some(old) = self.pids.insert(h.stage, h.pid)
+        let key = (h.stage, h.name.as_str().to_string());
+        if let Some(old) = self.pids.insert(key, h.pid)
             && old != h.pid
-            && !self.beating(old)
         {
             self.restarts += 1;
         }
     }
 
-    /// Whether process `pid` sent a heartbeat within the last second.
+    /// Whether process `pid` sent a heartbeat within the last second (of heartbeat time).
     fn beating(&self, pid: u32) -> bool {
         self.beats
             .get(&pid)
@@ -359,25 +361,26 @@ mod tests {
 
     #[test]
     fn a_planner_beside_the_active_one_is_a_swap_not_a_restart() {
-        let beat = |pid: u32, k: u32, t_ms: u64| Heartbeat {
+        let beat = |pid: u32, k: u32, name: &str, t_ms: u64| Heartbeat {
             pid,
             stage: k,
             t_ns: t_ms * 1_000_000,
+            name: shared_types::Name32::new(name),
             ..Default::default()
         };
         let mut w = Window::new(10);
-        w.heartbeat(&beat(10, stage::PLANNER, 0));
-        w.heartbeat(&beat(20, stage::INGEST, 0));
-        // A second planner while the first still beats: a swap under way.
-        w.heartbeat(&beat(11, stage::PLANNER, 100));
-        w.heartbeat(&beat(10, stage::PLANNER, 150));
-        w.heartbeat(&beat(11, stage::PLANNER, 200));
+        w.heartbeat(&beat(10, stage::PLANNER, "planner-g1", 0));
+        w.heartbeat(&beat(20, stage::INGEST, "ingest", 0));
+        // A second planner, of the next generation, while the first still beats: a swap.
+        w.heartbeat(&beat(11, stage::PLANNER, "planner-g2", 100));
+        w.heartbeat(&beat(10, stage::PLANNER, "planner-g1", 150));
+        w.heartbeat(&beat(11, stage::PLANNER, "planner-g2", 200));
         let f = w.figures();
         assert_eq!(f["restarts"], 0, "{f}");
         assert_eq!(f["planner-processes"], 2, "{f}");
-        // The ingest's process replaced after the old one went silent: a restart.
-        w.heartbeat(&beat(21, stage::INGEST, 1500));
-        w.heartbeat(&beat(11, stage::PLANNER, 1500));
+        // The ingest's process replaced: a restart, however soon after its last beat.
+        w.heartbeat(&beat(21, stage::INGEST, "ingest", 300));
+        w.heartbeat(&beat(11, stage::PLANNER, "planner-g2", 1500));
         let f = w.figures();
         assert_eq!(f["restarts"], 1, "{f}");
         assert_eq!(f["planner-processes"], 1, "{f}");

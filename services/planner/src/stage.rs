@@ -170,11 +170,12 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
     for item in &cfg.order.items {
         let _ = parts.get(&item.part, |part| prepare(cfg, part, &gripper, &synth));
     }
+    // The generation in the name: a probe tells a planner swapped in from a restarted one.
     let mut heartbeat = Heartbeater::new(
         cell,
         &node,
         stage::PLANNER,
-        "planner",
+        &format!("planner-g{generation}"),
         Duration::from_secs_f64(cfg.cell.heartbeat_ms * 1e-3),
     )?;
     let prm = params_for(cfg);
