@@ -632,6 +632,8 @@ fn a_person_answers_through_the_operator_station_and_the_order_completes() {
         cfg.to_str().unwrap(),
         "--bind",
         "127.0.0.1:0",
+        "--cells",
+        &cell,
     ]);
     let url = station_url(&mut station);
     let base = url.split("/?").next().unwrap().to_string();
@@ -955,6 +957,8 @@ fn in_a_real_browser_a_person_places_the_part_and_the_order_completes() {
         cfg.to_str().unwrap(),
         "--bind",
         "127.0.0.1:0",
+        "--cells",
+        &cell,
     ]);
     let url = station_url(&mut station);
     let base = url.split("/?").next().unwrap().to_string();

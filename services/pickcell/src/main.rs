@@ -116,6 +116,9 @@ struct StationArgs {
     /// The token every page and API call must carry (default: a random one, printed).
     #[arg(long)]
     token: Option<String>,
+    /// Serve only the cells whose name starts with this (default: every cell of the host).
+    #[arg(long, value_name = "PREFIX", default_value = "")]
+    cells: String,
 }
 
 #[derive(Args)]
@@ -409,7 +412,7 @@ fn main() -> std::process::ExitCode {
         Cmd::Status(a) => orders::status_cmd(a),
         Cmd::Swap { what } => swap::swap_cmd(what),
         Cmd::OperatorStation(a) => {
-            load_config(&a.config).and_then(|cfg| station::run(&a.bind, a.token, &cfg))
+            load_config(&a.config).and_then(|cfg| station::run(&a.bind, a.token, &a.cells, &cfg))
         }
         Cmd::Journal(a) => orders::journal_cmd(a),
         Cmd::Characterize { what } => orders::characterize_cmd(what),
@@ -480,6 +483,14 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
     let cell_name = a.cell.clone().unwrap_or_else(|| cfg.cell.name.clone());
     let hz = check_hz(a.stream.unwrap_or(cfg.ingest.stream_hz))?;
     let cell = Cell::new(&cell_name)?;
+    // Observers (a probe, an operator station) of an earlier run detach once they see it gone.
+    let t0 = std::time::Instant::now();
+    while cell.cell_nodes_alive() == 0
+        && cell.alive_nodes() > 0
+        && t0.elapsed() < Duration::from_secs(3)
+    {
+        std::thread::sleep(Duration::from_millis(50));
+    }
     // A crashed earlier run of this cell may have left shared memory behind.
     match cell.reset_stale() {
         Ok(0) => {}

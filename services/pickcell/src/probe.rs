@@ -299,8 +299,8 @@ pub fn probe(
                 print!("\x1b[2J\x1b[H{}", show(&f, cell_name));
                 let _ = std::io::stdout().flush();
             }
-            // The cell's own nodes, without this probe's.
-            if cell.alive_nodes() <= 1 {
+            // The cell's own nodes (not this probe's or another observer's).
+            if cell.cell_nodes_alive() == 0 {
                 stopped = true;
                 break;
             }

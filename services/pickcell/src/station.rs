@@ -98,6 +98,8 @@ struct Station {
     /// Resting orientations by part type, most likely first (the page's "face" choice).
     faces: BTreeMap<String, Vec<nalgebra::UnitQuaternion<f64>>>,
     parts_dir: PathBuf,
+    /// Only cells whose name starts with this.
+    only: String,
 }
 
 impl Station {
@@ -152,7 +154,7 @@ impl Station {
                 }
             }
             for name in cells_on_host() {
-                if self.cells.contains_key(&name) {
+                if self.cells.contains_key(&name) || !name.starts_with(&self.only) {
                     continue;
                 }
                 let Ok(c) = Cell::new(&name) else { continue };
@@ -319,9 +321,9 @@ fn random_token() -> String {
 
 const PAGE: &str = include_str!("station.html");
 
-/// Serves the station on `bind` until SIGTERM/SIGINT; `url_file` gets the page's address with
-/// the token (for `pickcell status`).
-pub fn run(bind: &str, token: Option<String>, cfg: &runtime::CellConfig) -> Result<()> {
+/// Serves the station on `bind` for the cells whose name starts with `only` (all: "") until
+/// SIGTERM/SIGINT; `url_file` gets the page's address with the token (for `pickcell status`).
+pub fn run(bind: &str, token: Option<String>, only: &str, cfg: &runtime::CellConfig) -> Result<()> {
     let server = tiny_http::Server::http(bind).map_err(|e| {
         anyhow::anyhow!(
             "cannot listen on {bind}: {e} (another station running? pick another --bind)"
@@ -348,6 +350,7 @@ pub fn run(bind: &str, token: Option<String>, cfg: &runtime::CellConfig) -> Resu
         shown_ns: BTreeMap::new(),
         faces: BTreeMap::new(),
         parts_dir: cfg.parts_dir(),
+        only: only.to_string(),
     };
     for sig in [libc::SIGTERM, libc::SIGINT] {
         // SAFETY: the handler only stores to an atomic flag (async-signal-safe).
