@@ -100,7 +100,8 @@ pub fn swaps(pickcell: &Path, n: usize, hz: f64) -> Result<()> {
     cell.wait_released(pickcell, Duration::from_secs(120))?;
     // The bench's own view of what was released (a passive subscriber, like a probe).
     let c = runtime::Cell::new(&cell.name)?;
-    let node = c.node("swapbench")?;
+    // An observer's node name, so the cell tells it from its own processes.
+    let node = c.node(&format!("probe-swapbench-{}", std::process::id()))?;
     let releases = c.subscriber::<Release>(&node, &catalogue::RELEASES)?;
     let mut seen: Vec<Release> = Vec::new();
     let drain = |seen: &mut Vec<Release>| {
@@ -172,6 +173,11 @@ pub fn swaps(pickcell: &Path, n: usize, hz: f64) -> Result<()> {
     }
     drain(&mut seen);
     let summary = cell.stop()?;
+    drop(releases);
+    drop(node);
+    // The last one out removes what iceoryx2 keeps for the cell.
+    c.cleanup_dead_nodes();
+    c.remove_leftovers();
     // A release is right if its generation was active for its cycle.
     let expected = |id: u64| {
         boundaries
@@ -256,7 +262,7 @@ pub fn probe_overhead(
     let cell = StreamCell::start(pickcell, hz, "probebench")?;
     cell.wait_released(pickcell, Duration::from_secs(120))?;
     let c = runtime::Cell::new(&cell.name)?;
-    let node = c.node("probebench")?;
+    let node = c.node(&format!("probe-bench-{}", std::process::id()))?;
     let reports = c.subscriber::<CycleReport>(&node, &catalogue::CYCLE_REPORTS)?;
     let window = Duration::from_secs_f64(window_s);
     println!(
@@ -314,6 +320,10 @@ pub fn probe_overhead(
         let _ = p.wait();
     }
     let summary = cell.stop()?;
+    drop(reports);
+    drop(node);
+    c.cleanup_dead_nodes();
+    c.remove_leftovers();
     let p99 = |v: &[f64]| quantile(v, 0.99);
     println!("\n| probe | releases | capture → release p50 ms | p99 ms |");
     println!("|---|---|---|---|");
