@@ -583,6 +583,37 @@ fn a_stage_over_its_restart_budget_holds_the_cell_and_status_says_why() {
     assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));
 }
 
+/// A cell whose first look asks a person (no automatic search) and that no simulated operator
+/// answers: only a station can.
+fn station_config(dir: &Path) -> PathBuf {
+    config(
+        dir,
+        calibration(),
+        2,
+        1,
+        8,
+        &[
+            ("automatic = true", "automatic = false"),
+            ("kind = \"sim\"\ndelay-ms", "kind = \"none\"\ndelay-ms"),
+        ],
+    )
+}
+
+/// `pickcell operator-station` for cell `cell` only, with its address.
+fn start_station(cfg: &Path, cell: &str) -> (std::process::Child, String) {
+    let mut station = spawn_pickcell(&[
+        "operator-station",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--bind",
+        "127.0.0.1:0",
+        "--cells",
+        cell,
+    ]);
+    let url = station_url(&mut station);
+    (station, url)
+}
+
 /// The station's address from its first line of output ("operator station: URL").
 fn station_url(child: &mut std::process::Child) -> String {
     use std::io::BufRead;
@@ -614,28 +645,9 @@ fn a_person_answers_through_the_operator_station_and_the_order_completes() {
     let d = tempfile::tempdir().unwrap();
     // No simulated operator and no automatic search: the first look asks a person, and only
     // the station can answer.
-    let cfg = config(
-        d.path(),
-        calibration(),
-        2,
-        1,
-        8,
-        &[
-            ("automatic = true", "automatic = false"),
-            ("kind = \"sim\"\ndelay-ms", "kind = \"none\"\ndelay-ms"),
-        ],
-    );
+    let cfg = station_config(d.path());
     let cell = unique_cell("station");
-    let mut station = spawn_pickcell(&[
-        "operator-station",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--bind",
-        "127.0.0.1:0",
-        "--cells",
-        &cell,
-    ]);
-    let url = station_url(&mut station);
+    let (station, url) = start_station(&cfg, &cell);
     let base = url.split("/?").next().unwrap().to_string();
     let token = url.split("token=").nth(1).unwrap().to_string();
     // Without the token the page and its API refuse.
@@ -939,28 +951,9 @@ fn pixel_of(ply: &Path, at: [f64; 3]) -> (u32, u32) {
 #[test]
 fn in_a_real_browser_a_person_places_the_part_and_the_order_completes() {
     let d = tempfile::tempdir().unwrap();
-    let cfg = config(
-        d.path(),
-        calibration(),
-        2,
-        1,
-        8,
-        &[
-            ("automatic = true", "automatic = false"),
-            ("kind = \"sim\"\ndelay-ms", "kind = \"none\"\ndelay-ms"),
-        ],
-    );
+    let cfg = station_config(d.path());
     let cell = unique_cell("browser");
-    let mut station = spawn_pickcell(&[
-        "operator-station",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--bind",
-        "127.0.0.1:0",
-        "--cells",
-        &cell,
-    ]);
-    let url = station_url(&mut station);
+    let (station, url) = start_station(&cfg, &cell);
     let base = url.split("/?").next().unwrap().to_string();
     let browser = Browser::start();
     // Without the token the page refuses.

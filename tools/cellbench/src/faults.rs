@@ -46,7 +46,8 @@ fn stage_pid(parent: u32, name: &str) -> Option<u32> {
     })
 }
 
-fn quantile(v: &[f64], p: f64) -> f64 {
+/// p-quantile (0..1) of `v`, NaN for none.
+pub(crate) fn quantile(v: &[f64], p: f64) -> f64 {
     if v.is_empty() {
         return f64::NAN;
     }

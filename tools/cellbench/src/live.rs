@@ -4,21 +4,13 @@
 //! `cellbench probe` (capture → release p99 with and without a probe attached, alternating
 //! windows in one run, and repeated attach/detach).
 
+use crate::faults::quantile;
 use anyhow::{Context, Result, bail};
 use shared_types::{CycleReport, Release, catalogue};
 use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
-
-fn quantile(v: &[f64], p: f64) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    s[((s.len() - 1) as f64 * p).round() as usize]
-}
 
 /// A streaming cell started by the bench; SIGINT and reaped on drop.
 struct StreamCell {
