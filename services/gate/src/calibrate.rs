@@ -292,6 +292,9 @@ pub struct CalibrateOptions {
     /// `--from-journal`: the kept frames' right matches weigh this many times the synthetic
     /// right matches together (each kept example repeated, at most 10 × this).
     pub journal_weight: f64,
+    /// The near misses made beside each right match (wrong examples): moved this far (m) or
+    /// turned this far (the same numbers in degrees ÷ 1000), lower and upper end; `None`: none.
+    pub near_miss_m: Option<(f64, f64)>,
 }
 
 impl Default for CalibrateOptions {
@@ -305,6 +308,7 @@ impl Default for CalibrateOptions {
             width: None,
             l2: 1.0,
             journal_weight: 1.0,
+            near_miss_m: Some((0.003, 0.008)),
         }
     }
 }
@@ -560,7 +564,7 @@ pub fn evidence_at(
 }
 
 /// Labels every detection in one frame against `truths`, and adds a near miss (the pose moved
-/// 3–8 mm or turned 3–8°) for every right one.
+/// 3–8 mm or turned 3–8° by default: `opts.near_miss_m`) for every right one.
 /// With `partial` labels a detection that is not right and lies beyond the part's radius of
 /// every listed instance is skipped (nothing is known about that part of the frame).
 #[allow(clippy::too_many_arguments)]
@@ -570,10 +574,11 @@ pub fn frame_examples(
     found: &[matcher::Found],
     truths: &[Isometry3<f64>],
     partial: bool,
-    grid: &Grid,
+    opts: &CalibrateOptions,
     ideal: &[f64],
     rng: &mut impl rand::Rng,
 ) -> Vec<Example> {
+    let grid = &opts.grid;
     let mut out = Vec::new();
     for f in found {
         let err = is_right(&f.base_from_part, truths, &model.symmetry);
@@ -595,9 +600,9 @@ pub fn frame_examples(
             filtered: obs.filtered_fraction,
             error: err,
         });
-        if err.is_none() {
+        let Some((lo, hi)) = opts.near_miss_m.filter(|_| err.is_some()) else {
             continue;
-        }
+        };
         let unit = |rng: &mut dyn rand::RngCore| {
             let v = Vector3::new(
                 rand::Rng::random_range(rng, -1.0..1.0f64),
@@ -607,14 +612,14 @@ pub fn frame_examples(
             v.try_normalize(1e-9).unwrap_or_else(Vector3::x)
         };
         let near = if rng.random_bool(0.5) {
-            let t = unit(rng) * rng.random_range(0.003..0.008);
+            let t = unit(rng) * rng.random_range(lo..hi);
             Isometry3::from_parts(nalgebra::Translation3::from(t), Default::default())
                 * f.base_from_part
         } else {
             let axis = nalgebra::Unit::new_normalize(unit(rng));
             let r = nalgebra::UnitQuaternion::from_axis_angle(
                 &axis,
-                rng.random_range(3.0f64..8.0).to_radians(),
+                rng.random_range(lo * 1e3..hi * 1e3).to_radians(),
             );
             let c = f.base_from_part.translation.vector;
             Isometry3::from_parts(
@@ -917,7 +922,7 @@ fn synthetic_examples(
             intrinsics: info.intrinsics,
         };
         examples.extend(frame_examples(
-            &m.model, &frame, &out.found, &truths, false, &opts.grid, &ideal, &mut rng,
+            &m.model, &frame, &out.found, &truths, false, opts, &ideal, &mut rng,
         ));
         progress(k + 1, total);
     }
@@ -1029,7 +1034,7 @@ fn recording_examples(
             f,
             &r.truths(part),
             r.partial,
-            &opts.grid,
+            opts,
             ideal,
             &mut rng,
         ));

@@ -249,7 +249,7 @@ fn partial_labels_judge_only_the_listed_instance() {
             let found = detections_of(&m, frame, truths, partial);
             let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(1);
             let ex = frame_examples(
-                &m.model, frame, &found, truths, partial, &o.grid, &ideal, &mut rng,
+                &m.model, frame, &found, truths, partial, &o, &ideal, &mut rng,
             );
             (
                 ex.iter().filter(|e| e.right).count(),

@@ -40,6 +40,8 @@ pub struct GateBench {
     pub generated: usize,
     /// Keep calibrations here (reused when present: delete to recalibrate).
     pub keep: Option<PathBuf>,
+    /// Near misses of the calibration (`CalibrateOptions::near_miss_m`).
+    pub near_miss_m: Option<(f64, f64)>,
 }
 
 /// One judged detection.
@@ -229,6 +231,7 @@ impl GateBench {
         let opts = gate::calibrate::CalibrateOptions {
             samples: self.samples,
             seed: self.calibration_seed,
+            near_miss_m: self.near_miss_m,
             ..Default::default()
         };
         for n in names {

@@ -147,6 +147,9 @@ enum Cmd {
         /// Keep (and reuse) the calibrations in this folder.
         #[arg(long)]
         keep: Option<std::path::PathBuf>,
+        /// Near misses beside each right calibration match: "LO,HI" mm (and degrees), or "none".
+        #[arg(long, default_value = "3,8")]
+        near_miss_mm: String,
     },
     /// Planner timing: grasp synthesis, scene preparation, Monte-Carlo evaluation per plan.
     Plan {
@@ -286,6 +289,22 @@ fn pickcell_or_beside(given: Option<std::path::PathBuf>) -> Result<std::path::Pa
     }
 }
 
+/// `--near-miss-mm`: "LO,HI" (mm) or "none".
+fn near_miss(s: &str) -> Result<Option<(f64, f64)>> {
+    if s == "none" {
+        return Ok(None);
+    }
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("--near-miss-mm '{s}': expected LO,HI in mm or none"))?;
+    match v[..] {
+        [lo, hi] if lo > 0.0 && hi > lo && hi.is_finite() => Ok(Some((lo * 1e-3, hi * 1e-3))),
+        _ => bail!("--near-miss-mm '{s}': expected LO,HI with 0 < LO < HI, in mm, or none"),
+    }
+}
+
 fn main() -> Result<()> {
     runtime::init_tracing(false);
     match Cli::parse().cmd {
@@ -340,6 +359,7 @@ fn main() -> Result<()> {
             seed_base,
             generated,
             keep,
+            near_miss_mm,
         } => gate_bench::GateBench {
             bins,
             poses,
@@ -354,6 +374,7 @@ fn main() -> Result<()> {
             seed_base,
             generated,
             keep,
+            near_miss_m: near_miss(&near_miss_mm)?,
         }
         .run(),
         Cmd::Plan { bins, trials } => plan_bench::plan_bench(bins, trials),
