@@ -248,6 +248,24 @@ pub mod reason {
     pub const NOT_CALIBRATED: u32 = 9;
     /// The gate's probability that the match is right is below the accept level.
     pub const LOW_PROBABILITY: u32 = 10;
+
+    /// The code's name as the journal and the logs write it ("" for [`NONE`]).
+    pub fn name(r: u32) -> &'static str {
+        match r {
+            NONE => "",
+            EMPTY_CLOUD => "empty-cloud",
+            NO_FEATURES => "no-features",
+            NO_MATCH => "no-match",
+            SHED_STALE => "shed-stale",
+            UNKNOWN_PART => "unknown-part",
+            DISSIMILARITY => "dissimilarity",
+            OCCLUDED => "occluded",
+            NO_PLAN => "no-plan",
+            NOT_CALIBRATED => "not-calibrated",
+            LOW_PROBABILITY => "low-probability",
+            _ => "other",
+        }
+    }
 }
 
 /// The matcher's output for one cycle.

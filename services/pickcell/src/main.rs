@@ -691,7 +691,7 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
         let mut why: Vec<String> = s
             .low_confidence
             .iter()
-            .map(|(r, n)| format!("{n} {}", reason_name(*r)))
+            .map(|(r, n)| format!("{n} {}", shared_types::reason::name(*r)))
             .collect();
         why.sort();
         println!(
@@ -812,24 +812,6 @@ fn stage_gate(a: StageArgs) -> Result<()> {
     let (cfg, cell) = a.open()?;
     gate::stage::run(&cfg, &cell)?;
     Ok(())
-}
-
-/// A reason code for people.
-fn reason_name(r: u32) -> &'static str {
-    use shared_types::reason as R;
-    match r {
-        R::NONE => "none",
-        R::EMPTY_CLOUD => "empty cloud",
-        R::NO_FEATURES => "no features",
-        R::NO_MATCH => "no match",
-        R::SHED_STALE => "shed (stale)",
-        R::UNKNOWN_PART => "unknown part",
-        R::DISSIMILARITY => "dissimilarity out of band",
-        R::OCCLUDED => "too occluded",
-        R::NO_PLAN => "no plan",
-        R::NOT_CALIBRATED => "not calibrated",
-        _ => "other",
-    }
 }
 
 fn evaluate_gate(a: EvaluateGateArgs) -> Result<()> {

@@ -289,22 +289,6 @@ pub fn decision_name(d: u32) -> &'static str {
 /// cloud's row v − this).
 pub const INTERVENTION_TITLE_PX: u32 = 44;
 
-fn reason_name(r: u32) -> &'static str {
-    match r {
-        reason::NONE => "",
-        reason::EMPTY_CLOUD => "empty-cloud",
-        reason::NO_FEATURES => "no-features",
-        reason::NO_MATCH => "no-match",
-        reason::SHED_STALE => "shed-stale",
-        reason::UNKNOWN_PART => "unknown-part",
-        reason::DISSIMILARITY => "dissimilarity",
-        reason::OCCLUDED => "occluded",
-        reason::NO_PLAN => "no-plan",
-        reason::NOT_CALIBRATED => "not-calibrated",
-        _ => "other",
-    }
-}
-
 struct Active {
     row: OrderRow,
     cur: usize,
@@ -1093,9 +1077,9 @@ pub fn run_orders(
             .into();
             match e.end {
                 End::Refused(v) => {
-                    rec.reason = reason_name(v.reason).into();
+                    rec.reason = reason::name(v.reason).into();
                     tracing::info!(
-                        reason = reason_name(v.reason),
+                        reason = reason::name(v.reason),
                         hinted = t.hinted,
                         "low confidence"
                     );
@@ -1214,7 +1198,7 @@ pub fn run_orders(
                             t.id,
                             s,
                             &item.part,
-                            reason_name(r),
+                            reason::name(r),
                             at,
                         )
                         .unwrap_or_else(|e| {
@@ -1247,7 +1231,7 @@ pub fn run_orders(
                 ask_pub
                     .send_copy(req)
                     .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
-                journal.intervention(t.id, order_id, &item.part, reason_name(r), &image, &cloud);
+                journal.intervention(t.id, order_id, &item.part, reason::name(r), &image, &cloud);
                 summary.interventions.0 += 1;
                 tracing::info!(image = %image, cloud = %cloud, "human intervention requested");
                 phase = Phase::Operator {
