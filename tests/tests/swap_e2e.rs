@@ -189,6 +189,14 @@ fn swaps_to_a_crashing_a_slow_or_a_missing_planner_are_aborted_and_the_old_one_s
             env!("CARGO_BIN_EXE_straight_down_planner")
         ),
     );
+    let beside = script(
+        d.path(),
+        "beside-planner",
+        &format!(
+            "{} --beside-mm 80",
+            env!("CARGO_BIN_EXE_straight_down_planner")
+        ),
+    );
     let run = start(&cell, &["--config", cfg.to_str().unwrap(), "--stream", "4"]);
     assert!(wait_until(Duration::from_secs(60), || status(&cell)
         .contains("planner generation 1")));
@@ -208,6 +216,14 @@ fn swaps_to_a_crashing_a_slow_or_a_missing_planner_are_aborted_and_the_old_one_s
                 || out.contains("within the cycle deadline of 2000 ms")),
         "{out}"
     );
+    // In budget every cycle, but its picks close on nothing: the simulated world refuses it.
+    let (ok, out) = swap(&cell, &["--exe", beside.to_str().unwrap()]);
+    assert!(!ok, "{out}");
+    assert!(
+        out.contains("aborted: only 0 of ")
+            && out.contains("picks singulate in the simulated world"),
+        "{out}"
+    );
     // Refused before anything starts: a file that is not there, a key the planner has not.
     let (ok, out) = swap(&cell, &["--exe", "/nonexistent/planner"]);
     assert!(
@@ -225,27 +241,27 @@ fn swaps_to_a_crashing_a_slow_or_a_missing_planner_are_aborted_and_the_old_one_s
         &["--exe", env!("CARGO_BIN_EXE_straight_down_planner")],
     );
     assert!(ok, "{out}");
-    assert!(out.contains("planner generation 4 active"), "{out}");
+    assert!(out.contains("planner generation 5 active"), "{out}");
     assert!(status(&cell).contains("straight_down_planner"));
     let (ok, out) = swap(&cell, &["--rollback"]);
     assert!(ok, "{out}");
     let s = status(&cell);
     assert!(
-        s.contains("planner generation 5 (rollback to generation 1: pickcell's planner"),
+        s.contains("planner generation 6 (rollback to generation 1: pickcell's planner"),
         "{s}"
     );
     // The Python client's minimal planner, in and out.
     let py = repo().join("tools/py_client/minimal_planner.py");
     let (ok, out) = swap(&cell, &["--exe", py.to_str().unwrap()]);
     assert!(ok, "{out}");
-    assert!(status(&cell).contains("planner generation 6 ("), "{out}");
+    assert!(status(&cell).contains("planner generation 7 ("), "{out}");
     assert!(status(&cell).contains("minimal_planner.py"));
     let (ok, out) = swap(&cell, &["--rollback"]);
     assert!(ok, "{out}");
-    assert!(status(&cell).contains("planner generation 7 (rollback to generation 5"));
+    assert!(status(&cell).contains("planner generation 8 (rollback to generation 6"));
     let out = stop(run);
     assert!(
-        out.contains("planner swaps          4 active") && out.contains("2 aborted"),
+        out.contains("planner swaps          4 active") && out.contains("3 aborted"),
         "{out}"
     );
     let journal = d
@@ -259,11 +275,20 @@ fn swaps_to_a_crashing_a_slow_or_a_missing_planner_are_aborted_and_the_old_one_s
         [
             (2, "aborted"),
             (3, "aborted"),
-            (4, "active"),
+            (4, "aborted"),
             (5, "active"),
             (6, "active"),
-            (7, "active")
+            (7, "active"),
+            (8, "active")
         ]
+    );
+    // The journal keeps how the shadow's picks fared: none of the beside planner's singulated,
+    // enough of the straight-down planner's did.
+    assert!(rows[2].truth.starts_with("0 of "), "{:?}", rows[2]);
+    assert!(
+        rows[3].truth.contains("of its picks singulate"),
+        "{:?}",
+        rows[3]
     );
     assert!(processes_of(&cell).is_empty(), "{:?}", processes_of(&cell));
     assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));

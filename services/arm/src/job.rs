@@ -90,6 +90,28 @@ fn home_from(path: &mut Path, ctx: &JobContext) {
     path.to(ctx.home, ctx.gripper.max_opening_m, Speed::Coarse);
 }
 
+/// The steps of `plan` the arm would execute (widths within `gripper`'s opening) and the index
+/// of its grasp; `Err` says why the plan cannot be executed at all.
+pub fn plan_steps(plan: &Plan, gripper: &Gripper) -> Result<(Vec<Step>, usize), String> {
+    let n = (plan.waypoint_count as usize).min(plan.waypoints.len());
+    let mut steps = Vec::with_capacity(n);
+    for (k, w) in plan.waypoints[..n].iter().enumerate() {
+        match iso_from_row_major(&w.base_from_tool, 1e-4) {
+            Ok(iso) if w.gripper_width_m.is_finite() => steps.push(Step {
+                base_from_tool: iso,
+                width_m: w.gripper_width_m.clamp(0.0, gripper.max_opening_m),
+                phase: w.phase,
+            }),
+            _ => return Err(format!("waypoint {k} of the plan is not a valid pose")),
+        }
+    }
+    let grasp = steps
+        .iter()
+        .position(|s| s.phase == phase::GRASP)
+        .ok_or("the plan has no grasp waypoint")?;
+    Ok((steps, grasp))
+}
+
 /// Plans executing `plan` for `cmd` in the true `scene`, from the arm at `start`.
 pub fn execute(
     cmd: &ArmCommand,
@@ -100,25 +122,9 @@ pub fn execute(
     rng: &mut impl Rng,
 ) -> Job {
     let mut path = Path::start(start.0, start.1, ctx.motion);
-    let n = (plan.waypoint_count as usize).min(plan.waypoints.len());
-    let mut steps = Vec::with_capacity(n);
-    for (k, w) in plan.waypoints[..n].iter().enumerate() {
-        match iso_from_row_major(&w.base_from_tool, 1e-4) {
-            Ok(iso) if w.gripper_width_m.is_finite() => steps.push(Step {
-                base_from_tool: iso,
-                width_m: w.gripper_width_m.clamp(0.0, ctx.gripper.max_opening_m),
-                phase: w.phase,
-            }),
-            _ => {
-                return aborted(
-                    path,
-                    format!("waypoint {k} of the plan is not a valid pose"),
-                );
-            }
-        }
-    }
-    let Some(grasp_idx) = steps.iter().position(|s| s.phase == phase::GRASP) else {
-        return aborted(path, "the plan has no grasp waypoint".into());
+    let (steps, grasp_idx) = match plan_steps(plan, ctx.gripper) {
+        Ok(s) => s,
+        Err(why) => return aborted(path, why),
     };
     let estimate = match iso_from_row_major(&cmd.base_from_part_estimate, 1e-4) {
         Ok(e) => e,

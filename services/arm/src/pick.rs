@@ -6,7 +6,7 @@
 use hw::scene::SimScene;
 use nalgebra::{Isometry3, Translation3, Vector3};
 use parry3d::shape::{Cuboid, Shape};
-use planner::gripper::Gripper;
+pub use planner::gripper::Gripper;
 use planner::truth::{TrueWorld, gap};
 use shared_types::{outcome, phase};
 

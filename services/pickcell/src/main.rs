@@ -558,9 +558,11 @@ fn run(a: RunArgs, json_logs: bool) -> Result<()> {
             timeout_ns: (cfg.planner.swap_timeout_s * 1e9) as u64,
             deadline_ns: (cfg.cell.cycle_deadline_ms * 1e6) as u64,
             budget_ns: (cfg.planner.budget_ms * 1e6) as u64,
+            truth_min: cfg.planner.swap_truth_min,
         },
         pickcell: exe.clone(),
         cell_args: child_args.clone(),
+        truth: swap_truth(&cfg, &cell_name, order_mode)?,
     };
     let mut specs = vec![stage_spec(
         "ingest",
@@ -776,6 +778,33 @@ impl StageArgs {
         let cell = Cell::new(self.cell.as_deref().unwrap_or(&cfg.cell.name))?;
         Ok((cfg, cell))
     }
+}
+
+/// The true scene a planner in shadow has its picks judged on: with the simulated camera, the
+/// world file the simulated arm keeps (order mode) or the config's bin (the stream-mode camera
+/// renders it unchanged); none with recorded clouds or with the check switched off.
+fn swap_truth(
+    cfg: &CellConfig,
+    cell: &str,
+    order_mode: bool,
+) -> Result<Option<supervisor::truth::PlanTruth>> {
+    use supervisor::truth::{PlanTruth, TruthScene};
+    if !matches!(cfg.camera, CameraSection::Sim(_)) || cfg.planner.swap_truth_min <= 0.0 {
+        return Ok(None);
+    }
+    let source = if order_mode {
+        TruthScene::World {
+            world: hw::world::SharedWorld::new(cfg.world_path(cell)),
+            bin: cfg.bin.clone(),
+            models: cfg.scene_models()?.0,
+        }
+    } else {
+        TruthScene::Fixed(std::sync::Arc::new(ingest::fresh_scene(cfg)?))
+    };
+    Ok(Some(PlanTruth::new(
+        source,
+        planner::stage::gripper_for(cfg),
+    )))
 }
 
 fn stage_ingest(a: IngestArgs) -> Result<()> {

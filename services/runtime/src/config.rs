@@ -633,6 +633,13 @@ pub struct PlannerSection {
     /// A swap whose new planner has not qualified this long after the request is aborted, s.
     #[serde(default = "d_swap_timeout")]
     pub swap_timeout_s: f64,
+    /// With a simulated camera, the share of the shadow's picks that must singulate in the true
+    /// scene before it is made active (0 = not checked).
+    #[serde(default = "d_swap_truth_min")]
+    pub swap_truth_min: f64,
+}
+fn d_swap_truth_min() -> f64 {
+    0.8
 }
 fn d_shadow_cycles() -> u32 {
     5
@@ -689,6 +696,7 @@ impl Default for PlannerSection {
             sequential_stop: true,
             swap_shadow_cycles: d_shadow_cycles(),
             swap_timeout_s: d_swap_timeout(),
+            swap_truth_min: d_swap_truth_min(),
         }
     }
 }
@@ -1037,6 +1045,7 @@ impl CellConfig {
             10_000.0,
         )?;
         r("planner.swap-timeout-s", p.swap_timeout_s, 1.0, 86_400.0)?;
+        r("planner.swap-truth-min", p.swap_truth_min, 0.0, 1.0)?;
         for (i, p) in self.scene.parts.iter().enumerate() {
             r(
                 &format!("scene.parts[{i}].count"),

@@ -209,7 +209,9 @@ pub fn services_markdown() -> String {
         "",
         "Swapped in, it runs in shadow: its plans are checked, never released, until it has planned",
         "`planner.swap-shadow-cycles` trusted verdicts in a row within `planner.budget-ms` (a quarter over at most) and the",
-        "cycle deadline; then it is active from the next cycle. `tests/src/bin/straight_down_planner.rs` (Rust, on the",
+        "cycle deadline; then it is active from the next cycle. With the simulated camera each pick it plans (`reason` 0)",
+        "is also tried on the true scene by the simulated arm's rule; if fewer than `planner.swap-truth-min` of them would",
+        "have singulated, the swap is aborted instead. `tests/src/bin/straight_down_planner.rs` (Rust, on the",
         "cycle-stage skeleton) is a minimal example.",
         "",
     ] {

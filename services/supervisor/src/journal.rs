@@ -159,7 +159,8 @@ CREATE TABLE IF NOT EXISTS randomizations (
     cycle_id INTEGER NOT NULL, order_id INTEGER, why TEXT, unix_s REAL NOT NULL);
 CREATE TABLE IF NOT EXISTS swaps (
     unix_s REAL NOT NULL, from_generation INTEGER NOT NULL, to_generation INTEGER NOT NULL,
-    what TEXT NOT NULL, outcome TEXT NOT NULL, why TEXT NOT NULL, after_ms REAL NOT NULL);
+    what TEXT NOT NULL, outcome TEXT NOT NULL, why TEXT NOT NULL, after_ms REAL NOT NULL,
+    truth TEXT NOT NULL DEFAULT '');
 CREATE VIEW IF NOT EXISTS cycle_log AS
     SELECT c.id, c.order_id, c.item, c.part, c.decision, c.reason, c.hinted, c.match_ms,
            c.gate_ms, c.plan_ms, c.release_ms, c.late_stage, p.strategy, p.outcome,
@@ -183,6 +184,11 @@ impl Journal {
         }
         let conn = Connection::open(path).map_err(sql)?;
         conn.execute_batch(SCHEMA).map_err(sql)?;
+        // A journal from before the shadow's truth check gets its column.
+        if !has_column(&conn, "swaps", "truth").map_err(sql)? {
+            conn.execute_batch("ALTER TABLE swaps ADD COLUMN truth TEXT NOT NULL DEFAULT ''")
+                .map_err(sql)?;
+        }
         let orders = read_unfinished(&conn).map_err(sql)?;
         let open = {
             let mut st = conn
@@ -443,7 +449,8 @@ impl Journal {
         let r = r.clone();
         self.run(Box::new(move |c| {
             c.execute(
-                "INSERT INTO swaps VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+                "INSERT INTO swaps (unix_s, from_generation, to_generation, what, outcome, why, after_ms, truth)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
                 params![
                     unix_s(),
                     r.from as i64,
@@ -451,7 +458,8 @@ impl Journal {
                     r.what,
                     r.outcome,
                     r.why,
-                    r.after_ms
+                    r.after_ms,
+                    r.truth
                 ],
             )?;
             Ok(())
@@ -626,7 +634,7 @@ pub fn describe(path: &Path, cycles: usize) -> rusqlite::Result<String> {
         out += "planner swaps (from → to, outcome, request → outcome):\n";
         for s in swaps {
             out += &format!(
-                "  generation {} → {}  {:<8} {:>8.0} ms  {}{}\n",
+                "  generation {} → {}  {:<8} {:>8.0} ms  {}{}{}\n",
                 s.from,
                 s.to,
                 s.outcome,
@@ -636,6 +644,11 @@ pub fn describe(path: &Path, cycles: usize) -> rusqlite::Result<String> {
                     String::new()
                 } else {
                     format!(": {}", s.why)
+                },
+                if s.truth.is_empty() {
+                    String::new()
+                } else {
+                    format!(" (in shadow {})", s.truth)
                 }
             );
         }
@@ -668,6 +681,18 @@ pub struct SwapRow {
     pub why: String,
     /// Request → outcome, ms.
     pub after_ms: f64,
+    /// How the shadow's picks fared on the true scene ("" if not judged).
+    pub truth: String,
+}
+
+/// Whether `table` has column `column`.
+fn has_column(c: &Connection, table: &str, column: &str) -> rusqlite::Result<bool> {
+    c.query_row(
+        "SELECT count(*) FROM pragma_table_info(?1) WHERE name = ?2",
+        params![table, column],
+        |r| r.get::<_, i64>(0),
+    )
+    .map(|n| n > 0)
 }
 
 /// Every planner swap of a journal, oldest first (none for a journal from before swaps).
@@ -681,9 +706,15 @@ pub fn read_swaps(path: &Path) -> rusqlite::Result<Vec<SwapRow>> {
     if has == 0 {
         return Ok(Vec::new());
     }
-    let mut st = c.prepare(
-        "SELECT from_generation, to_generation, what, outcome, why, after_ms FROM swaps ORDER BY rowid",
-    )?;
+    // A journal written before the truth check, opened read-only, has no truth column.
+    let truth = if has_column(&c, "swaps", "truth")? {
+        "truth"
+    } else {
+        "''"
+    };
+    let mut st = c.prepare(&format!(
+        "SELECT from_generation, to_generation, what, outcome, why, after_ms, {truth} FROM swaps ORDER BY rowid",
+    ))?;
     st.query_map([], |r| {
         Ok(SwapRow {
             from: r.get::<_, i64>(0)? as u64,
@@ -692,6 +723,7 @@ pub fn read_swaps(path: &Path) -> rusqlite::Result<Vec<SwapRow>> {
             outcome: r.get(3)?,
             why: r.get(4)?,
             after_ms: r.get(5)?,
+            truth: r.get(6)?,
         })
     })?
     .collect()

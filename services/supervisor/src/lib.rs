@@ -13,6 +13,7 @@ pub mod examples;
 pub mod journal;
 pub mod order;
 pub mod swap;
+pub mod truth;
 
 use core::time::Duration;
 use runtime::{Cell, CellOpenError, keep_running, monotonic_ns};
@@ -869,8 +870,9 @@ fn drive(
             let now = monotonic_ns();
             let plan = cycle::PlanIn::from(&*p);
             let (p_fail, trials, start_ns) = (p.p_fail, p.trials, p.stamp.start_ns);
+            let shadow = swapper.take_plan(&plan, &p, stages, &mut cycles, now);
             drop(p);
-            if swapper.take_plan(&plan, stages, &mut cycles, now) {
+            if shadow {
                 tracing::debug!(
                     cycle_id = plan.cycle_id,
                     generation = plan.generation,

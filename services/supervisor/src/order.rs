@@ -954,8 +954,9 @@ pub fn run_orders(
         }
         while let Ok(Some(p)) = plan_sub.receive() {
             let plan = crate::cycle::PlanIn::from(&*p);
+            let shadow = swapper.take_plan(&plan, &p, stages, &mut cycles, now);
             drop(p);
-            if swapper.take_plan(&plan, stages, &mut cycles, now) {
+            if shadow {
                 continue;
             }
             let stale = cycles.stale_generation;

@@ -6,10 +6,15 @@
 //!
 //! [`Swap`] is the rule, pure (no I/O, times passed in) so every abort and the promotion are
 //! unit-tested; [`Swapper`] carries it out with the [`Stages`] and the [`Cycles`] of a loop.
+//!
+//! Where the camera is simulated, every pick the shadow plans is also judged on the true scene
+//! ([`crate::truth`]): a shadow whose picks would not have singulated often enough
+//! (`planner.swap-truth-min`) is aborted at the point it would have become active.
 
 use crate::cycle::{Cycles, PlanIn};
+use crate::truth::{Judged, PlanTruth};
 use crate::{StageEvent, StageSpec, Stages, SupervisorRunError};
-use shared_types::{ControlRequest, ControlResponse, Verdict, control, reason, swap_state};
+use shared_types::{ControlRequest, ControlResponse, Plan, Verdict, control, reason, swap_state};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
@@ -24,6 +29,40 @@ pub struct SwapRules {
     pub deadline_ns: u64,
     /// Verdict taken → plan published, the planner's budget, ns.
     pub budget_ns: u64,
+    /// Of the shadow's picks judged on the true scene, the share that must singulate.
+    pub truth_min: f64,
+}
+
+/// How the shadow's picks fared on the true scene.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TruthTally {
+    /// Picks judged.
+    pub judged: u32,
+    /// Of those, picks that singulate.
+    pub singulate: u32,
+    /// Why the last failing one failed.
+    pub last_failure: Option<String>,
+}
+
+impl TruthTally {
+    fn add(&mut self, j: Judged) {
+        self.judged += 1;
+        match j {
+            Judged::Singulates => self.singulate += 1,
+            Judged::Fails(why) => self.last_failure = Some(why),
+        }
+    }
+
+    /// "4 of 5 of its picks singulate in the simulated world", or "" when none was judged.
+    pub fn text(&self) -> String {
+        if self.judged == 0 {
+            return String::new();
+        }
+        format!(
+            "{} of {} of its picks singulate in the simulated world",
+            self.singulate, self.judged
+        )
+    }
 }
 
 /// Where a swap is.
@@ -75,6 +114,8 @@ pub struct Swap {
     owed: BTreeMap<u64, u64>,
     /// When the new generation became active.
     pub promoted_ns: Option<u64>,
+    /// The shadow's picks judged on the true scene.
+    pub truth: TruthTally,
 }
 
 impl Swap {
@@ -89,6 +130,7 @@ impl Swap {
             phase: Phase::Shadow { passed: 0 },
             owed: BTreeMap::new(),
             promoted_ns: None,
+            truth: TruthTally::default(),
         }
     }
 
@@ -117,19 +159,22 @@ impl Swap {
         self.ready_ns.get_or_insert(now_ns);
     }
 
-    /// A verdict: if trusted and from a frame the shadow was up for, it owes a plan.
-    pub fn on_verdict(&mut self, v: &Verdict, trusted: bool) {
+    /// A verdict: if trusted and from a frame the shadow was up for, it owes a plan (true).
+    pub fn on_verdict(&mut self, v: &Verdict, trusted: bool) -> bool {
         if !matches!(self.phase, Phase::Shadow { .. }) || !trusted {
-            return;
+            return false;
         }
         if self.ready_ns.is_some_and(|r| v.stamp.capture_ns >= r) {
             let due = v.stamp.capture_ns + self.rules.deadline_ns;
             self.owed.entry(v.stamp.cycle_id).or_insert(due);
+            return true;
         }
+        false
     }
 
-    /// A plan of the shadow, seen at `now_ns`.
-    pub fn on_plan(&mut self, p: &PlanIn, now_ns: u64) -> Option<Step> {
+    /// A plan of the shadow, seen at `now_ns`; `truth`: how its pick fared on the true scene,
+    /// where there is one.
+    pub fn on_plan(&mut self, p: &PlanIn, now_ns: u64, truth: Option<Judged>) -> Option<Step> {
         let Phase::Shadow { passed } = &mut self.phase else {
             return None;
         };
@@ -167,7 +212,24 @@ impl Swap {
             return Some(self.abort(why));
         }
         *passed += 1;
-        (*passed >= self.rules.shadow_cycles).then_some(Step::Promote)
+        let qualified = *passed >= self.rules.shadow_cycles;
+        if let Some(j) = truth.filter(|_| p.reason == reason::NONE) {
+            self.truth.add(j);
+        }
+        if !qualified {
+            return None;
+        }
+        let t = &self.truth;
+        if t.judged > 0 && (t.singulate as f64) < self.rules.truth_min * t.judged as f64 {
+            let why = format!(
+                "only {} (planner.swap-truth-min = {}); the last failure: {}",
+                t.text(),
+                self.rules.truth_min,
+                t.last_failure.as_deref().unwrap_or("-")
+            );
+            return Some(self.abort(why));
+        }
+        Some(Step::Promote)
     }
 
     /// The shadow process died (or hung and was killed).
@@ -247,6 +309,8 @@ pub struct SwapRecord {
     pub what: String,
     /// "active" or "aborted".
     pub outcome: &'static str,
+    /// How its picks fared on the true scene in shadow ("" with no simulator, or none judged).
+    pub truth: String,
     /// Why it was aborted (empty when it became active).
     pub why: String,
     /// Request → active (or aborted), ms.
@@ -279,6 +343,14 @@ pub fn report_lines(records: &[SwapRecord]) -> String {
     s
 }
 
+/// ", 4 of 5 of its picks singulate in the simulated world", or "" when none was judged.
+fn with_truth(t: &TruthTally) -> String {
+    match t.text() {
+        x if x.is_empty() => x,
+        x => format!(", {x}"),
+    }
+}
+
 /// The name a planner in shadow runs under.
 fn shadow_name(generation: u64) -> String {
     format!("planner-g{generation}")
@@ -305,6 +377,8 @@ pub struct Swapper {
     next_generation: u64,
     /// Finished swaps not yet journaled.
     records: Vec<SwapRecord>,
+    /// The simulator's judge of the shadow's picks (none with a real camera).
+    truth: Option<PlanTruth>,
 }
 
 /// What a supervisor loop needs to carry out swaps.
@@ -316,6 +390,8 @@ pub struct SwapSetup {
     pub pickcell: PathBuf,
     /// Arguments every stage gets after its command.
     pub cell_args: Vec<String>,
+    /// Where the camera is simulated: the true scene the shadow's picks are judged on.
+    pub truth: Option<PlanTruth>,
 }
 
 impl Swapper {
@@ -340,6 +416,7 @@ impl Swapper {
             outcomes: BTreeMap::new(),
             next_generation: 2,
             records: Vec::new(),
+            truth: setup.truth.clone(),
         }
     }
 
@@ -416,10 +493,12 @@ impl Swapper {
         }
     }
 
-    /// A plan: the shadow's is checked here (and true: never to the cycles); others false.
+    /// A plan (`p` read from `plan`): the shadow's is checked here (and true: never to the
+    /// cycles); others false.
     pub fn take_plan(
         &mut self,
         p: &PlanIn,
+        plan: &Plan,
         stages: &mut Stages,
         cycles: &mut Cycles,
         now_ns: u64,
@@ -427,7 +506,14 @@ impl Swapper {
         if !self.is_shadow_plan(p) {
             return false;
         }
-        if let Some(step) = self.on_plan(p, now_ns) {
+        let judged = match self.truth.as_mut() {
+            Some(t) if p.reason == reason::NONE => t.judge(plan),
+            _ => None,
+        };
+        if let Some(Judged::Fails(why)) = &judged {
+            tracing::info!(cycle_id = p.cycle_id, generation = p.generation, why = %why, "a pick of the planner in shadow would not singulate");
+        }
+        if let Some(step) = self.on_plan(p, now_ns, judged) {
             self.apply(step, stages, cycles, now_ns);
         }
         true
@@ -450,6 +536,7 @@ impl Swapper {
                     "; swap to generation {} ({}) in shadow, {passed}/{} cycles",
                     sw.to, t.what, self.rules.shadow_cycles
                 );
+                s += &with_truth(&sw.truth);
             }
         } else if let Some(Swap {
             phase: Phase::Draining { boundary },
@@ -563,17 +650,19 @@ impl Swapper {
         if let Some(s) = self.swap.as_ref().filter(|s| s.to == generation) {
             let text = match s.phase() {
                 Phase::Shadow { passed } => format!(
-                    "generation {generation} in shadow: {passed}/{} cycles planned in budget",
-                    self.rules.shadow_cycles
+                    "generation {generation} in shadow: {passed}/{} cycles planned in budget{}",
+                    self.rules.shadow_cycles,
+                    with_truth(&s.truth)
                 ),
                 Phase::Draining { boundary } => format!(
                     "generation {generation} active from cycle {boundary}; generation {} finishing its cycles",
                     s.from
                 ),
                 Phase::Done { boundary } => format!(
-                    "generation {generation} active from cycle {boundary} ({:.0} ms after the request); generation {} told to exit",
+                    "generation {generation} active from cycle {boundary} ({:.0} ms after the request{}); generation {} told to exit",
                     s.promoted_ns
                         .map_or(0.0, |p| p.saturating_sub(s.requested_ns) as f64 / 1e6),
+                    with_truth(&s.truth),
                     s.from
                 ),
                 Phase::Aborted(why) => format!(
@@ -605,20 +694,27 @@ impl Swapper {
         }
     }
 
-    /// A verdict.
+    /// A verdict. A trusted one the shadow owes a plan for has its true scene kept, to judge
+    /// that plan on.
     pub fn on_verdict(&mut self, v: &Verdict, trusted: bool) {
-        if let Some(s) = self.swap.as_mut() {
-            s.on_verdict(v, trusted);
+        let Some(s) = self.swap.as_mut() else {
+            return;
+        };
+        if s.on_verdict(v, trusted)
+            && let Some(t) = self.truth.as_mut()
+            && let Err(e) = t.keep(v.stamp.cycle_id)
+        {
+            tracing::warn!(cycle_id = v.stamp.cycle_id, error = %e, "no true scene: the shadow's plan for this cycle is not judged");
         }
     }
 
     /// A plan of the shadow.
-    fn on_plan(&mut self, p: &PlanIn, now_ns: u64) -> Option<Step> {
+    fn on_plan(&mut self, p: &PlanIn, now_ns: u64, truth: Option<Judged>) -> Option<Step> {
         let s = self.swap.as_mut()?;
         if p.generation != s.to || !matches!(s.phase(), Phase::Shadow { .. }) {
             return None;
         }
-        s.on_plan(p, now_ns)
+        s.on_plan(p, now_ns, truth)
     }
 
     /// Whether `p` is a plan of the planner in shadow (the loop passes it here, not to the cycles).
@@ -676,6 +772,7 @@ impl Swapper {
                     to: t.number,
                     what: t.what,
                     outcome: "active",
+                    truth: s.truth.text(),
                     why: String::new(),
                     after_ms,
                 })
@@ -697,6 +794,7 @@ impl Swapper {
                     to: t.number,
                     what: t.what,
                     outcome: "aborted",
+                    truth: s.truth.text(),
                     why,
                     after_ms: now_ns.saturating_sub(s.requested_ns) as f64 / 1e6,
                 };
@@ -827,6 +925,7 @@ mod tests {
             timeout_ns: 10_000 * MS,
             deadline_ns: 1000 * MS,
             budget_ns: 300 * MS,
+            truth_min: 0.6,
         }
     }
 
@@ -856,7 +955,65 @@ mod tests {
     fn cycle(s: &mut Swap, id: u64, took_ms: u64) -> Option<Step> {
         let cap = id * 1000 * MS;
         s.on_verdict(&verdict(id, cap), true);
-        s.on_plan(&plan(id, cap, took_ms), cap + (60 + took_ms) * MS)
+        s.on_plan(&plan(id, cap, took_ms), cap + (60 + took_ms) * MS, None)
+    }
+
+    /// Cycle `id` in budget, its pick judged `truth` on the true scene.
+    fn judged(s: &mut Swap, id: u64, found: bool, truth: Judged) -> Option<Step> {
+        let cap = id * 1000 * MS;
+        assert!(s.on_verdict(&verdict(id, cap), true));
+        let mut p = plan(id, cap, 10);
+        if !found {
+            p.reason = reason::NO_PLAN;
+        }
+        s.on_plan(&p, cap + 100 * MS, Some(truth))
+    }
+
+    #[test]
+    fn a_shadow_whose_picks_would_not_singulate_is_not_made_active() {
+        let fails = || Judged::Fails("the fingers closed on nothing".into());
+        // 2 of 3 singulate (≥ 0.6): promoted, and the tally says so.
+        let mut s = Swap::new(rules(), 1, 2, 0);
+        s.on_ready(0);
+        assert_eq!(judged(&mut s, 1, true, Judged::Singulates), None);
+        assert_eq!(judged(&mut s, 2, true, fails()), None);
+        assert_eq!(
+            judged(&mut s, 3, true, Judged::Singulates),
+            Some(Step::Promote)
+        );
+        assert_eq!(
+            s.truth.text(),
+            "2 of 3 of its picks singulate in the simulated world"
+        );
+        // 1 of 3: in budget every time, but aborted where it would have been promoted, with
+        // the last failure named.
+        let mut s = Swap::new(rules(), 1, 2, 0);
+        s.on_ready(0);
+        assert_eq!(judged(&mut s, 1, true, fails()), None);
+        assert_eq!(judged(&mut s, 2, true, Judged::Singulates), None);
+        let step = judged(&mut s, 3, true, fails());
+        assert!(
+            matches!(&step, Some(Step::Abort(w)) if w.contains("only 1 of 3") && w.contains("closed on nothing")),
+            "{step:?}"
+        );
+        // "No plan" claims no pick: its judgement is not counted.
+        let mut s = Swap::new(rules(), 1, 2, 0);
+        s.on_ready(0);
+        assert_eq!(judged(&mut s, 1, false, fails()), None);
+        assert_eq!(judged(&mut s, 2, false, fails()), None);
+        assert_eq!(
+            judged(&mut s, 3, true, Judged::Singulates),
+            Some(Step::Promote)
+        );
+        assert_eq!(s.truth.judged, 1);
+        // Without a simulator nothing is judged and nothing is said about it.
+        let mut s = Swap::new(rules(), 1, 2, 0);
+        s.on_ready(0);
+        for id in 1..3 {
+            assert_eq!(cycle(&mut s, id, 10), None);
+        }
+        assert_eq!(cycle(&mut s, 3, 10), Some(Step::Promote));
+        assert_eq!(s.truth.text(), "");
     }
 
     #[test]
@@ -864,11 +1021,11 @@ mod tests {
         let mut s = Swap::new(rules(), 1, 2, 0);
         s.on_ready(500 * MS);
         // Not owed before it was up: a plan for cycle 0 counts for nothing.
-        assert_eq!(s.on_plan(&plan(0, 0, 10), 100 * MS), None);
+        assert_eq!(s.on_plan(&plan(0, 0, 10), 100 * MS, None), None);
         assert_eq!(cycle(&mut s, 1, 100), None);
         // A refused verdict is owed nothing.
         s.on_verdict(&verdict(2, 2000 * MS), false);
-        assert_eq!(s.on_plan(&plan(2, 2000 * MS, 10), 2100 * MS), None);
+        assert_eq!(s.on_plan(&plan(2, 2000 * MS, 10), 2100 * MS, None), None);
         assert_eq!(s.phase(), &Phase::Shadow { passed: 1 });
         // A little over the budget (an anytime planner stopping between batches) passes.
         assert_eq!(cycle(&mut s, 3, 350), None);
@@ -894,7 +1051,7 @@ mod tests {
         let mut s = Swap::new(rules(), 1, 2, 0);
         s.on_ready(0);
         s.on_verdict(&verdict(1, 1000 * MS), true);
-        let step = s.on_plan(&plan(1, 1000 * MS, 100), 2500 * MS);
+        let step = s.on_plan(&plan(1, 1000 * MS, 100), 2500 * MS, None);
         assert!(matches!(step, Some(Step::Abort(w)) if w.contains("deadline")));
         // No plan at all by the deadline.
         let mut s = Swap::new(rules(), 1, 2, 0);
@@ -935,7 +1092,7 @@ mod tests {
         s.on_verdict(&verdict(3, 3000 * MS), true);
         let mut p = plan(3, 3000 * MS, 10);
         p.reason = reason::SHED_STALE;
-        assert_eq!(s.on_plan(&p, 3100 * MS), None);
+        assert_eq!(s.on_plan(&p, 3100 * MS, None), None);
         assert_eq!(s.phase(), &Phase::Shadow { passed: 0 });
     }
 

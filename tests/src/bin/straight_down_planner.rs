@@ -5,9 +5,11 @@
 //! (`trials = 0`, `p_fail` NaN: it claims nothing about success). A refused verdict gets "no
 //! plan".
 //!
-//! `straight_down_planner [--delay-ms N] --cell NAME [--config FILE] [--generation G]` (the
-//! supervisor appends the cell, config and generation arguments). `--delay-ms` makes it a planner
-//! that takes N ms per plan (a swap test's planner that misses the budget).
+//! `straight_down_planner [--delay-ms N] [--beside-mm D] --cell NAME [--config FILE]
+//! [--generation G]` (the supervisor appends the cell, config and generation arguments).
+//! `--delay-ms` makes it a planner that takes N ms per plan (a swap test's planner that misses the
+//! budget); `--beside-mm` one that grasps D mm beside the part along the base's Y axis (plans in
+//! budget whose picks close on nothing: a swap test's planner the ground truth must refuse).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use core::time::Duration;
@@ -25,6 +27,7 @@ fn arg(args: &[String], name: &str) -> Option<String> {
 struct StraightDown {
     generation: u64,
     delay: Duration,
+    beside_m: f64,
 }
 
 impl StraightDown {
@@ -92,6 +95,7 @@ impl CycleStage for StraightDown {
                 1.0,
             ];
             m[11] += dz;
+            m[7] += self.beside_m;
             Waypoint {
                 base_from_tool: m,
                 t_s,
@@ -119,6 +123,11 @@ fn main() {
     let cell = runtime::Cell::new(&arg(&args, "--cell").expect("--cell")).unwrap();
     let generation = arg(&args, "--generation").map_or(1, |g| g.parse().unwrap());
     let delay = Duration::from_millis(arg(&args, "--delay-ms").map_or(0, |d| d.parse().unwrap()));
-    let mut st = StraightDown { generation, delay };
+    let beside_m = arg(&args, "--beside-mm").map_or(0.0, |d| d.parse::<f64>().unwrap() * 1e-3);
+    let mut st = StraightDown {
+        generation,
+        delay,
+        beside_m,
+    };
     runtime::stage::run(&mut st, &cell, Duration::from_millis(100)).unwrap();
 }

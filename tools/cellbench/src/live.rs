@@ -108,6 +108,7 @@ pub fn swaps(pickcell: &Path, n: usize, hz: f64) -> Result<()> {
     let mut boundaries: Vec<(u64, u64)> = vec![(1, 0)];
     let mut active_ms = Vec::new();
     let mut aborted = Vec::new();
+    let mut truth = (0u32, 0u32);
     for i in 0..n {
         let trials = if i % 2 == 0 { 80 } else { 100 };
         let mut child = Command::new(pickcell)
@@ -153,6 +154,21 @@ pub fn swaps(pickcell: &Path, n: usize, hz: f64) -> Result<()> {
                 .and_then(|n| n.parse::<u64>().ok())
                 .unwrap_or(u64::MAX);
             boundaries.push((g, b));
+            // "…, 5 of 5 of its picks singulate in the simulated world": the shadow's truth.
+            if let Some((a, b)) = msg
+                .split(", ")
+                .find(|p| p.contains("of its picks singulate"))
+                .and_then(|p| {
+                    let w: Vec<&str> = p.split(' ').collect();
+                    Some((
+                        w.first()?.parse::<u32>().ok()?,
+                        w.get(2)?.parse::<u32>().ok()?,
+                    ))
+                })
+            {
+                truth.0 += a;
+                truth.1 += b;
+            }
         } else {
             aborted.push(format!("swap {i}: {}", v["message"]));
         }
@@ -206,6 +222,10 @@ pub fn swaps(pickcell: &Path, n: usize, hz: f64) -> Result<()> {
     for a in &aborted {
         println!("  ABORTED {a}");
     }
+    println!(
+        "picks of the planners in shadow tried on the true scene: {} of {} singulate",
+        truth.0, truth.1
+    );
     println!(
         "the cell's accounting: {}; {}; {}",
         line("deadline misses"),
