@@ -446,6 +446,7 @@ pub fn run_orders(
         low_sigma_m: cfg.planner.low_sigma_mm * 1e-3,
         accept_probability: cfg.gate.accept_probability,
         max_attempts: o.max_attempts,
+        repile_before_asking: o.repile_before_asking,
         active_generation: 1,
         swap,
         exit_when_idle,

@@ -246,6 +246,13 @@ pub struct OrderSection {
     /// Pick attempts (cycles) per part before the item is given up.
     #[serde(default = "d_attempts")]
     pub max_attempts: u32,
+    /// A match the gate refuses re-piles the bin this many times (per part) before a person is
+    /// asked: a person's time for the cell's.
+    #[serde(default = "d_repile_first")]
+    pub repile_before_asking: u32,
+}
+fn d_repile_first() -> u32 {
+    1
 }
 fn d_dest() -> [f64; 3] {
     [450.0, -300.0, 0.0]
@@ -264,6 +271,7 @@ impl Default for OrderSection {
             destination_pitch_mm: d_pitch(),
             destination_yaw_deg: 0.0,
             max_attempts: d_attempts(),
+            repile_before_asking: d_repile_first(),
         }
     }
 }
@@ -1076,6 +1084,12 @@ impl CellConfig {
         }
         let o = &self.order;
         r("order.max-attempts", o.max_attempts as f64, 1.0, 1000.0)?;
+        r(
+            "order.repile-before-asking",
+            o.repile_before_asking as f64,
+            0.0,
+            100.0,
+        )?;
         r(
             "order.destination-yaw-deg",
             o.destination_yaw_deg,

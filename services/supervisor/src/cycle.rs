@@ -559,6 +559,9 @@ pub enum Why {
     RepeatOfFailedPick,
     /// A person would be asked, but no one answers.
     NoOperator,
+    /// The gate refused the match: the bin is re-piled for another look before a person is
+    /// asked (`order.repile-before-asking`).
+    RefusedRepileFirst,
 }
 
 impl Why {
@@ -572,6 +575,9 @@ impl Why {
                 "a pick of this part at this pose failed already: re-piling instead of repeating it"
             }
             Why::NoOperator => "no operator",
+            Why::RefusedRepileFirst => {
+                "the gate refused the match: re-piling for another look before asking a person"
+            }
         }
     }
 }
@@ -585,6 +591,9 @@ pub struct Context {
     pub low_sigma_m: f64,
     /// The released plan repeats a pick of the same part that failed since the last re-pile.
     pub repeats_failed_pick: bool,
+    /// A refused match re-piles the bin instead of asking a person (the item has re-piles for
+    /// refusals left, `order.repile-before-asking`).
+    pub repile_first: bool,
 }
 
 /// Fig. 7 as one table: the action after cycle end `e`.
@@ -595,6 +604,7 @@ pub struct Context {
 /// | released | – | – | pick |
 /// | refused | no | operator | ask (the gate's reason) |
 /// | refused | yes | – | randomize |
+/// | refused | no | re-piles for refusals left | randomize |
 /// | no plan | – | σ ≤ low σ | randomize |
 /// | no plan | no | σ > low σ, operator | ask (no plan) |
 /// | no plan | yes | σ > low σ | randomize |
@@ -613,6 +623,7 @@ pub fn decide(e: &Ended, c: &Context) -> Action {
         End::Released(..) if c.repeats_failed_pick => Action::Randomize(Why::RepeatOfFailedPick),
         End::Released(..) => Action::Pick,
         End::Refused(_) if e.hinted => Action::Randomize(Why::OperatorPoseRefused),
+        End::Refused(_) if c.repile_first => Action::Randomize(Why::RefusedRepileFirst),
         End::Refused(v) => ask(v.reason),
         End::NoPlan(p, _) if p.sigma_position_m <= c.low_sigma_m => {
             Action::Randomize(Why::DifficultPosture)
@@ -718,6 +729,7 @@ mod tests {
             operator: true,
             low_sigma_m: 0.0005,
             repeats_failed_pick: false,
+            repile_first: false,
         }
     }
 
@@ -759,6 +771,21 @@ mod tests {
         let e = run(&mut c, 2, false, 0.2, true);
         assert_eq!(
             decide(&e[0], &ctx()),
+            Action::Randomize(Why::OperatorPoseRefused)
+        );
+        // Refused, not hinted, re-piles for refusals left → randomize first; a hinted one is
+        // the operator's pose refused whatever is left.
+        let first = Context {
+            repile_first: true,
+            ..ctx()
+        };
+        let e1 = run(&mut Cycles::new(rules(true), 1), 1, false, 0.2, false);
+        assert_eq!(
+            decide(&e1[0], &first),
+            Action::Randomize(Why::RefusedRepileFirst)
+        );
+        assert_eq!(
+            decide(&e[0], &first),
             Action::Randomize(Why::OperatorPoseRefused)
         );
         // Accepted but below the accept level → refused.

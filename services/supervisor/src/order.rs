@@ -41,6 +41,9 @@ pub struct OrderOptions {
     pub accept_probability: f64,
     /// Captures per part (since the item's previous delivery) before the item is given up.
     pub max_attempts: u32,
+    /// A match the gate refuses re-piles the bin this many times (per part, since its item's
+    /// last delivery or person asked) before a person is asked.
+    pub repile_before_asking: u32,
     /// Planner generation whose plans may be released.
     pub active_generation: u64,
     /// How planner swaps are carried out.
@@ -737,6 +740,8 @@ pub fn run_orders(
     );
     // Picks that failed since the last re-pile (part, estimated position), and the one under way.
     let mut failed_picks: Vec<(String, [f64; 3])> = Vec::new();
+    // Re-piles for refused matches of one item since its last delivery or person asked.
+    let mut refusal_repiles: ((i64, u32), u32) = ((0, 0), 0);
     let mut picking: Option<(String, [f64; 3])> = None;
     loop {
         if !keep_running(&node, Duration::from_millis(1)) {
@@ -1057,9 +1062,13 @@ pub fn run_orders(
             // What to do next (Fig. 7, crate::cycle::decide). A failed pick leaves the bin as
             // it was, so the same match and plan come back; a second try of the same thing
             // would fail the same way (e.g. a wrong match the gate trusted): re-pile instead.
+            if refusal_repiles.0 != (order_id, idx) {
+                refusal_repiles = ((order_id, idx), 0);
+            }
             let ctx = crate::cycle::Context {
                 operator: opts.operator || !opts.operator_timeout.is_zero(),
                 low_sigma_m: opts.low_sigma_m,
+                repile_first: refusal_repiles.1 < opts.repile_before_asking,
                 repeats_failed_pick: matches!(e.end, End::Released(..))
                     && v_end.is_some_and(|v| {
                         repeats(&failed_picks, &item.part, &v.detection.base_from_part)
@@ -1177,8 +1186,12 @@ pub fn run_orders(
                         _ => shared_types::IDENTITY_4X4,
                     };
                     want_operator = Some((r, guess));
+                    refusal_repiles.1 = 0;
                 }
                 Action::Randomize(why) => {
+                    if why == crate::cycle::Why::RefusedRepileFirst {
+                        refusal_repiles.1 += 1;
+                    }
                     if why == crate::cycle::Why::RepeatOfFailedPick {
                         rec.decision = "randomize".into();
                         rec.reason = "repeat-of-failed-pick".into();
@@ -1270,6 +1283,7 @@ pub fn run_orders(
                         it.delivered += 1;
                         // The attempt limit is per part: the next part starts afresh.
                         it.attempts = 0;
+                        refusal_repiles.1 = 0;
                         if it.delivered >= it.count {
                             it.state = "done".into();
                         }
