@@ -210,6 +210,28 @@ impl SimScene {
         })
     }
 
+    /// One part of `model` alone at the bin's centre (`bin` default), in its mesh's own
+    /// orientation turned `yaw` about the vertical, its lowest point 0.1 mm above the floor: the
+    /// fixed scene of a test that needs to know exactly where the part is.
+    pub fn lone(model: Arc<PartModel>, yaw: f64) -> Result<SimScene, SceneGenerateError> {
+        let rot = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw);
+        let lo = model
+            .mesh
+            .vertices
+            .iter()
+            .map(|v| (rot * v.coords).z)
+            .fold(f64::INFINITY, f64::min);
+        let pose = Isometry3::from_parts(Translation3::new(0.0, 0.0, -lo + 1e-4), rot);
+        SimScene::from_parts(
+            &BinConfig::default(),
+            vec![model],
+            vec![PlacedPart {
+                model: 0,
+                base_from_part: pose,
+            }],
+        )
+    }
+
     /// Re-piles the remaining parts at new random resting poses (the randomize-bin action).
     pub fn randomize(&mut self, seed: u64) -> Result<(), SceneGenerateError> {
         let models: Vec<usize> = self.parts.iter().map(|p| p.model).collect();

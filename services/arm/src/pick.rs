@@ -178,7 +178,6 @@ mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
     use hw::part::PartModel;
-    use hw::scene::{BinConfig, PlacedPart};
     use nalgebra::UnitQuaternion;
     use std::sync::Arc;
 
@@ -187,23 +186,7 @@ mod tests {
     fn scene() -> SimScene {
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts");
         let m = Arc::new(PartModel::load(&dir, "calibration-block").unwrap());
-        let rot = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2);
-        let lo = m
-            .mesh
-            .vertices
-            .iter()
-            .map(|v| (rot * v.coords).z)
-            .fold(f64::INFINITY, f64::min);
-        let pose = Isometry3::from_parts(Translation3::new(0.0, 0.0, -lo + 1e-4), rot);
-        SimScene::from_parts(
-            &BinConfig::default(),
-            vec![m],
-            vec![PlacedPart {
-                model: 0,
-                base_from_part: pose,
-            }],
-        )
-        .unwrap()
+        SimScene::lone(m, std::f64::consts::FRAC_PI_2).unwrap()
     }
 
     /// Straight down over (x, 0) to a pad centre at height z, close to 60 mm, lift.

@@ -129,7 +129,6 @@ mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
     use hw::geom::row_major_from_iso;
-    use hw::scene::PlacedPart;
     use hw::world::WorldState;
     use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
     use shared_types::{Name32, Waypoint, phase};
@@ -141,24 +140,7 @@ mod tests {
 
     /// One calibration block (80 × 60 × 40 mm) flat at the bin centre, its 60 mm side along x.
     fn one_block() -> SimScene {
-        let m = block();
-        let rot = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2);
-        let lo = m
-            .mesh
-            .vertices
-            .iter()
-            .map(|v| (rot * v.coords).z)
-            .fold(f64::INFINITY, f64::min);
-        let pose = Isometry3::from_parts(Translation3::new(0.0, 0.0, -lo + 1e-4), rot);
-        SimScene::from_parts(
-            &BinConfig::default(),
-            vec![m],
-            vec![PlacedPart {
-                model: 0,
-                base_from_part: pose,
-            }],
-        )
-        .unwrap()
+        SimScene::lone(block(), std::f64::consts::FRAC_PI_2).unwrap()
     }
 
     /// A straight-down pick of a calibration block over (x, 0) for cycle `id`: open 80 mm from
