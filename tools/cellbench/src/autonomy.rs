@@ -76,6 +76,10 @@ pub struct Tally {
     pub cycles: u64,
     /// Cycles by decision.
     pub decisions: BTreeMap<String, u64>,
+    /// Intervention requests by part type and reason ("u-channel: low-probability").
+    pub asked_why: BTreeMap<String, u64>,
+    /// Randomize-bin actions by why.
+    pub randomize_why: BTreeMap<String, u64>,
     /// Orders whose run failed to finish (timeout or crash), with why.
     pub broken: Vec<String>,
 }
@@ -171,6 +175,8 @@ impl Autonomy {
                     format!("; runs that did not finish: {}", t.broken.join("; "))
                 }
             );
+            println!("  interventions by part and reason {:?}", t.asked_why);
+            println!("  randomizes by why {:?}", t.randomize_why);
         }
         if self.keep.is_none() {
             let _ = std::fs::remove_dir_all(&root);
@@ -475,9 +481,22 @@ fn read_journal(journal: &Path, world: &Path, t: &mut Tally) -> Result<()> {
             .collect::<Result<_, _>>()?
     };
     t.interventions += interventions.len() as u64;
-    t.randomizes += c.query_row("SELECT COUNT(*) FROM randomizations", [], |r| {
-        r.get::<_, i64>(0)
-    })? as u64;
+    // Why people were asked and the bin re-piled: where the next improvement lies.
+    let mut st = c.prepare("SELECT part, reason FROM interventions")?;
+    for r in st.query_map([], |r| {
+        Ok((
+            r.get::<_, Option<String>>(0)?.unwrap_or_default(),
+            r.get::<_, Option<String>>(1)?.unwrap_or_default(),
+        ))
+    })? {
+        let (part, why) = r?;
+        *t.asked_why.entry(format!("{part}: {why}")).or_default() += 1;
+    }
+    let mut st = c.prepare("SELECT why FROM randomizations")?;
+    for r in st.query_map([], |r| r.get::<_, Option<String>>(0))? {
+        *t.randomize_why.entry(r?.unwrap_or_default()).or_default() += 1;
+        t.randomizes += 1;
+    }
     let mut asked_since: BTreeMap<(i64, i64), bool> = BTreeMap::new();
     let mut st = c.prepare(
         "SELECT c.id, c.order_id, c.item, c.decision, c.release_ms, p.outcome, p.duration_s FROM cycles c LEFT JOIN picks p ON p.cycle_id = c.id ORDER BY c.id",

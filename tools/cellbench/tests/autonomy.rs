@@ -38,6 +38,27 @@ fn the_quick_autonomy_benchmark_runs_a_real_cell_and_reports_from_its_journal() 
         !stdout.contains("did not finish"),
         "a run did not finish:\n{stdout}"
     );
+    // Why people were asked and the bin re-piled, read from the journal: the randomizes
+    // counted in the row are the ones broken down.
+    let why = stdout
+        .lines()
+        .find(|l| l.trim_start().starts_with("randomizes by why"))
+        .unwrap_or_else(|| panic!("no randomize breakdown:\n{stdout}"));
+    let per_part: f64 = cells[8].parse().unwrap();
+    let listed: u64 = why
+        .split(": ")
+        .skip(1)
+        .filter_map(|c| c.split([',', '}']).next()?.trim().parse::<u64>().ok())
+        .sum();
+    assert_eq!(
+        listed,
+        (per_part * asked.parse::<f64>().unwrap()).round() as u64,
+        "{why}\n{row}"
+    );
+    assert!(
+        stdout.contains("interventions by part and reason"),
+        "{stdout}"
+    );
     // The run's own journal is where the figures came from.
     let journals: Vec<_> = walk(keep.path())
         .into_iter()
