@@ -506,10 +506,7 @@ impl Swapper {
         if !self.is_shadow_plan(p) {
             return false;
         }
-        let judged = match self.truth.as_mut() {
-            Some(t) if p.reason == reason::NONE => t.judge(plan),
-            _ => None,
-        };
+        let judged = self.truth.as_mut().and_then(|t| t.judge(plan));
         if let Some(Judged::Fails(why)) = &judged {
             tracing::info!(cycle_id = p.cycle_id, generation = p.generation, why = %why, "a pick of the planner in shadow would not singulate");
         }

@@ -12,7 +12,7 @@ use arm::pick::Gripper;
 use hw::part::PartModel;
 use hw::scene::{BinConfig, SimScene};
 use hw::world::SharedWorld;
-use shared_types::{Plan, outcome};
+use shared_types::{Plan, outcome, reason};
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
@@ -102,11 +102,12 @@ impl PlanTruth {
         Ok(())
     }
 
-    /// Judges `plan` (one that claims a pick) on the scene kept for its cycle; `None` when no
-    /// scene was kept for it. The kept scene is released.
+    /// Judges `plan` on the scene kept for its cycle; `None` when no scene was kept for it or
+    /// the plan claims no pick ("no plan", skipped as stale). Either way the kept scene is
+    /// released: the cycle has had its answer.
     pub fn judge(&mut self, plan: &Plan) -> Option<Judged> {
         let scene = self.by_cycle.remove(&plan.stamp.cycle_id)?;
-        Some(judge_on(&scene, &self.gripper, plan))
+        (plan.reason == reason::NONE).then(|| judge_on(&scene, &self.gripper, plan))
     }
 }
 
@@ -218,6 +219,12 @@ mod tests {
             t.judge(&pick(2, 0.12)),
             Some(Judged::Fails("the fingers closed on nothing".into()))
         );
+        // "No plan" claims no pick: not judged, and its cycle's scene is released.
+        t.keep(4).unwrap();
+        let mut none = pick(4, 0.0);
+        none.reason = shared_types::reason::NO_PLAN;
+        assert_eq!(t.judge(&none), None);
+        assert_eq!(t.by_cycle.len(), 1);
         let mut p = pick(3, 0.0);
         p.waypoints[9].phase = phase::APPROACH;
         assert_eq!(
