@@ -1506,13 +1506,19 @@ fn plan_cmd(a: PlanArgs) -> Result<()> {
         },
         &cfg.grasp_cache_dir(),
     );
-    let scene = planner::PlanScene::new(
+    // The pile as the planner stage sees it: without the frame's mixed pixels.
+    let geometry = off.cloud.organised.then(|| planner::FrameGeometry {
+        width: off.cloud.width as usize,
+        height: off.cloud.height as usize,
+        camera_m: off.pose.translation.vector.into(),
+    });
+    let voxels = planner::FrameVoxels::without_mixed_pixels(
         &off.cloud.points,
-        &model,
-        &best.base_from_part,
-        0.004,
+        geometry.as_ref(),
+        cfg.planner.mixed_pixel_deg,
         0.002,
     );
+    let scene = planner::PlanScene::from_voxels(&voxels, &model, &best.base_from_part, 0.004);
     let out = planner::plan_pick(&model, &grasps, &gripper, &scene, &est, &prm, None);
     // On a scene export: execute the best plan in the true scene.
     let truth = match (&m.scene, &out.best) {

@@ -180,6 +180,40 @@ pub struct FrameVoxels {
 impl FrameVoxels {
     /// One point per `voxel_m` cube of the valid points of `cloud` (the first seen).
     pub fn new(cloud: &[PointXyz], voxel_m: f64) -> FrameVoxels {
+        Self::thinned(cloud, voxel_m, |_| true)
+    }
+
+    /// As [`FrameVoxels::new`], without the mixed pixels of an organised frame: points whose
+    /// neighbours on both sides along some image direction lie within `mixed_deg` of their
+    /// viewing ray, one nearer, one farther (0 keeps every point). Only a point that would stand
+    /// for its voxel is tested, so the test costs one look per voxel, not per pixel.
+    pub fn without_mixed_pixels(
+        cloud: &[PointXyz],
+        frame: Option<&FrameGeometry>,
+        mixed_deg: f64,
+        voxel_m: f64,
+    ) -> FrameVoxels {
+        match frame {
+            Some(g) if mixed_deg > 0.0 && g.width.saturating_mul(g.height) == cloud.len() => {
+                let steep_cos = mixed_deg.to_radians().cos();
+                Self::thinned(cloud, voxel_m, |i| !is_mixed(cloud, g, i, steep_cos))
+            }
+            _ => Self::new(cloud, voxel_m),
+        }
+    }
+
+    /// The points left.
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    /// True if no point is left.
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    /// One point per voxel among the valid points whose index `keep` accepts.
+    fn thinned(cloud: &[PointXyz], voxel_m: f64, keep: impl Fn(usize) -> bool) -> FrameVoxels {
         let v = voxel_m.max(1e-4);
         let key = |p: &PointXyz| {
             [
@@ -201,17 +235,18 @@ impl FrameVoxels {
         if lo[0] > hi[0] {
             return FrameVoxels { points };
         }
+        let valid = cloud.iter().enumerate().filter(|(_, p)| p.is_valid());
         let dims = [0, 1, 2].map(|a| (hi[a] - lo[a] + 1) as u64);
         let cells = dims[0].saturating_mul(dims[1]).saturating_mul(dims[2]);
         if cells <= 1 << 28 {
             // A bit per cell of the cloud's box: a frame of a bin is a few million cells.
             let mut seen = vec![0u64; cells.div_ceil(64) as usize];
-            for p in cloud.iter().filter(|p| p.is_valid()) {
+            for (i, p) in valid {
                 let k = key(p);
-                let i = (((k[2] - lo[2]) as u64 * dims[1] + (k[1] - lo[1]) as u64) * dims[0]
+                let c = (((k[2] - lo[2]) as u64 * dims[1] + (k[1] - lo[1]) as u64) * dims[0]
                     + (k[0] - lo[0]) as u64) as usize;
-                let (w, b) = (i / 64, 1u64 << (i % 64));
-                if seen[w] & b == 0 {
+                let (w, b) = (c / 64, 1u64 << (c % 64));
+                if seen[w] & b == 0 && keep(i) {
                     seen[w] |= b;
                     points.push([p.x, p.y, p.z]);
                 }
@@ -219,14 +254,95 @@ impl FrameVoxels {
         } else {
             // Far-flung outliers make the box huge: hash the occupied cells instead.
             let mut seen = std::collections::HashSet::new();
-            for p in cloud.iter().filter(|p| p.is_valid()) {
-                if seen.insert(key(p)) {
+            for (i, p) in valid {
+                let k = key(p);
+                if !seen.contains(&k) && keep(i) {
+                    seen.insert(k);
                     points.push([p.x, p.y, p.z]);
                 }
             }
         }
         FrameVoxels { points }
     }
+}
+
+/// How an organised frame is laid out and where the camera was: what the mixed-pixel filter
+/// needs to know which points lie along which viewing ray.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameGeometry {
+    /// Image width, pixels.
+    pub width: usize,
+    /// Image height, pixels.
+    pub height: usize,
+    /// Camera centre in the base frame, m.
+    pub camera_m: [f64; 3],
+}
+
+impl FrameGeometry {
+    /// The geometry of a frame of `len` points from its header, if the frame is organised.
+    pub fn of_frame(len: usize, width: u32, height: u32, base_from_camera: &[f64; 16]) -> Option<Self> {
+        let (w, h) = (width as usize, height as usize);
+        // Row-major 4 × 4: the translation is the last column.
+        let camera_m = [base_from_camera[3], base_from_camera[7], base_from_camera[11]];
+        (h > 1 && w > 1 && w.checked_mul(h) == Some(len) && camera_m.iter().all(|v| v.is_finite()))
+            .then_some(FrameGeometry { width: w, height: h, camera_m })
+    }
+}
+
+/// True if the point at pixel `i` is a mixed ("flying") pixel: along some image direction it has,
+/// within two pixels, a neighbour nearer to the camera on one side and one farther on the other,
+/// both almost along its viewing ray (within `steep_cos` of it). Stereo and time-of-flight
+/// cameras return such points where a correlation window or a pixel's footprint straddles a depth
+/// jump: they hang in the air between an edge and what lies behind it, where the fingers of a
+/// gripper go to grasp that edge. A true edge keeps its points: the foreground's edge pixel has
+/// no nearer neighbour, the background's no farther one. Surfaces seen at grazing incidence
+/// beyond the angle look the same and go too; stereo returns almost nothing there anyway.
+fn is_mixed(cloud: &[PointXyz], g: &FrameGeometry, i: usize, steep_cos: f64) -> bool {
+    let p = cloud[i];
+    let ray = Vector3::new(
+        p.x as f64 - g.camera_m[0],
+        p.y as f64 - g.camera_m[1],
+        p.z as f64 - g.camera_m[2],
+    );
+    let Some(ray) = ray.try_normalize(1e-9) else {
+        return false;
+    };
+    let (u, v) = ((i % g.width) as isize, (i / g.width) as isize);
+    for (du, dv) in [(1isize, 0isize), (0, 1), (1, 1), (1, -1)] {
+        // Per side (negative, positive offsets): a steep neighbour nearer, one farther.
+        let mut nearer = [false; 2];
+        let mut farther = [false; 2];
+        for (side, sign) in [(0usize, -1isize), (1, 1)] {
+            for k in 1..=2isize {
+                let (uu, vv) = (u + sign * k * du, v + sign * k * dv);
+                if uu < 0 || vv < 0 || uu >= g.width as isize || vv >= g.height as isize {
+                    break;
+                }
+                let q = cloud[vv as usize * g.width + uu as usize];
+                if !q.is_valid() {
+                    continue;
+                }
+                let d = Vector3::new(
+                    (q.x - p.x) as f64,
+                    (q.y - p.y) as f64,
+                    (q.z - p.z) as f64,
+                );
+                let Some(d) = d.try_normalize(1e-9) else {
+                    continue;
+                };
+                let c = d.dot(&ray);
+                if c > steep_cos {
+                    farther[side] = true;
+                } else if c < -steep_cos {
+                    nearer[side] = true;
+                }
+            }
+        }
+        if (nearer[0] && farther[1]) || (nearer[1] && farther[0]) {
+            return true;
+        }
+    }
+    false
 }
 
 impl PlanScene {

@@ -200,7 +200,7 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
         // it thinned and kept, so in order mode the voxel pass stays off the matcher's time.
         while clouds.has_samples().unwrap_or(false) {
             if let Some(old) = pending.take() {
-                keep_frame(&mut frames, &old);
+                keep_frame(&mut frames, &old, cfg.planner.mixed_pixel_deg);
             }
             match clouds.receive() {
                 Ok(Some(f)) => pending = Some(f),
@@ -295,7 +295,7 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
             .is_some_and(|p| p.user_header().cycle_id == c)
             && let Some(p) = pending.take()
         {
-            keep_frame(&mut frames, &p);
+            keep_frame(&mut frames, &p, cfg.planner.mixed_pixel_deg);
         }
         let frame = frames.iter().find(|(id, _)| *id == c).map(|(_, v)| v);
         let msg = match (prepared, frame) {
@@ -372,13 +372,20 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
 /// Frames (as voxels) kept for cycles whose verdict is still to come.
 const FRAMES_KEPT: usize = 8;
 
-/// Thins `sample` to 2 mm voxels and keeps it among the last [`FRAMES_KEPT`] frames.
+/// Thins `sample` to 2 mm voxels without its mixed pixels and keeps it among the last
+/// [`FRAMES_KEPT`] frames.
 fn keep_frame(
     frames: &mut std::collections::VecDeque<(u64, crate::FrameVoxels)>,
     sample: &runtime::CloudSample,
+    mixed_deg: f64,
 ) {
-    let id = sample.user_header().cycle_id;
-    frames.push_back((id, crate::FrameVoxels::new(sample.payload(), 0.002)));
+    let h = sample.user_header();
+    let cloud = sample.payload();
+    let geometry =
+        crate::FrameGeometry::of_frame(cloud.len(), h.width, h.height, &h.base_from_camera);
+    let voxels =
+        crate::FrameVoxels::without_mixed_pixels(cloud, geometry.as_ref(), mixed_deg, 0.002);
+    frames.push_back((h.cycle_id, voxels));
     if frames.len() > FRAMES_KEPT {
         frames.pop_front();
     }

@@ -507,3 +507,108 @@ fn a_part_under_an_overhang_leaves_sideways() {
     let ev = evaluate(&up, &scene, &m, &g, &e, &prm, 0);
     assert!(ev.p_fail > 0.5, "{:?}", ev.failures);
 }
+
+/// An organised frame from a camera 1 m above the floor looking straight down (f = 500 px,
+/// 64 × 64): the floor at z = 0 and a step up to z = `step_m` for x > 0. With `mixed`, the
+/// first floor column beside the step and the last step column return points on their rays
+/// between the two surfaces, as a stereo camera's mixed pixels do. Returns the frame and the
+/// indices of the mixed pixels.
+fn stepped_frame(step_m: f64, mixed: bool) -> (Vec<PointXyz>, Vec<usize>) {
+    let (w, h, f) = (64usize, 64usize, 500.0);
+    let cam = Point3::new(0.0, 0.0, 1.0);
+    let mut pts = vec![PointXyz::NAN; w * h];
+    let mut mixed_at = Vec::new();
+    let top_x = |u: usize| (u as f64 + 0.5 - w as f64 / 2.0) / f * (1.0 - step_m);
+    for v in 0..h {
+        for u in 0..w {
+            let d = Vector3::new(
+                (u as f64 + 0.5 - w as f64 / 2.0) / f,
+                (v as f64 + 0.5 - h as f64 / 2.0) / f,
+                -1.0,
+            );
+            // Where the ray meets the step's top (z = step) and the floor (z = 0).
+            let on_top = cam + d * (1.0 - step_m);
+            let on_floor = cam + d;
+            let top_hit = on_top.x > 0.0;
+            let first_top = top_hit && top_x(u.saturating_sub(1)) <= 0.0 && u > 0;
+            let last_floor = !top_hit && top_x(u + 1) > 0.0;
+            let mut p = if top_hit { on_top } else { on_floor };
+            if mixed && (first_top || last_floor) {
+                // Between the two surfaces, nearer one or the other by the pixel.
+                let t = if first_top { 0.3 } else { 0.6 };
+                p = on_top + (on_floor - on_top) * t;
+                mixed_at.push(v * w + u);
+            }
+            pts[v * w + u] = PointXyz {
+                x: p.x as f32,
+                y: p.y as f32,
+                z: p.z as f32,
+            };
+        }
+    }
+    (pts, mixed_at)
+}
+
+#[test]
+fn mixed_pixels_are_left_out_of_the_pile_and_true_edges_stay() {
+    let geometry = FrameGeometry {
+        width: 64,
+        height: 64,
+        camera_m: [0.0, 0.0, 1.0],
+    };
+    let (pts, mixed_at) = stepped_frame(0.05, true);
+    assert_eq!(mixed_at.len(), 2 * 64, "one mixed column on each side of the jump");
+    // Voxels far smaller than the pixel footprint (2 mm): one point per pixel is kept.
+    let all = FrameVoxels::new(&pts, 1e-4);
+    assert_eq!(all.len(), 64 * 64);
+    let kept = FrameVoxels::without_mixed_pixels(&pts, Some(&geometry), 10.0, 1e-4);
+    assert_eq!(
+        kept.len(),
+        64 * 64 - mixed_at.len(),
+        "exactly the mixed pixels go: the step's edge and the floor beside it stay"
+    );
+    // Off (0°), or with no frame geometry: every point stays.
+    assert_eq!(
+        FrameVoxels::without_mixed_pixels(&pts, Some(&geometry), 0.0, 1e-4).len(),
+        64 * 64
+    );
+    assert_eq!(
+        FrameVoxels::without_mixed_pixels(&pts, None, 10.0, 1e-4).len(),
+        64 * 64
+    );
+    // The same step seen without mixed pixels: nothing is taken away.
+    let (clean, none) = stepped_frame(0.05, false);
+    assert!(none.is_empty());
+    assert_eq!(
+        FrameVoxels::without_mixed_pixels(&clean, Some(&geometry), 10.0, 1e-4).len(),
+        64 * 64
+    );
+}
+
+#[test]
+fn a_plan_beside_a_step_is_not_blocked_by_its_mixed_pixels() {
+    // The pile is the step (its top at 50 mm) and the floor; the mixed pixels hang between
+    // the step's edge and the floor. A probe point 10 mm beside the edge at 25 mm height, in
+    // the air: with the mixed pixels kept it is within 3 mm of a pile point, without them not.
+    let geometry = FrameGeometry {
+        width: 64,
+        height: 64,
+        camera_m: [0.0, 0.0, 1.0],
+    };
+    let (pts, mixed_at) = stepped_frame(0.05, true);
+    let far = Isometry3::translation(5.0, 5.0, 5.0);
+    let m = block();
+    let probe = {
+        let p = pts[mixed_at[mixed_at.len() / 2]];
+        Point3::new(p.x as f64, p.y as f64, p.z as f64)
+    };
+    let raw = PlanScene::from_voxels(&FrameVoxels::new(&pts, 1e-4), &m, &far, 0.002);
+    assert!(raw.closer_than(&probe, 0.003));
+    let clean = PlanScene::from_voxels(
+        &FrameVoxels::without_mixed_pixels(&pts, Some(&geometry), 10.0, 1e-4),
+        &m,
+        &far,
+        0.002,
+    );
+    assert!(!clean.closer_than(&probe, 0.003));
+}

@@ -628,6 +628,11 @@ pub struct PlannerSection {
     /// Steepest approach, degrees off straight down (the cone candidate grasps come from).
     #[serde(default = "d_tilt")]
     pub max_tilt_deg: f64,
+    /// Points of an organised frame treated as mixed ("flying") pixels and left out of the pile
+    /// the plans are checked against: a neighbour nearer and one farther, both within this angle
+    /// of the point's viewing ray (0 = keep every point).
+    #[serde(default = "d_mixed_deg")]
+    pub mixed_pixel_deg: f64,
     /// Grasps screened for room to the pile before any Monte Carlo (in quality order).
     #[serde(default = "d_screened")]
     pub screened_grasps: u32,
@@ -657,6 +662,9 @@ fn d_swap_timeout() -> f64 {
 }
 fn d_tilt() -> f64 {
     50.0
+}
+fn d_mixed_deg() -> f64 {
+    10.0
 }
 fn d_screened() -> u32 {
     400
@@ -700,6 +708,7 @@ impl Default for PlannerSection {
             low_sigma_mm: d_sigma_split(),
             grasp_cache_dir: String::new(),
             max_tilt_deg: d_tilt(),
+            mixed_pixel_deg: d_mixed_deg(),
             screened_grasps: d_screened(),
             sequential_stop: true,
             swap_shadow_cycles: d_shadow_cycles(),
@@ -1037,6 +1046,7 @@ impl CellConfig {
         r("planner.safe-height-mm", p.safe_height_mm, 1.0, 2000.0)?;
         r("planner.candidates", p.candidates as f64, 1.0, 10_000.0)?;
         r("planner.max-tilt-deg", p.max_tilt_deg, 0.0, 89.0)?;
+        r("planner.mixed-pixel-deg", p.mixed_pixel_deg, 0.0, 30.0)?;
         r(
             "planner.screened-grasps",
             p.screened_grasps as f64,

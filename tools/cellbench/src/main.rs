@@ -162,9 +162,19 @@ enum Cmd {
     },
     /// Planner calibration: predicted success vs the ground-truth check, by bucket.
     PlanTruth {
-        /// Cases.
+        /// Cases per camera pose and sensor model.
         #[arg(long, default_value_t = 200)]
         cases: usize,
+        /// Camera poses: overhead, oblique, or degrees off vertical.
+        #[arg(long, value_delimiter = ',', default_value = "oblique,overhead")]
+        poses: Vec<String>,
+        /// Sensor models.
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "structured-light,active-stereo"
+        )]
+        noise_models: Vec<String>,
     },
     /// Fault injection: SIGKILL each stage of a streaming cell many times; recovery times and
     /// the cell's own accounting.
@@ -378,7 +388,21 @@ fn main() -> Result<()> {
         }
         .run(),
         Cmd::Plan { bins, trials } => plan_bench::plan_bench(bins, trials),
-        Cmd::PlanTruth { cases } => reliability::plan_truth(cases),
+        Cmd::PlanTruth {
+            cases,
+            poses,
+            noise_models,
+        } => reliability::plan_truth(
+            cases,
+            &poses
+                .iter()
+                .map(|p| match_bench::pose(p))
+                .collect::<Result<Vec<_>>>()?,
+            &noise_models
+                .iter()
+                .map(|m| noise_model(m))
+                .collect::<Result<Vec<_>>>()?,
+        ),
         Cmd::Faults {
             kills,
             hz,

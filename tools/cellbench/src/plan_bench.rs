@@ -46,7 +46,7 @@ pub fn plan_bench(bins: usize, trials: usize) -> Result<()> {
             )?;
             let mut cam = SimCamera::new(cam_cfg.clone(), scene.clone());
             let mut buf = vec![PointXyz::NAN; (cam_cfg.width * cam_cfg.height) as usize];
-            cam.capture(&mut buf)?;
+            let info = cam.capture(&mut buf)?;
             // The topmost instance, at its true pose.
             let Some(top) = scene.parts.iter().max_by(|a, b| {
                 a.base_from_part
@@ -58,7 +58,19 @@ pub fn plan_bench(bins: usize, trials: usize) -> Result<()> {
             };
             let pose = top.base_from_part;
             let t = Instant::now();
-            let ps = planner::PlanScene::new(&buf, &model, &pose, 0.004, 0.002);
+            // As the planner stage does: 2 mm voxels without the frame's mixed pixels.
+            let geometry = planner::FrameGeometry {
+                width: cam_cfg.width as usize,
+                height: cam_cfg.height as usize,
+                camera_m: info.base_from_camera.translation.vector.into(),
+            };
+            let voxels = planner::FrameVoxels::without_mixed_pixels(
+                &buf,
+                Some(&geometry),
+                cfg.planner.mixed_pixel_deg,
+                0.002,
+            );
+            let ps = planner::PlanScene::from_voxels(&voxels, &model, &pose, 0.004);
             setup.push(t.elapsed().as_secs_f64());
             let est = planner::Estimate {
                 base_from_part: pose,

@@ -14,14 +14,39 @@ use rand_distr::{Distribution, Normal};
 use shared_types::PointXyz;
 use std::sync::Arc;
 
-/// Runs `cases` cases.
-pub fn plan_truth(cases: usize) -> Result<()> {
+/// Runs `cases` cases for every camera pose × sensor model.
+pub fn plan_truth(
+    cases: usize,
+    poses: &[crate::match_bench::Pose],
+    models: &[hw::sim_camera::NoiseModel],
+) -> Result<()> {
     let cfg = runtime::CellConfig::embedded()?;
-    let runtime::config::CameraSection::Sim(cam_cfg) = cfg.camera.clone() else {
+    let runtime::config::CameraSection::Sim(base_cam) = cfg.camera.clone() else {
         bail!("needs the simulated camera")
     };
-    let gripper = planner::stage::gripper_for(&cfg);
-    let prm = planner::stage::params_for(&cfg);
+    for pose in poses {
+        for &model in models {
+            let cam = hw::sim_camera::SimCameraConfig {
+                position_mm: pose.position_mm,
+                noise_model: model,
+                ..base_cam.clone()
+            };
+            println!("## camera {}, sensor {}", pose.name, model.name());
+            one_setup(&cfg, &cam, cases)?;
+            println!();
+        }
+    }
+    Ok(())
+}
+
+/// `cases` cases seen by the camera `cam_cfg`.
+fn one_setup(
+    cfg: &runtime::CellConfig,
+    cam_cfg: &hw::sim_camera::SimCameraConfig,
+    cases: usize,
+) -> Result<()> {
+    let gripper = planner::stage::gripper_for(cfg);
+    let prm = planner::stage::params_for(cfg);
     let names = cfg.all_part_names()?;
     let parts: Vec<Arc<PartModel>> = names
         .iter()
@@ -53,6 +78,15 @@ pub fn plan_truth(cases: usize) -> Result<()> {
     cam_small.width = small.0;
     cam_small.height = small.1;
     cam_small.focal_length_px /= 2.0;
+    // The oracle sees the scene as it is: no noise, no dropout (whether the true scene admits a
+    // plan must not depend on the sensor).
+    let cam_clean = hw::sim_camera::SimCameraConfig {
+        noise_model: hw::sim_camera::NoiseModel::StructuredLight,
+        depth_noise_mm: 0.0,
+        dropout_base: 0.0,
+        dropout_edge: 0.0,
+        ..cam_small.clone()
+    };
     for c in 0..cases {
         let t = c % parts.len();
         let layout = if c % 2 == 0 {
@@ -90,8 +124,20 @@ pub fn plan_truth(cases: usize) -> Result<()> {
         // The planner sees the cloud (half resolution is plenty for 2 mm voxels).
         let mut camera = SimCamera::new(cam_small.clone(), scene.clone());
         let mut buf = vec![PointXyz::NAN; (small.0 * small.1) as usize];
-        camera.capture(&mut buf)?;
-        let ps = planner::PlanScene::new(&buf, &models[t], &estimate, 0.004 + 2.0 * sp, 0.002);
+        let info = camera.capture(&mut buf)?;
+        // The pile as the planner stage sees it: without the frame's mixed pixels.
+        let geometry = planner::FrameGeometry {
+            width: small.0 as usize,
+            height: small.1 as usize,
+            camera_m: info.base_from_camera.translation.vector.into(),
+        };
+        let voxels = planner::FrameVoxels::without_mixed_pixels(
+            &buf,
+            Some(&geometry),
+            cfg.planner.mixed_pixel_deg,
+            0.002,
+        );
+        let ps = planner::PlanScene::from_voxels(&voxels, &models[t], &estimate, 0.004 + 2.0 * sp);
         let est = planner::Estimate {
             base_from_part: estimate,
             sigma_position_m: sp,
@@ -104,7 +150,9 @@ pub fn plan_truth(cases: usize) -> Result<()> {
             sigma_position_m: 0.0005,
             sigma_rotation_rad: 0.5f64.to_radians(),
         };
-        let oracle_ps = planner::PlanScene::new(&buf, &models[t], &truth, 0.004, 0.002);
+        let mut clean = vec![PointXyz::NAN; (small.0 * small.1) as usize];
+        SimCamera::new(cam_clean.clone(), scene.clone()).capture(&mut clean)?;
+        let oracle_ps = planner::PlanScene::new(&clean, &models[t], &truth, 0.004, 0.002);
         let oracle = planner::plan_pick(
             &models[t],
             &grasps[t],
