@@ -5,6 +5,7 @@
 //! - [`scene`]: the simulated mixed bin (parts at resting poses with ground truth).
 //! - [`sim_camera`]: a pinhole depth camera that renders the simulated bin with a z-buffer,
 //!   Gaussian depth noise and dropout near depth discontinuities.
+//! - [`cloud_filter`]: mixed ("flying") pixels of an organised frame found and dropped.
 //! - [`recording`]: a recorded frame with known poses (the scene-export format) read back.
 //! - [`replay`]: a camera that replays recorded clouds from PLY files.
 //! - [`arm`]: the arm trait and a kinematic Cartesian simulated arm holding the simulated scene.
@@ -18,6 +19,7 @@
 pub mod arm;
 pub mod camera;
 pub mod clock;
+pub mod cloud_filter;
 pub mod conformance;
 pub mod geom;
 pub mod part;

@@ -72,6 +72,11 @@ pub struct SimCameraConfig {
     /// Settings of the `active-stereo` model (`[camera.stereo]`); ignored by the other model.
     #[serde(default)]
     pub stereo: StereoModel,
+    /// The camera's own mixed-pixel filter, as stereo camera SDKs offer one
+    /// ([`crate::cloud_filter`]): a point with one neighbour nearer and one farther, both within
+    /// this angle of its viewing ray, is returned as no-return. 0 = off.
+    #[serde(default)]
+    pub mixed_pixel_filter_deg: f64,
 }
 
 /// The sensor model of the simulated camera (`camera.noise-model`).
@@ -300,6 +305,12 @@ impl SimCameraConfig {
         r("camera.dropout-edge", self.dropout_edge, 0.0, 1.0)?;
         r("camera.edge-jump-mm", self.edge_jump_mm, 0.1, 1000.0)?;
         r("camera.min-range-mm", self.min_range_mm, 10.0, 10_000.0)?;
+        r(
+            "camera.mixed-pixel-filter-deg",
+            self.mixed_pixel_filter_deg,
+            0.0,
+            30.0,
+        )?;
         r(
             "camera.max-range-mm",
             self.max_range_mm,
@@ -769,7 +780,19 @@ impl Camera for SimCamera {
         let capture_ns = monotonic_ns().max(self.last_ns + 1);
         self.last_ns = capture_ns;
         self.render_depth();
-        let valid_points = self.points_into(out);
+        let mut valid_points = self.points_into(out);
+        if let Some(test) =
+            crate::cloud_filter::MixedPixelTest::new(self.cfg.mixed_pixel_filter_deg)
+        {
+            let t = self.base_from_camera.translation.vector;
+            let g = crate::cloud_filter::FrameGeometry {
+                width: self.cfg.width as usize,
+                height: self.cfg.height as usize,
+                camera_m: [t.x, t.y, t.z],
+            };
+            let dropped = crate::cloud_filter::drop_mixed_pixels(out, &g, &test);
+            valid_points = valid_points.saturating_sub(dropped as u32);
+        }
         self.frame += 1;
         Ok(FrameInfo {
             width: self.cfg.width,
@@ -1083,6 +1106,62 @@ mod tests {
         assert!(
             stereo > 100 && structured == 0,
             "points off their surface: stereo {stereo}, structured light {structured}"
+        );
+    }
+
+    #[test]
+    fn the_mixed_pixel_filter_drops_points_in_the_air_and_keeps_the_surfaces() {
+        // Blocks on the floor seen 30° off vertical (jumps seen at an angle, as the default
+        // cell sees them): (points in the air, more than 10 mm off the surface their pixel sees;
+        // points on it, within 3 mm). Mixed pixels a few mm off a surface (across a crease, or
+        // near one end of a jump) are not told from noise and stay.
+        let count = |model: NoiseModel, filter_deg: f64| {
+            let (cam, _) = stereo_view([0.0, -450.0, 780.0], &[("calibration-block", 3)]);
+            let cfg = SimCameraConfig {
+                noise_model: model,
+                mixed_pixel_filter_deg: filter_deg,
+                ..cam.config().clone()
+            };
+            cfg.validate().unwrap();
+            let mut cam = SimCamera::new(cfg.clone(), cam.scene().clone());
+            let mut out = vec![PointXyz::NAN; 400 * 320];
+            let info = cam.capture(&mut out).unwrap();
+            assert_eq!(
+                info.valid_points as usize,
+                out.iter().filter(|p| p.is_valid()).count()
+            );
+            let inv = cfg.base_from_camera().inverse();
+            let d = cam.depth();
+            let (mut off, mut on) = (0usize, 0usize);
+            for (i, p) in out.iter().enumerate().filter(|(_, p)| p.is_valid()) {
+                let z = (inv * Point3::new(p.x as f64, p.y as f64, p.z as f64)).z;
+                let e = (z - d[i] as f64).abs();
+                if e < 0.003 {
+                    on += 1;
+                } else if e > 0.010 {
+                    off += 1;
+                }
+            }
+            (off, on)
+        };
+        let (off_raw, on_raw) = count(NoiseModel::ActiveStereo, 0.0);
+        let (off_filtered, on_filtered) = count(NoiseModel::ActiveStereo, 10.0);
+        assert!(off_raw > 100, "the frame has mixed pixels: {off_raw}");
+        assert!(
+            off_filtered * 5 < off_raw,
+            "most points in the air go: {off_raw} before, {off_filtered} after"
+        );
+        assert!(
+            on_filtered * 100 > on_raw * 97,
+            "the surfaces stay: {on_raw} points before, {on_filtered} after"
+        );
+        // Structured light has no mixed pixels: the filter takes only surfaces seen beyond 80°
+        // incidence (here the bin's side walls, almost edge-on; 1.9 % of the points).
+        let (_, on_sl_raw) = count(NoiseModel::StructuredLight, 0.0);
+        let (_, on_sl_filtered) = count(NoiseModel::StructuredLight, 10.0);
+        assert!(
+            on_sl_filtered * 100 > on_sl_raw * 97,
+            "structured light: {on_sl_raw} points before, {on_sl_filtered} after"
         );
     }
 

@@ -51,6 +51,9 @@ pub struct CalibratedCamera {
     pub look_at_mm: [f64; 3],
     /// Sensor model (`camera.noise-model`), or "recorded" for a real camera's recordings.
     pub noise_model: String,
+    /// The camera's mixed-pixel filter (`camera.mixed-pixel-filter-deg`, 0 = off).
+    #[serde(default)]
+    pub mixed_pixel_filter_deg: f64,
 }
 
 impl CalibratedCamera {
@@ -64,6 +67,7 @@ impl CalibratedCamera {
             position_mm: c.position_mm,
             look_at_mm: c.look_at_mm,
             noise_model: c.noise_model.name().into(),
+            mixed_pixel_filter_deg: c.mixed_pixel_filter_deg,
         }
     }
 
@@ -76,6 +80,14 @@ impl CalibratedCamera {
                 "sensor model {} (calibrated: {})",
                 cam.noise_model.name(),
                 self.noise_model
+            ));
+        }
+        if self.noise_model != "recorded"
+            && (self.mixed_pixel_filter_deg - cam.mixed_pixel_filter_deg).abs() > 0.5
+        {
+            d.push(format!(
+                "mixed-pixel filter {}° (calibrated: {}°)",
+                cam.mixed_pixel_filter_deg, self.mixed_pixel_filter_deg
             ));
         }
         if (self.width, self.height) != (cam.width, cam.height) {
@@ -1088,6 +1100,7 @@ fn recorded_camera(first: &hw::recording::Recording) -> CalibratedCamera {
         position_mm: (centre.coords * 1e3).into(),
         look_at_mm: (ahead.coords * 1e3).into(),
         noise_model: "recorded".into(),
+        mixed_pixel_filter_deg: 0.0,
     }
 }
 

@@ -17,6 +17,7 @@
 use crate::gripper::{Gripper, ToolBox};
 use crate::plan::CandidatePlan;
 use crate::{Estimate, PlannerParams};
+use hw::cloud_filter::{FrameGeometry, MixedPixelTest};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use matcher::model::Model;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
@@ -183,20 +184,19 @@ impl FrameVoxels {
         Self::thinned(cloud, voxel_m, |_| true)
     }
 
-    /// As [`FrameVoxels::new`], without the mixed pixels of an organised frame: points whose
-    /// neighbours on both sides along some image direction lie within `mixed_deg` of their
-    /// viewing ray, one nearer, one farther (0 keeps every point). Only a point that would stand
-    /// for its voxel is tested, so the test costs one look per voxel, not per pixel.
+    /// As [`FrameVoxels::new`], without the mixed pixels of an organised frame
+    /// ([`hw::cloud_filter`], neighbours within `mixed_deg` of the viewing ray; 0 keeps every
+    /// point): they hang in the air beside edges, where fingers go. Only a point that would
+    /// stand for its voxel is tested, so the test costs one look per voxel, not per pixel.
     pub fn without_mixed_pixels(
         cloud: &[PointXyz],
         frame: Option<&FrameGeometry>,
         mixed_deg: f64,
         voxel_m: f64,
     ) -> FrameVoxels {
-        match frame {
-            Some(g) if mixed_deg > 0.0 && g.width.saturating_mul(g.height) == cloud.len() => {
-                let steep_cos = mixed_deg.to_radians().cos();
-                Self::thinned(cloud, voxel_m, |i| !is_mixed(cloud, g, i, steep_cos))
+        match (frame, MixedPixelTest::new(mixed_deg)) {
+            (Some(g), Some(test)) if g.width.saturating_mul(g.height) == cloud.len() => {
+                Self::thinned(cloud, voxel_m, |i| !test.is_mixed(cloud, g, i))
             }
             _ => Self::new(cloud, voxel_m),
         }
@@ -264,85 +264,6 @@ impl FrameVoxels {
         }
         FrameVoxels { points }
     }
-}
-
-/// How an organised frame is laid out and where the camera was: what the mixed-pixel filter
-/// needs to know which points lie along which viewing ray.
-#[derive(Debug, Clone, Copy)]
-pub struct FrameGeometry {
-    /// Image width, pixels.
-    pub width: usize,
-    /// Image height, pixels.
-    pub height: usize,
-    /// Camera centre in the base frame, m.
-    pub camera_m: [f64; 3],
-}
-
-impl FrameGeometry {
-    /// The geometry of a frame of `len` points from its header, if the frame is organised.
-    pub fn of_frame(len: usize, width: u32, height: u32, base_from_camera: &[f64; 16]) -> Option<Self> {
-        let (w, h) = (width as usize, height as usize);
-        // Row-major 4 × 4: the translation is the last column.
-        let camera_m = [base_from_camera[3], base_from_camera[7], base_from_camera[11]];
-        (h > 1 && w > 1 && w.checked_mul(h) == Some(len) && camera_m.iter().all(|v| v.is_finite()))
-            .then_some(FrameGeometry { width: w, height: h, camera_m })
-    }
-}
-
-/// True if the point at pixel `i` is a mixed ("flying") pixel: along some image direction it has,
-/// within two pixels, a neighbour nearer to the camera on one side and one farther on the other,
-/// both almost along its viewing ray (within `steep_cos` of it). Stereo and time-of-flight
-/// cameras return such points where a correlation window or a pixel's footprint straddles a depth
-/// jump: they hang in the air between an edge and what lies behind it, where the fingers of a
-/// gripper go to grasp that edge. A true edge keeps its points: the foreground's edge pixel has
-/// no nearer neighbour, the background's no farther one. Surfaces seen at grazing incidence
-/// beyond the angle look the same and go too; stereo returns almost nothing there anyway.
-fn is_mixed(cloud: &[PointXyz], g: &FrameGeometry, i: usize, steep_cos: f64) -> bool {
-    let p = cloud[i];
-    let ray = Vector3::new(
-        p.x as f64 - g.camera_m[0],
-        p.y as f64 - g.camera_m[1],
-        p.z as f64 - g.camera_m[2],
-    );
-    let Some(ray) = ray.try_normalize(1e-9) else {
-        return false;
-    };
-    let (u, v) = ((i % g.width) as isize, (i / g.width) as isize);
-    for (du, dv) in [(1isize, 0isize), (0, 1), (1, 1), (1, -1)] {
-        // Per side (negative, positive offsets): a steep neighbour nearer, one farther.
-        let mut nearer = [false; 2];
-        let mut farther = [false; 2];
-        for (side, sign) in [(0usize, -1isize), (1, 1)] {
-            for k in 1..=2isize {
-                let (uu, vv) = (u + sign * k * du, v + sign * k * dv);
-                if uu < 0 || vv < 0 || uu >= g.width as isize || vv >= g.height as isize {
-                    break;
-                }
-                let q = cloud[vv as usize * g.width + uu as usize];
-                if !q.is_valid() {
-                    continue;
-                }
-                let d = Vector3::new(
-                    (q.x - p.x) as f64,
-                    (q.y - p.y) as f64,
-                    (q.z - p.z) as f64,
-                );
-                let Some(d) = d.try_normalize(1e-9) else {
-                    continue;
-                };
-                let c = d.dot(&ray);
-                if c > steep_cos {
-                    farther[side] = true;
-                } else if c < -steep_cos {
-                    nearer[side] = true;
-                }
-            }
-        }
-        if (nearer[0] && farther[1]) || (nearer[1] && farther[0]) {
-            return true;
-        }
-    }
-    false
 }
 
 impl PlanScene {

@@ -18,9 +18,10 @@ pub mod plan;
 pub mod stage;
 pub mod truth;
 
-pub use evaluate::{Evaluation, FrameGeometry, FrameVoxels, PlanScene, evaluate};
+pub use evaluate::{Evaluation, FrameVoxels, PlanScene, evaluate};
 pub use grasp::{Grasp, SynthesisParams, force_closure, synthesize};
 pub use gripper::Gripper;
+pub use hw::cloud_filter::FrameGeometry;
 pub use plan::{CandidatePlan, PlanWaypoint, candidate_plans};
 
 use matcher::model::Model;

@@ -557,7 +557,11 @@ fn mixed_pixels_are_left_out_of_the_pile_and_true_edges_stay() {
         camera_m: [0.0, 0.0, 1.0],
     };
     let (pts, mixed_at) = stepped_frame(0.05, true);
-    assert_eq!(mixed_at.len(), 2 * 64, "one mixed column on each side of the jump");
+    assert_eq!(
+        mixed_at.len(),
+        2 * 64,
+        "one mixed column on each side of the jump"
+    );
     // Voxels far smaller than the pixel footprint (2 mm): one point per pixel is kept.
     let all = FrameVoxels::new(&pts, 1e-4);
     assert_eq!(all.len(), 64 * 64);

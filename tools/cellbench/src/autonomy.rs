@@ -308,7 +308,7 @@ impl Autonomy {
         // The bin: the default cell's mix, or as many generated types.
         let mix: Vec<(String, u32)> = match set {
             "shipped" => {
-                let cfg = runtime::CellConfig::embedded()?;
+                let cfg = crate::base_config()?;
                 cfg.scene
                     .parts
                     .iter()

@@ -64,7 +64,7 @@ fn other(m: NoiseModel) -> NoiseModel {
 impl GateBench {
     /// Runs every setup and prints the tables.
     pub fn run(&self) -> Result<()> {
-        let base = runtime::CellConfig::embedded()?;
+        let base = crate::base_config()?;
         let CameraSection::Sim(base_cam) = base.camera.clone() else {
             bail!("needs the simulated camera")
         };

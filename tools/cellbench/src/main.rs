@@ -33,6 +33,10 @@ use std::process::{Command, Stdio};
 #[derive(Parser)]
 #[command(name = "cellbench", about = "pickcell benchmarks that print figures")]
 struct Cli {
+    /// A config setting over the embedded default for every bench (and every pickcell run of
+    /// `autonomy`), as section.key=value (TOML value); repeatable.
+    #[arg(long, global = true)]
+    set: Vec<String>,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -265,9 +269,6 @@ enum Cmd {
         /// Reference clouds per part type for the gate calibration of each setup.
         #[arg(long, default_value_t = 60)]
         calibration_samples: usize,
-        /// Extra config settings for every run, as section.key=value (TOML value).
-        #[arg(long)]
-        set: Vec<String>,
         /// The pickcell binary (default: beside this one).
         #[arg(long)]
         pickcell: Option<std::path::PathBuf>,
@@ -317,7 +318,10 @@ fn near_miss(s: &str) -> Result<Option<(f64, f64)>> {
 
 fn main() -> Result<()> {
     runtime::init_tracing(false);
-    match Cli::parse().cmd {
+    let cli = Cli::parse();
+    let set = cli.set.clone();
+    SETTINGS.get_or_init(|| cli.set);
+    match cli.cmd {
         Cmd::Render {
             frames,
             width,
@@ -446,7 +450,6 @@ fn main() -> Result<()> {
             width,
             time_scale,
             calibration_samples,
-            set,
             pickcell,
             keep,
             quick,
@@ -499,8 +502,24 @@ fn quantiles(v: &mut [u64]) -> (f64, f64, f64) {
     (q(0.5), q(0.95), q(0.99))
 }
 
+/// The `--set` settings of the command line.
+static SETTINGS: std::sync::OnceLock<Vec<String>> = std::sync::OnceLock::new();
+
+/// The embedded default config with the command line's `--set` settings applied: what every
+/// bench starts from.
+pub(crate) fn base_config() -> Result<runtime::CellConfig> {
+    let path = std::path::Path::new("<embedded config/cell.toml>");
+    let sets = SETTINGS.get().map(Vec::as_slice).unwrap_or(&[]);
+    let text = runtime::config::apply_settings(runtime::config::EMBEDDED_CELL_TOML, path, sets)?;
+    Ok(runtime::CellConfig::from_str(
+        &text,
+        path,
+        std::path::Path::new(runtime::config::EMBEDDED_CONFIG_DIR),
+    )?)
+}
+
 fn render(frames: usize, width: u32, height: u32) -> Result<()> {
-    let mut cfg = runtime::CellConfig::embedded()?;
+    let mut cfg = base_config()?;
     if let runtime::config::CameraSection::Sim(s) = &mut cfg.camera {
         s.focal_length_px *= width as f64 / s.width as f64;
         s.width = width;

@@ -121,7 +121,7 @@ struct Exported {
 impl MatchBench {
     /// Runs every cell of the matrix and prints the table.
     pub fn run(&self) -> Result<()> {
-        let cfg = runtime::CellConfig::embedded()?;
+        let cfg = crate::base_config()?;
         let runtime::config::CameraSection::Sim(base_cam) = cfg.camera.clone() else {
             bail!("the bench needs the simulated camera")
         };

@@ -12,7 +12,7 @@ use std::time::Instant;
 
 /// Times grasp synthesis, scene preparation and plan evaluation on generated piled bins.
 pub fn plan_bench(bins: usize, trials: usize) -> Result<()> {
-    let cfg = runtime::CellConfig::embedded()?;
+    let cfg = crate::base_config()?;
     let runtime::config::CameraSection::Sim(cam_cfg) = cfg.camera.clone() else {
         bail!("needs the simulated camera")
     };

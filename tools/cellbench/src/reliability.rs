@@ -20,7 +20,7 @@ pub fn plan_truth(
     poses: &[crate::match_bench::Pose],
     models: &[hw::sim_camera::NoiseModel],
 ) -> Result<()> {
-    let cfg = runtime::CellConfig::embedded()?;
+    let cfg = crate::base_config()?;
     let runtime::config::CameraSection::Sim(base_cam) = cfg.camera.clone() else {
         bail!("needs the simulated camera")
     };
@@ -70,6 +70,8 @@ fn one_setup(
     let mut plan_s: Vec<f64> = Vec::new();
     // Per σ level: (cases admitting a plan, released for them, released, released that failed).
     let mut per_sigma = [(0usize, 0usize, 0usize, 0usize); 4];
+    // Per part type at the smallest σ: (cases, admitting a plan, released for those).
+    let mut by_type = vec![(0usize, 0usize, 0usize); parts.len()];
     // Released plans that failed in the true scene, by (failed phase, extraction).
     let mut failed: std::collections::BTreeMap<String, usize> = Default::default();
     let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(77);
@@ -88,8 +90,11 @@ fn one_setup(
         ..cam_small.clone()
     };
     for c in 0..cases {
-        let t = c % parts.len();
-        let layout = if c % 2 == 0 {
+        // σ changes every case, the type every σ cycle, the layout every type cycle: every σ
+        // level sees every type in both layouts (with c % 6 and c % 2 they paired up with the
+        // levels: σ 1 mm saw three of the six types, all separated).
+        let t = (c / sigmas.len()) % parts.len();
+        let layout = if (c / (sigmas.len() * parts.len())) % 2 == 0 {
             Layout::Separated
         } else {
             Layout::Piled
@@ -167,6 +172,12 @@ fn one_setup(
         });
         let t0 = std::time::Instant::now();
         let out = planner::plan_pick(&models[t], &grasps[t], &gripper, &ps, &est, &prm, None);
+        if c % sigmas.len() == 0 {
+            let e = &mut by_type[t];
+            e.0 += 1;
+            e.1 += usize::from(admits);
+            e.2 += usize::from(admits && out.released);
+        }
         plan_s.push(t0.elapsed().as_secs_f64());
         let level = c % sigmas.len();
         if admits {
@@ -266,6 +277,15 @@ fn one_setup(
             100.0 * *adm_rel as f64 / (*adm).max(1) as f64
         );
     }
+    println!(
+        "  σ 1 mm by part type (cases / admitting a plan / released for those): {}",
+        names
+            .iter()
+            .zip(&by_type)
+            .map(|(n, (c, a, r))| format!("{n} {c}/{a}/{r}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
     if !failed.is_empty() {
         println!("  released plans that failed, by phase / extraction: {failed:?}");
     }
