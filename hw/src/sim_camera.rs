@@ -73,8 +73,8 @@ pub struct SimCameraConfig {
     #[serde(default)]
     pub stereo: StereoModel,
     /// The camera's own mixed-pixel filter, as stereo camera SDKs offer one
-    /// ([`crate::cloud_filter`]): a point with one neighbour nearer and one farther, both within
-    /// this angle of its viewing ray, is returned as no-return. 0 = off.
+    /// ([`crate::cloud_filter`]): a point inside a depth jump that runs within this angle of its
+    /// viewing ray is returned as no-return. 0 = off.
     #[serde(default)]
     pub mixed_pixel_filter_deg: f64,
 }

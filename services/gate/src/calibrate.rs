@@ -286,7 +286,7 @@ pub enum CalibrateError {
 #[derive(Debug, Clone)]
 pub struct CalibrateOptions {
     /// Lone-part reference clouds; the piled, absent and rescaled frames scale with it
-    /// (½, ¼ and ¼ per scale).
+    /// (`piled_per_lone`, ¼ and ¼ per scale).
     pub samples: usize,
     /// Seed.
     pub seed: u64,
@@ -307,6 +307,8 @@ pub struct CalibrateOptions {
     /// The near misses made beside each right match (wrong examples): moved this far (m) or
     /// turned this far (the same numbers in degrees ÷ 1000), lower and upper end; `None`: none.
     pub near_miss_m: Option<(f64, f64)>,
+    /// Piled frames (the part among other types) per lone frame.
+    pub piled_per_lone: f64,
 }
 
 impl Default for CalibrateOptions {
@@ -321,6 +323,7 @@ impl Default for CalibrateOptions {
             l2: 1.0,
             journal_weight: 1.0,
             near_miss_m: Some((0.003, 0.008)),
+            piled_per_lone: 0.5,
         }
     }
 }
@@ -868,7 +871,8 @@ fn synthetic_examples(
     let n = opts.samples;
     let mut plan: Vec<Kind> = Vec::new();
     plan.extend((0..n).map(|_| Kind::Lone));
-    plan.extend((0..n / 2).map(|_| Kind::Piled));
+    let piled = (n as f64 * opts.piled_per_lone.clamp(0.0, 10.0)).round() as usize;
+    plan.extend((0..piled).map(|_| Kind::Piled));
     if !others.is_empty() {
         plan.extend((0..n / 4).map(|_| Kind::Absent));
     }

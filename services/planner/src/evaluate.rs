@@ -185,8 +185,8 @@ impl FrameVoxels {
     }
 
     /// As [`FrameVoxels::new`], without the mixed pixels of an organised frame
-    /// ([`hw::cloud_filter`], neighbours within `mixed_deg` of the viewing ray; 0 keeps every
-    /// point): they hang in the air beside edges, where fingers go. Only a point that would
+    /// ([`hw::cloud_filter`]: points inside a depth jump within `mixed_deg` of the viewing ray;
+    /// 0 keeps every point): they hang in the air beside edges, where fingers go. Only a point that would
     /// stand for its voxel is tested, so the test costs one look per voxel, not per pixel.
     pub fn without_mixed_pixels(
         cloud: &[PointXyz],

@@ -629,8 +629,9 @@ pub struct PlannerSection {
     #[serde(default = "d_tilt")]
     pub max_tilt_deg: f64,
     /// Points of an organised frame treated as mixed ("flying") pixels and left out of the pile
-    /// the plans are checked against: a neighbour nearer and one farther, both within this angle
-    /// of the point's viewing ray (0 = keep every point).
+    /// the plans are checked against: points inside a depth jump (a neighbour clearly nearer on
+    /// one side, one clearly farther on the other) that runs within this angle of the point's
+    /// viewing ray (0 = keep every point; `hw::cloud_filter`).
     #[serde(default = "d_mixed_deg")]
     pub mixed_pixel_deg: f64,
     /// Grasps screened for room to the pile before any Monte Carlo (in quality order).

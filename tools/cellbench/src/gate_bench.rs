@@ -42,6 +42,8 @@ pub struct GateBench {
     pub keep: Option<PathBuf>,
     /// Near misses of the calibration (`CalibrateOptions::near_miss_m`).
     pub near_miss_m: Option<(f64, f64)>,
+    /// Piled calibration frames per lone one (`CalibrateOptions::piled_per_lone`).
+    pub piled_per_lone: f64,
 }
 
 /// One judged detection.
@@ -232,6 +234,7 @@ impl GateBench {
             samples: self.samples,
             seed: self.calibration_seed,
             near_miss_m: self.near_miss_m,
+            piled_per_lone: self.piled_per_lone,
             ..Default::default()
         };
         for n in names {

@@ -154,6 +154,9 @@ enum Cmd {
         /// Near misses beside each right calibration match: "LO,HI" mm (and degrees), or "none".
         #[arg(long, default_value = "3,8")]
         near_miss_mm: String,
+        /// Piled calibration frames per lone one.
+        #[arg(long, default_value_t = 0.5)]
+        piled_per_lone: f64,
     },
     /// Planner timing: grasp synthesis, scene preparation, Monte-Carlo evaluation per plan.
     Plan {
@@ -374,6 +377,7 @@ fn main() -> Result<()> {
             generated,
             keep,
             near_miss_mm,
+            piled_per_lone,
         } => gate_bench::GateBench {
             bins,
             poses,
@@ -389,6 +393,7 @@ fn main() -> Result<()> {
             generated,
             keep,
             near_miss_m: near_miss(&near_miss_mm)?,
+            piled_per_lone,
         }
         .run(),
         Cmd::Plan { bins, trials } => plan_bench::plan_bench(bins, trials),
