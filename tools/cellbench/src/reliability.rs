@@ -94,7 +94,7 @@ fn one_setup(
         // level sees every type in both layouts (with c % 6 and c % 2 they paired up with the
         // levels: σ 1 mm saw three of the six types, all separated).
         let t = (c / sigmas.len()) % parts.len();
-        let layout = if (c / (sigmas.len() * parts.len())) % 2 == 0 {
+        let layout = if (c / (sigmas.len() * parts.len())).is_multiple_of(2) {
             Layout::Separated
         } else {
             Layout::Piled
@@ -172,7 +172,7 @@ fn one_setup(
         });
         let t0 = std::time::Instant::now();
         let out = planner::plan_pick(&models[t], &grasps[t], &gripper, &ps, &est, &prm, None);
-        if c % sigmas.len() == 0 {
+        if c.is_multiple_of(sigmas.len()) {
             let e = &mut by_type[t];
             e.0 += 1;
             e.1 += usize::from(admits);
