@@ -1415,8 +1415,8 @@ mod tests {
                 "noise-model = \"active-stereo\"",
             )
             .replace(
-                "seed = 1\n\n[bin]",
-                "seed = 1\n[camera.stereo]\ndepth-noise-mm-at-1m = 0.5\n\n[bin]",
+                "\n\n[bin]",
+                "\n[camera.stereo]\ndepth-noise-mm-at-1m = 0.5\n\n[bin]",
             );
         let c = load(&text).unwrap();
         let CameraSection::Sim(s) = &c.camera else {
@@ -1431,6 +1431,12 @@ mod tests {
         let bad = text.replace("depth-noise-mm-at-1m = 0.5", "glare = 1");
         let e = load(&bad).unwrap_err().to_string();
         assert!(e.contains("glare"), "{e}");
+        let bad = text.replace("mixed-pixel-filter-deg = 0", "mixed-pixel-filter-deg = 45");
+        let e = load(&bad).unwrap_err().to_string();
+        assert!(e.contains("camera.mixed-pixel-filter-deg"), "{e}");
+        let bad = text.replace("mixed-pixel-deg = 10", "mixed-pixel-deg = -1");
+        let e = load(&bad).unwrap_err().to_string();
+        assert!(e.contains("planner.mixed-pixel-deg"), "{e}");
         let bad = text.replace("\"active-stereo\"", "\"lidar\"");
         let e = load(&bad).unwrap_err().to_string();
         assert!(e.contains("lidar") && e.contains("active-stereo"), "{e}");
