@@ -47,7 +47,19 @@ impl FrameGeometry {
     }
 }
 
-/// The test of [`is_mixed`] for one angle, prepared once.
+impl FrameGeometry {
+    /// The geometry of a frame a [`crate::Camera`] captured, if it is organised.
+    pub fn of_info(info: &crate::camera::FrameInfo) -> Option<Self> {
+        let t = info.base_from_camera.translation.vector;
+        (info.width > 1 && info.height > 1).then_some(FrameGeometry {
+            width: info.width as usize,
+            height: info.height as usize,
+            camera_m: [t.x, t.y, t.z],
+        })
+    }
+}
+
+/// The test of [`MixedPixelTest::is_mixed`] for one angle, prepared once.
 #[derive(Debug, Clone, Copy)]
 pub struct MixedPixelTest {
     cos2: f32,

@@ -780,21 +780,9 @@ impl Camera for SimCamera {
         let capture_ns = monotonic_ns().max(self.last_ns + 1);
         self.last_ns = capture_ns;
         self.render_depth();
-        let mut valid_points = self.points_into(out);
-        if let Some(test) =
-            crate::cloud_filter::MixedPixelTest::new(self.cfg.mixed_pixel_filter_deg)
-        {
-            let t = self.base_from_camera.translation.vector;
-            let g = crate::cloud_filter::FrameGeometry {
-                width: self.cfg.width as usize,
-                height: self.cfg.height as usize,
-                camera_m: [t.x, t.y, t.z],
-            };
-            let dropped = crate::cloud_filter::drop_mixed_pixels(out, &g, &test);
-            valid_points = valid_points.saturating_sub(dropped as u32);
-        }
+        let valid_points = self.points_into(out);
         self.frame += 1;
-        Ok(FrameInfo {
+        let mut info = FrameInfo {
             width: self.cfg.width,
             height: self.cfg.height,
             intrinsics: self.cfg.intrinsics(),
@@ -802,7 +790,13 @@ impl Camera for SimCamera {
             capture_ns,
             valid_points,
             source: cloud_source::SIMULATED,
-        })
+        };
+        let test = crate::cloud_filter::MixedPixelTest::new(self.cfg.mixed_pixel_filter_deg);
+        if let (Some(test), Some(g)) = (test, crate::cloud_filter::FrameGeometry::of_info(&info)) {
+            let dropped = crate::cloud_filter::drop_mixed_pixels(out, &g, &test);
+            info.valid_points = valid_points.saturating_sub(dropped as u32);
+        }
+        Ok(info)
     }
 
     fn max_points(&self) -> usize {

@@ -59,14 +59,9 @@ pub fn plan_bench(bins: usize, trials: usize) -> Result<()> {
             let pose = top.base_from_part;
             let t = Instant::now();
             // As the planner stage does: 2 mm voxels without the frame's mixed pixels.
-            let geometry = planner::FrameGeometry {
-                width: cam_cfg.width as usize,
-                height: cam_cfg.height as usize,
-                camera_m: info.base_from_camera.translation.vector.into(),
-            };
             let voxels = planner::FrameVoxels::without_mixed_pixels(
                 &buf,
-                Some(&geometry),
+                planner::FrameGeometry::of_info(&info).as_ref(),
                 cfg.planner.mixed_pixel_deg,
                 0.002,
             );

@@ -131,14 +131,9 @@ fn one_setup(
         let mut buf = vec![PointXyz::NAN; (small.0 * small.1) as usize];
         let info = camera.capture(&mut buf)?;
         // The pile as the planner stage sees it: without the frame's mixed pixels.
-        let geometry = planner::FrameGeometry {
-            width: small.0 as usize,
-            height: small.1 as usize,
-            camera_m: info.base_from_camera.translation.vector.into(),
-        };
         let voxels = planner::FrameVoxels::without_mixed_pixels(
             &buf,
-            Some(&geometry),
+            planner::FrameGeometry::of_info(&info).as_ref(),
             cfg.planner.mixed_pixel_deg,
             0.002,
         );
