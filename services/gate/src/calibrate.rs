@@ -323,7 +323,7 @@ impl Default for CalibrateOptions {
             l2: 1.0,
             journal_weight: 1.0,
             near_miss_m: Some((0.003, 0.008)),
-            piled_per_lone: 0.5,
+            piled_per_lone: 1.5,
         }
     }
 }

@@ -155,7 +155,7 @@ enum Cmd {
         #[arg(long, default_value = "3,8")]
         near_miss_mm: String,
         /// Piled calibration frames per lone one.
-        #[arg(long, default_value_t = 0.5)]
+        #[arg(long, default_value_t = 1.5)]
         piled_per_lone: f64,
     },
     /// Planner timing: grasp synthesis, scene preparation, Monte-Carlo evaluation per plan.
