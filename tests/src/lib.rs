@@ -211,8 +211,12 @@ pub fn start_cell(cell: &str, args: &[&str], min_files: usize) -> Child {
     all.extend_from_slice(args);
     let child = spawn_pickcell(&all);
     let pid = child.id();
+    // Up = its stages are children, their shared memory exists, and iceoryx2 lists a live node
+    // of the cell (what `pickcell probe` and `status` look for; the files come a little before).
     let up = wait_until(Duration::from_secs(20), || {
-        !children_of(pid).is_empty() && leftovers(cell).len() >= min_files
+        !children_of(pid).is_empty()
+            && leftovers(cell).len() >= min_files
+            && runtime::Cell::new(cell).is_ok_and(|c| c.alive_nodes() > 0)
     });
     assert!(up, "cell {cell} did not come up");
     child
