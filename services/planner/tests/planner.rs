@@ -549,13 +549,18 @@ fn stepped_frame(step_m: f64, mixed: bool) -> (Vec<PointXyz>, Vec<usize>) {
     (pts, mixed_at)
 }
 
-#[test]
-fn mixed_pixels_are_left_out_of_the_pile_and_true_edges_stay() {
-    let geometry = FrameGeometry {
+/// How [`stepped_frame`] is laid out and where its camera is.
+fn stepped_frame_geometry() -> FrameGeometry {
+    FrameGeometry {
         width: 64,
         height: 64,
         camera_m: [0.0, 0.0, 1.0],
-    };
+    }
+}
+
+#[test]
+fn mixed_pixels_are_left_out_of_the_pile_and_true_edges_stay() {
+    let geometry = stepped_frame_geometry();
     let (pts, mixed_at) = stepped_frame(0.05, true);
     assert_eq!(
         mixed_at.len(),
@@ -594,11 +599,7 @@ fn a_plan_beside_a_step_is_not_blocked_by_its_mixed_pixels() {
     // The pile is the step (its top at 50 mm) and the floor; the mixed pixels hang between
     // the step's edge and the floor. A probe point 10 mm beside the edge at 25 mm height, in
     // the air: with the mixed pixels kept it is within 3 mm of a pile point, without them not.
-    let geometry = FrameGeometry {
-        width: 64,
-        height: 64,
-        camera_m: [0.0, 0.0, 1.0],
-    };
+    let geometry = stepped_frame_geometry();
     let (pts, mixed_at) = stepped_frame(0.05, true);
     let far = Isometry3::translation(5.0, 5.0, 5.0);
     let m = block();
