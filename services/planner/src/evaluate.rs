@@ -214,14 +214,15 @@ impl FrameVoxels {
 
     /// One point per voxel among the valid points whose index `keep` accepts.
     fn thinned(cloud: &[PointXyz], voxel_m: f64, keep: impl Fn(usize) -> bool) -> FrameVoxels {
-        let v = voxel_m.max(1e-4);
-        let key = |p: &PointXyz| {
-            [
-                (p.x as f64 / v).floor() as i64,
-                (p.y as f64 / v).floor() as i64,
-                (p.z as f64 / v).floor() as i64,
-            ]
+        let inv = 1.0 / voxel_m.max(1e-4);
+        // ⌊x⌋ without a call to libm's floor (not inlined on the baseline x86-64 target): a
+        // third of this loop's time per 1280 × 1024 frame was spent there.
+        let cell = |x: f32| {
+            let f = x as f64 * inv;
+            let t = f as i64;
+            t - ((t as f64) > f) as i64
         };
+        let key = |p: &PointXyz| [cell(p.x), cell(p.y), cell(p.z)];
         let mut lo = [i64::MAX; 3];
         let mut hi = [i64::MIN; 3];
         for p in cloud.iter().filter(|p| p.is_valid()) {
@@ -622,65 +623,73 @@ pub fn evaluate(
         // A worker died: measure on this thread instead.
         lifted = plan.waypoints.iter().map(lift_at).collect();
     }
+    // The part's clearance to the gripper at every approach waypoint for the *estimated* pose,
+    // once per plan, sorted: a trial's part point is displaced from its estimated place by at
+    // most |Δt| + Δθ · radius and a box's distance is 1-Lipschitz, so only the points whose
+    // estimated clearance is under the threshold plus that displacement need measuring again
+    // (a prefix of the sorted list). A point far from the gripper keeps a lower bound from the
+    // part's origin (a point ρ from it is at least the origin's distance − ρ away).
+    let approach: Vec<Option<Vec<(f64, usize)>>> = plan
+        .waypoints
+        .iter()
+        .zip(&frames)
+        .map(|(w, (tool_from_base, boxes))| {
+            (w.phase == phase::APPROACH).then(|| {
+                let tool_from_part = tool_from_base * est.base_from_part;
+                let c = tool_from_part * Point3::origin();
+                let centre_clear = boxes
+                    .iter()
+                    .map(|b| b.distance(&c))
+                    .fold(f64::INFINITY, f64::min);
+                let mut v: Vec<(f64, usize)> = subset
+                    .iter()
+                    .zip(&radii)
+                    .map(|(&k, rho)| {
+                        let lb = centre_clear - rho;
+                        if lb >= clr + APPROACH_EXACT_M {
+                            return (lb, k);
+                        }
+                        let q = tool_from_part * model.points[k];
+                        let d = boxes
+                            .iter()
+                            .map(|b| b.distance(&q))
+                            .fold(f64::INFINITY, f64::min);
+                        (d, k)
+                    })
+                    .collect();
+                v.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+                v
+            })
+        })
+        .collect();
     let run = |i: usize| -> Option<usize> {
         let mut rng = trial_rng(prm.seed, plan_index, i as u64);
         let truth = trial_pose(est, &mut rng);
         let centre = truth * Point3::origin();
         let rel = est.base_from_part.inverse() * truth;
         let disp = rel.translation.vector.norm() + rel.rotation.angle() * model.radius;
-        // The same during the approach, for the part's clearance to the gripper (the gripper
-        // moves, the part stands still).
-        let mut known_app: Vec<f64> = vec![f64::NEG_INFINITY; subset.len()];
-        let mut last_app: Option<Vector3<f64>> = None;
         for (wi, (w, (tool_from_base, boxes))) in plan.waypoints.iter().zip(&frames).enumerate() {
             match w.phase {
                 phase::APPROACH => {
-                    if (tool_from_base * centre).coords.norm() - model.radius > reach + clr {
+                    let Some(sorted) = &approach[wi] else {
+                        continue;
+                    };
+                    let n_near = sorted.partition_point(|(d, _)| *d - disp < clr);
+                    if n_near == 0
+                        || (tool_from_base * centre).coords.norm() - model.radius > reach + clr
+                    {
                         continue;
                     }
                     let tool_from_part = tool_from_base * truth;
-                    let c = tool_from_part * Point3::origin();
-                    // Only boxes whose bounding sphere comes within reach of the part's.
-                    let near: Vec<&ToolBox> = boxes
-                        .iter()
-                        .filter(|b| {
-                            (b.tool_from_box * Point3::origin() - c).norm()
-                                <= b.radius() + model.radius + clr
-                        })
-                        .collect();
-                    if near.is_empty() {
-                        continue;
-                    }
-                    let t = w.base_from_tool.translation.vector;
-                    let moved = last_app.map_or(f64::INFINITY, |l| (t - l).norm());
-                    last_app = Some(t);
-                    // A point ρ from the part's origin is at least (distance of the origin to
-                    // the gripper) − ρ from it: most points need no box distance at all.
-                    let centre_clear = near
-                        .iter()
-                        .map(|b| b.distance(&c))
-                        .fold(f64::INFINITY, f64::min);
-                    for ((slot, &k), rho) in known_app.iter_mut().zip(&subset).zip(&radii) {
-                        *slot -= moved;
-                        if *slot >= clr {
-                            continue;
-                        }
-                        let lb = centre_clear - rho;
-                        if lb >= clr {
-                            *slot = lb;
-                            continue;
-                        }
+                    for &(_, k) in &sorted[..n_near] {
                         let q = tool_from_part * model.points[k];
-                        // Boxes whose bounding sphere is out of reach of the part cannot come
-                        // within the clearance of any of its points.
-                        let d = near
+                        let d = boxes
                             .iter()
                             .map(|b| b.distance(&q))
                             .fold(f64::INFINITY, f64::min);
                         if d < clr {
                             return Some(0);
                         }
-                        *slot = d;
                     }
                 }
                 phase::GRASP => {
@@ -775,6 +784,11 @@ pub fn evaluate(
 /// (above the 3 mm default clearance).
 const BOUND_CELL_M: f32 = 0.005;
 
+/// Below the clearance plus this, a point's estimated clearance to the gripper during the
+/// approach is measured exactly (above it the origin's bound serves): trials displace points by
+/// a few σ, far less.
+const APPROACH_EXACT_M: f64 = 0.02;
+
 /// Trials per batch of the sequential stop.
 pub const BATCH: usize = 10;
 
@@ -798,6 +812,70 @@ fn phase_slot(p: u32) -> usize {
 mod bound_tests {
     use super::*;
     use rand::Rng;
+
+    /// The approach check's bounds change no verdict: the trials that fail the approach are
+    /// exactly those where some part point comes within the clearance of the gripper at some
+    /// approach waypoint, measured point by point without any bound.
+    #[test]
+    fn approach_failures_match_a_point_by_point_check() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts");
+        let part = hw::part::PartModel::load(&dir, "calibration-block").expect("shipped part");
+        let model = Model::new(&part, 0.002).expect("model");
+        let gripper = Gripper::default();
+        let grasps = crate::synthesize(&model, &gripper, &crate::SynthesisParams::default());
+        let zmin = model
+            .vertices
+            .iter()
+            .map(|v| v.z)
+            .fold(f64::INFINITY, f64::min);
+        let pose = Isometry3::from_parts(Translation3::new(0.0, 0.0, -zmin), Default::default());
+        let prm = PlannerParams {
+            trials: 200,
+            candidates: 4,
+            sequential: false,
+            threads: 1,
+            ..Default::default()
+        };
+        let scene = PlanScene::new(&[], &model, &pose, 0.002, 0.002);
+        let subset = part_subset(&model);
+        let mut some_failed = 0;
+        for (k, plan) in crate::candidate_plans(&grasps, &gripper, &pose, &prm)
+            .iter()
+            .take(4)
+            .enumerate()
+        {
+            // σ large enough that some trials put the part under a finger.
+            let est = crate::Estimate {
+                base_from_part: pose,
+                sigma_position_m: 0.006,
+                sigma_rotation_rad: 4f64.to_radians(),
+            };
+            let e = evaluate(plan, &scene, &model, &gripper, &est, &prm, k as u64);
+            let brute = (0..prm.trials)
+                .filter(|&i| {
+                    let truth = trial_pose(&est, &mut trial_rng(prm.seed, k as u64, i as u64));
+                    plan.waypoints
+                        .iter()
+                        .filter(|w| w.phase == phase::APPROACH)
+                        .any(|w| {
+                            let tool_from_part = w.base_from_tool.inverse() * truth;
+                            subset.iter().any(|&j| {
+                                gripper.distance(w.opening_m, &(tool_from_part * model.points[j]))
+                                    < prm.clearance_m
+                            })
+                        })
+                })
+                .count();
+            assert_eq!(e.failures[0], brute, "plan {k}: {:?}", e.failures);
+            if brute > 0 && brute < prm.trials {
+                some_failed += 1;
+            }
+        }
+        assert!(
+            some_failed > 0,
+            "no plan had both passing and failing approaches"
+        );
+    }
 
     /// The grid's bound never exceeds the exact distance, and is useful (non-zero) far away.
     #[test]
