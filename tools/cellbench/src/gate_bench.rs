@@ -8,13 +8,14 @@
 //! `seed_base + 1` (the same set `cellbench match` uses with that base).
 
 use crate::class_bin;
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use hw::Camera;
 use hw::part::PartModel;
 use hw::scene::{Layout, SimScene};
 use hw::sim_camera::{NoiseModel, SimCamera, SimCameraConfig};
 use runtime::config::CameraSection;
 use shared_types::PointXyz;
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -44,12 +45,17 @@ pub struct GateBench {
     pub near_miss_m: Option<(f64, f64)>,
     /// Piled calibration frames per lone one (`CalibrateOptions::piled_per_lone`).
     pub piled_per_lone: f64,
+    /// Every judged detection with its features goes here (CSV), for analysis.
+    pub cases_csv: Option<PathBuf>,
 }
 
 /// One judged detection.
 #[derive(Clone, Copy)]
 struct Case {
     right: bool,
+    /// Wrong by the 2 mm / 2° rule but the right part within 5 mm / 5° of an instance: inside
+    /// the spread of the matcher's own error for noisy cameras.
+    near_right: bool,
     probability: f64,
     occluded: bool,
 }
@@ -93,9 +99,9 @@ impl GateBench {
         );
         println!();
         println!(
-            "| camera | judged on | calibrated on | parts | detections | right accepted | right refused | wrong accepted | wrong refused | false accepts | false rejects | of which 120 % accepted |"
+            "| camera | judged on | calibrated on | parts | detections | right accepted | right refused | wrong accepted | of which within 5 mm / 5° | wrong refused | false accepts | false rejects | of which 120 % accepted |"
         );
-        println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+        println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
         let mut sweeps = Vec::new();
         let mut cats = Vec::new();
         for pose in &self.poses {
@@ -133,7 +139,12 @@ impl GateBench {
                             &cal_dir,
                             &names,
                         )?;
-                        let (cases, by_cat) = self.judge_all(&cfg, &cam, &parts)?;
+                        let tag = format!(
+                            "{pose} / {} / calibrated {} / {set}",
+                            judged_on.name(),
+                            cal_model.name()
+                        );
+                        let (cases, by_cat) = self.judge_all(&cfg, &cam, &parts, &tag)?;
                         let n = cases.len();
                         let (ra, rr, wa, wr) = cases.iter().fold((0, 0, 0, 0), |t, c| {
                             let acc = c.probability >= level && !c.occluded;
@@ -144,6 +155,10 @@ impl GateBench {
                                 (false, false) => (t.0, t.1, t.2, t.3 + 1),
                             }
                         });
+                        let near = cases
+                            .iter()
+                            .filter(|c| c.near_right && c.probability >= level && !c.occluded)
+                            .count();
                         let big = by_cat
                             .iter()
                             .find(|(l, _)| l.contains("120"))
@@ -154,16 +169,11 @@ impl GateBench {
                             })
                             .unwrap_or(0);
                         println!(
-                            "| {pose} | {} | {} | {set} | {n} | {ra} | {rr} | {wa} | {wr} | **{:.1} %** | **{:.1} %** | {big} |",
+                            "| {pose} | {} | {} | {set} | {n} | {ra} | {rr} | {wa} | {near} | {wr} | **{:.1} %** | **{:.1} %** | {big} |",
                             judged_on.name(),
                             cal_model.name(),
                             100.0 * wa as f64 / n.max(1) as f64,
                             100.0 * rr as f64 / (ra + rr).max(1) as f64,
-                        );
-                        let tag = format!(
-                            "{pose} / {} / calibrated {} / {set}",
-                            judged_on.name(),
-                            cal_model.name()
                         );
                         sweeps.push((tag.clone(), cases));
                         cats.push((tag, by_cat));
@@ -263,7 +273,29 @@ impl GateBench {
         cfg: &runtime::CellConfig,
         cam: &SimCameraConfig,
         parts: &[Arc<PartModel>],
+        tag: &str,
     ) -> Result<(Vec<Case>, Vec<(String, Vec<Case>)>)> {
+        let mut csv = match &self.cases_csv {
+            Some(path) => {
+                let new = !path.exists();
+                let mut f = std::io::BufWriter::new(
+                    std::fs::OpenOptions::new()
+                        .create(true)
+                        .append(true)
+                        .open(path)
+                        .with_context(|| format!("opening {}", path.display()))?,
+                );
+                if new {
+                    writeln!(
+                        f,
+                        "setup,part,category,right,probability,error-mm,error-deg,{}",
+                        gate::FEATURES.join(",")
+                    )?;
+                }
+                Some(f)
+            }
+            None => None,
+        };
         let mut matchers = Vec::new();
         let mut gates = Vec::new();
         for p in parts {
@@ -333,13 +365,30 @@ impl GateBench {
                         f.sigma_position_m,
                         f.sigma_rotation_rad,
                     );
-                    let right = scale == 1.0
-                        && matcher::nearest_pose_error(
-                            &f.base_from_part,
-                            &truths,
-                            &m.model.symmetry,
-                        )
-                        .is_some_and(|e| e.0 <= 0.002 && e.1 <= 2f64.to_radians());
+                    let err =
+                        matcher::nearest_pose_error(&f.base_from_part, &truths, &m.model.symmetry)
+                            .filter(|_| scale == 1.0);
+                    let within =
+                        |mm: f64| err.is_some_and(|e| e.0 <= mm * 1e-3 && e.1 <= mm.to_radians());
+                    let right = within(2.0);
+                    if let Some(f) = csv.as_mut() {
+                        let (e_mm, e_deg) =
+                            err.map_or((f64::NAN, f64::NAN), |e| (e.0 * 1e3, e.1.to_degrees()));
+                        let v: Vec<String> = j
+                            .evidence
+                            .features()
+                            .iter()
+                            .map(|v| format!("{v}"))
+                            .collect();
+                        writeln!(
+                            f,
+                            "{tag},{},{label},{},{:.4},{e_mm:.3},{e_deg:.3},{}",
+                            parts[target].name,
+                            right as u8,
+                            j.probability,
+                            v.join(",")
+                        )?;
+                    }
                     if std::env::var_os("CELLBENCH_VERBOSE").is_some()
                         && right != (j.probability >= cfg.gate.accept_probability)
                     {
@@ -357,6 +406,7 @@ impl GateBench {
                     }
                     cs.push(Case {
                         right,
+                        near_right: !right && within(5.0),
                         probability: j.probability,
                         occluded: j.reason == shared_types::reason::OCCLUDED,
                     });

@@ -157,6 +157,10 @@ enum Cmd {
         /// Piled calibration frames per lone one.
         #[arg(long, default_value_t = 1.5)]
         piled_per_lone: f64,
+        /// Write every judged detection (setup, part, category, label, probability, pose error,
+        /// each feature) to this CSV file.
+        #[arg(long)]
+        cases_csv: Option<std::path::PathBuf>,
     },
     /// Planner timing: grasp synthesis, scene preparation, Monte-Carlo evaluation per plan.
     Plan {
@@ -378,6 +382,7 @@ fn main() -> Result<()> {
             keep,
             near_miss_mm,
             piled_per_lone,
+            cases_csv,
         } => gate_bench::GateBench {
             bins,
             poses,
@@ -394,6 +399,7 @@ fn main() -> Result<()> {
             keep,
             near_miss_m: near_miss(&near_miss_mm)?,
             piled_per_lone,
+            cases_csv,
         }
         .run(),
         Cmd::Plan { bins, trials } => plan_bench::plan_bench(bins, trials),
