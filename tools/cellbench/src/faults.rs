@@ -32,18 +32,22 @@ fn output_message(stage: &str) -> &'static str {
 fn stage_pid(parent: u32, name: &str) -> Option<u32> {
     std::fs::read_dir("/proc").ok()?.flatten().find_map(|e| {
         let pid: u32 = e.file_name().to_str()?.parse().ok()?;
-        let stat = std::fs::read_to_string(e.path().join("stat")).ok()?;
-        let ppid: u32 = stat
-            .rsplit(')')
-            .next()?
-            .split_whitespace()
-            .nth(1)?
-            .parse()
-            .ok()?;
+        let ppid = parent_of(&std::fs::read_to_string(e.path().join("stat")).ok()?)?;
         let cmd = std::fs::read_to_string(e.path().join("cmdline")).ok()?;
         let words: Vec<&str> = cmd.split('\0').collect();
         (ppid == parent && words.windows(2).any(|w| w[0] == "stage" && w[1] == name)).then_some(pid)
     })
+}
+
+/// The parent pid in a `/proc/PID/stat` line (after the command name, which may hold spaces
+/// and parentheses).
+pub(crate) fn parent_of(stat: &str) -> Option<u32> {
+    stat.rsplit(')')
+        .next()?
+        .split_whitespace()
+        .nth(1)?
+        .parse()
+        .ok()
 }
 
 /// p-quantile (0..1) of `v`, NaN for none.

@@ -13,13 +13,13 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 /// A streaming cell started by the bench; SIGINT and reaped on drop.
-struct StreamCell {
+pub(crate) struct StreamCell {
     child: Option<Child>,
-    name: String,
+    pub(crate) name: String,
 }
 
 impl StreamCell {
-    fn start(pickcell: &Path, hz: f64, tag: &str) -> Result<StreamCell> {
+    pub(crate) fn start(pickcell: &Path, hz: f64, tag: &str) -> Result<StreamCell> {
         let name = format!("{tag}{}", std::process::id());
         let mut child = Command::new(pickcell)
             .args(["run", "--stream", &hz.to_string(), "--cell", &name])
@@ -47,7 +47,7 @@ impl StreamCell {
     }
 
     /// `pickcell status` until it answers with a released plan, or `limit`.
-    fn wait_released(&self, pickcell: &Path, limit: Duration) -> Result<()> {
+    pub(crate) fn wait_released(&self, pickcell: &Path, limit: Duration) -> Result<()> {
         let t0 = Instant::now();
         while t0.elapsed() < limit {
             let out = Command::new(pickcell)
@@ -62,8 +62,13 @@ impl StreamCell {
         bail!("the cell released no plan within {limit:?}")
     }
 
+    /// The daemon's process id (0 once stopped).
+    pub(crate) fn pid(&self) -> u32 {
+        self.child.as_ref().map_or(0, Child::id)
+    }
+
     /// Stops the cell; its summary.
-    fn stop(mut self) -> Result<String> {
+    pub(crate) fn stop(mut self) -> Result<String> {
         let child = self.child.take().context("stopped twice")?;
         // SAFETY: SIGINT to the daemon this bench started and has not reaped.
         unsafe {

@@ -17,6 +17,7 @@ mod live;
 mod match_bench;
 mod plan_bench;
 mod reliability;
+mod soak;
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
@@ -241,6 +242,25 @@ enum Cmd {
         #[arg(long)]
         pickcell: Option<std::path::PathBuf>,
     },
+    /// Soak: the default cell streaming for a long time; memory of its processes and its
+    /// shared memory (slopes), decisions, deadline misses, capture → release and per-stage p99.
+    Soak {
+        /// Length, minutes.
+        #[arg(long, default_value_t = 30.0)]
+        minutes: f64,
+        /// Stream rate, Hz.
+        #[arg(long, default_value_t = 10.0)]
+        hz: f64,
+        /// Seconds between memory samples.
+        #[arg(long, default_value_t = 10.0)]
+        sample_s: f64,
+        /// Seconds left out of the slopes at the start (allocators and caches filling).
+        #[arg(long, default_value_t = 120.0)]
+        warmup_s: f64,
+        /// The pickcell binary (default: beside this one).
+        #[arg(long)]
+        pickcell: Option<std::path::PathBuf>,
+    },
     /// The whole cell end to end on many bins (pickcell run --exit-when-idle, every stage
     /// process, fast simulated arm, simulated operator): parts delivered without a person,
     /// wrong parts, interventions, randomizes, failed picks, time per part, latency.
@@ -438,6 +458,19 @@ fn main() -> Result<()> {
             hz,
             pickcell,
         } => live::swaps(&pickcell_or_beside(pickcell)?, swaps, hz),
+        Cmd::Soak {
+            minutes,
+            hz,
+            sample_s,
+            warmup_s,
+            pickcell,
+        } => soak::soak(
+            &pickcell_or_beside(pickcell)?,
+            minutes,
+            hz,
+            sample_s,
+            warmup_s,
+        ),
         Cmd::Probe {
             hz,
             window_s,

@@ -1,0 +1,222 @@
+//! `cellbench soak`: the default cell streaming for a long time. Memory of every cell process
+//! and the cell's shared memory are sampled as it runs, and their trends printed as slopes
+//! (least squares after a warm-up), with the cycles' decisions, deadline misses and capture →
+//! release and per-stage latency percentiles from the cell's own cycle reports.
+
+use crate::faults::{parent_of, quantile};
+use crate::live::StreamCell;
+use anyhow::Result;
+use shared_types::{CycleReport, catalogue, decision, stage};
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+/// Resident memory (KiB) of `root` and every process below it.
+fn tree_rss_kib(root: u32) -> u64 {
+    let Ok(dir) = std::fs::read_dir("/proc") else {
+        return 0;
+    };
+    // (pid, ppid, rss) of every process, then the tree under `root`.
+    let procs: Vec<(u32, u32, u64)> = dir
+        .flatten()
+        .filter_map(|e| {
+            let pid: u32 = e.file_name().to_str()?.parse().ok()?;
+            let ppid = parent_of(&std::fs::read_to_string(e.path().join("stat")).ok()?)?;
+            let status = std::fs::read_to_string(e.path().join("status")).ok()?;
+            let rss = status
+                .lines()
+                .find(|l| l.starts_with("VmRSS:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse().ok())
+                .unwrap_or(0);
+            Some((pid, ppid, rss))
+        })
+        .collect();
+    let mut inside = vec![root];
+    let mut total = 0;
+    let mut i = 0;
+    while i < inside.len() {
+        let p = inside[i];
+        for &(pid, ppid, rss) in &procs {
+            if pid == p {
+                total += rss;
+            }
+            if ppid == p && !inside.contains(&pid) {
+                inside.push(pid);
+            }
+        }
+        i += 1;
+    }
+    total
+}
+
+/// Bytes and number of the cell's files in /dev/shm.
+fn shm_of(cell: &runtime::Cell) -> (u64, usize) {
+    cell.shm_files()
+        .iter()
+        .filter_map(|f| std::fs::metadata(Path::new("/dev/shm").join(f)).ok())
+        .fold((0, 0), |(b, n), m| (b + m.len(), n + 1))
+}
+
+/// Least-squares slope of `y` over `x`.
+fn slope(x: &[f64], y: &[f64]) -> f64 {
+    let n = x.len() as f64;
+    if x.len() < 2 {
+        return f64::NAN;
+    }
+    let (mx, my) = (x.iter().sum::<f64>() / n, y.iter().sum::<f64>() / n);
+    let sxy: f64 = x.iter().zip(y).map(|(a, b)| (a - mx) * (b - my)).sum();
+    let sxx: f64 = x.iter().map(|a| (a - mx) * (a - mx)).sum();
+    sxy / sxx
+}
+
+/// Runs the soak: `minutes` of streaming at `hz`, a sample every `sample_s`; the first
+/// `warmup_s` are left out of the slopes.
+pub fn soak(pickcell: &Path, minutes: f64, hz: f64, sample_s: f64, warmup_s: f64) -> Result<()> {
+    let cell = StreamCell::start(pickcell, hz, "soak")?;
+    cell.wait_released(pickcell, Duration::from_secs(120))?;
+    let c = runtime::Cell::new(&cell.name)?;
+    let node = c.node(&format!("soak-bench-{}", std::process::id()))?;
+    let reports = c.subscriber::<CycleReport>(&node, &catalogue::CYCLE_REPORTS)?;
+    println!(
+        "soak: default cell streaming at {hz} Hz for {minutes} min; memory of every cell process and the cell's /dev/shm files every {sample_s} s (slopes after {warmup_s} s)"
+    );
+    let t0 = Instant::now();
+    let total = Duration::from_secs_f64(minutes * 60.0);
+    let every = Duration::from_secs_f64(sample_s.max(0.5));
+    let mut next = Instant::now();
+    let (mut ts, mut rss, mut shm, mut files) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut release_ms = Vec::new();
+    // Per stage kind: time from the previous stage's end (capture for the ingest... matcher).
+    let mut stage_ms: Vec<Vec<f64>> = vec![Vec::new(); stage::COUNT];
+    let mut decisions = std::collections::BTreeMap::<u32, usize>::new();
+    let mut late = std::collections::BTreeMap::<u32, usize>::new();
+    let mut shed = std::collections::BTreeMap::<u32, usize>::new();
+    let mut cycles = 0usize;
+    while t0.elapsed() < total {
+        while let Ok(Some(r)) = reports.receive() {
+            cycles += 1;
+            *decisions.entry(r.decision).or_default() += 1;
+            // A shed cycle names the stage that took a newer one in `late_stage` too.
+            match r.decision {
+                decision::DEADLINE_MISSED => *late.entry(r.late_stage).or_default() += 1,
+                decision::SHED => *shed.entry(r.late_stage).or_default() += 1,
+                _ => {}
+            }
+            if r.release_ns > 0 {
+                release_ms.push(r.release_ns.saturating_sub(r.capture_ns) as f64 / 1e6);
+            }
+            let mut prev = r.capture_ns;
+            for k in [stage::INGEST, stage::MATCHER, stage::GATE, stage::PLANNER] {
+                let end = r.stage_end_ns[k as usize];
+                if end == 0 {
+                    break;
+                }
+                stage_ms[k as usize].push(end.saturating_sub(prev) as f64 / 1e6);
+                prev = end;
+            }
+        }
+        if Instant::now() >= next {
+            next += every;
+            let (b, n) = shm_of(&c);
+            ts.push(t0.elapsed().as_secs_f64());
+            rss.push(tree_rss_kib(cell.pid()) as f64);
+            shm.push(b as f64 / 1024.0);
+            files.push(n as f64);
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let summary = cell.stop()?;
+    drop(reports);
+    drop(node);
+    c.cleanup_dead_nodes();
+    c.remove_leftovers();
+    let after = |v: &[f64]| -> (Vec<f64>, Vec<f64>) {
+        ts.iter()
+            .zip(v)
+            .filter(|(t, _)| **t >= warmup_s)
+            .map(|(t, y)| (*t / 60.0, *y))
+            .unzip()
+    };
+    println!("\n| measure | first sample | after warm-up | last sample | slope after warm-up |");
+    println!("|---|---|---|---|---|");
+    for (name, v, unit) in [
+        ("RSS of the cell's processes", &rss, "KiB"),
+        ("cell's /dev/shm files, size", &shm, "KiB"),
+        ("cell's /dev/shm files, count", &files, "files"),
+    ] {
+        let (x, y) = after(v);
+        println!(
+            "| {name} | {:.0} {unit} | {:.0} {unit} | {:.0} {unit} | {:+.1} {unit}/min |",
+            v.first().copied().unwrap_or(f64::NAN),
+            y.first().copied().unwrap_or(f64::NAN),
+            v.last().copied().unwrap_or(f64::NAN),
+            slope(&x, &y)
+        );
+    }
+    let name_of = |d: u32| match d {
+        decision::RELEASED => "released",
+        decision::INTERVENTION => "intervention",
+        decision::RANDOMIZE => "randomize",
+        decision::DEADLINE_MISSED => "deadline missed",
+        decision::LOW_CONFIDENCE => "low confidence",
+        decision::SHED => "shed",
+        decision::STAGE_LOST => "stage lost",
+        decision::ACCEPTED => "accepted",
+        decision::CAPTURED => "captured",
+        _ => "other",
+    };
+    println!(
+        "\ncycles reported: {cycles} in {:.1} min; by decision: {}",
+        t0.elapsed().as_secs_f64() / 60.0,
+        decisions
+            .iter()
+            .map(|(d, n)| format!("{} {n}", name_of(*d)))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    let stage_name = |k: u32| match k {
+        stage::INGEST => "ingest",
+        stage::MATCHER => "matcher",
+        stage::GATE => "gate",
+        stage::PLANNER => "planner",
+        stage::ARM => "arm",
+        stage::SUPERVISOR => "supervisor",
+        _ => "other",
+    };
+    let by_stage = |m: &std::collections::BTreeMap<u32, usize>| {
+        if m.is_empty() {
+            "none".to_string()
+        } else {
+            m.iter()
+                .map(|(k, n)| format!("{} {n}", stage_name(*k)))
+                .collect::<Vec<_>>()
+                .join(", ")
+        }
+    };
+    println!("deadline misses by late stage: {}", by_stage(&late));
+    println!(
+        "shed (a stage took a newer frame) by stage: {}",
+        by_stage(&shed)
+    );
+    println!("\n| span | cycles | p50 ms | p99 ms | max ms |");
+    println!("|---|---|---|---|---|");
+    println!(
+        "| capture → release | {} | {:.1} | {:.1} | {:.1} |",
+        release_ms.len(),
+        quantile(&release_ms, 0.5),
+        quantile(&release_ms, 0.99),
+        quantile(&release_ms, 1.0)
+    );
+    for k in [stage::INGEST, stage::MATCHER, stage::GATE, stage::PLANNER] {
+        let v = &stage_ms[k as usize];
+        println!(
+            "| {} (from the previous stage's end) | {} | {:.1} | {:.1} | {:.1} |",
+            stage_name(k),
+            v.len(),
+            quantile(v, 0.5),
+            quantile(v, 0.99),
+            quantile(v, 1.0)
+        );
+    }
+    println!("\nthe cell's summary:\n{summary}");
+    Ok(())
+}
