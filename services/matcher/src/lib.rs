@@ -1027,15 +1027,28 @@ mod tests {
     ) -> (Matcher, MatchOutput) {
         let p = PartModel::load(&parts_dir(), part).unwrap();
         let m = Matcher::new(&p, MatcherParams::default()).unwrap();
-        let view = CloudView {
+        let out = m.find(
+            view_of(pts, info, w, h),
+            &info.base_from_camera,
+            info.intrinsics,
+        );
+        (m, out)
+    }
+
+    /// The organised view of a frame `frame` rendered.
+    pub(crate) fn view_of<'a>(
+        pts: &'a [PointXyz],
+        info: &hw::FrameInfo,
+        w: usize,
+        h: usize,
+    ) -> CloudView<'a> {
+        CloudView {
             points: pts,
             width: w,
             height: h,
             camera: camera_centre(&info.base_from_camera),
             pixel_m: 1.0 / info.intrinsics.fx,
-        };
-        let out = m.find(view, &info.base_from_camera, info.intrinsics);
-        (m, out)
+        }
     }
 
     /// When a round accepts nothing, the next candidates get their turn: with rounds of one
@@ -1060,13 +1073,7 @@ mod tests {
                 .filter(|q| q.model == 0)
                 .map(|q| q.base_from_part)
                 .collect();
-            let view = CloudView {
-                points: &pts,
-                width: 640,
-                height: 512,
-                camera: camera_centre(&info.base_from_camera),
-                pixel_m: 1.0 / info.intrinsics.fx,
-            };
+            let view = view_of(&pts, &info, 640, 512);
             let right = |rounds: usize| {
                 let m = Matcher::new(
                     &p,
@@ -1250,13 +1257,7 @@ mod tests {
             frame(&["calibration-block"], &[3], Layout::Separated, 4, 640, 512);
         let part = PartModel::load(&parts_dir(), "calibration-block").unwrap();
         let m = Matcher::new(&part, MatcherParams::default()).unwrap();
-        let view = CloudView {
-            points: &pts,
-            width: 640,
-            height: 512,
-            camera: camera_centre(&info.base_from_camera),
-            pixel_m: 1.0 / info.intrinsics.fx,
-        };
+        let view = view_of(&pts, &info, 640, 512);
         let out = m.find(view, &info.base_from_camera, info.intrinsics);
         eprintln!(
             "{:?} {} {:?}",
@@ -1286,7 +1287,7 @@ mod tests {
 
 #[cfg(test)]
 mod wrong_part {
-    use super::tests::frame;
+    use super::tests::{frame, view_of};
     use super::*;
     use hw::part::PartModel;
     use hw::scene::Layout;
@@ -1313,13 +1314,7 @@ mod wrong_part {
             let m = Matcher::new(&p, prm).unwrap();
             for seed in 1..3 {
                 let (_, pts, info) = frame(&[bin], &[4], Layout::Piled, seed, 640, 512);
-                let view = CloudView {
-                    points: &pts,
-                    width: 640,
-                    height: 512,
-                    camera: camera_centre(&info.base_from_camera),
-                    pixel_m: 1.0 / info.intrinsics.fx,
-                };
+                let view = view_of(&pts, &info, 640, 512);
                 let out = m.find(view, &info.base_from_camera, info.intrinsics);
                 assert!(
                     out.found.is_empty(),
