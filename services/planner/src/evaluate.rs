@@ -14,7 +14,7 @@
 //! a trial's part point lies at most |Δt| + Δθ · radius from its estimated place, so only the
 //! points whose estimated clearance is within that of the threshold are measured again.
 
-use crate::gripper::{Gripper, ToolBox};
+use crate::gripper::{Gripper, ToolBox, distance_to_boxes};
 use crate::plan::CandidatePlan;
 use crate::{Estimate, PlannerParams};
 use hw::cloud_filter::{FrameGeometry, MixedPixelTest};
@@ -547,12 +547,6 @@ pub fn evaluate(
         .iter()
         .map(|&k| model.points[k].coords.norm())
         .collect();
-    // How far any gripper point can be from the tool origin.
-    let reach = gripper
-        .boxes(gripper.max_opening_m)
-        .iter()
-        .map(|b| b.tool_from_box.translation.vector.norm() + b.radius())
-        .fold(0.0, f64::max);
     let grasp_inv = plan.base_from_grasp.inverse();
     // The highest bin point under the extraction path (with room for the part's perturbation):
     // a carried part entirely above it cannot hit the bin.
@@ -637,10 +631,7 @@ pub fn evaluate(
             (w.phase == phase::APPROACH).then(|| {
                 let tool_from_part = tool_from_base * est.base_from_part;
                 let c = tool_from_part * Point3::origin();
-                let centre_clear = boxes
-                    .iter()
-                    .map(|b| b.distance(&c))
-                    .fold(f64::INFINITY, f64::min);
+                let centre_clear = distance_to_boxes(boxes, &c);
                 let mut v: Vec<(f64, usize)> = subset
                     .iter()
                     .zip(&radii)
@@ -649,12 +640,10 @@ pub fn evaluate(
                         if lb >= clr + APPROACH_EXACT_M {
                             return (lb, k);
                         }
-                        let q = tool_from_part * model.points[k];
-                        let d = boxes
-                            .iter()
-                            .map(|b| b.distance(&q))
-                            .fold(f64::INFINITY, f64::min);
-                        (d, k)
+                        (
+                            distance_to_boxes(boxes, &(tool_from_part * model.points[k])),
+                            k,
+                        )
                     })
                     .collect();
                 v.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
@@ -665,7 +654,6 @@ pub fn evaluate(
     let run = |i: usize| -> Option<usize> {
         let mut rng = trial_rng(prm.seed, plan_index, i as u64);
         let truth = trial_pose(est, &mut rng);
-        let centre = truth * Point3::origin();
         let rel = est.base_from_part.inverse() * truth;
         let disp = rel.translation.vector.norm() + rel.rotation.angle() * model.radius;
         for (wi, (w, (tool_from_base, boxes))) in plan.waypoints.iter().zip(&frames).enumerate() {
@@ -675,21 +663,14 @@ pub fn evaluate(
                         continue;
                     };
                     let n_near = sorted.partition_point(|(d, _)| *d - disp < clr);
-                    if n_near == 0
-                        || (tool_from_base * centre).coords.norm() - model.radius > reach + clr
-                    {
+                    if n_near == 0 {
                         continue;
                     }
                     let tool_from_part = tool_from_base * truth;
-                    for &(_, k) in &sorted[..n_near] {
-                        let q = tool_from_part * model.points[k];
-                        let d = boxes
-                            .iter()
-                            .map(|b| b.distance(&q))
-                            .fold(f64::INFINITY, f64::min);
-                        if d < clr {
-                            return Some(0);
-                        }
+                    if sorted[..n_near].iter().any(|&(_, k)| {
+                        distance_to_boxes(boxes, &(tool_from_part * model.points[k])) < clr
+                    }) {
+                        return Some(0);
                     }
                 }
                 phase::GRASP => {

@@ -102,11 +102,16 @@ impl Gripper {
 
     /// Smallest distance from `p` (tool frame) to the gripper at `opening`.
     pub fn distance(&self, opening: f64, p: &Point3<f64>) -> f64 {
-        self.boxes(opening)
-            .iter()
-            .map(|b| b.distance(p))
-            .fold(f64::INFINITY, f64::min)
+        distance_to_boxes(&self.boxes(opening), p)
     }
+}
+
+/// Smallest distance from `p` (tool frame) to any of `boxes` (0 inside one).
+pub fn distance_to_boxes(boxes: &[ToolBox], p: &Point3<f64>) -> f64 {
+    boxes
+        .iter()
+        .map(|b| b.distance(p))
+        .fold(f64::INFINITY, f64::min)
 }
 
 #[cfg(test)]
