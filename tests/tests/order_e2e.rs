@@ -1029,10 +1029,44 @@ fn in_a_real_browser_a_person_places_the_part_and_the_order_completes() {
         (x - truth["x_mm"].as_f64().unwrap()).abs() < 30.0,
         "{x} vs {truth}"
     );
+    // The 3D view holds the request's cloud.
+    assert!(
+        wait_until(Duration::from_secs(30), || browser
+            .script("return Number(document.getElementById('view3d').dataset.cloudPoints);")
+            .as_f64()
+            .is_some_and(|n| n > 1000.0)),
+        "the 3D view drew no cloud"
+    );
     browser.script(&format!(
-        "document.getElementById('face').value = '{}'; document.getElementById('yaw').value = '{:.0}';",
+        "document.getElementById('face').value = '{}'; document.getElementById('yaw').value = '{:.0}'; document.getElementById('yaw').dispatchEvent(new Event('input'));",
         truth["face"], truth["yaw_deg"].as_f64().unwrap()
     ));
+    // ...and the part where this answer puts it: around the clicked point, below the top.
+    assert!(
+        wait_until(Duration::from_secs(10), || browser
+            .script("return Number(document.getElementById('view3d').dataset.modelPoints);")
+            .as_f64()
+            .is_some_and(|n| n > 10.0)),
+        "the 3D view drew no part"
+    );
+    let centre = || -> Vec<f64> {
+        let v = browser.script("return v3.centre;");
+        v.as_array()
+            .map(|a| a.iter().filter_map(|x| x.as_f64()).collect())
+            .unwrap_or_default()
+    };
+    let near_truth = |c: &[f64]| {
+        c.len() == 3
+            && ["x_mm", "y_mm", "z_mm"]
+                .iter()
+                .enumerate()
+                .all(|(k, key)| (c[k] - truth[key].as_f64().unwrap()).abs() < 30.0)
+    };
+    assert!(
+        wait_until(Duration::from_secs(10), || near_truth(&centre())),
+        "the part drawn at {:?}, the truth at {truth}",
+        centre()
+    );
     if let Ok(dir) = std::env::var("PICKCELL_SCREENSHOTS") {
         browser.screenshot(&Path::new(&dir).join("operator-station-request.png"));
     }

@@ -97,6 +97,8 @@ struct Station {
     shown_ns: BTreeMap<(String, u64), u64>,
     /// Resting orientations by part type, most likely first (the page's "face" choice).
     faces: BTreeMap<String, Vec<nalgebra::UnitQuaternion<f64>>>,
+    /// Surface samples by part type (part frame, m), for the page's 3D view.
+    samples: BTreeMap<String, Vec<nalgebra::Point3<f64>>>,
     parts_dir: PathBuf,
     /// Only cells whose name starts with this.
     only: String,
@@ -129,6 +131,102 @@ impl Station {
                 }
             }
         })
+    }
+
+    /// Surface samples of `part` about 4 mm apart (none if its model cannot be loaded).
+    fn samples_of(&mut self, part: &str) -> &[nalgebra::Point3<f64>] {
+        let dir = self.parts_dir.clone();
+        self.samples.entry(part.to_string()).or_insert_with(|| {
+            match hw::part::PartModel::load(&dir, part)
+                .map_err(|e| e.to_string())
+                .and_then(|m| matcher::model::Model::new(&m, 0.004).map_err(|e| e.to_string()))
+            {
+                Ok(m) => m.points,
+                Err(e) => {
+                    tracing::warn!(part, error = %e, "part model not loaded: nothing to draw in 3D");
+                    Vec::new()
+                }
+            }
+        })
+    }
+
+    /// The answer a page's body describes: (cell, cycle, answer). A click on the part lands on
+    /// its top, so for a chosen face the origin is put that far below the clicked point.
+    fn answer_of(&mut self, v: &serde_json::Value) -> (String, u64, Answer) {
+        let f = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+        let cell = v["cell"].as_str().unwrap_or_default().to_string();
+        let cycle = v["cycle"].as_u64().unwrap_or(0);
+        let mut a = Answer {
+            found: v["found"].as_bool().unwrap_or(true),
+            position_mm: [f("x_mm"), f("y_mm"), f("z_mm")],
+            yaw_deg: f("yaw_deg"),
+            face: v["face"].as_u64().map(|k| k as usize),
+        };
+        let part = self.part_of(&cell, cycle);
+        let faces = self.faces_of(&part).to_vec();
+        if v["z_is_top"].as_bool().unwrap_or(false)
+            && let Some(q) = a.face.and_then(|k| faces.get(k))
+            && let Some(top) = self.top_above_origin(&part, q)
+        {
+            a.position_mm[2] -= top * 1e3;
+        }
+        (cell, cycle, a)
+    }
+
+    fn part_of(&self, cell: &str, cycle: u64) -> String {
+        self.desk
+            .get(cell, cycle)
+            .map(|o| o.request.part.as_str().to_string())
+            .unwrap_or_default()
+    }
+
+    /// The part's surface samples (base frame, mm, flat x, y, z) placed where the answer in `v`
+    /// would put it: the same pose [`Desk::answer`] sends, shown before it is sent.
+    fn preview(&mut self, v: &serde_json::Value) -> Result<Vec<f64>, String> {
+        let (cell, cycle, a) = self.answer_of(v);
+        let guess = self
+            .desk
+            .get(&cell, cycle)
+            .map(|o| o.request.base_from_part_guess)
+            .ok_or_else(|| format!("no request of cell '{cell}' for cycle {cycle}"))?;
+        if a.position_mm
+            .iter()
+            .chain([&a.yaw_deg])
+            .any(|x| !x.is_finite())
+        {
+            return Err("x, y, z and yaw must be numbers".into());
+        }
+        let part = self.part_of(&cell, cycle);
+        let faces = self.faces_of(&part).to_vec();
+        let pose = hw::geom::iso_from_row_major(&operator::desk::pose(&guess, &a, &faces), 1e-3)
+            .map_err(|e| e.to_string())?;
+        Ok(self
+            .samples_of(&part)
+            .iter()
+            .flat_map(|p| {
+                let q = pose * p;
+                [q.x * 1e3, q.y * 1e3, q.z * 1e3]
+            })
+            .collect())
+    }
+
+    /// A request's cloud for the 3D view: base frame, mm (0.1 mm steps), flat x, y, z, every
+    /// k-th valid point so that at most `max` remain.
+    fn cloud(&self, cell: &str, cycle: u64, max: usize) -> Result<Vec<f64>, String> {
+        let o = self
+            .desk
+            .get(cell, cycle)
+            .ok_or_else(|| format!("no request of cell '{cell}' for cycle {cycle}"))?;
+        let path = o.request.cloud_path.as_str();
+        let c = hw::ply::read_cloud(Path::new(path), 1 << 26).map_err(|e| e.to_string())?;
+        let valid: Vec<_> = c.points.iter().filter(|p| p.is_valid()).collect();
+        let step = valid.len().div_ceil(max.max(1)).max(1);
+        let r = |x: f32| (x as f64 * 1e4).round() / 10.0;
+        Ok(valid
+            .iter()
+            .step_by(step)
+            .flat_map(|p| [r(p.x), r(p.y), r(p.z)])
+            .collect())
     }
 
     /// Attaches to new cells, detaches from stopped ones (so a restarted cell is never blocked
@@ -349,6 +447,7 @@ pub fn run(bind: &str, token: Option<String>, only: &str, cfg: &runtime::CellCon
         scanned: None,
         shown_ns: BTreeMap::new(),
         faces: BTreeMap::new(),
+        samples: BTreeMap::new(),
         parts_dir: cfg.parts_dir(),
         only: only.to_string(),
     };
@@ -415,6 +514,23 @@ pub fn run(bind: &str, token: Option<String>, only: &str, cfg: &runtime::CellCon
                     Err(e) => json(req, 400, serde_json::json!({"error": e})),
                 }
             }
+            (tiny_http::Method::Get, "/api/cloud") => {
+                let cell = q.get("cell").cloned().unwrap_or_default();
+                let cycle = q.get("cycle").and_then(|c| c.parse().ok()).unwrap_or(0);
+                match st.cloud(&cell, cycle, 40_000) {
+                    Ok(p) => json(req, 200, serde_json::json!({"points_mm": p})),
+                    Err(e) => json(req, 404, serde_json::json!({"error": e})),
+                }
+            }
+            (tiny_http::Method::Post, "/api/preview") => {
+                let mut body = String::new();
+                let _ = std::io::Read::read_to_string(req.as_reader(), &mut body);
+                let v: serde_json::Value = serde_json::from_str(&body).unwrap_or_default();
+                match st.preview(&v) {
+                    Ok(p) => json(req, 200, serde_json::json!({"points_mm": p})),
+                    Err(e) => json(req, 400, serde_json::json!({"error": e})),
+                }
+            }
             (tiny_http::Method::Post, "/api/answer") => {
                 let mut body = String::new();
                 let _ = std::io::Read::read_to_string(req.as_reader(), &mut body);
@@ -424,28 +540,9 @@ pub fn run(bind: &str, token: Option<String>, only: &str, cfg: &runtime::CellCon
                         .map_or("?".to_string(), |a| a.ip().to_string())
                 );
                 let v: serde_json::Value = serde_json::from_str(&body).unwrap_or_default();
-                let f = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
-                let cell = v["cell"].as_str().unwrap_or_default().to_string();
-                let cycle = v["cycle"].as_u64().unwrap_or(0);
-                let mut a = Answer {
-                    found: v["found"].as_bool().unwrap_or(true),
-                    position_mm: [f("x_mm"), f("y_mm"), f("z_mm")],
-                    yaw_deg: f("yaw_deg"),
-                    face: v["face"].as_u64().map(|k| k as usize),
-                };
-                let part = st
-                    .desk
-                    .get(&cell, cycle)
-                    .map(|o| o.request.part.as_str().to_string())
-                    .unwrap_or_default();
+                let (cell, cycle, a) = st.answer_of(&v);
+                let part = st.part_of(&cell, cycle);
                 let faces = st.faces_of(&part).to_vec();
-                // A click lands on the part's top: its origin is that far below for this face.
-                if v["z_is_top"].as_bool().unwrap_or(false)
-                    && let Some(q) = a.face.and_then(|k| faces.get(k))
-                    && let Some(top) = st.top_above_origin(&part, q)
-                {
-                    a.position_mm[2] -= top * 1e3;
-                }
                 let sent = st
                     .desk
                     .answer(&cell, cycle, &a, &faces, &who)
@@ -491,4 +588,74 @@ extern "C" fn on_signal(_: libc::c_int) {
 /// Where a running station's address is, for `pickcell status`.
 pub fn url_file(cfg: &runtime::CellConfig) -> PathBuf {
     cfg.state_dir().join("operator-station.url")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use shared_types::{InterventionRequest, Name32};
+
+    fn station() -> Station {
+        let mut desk = Desk::new([-800.0, -800.0, -20.0], [800.0, 800.0, 900.0]);
+        let mut guess = shared_types::IDENTITY_4X4;
+        guess[3] = 0.05;
+        desk.on_request(
+            "c",
+            InterventionRequest {
+                cycle_id: 7,
+                part: Name32::new("calibration-block"),
+                base_from_part_guess: guess,
+                ..Default::default()
+            },
+            0,
+        );
+        Station {
+            desk,
+            cells: BTreeMap::new(),
+            scanned: None,
+            shown_ns: BTreeMap::new(),
+            faces: BTreeMap::new(),
+            samples: BTreeMap::new(),
+            parts_dir: Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts"),
+            only: String::new(),
+        }
+    }
+
+    /// The 3D view shows the part where the answer sends it: the preview's points are the
+    /// model's samples at the very pose the desk then sends, for a chosen face, a yaw and a
+    /// click on the part's top.
+    #[test]
+    fn the_preview_is_the_pose_the_answer_sends() {
+        let mut st = station();
+        let v = serde_json::json!({
+            "cell": "c", "cycle": 7, "found": true,
+            "x_mm": 40.0, "y_mm": -25.0, "z_mm": 60.0, "yaw_deg": 35.0,
+            "face": 1, "z_is_top": true,
+        });
+        let shown = st.preview(&v).unwrap();
+        let samples = st.samples_of("calibration-block").to_vec();
+        assert!(samples.len() > 50, "{} samples", samples.len());
+        assert_eq!(shown.len(), 3 * samples.len());
+        let (cell, cycle, a) = st.answer_of(&v);
+        let faces = st.faces_of("calibration-block").to_vec();
+        let sent = st.desk.answer(&cell, cycle, &a, &faces, "test").unwrap();
+        let pose = hw::geom::iso_from_row_major(&sent.base_from_part, 1e-3).unwrap();
+        for (p, s) in samples.iter().zip(shown.chunks(3)) {
+            let q = pose * p;
+            assert!((q.coords * 1e3 - nalgebra::Vector3::new(s[0], s[1], s[2])).norm() < 1e-6);
+        }
+        // The click was on the top: every drawn point lies at or below it.
+        assert!(shown.chunks(3).all(|s| s[2] <= 60.0 + 1e-6));
+        assert!(shown.chunks(3).any(|s| (s[2] - 60.0).abs() < 1.0));
+    }
+
+    #[test]
+    fn a_preview_of_an_unknown_request_or_bad_numbers_is_refused() {
+        let mut st = station();
+        let unknown = serde_json::json!({"cell": "c", "cycle": 8, "x_mm": 0.0, "y_mm": 0.0, "z_mm": 0.0, "yaw_deg": 0.0});
+        assert!(st.preview(&unknown).unwrap_err().contains("no request"));
+        let nan = serde_json::json!({"cell": "c", "cycle": 7, "x_mm": "a", "y_mm": 0.0, "z_mm": 0.0, "yaw_deg": 0.0});
+        assert!(st.preview(&nan).unwrap_err().contains("numbers"));
+        assert!(st.cloud("c", 8, 100).unwrap_err().contains("no request"));
+    }
 }
