@@ -202,10 +202,17 @@ pub struct Detection {
     pub sigma_rotation_rad: f64,
     /// Docking candidates evaluated for this instance.
     pub candidates_tried: u32,
-    /// Reserved, zero.
-    pub reserved: u32,
+    /// Bits of [`detection_flags`].
+    pub flags: u32,
 }
 layout!(Detection, 168, 8);
+
+/// Bits of `Detection::flags`.
+pub mod detection_flags {
+    /// Refined from a person's pose (an answered intervention) and still within
+    /// 10 mm / 10° of it: the person's answer is evidence the gate weighs as a prior.
+    pub const OPERATOR_CONFIRMED: u32 = 1;
+}
 
 impl Default for Detection {
     fn default() -> Self {
@@ -216,7 +223,7 @@ impl Default for Detection {
             sigma_position_m: 0.0,
             sigma_rotation_rad: 0.0,
             candidates_tried: 0,
-            reserved: 0,
+            flags: 0,
         }
     }
 }

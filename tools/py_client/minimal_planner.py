@@ -44,7 +44,7 @@ class Detection(ctypes.Structure):
         ("sigma_position_m", ctypes.c_double),
         ("sigma_rotation_rad", ctypes.c_double),
         ("candidates_tried", ctypes.c_uint32),
-        ("reserved", ctypes.c_uint32),
+        ("flags", ctypes.c_uint32),
     ]
 
 

@@ -151,6 +151,8 @@ pub const SUPPORT_M: f64 = 0.001;
 pub struct GateParams {
     /// Accept a match whose probability of being right is at least this.
     pub accept_probability: f64,
+    /// Prior probability that a person's answer is right (see [`Gate::judge`]).
+    pub operator_prior: f64,
     /// Refuse outright when more than this fraction of the model is filtered out (too little
     /// is seen for any evidence to mean much).
     pub max_filtered: f64,
@@ -160,6 +162,7 @@ impl Default for GateParams {
     fn default() -> Self {
         Self {
             accept_probability: 0.7,
+            operator_prior: 0.9,
             max_filtered: 0.97,
         }
     }
@@ -170,6 +173,7 @@ impl GateParams {
     pub fn from_config(cfg: &runtime::config::CellConfig) -> GateParams {
         GateParams {
             accept_probability: cfg.gate.accept_probability,
+            operator_prior: cfg.gate.operator_prior,
             max_filtered: cfg.gate.max_filtered,
         }
     }
@@ -310,22 +314,72 @@ impl Gate {
         let x = evidence.features();
         let probability = c.classifier.probability(&x);
         let contributions = c.classifier.contributions(&x);
+        let finite_max = |a: f64, b: f64| if b.is_finite() { a.max(b) } else { a };
+        let mut j = Judgement {
+            observation: obs,
+            evidence,
+            probability,
+            contributions,
+            accept: false,
+            reason: reason::NONE,
+            explanation: String::new(),
+            sigma_position_m: finite_max(c.sigma_position_mm * 1e-3, sigma_p),
+            sigma_rotation_rad: finite_max(c.sigma_rotation_deg.to_radians(), sigma_r),
+        };
+        self.decide(&mut j, "");
+        j
+    }
+
+    /// The judgement of a detection a person's answer confirmed (refined from their pose and
+    /// still near it, `detection_flags::OPERATOR_CONFIRMED`). The classifier learned the base
+    /// rate of right matches among its calibration examples; here the person's answer is the
+    /// prior instead, so the classifier's odds are multiplied by the prior odds of
+    /// `GateParams::operator_prior` over the base rate's odds (Bayes' rule with the same
+    /// likelihood ratio). A prior at or below the base rate changes nothing, and a match hidden
+    /// beyond the limit stays refused.
+    pub fn confirmed_by_operator(&self, mut j: Judgement) -> Judgement {
+        let c = &self.calibration;
+        let n = (c.examples_right + c.examples_wrong).max(1) as f64;
+        let base = (c.examples_right as f64 / n).clamp(0.01, 0.99);
+        let prior = self.params.operator_prior.clamp(0.0, 0.999);
+        let logit = |p: f64| (p / (1.0 - p)).ln();
+        let shift = if prior > base {
+            logit(prior) - logit(base)
+        } else {
+            0.0
+        };
+        let alone = j.probability;
+        let p = alone.clamp(1e-12, 1.0 - 1e-12);
+        j.probability = 1.0 / (1.0 + (-(logit(p) + shift)).exp());
+        let note = format!(
+            "confirmed by a person (prior {prior:.2} for the calibration's base rate {base:.2}; the classifier alone {alone:.3}): "
+        );
+        self.decide(&mut j, &note);
+        j
+    }
+
+    /// Accept or refuse `j` by its probability and filtered fraction, with the sentence for
+    /// people (prefixed by `note`).
+    fn decide(&self, j: &mut Judgement, note: &str) {
         let level = self.params.accept_probability;
+        let probability = j.probability;
+        let x = j.evidence.features();
         // The features that spoke loudest, for people.
-        let mut loud: Vec<(usize, f64)> = contributions.iter().copied().enumerate().collect();
+        let mut loud: Vec<(usize, f64)> = j.contributions.iter().copied().enumerate().collect();
         loud.sort_by(|a, b| b.1.abs().total_cmp(&a.1.abs()));
         let said: Vec<String> = loud
             .iter()
             .take(3)
             .map(|(k, v)| format!("{} {:.3} ({:+.1})", FEATURES[*k], x[*k], v))
             .collect();
-        let (accept, reason, explanation) = if obs.filtered_fraction > self.params.max_filtered {
+        let filtered = j.observation.filtered_fraction;
+        (j.accept, j.reason, j.explanation) = if filtered > self.params.max_filtered {
             (
                 false,
                 reason::OCCLUDED,
                 format!(
-                    "{:.0} % of the model is filtered out (limit {:.0} %): too little of the part is seen to trust the match",
-                    obs.filtered_fraction * 100.0,
+                    "{note}{:.0} % of the model is filtered out (limit {:.0} %): too little of the part is seen to trust the match",
+                    filtered * 100.0,
                     self.params.max_filtered * 100.0
                 ),
             )
@@ -334,7 +388,7 @@ impl Gate {
                 false,
                 reason::LOW_PROBABILITY,
                 format!(
-                    "the match is right with probability {probability:.3}, below the accept level {level}: {}",
+                    "{note}the match is right with probability {probability:.3}, below the accept level {level}: {}",
                     said.join(", ")
                 ),
             )
@@ -343,23 +397,11 @@ impl Gate {
                 true,
                 reason::NONE,
                 format!(
-                    "right with probability {probability:.3} (accept level {level}): {}",
+                    "{note}right with probability {probability:.3} (accept level {level}): {}",
                     said.join(", ")
                 ),
             )
         };
-        let finite_max = |a: f64, b: f64| if b.is_finite() { a.max(b) } else { a };
-        Judgement {
-            observation: obs,
-            evidence,
-            probability,
-            contributions,
-            accept,
-            reason,
-            explanation,
-            sigma_position_m: finite_max(c.sigma_position_mm * 1e-3, sigma_p),
-            sigma_rotation_rad: finite_max(c.sigma_rotation_deg.to_radians(), sigma_r),
-        }
     }
 }
 

@@ -14,8 +14,8 @@ use matcher::features::CloudView;
 use runtime::config::CellConfig;
 use runtime::{Cell, CellOpenError, monotonic_ns};
 use shared_types::{
-    CloudHeader, Detection, DetectionSet, PointXyz, StageStamp, Verdict, catalogue, reason, stage,
-    verdict,
+    CloudHeader, Detection, DetectionSet, PointXyz, StageStamp, Verdict, catalogue,
+    detection_flags, reason, stage, verdict,
 };
 
 /// Errors starting the gate stage.
@@ -122,6 +122,11 @@ pub fn judge_set(
                 d.sigma_position_m,
                 d.sigma_rotation_rad,
             );
+            let j = if d.flags & detection_flags::OPERATOR_CONFIRMED != 0 {
+                gate.confirmed_by_operator(j)
+            } else {
+                j
+            };
             Some((*d, j))
         })
         .collect()

@@ -195,6 +195,50 @@ fn the_right_part_is_accepted_and_wrong_or_rescaled_parts_are_refused() {
     }
 }
 
+/// A person's answer is a prior, not a pass: the confirmed judgement multiplies the
+/// classifier's odds by exactly the prior odds over the calibration's base-rate odds, a wrong
+/// part type on a block stays refused even with the prior, and a prior at the base rate changes
+/// nothing.
+#[test]
+fn a_confirmed_pose_is_judged_with_the_operators_prior() {
+    let block = gate("calibration-block");
+    let (scene, buf, info) = frame("calibration-block", 1.0, 11);
+    let truth = scene.parts[0].base_from_part;
+    let c = &block.calibration;
+    let base = c.examples_right as f64 / (c.examples_right + c.examples_wrong) as f64;
+    let odds = |p: f64| p / (1.0 - p);
+    // A near miss (3 mm off): a pose the classifier doubts.
+    let off = Isometry3::translation(0.003, 0.0, 0.0) * truth;
+    let j = judge(&block, &buf, &info, &off);
+    let k = block.confirmed_by_operator(j.clone());
+    let ratio = odds(k.probability) / odds(j.probability);
+    let want = odds(0.9) / odds(base);
+    assert!(
+        (ratio / want - 1.0).abs() < 1e-6,
+        "odds × {ratio}, the prior's {want}"
+    );
+    assert!(
+        k.explanation.contains("confirmed by a person"),
+        "{}",
+        k.explanation
+    );
+    assert_eq!(k.accept, k.probability >= 0.7);
+    // A wedge's model on the block: the evidence outweighs the prior.
+    let wedge = gate("wedge");
+    let w = wedge.confirmed_by_operator(judge(&wedge, &buf, &info, &truth));
+    assert!(
+        !w.accept,
+        "a wedge accepted on a block with the prior: {}",
+        w.explanation
+    );
+    // A prior no better than the base rate: the classifier's own probability.
+    let mut plain = gate("calibration-block");
+    plain.params.operator_prior = base;
+    let same = plain.confirmed_by_operator(j.clone());
+    assert!((same.probability - j.probability).abs() < 1e-12);
+    assert_eq!(same.accept, j.accept);
+}
+
 #[test]
 fn a_mostly_hidden_part_is_refused() {
     let block = gate("calibration-block");

@@ -46,17 +46,36 @@ pub fn no_detection(h: &CloudHeader, start_ns: u64, end_ns: u64, reason: u32) ->
     }
 }
 
-/// Builds the `DetectionSet` message for one cycle.
-pub fn detection_set(h: &CloudHeader, start_ns: u64, out: &MatchOutput) -> DetectionSet {
+/// Builds the `DetectionSet` message for one cycle; `hint`: the person's pose it was refined
+/// from (detections that stayed within [`CONFIRMED_M`] / [`CONFIRMED_RAD`] of it are flagged
+/// `OPERATOR_CONFIRMED`).
+pub fn detection_set(
+    h: &CloudHeader,
+    start_ns: u64,
+    out: &MatchOutput,
+    hint: Option<&nalgebra::Isometry3<f64>>,
+) -> DetectionSet {
     let mut set = DetectionSet {
         count: out.found.len().min(MAX_DETECTIONS) as u32,
         ..no_detection(h, start_ns, monotonic_ns(), out.reason)
     };
     for (d, f) in set.detections.iter_mut().zip(&out.found) {
         *d = detection(f, out.candidates);
+        if let Some(p) = hint
+            && (f.base_from_part.translation.vector - p.translation.vector).norm() <= CONFIRMED_M
+            && f.base_from_part.rotation.angle_to(&p.rotation) <= CONFIRMED_RAD
+        {
+            d.flags |= shared_types::detection_flags::OPERATOR_CONFIRMED;
+        }
     }
     set
 }
+
+/// A refinement that stayed this close to a person's pose is the part the person pointed at
+/// (the same radius the journal refit labels such frames by), metres.
+pub const CONFIRMED_M: f64 = 0.010;
+/// ... and this close in orientation, radians (10°).
+pub const CONFIRMED_RAD: f64 = 0.174_532_925_199_432_95;
 
 /// One `Detection` message.
 pub fn detection(f: &Found, candidates: u32) -> Detection {
@@ -67,7 +86,7 @@ pub fn detection(f: &Found, candidates: u32) -> Detection {
         sigma_position_m: f.sigma_position_m,
         sigma_rotation_rad: f.sigma_rotation_rad,
         candidates_tried: candidates,
-        reserved: 0,
+        flags: 0,
     }
 }
 
@@ -193,7 +212,7 @@ pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, MatcherStartError> {
                         truncated = out.truncated,
                         "match"
                     );
-                    detection_set(&h, start_ns, &out)
+                    detection_set(&h, start_ns, &out, hint.as_ref())
                 }
                 Err(e) => {
                     // Said once at error level when the part failed to prepare.
@@ -210,4 +229,60 @@ pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, MatcherStartError> {
     }
     tracing::info!(frames = done, "matcher stopped");
     Ok(done)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+
+    fn found(pose: Isometry3<f64>) -> Found {
+        Found {
+            base_from_part: pose,
+            rho_m: 0.0005,
+            filtered_fraction: 0.5,
+            sigma_position_m: 0.0005,
+            sigma_rotation_rad: 0.01,
+            census: Default::default(),
+            overhang: 0.0,
+            inside: 0.0,
+        }
+    }
+
+    /// Only a refinement that stayed near the person's pose carries their answer to the gate:
+    /// 9 mm or 9° away it does, 11 mm or 11° it does not, and without a hint nothing does.
+    #[test]
+    fn detections_near_the_persons_pose_are_flagged_confirmed() {
+        let hint = Isometry3::from_parts(
+            Translation3::new(0.05, -0.02, 0.03),
+            UnitQuaternion::from_euler_angles(0.1, 0.0, 0.7),
+        );
+        let turned = |deg: f64| {
+            Isometry3::from_parts(
+                hint.translation,
+                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), deg.to_radians())
+                    * hint.rotation,
+            )
+        };
+        let moved = |mm: f64| Isometry3::translation(mm * 1e-3, 0.0, 0.0) * hint;
+        let out = MatchOutput {
+            found: vec![
+                found(moved(9.0)),
+                found(moved(11.0)),
+                found(turned(9.0)),
+                found(turned(11.0)),
+            ],
+            ..Default::default()
+        };
+        let h = CloudHeader::default();
+        let flags = |hint: Option<&Isometry3<f64>>| -> Vec<bool> {
+            let set = detection_set(&h, 0, &out, hint);
+            set.detections[..set.count as usize]
+                .iter()
+                .map(|d| d.flags & shared_types::detection_flags::OPERATOR_CONFIRMED != 0)
+                .collect()
+        };
+        assert_eq!(flags(Some(&hint)), [true, false, true, false]);
+        assert_eq!(flags(None), [false; 4]);
+    }
 }

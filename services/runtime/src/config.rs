@@ -470,6 +470,11 @@ pub struct GateSection {
     /// evidence) is at least this, 0–1.
     #[serde(default = "d_accept_p")]
     pub accept_probability: f64,
+    /// The prior probability that a person's answer to an intervention is right, 0–0.999: a
+    /// refinement that stayed near their pose is judged with it instead of the calibration's
+    /// base rate.
+    #[serde(default = "d_operator_prior")]
+    pub operator_prior: f64,
     /// Refuse a match outright with more than this fraction of the model filtered out
     /// (hidden, facing away or seen edge-on), 0–1.
     #[serde(default = "d_gate_filtered")]
@@ -496,6 +501,9 @@ fn d_keep_examples() -> f64 {
 fn d_accept_p() -> f64 {
     0.7
 }
+fn d_operator_prior() -> f64 {
+    0.9
+}
 fn d_gate_filtered() -> f64 {
     0.97
 }
@@ -507,6 +515,7 @@ impl Default for GateSection {
         Self {
             enabled: true,
             accept_probability: d_accept_p(),
+            operator_prior: d_operator_prior(),
             max_filtered: d_gate_filtered(),
             calibration_dir: d_calibration_dir(),
             calibration_object: String::new(),
@@ -1002,6 +1011,7 @@ impl CellConfig {
             0.0,
             1.0,
         )?;
+        r("gate.operator-prior", self.gate.operator_prior, 0.0, 0.999)?;
         r("gate.max-filtered", self.gate.max_filtered, 0.0, 1.0)?;
         r("gate.budget-ms", self.gate.budget_ms, 1.0, 600_000.0)?;
         r(

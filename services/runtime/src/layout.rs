@@ -63,7 +63,7 @@ pub fn messages() -> Vec<Message> {
         message!(StageStamp, "pickcell::StageStamp", [cycle_id: "u64", ""; capture_ns: "u64", "ns"; start_ns: "u64", "ns"; end_ns: "u64", "ns"]),
         message!(Detection, "pickcell::Detection", [base_from_part: "f64[16]", "row-major 4x4, m"; rho_m: "f64", "m";
             filtered_fraction: "f64", "0..1"; sigma_position_m: "f64", "m"; sigma_rotation_rad: "f64", "rad";
-            candidates_tried: "u32", ""; reserved: "u32", "0"]),
+            candidates_tried: "u32", ""; flags: "u32", "bit 0: refined from a person's pose and within 10 mm / 10° of it"]),
         message!(DetectionSet, "pickcell::DetectionSet", [stamp: "pickcell::StageStamp", ""; part: "u8[32]", "UTF-8, NUL-padded";
             count: "u32", "valid detections"; reason: "u32", "reason code when count = 0"; detections: "pickcell::Detection[8]", "best first"]),
         message!(Verdict, "pickcell::Verdict", [stamp: "pickcell::StageStamp", ""; part: "u8[32]", "UTF-8"; verdict: "u32", "1 accept, 2 low confidence";
