@@ -248,8 +248,9 @@ fn a_refit_from_the_journal_learns_the_frames_an_operator_answered() {
     )
     .unwrap();
     // Calibrated on the structured-light model, run on the active-stereo one at a strict accept
-    // level, with every part located by a person first (no automatic search): the gate doubts
-    // the pose the operator gave (refined by the matcher) until it learns from that frame.
+    // level, with every part located by a person first (no automatic search) whose answers the
+    // gate gives no prior weight: it doubts the pose the operator gave (refined by the matcher)
+    // until it learns from that frame.
     let cfg = config(
         d.path(),
         d.path(),
@@ -263,6 +264,7 @@ fn a_refit_from_the_journal_learns_the_frames_an_operator_answered() {
                 "noise-model = \"active-stereo\"",
             ),
             ("accept-probability = 0.7", "accept-probability = 0.95"),
+            ("operator-prior = 0.9", "operator-prior = 0"),
         ],
     );
     let cell = unique_cell("refit");
@@ -1030,25 +1032,23 @@ fn in_a_real_browser_a_person_places_the_part_and_the_order_completes() {
         "{x} vs {truth}"
     );
     // The 3D view holds the request's cloud.
-    assert!(
-        wait_until(Duration::from_secs(30), || browser
-            .script("return Number(document.getElementById('view3d').dataset.cloudPoints);")
-            .as_f64()
-            .is_some_and(|n| n > 1000.0)),
-        "the 3D view drew no cloud"
-    );
+    let drawn = |what: &str, more_than: f64| {
+        wait_until(Duration::from_secs(30), || {
+            browser
+                .script(&format!(
+                    "return Number(document.getElementById('view3d').dataset.{what});"
+                ))
+                .as_f64()
+                .is_some_and(|n| n > more_than)
+        })
+    };
+    assert!(drawn("cloudPoints", 1000.0), "the 3D view drew no cloud");
     browser.script(&format!(
         "document.getElementById('face').value = '{}'; document.getElementById('yaw').value = '{:.0}'; document.getElementById('yaw').dispatchEvent(new Event('input'));",
         truth["face"], truth["yaw_deg"].as_f64().unwrap()
     ));
     // ...and the part where this answer puts it: around the clicked point, below the top.
-    assert!(
-        wait_until(Duration::from_secs(10), || browser
-            .script("return Number(document.getElementById('view3d').dataset.modelPoints);")
-            .as_f64()
-            .is_some_and(|n| n > 10.0)),
-        "the 3D view drew no part"
-    );
+    assert!(drawn("modelPoints", 10.0), "the 3D view drew no part");
     let centre = || -> Vec<f64> {
         let v = browser.script("return v3.centre;");
         v.as_array()

@@ -210,15 +210,20 @@ impl Station {
             .collect())
     }
 
-    /// A request's cloud for the 3D view: base frame, mm (0.1 mm steps), flat x, y, z, every
-    /// k-th valid point so that at most `max` remain.
-    fn cloud(&self, cell: &str, cycle: u64, max: usize) -> Result<Vec<f64>, String> {
+    /// The cloud a request of `cell` for `cycle` was raised with.
+    fn request_cloud(&self, cell: &str, cycle: u64) -> Result<hw::ply::Cloud, String> {
         let o = self
             .desk
             .get(cell, cycle)
             .ok_or_else(|| format!("no request of cell '{cell}' for cycle {cycle}"))?;
         let path = o.request.cloud_path.as_str();
-        let c = hw::ply::read_cloud(Path::new(path), 1 << 26).map_err(|e| e.to_string())?;
+        hw::ply::read_cloud(Path::new(path), 1 << 26).map_err(|e| e.to_string())
+    }
+
+    /// A request's cloud for the 3D view: base frame, mm (0.1 mm steps), flat x, y, z, every
+    /// k-th valid point so that at most `max` remain.
+    fn cloud(&self, cell: &str, cycle: u64, max: usize) -> Result<Vec<f64>, String> {
+        let c = self.request_cloud(cell, cycle)?;
         let valid: Vec<_> = c.points.iter().filter(|p| p.is_valid()).collect();
         let step = valid.len().div_ceil(max.max(1)).max(1);
         let r = |x: f32| (x as f64 * 1e4).round() / 10.0;
@@ -357,12 +362,7 @@ impl Station {
     /// The base-frame point (mm) at pixel (u, v) of a request's cloud, or the nearest valid
     /// one within 10 px.
     fn point(&self, cell: &str, cycle: u64, u: i64, v: i64) -> Result<[f64; 3], String> {
-        let o = self
-            .desk
-            .get(cell, cycle)
-            .ok_or_else(|| format!("no request of cell '{cell}' for cycle {cycle}"))?;
-        let path = o.request.cloud_path.as_str();
-        let c = hw::ply::read_cloud(Path::new(path), 1 << 26).map_err(|e| e.to_string())?;
+        let c = self.request_cloud(cell, cycle)?;
         let (w, h) = (c.width as i64, c.height as i64);
         let mut best: Option<(i64, [f64; 3])> = None;
         for dv in -10..=10i64 {
