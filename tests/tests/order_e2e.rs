@@ -276,6 +276,14 @@ fn a_refit_from_the_journal_learns_the_frames_an_operator_answered() {
         !frames.is_empty(),
         "the cell kept the answered frames\n{out}"
     );
+    // Among them the frame of an answer the matcher's refinement confirmed.
+    assert!(
+        frames.iter().any(|(_, dir, _)| {
+            std::fs::read_to_string(dir.join("truth.toml"))
+                .is_ok_and(|t| t.contains("the pose given, refined by the matcher"))
+        }),
+        "no operator-confirmed frame kept: {frames:?}"
+    );
     let before = evaluate(&cfg, &kept);
     assert!(
         !before.is_empty() && before.iter().all(|j| j.2 && !j.1),

@@ -151,7 +151,7 @@ pub const SUPPORT_M: f64 = 0.001;
 pub struct GateParams {
     /// Accept a match whose probability of being right is at least this.
     pub accept_probability: f64,
-    /// Prior probability that a person's answer is right (see [`Gate::judge`]).
+    /// Prior probability that a person's answer is right (see [`Gate::confirmed_by_operator`]).
     pub operator_prior: f64,
     /// Refuse outright when more than this fraction of the model is filtered out (too little
     /// is seen for any evidence to mean much).

@@ -361,19 +361,6 @@ fn repeats(failed: &[(String, [f64; 3])], part: &str, pose: &[f64; 16]) -> bool 
     })
 }
 
-/// The matcher's refinement stayed near the pose a person gave (10 mm, 10°): it confirms it,
-/// rather than having slid onto something else.
-fn confirms(given: &[f64; 16], refined: &[f64; 16]) -> bool {
-    let (Ok(a), Ok(b)) = (
-        hw::geom::iso_from_row_major(given, 1e-3),
-        hw::geom::iso_from_row_major(refined, 1e-4),
-    ) else {
-        return false;
-    };
-    let d = (a.translation.vector - b.translation.vector).norm();
-    d <= 0.010 && a.rotation.angle_to(&b.rotation) <= 10f64.to_radians()
-}
-
 fn ms_since(capture_ns: u64, t_ns: u64) -> f64 {
     if t_ns == 0 || capture_ns == 0 {
         f64::NAN
@@ -1047,9 +1034,11 @@ pub fn run_orders(
             };
             let mut operator_kept = false;
             if kept.enabled()
-                && let (Some((given, who)), Some(v)) = (&t.hint, &v_end)
+                && let (Some((_, who)), Some(v)) = (&t.hint, &v_end)
                 && v.judged > 0
-                && confirms(given, &v.detection.base_from_part)
+                // The matcher's refinement stayed near the person's pose (its flag): it
+                // confirms it, rather than having slid onto something else.
+                && v.detection.flags & shared_types::detection_flags::OPERATOR_CONFIRMED != 0
                 && let Some(k) = frame_copy(
                     v.detection.base_from_part,
                     format!("operator {who}: the pose given, refined by the matcher"),
