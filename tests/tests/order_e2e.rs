@@ -902,6 +902,9 @@ impl Browser {
     fn screenshot(&self, path: &Path) {
         let v = self.call("GET", "/screenshot", serde_json::Value::Null);
         let b64 = v.as_str().unwrap();
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).unwrap();
+        }
         std::fs::write(path, base64_decode(b64)).unwrap();
     }
 }
