@@ -326,7 +326,7 @@ impl Gate {
             sigma_position_m: finite_max(c.sigma_position_mm * 1e-3, sigma_p),
             sigma_rotation_rad: finite_max(c.sigma_rotation_deg.to_radians(), sigma_r),
         };
-        self.decide(&mut j, "");
+        self.decide(&mut j, &x, "");
         j
     }
 
@@ -354,16 +354,16 @@ impl Gate {
         let note = format!(
             "confirmed by a person (prior {prior:.2} for the calibration's base rate {base:.2}; the classifier alone {alone:.3}): "
         );
-        self.decide(&mut j, &note);
+        let x = j.evidence.features();
+        self.decide(&mut j, &x, &note);
         j
     }
 
-    /// Accept or refuse `j` by its probability and filtered fraction, with the sentence for
-    /// people (prefixed by `note`).
-    fn decide(&self, j: &mut Judgement, note: &str) {
+    /// Accept or refuse `j` (features `x`) by its probability and filtered fraction, with the
+    /// sentence for people (prefixed by `note`).
+    fn decide(&self, j: &mut Judgement, x: &[f64], note: &str) {
         let level = self.params.accept_probability;
         let probability = j.probability;
-        let x = j.evidence.features();
         // The features that spoke loudest, for people.
         let mut loud: Vec<(usize, f64)> = j.contributions.iter().copied().enumerate().collect();
         loud.sort_by(|a, b| b.1.abs().total_cmp(&a.1.abs()));

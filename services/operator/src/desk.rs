@@ -147,18 +147,18 @@ impl Desk {
         self.requests.get(&(cell.to_string(), cycle))
     }
 
-    /// Checks `a` for the request (`cell`, `cycle`) and closes it: the message to send. `who`
-    /// goes into the answer (and the journal).
-    pub fn answer(
-        &mut self,
+    /// Checks `a` for the open request (`cell`, `cycle`) without closing it: the pose it
+    /// would send (`None` for "not in the bin"). The page's preview and [`Desk::answer`] both
+    /// go through here, so what is shown is what is sent and refused alike.
+    pub fn check(
+        &self,
         cell: &str,
         cycle: u64,
         a: &Answer,
         faces: &[UnitQuaternion<f64>],
-        who: &str,
-    ) -> Result<InterventionAnswer, DeskAnswerError> {
+    ) -> Result<Option<[f64; 16]>, DeskAnswerError> {
         let (min, max) = (self.min_mm, self.max_mm);
-        let Some(o) = self.requests.get_mut(&(cell.to_string(), cycle)) else {
+        let Some(o) = self.requests.get(&(cell.to_string(), cycle)) else {
             return Err(DeskAnswerError::Unknown {
                 cell: cell.into(),
                 cycle,
@@ -171,45 +171,64 @@ impl Desk {
                 why: why.clone(),
             });
         }
+        if !a.found {
+            return Ok(None);
+        }
+        for (field, v) in [
+            ("x", a.position_mm[0]),
+            ("y", a.position_mm[1]),
+            ("z", a.position_mm[2]),
+            ("yaw", a.yaw_deg),
+        ] {
+            if !v.is_finite() {
+                return Err(DeskAnswerError::NotFinite { field });
+            }
+        }
+        let p = a.position_mm;
+        if (0..3).any(|k| p[k] < min[k] || p[k] > max[k]) {
+            return Err(DeskAnswerError::Outside {
+                x: p[0],
+                y: p[1],
+                z: p[2],
+                min,
+                max,
+            });
+        }
+        if let Some(k) = a.face
+            && k >= faces.len()
+        {
+            return Err(DeskAnswerError::NoFace {
+                face: k,
+                faces: faces.len(),
+            });
+        }
+        Ok(Some(pose(&o.request.base_from_part_guess, a, faces)))
+    }
+
+    /// Checks `a` for the request (`cell`, `cycle`) ([`Desk::check`]) and closes it: the
+    /// message to send. `who` goes into the answer (and the journal).
+    pub fn answer(
+        &mut self,
+        cell: &str,
+        cycle: u64,
+        a: &Answer,
+        faces: &[UnitQuaternion<f64>],
+        who: &str,
+    ) -> Result<InterventionAnswer, DeskAnswerError> {
+        let pose = self.check(cell, cycle, a, faces)?;
         let mut msg = InterventionAnswer {
             cycle_id: cycle,
             found: a.found as u32,
             operator: Name32::new(who),
             ..Default::default()
         };
-        if a.found {
-            for (field, v) in [
-                ("x", a.position_mm[0]),
-                ("y", a.position_mm[1]),
-                ("z", a.position_mm[2]),
-                ("yaw", a.yaw_deg),
-            ] {
-                if !v.is_finite() {
-                    return Err(DeskAnswerError::NotFinite { field });
-                }
-            }
-            let p = a.position_mm;
-            if (0..3).any(|k| p[k] < min[k] || p[k] > max[k]) {
-                return Err(DeskAnswerError::Outside {
-                    x: p[0],
-                    y: p[1],
-                    z: p[2],
-                    min,
-                    max,
-                });
-            }
-            if let Some(k) = a.face
-                && k >= faces.len()
-            {
-                return Err(DeskAnswerError::NoFace {
-                    face: k,
-                    faces: faces.len(),
-                });
-            }
-            msg.base_from_part = pose(&o.request.base_from_part_guess, a, faces);
+        if let Some(p) = pose {
+            msg.base_from_part = p;
         }
-        o.closed = Some(format!("answered by {who}"));
-        o.answer = Some(msg);
+        if let Some(o) = self.requests.get_mut(&(cell.to_string(), cycle)) {
+            o.closed = Some(format!("answered by {who}"));
+            o.answer = Some(msg);
+        }
         Ok(msg)
     }
 }

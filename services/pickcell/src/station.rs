@@ -181,25 +181,18 @@ impl Station {
     }
 
     /// The part's surface samples (base frame, mm, flat x, y, z) placed where the answer in `v`
-    /// would put it: the same pose [`Desk::answer`] sends, shown before it is sent.
+    /// would put it: [`Desk::check`], the same check and pose [`Desk::answer`] sends, shown
+    /// before it is sent.
     fn preview(&mut self, v: &serde_json::Value) -> Result<Vec<f64>, String> {
-        let (cell, cycle, a) = self.answer_of(v);
-        let guess = self
-            .desk
-            .get(&cell, cycle)
-            .map(|o| o.request.base_from_part_guess)
-            .ok_or_else(|| format!("no request of cell '{cell}' for cycle {cycle}"))?;
-        if a.position_mm
-            .iter()
-            .chain([&a.yaw_deg])
-            .any(|x| !x.is_finite())
-        {
-            return Err("x, y, z and yaw must be numbers".into());
-        }
+        let (cell, cycle, mut a) = self.answer_of(v);
+        a.found = true;
         let part = self.part_of(&cell, cycle);
         let faces = self.faces_of(&part).to_vec();
-        let pose = hw::geom::iso_from_row_major(&operator::desk::pose(&guess, &a, &faces), 1e-3)
-            .map_err(|e| e.to_string())?;
+        let checked = self.desk.check(&cell, cycle, &a, &faces);
+        let pose = checked
+            .map_err(|e| e.to_string())?
+            .and_then(|p| hw::geom::iso_from_row_major(&p, 1e-3).ok())
+            .ok_or("the answer gives no pose")?;
         Ok(self
             .samples_of(&part)
             .iter()
@@ -655,7 +648,11 @@ mod tests {
         let unknown = serde_json::json!({"cell": "c", "cycle": 8, "x_mm": 0.0, "y_mm": 0.0, "z_mm": 0.0, "yaw_deg": 0.0});
         assert!(st.preview(&unknown).unwrap_err().contains("no request"));
         let nan = serde_json::json!({"cell": "c", "cycle": 7, "x_mm": "a", "y_mm": 0.0, "z_mm": 0.0, "yaw_deg": 0.0});
-        assert!(st.preview(&nan).unwrap_err().contains("numbers"));
+        assert!(
+            st.preview(&nan)
+                .unwrap_err()
+                .contains("not a finite number")
+        );
         assert!(st.cloud("c", 8, 100).unwrap_err().contains("no request"));
     }
 }
