@@ -726,8 +726,11 @@ pub struct InterventionRequest {
     pub model_path: Text256,
     /// The cell's best guess, for the operator to correct.
     pub base_from_part_guess: [f64; 16],
+    /// When the supervisor sent the request, CLOCK_MONOTONIC ns (an operator station on the
+    /// same host measures request → page from it).
+    pub request_ns: u64,
 }
-layout!(InterventionRequest, 16 + 32 + 8 + 256 * 3 + 128, 8);
+layout!(InterventionRequest, 16 + 32 + 8 + 256 * 3 + 128 + 8, 8);
 
 /// The operator's answer.
 #[repr(C)]

@@ -696,6 +696,21 @@ fn a_person_answers_through_the_operator_station_and_the_order_completes() {
     });
     assert!(seen, "no request reached the station");
     assert_eq!(req["part"], "calibration-block");
+    // Request → page: measured from the supervisor's send stamp to the first page served.
+    let lat = &state(&token)["request_to_page_ms"];
+    assert!(lat["requests"].as_u64() >= Some(1), "{lat}");
+    assert!(lat["p50"].as_f64().is_some_and(|ms| ms >= 0.0), "{lat}");
+    // A page that has the current state waits for a change (at most a second), then gets the
+    // state again, never an older one.
+    let v = state(&token)["version"].as_u64().unwrap();
+    let (c, b) = http(
+        "GET",
+        &format!("{base}/api/state?token={token}&after={v}"),
+        "",
+    );
+    assert_eq!(c, 200, "{b}");
+    let later: serde_json::Value = serde_json::from_str(&b).unwrap();
+    assert!(later["version"].as_u64().unwrap() >= v, "{later}");
     assert!(req["faces"].as_u64().unwrap() >= 1, "{req}");
     let cycle = req["cycle"].as_u64().unwrap();
     // The image is served.

@@ -93,8 +93,14 @@ struct Station {
     cells: BTreeMap<String, Attached>,
     /// When the host was last scanned for cells.
     scanned: Option<Instant>,
-    /// First time each request was served to a page (request → page latency).
+    /// First time each request was served to a page.
     shown_ns: BTreeMap<(String, u64), u64>,
+    /// Request sent by the cell → first served to a page, ms, per request (same host, same
+    /// CLOCK_MONOTONIC).
+    shown_after_ms: Vec<f64>,
+    /// Bumped whenever what a page shows changes (a request, a cycle report, a verdict): a
+    /// page waiting on an older version is answered at once.
+    version: u64,
     /// Resting orientations by part type, most likely first (the page's "face" choice).
     faces: BTreeMap<String, Vec<nalgebra::UnitQuaternion<f64>>>,
     /// Surface samples by part type (part frame, m), for the page's 3D view.
@@ -271,8 +277,10 @@ impl Station {
             while let Ok(Some(r)) = a.requests.receive() {
                 tracing::info!(cell = %name, cycle = r.cycle_id, part = r.part.as_str(), "intervention request");
                 self.desk.on_request(name, *r, now);
+                self.version += 1;
             }
             while let Ok(Some(r)) = a.reports.receive() {
+                self.version += 1;
                 self.desk.on_cycle(name, r.cycle_id);
                 a.cycles.push_back(*r);
                 if a.cycles.len() > 20 {
@@ -280,6 +288,7 @@ impl Station {
                 }
             }
             while let Ok(Some(v)) = a.verdicts.receive() {
+                self.version += 1;
                 a.last_verdicts.push_back(*v);
                 if a.last_verdicts.len() > 20 {
                     a.last_verdicts.pop_front();
@@ -304,7 +313,14 @@ impl Station {
             let r = &o.request;
             let g = &r.base_from_part_guess;
             let key = (o.cell.clone(), r.cycle_id);
-            self.shown_ns.entry(key).or_insert(now);
+            if let std::collections::btree_map::Entry::Vacant(e) = self.shown_ns.entry(key) {
+                e.insert(now);
+                if r.request_ns > 0 && r.request_ns <= now {
+                    let ms = (now - r.request_ns) as f64 / 1e6;
+                    tracing::debug!(cell = %o.cell, cycle = r.cycle_id, ms, "request shown on a page");
+                    self.shown_after_ms.push(ms);
+                }
+            }
             // After an answer: the cell's next verdict (its gate on the refined pose).
             let verdict = self.cells.get(&o.cell).and_then(|a| {
                 a.last_verdicts
@@ -349,7 +365,17 @@ impl Station {
                 })
             })
             .collect();
-        serde_json::json!({ "requests": requests, "cells": cells })
+        let mut after = self.shown_after_ms.clone();
+        after.sort_by(f64::total_cmp);
+        let q = |p: f64| {
+            (!after.is_empty()).then(|| after[((after.len() - 1) as f64 * p).round() as usize])
+        };
+        serde_json::json!({
+            "version": self.version,
+            "requests": requests,
+            "cells": cells,
+            "request_to_page_ms": {"requests": after.len(), "p50": q(0.5), "p99": q(0.99), "max": q(1.0)},
+        })
     }
 
     /// The base-frame point (mm) at pixel (u, v) of a request's cloud, or the nearest valid
@@ -439,6 +465,8 @@ pub fn run(bind: &str, token: Option<String>, only: &str, cfg: &runtime::CellCon
         cells: BTreeMap::new(),
         scanned: None,
         shown_ns: BTreeMap::new(),
+        shown_after_ms: Vec::new(),
+        version: 0,
         faces: BTreeMap::new(),
         samples: BTreeMap::new(),
         parts_dir: cfg.parts_dir(),
@@ -450,9 +478,27 @@ pub fn run(bind: &str, token: Option<String>, only: &str, cfg: &runtime::CellCon
             libc::signal(sig, on_signal as *const () as libc::sighandler_t);
         }
     }
+    // Pages waiting for the state to change (`/api/state?after=VERSION`), with their deadline:
+    // a new request reaches them as soon as the station sees it, not at their next poll.
+    let mut waiting: Vec<(tiny_http::Request, Instant)> = Vec::new();
     while !STOP.load(std::sync::atomic::Ordering::Relaxed) {
+        let seen = st.version;
         st.poll();
-        let Ok(Some(mut req)) = server.recv_timeout(Duration::from_millis(20)) else {
+        if !waiting.is_empty() {
+            let changed = st.version != seen;
+            let now = Instant::now();
+            let (due, rest): (Vec<_>, Vec<_>) = std::mem::take(&mut waiting)
+                .into_iter()
+                .partition(|(_, by)| changed || now >= *by);
+            waiting = rest;
+            if !due.is_empty() {
+                let s = st.state_json();
+                for (req, _) in due {
+                    json(req, 200, s.clone());
+                }
+            }
+        }
+        let Ok(Some(mut req)) = server.recv_timeout(Duration::from_millis(10)) else {
             continue;
         };
         let url_s = req.url().to_string();
@@ -474,6 +520,12 @@ pub fn run(bind: &str, token: Option<String>, only: &str, cfg: &runtime::CellCon
                 PAGE.as_bytes().to_vec(),
             ),
             (tiny_http::Method::Get, "/api/state") => {
+                // With `after` = the version the page has: held until something changes, at
+                // most a second (the ages shown stay current).
+                if q.get("after").and_then(|v| v.parse::<u64>().ok()) == Some(st.version) {
+                    waiting.push((req, Instant::now() + Duration::from_secs(1)));
+                    continue;
+                }
                 let s = st.state_json();
                 json(req, 200, s)
             }
@@ -552,6 +604,7 @@ pub fn run(bind: &str, token: Option<String>, only: &str, cfg: &runtime::CellCon
                     });
                 match sent {
                     Ok(_) => {
+                        st.version += 1;
                         tracing::info!(cell = %cell, cycle, who = %who, found = a.found, "answer sent");
                         json(
                             req,
@@ -607,6 +660,8 @@ mod tests {
             cells: BTreeMap::new(),
             scanned: None,
             shown_ns: BTreeMap::new(),
+            shown_after_ms: Vec::new(),
+            version: 0,
             faces: BTreeMap::new(),
             samples: BTreeMap::new(),
             parts_dir: Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts"),

@@ -99,7 +99,8 @@ pub fn messages() -> Vec<Message> {
             planner_generation: "u64", "generation whose plan it could release"]),
         message!(InterventionRequest, "pickcell::InterventionRequest", [cycle_id: "u64", ""; capture_ns: "u64", "ns"; part: "u8[32]", "UTF-8";
             reason: "u32", ""; reserved: "u32", "0"; image_path: "u8[256]", "PNG path"; cloud_path: "u8[256]", "PLY path";
-            model_path: "u8[256]", "mesh path"; base_from_part_guess: "f64[16]", "row-major 4x4, m"]),
+            model_path: "u8[256]", "mesh path"; base_from_part_guess: "f64[16]", "row-major 4x4, m";
+            request_ns: "u64", "CLOCK_MONOTONIC ns, when sent"]),
         message!(InterventionAnswer, "pickcell::InterventionAnswer", [cycle_id: "u64", ""; found: "u32", "1 found"; reserved: "u32", "0";
             base_from_part: "f64[16]", "row-major 4x4, m"; operator: "u8[32]", "UTF-8"]),
         message!(ControlRequest, "pickcell::ControlRequest", [kind: "u32", "1 status, 2 submit order, 3 swap planner, 4 shutdown";

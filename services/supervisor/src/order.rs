@@ -1230,6 +1230,7 @@ pub fn run_orders(
                     cloud_path: Text256::new(&cloud),
                     model_path: Text256::new(&model),
                     base_from_part_guess: guess,
+                    request_ns: monotonic_ns(),
                 };
                 ask_pub
                     .send_copy(req)
