@@ -39,6 +39,9 @@ pub struct Autonomy {
     pub calibration_samples: usize,
     /// Extra `section.key=value` settings for every config (TOML values).
     pub set: Vec<String>,
+    /// Who answers the cell's requests: `sim` (the simulated operator) or `station` (a person
+    /// at `pickcell operator-station`, played by [`crate::person`]: the page's API, the truth).
+    pub operator: String,
     /// The pickcell binary.
     pub pickcell: PathBuf,
     /// Keep every run's files here.
@@ -82,6 +85,14 @@ pub struct Tally {
     pub randomize_why: BTreeMap<String, u64>,
     /// Orders whose run failed to finish (timeout or crash), with why.
     pub broken: Vec<String>,
+    /// Cycles started from a person's answer.
+    pub hinted: u64,
+    /// Of those, the ones whose refined pose the gate accepted.
+    pub hinted_accepted: u64,
+    /// With the station: requests answered through its page API, and its refusals.
+    pub page_answers: (u64, Vec<String>),
+    /// With the station: its request → page figure (`request_to_page_ms`).
+    pub page_ms: Option<serde_json::Value>,
 }
 
 fn q(v: &[f64], p: f64) -> f64 {
@@ -108,13 +119,18 @@ impl Autonomy {
         };
         std::fs::create_dir_all(&root)?;
         println!(
-            "autonomy: {} orders × {} parts per setup, bins from seed {}, camera {} × {}, arm motion × {}, simulated operator; pickcell = {}",
+            "autonomy: {} orders × {} parts per setup, bins from seed {}, camera {} × {}, arm motion × {}, {}; pickcell = {}",
             self.orders,
             self.parts,
             self.seed_base,
             self.width,
             self.width * 4 / 5,
             self.time_scale,
+            if self.operator == "station" {
+                "a person at the operator station (its page API, the true pose)"
+            } else {
+                "simulated operator"
+            },
             self.pickcell.display()
         );
         let mut out = Vec::new();
@@ -177,6 +193,22 @@ impl Autonomy {
             );
             println!("  interventions by part and reason {:?}", t.asked_why);
             println!("  randomizes by why {:?}", t.randomize_why);
+            println!(
+                "  answered poses the gate then accepted: {} of {} cycles started from an answer ({})",
+                t.hinted_accepted,
+                t.hinted,
+                if self.operator == "station" {
+                    "answers entered through the operator station's page API"
+                } else {
+                    "the simulated operator's answers"
+                }
+            );
+            if let Some(ms) = &t.page_ms {
+                println!(
+                    "  operator station: {} requests answered through the page, request → page ms {ms}; refused {:?}",
+                    t.page_answers.0, t.page_answers.1
+                );
+            }
         }
         if self.keep.is_none() {
             let _ = std::fs::remove_dir_all(&root);
@@ -211,6 +243,10 @@ impl Autonomy {
         };
         let s = |x: &Path| toml::Value::String(x.display().to_string());
         set(&mut t, "cell.name", toml::Value::String(cell.into()));
+        if self.operator == "station" {
+            // Only the station (the person) answers.
+            set(&mut t, "operator.kind", toml::Value::String("none".into()));
+        }
         set(&mut t, "cell.parts-dir", s(parts_dir));
         set(&mut t, "cell.state-dir", s(&dir.join("state")));
         set(
@@ -369,6 +405,15 @@ impl Autonomy {
             cal_parts.len(),
             t0.elapsed().as_secs_f64()
         );
+        let station = match self.operator.as_str() {
+            "sim" => None,
+            "station" => Some(crate::person::Station::start(
+                &self.pickcell,
+                &cal_cfg,
+                &cell_base,
+            )?),
+            other => bail!("unknown operator '{other}': sim or station"),
+        };
         for i in 0..self.orders {
             let seed = self.seed_base + 10 * i as u64 + 7;
             let items = order_items(&mix, self.parts, seed);
@@ -390,22 +435,38 @@ impl Autonomy {
                 .stdout(log.try_clone()?)
                 .stderr(log)
                 .spawn()?;
+            let world = odir.join("state").join(format!("{cell}-world.json"));
+            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
             let limit = Duration::from_secs(900);
-            let status = loop {
-                if let Some(s) = child.try_wait()? {
-                    break Some(s);
-                }
-                if t.elapsed() > limit {
-                    // SIGTERM first: the cell stops its stages and cleans up after itself.
-                    // SAFETY: kill(2) on our own child's pid; no memory is involved.
-                    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
-                    std::thread::sleep(Duration::from_secs(10));
-                    let _ = child.kill();
-                    let _ = child.wait();
-                    break None;
-                }
-                std::thread::sleep(Duration::from_millis(100));
-            };
+            let (status, answered) = std::thread::scope(|sc| -> Result<_> {
+                // The person at the station answers while the order runs.
+                let person = station.as_ref().map(|st| {
+                    let (cell, world, parts, stop) =
+                        (cell.clone(), world.clone(), parts_dir.clone(), stop.clone());
+                    sc.spawn(move || crate::person::answer_until(st, &cell, world, parts, stop))
+                });
+                let status = loop {
+                    if let Some(s) = child.try_wait()? {
+                        break Some(s);
+                    }
+                    if t.elapsed() > limit {
+                        // SIGTERM first: the cell stops its stages and cleans up after itself.
+                        // SAFETY: kill(2) on our own child's pid; no memory is involved.
+                        unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+                        std::thread::sleep(Duration::from_secs(10));
+                        let _ = child.kill();
+                        let _ = child.wait();
+                        break None;
+                    }
+                    std::thread::sleep(Duration::from_millis(100));
+                };
+                stop.store(true, std::sync::atomic::Ordering::Relaxed);
+                Ok((status, person.and_then(|h| h.join().ok())))
+            })?;
+            if let Some((n, refused)) = answered {
+                tally.page_answers.0 += n;
+                tally.page_answers.1.extend(refused);
+            }
             match status {
                 None => tally
                     .broken
@@ -416,7 +477,6 @@ impl Autonomy {
                 _ => {}
             }
             let journal = odir.join("state").join(format!("{cell}-journal.sqlite"));
-            let world = odir.join("state").join(format!("{cell}-world.json"));
             read_journal(&journal, &world, &mut tally)
                 .with_context(|| format!("reading {}", journal.display()))?;
             eprintln!(
@@ -425,6 +485,9 @@ impl Autonomy {
                 tally.delivered,
                 tally.asked
             );
+        }
+        if let Some(st) = &station {
+            tally.page_ms = st.state(None).ok().map(|s| s["request_to_page_ms"].clone());
         }
         Ok(tally)
     }
@@ -499,7 +562,7 @@ fn read_journal(journal: &Path, world: &Path, t: &mut Tally) -> Result<()> {
     }
     let mut asked_since: BTreeMap<(i64, i64), bool> = BTreeMap::new();
     let mut st = c.prepare(
-        "SELECT c.id, c.order_id, c.item, c.decision, c.release_ms, p.outcome, p.duration_s FROM cycles c LEFT JOIN picks p ON p.cycle_id = c.id ORDER BY c.id",
+        "SELECT c.id, c.order_id, c.item, c.decision, c.release_ms, p.outcome, p.duration_s, c.hinted, c.reason FROM cycles c LEFT JOIN picks p ON p.cycle_id = c.id ORDER BY c.id",
     )?;
     let rows = st.query_map([], |r| {
         Ok((
@@ -510,11 +573,21 @@ fn read_journal(journal: &Path, world: &Path, t: &mut Tally) -> Result<()> {
             r.get::<_, Option<f64>>(4)?,
             r.get::<_, Option<String>>(5)?,
             r.get::<_, Option<f64>>(6)?,
+            r.get::<_, Option<bool>>(7)?.unwrap_or(false),
+            r.get::<_, Option<String>>(8)?.unwrap_or_default(),
         ))
     })?;
     for row in rows {
-        let (id, order, item, decision, release_ms, outcome, duration) = row?;
+        let (id, order, item, decision, release_ms, outcome, duration, hinted, reason) = row?;
         t.cycles += 1;
+        if hinted {
+            // The gate accepted the refined pose: a plan was released, or none was found for
+            // it (a re-pile then, which is the planner's, not the gate's).
+            t.hinted += 1;
+            t.hinted_accepted += u64::from(
+                decision == "released" || reason == "no-plan" || reason == "repeat-of-failed-pick",
+            );
+        }
         *t.decisions.entry(decision.clone()).or_default() += 1;
         let key = (order.unwrap_or(-1), item.unwrap_or(-1));
         if interventions.contains(&id) {

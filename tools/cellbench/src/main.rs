@@ -15,6 +15,7 @@ mod faults;
 mod gate_bench;
 mod live;
 mod match_bench;
+mod person;
 mod plan_bench;
 mod reliability;
 mod soak;
@@ -187,6 +188,12 @@ enum Cmd {
             default_value = "structured-light,active-stereo"
         )]
         noise_models: Vec<String>,
+        /// Part sets: shipped, generated (six types built from `--seed`).
+        #[arg(long, value_delimiter = ',', default_value = "shipped,generated")]
+        parts_set: Vec<String>,
+        /// Seed of the generated part types.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
     },
     /// Fault injection: SIGKILL each stage of a streaming cell many times; recovery times and
     /// the cell's own accounting.
@@ -306,6 +313,10 @@ enum Cmd {
         /// 640 × 512, 20 calibration clouds.
         #[arg(long)]
         quick: bool,
+        /// Who answers the cell: `sim` (the simulated operator) or `station` (a person at
+        /// `pickcell operator-station`, answering through its page API with the true pose).
+        #[arg(long, default_value = "sim")]
+        operator: String,
     },
     /// (internal) The subscriber side of `delivery`, run as a separate process.
     #[command(hide = true)]
@@ -427,6 +438,8 @@ fn main() -> Result<()> {
             cases,
             poses,
             noise_models,
+            parts_set,
+            seed,
         } => reliability::plan_truth(
             cases,
             &poses
@@ -437,6 +450,8 @@ fn main() -> Result<()> {
                 .iter()
                 .map(|m| noise_model(m))
                 .collect::<Result<Vec<_>>>()?,
+            &parts_set,
+            seed,
         ),
         Cmd::Faults {
             kills,
@@ -497,6 +512,7 @@ fn main() -> Result<()> {
             pickcell,
             keep,
             quick,
+            operator,
         } => {
             let pickcell = pickcell_or_beside(pickcell)?;
             let a = if quick {
@@ -511,6 +527,7 @@ fn main() -> Result<()> {
                     time_scale: 50.0,
                     calibration_samples: 20,
                     set,
+                    operator,
                     pickcell,
                     keep,
                 }
@@ -526,6 +543,7 @@ fn main() -> Result<()> {
                     time_scale,
                     calibration_samples,
                     set,
+                    operator,
                     pickcell,
                     keep,
                 }

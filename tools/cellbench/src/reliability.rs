@@ -14,28 +14,50 @@ use rand_distr::{Distribution, Normal};
 use shared_types::PointXyz;
 use std::sync::Arc;
 
-/// Runs `cases` cases for every camera pose × sensor model.
+/// Runs `cases` cases for every part set × camera pose × sensor model. Part sets: `shipped`
+/// (the six types of `config/parts/`) or `generated` (six types `hw::partgen` builds from
+/// `seed`, written to a scratch folder: nobody tuned the planner on them).
 pub fn plan_truth(
     cases: usize,
     poses: &[crate::match_bench::Pose],
     models: &[hw::sim_camera::NoiseModel],
+    sets: &[String],
+    seed: u64,
 ) -> Result<()> {
     let cfg = crate::base_config()?;
     let runtime::config::CameraSection::Sim(base_cam) = cfg.camera.clone() else {
         bail!("needs the simulated camera")
     };
-    for pose in poses {
-        for &model in models {
-            let cam = hw::sim_camera::SimCameraConfig {
-                position_mm: pose.position_mm,
-                noise_model: model,
-                ..base_cam.clone()
-            };
-            println!("## camera {}, sensor {}", pose.name, model.name());
-            one_setup(&cfg, &cam, cases)?;
-            println!();
+    let scratch = std::env::temp_dir().join(format!("cellbench-plan-truth-{}", std::process::id()));
+    for set in sets {
+        let (dir, names) = match set.as_str() {
+            "shipped" => (cfg.parts_dir(), cfg.all_part_names()?),
+            "generated" => {
+                let dir = scratch.join("parts");
+                std::fs::create_dir_all(&dir)?;
+                let names = hw::partgen::write_set(&dir, seed, 6)?;
+                (dir, names)
+            }
+            other => bail!("unknown part set '{other}': shipped or generated"),
+        };
+        for pose in poses {
+            for &model in models {
+                let cam = hw::sim_camera::SimCameraConfig {
+                    position_mm: pose.position_mm,
+                    noise_model: model,
+                    ..base_cam.clone()
+                };
+                println!(
+                    "## parts {set}, camera {}, sensor {}",
+                    pose.name,
+                    model.name()
+                );
+                one_setup(&cfg, &cam, cases, &dir, &names)?;
+                println!();
+            }
         }
     }
+    let _ = std::fs::remove_dir_all(&scratch);
     Ok(())
 }
 
@@ -44,13 +66,14 @@ fn one_setup(
     cfg: &runtime::CellConfig,
     cam_cfg: &hw::sim_camera::SimCameraConfig,
     cases: usize,
+    parts_dir: &std::path::Path,
+    names: &[String],
 ) -> Result<()> {
     let gripper = planner::stage::gripper_for(cfg);
     let prm = planner::stage::params_for(cfg);
-    let names = cfg.all_part_names()?;
     let parts: Vec<Arc<PartModel>> = names
         .iter()
-        .map(|n| PartModel::load(&cfg.parts_dir(), n).map(Arc::new))
+        .map(|n| PartModel::load(parts_dir, n).map(Arc::new))
         .collect::<Result<_, _>>()?;
     let models: Vec<matcher::model::Model> = parts
         .iter()
