@@ -190,55 +190,64 @@ pub fn plan_pick(
     // pose. The rest are ranked by how much room they leave (capped), then by quality, so the
     // candidates do not all share one blocked approach.
     let room_cap = 0.012;
-    let mut ranked: Vec<(f64, Grasp)> = grasps
+    // Each grasp at the first screened depth that clears: the pad centred on the contacts
+    // where it can be, nearer the finger tips only where it must be (a part lying low). Ranking
+    // by the room the tips gain there instead cost shipped parts released plans (plan-truth,
+    // σ 1 mm: 23 → 20 of 23 admitting cases): a hold near the tips tolerates less error.
+    let room_at = |g: &Grasp, depth: f64| -> Option<f64> {
+        let grasp = plan::grasp_pose(g, gripper, &estimate.base_from_part, depth);
+        let open = plan::approach_opening(g, gripper, prm);
+        // The finger tips (the pads), the part of the gripper that reaches deepest.
+        let [_, f1, f2] = gripper.boxes(open);
+        let tips = [f1, f2]
+            .iter()
+            .map(|f| {
+                let mut tip = *f;
+                tip.half.z = gripper.pad_length_m / 2.0;
+                tip.tool_from_box.translation.z = 0.0;
+                scene.box_clearance(&tip, &grasp, room_cap)
+            })
+            .fold(f64::INFINITY, f64::min);
+        if tips < prm.clearance_m {
+            return None;
+        }
+        let z = grasp.rotation * nalgebra::Vector3::z();
+        let pre = Isometry3::from_parts(
+            nalgebra::Translation3::from(grasp.translation.vector - z * prm.pre_grasp_m),
+            grasp.rotation,
+        );
+        let whole = gripper
+            .boxes(open)
+            .iter()
+            .map(|b| scene.box_clearance(b, &pre, room_cap))
+            .fold(f64::INFINITY, f64::min);
+        (whole >= prm.clearance_m).then_some(tips.min(whole).min(room_cap))
+    };
+    let mut ranked: Vec<(f64, f64, Grasp)> = grasps
         .iter()
         .filter(|g| plan::reachable(g, gripper, &estimate.base_from_part, prm))
         .take(prm.screened.max(1))
         .filter_map(|g| {
-            let grasp = plan::grasp_pose(g, gripper, &estimate.base_from_part, 0.15);
-            let open = plan::approach_opening(g, gripper, prm);
-            // The finger tips (the pads), the part of the gripper that reaches deepest.
-            let [_, f1, f2] = gripper.boxes(open);
-            let tips = [f1, f2]
+            plan::GRASP_DEPTHS
                 .iter()
-                .map(|f| {
-                    let mut tip = *f;
-                    tip.half.z = gripper.pad_length_m / 2.0;
-                    tip.tool_from_box.translation.z = 0.0;
-                    scene.box_clearance(&tip, &grasp, room_cap)
-                })
-                .fold(f64::INFINITY, f64::min);
-            if tips < prm.clearance_m {
-                return None;
-            }
-            let z = grasp.rotation * nalgebra::Vector3::z();
-            let pre = Isometry3::from_parts(
-                nalgebra::Translation3::from(grasp.translation.vector - z * prm.pre_grasp_m),
-                grasp.rotation,
-            );
-            let whole = gripper
-                .boxes(open)
-                .iter()
-                .map(|b| scene.box_clearance(b, &pre, room_cap))
-                .fold(f64::INFINITY, f64::min);
-            if whole < prm.clearance_m {
-                return None;
-            }
-            Some((tips.min(whole).min(room_cap), *g))
+                .find_map(|&depth| room_at(g, depth).map(|room| (room, depth, *g)))
         })
         .collect();
-    // Most room first (in 2 mm steps, so quality still orders grasps of about equal room).
+    // Grasps held at the default depth first, then most room (in 2 mm steps, so quality
+    // still orders grasps of about equal room).
     ranked.sort_by(|a, b| {
         let (ra, rb) = ((a.0 / 0.002).floor(), (b.0 / 0.002).floor());
-        rb.total_cmp(&ra).then(b.1.quality.total_cmp(&a.1.quality))
+        a.1.total_cmp(&b.1)
+            .then(rb.total_cmp(&ra))
+            .then(b.2.quality.total_cmp(&a.2.quality))
     });
     // Distinct grasps: not the same contacts approached from nearly the same direction.
-    let mut chosen: Vec<Grasp> = Vec::new();
-    for (_, g) in &ranked {
+    let mut chosen: Vec<(Grasp, f64)> = Vec::new();
+    for (_, depth, g) in &ranked {
         if chosen.len() >= prm.candidates.max(1) {
             break;
         }
-        let same = chosen.iter().any(|c| {
+        let same = chosen.iter().any(|(c, _)| {
             let dc = (c.contacts[0] - g.contacts[0])
                 .norm()
                 .min((c.contacts[0] - g.contacts[1]).norm());
@@ -247,7 +256,7 @@ pub fn plan_pick(
             dc < 0.006 && za.angle(&zb) < 20f64.to_radians()
         });
         if !same {
-            chosen.push(*g);
+            chosen.push((*g, *depth));
         }
     }
     tracing::debug!(
@@ -282,7 +291,7 @@ pub fn plan_pick(
     let away = scene.away_from_neighbours(&estimate.base_from_part, model.radius + 0.03);
     let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(prm.seed ^ 0x5eed_91a7);
     let mut k = 0u64;
-    'search: for g in &chosen {
+    'search: for (g, depth) in &chosen {
         let mut ways = vec![plan::Extraction::Up, plan::Extraction::Back];
         if let Some(a) = away {
             ways.push(plan::Extraction::Away(a));
@@ -292,7 +301,15 @@ pub fn plan_pick(
                 out.truncated = true;
                 break 'search;
             }
-            let c = plan::build_plan(g, gripper, &estimate.base_from_part, way, prm, &mut rng);
+            let c = plan::build_plan(
+                g,
+                gripper,
+                &estimate.base_from_part,
+                *depth,
+                way,
+                prm,
+                &mut rng,
+            );
             let e = evaluate(&c, scene, model, gripper, estimate, prm, k);
             k += 1;
             out.plans_evaluated += 1;

@@ -80,18 +80,43 @@ pub fn grasp_pose(
     )
 }
 
-/// One candidate plan for grasp `g` leaving by `extraction`, its free key postures drawn from
-/// `rng` (grasp depth 0–0.3 pad lengths, pre-grasp 0.6–1.4 × nominal, initial approach within
-/// 30 mm sideways above the pre-grasp).
+/// The grasp depths the planner screens, in pad lengths back from the contacts: the pad centred
+/// on them (within ± 0.15), then nearer the finger tips, which keeps the tips off what a low,
+/// thin part rests on (a plate lying on the floor is pinched by its upper edge). The deepest
+/// leaves the contacts 0.1 pad lengths inside the pad's end.
+pub const GRASP_DEPTHS: [f64; 3] = [0.15, 0.28, 0.4];
+
+/// The range a plan's grasp depth is drawn from, for the screened depth `depth`: ± 0.15 about
+/// the first (the default), else from it to 0.12 nearer the tips, never past the deepest.
+pub fn depth_range(depth: f64) -> (f64, f64) {
+    let deepest = GRASP_DEPTHS[GRASP_DEPTHS.len() - 1];
+    if depth <= GRASP_DEPTHS[0] {
+        ((depth - 0.15).max(0.0), depth + 0.15)
+    } else {
+        (depth.min(deepest), (depth + 0.12).min(deepest))
+    }
+}
+
+/// One candidate plan for grasp `g` held at about `depth` pad lengths back from the contacts
+/// (drawn from [`depth_range`]) and leaving by `extraction`, its other free key postures drawn
+/// from `rng` (pre-grasp 0.6–1.4 × nominal, initial approach within 30 mm sideways above the
+/// pre-grasp).
 pub fn build_plan(
     g: &Grasp,
     gripper: &Gripper,
     base_from_part: &Isometry3<f64>,
+    depth: f64,
     extraction: Extraction,
     prm: &PlannerParams,
     rng: &mut Xoshiro256PlusPlus,
 ) -> CandidatePlan {
-    let grasp = grasp_pose(g, gripper, base_from_part, rng.random_range(0.0..0.3));
+    let (lo, hi) = depth_range(depth);
+    let depth = if hi > lo {
+        rng.random_range(lo..hi)
+    } else {
+        lo
+    };
+    let grasp = grasp_pose(g, gripper, base_from_part, depth);
     let z = grasp.rotation * Vector3::z();
     let open = approach_opening(g, gripper, prm);
     let d = prm.pre_grasp_m * rng.random_range(0.6..1.4);
@@ -200,6 +225,7 @@ pub fn candidate_plans(
                 ok[k % ok.len()],
                 gripper,
                 base_from_part,
+                GRASP_DEPTHS[0],
                 Extraction::Up,
                 prm,
                 &mut rng,

@@ -19,6 +19,17 @@ pub struct TruthOutcome {
     pub failed_phase: Option<u32>,
     /// Smallest clearance met on the way, metres.
     pub min_clearance_m: f64,
+    /// What the failing clearance was to, if a clearance failed.
+    pub met: Option<Met>,
+}
+
+/// What a clearance in the true world is measured to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Met {
+    /// The bin's floor or a wall.
+    Bin,
+    /// Part instance `i` of the scene (the target or another).
+    Part(usize),
 }
 
 fn iso32(i: &Isometry3<f64>) -> Isometry3<f32> {
@@ -50,19 +61,35 @@ impl<'a> TrueWorld<'a> {
 
     /// Clearance of `shape` at `pose` to the world, leaving out part `skip`.
     pub fn clearance(&self, pose: &Isometry3<f64>, shape: &dyn Shape, skip: Option<usize>) -> f64 {
+        self.nearest(pose, shape, skip).0
+    }
+
+    /// Clearance of `shape` at `pose` to the world, leaving out part `skip`, and what it is to.
+    pub fn nearest(
+        &self,
+        pose: &Isometry3<f64>,
+        shape: &dyn Shape,
+        skip: Option<usize>,
+    ) -> (f64, Met) {
         let mut c = self
             .statics
             .iter()
-            .map(|(iso, b)| gap(pose, shape, iso, b))
-            .fold(f64::INFINITY, f64::min);
+            .map(|(iso, b)| (gap(pose, shape, iso, b), Met::Bin))
+            .fold(
+                (f64::INFINITY, Met::Bin),
+                |a, b| if b.0 < a.0 { b } else { a },
+            );
         for (i, p) in self.scene.parts.iter().enumerate() {
             if Some(i) != skip {
-                c = c.min(gap(
+                let g = gap(
                     pose,
                     shape,
                     &p.base_from_part,
                     self.scene.shape(p.model).as_ref(),
-                ));
+                );
+                if g < c.0 {
+                    c = (g, Met::Part(i));
+                }
             }
         }
         c
@@ -83,6 +110,7 @@ pub fn execute_in_truth(
             success: false,
             failed_phase: Some(phase::GRASP),
             min_clearance_m: 0.0,
+            met: None,
         };
     };
     // A symmetric part's true pose is known only up to its symmetry: take the equivalent pose
@@ -100,24 +128,25 @@ pub fn execute_in_truth(
         .unwrap_or(tp.base_from_part);
     let true_world = TrueWorld::new(scene);
     let world = |pose: &Isometry3<f64>, shape: &dyn Shape, skip: Option<usize>| {
-        true_world.clearance(pose, shape, skip)
+        true_world.nearest(pose, shape, skip)
     };
     let grasp_inv = plan.base_from_grasp.inverse();
     let lift_start = plan.base_from_grasp.translation.vector.z;
-    let fail = |phase: u32, c: f64| TruthOutcome {
+    let fail = |phase: u32, c: f64, met: Option<Met>| TruthOutcome {
         success: false,
         failed_phase: Some(phase),
         min_clearance_m: c,
+        met,
     };
     for w in &plan.waypoints {
         // The gripper: against everything while approaching, against all but the target after.
         let skip = (w.phase != phase::APPROACH).then_some(target);
         for b in gripper.boxes(w.opening_m) {
             let pose = w.base_from_tool * b.tool_from_box;
-            let c = world(&pose, &b.cuboid(), skip);
+            let (c, met) = world(&pose, &b.cuboid(), skip);
             min_c = min_c.min(c);
             if c < clearance_m {
-                return fail(w.phase, c);
+                return fail(w.phase, c, Some(met));
             }
         }
         match w.phase {
@@ -130,7 +159,7 @@ pub fn execute_in_truth(
                         && q.x.abs() <= plan.open_m / 2.0
                 });
                 if !on_pads {
-                    return fail(phase::GRASP, min_c);
+                    return fail(phase::GRASP, min_c, None);
                 }
             }
             phase::EXTRACTION => {
@@ -138,10 +167,10 @@ pub fn execute_in_truth(
                     continue;
                 }
                 let carried = w.base_from_tool * grasp_inv * truth;
-                let c = world(&carried, scene.shape(tp.model).as_ref(), Some(target));
+                let (c, met) = world(&carried, scene.shape(tp.model).as_ref(), Some(target));
                 min_c = min_c.min(c);
                 if c < clearance_m {
-                    return fail(phase::EXTRACTION, c);
+                    return fail(phase::EXTRACTION, c, Some(met));
                 }
             }
             _ => {}
@@ -151,5 +180,6 @@ pub fn execute_in_truth(
         success: true,
         failed_phase: None,
         min_clearance_m: min_c,
+        met: None,
     }
 }

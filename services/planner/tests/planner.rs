@@ -452,6 +452,59 @@ fn an_obstacle_straight_above_is_passed_with_a_tilted_approach() {
 }
 
 #[test]
+fn a_thin_plate_lying_on_the_floor_is_pinched_near_the_finger_tips() {
+    // An 8 mm plate on the floor: with the pads centred on contacts at most 8 mm up, the finger
+    // tips would go 10 mm lower, into the floor, for every grasp across it. Held nearer the
+    // tips (the contacts in the pad's lower part), its upper edge can be pinched.
+    let dir = tempfile::tempdir().unwrap();
+    let part = hw::partgen::GeneratedPart {
+        name: "test-plate".into(),
+        family: hw::partgen::Family::HolePlate,
+        mesh: hw::partgen::hole_plate(80.0, 50.0, 8.0, [25.0, 12.0], [15.0, 0.0]),
+        description: "an 80 × 50 × 8 mm plate with a hole".into(),
+    };
+    hw::partgen::write(dir.path(), &part).unwrap();
+    let m = Model::new(&PartModel::load(dir.path(), "test-plate").unwrap(), 0.002).unwrap();
+    let g = Gripper::default();
+    let grasps = synthesize(&m, &g, &SynthesisParams::default());
+    let pose = resting(&m);
+    let scene = PlanScene::new(&floor(None), &m, &pose, 0.002, 0.002);
+    let e = est(pose, 0.0005, 0.5f64.to_radians());
+    let prm = PlannerParams::default();
+    let out = plan_pick(&m, &grasps, &g, &scene, &e, &prm, None);
+    assert!(out.released, "{}", out.explanation);
+    let (plan, _) = out.best.unwrap();
+    // The contacts sit nearer the tips than any depth the default draw reaches (0–0.3 pad
+    // lengths, pads centred at 0.15), and still on the pads.
+    let tool_from_part = plan.base_from_grasp.inverse() * pose;
+    for c in plan.grasp.contacts {
+        let q = tool_from_part * c;
+        assert!(
+            q.z > 0.3 * g.pad_length_m && q.z <= g.pad_length_m / 2.0,
+            "contact {:.1} mm along the approach from the pad centre",
+            q.z * 1e3
+        );
+    }
+    // Every finger tip stays above the floor by the clearance at the grasp.
+    let [_, f1, f2] = g.boxes(plan.grasp.width_m);
+    for f in [f1, f2] {
+        let tip = plan.base_from_grasp * f.tool_from_box * Point3::new(0.0, 0.0, f.half.z);
+        assert!(
+            tip.z >= prm.clearance_m - 1e-6,
+            "finger tip at {:.1} mm",
+            tip.z * 1e3
+        );
+    }
+    // Fully evaluated on another stream, the plan holds.
+    let full = PlannerParams {
+        sequential: false,
+        ..prm
+    };
+    let again = evaluate(&plan, &scene, &m, &g, &e, &full, 7);
+    assert!(1.0 - again.p_fail >= 0.97, "{:?}", again.failures);
+}
+
+#[test]
 fn a_part_under_an_overhang_leaves_sideways() {
     let (m, grasps, g, pose) = setup();
     let top = m
@@ -500,6 +553,7 @@ fn a_part_under_an_overhang_leaves_sideways() {
         &plan.grasp,
         &g,
         &pose,
+        plan::GRASP_DEPTHS[0],
         plan::Extraction::Up,
         &prm,
         &mut <rand_xoshiro::Xoshiro256PlusPlus as rand::SeedableRng>::seed_from_u64(3),

@@ -243,12 +243,19 @@ fn one_setup(
                     .or_default() += 1;
                 if std::env::var_os("CELLBENCH_VERBOSE").is_some() {
                     eprintln!(
-                        "case {c} ({}, σ {:.0} mm): released at {:.3}, failed in {phase}, extraction {:?}, min clearance {:.2} mm",
+                        "case {c} ({}, σ {:.0} mm): released at {:.3}, failed in {phase}, extraction {:?}, min clearance {:.2} mm to {}",
                         names[t],
                         sp * 1e3,
                         1.0 - e.p_fail,
                         plan.extraction,
-                        outcome.min_clearance_m * 1e3
+                        outcome.min_clearance_m * 1e3,
+                        match outcome.met {
+                            Some(planner::truth::Met::Bin) => "the bin".to_string(),
+                            Some(planner::truth::Met::Part(i)) if i == ti =>
+                                "the target".to_string(),
+                            Some(planner::truth::Met::Part(i)) => format!("part {i}"),
+                            None => "–".to_string(),
+                        }
                     );
                 }
             }
