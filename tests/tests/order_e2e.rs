@@ -983,6 +983,14 @@ fn in_a_real_browser_a_person_places_the_part_and_the_order_completes() {
     let cell = unique_cell("browser");
     let (station, url) = start_station(&cfg, &cell);
     let base = url.split("/?").next().unwrap().to_string();
+    // A figure in the state folder (as `pickcell sweep uncertainty --out` can put one there):
+    // the page offers it.
+    std::fs::create_dir_all(d.path().join("state")).unwrap();
+    std::fs::copy(
+        repo().join("config/fine-positioning/calibration-block-fig26.png"),
+        d.path().join("state/calibration-block-fig26.png"),
+    )
+    .unwrap();
     let browser = Browser::start();
     // Without the token the page refuses.
     browser.go(&format!("{base}/"));
@@ -1092,6 +1100,30 @@ fn in_a_real_browser_a_person_places_the_part_and_the_order_completes() {
         wait_until(Duration::from_secs(10), || near_truth(&centre())),
         "the part drawn at {:?}, the truth at {truth}",
         centre()
+    );
+    // The cell view: the daemon's order progress and every stage's heartbeat.
+    let cells = browser.find("#cells");
+    assert!(
+        wait_until(Duration::from_secs(10), || {
+            let t = browser.text(&cells);
+            t.contains("0 of 1 parts of the current order delivered")
+                && ["ingest", "matcher", "gate", "arm"]
+                    .iter()
+                    .all(|s| t.contains(&format!("{s} (pid")))
+                && t.contains("alive")
+        }),
+        "{}",
+        browser.text(&cells)
+    );
+    // The figure is listed and its picture served.
+    assert!(
+        wait_until(Duration::from_secs(10), || {
+            browser
+            .script("const i = document.getElementById('figimg'); return document.getElementById('figure').value === 'calibration-block-fig26.png' && i.complete && i.naturalWidth > 0;")
+            .as_bool()
+            .unwrap_or(false)
+        }),
+        "the figure was not shown"
     );
     if let Ok(dir) = std::env::var("PICKCELL_SCREENSHOTS") {
         browser.screenshot(&Path::new(&dir).join("operator-station-request.png"));

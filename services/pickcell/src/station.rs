@@ -8,13 +8,21 @@
 use anyhow::{Context, Result, bail};
 use operator::desk::{Answer, Desk};
 use runtime::{Cell, CellNode, Ipc, monotonic_ns};
-use shared_types::{CycleReport, InterventionAnswer, InterventionRequest, Verdict, catalogue};
+use shared_types::{
+    ControlRequest, ControlResponse, CycleReport, DetectionSet, Heartbeat, InterventionAnswer,
+    InterventionRequest, Verdict, catalogue, control,
+};
 use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 type Sub<T> = iceoryx2::port::subscriber::Subscriber<Ipc, T, ()>;
 type Pub<T> = iceoryx2::port::publisher::Publisher<Ipc, T, ()>;
+type PendingStatus =
+    iceoryx2::pending_response::PendingResponse<Ipc, ControlRequest, (), ControlResponse, ()>;
+
+/// How often the station asks each cell's daemon for its status (order progress).
+const STATUS_EVERY: Duration = Duration::from_secs(1);
 
 /// One cell the station is attached to.
 struct Attached {
@@ -22,11 +30,22 @@ struct Attached {
     requests: Sub<InterventionRequest>,
     reports: Sub<CycleReport>,
     verdicts: Sub<Verdict>,
+    detections: Sub<DetectionSet>,
+    heartbeats: Sub<Heartbeat>,
     answers: Pub<InterventionAnswer>,
+    control: runtime::ControlClient,
+    /// The status request under way, and when it was sent.
+    status_pending: Option<(PendingStatus, Instant)>,
+    /// The daemon's last status answer, and when it came.
+    status: Option<(ControlResponse, Instant)>,
     /// The last cycles (newest last).
     cycles: VecDeque<CycleReport>,
     /// The last verdicts (newest last).
     last_verdicts: VecDeque<Verdict>,
+    /// The last detection sets (newest last): a request's candidates are its cycle's.
+    last_sets: VecDeque<DetectionSet>,
+    /// Each stage process's last heartbeat: name → (pid, when seen).
+    stages: BTreeMap<String, (u32, Instant)>,
     // Ports are dropped before the node they were made on.
     _node: CellNode,
 }
@@ -40,11 +59,18 @@ impl Attached {
             requests,
             reports,
             verdicts,
+            detections,
+            heartbeats,
             answers,
+            control,
+            status_pending,
             _node,
             ..
         } = self;
-        drop((requests, reports, verdicts, answers));
+        drop(status_pending);
+        drop((
+            requests, reports, verdicts, detections, heartbeats, answers, control,
+        ));
         drop(_node);
         cell.cleanup_dead_nodes();
         // No process of the cell left: remove what it and the station left behind, as a new
@@ -55,17 +81,84 @@ impl Attached {
     fn open(name: &str) -> Result<Attached> {
         let cell = Cell::new(name)?;
         let node = cell.node(&format!("station-{}", std::process::id()))?;
+        let control = cell
+            .control(&node)?
+            .client_builder()
+            .create()
+            .map_err(|e| anyhow::anyhow!("control client on cell '{name}': {e:?}"))?;
         Ok(Attached {
             requests: cell.subscriber(&node, &catalogue::INTERVENTION_REQUESTS)?,
             reports: cell.subscriber(&node, &catalogue::CYCLE_REPORTS)?,
             verdicts: cell.subscriber(&node, &catalogue::VERDICTS)?,
+            detections: cell.subscriber(&node, &catalogue::DETECTIONS)?,
+            heartbeats: cell.subscriber(&node, &catalogue::HEARTBEAT)?,
             answers: cell.publisher(&node, &catalogue::INTERVENTION_ANSWERS)?,
+            control,
+            status_pending: None,
+            status: None,
             cycles: VecDeque::new(),
             last_verdicts: VecDeque::new(),
+            last_sets: VecDeque::new(),
+            stages: BTreeMap::new(),
             _node: node,
             cell,
         })
     }
+
+    /// Asks the daemon for its status every [`STATUS_EVERY`] without waiting for the answer
+    /// (the station has one thread); takes the answer when it has come. True if it changed.
+    fn poll_status(&mut self) -> bool {
+        let mut changed = false;
+        if let Some((p, sent)) = &self.status_pending {
+            match p.receive() {
+                Ok(Some(r)) => {
+                    self.status = Some((*r.payload(), Instant::now()));
+                    self.status_pending = None;
+                    changed = true;
+                }
+                // A daemon that does not answer in time (busy starting, or gone) is asked again.
+                Ok(None) if sent.elapsed() < 5 * STATUS_EVERY => {}
+                _ => self.status_pending = None,
+            }
+        }
+        let due = self
+            .status
+            .as_ref()
+            .is_none_or(|(_, t)| t.elapsed() >= STATUS_EVERY);
+        if self.status_pending.is_none() && due {
+            let req = ControlRequest {
+                kind: control::STATUS,
+                ..Default::default()
+            };
+            if let Ok(p) = self.control.send_copy(req) {
+                self.status_pending = Some((p, Instant::now()));
+            }
+        }
+        changed
+    }
+}
+
+/// The detections of `set` as the page's controls hold a pose: origin (mm), the resting face
+/// nearest each one's orientation, its yaw, and the tilt that remains off that face.
+fn candidates_of(
+    set: &DetectionSet,
+    faces: &[nalgebra::UnitQuaternion<f64>],
+) -> Vec<serde_json::Value> {
+    set.detections
+        .iter()
+        .take(set.count as usize)
+        .filter_map(|d| {
+            let iso = hw::geom::iso_from_row_major(&d.base_from_part, 1e-3).ok()?;
+            let (face, yaw, tilt) = operator::desk::face_and_yaw(&iso.rotation, faces)?;
+            let t = iso.translation.vector * 1e3;
+            Some(serde_json::json!({
+                "x_mm": t.x, "y_mm": t.y, "z_mm": t.z,
+                "face": face, "yaw_deg": yaw, "tilt_deg": tilt,
+                "rho_mm": d.rho_m * 1e3,
+                "filtered": d.filtered_fraction,
+            }))
+        })
+        .collect()
 }
 
 /// The names of the cells with shared memory on this host.
@@ -106,6 +199,8 @@ struct Station {
     /// Surface samples by part type (part frame, m), for the page's 3D view.
     samples: BTreeMap<String, Vec<nalgebra::Point3<f64>>>,
     parts_dir: PathBuf,
+    /// Folders whose figure PNGs the page offers.
+    figure_dirs: Vec<PathBuf>,
     /// Only cells whose name starts with this.
     only: String,
 }
@@ -294,7 +389,59 @@ impl Station {
                     a.last_verdicts.pop_front();
                 }
             }
+            while let Ok(Some(d)) = a.detections.receive() {
+                self.version += 1;
+                a.last_sets.push_back(*d);
+                if a.last_sets.len() > 20 {
+                    a.last_sets.pop_front();
+                }
+            }
+            // Heartbeats come ten times a second per stage: they change what a page shows only
+            // by ages, which the page's once-a-second refresh keeps current.
+            while let Ok(Some(h)) = a.heartbeats.receive() {
+                a.stages
+                    .insert(h.name.as_str().to_string(), (h.pid, Instant::now()));
+            }
+            if a.poll_status() {
+                self.version += 1;
+            }
         }
+    }
+
+    /// A request's candidates: the matcher's detections of its cycle, as the page's controls
+    /// hold a pose (origin in mm, resting face, yaw), best first.
+    fn candidates(&mut self, cell: &str, cycle: u64, part: &str) -> Vec<serde_json::Value> {
+        let Some(set) = self
+            .cells
+            .get(cell)
+            .and_then(|a| a.last_sets.iter().find(|d| d.stamp.cycle_id == cycle))
+            .copied()
+        else {
+            return Vec::new();
+        };
+        let faces = self.faces_of(part).to_vec();
+        candidates_of(&set, &faces)
+    }
+
+    /// The pictures the page shows (Fig. 22, Figs. 26–27): PNG files with "fig" in their name in
+    /// the figure folders, by name.
+    fn figures(&self) -> BTreeMap<String, PathBuf> {
+        let mut out = BTreeMap::new();
+        for dir in &self.figure_dirs {
+            let Ok(rd) = std::fs::read_dir(dir) else {
+                continue;
+            };
+            for e in rd.flatten() {
+                let p = e.path();
+                let Some(name) = p.file_name().and_then(|n| n.to_str()).map(str::to_string) else {
+                    continue;
+                };
+                if name.ends_with(".png") && name.contains("fig") {
+                    out.entry(name).or_insert(p);
+                }
+            }
+        }
+        out
     }
 
     fn state_json(&mut self) -> serde_json::Value {
@@ -308,6 +455,25 @@ impl Station {
         let faces: BTreeMap<String, usize> = parts
             .iter()
             .map(|p| (p.clone(), self.faces_of(p).len()))
+            .collect();
+        let open: Vec<(String, u64, String)> = self
+            .desk
+            .all()
+            .filter(|o| o.closed.is_none())
+            .map(|o| {
+                (
+                    o.cell.clone(),
+                    o.request.cycle_id,
+                    o.request.part.as_str().to_string(),
+                )
+            })
+            .collect();
+        let candidates: BTreeMap<(String, u64), Vec<serde_json::Value>> = open
+            .into_iter()
+            .map(|(cell, cycle, part)| {
+                let c = self.candidates(&cell, cycle, &part);
+                ((cell, cycle), c)
+            })
             .collect();
         for o in self.desk.all() {
             let r = &o.request;
@@ -327,7 +493,12 @@ impl Station {
                     .iter()
                     .find(|v| o.answer.is_some() && v.stamp.cycle_id > r.cycle_id)
             });
+            let candidates = candidates
+                .get(&(o.cell.clone(), r.cycle_id))
+                .cloned()
+                .unwrap_or_default();
             requests.push(serde_json::json!({
+                "candidates": candidates,
                 "cell": o.cell,
                 "cycle": r.cycle_id,
                 "part": r.part.as_str(),
@@ -355,6 +526,16 @@ impl Station {
             .map(|(name, a)| {
                 serde_json::json!({
                     "cell": name,
+                    "status": a.status.as_ref().map(|(r, t)| serde_json::json!({
+                        "message": r.message.as_str(),
+                        "mode": r.mode,
+                        "parts_done": r.parts_done,
+                        "parts_total": r.parts_total,
+                        "age_s": t.elapsed().as_secs_f64(),
+                    })),
+                    "stages": a.stages.iter().map(|(n, (pid, t))| serde_json::json!({
+                        "name": n, "pid": pid, "age_s": t.elapsed().as_secs_f64(),
+                    })).collect::<Vec<_>>(),
                     "cycles": a.cycles.iter().rev().map(|c| serde_json::json!({
                         "cycle": c.cycle_id,
                         "decision": supervisor::order::decision_name(c.decision),
@@ -374,6 +555,7 @@ impl Station {
             "version": self.version,
             "requests": requests,
             "cells": cells,
+            "figures": self.figures().into_keys().collect::<Vec<_>>(),
             "request_to_page_ms": {"requests": after.len(), "p50": q(0.5), "p99": q(0.99), "max": q(1.0)},
         })
     }
@@ -470,6 +652,11 @@ pub fn run(bind: &str, token: Option<String>, only: &str, cfg: &runtime::CellCon
         faces: BTreeMap::new(),
         samples: BTreeMap::new(),
         parts_dir: cfg.parts_dir(),
+        figure_dirs: vec![
+            cfg.fine_positioning_dir(),
+            cfg.state_dir(),
+            PathBuf::from("."),
+        ],
         only: only.to_string(),
     };
     for sig in [libc::SIGTERM, libc::SIGINT] {
@@ -544,6 +731,21 @@ pub fn run(bind: &str, token: Option<String>, only: &str, cfg: &runtime::CellCon
                         Err(e) => json(req, 404, serde_json::json!({"error": format!("{p}: {e}")})),
                     },
                     None => json(req, 404, serde_json::json!({"error": "no such request"})),
+                }
+            }
+            (tiny_http::Method::Get, "/api/figure") => {
+                // Only a name the station lists: no path from the page is opened.
+                let name = q.get("name").cloned().unwrap_or_default();
+                match st.figures().get(&name) {
+                    Some(p) => match std::fs::read(p) {
+                        Ok(b) => respond(req, 200, "image/png", b),
+                        Err(e) => json(
+                            req,
+                            404,
+                            serde_json::json!({"error": format!("{}: {e}", p.display())}),
+                        ),
+                    },
+                    None => json(req, 404, serde_json::json!({"error": "no such figure"})),
                 }
             }
             (tiny_http::Method::Get, "/api/point") => {
@@ -665,6 +867,7 @@ mod tests {
             faces: BTreeMap::new(),
             samples: BTreeMap::new(),
             parts_dir: Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts"),
+            figure_dirs: Vec::new(),
             only: String::new(),
         }
     }
@@ -695,6 +898,45 @@ mod tests {
         // The click was on the top: every drawn point lies at or below it.
         assert!(shown.chunks(3).all(|s| s[2] <= 60.0 + 1e-6));
         assert!(shown.chunks(3).any(|s| (s[2] - 60.0).abs() < 1.0));
+    }
+
+    #[test]
+    fn a_candidate_is_the_pose_the_desk_sends_when_the_page_uses_it() {
+        let mut st = station();
+        let faces = st.faces_of("calibration-block").to_vec();
+        // A detection lying on the block's second face, turned 30° about the vertical.
+        let rot = nalgebra::UnitQuaternion::from_axis_angle(
+            &nalgebra::Vector3::z_axis(),
+            30f64.to_radians(),
+        ) * faces[1];
+        let pose =
+            nalgebra::Isometry3::from_parts(nalgebra::Translation3::new(0.12, -0.04, 0.03), rot);
+        let mut set = DetectionSet {
+            count: 2,
+            ..Default::default()
+        };
+        set.detections[0].base_from_part = hw::geom::row_major_from_iso(&pose);
+        set.detections[0].rho_m = 0.0012;
+        // Not a rigid transform: left out, not a candidate at the origin.
+        set.detections[1].base_from_part = [0.0; 16];
+        let c = candidates_of(&set, &faces);
+        assert_eq!(c.len(), 1, "{c:?}");
+        assert_eq!(c[0]["face"], 1);
+        assert!(
+            (c[0]["yaw_deg"].as_f64().unwrap() - 30.0).abs() < 1e-6,
+            "{c:?}"
+        );
+        assert!((c[0]["rho_mm"].as_f64().unwrap() - 1.2).abs() < 1e-9);
+        // The page sends the candidate's fields; the desk's pose is the detection's.
+        let mut body = c[0].clone();
+        body["cell"] = "c".into();
+        body["cycle"] = 7.into();
+        body["found"] = true.into();
+        let (cell, cycle, a) = st.answer_of(&body);
+        let sent = st.desk.check(&cell, cycle, &a, &faces).unwrap().unwrap();
+        let back = hw::geom::iso_from_row_major(&sent, 1e-6).unwrap();
+        assert!((back.translation.vector - pose.translation.vector).norm() < 1e-9);
+        assert!(back.rotation.angle_to(&pose.rotation) < 1e-6);
     }
 
     #[test]
