@@ -45,6 +45,14 @@ pub type ControlClient = iceoryx2::port::client::Client<
     shared_types::ControlResponse,
     (),
 >;
+/// The daemon's side of the control service.
+pub type ControlServer = iceoryx2::port::server::Server<
+    Ipc,
+    shared_types::ControlRequest,
+    (),
+    shared_types::ControlResponse,
+    (),
+>;
 /// A node of the cell's iceoryx2 service type.
 pub type CellNode = iceoryx2::node::Node<Ipc>;
 /// A subscriber of the cloud service.

@@ -12,14 +12,15 @@ pub mod cycle;
 pub mod examples;
 pub mod journal;
 pub mod order;
+pub mod pump;
 pub mod swap;
 pub mod truth;
 
 use core::time::Duration;
 use runtime::{Cell, CellOpenError, keep_running, monotonic_ns};
 use shared_types::{
-    CaptureTrigger, ControlRequest, ControlResponse, CycleReport, DetectionSet, Heartbeat, Plan,
-    Release, Text256, Verdict, catalogue, control, decision, stage, verdict,
+    CaptureTrigger, ControlResponse, CycleReport, Heartbeat, Release, catalogue, control, decision,
+    stage, verdict,
 };
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -594,27 +595,11 @@ fn drive(
     opts: &RunOptions,
 ) -> Result<RunSummary, SupervisorRunError> {
     let node = cell.node("supervisor")?;
-    let cloud = cell.cloud(&node)?;
-    let cloud_sub = cloud.subscriber_builder().create().map_err(port_err)?;
-    let hb = cell.pubsub::<Heartbeat>(&node, &catalogue::HEARTBEAT)?;
-    let hb_sub = hb.subscriber_builder().create().map_err(port_err)?;
-    let trig = cell.pubsub::<CaptureTrigger>(&node, &catalogue::CAPTURE_TRIGGER)?;
-    let trig_pub = trig.publisher_builder().create().map_err(port_err)?;
-    let dets = cell.pubsub::<DetectionSet>(&node, &catalogue::DETECTIONS)?;
-    let det_sub = dets.subscriber_builder().create().map_err(port_err)?;
-    let verdicts = cell.pubsub::<Verdict>(&node, &catalogue::VERDICTS)?;
-    let verdict_sub = verdicts.subscriber_builder().create().map_err(port_err)?;
-    let plans = cell.pubsub::<Plan>(&node, &catalogue::PLANS)?;
-    let plan_sub = plans.subscriber_builder().create().map_err(port_err)?;
-    let releases = cell.pubsub::<Release>(&node, &catalogue::RELEASES)?;
-    let release_pub = releases.publisher_builder().create().map_err(port_err)?;
-    let reports = cell.pubsub::<CycleReport>(&node, &catalogue::CYCLE_REPORTS)?;
-    let report_pub = reports.publisher_builder().create().map_err(port_err)?;
-    let server = cell
-        .control(&node)?
-        .server_builder()
-        .create()
-        .map_err(|e| SupervisorRunError::Port(format!("control server: {e:?}")))?;
+    let cloud_sub = cell.cloud_subscriber(&node)?;
+    let trig_pub = cell.publisher::<CaptureTrigger>(&node, &catalogue::CAPTURE_TRIGGER)?;
+    let release_pub = cell.publisher::<Release>(&node, &catalogue::RELEASES)?;
+    let report_pub = cell.publisher::<CycleReport>(&node, &catalogue::CYCLE_REPORTS)?;
+    let mut bus = pump::Bus::open(cell, &node)?;
     let mut swapper = swap::Swapper::new(&opts.swap, stages.spec_of("planner").cloned());
     let mut journal: Option<journal::Journal> = None;
 
@@ -634,8 +619,6 @@ fn drive(
         },
         opts.first_cycle_id,
     );
-    // Stage kinds whose heartbeat was seen since the last restart, by pid.
-    let mut alive: HashMap<u32, u32> = HashMap::new();
     let mode = if opts.stream { "stream" } else { "order" };
     tracing::info!(
         cell = cell.name(),
@@ -653,86 +636,56 @@ fn drive(
             summary.interrupted = true;
             break;
         }
-        while let Ok(Some(h)) = hb_sub.receive() {
-            alive.insert(h.pid, h.stage);
-            stages.heartbeat(&h);
-            swapper.on_heartbeat(h.pid, stages, monotonic_ns());
-        }
-        while let Ok(Some(req)) = server.receive() {
-            let r: ControlRequest = *req.payload();
-            let mut resp = ControlResponse {
-                mode: if opts.stream { 2 } else { 1 },
-                last_cycle_id: next_cycle.saturating_sub(1).max(cycles.last_released()),
-                ..Default::default()
-            };
-            swapper.fill(&mut resp);
-            let text = match swapper.control(&r, stages, &mut resp, monotonic_ns()) {
-                Some(t) => t,
-                None => match r.kind {
-                    control::STATUS => format!(
-                        "{}{mode} mode: {} frames, {} cycles, {} released, {} deadline misses; {}",
-                        summary
-                            .held
-                            .as_deref()
-                            .map_or(String::new(), |h| format!("HOLD: {h}; ")),
-                        summary.frames,
-                        summary.cycles,
-                        summary.released,
-                        summary.deadline_misses,
-                        swapper.status_line()
-                    ),
-                    control::SHUTDOWN => {
-                        summary.interrupted = true;
-                        "shutting down".into()
-                    }
-                    k => {
-                        resp.code = 2;
-                        format!("request kind {k} is not supported in {mode} mode")
-                    }
-                },
-            };
-            resp.message = Text256::new(&text);
-            if let Err(e) = req.send_copy(resp) {
-                tracing::warn!(error = ?e, "control response not sent");
-            }
-        }
-        if summary.interrupted {
-            break;
-        }
-        if summary.held.is_some() {
-            // Holding: nothing starts; the daemon waits to be stopped (a run with an end,
-            // `frames`, ends instead).
-            if opts.frames.is_some() {
-                break;
-            }
-            std::thread::sleep(Duration::from_millis(50));
-            continue;
-        }
         let mut ended = Vec::new();
-        for ev in stages.poll(cell)? {
-            if swapper.on_stage_event(&ev, stages, &mut cycles, monotonic_ns()) {
-                continue;
-            }
-            let stage = match ev {
-                StageEvent::Restarted { stage, .. } => stage,
-                StageEvent::Held { stage, why } => {
-                    summary.held = Some(why);
-                    stage
-                }
-                StageEvent::Exited { stage, .. } | StageEvent::Retired { stage, .. } => stage,
-            };
+        let news = bus.stage_events(cell, stages, &mut swapper, &mut cycles, |stage, cycles| {
             ended.extend(cycles.on(
                 cycle::Event::StageRestarted {
-                    stage: order::stage_kind(&stage),
+                    stage: order::stage_kind(stage),
                 },
                 monotonic_ns(),
             ));
-            alive.clear();
+        })?;
+        if let Some(why) = news.held {
+            summary.held = Some(why);
         }
-        let ready = alive.values().any(|k| *k == stage::INGEST)
-            && (!opts.await_detections || alive.values().any(|k| *k == stage::MATCHER))
-            && (!opts.await_verdicts || alive.values().any(|k| *k == stage::GATE))
-            && (!opts.await_plans || alive.values().any(|k| *k == stage::PLANNER));
+        let status = |swapper: &swap::Swapper| {
+            format!(
+                "{}{mode} mode: {} frames, {} cycles, {} released, {} deadline misses; {}",
+                summary
+                    .held
+                    .as_deref()
+                    .map_or(String::new(), |h| format!("HOLD: {h}; ")),
+                summary.frames,
+                summary.cycles,
+                summary.released,
+                summary.deadline_misses,
+                swapper.status_line()
+            )
+        };
+        let last_cycle_id = next_cycle.saturating_sub(1).max(cycles.last_released());
+        let shutdown = bus.serve(
+            &mut swapper,
+            stages,
+            mode,
+            || ControlResponse {
+                mode: if opts.stream { 2 } else { 1 },
+                last_cycle_id,
+                ..Default::default()
+            },
+            |r, _, swapper| (r.kind == control::STATUS).then(|| status(swapper)),
+        );
+        if shutdown {
+            summary.interrupted = true;
+            break;
+        }
+        // Holding: nothing starts (the cycles that ended still get their report below); the
+        // daemon waits to be stopped, a run with an end (`frames`) ends.
+        let holding = summary.held.is_some();
+        let ready = !holding
+            && bus.beats(stage::INGEST)
+            && (!opts.await_detections || bus.beats(stage::MATCHER))
+            && (!opts.await_verdicts || bus.beats(stage::GATE))
+            && (!opts.await_plans || bus.beats(stage::PLANNER));
         if !opts.stream && pending.is_none() && ready && !enough {
             let t = CaptureTrigger {
                 cycle_id: next_cycle,
@@ -783,131 +736,17 @@ fn drive(
                 now,
             ));
         }
-        while let Ok(Some(d)) = det_sub.receive() {
-            let set = *d;
-            drop(d);
-            let now = monotonic_ns();
-            let id = set.stamp.cycle_id;
-            let span = tracing::info_span!("cycle", cycle_id = id);
-            let _g = span.enter();
-            if !cycles.is_open(id) {
-                tracing::debug!(
-                    cycle_id = id,
-                    "detections of an unknown or finished cycle ignored"
-                );
-                continue;
-            }
-            let latency = now.saturating_sub(set.stamp.capture_ns);
-            summary.capture_to_detection_ns.push(latency);
-            if set.count > 0 {
-                summary.detected += 1;
-            }
-            let best = set.detections[0];
-            tracing::info!(
-                part = set.part.as_str(),
-                found = set.count,
-                reason = set.reason,
-                best_rho_mm = if set.count > 0 {
-                    best.rho_m * 1e3
-                } else {
-                    f64::NAN
-                },
-                x_mm = best.base_from_part[3] * 1e3,
-                y_mm = best.base_from_part[7] * 1e3,
-                z_mm = best.base_from_part[11] * 1e3,
-                match_ms = (set.stamp.end_ns.saturating_sub(set.stamp.start_ns)) as f64 / 1e6,
-                capture_to_detection_ms = latency as f64 / 1e6,
-                "detections"
-            );
-            ended.extend(cycles.on(
-                cycle::Event::Detections {
-                    cycle_id: id,
-                    end_ns: set.stamp.end_ns,
-                    found: set.count,
-                    reason: set.reason,
-                },
-                now,
-            ));
-        }
-        while let Ok(Some(v)) = verdict_sub.receive() {
-            let v = *v;
-            let now = monotonic_ns();
-            let id = v.stamp.cycle_id;
-            let span = tracing::info_span!("cycle", cycle_id = id);
-            let _g = span.enter();
-            if !cycles.is_open(id) {
-                tracing::debug!(
-                    cycle_id = id,
-                    "verdict of an unknown or finished cycle ignored"
-                );
-                continue;
-            }
-            let latency = now.saturating_sub(v.stamp.capture_ns);
-            summary.capture_to_verdict_ns.push(latency);
-            swapper.on_verdict(&v, cycle::trusted(&v, opts.accept_probability));
-            if cycle::trusted(&v, opts.accept_probability) {
-                summary.accepted += 1;
-            } else {
-                *summary.low_confidence.entry(v.reason).or_default() += 1;
-            }
-            tracing::info!(
-                verdict = if v.verdict == verdict::ACCEPT {
-                    "accept"
-                } else {
-                    "low-confidence"
-                },
-                reason = v.reason,
-                dissimilarity = v.dissimilarity,
-                judged = v.judged,
-                accepted = v.accepted,
-                gate_ms = (v.stamp.end_ns.saturating_sub(v.stamp.start_ns)) as f64 / 1e6,
-                capture_to_verdict_ms = latency as f64 / 1e6,
-                "verdict"
-            );
-            ended.extend(cycles.on(cycle::Event::Verdict(v), now));
-        }
-        while let Ok(Some(p)) = plan_sub.receive() {
-            let now = monotonic_ns();
-            let plan = cycle::PlanIn::from(&*p);
-            let (p_fail, trials, start_ns) = (p.p_fail, p.trials, p.stamp.start_ns);
-            let shadow = swapper.take_plan(&plan, &p, stages, &mut cycles, now);
-            drop(p);
-            if shadow {
-                tracing::debug!(
-                    cycle_id = plan.cycle_id,
-                    generation = plan.generation,
-                    "plan of the planner in shadow checked"
-                );
-                continue;
-            }
-            let span = tracing::info_span!("cycle", cycle_id = plan.cycle_id);
-            let _g = span.enter();
-            tracing::info!(
-                reason = plan.reason,
-                p_fail,
-                trials,
-                generation = plan.generation,
-                sigma_mm = plan.sigma_position_m * 1e3,
-                plan_ms = plan.end_ns.saturating_sub(start_ns) as f64 / 1e6,
-                capture_to_plan_ms = now.saturating_sub(plan.capture_ns) as f64 / 1e6,
-                "plan"
-            );
-            let stale = cycles.stale_generation;
-            ended.extend(cycles.on(cycle::Event::Plan(plan), now));
-            if cycles.stale_generation > stale {
-                // Never released: a planner of another generation made it.
-                summary.stale_generation += 1;
-                if !swapper.knows(plan.generation) {
-                    tracing::warn!(
-                        generation = plan.generation,
-                        active = swapper.active_generation(),
-                        "plan of an inactive planner generation not released"
-                    );
-                }
-            }
-        }
-        swapper.tick(stages, &mut cycles, monotonic_ns());
-        for r in swapper.take_records() {
+        // Stage outputs: counted and logged here; those of an unknown or finished cycle are
+        // left out of the state machine.
+        let records = bus.outputs(
+            &mut cycles,
+            &mut swapper,
+            stages,
+            opts.accept_probability,
+            |o| observe(o, &mut summary),
+            &mut ended,
+        );
+        for r in records {
             if journal.is_none()
                 && let Some(path) = &opts.journal_path
             {
@@ -923,7 +762,6 @@ fn drive(
             }
             summary.swaps.push(r);
         }
-        ended.extend(cycles.on(cycle::Event::Tick, monotonic_ns()));
         for e in ended {
             let mut r = e.report;
             let span = tracing::info_span!("cycle", cycle_id = e.cycle_id);
@@ -982,8 +820,97 @@ fn drive(
                 tracing::warn!(error = ?err, "cycle report not sent");
             }
         }
+        if holding {
+            if opts.frames.is_some() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
     }
     Ok(summary)
+}
+
+/// The dry run's and stream mode's view of a stage output: counted and logged; true if the
+/// state machine gets it (outputs of an unknown or finished cycle do not).
+fn observe(o: pump::Output<'_>, summary: &mut RunSummary) -> bool {
+    let now = monotonic_ns();
+    match o {
+        pump::Output::Detections(set, open) => {
+            if !open {
+                tracing::debug!("detections of an unknown or finished cycle ignored");
+                return false;
+            }
+            let latency = now.saturating_sub(set.stamp.capture_ns);
+            summary.capture_to_detection_ns.push(latency);
+            if set.count > 0 {
+                summary.detected += 1;
+            }
+            let best = set.detections[0];
+            tracing::info!(
+                part = set.part.as_str(),
+                found = set.count,
+                reason = set.reason,
+                best_rho_mm = if set.count > 0 {
+                    best.rho_m * 1e3
+                } else {
+                    f64::NAN
+                },
+                x_mm = best.base_from_part[3] * 1e3,
+                y_mm = best.base_from_part[7] * 1e3,
+                z_mm = best.base_from_part[11] * 1e3,
+                match_ms = (set.stamp.end_ns.saturating_sub(set.stamp.start_ns)) as f64 / 1e6,
+                capture_to_detection_ms = latency as f64 / 1e6,
+                "detections"
+            );
+            true
+        }
+        pump::Output::Verdict(v, open, trusted) => {
+            if !open {
+                tracing::debug!("verdict of an unknown or finished cycle ignored");
+                return false;
+            }
+            let latency = now.saturating_sub(v.stamp.capture_ns);
+            summary.capture_to_verdict_ns.push(latency);
+            if trusted {
+                summary.accepted += 1;
+            } else {
+                *summary.low_confidence.entry(v.reason).or_default() += 1;
+            }
+            tracing::info!(
+                verdict = if v.verdict == verdict::ACCEPT {
+                    "accept"
+                } else {
+                    "low-confidence"
+                },
+                reason = v.reason,
+                dissimilarity = v.dissimilarity,
+                judged = v.judged,
+                accepted = v.accepted,
+                gate_ms = (v.stamp.end_ns.saturating_sub(v.stamp.start_ns)) as f64 / 1e6,
+                capture_to_verdict_ms = latency as f64 / 1e6,
+                "verdict"
+            );
+            true
+        }
+        pump::Output::Plan(plan, p) => {
+            tracing::info!(
+                reason = plan.reason,
+                p_fail = p.p_fail,
+                trials = p.trials,
+                generation = plan.generation,
+                sigma_mm = plan.sigma_position_m * 1e3,
+                plan_ms = plan.end_ns.saturating_sub(p.stamp.start_ns) as f64 / 1e6,
+                capture_to_plan_ms = now.saturating_sub(plan.capture_ns) as f64 / 1e6,
+                "plan"
+            );
+            true
+        }
+        pump::Output::StalePlan(..) => {
+            // Never released: a planner of another generation made it.
+            summary.stale_generation += 1;
+            true
+        }
+    }
 }
 
 /// p-quantile (0..1) of `v` (sorted copy), or 0 for an empty slice.

@@ -15,17 +15,16 @@
 //! record of deliveries on restart).
 
 use crate::journal::{CycleRecord, ItemRow, Journal, OpenPick, OrderRow};
-use crate::{StageEvent, Stages, SupervisorRunError, quantile};
+use crate::{Stages, SupervisorRunError, quantile};
 use arm::finepos::FinePositioningTable;
 use core::time::Duration;
 use hw::geom::{iso_from_row_major, row_major_from_iso};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use runtime::{Cell, HeldCloud, keep_running, monotonic_ns};
 use shared_types::{
-    ArmCommand, ArmStatus, CaptureTrigger, ControlRequest, ControlResponse, CycleReport,
-    DetectionSet, Heartbeat, InterventionAnswer, InterventionRequest, Name32, PickOutcome, Plan,
-    PoseHint, Release, Text256, Verdict, arm_command, catalogue, control, decision, hint_source,
-    outcome, reason, stage,
+    ArmCommand, ArmStatus, CaptureTrigger, ControlResponse, CycleReport, InterventionAnswer,
+    InterventionRequest, Name32, PickOutcome, PoseHint, Release, Text256, Verdict, arm_command,
+    catalogue, control, decision, hint_source, outcome, reason, stage,
 };
 use std::collections::{HashMap, VecDeque};
 use std::path::PathBuf;
@@ -632,11 +631,7 @@ pub fn run_orders(
     let perr = |e: runtime::CellOpenError| SupervisorRunError::Cell(e);
     let node = cell.node("supervisor")?;
     let cloud_sub = cell.cloud_subscriber(&node).map_err(perr)?;
-    let hb_sub = cell.subscriber::<Heartbeat>(&node, &catalogue::HEARTBEAT)?;
     let trig_pub = cell.publisher::<CaptureTrigger>(&node, &catalogue::CAPTURE_TRIGGER)?;
-    let det_sub = cell.subscriber::<DetectionSet>(&node, &catalogue::DETECTIONS)?;
-    let verdict_sub = cell.subscriber::<Verdict>(&node, &catalogue::VERDICTS)?;
-    let plan_sub = cell.subscriber::<Plan>(&node, &catalogue::PLANS)?;
     let release_pub = cell.publisher::<Release>(&node, &catalogue::RELEASES)?;
     let cmd_pub = cell.publisher::<ArmCommand>(&node, &catalogue::ARM_COMMANDS)?;
     let status_sub = cell.subscriber::<ArmStatus>(&node, &catalogue::ARM_STATUS)?;
@@ -647,11 +642,7 @@ pub fn run_orders(
     let answer_sub =
         cell.subscriber::<InterventionAnswer>(&node, &catalogue::INTERVENTION_ANSWERS)?;
     let hint_pub = cell.publisher::<PoseHint>(&node, &catalogue::POSE_HINTS)?;
-    let control = cell.control(&node)?;
-    let server = control
-        .server_builder()
-        .create()
-        .map_err(|e| SupervisorRunError::Port(format!("control server: {e:?}")))?;
+    let mut bus = crate::pump::Bus::open(cell, &node)?;
 
     let mut summary = OrderSummary {
         last_cycle_id: first_cycle_id.saturating_sub(1),
@@ -673,7 +664,6 @@ pub fn run_orders(
     let mut next_cycle = first_cycle_id;
     let mut phase = Phase::Idle;
     let mut held = HeldCloud::default();
-    let mut alive: HashMap<u32, u32> = HashMap::new();
     let mut hint: Option<([f64; 16], String)> = None;
     let kept = crate::examples::ExampleStore::new(opts.examples.0.clone(), opts.examples.1);
     // The frame of the pick under way, kept as a labelled example if the pick singulates.
@@ -735,31 +725,23 @@ pub fn run_orders(
             summary.interrupted = true;
             break;
         }
-        while let Ok(Some(h)) = hb_sub.receive() {
-            alive.insert(h.pid, h.stage);
-            stages.heartbeat(&h);
-            swapper.on_heartbeat(h.pid, stages, monotonic_ns());
-        }
-        for ev in stages.poll(cell)? {
-            if swapper.on_stage_event(&ev, stages, &mut cycles, monotonic_ns()) {
-                continue;
-            }
-            let s = match ev {
-                StageEvent::Restarted { stage, .. } => stage,
-                StageEvent::Held { stage, why } => {
-                    summary.held = Some(why);
-                    stage
-                }
-                StageEvent::Exited { stage, .. } | StageEvent::Retired { stage, .. } => stage,
-            };
-            alive.clear();
-            match &phase {
-                Phase::Cycle(_) => ended.extend(cycles.on(
+        // A stage that died with the cycle in flight ends it (through the state machine); the
+        // arm dying during a command is this mode's own.
+        let news = bus.stage_events(cell, stages, &mut swapper, &mut cycles, |s, cycles| {
+            if matches!(phase, Phase::Cycle(_)) {
+                ended.extend(cycles.on(
                     crate::cycle::Event::StageRestarted {
-                        stage: stage_kind(&s),
+                        stage: stage_kind(s),
                     },
                     monotonic_ns(),
-                )),
+                ));
+            }
+        })?;
+        if let Some(why) = news.held {
+            summary.held = Some(why);
+        }
+        for s in news.down {
+            match &phase {
                 // The arm died during a command: its outcome will never come. The world's
                 // record says whether the part was delivered before it died.
                 Phase::Executing { cycle_id, .. } if s == "arm" => {
@@ -807,31 +789,31 @@ pub fn run_orders(
             let _ = ask_pub.update_connections();
             let _ = report_pub.update_connections();
         }
-        // Control requests: status, order submission, shutdown.
-        while let Ok(Some(req)) = server.receive() {
-            let r: ControlRequest = *req.payload();
-            let (done, total) = queue.front().map_or((0, 0), |a| {
-                (
-                    a.row.items.iter().map(|i| i.delivered).sum::<u32>(),
-                    a.row.items.iter().map(|i| i.count).sum::<u32>(),
-                )
-            });
-            let mut resp = ControlResponse {
+        // Control requests: status, order submission (swaps and shutdown: crate::pump).
+        let (done, total) = queue.front().map_or((0, 0), |a| {
+            (
+                a.row.items.iter().map(|i| i.delivered).sum::<u32>(),
+                a.row.items.iter().map(|i| i.count).sum::<u32>(),
+            )
+        });
+        let last_cycle_id = summary.last_cycle_id;
+        let shutdown = bus.serve(
+            &mut swapper,
+            stages,
+            "order",
+            || ControlResponse {
                 mode: 1,
-                last_cycle_id: summary.last_cycle_id,
+                last_cycle_id,
                 parts_done: done,
                 parts_total: total,
                 ..Default::default()
-            };
-            swapper.fill(&mut resp);
-            let swap_answer = swapper.control(&r, stages, &mut resp, monotonic_ns());
-            let text = match r.kind {
-                _ if swap_answer.is_some() => swap_answer.unwrap_or_default(),
-                control::STATUS if summary.held.is_some() => format!(
+            },
+            |r, resp, swapper| match r.kind {
+                control::STATUS if summary.held.is_some() => Some(format!(
                     "HOLD: {}; {} parts delivered this run",
                     summary.held.as_deref().unwrap_or_default(),
                     summary.parts_delivered
-                ),
+                )),
                 control::STATUS => {
                     let now = match &phase {
                         Phase::Idle => "idle",
@@ -855,9 +837,9 @@ pub fn run_orders(
                             summary.parts_delivered
                         ),
                     };
-                    format!("{order}; {}", swapper.status_line())
+                    Some(format!("{order}; {}", swapper.status_line()))
                 }
-                control::SUBMIT_ORDER => {
+                control::SUBMIT_ORDER => Some(
                     match read_order_file(
                         std::path::Path::new(r.argument.as_str()),
                         &opts.parts_dir,
@@ -892,21 +874,13 @@ pub fn run_orders(
                             resp.code = 1;
                             e
                         }
-                    }
-                }
-                control::SHUTDOWN => {
-                    summary.interrupted = true;
-                    "shutting down".into()
-                }
-                k => {
-                    resp.code = 2;
-                    format!("request kind {k} is not supported by this daemon")
-                }
-            };
-            resp.message = Text256::new(&text);
-            if let Err(e) = req.send_copy(resp) {
-                tracing::warn!(error = ?e, "control response not sent");
-            }
+                    },
+                ),
+                _ => None,
+            },
+        );
+        if shutdown {
+            summary.interrupted = true;
         }
         if summary.interrupted {
             break;
@@ -929,43 +903,20 @@ pub fn run_orders(
                 now,
             ));
         }
-        while let Ok(Some(d)) = det_sub.receive() {
-            ended.extend(cycles.on(
-                Event::Detections {
-                    cycle_id: d.stamp.cycle_id,
-                    end_ns: d.stamp.end_ns,
-                    found: d.count,
-                    reason: d.reason,
-                },
-                now,
-            ));
-        }
-        while let Ok(Some(v)) = verdict_sub.receive() {
-            swapper.on_verdict(&v, crate::cycle::trusted(&v, opts.accept_probability));
-            ended.extend(cycles.on(Event::Verdict(*v), now));
-        }
-        while let Ok(Some(p)) = plan_sub.receive() {
-            let plan = crate::cycle::PlanIn::from(&*p);
-            let shadow = swapper.take_plan(&plan, &p, stages, &mut cycles, now);
-            drop(p);
-            if shadow {
-                continue;
-            }
-            let stale = cycles.stale_generation;
-            ended.extend(cycles.on(Event::Plan(plan), now));
-            if cycles.stale_generation > stale && !swapper.knows(plan.generation) {
-                tracing::warn!(
-                    generation = plan.generation,
-                    "plan of an inactive planner generation not released"
-                );
-            }
-        }
-        swapper.tick(stages, &mut cycles, monotonic_ns());
-        for r in swapper.take_records() {
+        // Every output goes to the state machine (its own rules leave out what is not the
+        // cycle in flight's).
+        for r in bus.outputs(
+            &mut cycles,
+            &mut swapper,
+            stages,
+            opts.accept_probability,
+            |_| true,
+            &mut ended,
+        ) {
             journal.swap(&r);
             summary.swaps.push(r);
         }
-        ended.extend(cycles.on(Event::Tick, monotonic_ns()));
+
         for e in std::mem::take(&mut ended) {
             // Only the cycle in flight has an order item to decide for.
             let Phase::Cycle(t) = &phase else { continue };
@@ -1432,7 +1383,7 @@ pub fn run_orders(
                 hint = None;
                 continue;
             }
-            let ready = opts.needed.iter().all(|k| alive.values().any(|v| v == k));
+            let ready = opts.needed.iter().all(|k| bus.beats(*k));
             if !ready {
                 continue;
             }
