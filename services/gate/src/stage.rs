@@ -96,19 +96,7 @@ pub fn judge_set(
     let Ok(base_from_camera) = iso_from_row_major(&h.base_from_camera, 1e-4) else {
         return Vec::new();
     };
-    let (w, hh) = (h.width as usize, h.height as usize);
-    let organised = hh > 1 && w * hh == points.len();
-    let view = CloudView {
-        points,
-        width: if organised { w } else { points.len() },
-        height: if organised { hh } else { 1 },
-        camera: matcher::camera_centre(&base_from_camera),
-        pixel_m: if h.intrinsics.fx > 0.0 {
-            1.0 / h.intrinsics.fx
-        } else {
-            0.0
-        },
-    };
+    let view = CloudView::of_frame(h, points, &base_from_camera);
     set.detections
         .iter()
         .take(set.count as usize)

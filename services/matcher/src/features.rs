@@ -26,6 +26,31 @@ pub struct CloudView<'a> {
     pub pixel_m: f64,
 }
 
+impl<'a> CloudView<'a> {
+    /// The view of a frame as the cloud service carries it: organised if its header's width ×
+    /// height is the point count (else one row), seen from `base_from_camera`'s centre, one
+    /// pixel = 1 / fx (0 without intrinsics).
+    pub fn of_frame(
+        h: &shared_types::CloudHeader,
+        points: &'a [PointXyz],
+        base_from_camera: &nalgebra::Isometry3<f64>,
+    ) -> CloudView<'a> {
+        let (w, hh) = (h.width as usize, h.height as usize);
+        let organised = hh > 1 && w * hh == points.len();
+        CloudView {
+            points,
+            width: if organised { w } else { points.len() },
+            height: if organised { hh } else { 1 },
+            camera: base_from_camera * Point3::origin(),
+            pixel_m: if h.intrinsics.fx > 0.0 {
+                1.0 / h.intrinsics.fx
+            } else {
+                0.0
+            },
+        }
+    }
+}
+
 impl CloudView<'_> {
     /// True if the cloud is an image grid.
     pub fn organised(&self) -> bool {

@@ -101,19 +101,7 @@ pub fn match_frame(
 ) -> MatchOutput {
     let pose = iso_from_row_major(&h.base_from_camera, 1e-4)
         .unwrap_or_else(|_| nalgebra::Isometry3::identity());
-    let (width, height) = (h.width as usize, h.height as usize);
-    let organised = height > 1 && width * height == points.len();
-    let view = CloudView {
-        points,
-        width: if organised { width } else { points.len() },
-        height: if organised { height } else { 1 },
-        camera: crate::camera_centre(&pose),
-        pixel_m: if h.intrinsics.fx > 0.0 {
-            1.0 / h.intrinsics.fx
-        } else {
-            0.0
-        },
-    };
+    let view = CloudView::of_frame(h, points, &pose);
     match hint {
         Some(p) => m.refine_from(view, &pose, h.intrinsics, p, deadline),
         None => m.find_within(view, &pose, h.intrinsics, deadline),
