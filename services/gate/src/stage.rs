@@ -129,6 +129,8 @@ impl runtime::stage::CycleStage for GateStage<'_> {
     type In = DetectionSet;
     type Out = Verdict;
     type Part = Gate;
+    type Side = DetectionSet;
+    type Kept = ();
     const KIND: u32 = stage::GATE;
     const NAME: &'static str = "gate";
 
@@ -162,14 +164,15 @@ impl runtime::stage::CycleStage for GateStage<'_> {
     fn answer(
         &mut self,
         set: &DetectionSet,
-        frame: Option<&runtime::CloudSample>,
+        _side: Option<&DetectionSet>,
+        frame: Option<runtime::stage::Frame<'_, ()>>,
         gate: &mut Gate,
         start_ns: u64,
     ) -> Verdict {
         if set.count == 0 {
             return no_verdict(set, start_ns, set.reason);
         }
-        let Some(s) = frame else {
+        let Some(runtime::stage::Frame::Live(s)) = frame else {
             tracing::warn!("the cloud of this cycle is no longer available; verdict withheld");
             return no_verdict(set, start_ns, reason::SHED_STALE);
         };

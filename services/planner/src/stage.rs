@@ -8,7 +8,7 @@ use core::time::Duration;
 use hw::geom::{iso_from_row_major, row_major_from_iso};
 use matcher::model::Model;
 use runtime::config::CellConfig;
-use runtime::{Cell, CellOpenError, Heartbeater, keep_running, monotonic_ns};
+use runtime::{Cell, CellOpenError, monotonic_ns};
 use shared_types::{
     DetectionSet, MAX_WAYPOINTS, Plan, StageStamp, Verdict, Waypoint, catalogue, reason, stage,
     verdict,
@@ -150,221 +150,253 @@ fn prepare(
     Ok(Prepared { model, grasps })
 }
 
-/// The stage loop; runs until SIGTERM/SIGINT.
-pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, PlannerStartError> {
-    let node = cell.node("planner")?;
-    let clouds = cell.cloud_subscriber(&node)?;
-    let verdicts = cell.subscriber::<Verdict>(&node, &catalogue::VERDICTS)?;
-    let detections = cell.subscriber::<DetectionSet>(&node, &catalogue::DETECTIONS)?;
-    // The last few cycles' detection sets: a verdict names the accepted ones by index.
-    let mut sets: std::collections::VecDeque<DetectionSet> = std::collections::VecDeque::new();
-    let publisher = cell.publisher::<Plan>(&node, &catalogue::PLANS)?;
-    let gripper = gripper_for(cfg);
-    let synth = SynthesisParams {
-        friction: cfg.gripper.friction,
-        ..Default::default()
-    };
-    // The ordered parts are prepared before the first heartbeat, so a planner that says it is
-    // up (a swapped-in one in shadow above all) plans them within its budget from the start.
-    let mut parts: runtime::stage::PartCache<Prepared> = Default::default();
-    for item in &cfg.order.items {
-        let _ = parts.get(&item.part, |part| prepare(cfg, part, &gripper, &synth));
+/// The planner as a cycle stage (`runtime::stage`): a trusted verdict in, a plan out.
+struct PlannerStage<'a> {
+    cfg: &'a CellConfig,
+    gripper: Gripper,
+    synth: SynthesisParams,
+    prm: PlannerParams,
+    planner_id: u32,
+    generation: u64,
+    budget: Duration,
+}
+
+impl PlannerStage<'_> {
+    /// "No plan" for `v` (nothing found, or nothing to plan with).
+    fn no_plan(&self, v: &Verdict, start_ns: u64) -> Plan {
+        plan_message(
+            v,
+            start_ns,
+            &empty_outcome(),
+            self.planner_id,
+            self.generation,
+            0,
+            None,
+        )
     }
-    // The generation in the name: a probe tells a planner swapped in from a restarted one.
-    let mut heartbeat = Heartbeater::new(
-        cell,
-        &node,
-        stage::PLANNER,
-        &format!("planner-g{generation}"),
-        Duration::from_secs_f64(cfg.cell.heartbeat_ms * 1e-3),
-    )?;
-    let prm = params_for(cfg);
-    let planner_id = std::process::id();
-    let budget = Duration::from_secs_f64(cfg.planner.budget_ms * 1e-3);
-    // Each frame thinned to voxels when it arrives, for the last few cycles: the cloud service
-    // keeps only the newest frame, and by the time a cycle's verdict comes (after the matcher and
-    // the gate) the camera may have sent the next ones (stream mode).
-    let mut frames: std::collections::VecDeque<(u64, crate::FrameVoxels)> = Default::default();
-    let mut pending: Option<runtime::CloudSample> = None;
-    let (mut last_cycle, mut done) = (0u64, 0u64);
-    tracing::info!(generation, planner_id, "planner ready");
-    while keep_running(&node, Duration::from_millis(1)) {
-        heartbeat.tick(last_cycle);
-        while let Ok(Some(d)) = detections.receive() {
-            sets.push_back(*d.payload());
-            if sets.len() > 8 {
-                sets.pop_front();
-            }
-        }
-        // The newest frame is held as it came; only when a newer one arrives (stream mode) is
-        // it thinned and kept, so in order mode the voxel pass stays off the matcher's time.
-        while clouds.has_samples().unwrap_or(false) {
-            if let Some(old) = pending.take() {
-                keep_frame(&mut frames, &old, cfg.planner.mixed_pixel_deg);
-            }
-            match clouds.receive() {
-                Ok(Some(f)) => pending = Some(f),
-                _ => break,
-            }
-        }
-        let v = match verdicts.receive() {
-            Ok(Some(s)) => *s.payload(),
-            Ok(None) => continue,
-            Err(e) => {
-                tracing::warn!(error = ?e, "verdict not received");
-                continue;
-            }
-        };
-        if v.verdict != verdict::ACCEPT || v.probability < cfg.gate.accept_probability {
-            continue;
-        }
-        let start_ns = monotonic_ns();
-        let deadline = Instant::now() + budget;
-        let c = v.stamp.cycle_id;
-        last_cycle = c;
-        let span = tracing::info_span!("cycle", cycle_id = c, stage = "planner");
-        let _g = span.enter();
-        let part = v.part.as_str().to_string();
-        let prepared = parts.get(&part, |part| prepare(cfg, part, &gripper, &synth));
-        // The accepted detections of the cycle (least occluded first), else the verdict's own.
-        let set = sets.iter().find(|d| d.stamp.cycle_id == c);
-        let mut estimates: Vec<(u32, f64, Estimate)> = set
-            .map(|d| {
-                d.detections
-                    .iter()
-                    .take(d.count as usize)
-                    .enumerate()
-                    .filter(|(i, _)| v.accepted_mask & (1 << i) != 0)
-                    .filter_map(|(i, det)| {
-                        let pose = iso_from_row_major(&det.base_from_part, 1e-4).ok()?;
-                        // The gate's σ for the verdict's detection; for the others the larger
-                        // of it and their own estimate.
-                        let own = *det == v.detection;
-                        Some((
-                            i as u32,
-                            det.filtered_fraction,
-                            Estimate {
-                                base_from_part: pose,
-                                sigma_position_m: if own {
-                                    v.sigma_position_m
-                                } else {
-                                    v.sigma_position_m.max(det.sigma_position_m)
-                                },
-                                sigma_rotation_rad: if own {
-                                    v.sigma_rotation_rad
-                                } else {
-                                    v.sigma_rotation_rad.max(det.sigma_rotation_rad)
-                                },
-                            },
-                        ))
-                    })
-                    .collect()
-            })
-            .unwrap_or_default();
-        if estimates.is_empty()
-            && let Ok(pose) = iso_from_row_major(&v.detection.base_from_part, 1e-4)
-        {
-            estimates.push((
-                0,
-                v.detection.filtered_fraction,
-                Estimate {
-                    base_from_part: pose,
-                    sigma_position_m: v.sigma_position_m,
-                    sigma_rotation_rad: v.sigma_rotation_rad,
-                },
-            ));
-        }
-        estimates.sort_by(|a, b| a.1.total_cmp(&b.1));
-        let no_plan = || {
-            plan_message(
-                &v,
-                start_ns,
-                &empty_outcome(),
-                planner_id,
-                generation,
-                0,
-                None,
-            )
-        };
+}
+
+/// The accepted detections of the verdict's cycle (least occluded first), else the verdict's
+/// own: (index in the set, filtered fraction, estimate with the gate's σ, or for the others the
+/// larger of it and their own).
+fn estimates_of(v: &Verdict, set: Option<&DetectionSet>) -> Vec<(u32, f64, Estimate)> {
+    let mut estimates: Vec<(u32, f64, Estimate)> = set
+        .map(|d| {
+            d.detections
+                .iter()
+                .take(d.count as usize)
+                .enumerate()
+                .filter(|(i, _)| v.accepted_mask & (1 << i) != 0)
+                .filter_map(|(i, det)| {
+                    let pose = iso_from_row_major(&det.base_from_part, 1e-4).ok()?;
+                    let own = *det == v.detection;
+                    let larger = |a: f64, b: f64| if own { a } else { a.max(b) };
+                    Some((
+                        i as u32,
+                        det.filtered_fraction,
+                        Estimate {
+                            base_from_part: pose,
+                            sigma_position_m: larger(v.sigma_position_m, det.sigma_position_m),
+                            sigma_rotation_rad: larger(
+                                v.sigma_rotation_rad,
+                                det.sigma_rotation_rad,
+                            ),
+                        },
+                    ))
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    if estimates.is_empty()
+        && let Ok(pose) = iso_from_row_major(&v.detection.base_from_part, 1e-4)
+    {
+        estimates.push((
+            0,
+            v.detection.filtered_fraction,
+            Estimate {
+                base_from_part: pose,
+                sigma_position_m: v.sigma_position_m,
+                sigma_rotation_rad: v.sigma_rotation_rad,
+            },
+        ));
+    }
+    estimates.sort_by(|a, b| a.1.total_cmp(&b.1));
+    estimates
+}
+
+impl runtime::stage::CycleStage for PlannerStage<'_> {
+    type In = Verdict;
+    type Out = Plan;
+    type Part = Prepared;
+    type Side = DetectionSet;
+    type Kept = crate::FrameVoxels;
+    const KIND: u32 = stage::PLANNER;
+    const NAME: &'static str = "planner";
+    // The cloud service keeps only the newest frame, and by the time a cycle's verdict comes
+    // (after the matcher and the gate) the camera may have sent the next ones (stream mode).
+    const KEPT_FRAMES: usize = FRAMES_KEPT;
+
+    fn input(&self) -> &'static shared_types::catalogue::ServiceSpec {
+        &catalogue::VERDICTS
+    }
+
+    fn output(&self) -> &'static shared_types::catalogue::ServiceSpec {
+        &catalogue::PLANS
+    }
+
+    /// A verdict names the accepted detections of its cycle's set by index.
+    fn side(&self) -> Option<&'static shared_types::catalogue::ServiceSpec> {
+        Some(&catalogue::DETECTIONS)
+    }
+
+    /// The planner's budget runs from when it starts (`planner.budget-ms`), not from capture:
+    /// it sheds nothing by age.
+    fn budget_ns(&self) -> u64 {
+        u64::MAX
+    }
+
+    /// Low-confidence verdicts are the supervisor's to handle (Fig. 7).
+    fn wants(&self, v: &Verdict) -> bool {
+        v.verdict == verdict::ACCEPT && v.probability >= self.cfg.gate.accept_probability
+    }
+
+    /// The generation in the name: a probe tells a planner swapped in from a restarted one.
+    fn heartbeat_name(&self) -> String {
+        format!("planner-g{}", self.generation)
+    }
+
+    /// The ordered parts, so a planner that says it is up (a swapped-in one in shadow above
+    /// all) plans them within its budget from the start.
+    fn prewarm(&self) -> Vec<String> {
+        self.cfg
+            .order
+            .items
+            .iter()
+            .map(|i| i.part.clone())
+            .collect()
+    }
+
+    /// A frame replaced before its verdict came: thinned to voxels without its mixed pixels.
+    /// In order mode the newest frame is the cycle's and stays as it came, so the voxel pass
+    /// is off the matcher's time.
+    fn keep(&mut self, frame: &runtime::CloudSample) -> Option<crate::FrameVoxels> {
+        Some(voxels_of(frame, self.cfg.planner.mixed_pixel_deg))
+    }
+
+    fn prepare(&mut self, part: &str) -> Result<Prepared, String> {
+        prepare(self.cfg, part, &self.gripper, &self.synth)
+    }
+
+    fn answer(
+        &mut self,
+        v: &Verdict,
+        set: Option<&DetectionSet>,
+        frame: Option<runtime::stage::Frame<'_, crate::FrameVoxels>>,
+        pr: &mut Prepared,
+        start_ns: u64,
+    ) -> Plan {
+        let deadline = Instant::now() + self.budget;
+        let estimates = estimates_of(v, set);
         let none = |why: &str| {
             tracing::warn!("{why}; no plan");
-            no_plan()
+            self.no_plan(v, start_ns)
         };
-        if pending
-            .as_ref()
-            .is_some_and(|p| p.user_header().cycle_id == c)
-            && let Some(p) = pending.take()
-        {
-            keep_frame(&mut frames, &p, cfg.planner.mixed_pixel_deg);
-        }
-        let frame = frames.iter().find(|(id, _)| *id == c).map(|(_, v)| v);
-        let msg = match (prepared, frame) {
-            (Err(e), _) => {
-                // Said once at error level when the part failed to prepare.
-                tracing::debug!(part = %part, error = %e, "cannot plan for this part");
-                no_plan()
+        let live;
+        let voxels = match frame {
+            Some(runtime::stage::Frame::Kept(k)) => k,
+            Some(runtime::stage::Frame::Live(s)) => {
+                live = voxels_of(s, self.cfg.planner.mixed_pixel_deg);
+                &live
             }
-            (_, None) => none("the cloud of this cycle is no longer available"),
-            (_, _) if estimates.is_empty() => none("the verdict's pose is not a rigid transform"),
-            (Ok(pr), Some(voxels)) => {
-                // One voxel pass over the frame (made when it arrived) for every detection.
-                let mut best: Option<(u32, Estimate, PlanOutcome)> = None;
-                // The screens before Monte Carlo do not look at the clock, so a detection is
-                // started only if one as long as the last still ends within the budget.
-                let mut last = Duration::ZERO;
-                for (i, _, est) in &estimates {
-                    let t_det = Instant::now();
-                    if t_det + last > deadline {
-                        break;
-                    }
-                    let scene =
-                        PlanScene::from_voxels(voxels, &pr.model, &est.base_from_part, 0.004);
-                    let out = crate::plan_pick(
-                        &pr.model,
-                        &pr.grasps,
-                        &gripper,
-                        &scene,
-                        est,
-                        &prm,
-                        Some(deadline),
-                    );
-                    tracing::info!(
-                        detection = i,
-                        released = out.released,
-                        p_fail = out.best.as_ref().map(|(_, e)| e.p_fail),
-                        plans = out.plans_evaluated,
-                        trials = out.trials_run,
-                        truncated = out.truncated,
-                        why = %out.explanation,
-                        ms = out.time_s * 1e3,
-                        "plan"
-                    );
-                    let released = out.released;
-                    let better = best.as_ref().is_none_or(|(_, _, b)| {
-                        let pf = |o: &PlanOutcome| o.best.as_ref().map_or(1.0, |(_, e)| e.p_fail);
-                        released || pf(&out) < pf(b)
-                    });
-                    if better {
-                        best = Some((*i, *est, out));
-                    }
-                    if released {
-                        break;
-                    }
-                    last = t_det.elapsed();
-                }
-                match &best {
-                    Some((i, est, out)) => {
-                        plan_message(&v, start_ns, out, planner_id, generation, *i, Some(est))
-                    }
-                    None => none("the budget ran out before any detection was planned"),
-                }
-            }
+            None => return none("the cloud of this cycle is no longer available"),
         };
-        if let Err(e) = publisher.send_copy(msg) {
-            tracing::warn!(error = ?e, "plan not sent");
+        if estimates.is_empty() {
+            return none("the verdict's pose is not a rigid transform");
         }
-        done += 1;
+        // One voxel pass over the frame for every detection.
+        let mut best: Option<(u32, Estimate, PlanOutcome)> = None;
+        // The screens before Monte Carlo do not look at the clock, so a detection is started
+        // only if one as long as the last still ends within the budget.
+        let mut last = Duration::ZERO;
+        for (i, _, est) in &estimates {
+            let t_det = Instant::now();
+            if t_det + last > deadline {
+                break;
+            }
+            let scene = PlanScene::from_voxels(voxels, &pr.model, &est.base_from_part, 0.004);
+            let out = crate::plan_pick(
+                &pr.model,
+                &pr.grasps,
+                &self.gripper,
+                &scene,
+                est,
+                &self.prm,
+                Some(deadline),
+            );
+            tracing::info!(
+                detection = i,
+                released = out.released,
+                p_fail = out.best.as_ref().map(|(_, e)| e.p_fail),
+                plans = out.plans_evaluated,
+                trials = out.trials_run,
+                truncated = out.truncated,
+                why = %out.explanation,
+                ms = out.time_s * 1e3,
+                "plan"
+            );
+            let released = out.released;
+            let better = best.as_ref().is_none_or(|(_, _, b)| {
+                let pf = |o: &PlanOutcome| o.best.as_ref().map_or(1.0, |(_, e)| e.p_fail);
+                released || pf(&out) < pf(b)
+            });
+            if better {
+                best = Some((*i, *est, out));
+            }
+            if released {
+                break;
+            }
+            last = t_det.elapsed();
+        }
+        match &best {
+            Some((i, est, out)) => plan_message(
+                v,
+                start_ns,
+                out,
+                self.planner_id,
+                self.generation,
+                *i,
+                Some(est),
+            ),
+            None => none("the budget ran out before any detection was planned"),
+        }
     }
+
+    /// A part that cannot be prepared has no plan (said once at error level).
+    fn refuse(&mut self, v: &Verdict, _why: Option<&str>, start_ns: u64) -> Plan {
+        self.no_plan(v, start_ns)
+    }
+}
+
+/// The stage loop (the cycle-stage skeleton of `runtime::stage`); runs until SIGTERM/SIGINT.
+pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, PlannerStartError> {
+    let mut st = PlannerStage {
+        cfg,
+        gripper: gripper_for(cfg),
+        synth: SynthesisParams {
+            friction: cfg.gripper.friction,
+            ..Default::default()
+        },
+        prm: params_for(cfg),
+        planner_id: std::process::id(),
+        generation,
+        budget: Duration::from_secs_f64(cfg.planner.budget_ms * 1e-3),
+    };
+    tracing::info!(generation, planner_id = st.planner_id, "planner ready");
+    let done = runtime::stage::run(
+        &mut st,
+        cell,
+        Duration::from_secs_f64(cfg.cell.heartbeat_ms * 1e-3),
+    )?;
     tracing::info!(cycles = done, "planner stopped");
     Ok(done)
 }
@@ -372,23 +404,13 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
 /// Frames (as voxels) kept for cycles whose verdict is still to come.
 const FRAMES_KEPT: usize = 8;
 
-/// Thins `sample` to 2 mm voxels without its mixed pixels and keeps it among the last
-/// [`FRAMES_KEPT`] frames.
-fn keep_frame(
-    frames: &mut std::collections::VecDeque<(u64, crate::FrameVoxels)>,
-    sample: &runtime::CloudSample,
-    mixed_deg: f64,
-) {
+/// `sample` thinned to 2 mm voxels without its mixed pixels.
+fn voxels_of(sample: &runtime::CloudSample, mixed_deg: f64) -> crate::FrameVoxels {
     let h = sample.user_header();
     let cloud = sample.payload();
     let geometry =
         crate::FrameGeometry::of_frame(cloud.len(), h.width, h.height, &h.base_from_camera);
-    let voxels =
-        crate::FrameVoxels::without_mixed_pixels(cloud, geometry.as_ref(), mixed_deg, 0.002);
-    frames.push_back((h.cycle_id, voxels));
-    if frames.len() > FRAMES_KEPT {
-        frames.pop_front();
-    }
+    crate::FrameVoxels::without_mixed_pixels(cloud, geometry.as_ref(), mixed_deg, 0.002)
 }
 
 fn empty_outcome() -> PlanOutcome {

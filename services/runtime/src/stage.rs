@@ -1,12 +1,18 @@
 //! One skeleton for the stages that answer each cycle's message with one of their own (the gate,
-//! any planner): it owns the ports, the heartbeat, shutdown, the cycle span, the cycle's frame
-//! (held from the cloud service as [`HeldCloud`] does) and a typed per-part cache; a stage is its
-//! algorithm plus a [`CycleStage`] impl.
+//! pickcell's planner, any other planner): it owns the ports, the heartbeat, shutdown, the cycle
+//! span, the cycle's frame and a typed per-part cache; a stage is its algorithm plus a
+//! [`CycleStage`] impl.
 //!
 //! ```text
-//! input (catalogue service) ──► shed if older than the budget ──► part cache ──► answer ──► output
-//!                                     the cycle's frame (HeldCloud) ──┘
+//! input ──► wanted? ──► shed if older than the budget ──► part cache ──► answer ──► output
+//!             the cycle's frame (held, or kept) and side input ──┘
 //! ```
+//!
+//! The cycle's frame: by default the held one, taken from the cloud service up to the input's
+//! cycle when the input comes ([`HeldCloud`]); a stage that answers late in the cycle (a planner:
+//! after the matcher and the gate) sets [`CycleStage::KEPT_FRAMES`], and the skeleton then takes
+//! every frame as it arrives, turning the one a newer frame replaces into what
+//! [`CycleStage::keep`] makes of it (the cloud service queues one frame per subscriber).
 
 use crate::{Cell, CellOpenError, CloudSample, Heartbeater, HeldCloud, keep_running, monotonic_ns};
 use core::fmt::Debug;
@@ -14,7 +20,7 @@ use core::time::Duration;
 use iceoryx2::prelude::ZeroCopySend;
 use shared_types::catalogue::ServiceSpec;
 use shared_types::{DetectionSet, Name32, Verdict};
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 
 /// A message that belongs to one cycle.
 pub trait CycleMessage {
@@ -50,6 +56,17 @@ impl CycleMessage for Verdict {
     }
 }
 
+/// The frame of an input's cycle.
+pub enum Frame<'a, K> {
+    /// The frame itself, in shared memory.
+    Live(&'a CloudSample),
+    /// What [`CycleStage::keep`] made of it when a newer frame replaced it.
+    Kept(&'a K),
+}
+
+/// Side inputs kept for the cycles still to come.
+const SIDE_KEPT: usize = 8;
+
 /// What one stage does with one cycle.
 pub trait CycleStage {
     /// The message it answers (one per cycle).
@@ -58,26 +75,58 @@ pub trait CycleStage {
     type Out: Debug + Copy + ZeroCopySend + 'static;
     /// What it prepares once per part type (a calibration, a grasp set).
     type Part;
+    /// A second input it reads beside its own (see [`CycleStage::side`]); the one of the
+    /// input's cycle comes with it.
+    type Side: CycleMessage + Debug + Copy + ZeroCopySend + 'static;
+    /// What it keeps of a frame a newer one replaced (see [`CycleStage::KEPT_FRAMES`]).
+    type Kept;
 
     /// Its stage kind (`shared_types::stage`).
     const KIND: u32;
-    /// Its name in logs and heartbeats.
+    /// Its name in logs, and its node's.
     const NAME: &'static str;
+    /// Frames kept through [`CycleStage::keep`] for inputs still to come; 0: only the held
+    /// frame, taken when the input comes.
+    const KEPT_FRAMES: usize = 0;
 
     /// The service it reads.
     fn input(&self) -> &'static ServiceSpec;
     /// The service it publishes on.
     fn output(&self) -> &'static ServiceSpec;
+    /// The service of its side input, if it has one.
+    fn side(&self) -> Option<&'static ServiceSpec> {
+        None
+    }
     /// An input older than this from capture is shed, ns.
     fn budget_ns(&self) -> u64;
+    /// Whether it answers `input` at all (an input it does not want gets no answer).
+    fn wants(&self, _input: &Self::In) -> bool {
+        true
+    }
+    /// Its name in heartbeats (a probe tells processes apart by it).
+    fn heartbeat_name(&self) -> String {
+        Self::NAME.to_string()
+    }
+    /// Part types to prepare before the first heartbeat (a stage that says it is up then
+    /// answers them within its budget from the first cycle).
+    fn prewarm(&self) -> Vec<String> {
+        Vec::new()
+    }
+    /// What to keep of `frame` now that a newer one replaces it (with
+    /// [`CycleStage::KEPT_FRAMES`] > 0).
+    fn keep(&mut self, _frame: &CloudSample) -> Option<Self::Kept> {
+        None
+    }
     /// Prepares part type `part` (called once per part type per process); the error is said to
     /// a person once and then answered with [`CycleStage::refuse`] for every cycle of that part.
     fn prepare(&mut self, part: &str) -> Result<Self::Part, String>;
-    /// The answer to `input` with the cycle's frame (`None`: a newer frame replaced it).
+    /// The answer to `input` with its cycle's side input and frame (`None`: gone, a newer frame
+    /// replaced it).
     fn answer(
         &mut self,
         input: &Self::In,
-        frame: Option<&CloudSample>,
+        side: Option<&Self::Side>,
+        frame: Option<Frame<'_, Self::Kept>>,
         part: &mut Self::Part,
         start_ns: u64,
     ) -> Self::Out;
@@ -129,14 +178,57 @@ pub fn run<S: CycleStage>(
     let node = cell.node(S::NAME)?;
     let clouds = cell.cloud_subscriber(&node)?;
     let input = cell.subscriber::<S::In>(&node, stage.input())?;
+    let side = match stage.side() {
+        Some(spec) => Some(cell.subscriber::<S::Side>(&node, spec)?),
+        None => None,
+    };
     let output = cell.publisher::<S::Out>(&node, stage.output())?;
-    let mut heartbeat = Heartbeater::new(cell, &node, S::KIND, S::NAME, heartbeat_period)?;
     let mut parts: PartCache<S::Part> = PartCache::default();
+    for p in stage.prewarm() {
+        let _ = parts.get(&p, |p| stage.prepare(p));
+    }
+    let mut heartbeat = Heartbeater::new(
+        cell,
+        &node,
+        S::KIND,
+        &stage.heartbeat_name(),
+        heartbeat_period,
+    )?;
     let mut held = HeldCloud::default();
+    // With kept frames: the newest frame as it came, and what was kept of the ones before.
+    let mut newest: Option<CloudSample> = None;
+    let mut kept: VecDeque<(u64, S::Kept)> = VecDeque::new();
+    let mut sides: VecDeque<S::Side> = VecDeque::new();
     let (mut last_cycle, mut done) = (0u64, 0u64);
     tracing::info!(stage = S::NAME, "stage ready");
     while keep_running(&node, Duration::from_millis(1)) {
         heartbeat.tick(last_cycle);
+        if let Some(sub) = &side {
+            while let Ok(Some(m)) = sub.receive() {
+                sides.push_back(*m.payload());
+                if sides.len() > SIDE_KEPT {
+                    sides.pop_front();
+                }
+            }
+        }
+        if S::KEPT_FRAMES > 0 {
+            while clouds.has_samples().unwrap_or(false) {
+                // A frame of a cycle already answered (or passed) gets no input any more.
+                if let Some(old) = newest.take()
+                    && old.user_header().cycle_id > last_cycle
+                    && let Some(k) = stage.keep(&old)
+                {
+                    kept.push_back((old.user_header().cycle_id, k));
+                    if kept.len() > S::KEPT_FRAMES {
+                        kept.pop_front();
+                    }
+                }
+                match clouds.receive() {
+                    Ok(Some(f)) => newest = Some(f),
+                    _ => break,
+                }
+            }
+        }
         let msg = match input.receive() {
             Ok(Some(s)) => *s.payload(),
             Ok(None) => continue,
@@ -145,12 +237,26 @@ pub fn run<S: CycleStage>(
                 continue;
             }
         };
+        if !stage.wants(&msg) {
+            continue;
+        }
         let start_ns = monotonic_ns();
         let c = msg.cycle_id();
         last_cycle = c;
         let span = tracing::info_span!("cycle", cycle_id = c, stage = S::NAME);
         let _g = span.enter();
-        let frame = held.for_cycle(&clouds, c);
+        let frame = if S::KEPT_FRAMES > 0 {
+            match &newest {
+                Some(f) if f.user_header().cycle_id == c => Some(Frame::Live(f)),
+                _ => kept
+                    .iter()
+                    .find(|(id, _)| *id == c)
+                    .map(|(_, k)| Frame::Kept(k)),
+            }
+        } else {
+            held.for_cycle(&clouds, c).map(Frame::Live)
+        };
+        let side_msg = sides.iter().find(|m| m.cycle_id() == c).copied();
         let out = if start_ns.saturating_sub(msg.capture_ns()) > stage.budget_ns() {
             tracing::warn!(
                 age_ms = (start_ns - msg.capture_ns()) / 1_000_000,
@@ -160,7 +266,7 @@ pub fn run<S: CycleStage>(
         } else {
             let part = msg.part().as_str().to_string();
             match parts.get(&part, |p| stage.prepare(p)) {
-                Ok(p) => stage.answer(&msg, frame, p, start_ns),
+                Ok(p) => stage.answer(&msg, side_msg.as_ref(), frame, p, start_ns),
                 Err(why) => {
                     let why = why.to_string();
                     stage.refuse(&msg, Some(&why), start_ns)

@@ -13,8 +13,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use core::time::Duration;
-use runtime::CloudSample;
-use runtime::stage::CycleStage;
+use runtime::stage::{CycleStage, Frame};
 use shared_types::catalogue::{self, ServiceSpec};
 use shared_types::{Plan, StageStamp, Verdict, Waypoint, phase, reason, stage, verdict};
 
@@ -56,6 +55,8 @@ impl CycleStage for StraightDown {
     type In = Verdict;
     type Out = Plan;
     type Part = ();
+    type Side = Verdict;
+    type Kept = ();
     const KIND: u32 = stage::PLANNER;
     const NAME: &'static str = "planner";
 
@@ -78,7 +79,8 @@ impl CycleStage for StraightDown {
     fn answer(
         &mut self,
         v: &Verdict,
-        _frame: Option<&CloudSample>,
+        _side: Option<&Verdict>,
+        _frame: Option<Frame<'_, ()>>,
         _part: &mut (),
         start_ns: u64,
     ) -> Plan {
