@@ -21,6 +21,10 @@ type Pub<T> = iceoryx2::port::publisher::Publisher<Ipc, T, ()>;
 type PendingStatus =
     iceoryx2::pending_response::PendingResponse<Ipc, ControlRequest, (), ControlResponse, ()>;
 
+/// How often the station looks for cells that started (a new cell's first request waits up to
+/// this long to be attached; a scan reads a directory and lists the nodes of unattached cells).
+const HOST_SCAN_EVERY: Duration = Duration::from_millis(250);
+
 /// How often the station asks each cell's daemon for its status (order progress).
 const STATUS_EVERY: Duration = Duration::from_secs(1);
 
@@ -333,7 +337,7 @@ impl Station {
     fn poll(&mut self) {
         if self
             .scanned
-            .is_none_or(|t| t.elapsed() > Duration::from_secs(1))
+            .is_none_or(|t| t.elapsed() > HOST_SCAN_EVERY)
         {
             self.scanned = Some(Instant::now());
             // Only observers' nodes left (this station's, other stations', probes'): the cell
