@@ -335,10 +335,7 @@ impl Station {
     /// Attaches to new cells, detaches from stopped ones (so a restarted cell is never blocked
     /// by the station's node), reads every cell's services.
     fn poll(&mut self) {
-        if self
-            .scanned
-            .is_none_or(|t| t.elapsed() > HOST_SCAN_EVERY)
-        {
+        if self.scanned.is_none_or(|t| t.elapsed() > HOST_SCAN_EVERY) {
             self.scanned = Some(Instant::now());
             // Only observers' nodes left (this station's, other stations', probes'): the cell
             // stopped.
