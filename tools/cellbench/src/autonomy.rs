@@ -243,6 +243,10 @@ impl Autonomy {
         };
         let s = |x: &Path| toml::Value::String(x.display().to_string());
         set(&mut t, "cell.name", toml::Value::String(cell.into()));
+        // Labelled frames for the journal refit are kept as in a real cell, but within a small
+        // budget: the bench runs a new cell per order (at the default 1 GB each, a full run of
+        // eight setups filled this machine's disk). `--set gate.keep-examples-mb=…` overrides.
+        set(&mut t, "gate.keep-examples-mb", toml::Value::Float(50.0));
         if self.operator == "station" {
             // Only the station (the person) answers.
             set(&mut t, "operator.kind", toml::Value::String("none".into()));
