@@ -594,7 +594,9 @@ fn a_stage_over_its_restart_budget_holds_the_cell_and_status_says_why() {
 }
 
 /// A cell whose first look asks a person (no automatic search) and that no simulated operator
-/// answers: only a station can.
+/// answers: only a station can. Deadlines and budgets (matcher, gate, planner) are generous: on a
+/// loaded machine the planner's anytime search for the answered pose was cut short at its
+/// 300 ms ("no plan" → re-pile → a second request nobody answers); the test is about the page.
 fn station_config(dir: &Path) -> PathBuf {
     config(
         dir,
@@ -605,6 +607,13 @@ fn station_config(dir: &Path) -> PathBuf {
         &[
             ("automatic = true", "automatic = false"),
             ("kind = \"sim\"\ndelay-ms", "kind = \"none\"\ndelay-ms"),
+            ("cycle-deadline-ms = 2000", "cycle-deadline-ms = 20000"),
+            (
+                "heartbeat-timeout-ms = 3000",
+                "heartbeat-timeout-ms = 15000",
+            ),
+            ("budget-ms = 1000", "budget-ms = 8000"),
+            ("budget-ms = 300", "budget-ms = 5000"),
         ],
     )
 }
