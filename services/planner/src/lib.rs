@@ -223,16 +223,30 @@ pub fn plan_pick(
             .fold(f64::INFINITY, f64::min);
         (whole >= prm.clearance_m).then_some(tips.min(whole).min(room_cap))
     };
-    let mut ranked: Vec<(f64, f64, Grasp)> = grasps
+    let reachable: Vec<&Grasp> = grasps
         .iter()
         .filter(|g| plan::reachable(g, gripper, &estimate.base_from_part, prm))
         .take(prm.screened.max(1))
-        .filter_map(|g| {
-            plan::GRASP_DEPTHS
-                .iter()
-                .find_map(|&depth| room_at(g, depth).map(|room| (room, depth, *g)))
-        })
         .collect();
+    let at_default: Vec<(f64, f64, Grasp)> = reachable
+        .iter()
+        .filter_map(|g| room_at(g, plan::GRASP_DEPTHS[0]).map(|r| (r, plan::GRASP_DEPTHS[0], **g)))
+        .collect();
+    // The deeper holds only when no grasp clears at the default depth: screening every grasp
+    // at every depth made planning 30–80 % slower (plan-truth) and, on a loaded machine, ran
+    // the 300 ms budget out before the Monte Carlo.
+    let mut ranked: Vec<(f64, f64, Grasp)> = if at_default.is_empty() {
+        reachable
+            .iter()
+            .filter_map(|g| {
+                plan::GRASP_DEPTHS[1..]
+                    .iter()
+                    .find_map(|&depth| room_at(g, depth).map(|room| (room, depth, **g)))
+            })
+            .collect()
+    } else {
+        at_default
+    };
     // Grasps held at the default depth first, then most room (in 2 mm steps, so quality
     // still orders grasps of about equal room).
     ranked.sort_by(|a, b| {
