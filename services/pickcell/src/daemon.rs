@@ -151,13 +151,7 @@ pub(crate) fn run(a: RunArgs, json_logs: bool) -> Result<()> {
                 &[],
             ));
         }
-        let liveness = supervisor::Liveness {
-            heartbeat_timeout: Duration::from_secs_f64(cfg.cell.heartbeat_timeout_ms * 1e-3),
-            max_restarts: cfg.cell.max_restarts,
-            restart_window: Duration::from_secs_f64(cfg.cell.restart_window_s),
-            restart_backoff: Duration::from_secs_f64(cfg.cell.restart_backoff_ms * 1e-3),
-            shutdown_grace: Duration::from_secs_f64(cfg.cell.shutdown_grace_ms * 1e-3),
-        };
+        let liveness = liveness_of(&cfg);
         return orders::run_orders(
             &cfg,
             &cell,
@@ -168,13 +162,7 @@ pub(crate) fn run(a: RunArgs, json_logs: bool) -> Result<()> {
             swap,
         );
     }
-    let liveness = supervisor::Liveness {
-        heartbeat_timeout: Duration::from_secs_f64(cfg.cell.heartbeat_timeout_ms * 1e-3),
-        max_restarts: cfg.cell.max_restarts,
-        restart_window: Duration::from_secs_f64(cfg.cell.restart_window_s),
-        restart_backoff: Duration::from_secs_f64(cfg.cell.restart_backoff_ms * 1e-3),
-        shutdown_grace: Duration::from_secs_f64(cfg.cell.shutdown_grace_ms * 1e-3),
-    };
+    let liveness = liveness_of(&cfg);
     let stages = supervisor::Stages::start(specs, liveness)?;
     let opts = supervisor::RunOptions {
         stream: hz > 0.0,
@@ -366,4 +354,15 @@ pub(crate) fn stage_gate(a: StageArgs) -> Result<()> {
     let (cfg, cell) = a.open()?;
     gate::stage::run(&cfg, &cell)?;
     Ok(())
+}
+
+/// The restart and shutdown rules of the cell's `[cell]` section.
+fn liveness_of(cfg: &CellConfig) -> supervisor::Liveness {
+    supervisor::Liveness {
+        heartbeat_timeout: Duration::from_secs_f64(cfg.cell.heartbeat_timeout_ms * 1e-3),
+        max_restarts: cfg.cell.max_restarts,
+        restart_window: Duration::from_secs_f64(cfg.cell.restart_window_s),
+        restart_backoff: Duration::from_secs_f64(cfg.cell.restart_backoff_ms * 1e-3),
+        shutdown_grace: Duration::from_secs_f64(cfg.cell.shutdown_grace_ms * 1e-3),
+    }
 }
