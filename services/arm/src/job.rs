@@ -1,13 +1,13 @@
 //! One arm command as a job: the path the arm will follow and the world after it.
 
 use crate::finepos::{PlaceSetup, place};
-use crate::pick::{PickTruth, Step, simulate_pick};
 use crate::trajectory::{MotionParams, Path, Speed};
+use domain::gripper::Gripper;
+use domain::pick::{PickTruth, plan_steps, simulate_pick};
 use hw::geom::iso_from_row_major;
 use hw::placement::{DropModel, InHand, PlanarError, gauss};
 use hw::scene::SimScene;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
-use planner::gripper::Gripper;
 use rand::Rng;
 use shared_types::{ArmCommand, Plan, outcome, phase};
 
@@ -88,28 +88,6 @@ fn home_from(path: &mut Path, ctx: &JobContext) {
     up.translation.vector.z += 0.03;
     path.to(up, end.gripper_width_m, Speed::Fine);
     path.to(ctx.home, ctx.gripper.max_opening_m, Speed::Coarse);
-}
-
-/// The steps of `plan` the arm would execute (widths within `gripper`'s opening) and the index
-/// of its grasp; `Err` says why the plan cannot be executed at all.
-pub fn plan_steps(plan: &Plan, gripper: &Gripper) -> Result<(Vec<Step>, usize), String> {
-    let n = (plan.waypoint_count as usize).min(plan.waypoints.len());
-    let mut steps = Vec::with_capacity(n);
-    for (k, w) in plan.waypoints[..n].iter().enumerate() {
-        match iso_from_row_major(&w.base_from_tool, 1e-4) {
-            Ok(iso) if w.gripper_width_m.is_finite() => steps.push(Step {
-                base_from_tool: iso,
-                width_m: w.gripper_width_m.clamp(0.0, gripper.max_opening_m),
-                phase: w.phase,
-            }),
-            _ => return Err(format!("waypoint {k} of the plan is not a valid pose")),
-        }
-    }
-    let grasp = steps
-        .iter()
-        .position(|s| s.phase == phase::GRASP)
-        .ok_or("the plan has no grasp waypoint")?;
-    Ok((steps, grasp))
 }
 
 /// Plans executing `plan` for `cmd` in the true `scene`, from the arm at `start`.

@@ -4,8 +4,9 @@
 //!
 //! - [`trajectory`]: timed tool paths with coarse and fine motion parameters.
 //! - [`control`]: the fixed-rate loop with measured period, jitter and overruns.
-//! - [`pick`]: a pick judged by the simulated world, not by the plan's own estimate.
-//! - [`finepos`]: the strategies, their characterisation (Fig. 31, Figs. 26–27) and selection.
+//! - [`finepos`]: the strategies' motions and their characterisation (Fig. 31, Figs. 26–27);
+//!   the table they make and the choice from it are `domain::finepos`, the pick the world judges
+//!   is `domain::pick`.
 //! - [`job`]: turns an arm command into a path and what the world will look like after it.
 //! - [`stage`]: the process: commands and plans in, status and outcomes out.
 //!
@@ -14,7 +15,6 @@
 pub mod control;
 pub mod finepos;
 pub mod job;
-pub mod pick;
 pub mod stage;
 pub mod trajectory;
 

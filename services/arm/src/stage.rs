@@ -134,7 +134,7 @@ fn job_thread(
     done: Sender<Done>,
 ) {
     let ArmSection::Sim(arm_cfg) = &cfg.arm;
-    let gripper = planner::stage::gripper_for(&cfg);
+    let gripper = cfg.gripper.gripper();
     let ctx = JobContext {
         motion: crate::motion_for(&cfg),
         gripper: &gripper,

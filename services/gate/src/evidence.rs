@@ -3,8 +3,8 @@
 //! scene's surfaces carry on beyond the part's outline in the image (a larger object that the
 //! model sits inside: a part 20 % larger than its model, or a piece of a bigger part).
 
-use matcher::features::CloudView;
-use matcher::model::Model;
+use domain::cloud::CloudView;
+use domain::model::Model;
 use nalgebra::{Isometry3, Point3, Vector3};
 use parry3d::query::PointQueryWithLocation;
 use shared_types::Intrinsics;

@@ -11,19 +11,18 @@
 //! (`calibrate`; μ the median and σ 1.4826 × the median absolute deviation, see there); the gate accepts a match whose D lies in μ ± kσ and whose filtered
 //! fraction is at most the limit (70 % in the paper), and says why otherwise.
 
-pub mod calibrate;
+pub mod calibration;
 pub mod classifier;
-pub mod dataset;
 pub mod evidence;
 pub mod stage;
 
-pub use calibrate::{Calibration, CalibrationLoadError};
+pub use calibration::{Calibration, CalibrationLoadError};
 pub use evidence::{Evidence, FEATURES};
 
+use domain::cloud::CloudView;
+use domain::model::Model;
+use domain::visibility::{PointFate, ScoreParams, ScoreScene, camera_in_part, point_fate};
 use kiddo::ImmutableKdTree;
-use matcher::dock::{PointFate, ScoreParams, ScoreScene, camera_in_part, point_fate};
-use matcher::features::CloudView;
-use matcher::model::Model;
 use nalgebra::{Isometry3, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 use shared_types::{Intrinsics, reason};
@@ -211,7 +210,7 @@ pub enum GatePrepareError {
     Part(#[from] hw::part::PartLoadError),
     /// The part's model could not be prepared.
     #[error(transparent)]
-    Model(#[from] matcher::model::ModelPrepareError),
+    Model(#[from] domain::model::ModelPrepareError),
     /// The part has no usable calibration.
     #[error(transparent)]
     Calibration(#[from] CalibrationLoadError),
@@ -246,14 +245,13 @@ impl Gate {
         calibration: Calibration,
         params: GateParams,
     ) -> Result<Gate, GatePrepareError> {
-        let mp = matcher::MatcherParams::default();
-        let model = Model::new(part, mp.model_spacing_m)?;
+        let model = Model::new(part, domain::model::DEFAULT_SPACING_M)?;
         Ok(Gate {
             calibration,
             all: (0..model.points.len()).collect(),
             model,
             params,
-            score: mp.score,
+            score: ScoreParams::default(),
         })
     }
 

@@ -9,8 +9,8 @@
 
 use crate::{Gate, GatePrepareError, Judgement};
 use core::time::Duration;
+use domain::cloud::CloudView;
 use hw::geom::iso_from_row_major;
-use matcher::features::CloudView;
 use runtime::config::CellConfig;
 use runtime::{Cell, CellOpenError, monotonic_ns};
 use shared_types::{

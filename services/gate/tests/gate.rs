@@ -3,13 +3,13 @@
 //! heavily occluded instance are refused; a part without calibration is refused with advice.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+use domain::cloud::CloudView;
+use domain::model::Model;
 use gate::{Calibration, Gate, GateParams, Grid, observe, signature};
 use hw::Camera;
 use hw::part::PartModel;
 use hw::scene::{BinConfig, Layout, SimScene};
 use hw::sim_camera::{SimCamera, SimCameraConfig};
-use matcher::features::CloudView;
-use matcher::model::Model;
 use nalgebra::{Isometry3, Point3, Vector3};
 use rand::{Rng, SeedableRng};
 use shared_types::{Intrinsics, PointXyz, reason};
@@ -66,7 +66,7 @@ fn a_perfect_match_has_the_ideal_signature() {
         camera: Point3::new(0.0, 0.0, 1.0),
         pixel_m: 0.0,
     };
-    let score = matcher::MatcherParams::default().score;
+    let score = domain::visibility::ScoreParams::default();
     // The ideal over exactly the points the camera sees.
     let cam_part = pose.inverse() * Point3::new(0.0, 0.0, 1.0);
     let seen: Vec<f64> = model
@@ -134,7 +134,7 @@ fn view<'a>(buf: &'a [PointXyz], info: &hw::FrameInfo) -> CloudView<'a> {
         points: buf,
         width: info.width as usize,
         height: info.height as usize,
-        camera: matcher::camera_centre(&info.base_from_camera),
+        camera: domain::cloud::camera_centre(&info.base_from_camera),
         pixel_m: 1.0 / info.intrinsics.fx,
     }
 }
@@ -247,7 +247,7 @@ fn a_mostly_hidden_part_is_refused() {
     assert!(judge(&block, &buf, &info, &truth).accept);
     // An occluder 30 mm in front of most of the block: every pixel within the block's
     // bounding sphere moves towards the camera, except a thin slice at one end.
-    let cam = matcher::camera_centre(&info.base_from_camera);
+    let cam = domain::cloud::camera_centre(&info.base_from_camera);
     let centre = truth * Point3::origin();
     for p in buf.iter_mut().filter(|p| p.is_valid()) {
         let q = Point3::new(p.x as f64, p.y as f64, p.z as f64);
@@ -290,27 +290,12 @@ fn tempfile_dir() -> PathBuf {
 }
 
 #[test]
-fn shipped_calibrations_cover_every_part_and_reproduce_from_their_seed() {
+fn shipped_calibrations_cover_every_part() {
     let cfg = runtime::CellConfig::embedded().unwrap();
     for name in cfg.all_part_names().unwrap() {
         let c = Calibration::load(&cfg.calibration_dir(), &name).unwrap();
         assert_eq!(c.part, name);
         assert!(c.matched >= 5 && c.mu > 0.5 && c.mu < 1.2, "{name}: {c:?}");
         assert_eq!(c.dissimilarities.len(), c.matched);
-    }
-    // Re-running a calibration with its seed (a few samples, to stay quick) gives the same
-    // numbers as running it again: nothing depends on timing or threads.
-    let opts = gate::calibrate::CalibrateOptions {
-        samples: 4,
-        ideal_frames: 2,
-        width: Some(640),
-        ..Default::default()
-    };
-    let a = gate::calibrate::calibrate(&cfg, "calibration-block", &opts, &mut |_, _| {});
-    let b = gate::calibrate::calibrate(&cfg, "calibration-block", &opts, &mut |_, _| {});
-    match (a, b) {
-        (Ok(a), Ok(b)) => assert_eq!(a, b),
-        (Err(a), Err(b)) => assert_eq!(a.to_string(), b.to_string()),
-        (a, b) => panic!("two runs disagree: {a:?} vs {b:?}"),
     }
 }

@@ -19,7 +19,8 @@
 //! lines (RANSAC on the plane, with the outward direction of each point as a constraint), split
 //! where they have gaps.
 
-use crate::features::{CloudView, Segment};
+use crate::features::Segment;
+use domain::cloud::CloudView;
 use nalgebra::{Point3, Vector2, Vector3};
 
 /// Where a planar face of the scene ends at a drop.

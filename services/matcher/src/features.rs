@@ -5,75 +5,11 @@
 //! map clustering restricted to connected regions). Unorganised clouds get k-NN normals and
 //! radius-based region growing through a kiddo KD-tree.
 
+use domain::cloud::CloudView;
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{Matrix3, Point3, SymmetricEigen, Vector3};
 use shared_types::PointXyz;
 use std::num::NonZero;
-
-/// A view of one cloud.
-#[derive(Debug, Clone, Copy)]
-pub struct CloudView<'a> {
-    /// Points (base frame), row-major if organised; NaN = no return.
-    pub points: &'a [PointXyz],
-    /// Width (point count if unorganised).
-    pub width: usize,
-    /// Height (1 if unorganised).
-    pub height: usize,
-    /// Camera centre in the base frame.
-    pub camera: Point3<f64>,
-    /// Size of one pixel on the surface at the working distance (range / focal length), metres;
-    /// pixel-based settings are scaled by it so 640 × 512 and 1280 × 1024 behave alike.
-    pub pixel_m: f64,
-}
-
-impl<'a> CloudView<'a> {
-    /// The view of a frame as the cloud service carries it: organised if its header's width ×
-    /// height is the point count (else one row), seen from `base_from_camera`'s centre, one
-    /// pixel = 1 / fx (0 without intrinsics).
-    pub fn of_frame(
-        h: &shared_types::CloudHeader,
-        points: &'a [PointXyz],
-        base_from_camera: &nalgebra::Isometry3<f64>,
-    ) -> CloudView<'a> {
-        let (w, hh) = (h.width as usize, h.height as usize);
-        let organised = hh > 1 && w * hh == points.len();
-        CloudView {
-            points,
-            width: if organised { w } else { points.len() },
-            height: if organised { hh } else { 1 },
-            camera: base_from_camera * Point3::origin(),
-            pixel_m: if h.intrinsics.fx > 0.0 {
-                1.0 / h.intrinsics.fx
-            } else {
-                0.0
-            },
-        }
-    }
-}
-
-impl CloudView<'_> {
-    /// True if the cloud is an image grid.
-    pub fn organised(&self) -> bool {
-        self.height > 1
-    }
-    /// A length on the surface in pixels (at least 1, at most 32).
-    pub fn px(&self, m: f64) -> usize {
-        if self.pixel_m > 0.0 {
-            ((m / self.pixel_m).round() as usize).clamp(1, 32)
-        } else {
-            2
-        }
-    }
-    fn p(&self, i: usize) -> Option<Vector3<f64>> {
-        let q = self.points[i];
-        q.is_valid()
-            .then(|| Vector3::new(q.x as f64, q.y as f64, q.z as f64))
-    }
-    fn pf(&self, i: usize) -> Option<Vector3<f32>> {
-        let q = self.points[i];
-        q.is_valid().then(|| Vector3::new(q.x, q.y, q.z))
-    }
-}
 
 /// Feature extraction settings.
 #[derive(Debug, Clone)]
@@ -189,12 +125,12 @@ fn organised_normals(c: &CloudView, prm: &FeatureParams) -> Vec<Normal> {
     let camera: Vector3<f32> = c.camera.coords.cast();
     let j2 = (prm.normal_max_jump_m * prm.normal_max_jump_m) as f32;
     let normal_at = |i: usize| -> Normal {
-        let p0 = c.pf(i)?;
+        let p0 = c.point_f32(i)?;
         let (l, r, d, uu) = (
-            c.pf(i - k)?,
-            c.pf(i + k)?,
-            c.pf(i - k * w)?,
-            c.pf(i + k * w)?,
+            c.point_f32(i - k)?,
+            c.point_f32(i + k)?,
+            c.point_f32(i - k * w)?,
+            c.point_f32(i + k * w)?,
         );
         // On a surface the second difference is ~0; across a depth discontinuity it is the
         // size of the jump.
@@ -356,7 +292,7 @@ pub fn segments(
         let (mut mean_n, mut mean_p) = (Vector3::<f32>::zeros(), Vector3::<f32>::zeros());
         while let Some(i) = stack.pop() {
             members.push(i);
-            let (Some(ni), Some(pi)) = (normals[i], c.pf(i)) else {
+            let (Some(ni), Some(pi)) = (normals[i], c.point_f32(i)) else {
                 continue;
             };
             sum_n += ni.cast::<f64>();
@@ -373,7 +309,7 @@ pub fn segments(
                 if label[j] != usize::MAX {
                     return;
                 }
-                let (Some(nj), Some(pj)) = (normals[j], c.pf(j)) else {
+                let (Some(nj), Some(pj)) = (normals[j], c.point_f32(j)) else {
                     return;
                 };
                 if nj.dot(&ni) >= cos_grow
@@ -411,7 +347,7 @@ pub fn segments(
             }
         }
         let plane = (members.len() >= prm.min_segment_points)
-            .then(|| pca(members.iter().filter_map(|&i| c.p(i))))
+            .then(|| pca(members.iter().filter_map(|&i| c.point(i))))
             .flatten()
             // A strip (one pixel wide along a ridge) is not a plane: its normal is undefined.
             .filter(|(_, _, var)| var[1].sqrt() >= prm.min_segment_width_m);
@@ -523,7 +459,7 @@ pub fn edges(
         // Border points near the line define the supported extent.
         let ts: Vec<f64> = border
             .iter()
-            .filter_map(|&i| c.p(i))
+            .filter_map(|&i| c.point(i))
             .filter(|q| {
                 let d = q - p0;
                 (d - dir * d.dot(&dir)).norm() < 0.006

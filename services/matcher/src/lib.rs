@@ -16,16 +16,16 @@
 pub mod boundary;
 pub mod dock;
 pub mod features;
-pub mod model;
 pub mod stage;
 
 use dock::{
-    ScoreParams, ScoreScene, boundary_docking, distinct_edges, distinct_silhouette_edges,
-    docked_pose, dockings, refine, score,
+    boundary_docking, distinct_edges, distinct_silhouette_edges, docked_pose, dockings, refine,
 };
-use features::{CloudView, FeatureParams, par_map};
+use domain::cloud::CloudView;
+use domain::model::Model;
+use domain::visibility::{ScoreParams, ScoreScene, score};
+use features::{FeatureParams, par_map};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
-use model::Model;
 use nalgebra::{Isometry3, Matrix6, Point3, SymmetricEigen, UnitQuaternion, Vector3};
 use shared_types::{Intrinsics, PointXyz, reason};
 use std::time::Instant;
@@ -98,7 +98,7 @@ impl Default for MatcherParams {
         Self {
             features: FeatureParams::default(),
             boundary: Some(boundary::BoundaryParams::default()),
-            model_spacing_m: 0.002,
+            model_spacing_m: domain::model::DEFAULT_SPACING_M,
             coarse_points: 160,
             fine_points: 1200,
             step_m: 0.003,
@@ -116,14 +116,7 @@ impl Default for MatcherParams {
             feature_spacing_m: 0.0006,
             floor_z_m: Some(0.0),
             bin_half_extent_m: Some([0.25, 0.2]),
-            score: ScoreParams {
-                cutoff_m: 0.01,
-                occlusion_tolerance_m: 0.004,
-                self_occlusion: true,
-                occluder_min_m: 0.008,
-                support_m: 0.0015,
-                min_incidence_cos: 0.1,
-            },
+            score: ScoreParams::default(),
             threads: 2,
             filtered_penalty_m: 0.004,
             outline_margin_m: 0.003,
@@ -146,7 +139,7 @@ pub struct Found {
     /// 1-σ orientation uncertainty, radians.
     pub sigma_rotation_rad: f64,
     /// Where the model points went in the final scoring.
-    pub census: dock::Census,
+    pub census: domain::visibility::Census,
     /// Worst share of a supporting scene plane beyond the model's outline (see
     /// `MatcherParams::max_overhang`).
     pub overhang: f64,
@@ -221,7 +214,7 @@ impl Matcher {
     pub fn new(
         part: &hw::part::PartModel,
         params: MatcherParams,
-    ) -> Result<Matcher, model::ModelPrepareError> {
+    ) -> Result<Matcher, domain::model::ModelPrepareError> {
         let model = Model::new(part, params.model_spacing_m)?;
         let n = model.points.len();
         let stride = (n / params.coarse_points.max(1)).max(1);
@@ -232,11 +225,12 @@ impl Matcher {
             .iter()
             .map(|p| [p.x as f32, p.y as f32, p.z as f32])
             .collect();
-        let model_tree =
-            ImmutableKdTree::new_from_slice(&mp).map_err(|e| model::ModelPrepareError::Mesh {
+        let model_tree = ImmutableKdTree::new_from_slice(&mp).map_err(|e| {
+            domain::model::ModelPrepareError::Mesh {
                 part: model.name.clone(),
                 message: format!("cannot index the surface samples: {e}"),
-            })?;
+            }
+        })?;
         Ok(Matcher {
             model_tree,
             all: (0..n).step_by(fine_stride).collect(),
@@ -973,11 +967,6 @@ pub fn nearest_pose_error<'a>(
         .min_by(|a, b| a.0.total_cmp(&b.0))
 }
 
-/// Camera centre of a pose.
-pub fn camera_centre(base_from_camera: &Isometry3<f64>) -> Point3<f64> {
-    base_from_camera * Point3::origin()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1046,7 +1035,7 @@ mod tests {
             points: pts,
             width: w,
             height: h,
-            camera: camera_centre(&info.base_from_camera),
+            camera: domain::cloud::camera_centre(&info.base_from_camera),
             pixel_m: 1.0 / info.intrinsics.fx,
         }
     }

@@ -5,9 +5,9 @@
 //! a slow match makes the matcher skip to the newest frame instead of back-pressuring the camera;
 //! a frame already older than the budget when the matcher gets to it is shed with a reason.
 
-use crate::features::CloudView;
 use crate::{Found, MatchOutput, Matcher, MatcherParams};
 use core::time::Duration;
+use domain::cloud::CloudView;
 use hw::geom::{iso_from_row_major, row_major_from_iso};
 use hw::part::PartModel;
 use runtime::config::CellConfig;

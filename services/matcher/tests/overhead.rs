@@ -2,12 +2,13 @@
 //! one face, so only the one-plane boundary edges (a face ending at a drop) can dock them.
 #![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
 
+use domain::cloud::CloudView;
+use domain::cloud::camera_centre;
 use hw::Camera;
 use hw::part::PartModel;
 use hw::scene::{BinConfig, PlacedPart, SimScene, stable_orientations};
 use hw::sim_camera::{NoiseModel, SimCamera, SimCameraConfig};
-use matcher::features::CloudView;
-use matcher::{Matcher, MatcherParams, camera_centre, pose_error};
+use matcher::{Matcher, MatcherParams, pose_error};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use shared_types::PointXyz;
 use std::path::Path;

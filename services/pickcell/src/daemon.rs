@@ -314,10 +314,7 @@ pub(crate) fn swap_truth(
     } else {
         TruthScene::Fixed(std::sync::Arc::new(ingest::fresh_scene(cfg)?))
     };
-    Ok(Some(PlanTruth::new(
-        source,
-        planner::stage::gripper_for(cfg),
-    )))
+    Ok(Some(PlanTruth::new(source, cfg.gripper.gripper())))
 }
 
 pub(crate) fn stage_ingest(a: IngestArgs) -> Result<()> {

@@ -1,8 +1,8 @@
 //! `pickcell`: the cell daemon, its control CLI, and the entry point of every stage process
 //! (`pickcell stage ingest …` is spawned by the daemon as a separate OS process).
 
-mod calibrate;
 mod daemon;
+mod gate_calibration;
 mod offline;
 mod orders;
 mod probe;
@@ -10,8 +10,8 @@ mod station;
 mod swap;
 mod sweep;
 
-use calibrate::{calibrate_cmd, evaluate_gate};
 use daemon::{run, stage_gate, stage_ingest, stage_matcher, stage_planner};
+use gate_calibration::{calibrate_cmd, evaluate_gate};
 use offline::{export, gate_cmd, match_cmd, plan_cmd};
 use sweep::sweep_uncertainty;
 

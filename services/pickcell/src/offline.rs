@@ -101,12 +101,12 @@ pub(crate) struct Offline {
 }
 
 impl Offline {
-    fn view(&self) -> matcher::features::CloudView<'_> {
-        matcher::features::CloudView {
+    fn view(&self) -> domain::cloud::CloudView<'_> {
+        domain::cloud::CloudView {
             points: &self.cloud.points,
             width: self.cloud.width as usize,
             height: self.cloud.height as usize,
-            camera: matcher::camera_centre(&self.pose),
+            camera: domain::cloud::camera_centre(&self.pose),
             pixel_m: self.pixel_m,
         }
     }
@@ -324,10 +324,10 @@ pub(crate) fn plan_cmd(a: PlanArgs) -> Result<()> {
         sigma_position_m: a.sigma_mm.map_or(j.sigma_position_m, |v| v * 1e-3),
         sigma_rotation_rad: a.sigma_deg.map_or(j.sigma_rotation_rad, f64::to_radians),
     };
-    let gripper = planner::stage::gripper_for(&cfg);
+    let gripper = cfg.gripper.gripper();
     let prm = planner::stage::params_for(&cfg);
     let part = PartModel::load(&cfg.parts_dir(), &m.part)?;
-    let model = matcher::model::Model::new(&part, 0.002)?;
+    let model = domain::model::Model::new(&part, 0.002)?;
     let (grasps, _) = planner::cache::grasps_for(
         &part,
         &model,

@@ -3,9 +3,10 @@
 
 use crate::{ConfigArgs, load_config};
 use anyhow::{Context, Result, bail};
-use arm::finepos::{FinePositioningTable, STRATEGY_NAMES, characterise, drop_off_error};
+use arm::finepos::{CharacteriseSpec, characterise, drop_off_error};
 use clap::{Args, Subcommand};
 use core::time::Duration;
+use domain::finepos::{FinePositioningTable, STRATEGY_NAMES};
 use hw::part::PartModel;
 use runtime::Cell;
 use runtime::config::CellConfig;
@@ -234,7 +235,7 @@ pub fn characterize_cmd(c: CharacterizeCmd) -> Result<()> {
         let m = PartModel::load(&cfg.parts_dir(), &part)?;
         let size = resting_size(&m);
         let t0 = std::time::Instant::now();
-        let spec = arm::finepos::CharacteriseSpec {
+        let spec = CharacteriseSpec {
             part: &part,
             size,
             sigmas: &SIGMAS,

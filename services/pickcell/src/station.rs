@@ -244,7 +244,7 @@ impl Station {
         self.samples.entry(part.to_string()).or_insert_with(|| {
             match hw::part::PartModel::load(&dir, part)
                 .map_err(|e| e.to_string())
-                .and_then(|m| matcher::model::Model::new(&m, 0.004).map_err(|e| e.to_string()))
+                .and_then(|m| domain::model::Model::new(&m, 0.004).map_err(|e| e.to_string()))
             {
                 Ok(m) => m.points,
                 Err(e) => {

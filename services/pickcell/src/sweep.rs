@@ -15,8 +15,8 @@ pub(crate) fn sweep_uncertainty(a: SweepArgs) -> Result<()> {
         bail!("--trials {}: give 1 to 1000000", a.trials);
     }
     let part = Arc::new(PartModel::load(&cfg.parts_dir(), &a.part)?);
-    let model = matcher::model::Model::new(&part, 0.002)?;
-    let gripper = planner::stage::gripper_for(&cfg);
+    let model = domain::model::Model::new(&part, 0.002)?;
+    let gripper = cfg.gripper.gripper();
     let grasps = planner::synthesize(&model, &gripper, &planner::SynthesisParams::default());
     let base = planner::stage::params_for(&cfg);
     let sigmas: Vec<f64> = (0..=20).map(|k| k as f64 * 1e-3).collect();

@@ -8,10 +8,10 @@
 //! rebuilt, never trusted. Files are written beside and renamed into place.
 
 use crate::grasp::{Grasp, SynthesisParams, synthesize};
-use crate::gripper::Gripper;
+use domain::gripper::Gripper;
+use domain::model::Model;
 use hw::geom::{iso_from_row_major, row_major_from_iso};
 use hw::part::PartModel;
-use matcher::model::Model;
 use nalgebra::Point3;
 use std::hash::{DefaultHasher, Hash, Hasher};
 use std::path::{Path, PathBuf};

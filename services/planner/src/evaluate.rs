@@ -14,12 +14,12 @@
 //! a trial's part point lies at most |Δt| + Δθ · radius from its estimated place, so only the
 //! points whose estimated clearance is within that of the threshold are measured again.
 
-use crate::gripper::{Gripper, ToolBox, distance_to_boxes};
 use crate::plan::CandidatePlan;
 use crate::{Estimate, PlannerParams};
+use domain::gripper::{Gripper, ToolBox, distance_to_boxes};
+use domain::model::Model;
 use hw::cloud_filter::{FrameGeometry, MixedPixelTest};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
-use matcher::model::Model;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};

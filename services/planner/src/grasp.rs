@@ -2,8 +2,8 @@
 //! force-closure test, and a quality per grasp: the fraction of the pads' contact points whose
 //! opposite contacts satisfy force closure.
 
-use crate::gripper::Gripper;
-use matcher::model::Model;
+use domain::gripper::Gripper;
+use domain::model::Model;
 use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use parry3d::query::{Ray, RayCast};
 

@@ -13,18 +13,17 @@
 pub mod cache;
 pub mod evaluate;
 pub mod grasp;
-pub mod gripper;
 pub mod plan;
 pub mod stage;
 pub mod truth;
 
+pub use domain::gripper::Gripper;
 pub use evaluate::{Evaluation, FrameVoxels, PlanScene, evaluate};
 pub use grasp::{Grasp, SynthesisParams, force_closure, synthesize};
-pub use gripper::Gripper;
 pub use hw::cloud_filter::FrameGeometry;
 pub use plan::{CandidatePlan, PlanWaypoint, candidate_plans};
 
-use matcher::model::Model;
+use domain::model::Model;
 use nalgebra::Isometry3;
 use rand::SeedableRng;
 use std::time::Instant;

@@ -3,7 +3,7 @@
 
 use crate::PlannerParams;
 use crate::grasp::Grasp;
-use crate::gripper::Gripper;
+use domain::gripper::Gripper;
 use nalgebra::{Isometry3, Translation3, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;

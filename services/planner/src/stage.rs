@@ -5,8 +5,8 @@
 
 use crate::{Estimate, Gripper, PlanOutcome, PlanScene, PlannerParams, SynthesisParams};
 use core::time::Duration;
+use domain::model::Model;
 use hw::geom::{iso_from_row_major, row_major_from_iso};
-use matcher::model::Model;
 use runtime::config::CellConfig;
 use runtime::{Cell, CellOpenError, monotonic_ns};
 use shared_types::{
@@ -21,19 +21,6 @@ pub enum PlannerStartError {
     /// Shared memory could not be set up.
     #[error(transparent)]
     Cell(#[from] CellOpenError),
-}
-
-/// The gripper of the cell's `[gripper]` section.
-pub fn gripper_for(cfg: &CellConfig) -> Gripper {
-    let g = &cfg.gripper;
-    Gripper {
-        max_opening_m: g.max_opening_mm * 1e-3,
-        finger_length_m: g.finger_length_mm * 1e-3,
-        finger_width_m: g.finger_width_mm * 1e-3,
-        finger_thickness_m: g.finger_thickness_mm * 1e-3,
-        pad_length_m: g.pad_length_mm * 1e-3,
-        palm_m: g.palm_mm.map(|v| v * 1e-3),
-    }
 }
 
 /// Planner settings of the cell's `[planner]` section.
@@ -381,7 +368,7 @@ impl runtime::stage::CycleStage for PlannerStage<'_> {
 pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, PlannerStartError> {
     let mut st = PlannerStage {
         cfg,
-        gripper: gripper_for(cfg),
+        gripper: cfg.gripper.gripper(),
         synth: SynthesisParams {
             friction: cfg.gripper.friction,
             ..Default::default()

@@ -2,8 +2,8 @@
 //! the part, a part off the pads, determinism across thread counts, degenerate inputs.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+use domain::model::Model;
 use hw::part::PartModel;
-use matcher::model::Model;
 use nalgebra::{Isometry3, Point3, Translation3, Vector3};
 use planner::*;
 use shared_types::PointXyz;

@@ -16,8 +16,8 @@
 
 use crate::journal::{CycleRecord, ItemRow, Journal, OpenPick, OrderRow};
 use crate::{Stages, SupervisorRunError, quantile};
-use arm::finepos::FinePositioningTable;
 use core::time::Duration;
+use domain::finepos::FinePositioningTable;
 use hw::geom::{iso_from_row_major, row_major_from_iso};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use runtime::{Cell, HeldCloud, keep_running, monotonic_ns};

@@ -1,14 +1,14 @@
 //! The simulator's ground truth for a plan the cell will not execute: would it have singulated
 //! its part in the true scene? A planner in shadow (hot-swap) has its plans judged this way where
 //! the camera is simulated, so a new planner that keeps its deadline but plans picks that fail is
-//! not made active. The judgement is the simulated arm's own (`arm::pick::simulate_pick`, no
+//! not made active. The judgement is the simulated arm's own (`domain::pick::simulate_pick`, no
 //! randomness), so a shadow plan is held to exactly what the arm would have done with it.
 //!
 //! The scene is taken when the cycle's verdict arrives (the frame the plan is for): in order mode
 //! the arm may finish a pick and change the world before a slow shadow plan comes in, and the
 //! plan must be judged on the bin it saw.
 
-use arm::pick::Gripper;
+use domain::gripper::Gripper;
 use hw::part::PartModel;
 use hw::scene::{BinConfig, SimScene};
 use hw::world::SharedWorld;
@@ -113,11 +113,11 @@ impl PlanTruth {
 
 /// What the simulated arm would do with `plan` in `scene`.
 pub fn judge_on(scene: &SimScene, gripper: &Gripper, plan: &Plan) -> Judged {
-    let steps = match arm::job::plan_steps(plan, gripper) {
+    let steps = match domain::pick::plan_steps(plan, gripper) {
         Ok((s, _)) => s,
         Err(why) => return Judged::Fails(why),
     };
-    let t = arm::pick::simulate_pick(scene, gripper, &steps, plan.part.as_str());
+    let t = domain::pick::simulate_pick(scene, gripper, &steps, plan.part.as_str());
     if t.outcome == outcome::SUCCESS {
         Judged::Singulates
     } else {

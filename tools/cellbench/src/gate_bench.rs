@@ -240,7 +240,7 @@ impl GateBench {
         cfg.camera = CameraSection::Sim(cam.clone());
         cfg.cell.parts_dir = parts_dir.to_path_buf();
         cfg.gate.calibration_dir = dir.display().to_string();
-        let opts = gate::calibrate::CalibrateOptions {
+        let opts = calibrate::CalibrateOptions {
             samples: self.samples,
             seed: self.calibration_seed,
             near_miss_m: self.near_miss_m,
@@ -252,7 +252,7 @@ impl GateBench {
                 continue;
             }
             let t = std::time::Instant::now();
-            let c = gate::calibrate::calibrate(&cfg, n, &opts, &mut |_, _| {})?;
+            let c = calibrate::calibrate(&cfg, n, &opts, &mut |_, _| {})?;
             c.save(dir)?;
             eprintln!(
                 "calibrated {n} for {} at {:?} in {:.0} s ({} right, {} wrong examples)",
@@ -341,11 +341,11 @@ impl GateBench {
                 );
                 let mut buf = vec![PointXyz::NAN; (cam.width * cam.height) as usize];
                 let info = camera.capture(&mut buf)?;
-                let view = matcher::features::CloudView {
+                let view = domain::cloud::CloudView {
                     points: &buf,
                     width: cam.width as usize,
                     height: cam.height as usize,
-                    camera: matcher::camera_centre(&info.base_from_camera),
+                    camera: domain::cloud::camera_centre(&info.base_from_camera),
                     pixel_m: 1.0 / info.intrinsics.fx,
                 };
                 let m = &matchers[target];

@@ -9,12 +9,12 @@
 //! neither bins nor generated shapes.
 
 use anyhow::{Context, Result, bail};
+use domain::cloud::CloudView;
 use hw::Camera;
 use hw::part::PartModel;
 use hw::scene::{Layout, SimScene};
 use hw::sim_camera::{NoiseModel, SimCamera, SimCameraConfig};
 use matcher::Matcher;
-use matcher::features::CloudView;
 use shared_types::PointXyz;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -372,7 +372,7 @@ impl MatchBench {
                         points: &valid,
                         width: valid.len(),
                         height: 1,
-                        camera: matcher::camera_centre(&info.base_from_camera),
+                        camera: domain::cloud::camera_centre(&info.base_from_camera),
                         pixel_m: 0.0,
                     },
                     shared_types::Intrinsics::default(),
@@ -383,7 +383,7 @@ impl MatchBench {
                         points: &buf,
                         width: cam_cfg.width as usize,
                         height: cam_cfg.height as usize,
-                        camera: matcher::camera_centre(&info.base_from_camera),
+                        camera: domain::cloud::camera_centre(&info.base_from_camera),
                         pixel_m: 1.0 / info.intrinsics.fx,
                     },
                     info.intrinsics,

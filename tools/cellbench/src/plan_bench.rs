@@ -27,7 +27,7 @@ pub fn plan_bench(bins: usize, trials: usize) -> Result<()> {
     let mut released = 0usize;
     for (pi, name) in names.iter().enumerate() {
         let part = Arc::new(PartModel::load(&cfg.parts_dir(), name)?);
-        let model = matcher::model::Model::new(&part, 0.002)?;
+        let model = domain::model::Model::new(&part, 0.002)?;
         let t = Instant::now();
         let grasps = planner::synthesize(&model, &gripper, &planner::SynthesisParams::default());
         println!(

@@ -69,15 +69,15 @@ fn one_setup(
     parts_dir: &std::path::Path,
     names: &[String],
 ) -> Result<()> {
-    let gripper = planner::stage::gripper_for(cfg);
+    let gripper = cfg.gripper.gripper();
     let prm = planner::stage::params_for(cfg);
     let parts: Vec<Arc<PartModel>> = names
         .iter()
         .map(|n| PartModel::load(parts_dir, n).map(Arc::new))
         .collect::<Result<_, _>>()?;
-    let models: Vec<matcher::model::Model> = parts
+    let models: Vec<domain::model::Model> = parts
         .iter()
-        .map(|p| matcher::model::Model::new(p, 0.002))
+        .map(|p| domain::model::Model::new(p, 0.002))
         .collect::<Result<_, _>>()?;
     let grasps: Vec<Vec<planner::Grasp>> = models
         .iter()
@@ -250,10 +250,10 @@ fn one_setup(
                         plan.extraction,
                         outcome.min_clearance_m * 1e3,
                         match outcome.met {
-                            Some(planner::truth::Met::Bin) => "the bin".to_string(),
-                            Some(planner::truth::Met::Part(i)) if i == ti =>
+                            Some(domain::world::Met::Bin) => "the bin".to_string(),
+                            Some(domain::world::Met::Part(i)) if i == ti =>
                                 "the target".to_string(),
-                            Some(planner::truth::Met::Part(i)) => format!("part {i}"),
+                            Some(domain::world::Met::Part(i)) => format!("part {i}"),
                             None => "–".to_string(),
                         }
                     );

@@ -7,6 +7,10 @@ use nalgebra::{Point3, UnitQuaternion, Vector3};
 use parry3d::shape::TriMesh;
 use std::collections::HashMap;
 
+/// Surface sampling spacing of the model the matcher and the gate share, metres: the gate
+/// judges a match with the same model points the matcher scored it with.
+pub const DEFAULT_SPACING_M: f64 = 0.002;
+
 /// A sharp edge of the model, in the part frame.
 #[derive(Debug, Clone, Copy)]
 pub struct ModelEdge {
@@ -35,7 +39,7 @@ impl ModelEdge {
 
 /// A convex edge of the model with one of its two faces: where that face ends. Seen from a
 /// camera that does not see the other face, the face ends at a drop along this line (a one-plane
-/// boundary edge of the scene, [`crate::boundary`]).
+/// boundary edge of the scene, found by the matcher's `boundary` module).
 #[derive(Debug, Clone, Copy)]
 pub struct SilhouetteEdge {
     /// Start point.

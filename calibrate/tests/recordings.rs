@@ -2,7 +2,7 @@
 //! folder of their own (no `calibration-block` in it), and clear errors for bad recordings.
 #![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
 
-use gate::calibrate::{CalibrateError, CalibrateOptions, calibrate, calibrate_from_recordings};
+use calibrate::{CalibrateError, CalibrateOptions, calibrate, calibrate_from_recordings};
 use hw::Camera;
 use hw::camera::CameraInfo;
 use hw::part::PartModel;
@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
 /// A user's parts folder: two shipped part types copied, nothing else.
@@ -210,17 +210,17 @@ fn the_gate_is_evaluated_on_held_out_recordings() {
     for r in &recs[5..] {
         std::fs::rename(r, held_out.join(r.file_name().unwrap())).unwrap();
     }
-    let dirs = gate::dataset::recording_dirs(std::slice::from_ref(&held_out)).unwrap();
+    let dirs = calibrate::dataset::recording_dirs(std::slice::from_ref(&held_out)).unwrap();
     assert_eq!(dirs.len(), 2);
     let judged =
-        gate::dataset::evaluate(&cfg, &dirs, &["wedge".to_string()], &mut |_, _| {}).unwrap();
+        calibrate::dataset::evaluate(&cfg, &dirs, &["wedge".to_string()], &mut |_, _| {}).unwrap();
     assert!(!judged.is_empty());
     assert!(
         judged
             .iter()
             .all(|j| (0.0..=1.0).contains(&j.probability) && j.part == "wedge")
     );
-    let c = gate::dataset::Confusion::of(&judged, |j| j.accepted);
+    let c = calibrate::dataset::Confusion::of(&judged, |j| j.accepted);
     assert_eq!(
         c.right_accepted + c.right_refused + c.wrong_accepted + c.wrong_refused,
         judged.len()
@@ -228,7 +228,7 @@ fn the_gate_is_evaluated_on_held_out_recordings() {
     // Two wedges lie apart in each frame: the matcher finds some, the gate trusts some of those.
     assert!(c.right_accepted >= 1, "{c:?}");
     // A part without a calibration is a clear error, not a silent skip.
-    let e = gate::dataset::evaluate(&cfg, &dirs, &["l-bracket".to_string()], &mut |_, _| {})
+    let e = calibrate::dataset::evaluate(&cfg, &dirs, &["l-bracket".to_string()], &mut |_, _| {})
         .unwrap_err()
         .to_string();
     assert!(e.contains("l-bracket"), "{e}");
@@ -236,7 +236,7 @@ fn the_gate_is_evaluated_on_held_out_recordings() {
 
 #[test]
 fn partial_labels_judge_only_the_listed_instance() {
-    use gate::calibrate::{detections_of, frame_examples, recording_frame};
+    use calibrate::{detections_of, frame_examples, recording_frame};
     use rand::SeedableRng;
     let d = tempfile::tempdir().unwrap();
     let cfg = config(&user_parts(d.path()));
@@ -245,7 +245,7 @@ fn partial_labels_judge_only_the_listed_instance() {
     let o = opts();
     let ideal = vec![0.5; o.grid.steps];
     let label =
-        |frame: &gate::calibrate::FrameRef, partial: bool, truths: &[nalgebra::Isometry3<f64>]| {
+        |frame: &calibrate::FrameRef, partial: bool, truths: &[nalgebra::Isometry3<f64>]| {
             let found = detections_of(&m, frame, truths, partial);
             let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(1);
             let ex = frame_examples(

@@ -3,7 +3,7 @@
 use super::*;
 
 pub(crate) fn evaluate_gate(a: EvaluateGateArgs) -> Result<()> {
-    use gate::dataset::Confusion;
+    use calibrate::dataset::Confusion;
     use std::io::Write;
     let cfg = load_config(&a.config)?;
     let parts = if a.part.is_empty() {
@@ -11,12 +11,12 @@ pub(crate) fn evaluate_gate(a: EvaluateGateArgs) -> Result<()> {
     } else {
         a.part.clone()
     };
-    let dirs = gate::dataset::recording_dirs(&a.dataset)?;
+    let dirs = calibrate::dataset::recording_dirs(&a.dataset)?;
     let mut progress = |done: usize, total: usize| {
         eprint!("\revaluate gate: recording {done}/{total}");
         let _ = std::io::stderr().flush();
     };
-    let judged = gate::dataset::evaluate(&cfg, &dirs, &parts, &mut progress)?;
+    let judged = calibrate::dataset::evaluate(&cfg, &dirs, &parts, &mut progress)?;
     eprintln!();
     if a.json {
         for j in &judged {
@@ -73,7 +73,7 @@ pub(crate) fn calibrate_cmd(a: CalibrateArgs) -> Result<()> {
         bail!("--samples {}: need at least 3 reference clouds", a.samples);
     }
     let dir = a.out.clone().unwrap_or_else(|| cfg.calibration_dir());
-    let opts = gate::calibrate::CalibrateOptions {
+    let opts = calibrate::CalibrateOptions {
         samples: a.samples,
         seed: a.seed,
         width: a.width,
@@ -114,17 +114,11 @@ pub(crate) fn calibrate_cmd(a: CalibrateArgs) -> Result<()> {
                     dir.display()
                 );
             }
-            gate::calibrate::calibrate_from_journal(&cfg, &part, &frames, &opts, &mut progress)?
+            calibrate::calibrate_from_journal(&cfg, &part, &frames, &opts, &mut progress)?
         } else if a.recordings.is_empty() {
-            gate::calibrate::calibrate(&cfg, &part, &opts, &mut progress)?
+            calibrate::calibrate(&cfg, &part, &opts, &mut progress)?
         } else {
-            gate::calibrate::calibrate_from_recordings(
-                &cfg,
-                &part,
-                &a.recordings,
-                &opts,
-                &mut progress,
-            )?
+            calibrate::calibrate_from_recordings(&cfg, &part, &a.recordings, &opts, &mut progress)?
         };
         eprintln!();
         let path = c.save(&dir)?;

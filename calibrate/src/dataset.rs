@@ -4,8 +4,8 @@
 //! sweep (false accepts against false rejects) on their own camera's frames, not only on the
 //! simulator's.
 
-use crate::Gate;
-use crate::calibrate::recording_frame;
+use crate::recording_frame;
+use gate::Gate;
 use hw::recording::Recording;
 use matcher::Matcher;
 use std::path::{Path, PathBuf};
@@ -31,13 +31,13 @@ pub enum DatasetEvaluateError {
     Recording(#[from] hw::recording::RecordingReadError),
     /// A recording's camera is unusable.
     #[error(transparent)]
-    Frame(#[from] crate::calibrate::CalibrateError),
+    Frame(#[from] crate::CalibrateError),
     /// A part type's gate cannot be prepared (no calibration, unknown part).
     #[error(transparent)]
-    Gate(#[from] crate::GatePrepareError),
+    Gate(#[from] gate::GatePrepareError),
     /// A part type's model cannot be prepared for matching.
     #[error(transparent)]
-    Model(#[from] matcher::model::ModelPrepareError),
+    Model(#[from] domain::model::ModelPrepareError),
     /// A part type could not be loaded.
     #[error(transparent)]
     Part(#[from] hw::part::PartLoadError),
@@ -126,14 +126,13 @@ fn judge_recording(
     let mut out = Vec::new();
     for (part, m, gate) in tools {
         let truths = r.truths(part);
-        let found = crate::calibrate::detections_of(m, &frame, &truths, r.partial);
+        let found = crate::detections_of(m, &frame, &truths, r.partial);
         for f in &found {
-            let right =
-                crate::calibrate::is_right(&f.base_from_part, &truths, &m.model.symmetry).is_some();
+            let right = crate::is_right(&f.base_from_part, &truths, &m.model.symmetry).is_some();
             // A partial label says nothing about the rest of the frame.
             if !right
                 && r.partial
-                && !crate::calibrate::near_a_label(&f.base_from_part, &truths, m.model.radius)
+                && !crate::near_a_label(&f.base_from_part, &truths, m.model.radius)
             {
                 continue;
             }

@@ -3,12 +3,13 @@
 //! part of the ordered type, and whether that part comes out without hitting anything. The
 //! plan's own failure estimate plays no part.
 
+use crate::gripper::Gripper;
+use crate::world::{TrueWorld, gap};
+use hw::geom::iso_from_row_major;
 use hw::scene::SimScene;
 use nalgebra::{Isometry3, Translation3, Vector3};
 use parry3d::shape::{Cuboid, Shape};
-pub use planner::gripper::Gripper;
-use planner::truth::{TrueWorld, gap};
-use shared_types::{outcome, phase};
+use shared_types::{Plan, outcome, phase};
 
 /// Contact distance: closer than this counts as touching, m.
 pub const CONTACT_M: f64 = 0.0005;
@@ -39,6 +40,28 @@ pub struct PickTruth {
     pub tool_from_part: Isometry3<f64>,
     /// Why, for the log.
     pub why: &'static str,
+}
+
+/// The steps of `plan` the arm would execute (widths within `gripper`'s opening) and the index
+/// of its grasp; `Err` says why the plan cannot be executed at all.
+pub fn plan_steps(plan: &Plan, gripper: &Gripper) -> Result<(Vec<Step>, usize), String> {
+    let n = (plan.waypoint_count as usize).min(plan.waypoints.len());
+    let mut steps = Vec::with_capacity(n);
+    for (k, w) in plan.waypoints[..n].iter().enumerate() {
+        match iso_from_row_major(&w.base_from_tool, 1e-4) {
+            Ok(iso) if w.gripper_width_m.is_finite() => steps.push(Step {
+                base_from_tool: iso,
+                width_m: w.gripper_width_m.clamp(0.0, gripper.max_opening_m),
+                phase: w.phase,
+            }),
+            _ => return Err(format!("waypoint {k} of the plan is not a valid pose")),
+        }
+    }
+    let grasp = steps
+        .iter()
+        .position(|s| s.phase == phase::GRASP)
+        .ok_or("the plan has no grasp waypoint")?;
+    Ok((steps, grasp))
 }
 
 /// Executes `steps` in `scene` for a part of type `part`.

@@ -1,0 +1,306 @@
+//! What the camera would see of a part in a posture (Kaipa et al. §4.1 step 4's scoring, and the
+//! evidence of §4.2): each model point is back-facing, seen edge-on, hidden by the part itself,
+//! hidden by something nearer, seen through (free space where the model claims surface) or seen
+//! at some distance from the nearest scene point. The matcher ranks postures by it; the gate
+//! judges a match by it.
+
+use crate::cloud::CloudView;
+use crate::model::Model;
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use nalgebra::{Isometry3, Point3, Vector3};
+use parry3d::query::{Ray, RayCast};
+use shared_types::Intrinsics;
+
+/// The scene as the scorer needs it.
+pub struct ScoreScene<'a> {
+    /// The cloud.
+    pub view: CloudView<'a>,
+    /// KD-tree over (a subsample of) the valid scene points.
+    pub tree: ImmutableKdTree<f32, 3>,
+    /// Tree points.
+    pub tree_points: Vec<[f32; 3]>,
+    /// Normal at each tree point (zero if undefined).
+    pub tree_normals: Vec<Vector3<f64>>,
+    /// Index of each tree point in the feature image (the cloud, or its subsample).
+    pub tree_feature: Vec<u32>,
+    /// Maps base to camera coordinates.
+    pub camera_from_base: Isometry3<f64>,
+    /// Intrinsics, for the occlusion test in organised clouds.
+    pub intrinsics: Option<Intrinsics>,
+}
+
+/// Result of scoring one posture.
+#[derive(Debug, Clone, Copy)]
+pub struct Score {
+    /// ρ over visible points (distances truncated at the cutoff), metres.
+    pub rho: f64,
+    /// Fraction of model points filtered out.
+    pub filtered: f64,
+    /// Visible points used.
+    pub visible: usize,
+    /// Where every model point of the subset went.
+    pub census: Census,
+}
+
+/// Where the model points of one scored posture went.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Census {
+    /// Facing away from the camera.
+    pub back_facing: usize,
+    /// Seen nearly edge-on (filtered out of ρ).
+    pub grazing: usize,
+    /// Of those, hidden less than `ScoreParams::occluder_min_m` behind an observed surface.
+    pub grazing_shallow: usize,
+    /// Of those, where the camera saw farther than the point.
+    pub grazing_through: usize,
+    /// Hidden by the model itself.
+    pub self_hidden: usize,
+    /// Hidden by something nearer in the scene.
+    pub hidden: usize,
+    /// Of those, hidden less than `ScoreParams::occluder_min_m` behind the observed surface: the
+    /// model would sit inside whatever the camera saw there.
+    pub hidden_shallow: usize,
+    /// The camera saw farther than the point (free space where the model claims surface).
+    pub seen_through: usize,
+    /// At the observed depth (or no return / unorganised), scored by distance.
+    pub consistent: usize,
+    /// Of those, within `ScoreParams::support_m` of the scene.
+    pub supported: usize,
+}
+
+impl ScoreScene<'_> {
+    /// Distance and tree index of the nearest scene point.
+    pub fn nearest(&self, p: &Point3<f64>) -> (f64, usize) {
+        let q = [p.x as f32, p.y as f32, p.z as f32];
+        let r = self
+            .tree
+            .query(&q)
+            .nearest_one::<SquaredEuclidean<f32>>()
+            .execute();
+        ((r.distance as f64).sqrt(), r.item as usize)
+    }
+
+    /// What the organised cloud saw along the pixel ray through `p`.
+    fn sight(&self, p: &Point3<f64>, tol: f64) -> Sight {
+        self.sight_gap(p, tol).0
+    }
+
+    /// [`Self::sight`] and how far behind the observed surface the point lies, metres (0 unless
+    /// hidden).
+    fn sight_gap(&self, p: &Point3<f64>, tol: f64) -> (Sight, f64) {
+        let Some(k) = self.intrinsics.filter(|k| k.fx > 0.0) else {
+            return (Sight::Unknown, 0.0);
+        };
+        if !self.view.organised() {
+            return (Sight::Unknown, 0.0);
+        }
+        let pc = self.camera_from_base * p;
+        if pc.z <= 0.0 {
+            return (Sight::Hidden, f64::INFINITY);
+        }
+        let u = (k.fx * pc.x / pc.z + k.cx).round();
+        let v = (k.fy * pc.y / pc.z + k.cy).round();
+        if u < 0.0 || v < 0.0 || u >= self.view.width as f64 || v >= self.view.height as f64 {
+            return (Sight::Hidden, f64::INFINITY); // outside the image: not seen
+        }
+        let q = self.view.points[v as usize * self.view.width + u as usize];
+        if !q.is_valid() {
+            return (Sight::Unknown, 0.0);
+        }
+        let qc = self.camera_from_base * Point3::new(q.x as f64, q.y as f64, q.z as f64);
+        if qc.z < pc.z - tol {
+            (Sight::Hidden, pc.z - qc.z)
+        } else if qc.z > pc.z + tol {
+            (Sight::SeenThrough, 0.0)
+        } else {
+            (Sight::Consistent, 0.0)
+        }
+    }
+
+    /// True if something nearer than `p` (by more than `tol`, metres) hides it from the camera.
+    pub fn occluded_by_scene(&self, p: &Point3<f64>, tol: f64) -> bool {
+        self.sight(p, tol) == Sight::Hidden
+    }
+}
+
+/// What the camera saw along a model point's pixel ray.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Sight {
+    /// Something nearer hides the point (occlusion by another object): filtered out.
+    Hidden,
+    /// The camera saw farther than the point: the model claims a surface where there is none.
+    SeenThrough,
+    /// The observed surface is at the point.
+    Consistent,
+    /// No return at that pixel, or an unorganised cloud.
+    Unknown,
+}
+
+/// Scoring settings.
+#[derive(Debug, Clone, Copy)]
+pub struct ScoreParams {
+    /// Nearest-neighbour distances are truncated here, so one outlier cannot dominate, metres.
+    pub cutoff_m: f64,
+    /// A model point is hidden by the scene if the scene is this much nearer, metres.
+    pub occlusion_tolerance_m: f64,
+    /// Test self-occlusion by ray casting (exact, slower).
+    pub self_occlusion: bool,
+    /// Thinnest occluder expected (the thinnest wall of any part), metres: a model point hidden
+    /// by less than this would lie inside the occluding object.
+    pub occluder_min_m: f64,
+    /// A consistent point this close to the scene supports the posture, metres.
+    pub support_m: f64,
+    /// A model point whose surface the camera sees at a cosine of incidence below this counts as
+    /// not visible (filtered): depth cameras return little, and that little unreliable, from
+    /// surfaces seen nearly edge-on (the side walls of a part under an overhead camera).
+    pub min_incidence_cos: f64,
+}
+
+impl Default for ScoreParams {
+    fn default() -> Self {
+        Self {
+            cutoff_m: 0.01,
+            occlusion_tolerance_m: 0.004,
+            self_occlusion: true,
+            occluder_min_m: 0.008,
+            support_m: 0.0015,
+            min_incidence_cos: 0.1,
+        }
+    }
+}
+
+/// What became of one model point in a posture.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PointFate {
+    /// Facing away from the camera: filtered out.
+    BackFacing,
+    /// Seen nearly edge-on (below `ScoreParams::min_incidence_cos`): filtered out of ρ, but what
+    /// the camera saw along its ray is kept as evidence: hidden behind an observed surface by
+    /// this much (metres), or the camera saw through it.
+    Grazing {
+        /// Hidden behind the observed surface by this much, metres.
+        hidden_gap: Option<f64>,
+        /// The camera saw farther than the point.
+        seen_through: bool,
+    },
+    /// Hidden by the model itself: filtered out.
+    SelfHidden,
+    /// Hidden by something nearer in the scene, this far behind it (metres): filtered out.
+    Hidden(f64),
+    /// The camera saw farther than the point: free space where the model claims surface.
+    SeenThrough,
+    /// Seen (at the observed depth, or no return / unorganised), this far from the nearest scene
+    /// point (metres) and that point's tree index.
+    Seen(f64, usize),
+}
+
+/// Classifies model point `i` of `model` in `pose`; `cam_model` is the camera centre in the part
+/// frame.
+pub fn point_fate(
+    scene: &ScoreScene,
+    model: &Model,
+    pose: &Isometry3<f64>,
+    cam_model: &Point3<f64>,
+    i: usize,
+    prm: &ScoreParams,
+) -> PointFate {
+    let q = model.points[i];
+    let to_cam = cam_model - q;
+    let facing = model.normals[i].dot(&to_cam);
+    if facing <= 0.02 * to_cam.norm() {
+        return PointFate::BackFacing;
+    }
+    if prm.self_occlusion {
+        let dist = to_cam.norm();
+        let dir = to_cam / dist;
+        let origin = q + dir * 1e-4;
+        let ray = Ray::new(origin.cast::<f32>(), dir.cast::<f32>());
+        if model.mesh.cast_local_ray(&ray, dist as f32, true).is_some() {
+            return PointFate::SelfHidden;
+        }
+    }
+    let p = pose * q;
+    let sight = scene.sight_gap(&p, prm.occlusion_tolerance_m);
+    if facing <= prm.min_incidence_cos * to_cam.norm() {
+        return PointFate::Grazing {
+            hidden_gap: (sight.0 == Sight::Hidden).then_some(sight.1),
+            seen_through: sight.0 == Sight::SeenThrough,
+        };
+    }
+    match sight {
+        (Sight::Hidden, gap) => PointFate::Hidden(gap),
+        (Sight::SeenThrough, _) => PointFate::SeenThrough,
+        (Sight::Consistent | Sight::Unknown, _) => {
+            let (d, k) = scene.nearest(&p);
+            PointFate::Seen(d, k)
+        }
+    }
+}
+
+/// The camera centre in the part frame of `pose`.
+pub fn camera_in_part(scene: &ScoreScene, pose: &Isometry3<f64>) -> Point3<f64> {
+    pose.inverse() * (scene.camera_from_base.inverse() * Point3::origin())
+}
+
+/// Scores `pose` with the model points `subset` (indices into `model.points`).
+pub fn score(
+    scene: &ScoreScene,
+    model: &Model,
+    pose: &Isometry3<f64>,
+    subset: &[usize],
+    prm: &ScoreParams,
+) -> Score {
+    let cam_model = camera_in_part(scene, pose);
+    let mut sum = 0.0;
+    let mut visible = 0usize;
+    let mut c = Census::default();
+    for &i in subset {
+        match point_fate(scene, model, pose, &cam_model, i, prm) {
+            PointFate::BackFacing => c.back_facing += 1,
+            PointFate::Grazing {
+                hidden_gap,
+                seen_through,
+            } => {
+                c.grazing += 1;
+                if hidden_gap.is_some_and(|g| g < prm.occluder_min_m) {
+                    c.grazing_shallow += 1;
+                }
+                c.grazing_through += seen_through as usize;
+            }
+            PointFate::SelfHidden => c.self_hidden += 1,
+            PointFate::Hidden(gap) => {
+                c.hidden += 1;
+                if gap < prm.occluder_min_m {
+                    c.hidden_shallow += 1;
+                }
+            }
+            // Free space where the model says surface: the worst a point can score, whatever
+            // surface happens to lie near it.
+            PointFate::SeenThrough => {
+                c.seen_through += 1;
+                sum += prm.cutoff_m;
+                visible += 1;
+            }
+            PointFate::Seen(d, _) => {
+                c.consistent += 1;
+                if d <= prm.support_m {
+                    c.supported += 1;
+                }
+                sum += d.min(prm.cutoff_m);
+                visible += 1;
+            }
+        }
+    }
+    let filtered = 1.0 - visible as f64 / subset.len().max(1) as f64;
+    let rho = if visible == 0 {
+        f64::INFINITY
+    } else {
+        sum / visible as f64
+    };
+    Score {
+        rho,
+        filtered,
+        visible,
+        census: c,
+    }
+}
