@@ -318,7 +318,7 @@ mod tests {
 
     fn part(name: &str) -> PartModel {
         PartModel::load(
-            &Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts"),
+            &Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/parts"),
             name,
         )
         .unwrap()

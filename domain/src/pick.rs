@@ -207,7 +207,7 @@ mod tests {
     /// One calibration block (80 × 60 × 40 mm) lying flat at the bin centre, its 60 mm side
     /// along x.
     fn scene() -> SimScene {
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts");
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/parts");
         let m = Arc::new(PartModel::load(&dir, "calibration-block").unwrap());
         SimScene::lone(m, std::f64::consts::FRAC_PI_2).unwrap()
     }
