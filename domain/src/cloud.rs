@@ -47,10 +47,12 @@ impl<'a> CloudView<'a> {
 
 impl CloudView<'_> {
     /// True if the cloud is an image grid.
+    #[inline]
     pub fn organised(&self) -> bool {
         self.height > 1
     }
     /// A length on the surface in pixels (at least 1, at most 32).
+    #[inline]
     pub fn px(&self, m: f64) -> usize {
         if self.pixel_m > 0.0 {
             ((m / self.pixel_m).round() as usize).clamp(1, 32)
@@ -59,12 +61,14 @@ impl CloudView<'_> {
         }
     }
     /// Point `i` if it has a return.
+    #[inline]
     pub fn point(&self, i: usize) -> Option<Vector3<f64>> {
         let q = self.points[i];
         q.is_valid()
             .then(|| Vector3::new(q.x as f64, q.y as f64, q.z as f64))
     }
     /// Point `i` in single precision if it has a return.
+    #[inline]
     pub fn point_f32(&self, i: usize) -> Option<Vector3<f32>> {
         let q = self.points[i];
         q.is_valid().then(|| Vector3::new(q.x, q.y, q.z))
@@ -72,6 +76,7 @@ impl CloudView<'_> {
 }
 
 /// Camera centre of a pose.
+#[inline]
 pub fn camera_centre(base_from_camera: &Isometry3<f64>) -> Point3<f64> {
     base_from_camera * Point3::origin()
 }

@@ -11,6 +11,9 @@
 //! - [`world`] and [`pick`]: the true scene as collision geometry and a pick executed against it
 //!   (the simulation's ground truth, shared by the planner's check and the simulated arm);
 //! - [`finepos`]: fine-positioning characterisations (§6.2) and the choice of strategy.
+//!
+//! The small accessors the stages call per pixel or per model point are `#[inline]`: they used to
+//! live in the crate that calls them, and without it they would not be inlined across crates.
 
 pub mod cloud;
 pub mod finepos;

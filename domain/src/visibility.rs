@@ -70,6 +70,7 @@ pub struct Census {
 
 impl ScoreScene<'_> {
     /// Distance and tree index of the nearest scene point.
+    #[inline]
     pub fn nearest(&self, p: &Point3<f64>) -> (f64, usize) {
         let q = [p.x as f32, p.y as f32, p.z as f32];
         let r = self
@@ -118,6 +119,7 @@ impl ScoreScene<'_> {
     }
 
     /// True if something nearer than `p` (by more than `tol`, metres) hides it from the camera.
+    #[inline]
     pub fn occluded_by_scene(&self, p: &Point3<f64>, tol: f64) -> bool {
         self.sight(p, tol) == Sight::Hidden
     }
@@ -196,6 +198,7 @@ pub enum PointFate {
 
 /// Classifies model point `i` of `model` in `pose`; `cam_model` is the camera centre in the part
 /// frame.
+#[inline]
 pub fn point_fate(
     scene: &ScoreScene,
     model: &Model,
@@ -238,6 +241,7 @@ pub fn point_fate(
 }
 
 /// The camera centre in the part frame of `pose`.
+#[inline]
 pub fn camera_in_part(scene: &ScoreScene, pose: &Isometry3<f64>) -> Point3<f64> {
     pose.inverse() * (scene.camera_from_base.inverse() * Point3::origin())
 }
