@@ -70,7 +70,6 @@ pub struct Census {
 
 impl ScoreScene<'_> {
     /// Distance and tree index of the nearest scene point.
-    #[inline]
     pub fn nearest(&self, p: &Point3<f64>) -> (f64, usize) {
         let q = [p.x as f32, p.y as f32, p.z as f32];
         let r = self
