@@ -136,6 +136,9 @@ pub struct CalibrateOptions {
     pub near_miss_m: Option<(f64, f64)>,
     /// Piled frames (the part among other types) per lone frame.
     pub piled_per_lone: f64,
+    /// Heaped frames (eight of the part piled, nothing else: a bin of one part type, where
+    /// neighbours of the same shape touch and cover each other) per lone frame.
+    pub heaped_per_lone: f64,
 }
 
 impl Default for CalibrateOptions {
@@ -151,6 +154,7 @@ impl Default for CalibrateOptions {
             journal_weight: 1.0,
             near_miss_m: Some((0.003, 0.008)),
             piled_per_lone: 1.5,
+            heaped_per_lone: 0.5,
         }
     }
 }
@@ -529,6 +533,7 @@ pub fn fit(
 enum Kind {
     Lone,
     Piled,
+    Heaped,
     Absent,
     Scaled(f64),
 }
@@ -596,6 +601,8 @@ fn synthetic_examples(
     plan.extend((0..n).map(|_| Kind::Lone));
     let piled = (n as f64 * opts.piled_per_lone.clamp(0.0, 10.0)).round() as usize;
     plan.extend((0..piled).map(|_| Kind::Piled));
+    let heaped = (n as f64 * opts.heaped_per_lone.clamp(0.0, 10.0)).round() as usize;
+    plan.extend((0..heaped).map(|_| Kind::Heaped));
     if !others.is_empty() {
         plan.extend((0..n / 4).map(|_| Kind::Absent));
     }
@@ -603,7 +610,7 @@ fn synthetic_examples(
     plan.extend((0..n / 4).map(|_| Kind::Scaled(1.2)));
     let total = plan.len();
     let mut examples = Vec::new();
-    let mut counts = [0usize; 4];
+    let mut counts = [0usize; 5];
     for (k, kind) in plan.iter().enumerate() {
         let seed = opts.seed.wrapping_mul(1_000_003).wrapping_add(k as u64);
         let other = |i: usize| others[(seed as usize + i) % others.len().max(1)].clone();
@@ -616,6 +623,7 @@ fn synthetic_examples(
                 Layout::Piled,
                 true,
             ),
+            Kind::Heaped => (vec![model.clone()], vec![8], Layout::Piled, true),
             Kind::Absent => (vec![other(0), other(2)], vec![2, 2], Layout::Piled, false),
             Kind::Scaled(s) => {
                 let mut v = vec![Arc::new(model.scaled(*s))];
@@ -632,6 +640,7 @@ fn synthetic_examples(
             Kind::Piled => 1,
             Kind::Absent => 2,
             Kind::Scaled(_) => 3,
+            Kind::Heaped => 4,
         }] += 1;
         // A bin that cannot be generated (too full) is skipped, not an error.
         let Ok(scene) = SimScene::generate(&cfg.bin, models, &counts_k, layout, seed) else {
@@ -666,9 +675,10 @@ fn synthetic_examples(
         progress(k + 1, total);
     }
     let made_from = format!(
-        "synthetic: {} lone, {} piled, {} absent-part and {} rescaled (80 %, 120 %) frames of the simulated camera ({} model, {} × {}, at {:?} mm), seed {}; ideal signature from {}",
+        "synthetic: {} lone, {} piled, {} heaped (one type), {} absent-part and {} rescaled (80 %, 120 %) frames of the simulated camera ({} model, {} × {}, at {:?} mm), seed {}; ideal signature from {}",
         counts[0],
         counts[1],
+        counts[4],
         counts[2],
         counts[3],
         cam.noise_model.name(),

@@ -45,6 +45,8 @@ pub struct GateBench {
     pub near_miss_m: Option<(f64, f64)>,
     /// Piled calibration frames per lone one (`CalibrateOptions::piled_per_lone`).
     pub piled_per_lone: f64,
+    /// Heaped (one type) calibration frames per lone one (`CalibrateOptions::heaped_per_lone`).
+    pub heaped_per_lone: f64,
     /// Every judged detection with its features goes here (CSV), for analysis.
     pub cases_csv: Option<PathBuf>,
 }
@@ -245,6 +247,7 @@ impl GateBench {
             seed: self.calibration_seed,
             near_miss_m: self.near_miss_m,
             piled_per_lone: self.piled_per_lone,
+            heaped_per_lone: self.heaped_per_lone,
             ..Default::default()
         };
         for n in names {

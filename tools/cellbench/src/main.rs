@@ -159,6 +159,9 @@ enum Cmd {
         /// Piled calibration frames per lone one.
         #[arg(long, default_value_t = 1.5)]
         piled_per_lone: f64,
+        /// Heaped calibration frames (eight of the part, nothing else) per lone one.
+        #[arg(long, default_value_t = 0.5)]
+        heaped_per_lone: f64,
         /// Write every judged detection (setup, part, category, label, probability, pose error,
         /// each feature) to this CSV file.
         #[arg(long)]
@@ -413,6 +416,7 @@ fn main() -> Result<()> {
             keep,
             near_miss_mm,
             piled_per_lone,
+            heaped_per_lone,
             cases_csv,
         } => gate_bench::GateBench {
             bins,
@@ -430,6 +434,7 @@ fn main() -> Result<()> {
             keep,
             near_miss_m: near_miss(&near_miss_mm)?,
             piled_per_lone,
+            heaped_per_lone,
             cases_csv,
         }
         .run(),
