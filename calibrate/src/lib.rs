@@ -159,6 +159,13 @@ impl Default for CalibrateOptions {
     }
 }
 
+/// Part type `part` from the cell's parts folder and the cell's matcher for it.
+fn cell_matcher(cfg: &CellConfig, part: &str) -> Result<(Arc<PartModel>, Matcher), CalibrateError> {
+    let model = Arc::new(PartModel::load(&cfg.parts_dir(), part)?);
+    let m = Matcher::new(&model, matcher::stage::params_for(cfg))?;
+    Ok((model, m))
+}
+
 /// The simulated camera of the cell, possibly at another width.
 fn camera_of(cfg: &CellConfig, width: Option<u32>) -> Result<SimCameraConfig, CalibrateError> {
     let CameraSection::Sim(c) = &cfg.camera else {
@@ -422,8 +429,7 @@ fn object_ideal(
     object: &str,
     opts: &CalibrateOptions,
 ) -> Result<Vec<f64>, CalibrateError> {
-    let part = Arc::new(PartModel::load(&cfg.parts_dir(), object)?);
-    let m = Matcher::new(&part, matcher::stage::params_for(cfg))?;
+    let (part, m) = cell_matcher(cfg, object)?;
     lone_ideal(cfg, cam, &part, &m, opts.ideal_frames, opts)
 }
 
@@ -577,8 +583,7 @@ fn synthetic_examples(
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<Synthetic, CalibrateError> {
     let cam = camera_of(cfg, opts.width)?;
-    let model = Arc::new(PartModel::load(&cfg.parts_dir(), part)?);
-    let m = Matcher::new(&model, matcher::stage::params_for(cfg))?;
+    let (model, m) = cell_matcher(cfg, part)?;
     let others: Vec<Arc<PartModel>> = cfg
         .all_part_names()?
         .into_iter()
@@ -858,8 +863,7 @@ pub fn calibrate_from_recordings(
     opts: &CalibrateOptions,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<Calibration, CalibrateError> {
-    let model = Arc::new(PartModel::load(&cfg.parts_dir(), part)?);
-    let m = Matcher::new(&model, matcher::stage::params_for(cfg))?;
+    let (_, m) = cell_matcher(cfg, part)?;
     let recs = read_recordings(cfg, part, dirs)?;
     // The ideal: the calibration object's, or the part's own right matches in the recordings.
     let n2 = recs.len() * 2;
@@ -901,8 +905,7 @@ pub fn calibrate_from_journal(
     opts: &CalibrateOptions,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<Calibration, CalibrateError> {
-    let model = Arc::new(PartModel::load(&cfg.parts_dir(), part)?);
-    let m = Matcher::new(&model, matcher::stage::params_for(cfg))?;
+    let (_, m) = cell_matcher(cfg, part)?;
     let recs = read_recordings(cfg, part, dirs)?;
     let recs: Vec<_> = recs
         .into_iter()
