@@ -1051,7 +1051,7 @@ fn in_a_real_browser_a_person_places_the_part_and_the_order_completes() {
         .script("const i = document.getElementById('img'); return i.clientWidth / i.naturalWidth;")
         .as_f64()
         .unwrap();
-    let title = supervisor::order::INTERVENTION_TITLE_PX as f64;
+    let title = supervisor::intervention::INTERVENTION_TITLE_PX as f64;
     browser.click_at(
         &img,
         (u as f64 + 0.5) * scale,

@@ -756,7 +756,7 @@ pub fn run(bind: &str, token: Option<String>, only: &str, cfg: &runtime::CellCon
                     &cell,
                     n("cycle").max(0) as u64,
                     n("u"),
-                    n("v") - supervisor::order::INTERVENTION_TITLE_PX as i64,
+                    n("v") - supervisor::intervention::INTERVENTION_TITLE_PX as i64,
                 ) {
                     Ok(p) => json(req, 200, serde_json::json!({"point_mm": p})),
                     Err(e) => json(req, 400, serde_json::json!({"error": e})),

@@ -10,6 +10,7 @@
 
 pub mod cycle;
 pub mod examples;
+pub mod intervention;
 pub mod journal;
 pub mod order;
 pub mod pump;

@@ -14,6 +14,7 @@
 //! without losing or repeating a part (an interrupted pick is settled from the simulated world's
 //! record of deliveries on restart).
 
+use crate::intervention;
 use crate::journal::{CycleRecord, ItemRow, Journal, OpenPick, OrderRow};
 use crate::{Stages, SupervisorRunError, quantile};
 use core::time::Duration;
@@ -287,10 +288,6 @@ pub fn decision_name(d: u32) -> &'static str {
     }
 }
 
-/// Height of the title band above an intervention image's pixels (the image's row v is the
-/// cloud's row v − this).
-pub const INTERVENTION_TITLE_PX: u32 = 44;
-
 struct Active {
     row: OrderRow,
     cur: usize,
@@ -325,9 +322,28 @@ struct Track {
 enum Phase {
     Idle,
     Cycle(Box<Track>),
-    Executing { cycle_id: u64, sent_ns: u64 },
-    Randomizing { cycle_id: u64, sent_ns: u64 },
-    Operator { cycle_id: u64, asked_ns: u64 },
+    Executing {
+        cycle_id: u64,
+        sent_ns: u64,
+    },
+    Randomizing {
+        cycle_id: u64,
+        sent_ns: u64,
+    },
+    /// A person will be asked once the request's files are written (off the loop).
+    Asking(Box<Asking>),
+    Operator {
+        cycle_id: u64,
+        asked_ns: u64,
+    },
+}
+
+/// An intervention request waiting for its files.
+struct Asking {
+    request: InterventionRequest,
+    order_id: i64,
+    part: String,
+    reason: u32,
 }
 
 /// The stage kind of a stage process's name (0: not a pipeline stage).
@@ -492,87 +508,6 @@ pub fn settle_open_picks(
     n
 }
 
-/// The files of an intervention request: the cloud as PLY and a height image (brighter =
-/// higher, black = no return) under a title that says what is asked and how to read it, with
-/// the cell's best guess ringed in red.
-fn render_intervention(
-    dir: &std::path::Path,
-    cycle: u64,
-    sample: &runtime::CloudSample,
-    part: &str,
-    why: &str,
-    guess: Option<[f64; 3]>,
-) -> Result<(String, String), String> {
-    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    let h = *sample.user_header();
-    let png = dir.join(format!("cycle-{cycle}.png"));
-    let ply = dir.join(format!("cycle-{cycle}.ply"));
-    let pts = sample.payload();
-    hw::ply::write_cloud(&ply, pts, h.width, pts.len() as u32 / h.width.max(1))
-        .map_err(|e| format!("{}: {e}", ply.display()))?;
-    let (w, hgt) = (h.width, pts.len() as u32 / h.width.max(1));
-    let (lo, hi) = pts
-        .iter()
-        .filter(|p| p.is_valid())
-        .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), p| {
-            (a.min(p.z), b.max(p.z))
-        });
-    // The pixel whose point is horizontally nearest the guess (the cloud is organised).
-    let ring = guess.and_then(|g| {
-        pts.iter()
-            .enumerate()
-            .filter(|(_, p)| p.is_valid())
-            .map(|(i, p)| (i, (p.x as f64 - g[0]).powi(2) + (p.y as f64 - g[1]).powi(2)))
-            .min_by(|a, b| a.1.total_cmp(&b.1))
-            .filter(|(_, d2)| *d2 < 0.05f64.powi(2))
-            .map(|(i, _)| ((i as u32 % w) as i32, (i as u32 / w) as i32))
-    });
-    let band = INTERVENTION_TITLE_PX;
-    {
-        use plotters::prelude::*;
-        let e = |e: plotters::drawing::DrawingAreaErrorKind<_>| e.to_string();
-        runtime::figure::font();
-        let root = BitMapBackend::new(&png, (w, hgt + band)).into_drawing_area();
-        root.fill(&WHITE).map_err(e)?;
-        let (title, img) = root.split_vertically(band);
-        let text = (runtime::figure::FAMILY, 15).into_font().color(&BLACK);
-        title
-            .draw_text(
-                &format!("cycle {cycle}: where is the '{part}'? ({why})"),
-                &text,
-                (6, 4),
-            )
-            .map_err(e)?;
-        title
-            .draw_text(
-                &format!(
-                    "height image, brighter = higher ({:.0}–{:.0} mm above the base), black = no return; red ring: the cell's best guess",
-                    lo * 1e3,
-                    hi * 1e3
-                ),
-                &(runtime::figure::FAMILY, 12).into_font().color(&BLACK),
-                (6, 24),
-            )
-            .map_err(e)?;
-        img.fill(&BLACK).map_err(e)?;
-        for (i, p) in pts.iter().enumerate() {
-            if !p.is_valid() {
-                continue;
-            }
-            let v = ((p.z - lo) / (hi - lo).max(1e-6) * 215.0 + 40.0) as u8;
-            let (u, vv) = ((i as u32 % w) as i32, (i as u32 / w) as i32);
-            img.draw_pixel((u, vv), &RGBColor(v, v, v)).map_err(e)?;
-        }
-        if let Some(c) = ring {
-            let r = (w / 40).max(6) as i32;
-            img.draw(&Circle::new(c, r, RED.stroke_width(3)))
-                .map_err(e)?;
-        }
-        root.present().map_err(e)?;
-    }
-    Ok((png.display().to_string(), ply.display().to_string()))
-}
-
 fn destination_pose(opts: &OrderOptions, slot: u32) -> [f64; 16] {
     let (p0, step, yaw) = opts.destination;
     let p = Vector3::new(
@@ -710,6 +645,38 @@ pub fn run_orders(
             sent_ns: monotonic_ns(),
         })
     };
+    // Intervention files are written off this loop (crate::intervention).
+    let renderer = intervention::Renderer::start();
+    if let Err(e) = &renderer {
+        tracing::warn!(error = %e, "no intervention file worker: requests go out without image and cloud files");
+    }
+    // Asks a person (Fig. 7), recorded: the request with its files.
+    let ask_now = |a: Asking,
+                   (image, cloud): (String, String),
+                   summary: &mut OrderSummary|
+     -> Result<Phase, SupervisorRunError> {
+        let mut req = a.request;
+        req.image_path = Text256::new(&image);
+        req.cloud_path = Text256::new(&cloud);
+        req.request_ns = monotonic_ns();
+        ask_pub
+            .send_copy(req)
+            .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
+        journal.intervention(
+            req.cycle_id,
+            a.order_id,
+            &a.part,
+            reason::name(a.reason),
+            &image,
+            &cloud,
+        );
+        summary.interventions.0 += 1;
+        tracing::info!(cycle_id = req.cycle_id, image = %image, cloud = %cloud, "human intervention requested");
+        Ok(Phase::Operator {
+            cycle_id: req.cycle_id,
+            asked_ns: monotonic_ns(),
+        })
+    };
     tracing::info!(
         cell = cell.name(),
         orders = queue.len(),
@@ -820,6 +787,7 @@ pub fn run_orders(
                         Phase::Cycle(_) => "perceiving",
                         Phase::Executing { .. } => "picking",
                         Phase::Randomizing { .. } => "randomizing the bin",
+                        Phase::Asking(_) => "writing an intervention request",
                         Phase::Operator { .. } => "waiting for an operator",
                     };
                     let order = match queue.front().and_then(|a| a.item().map(|i| (a.row.id, i))) {
@@ -1144,24 +1112,6 @@ pub fn run_orders(
             if let Some((r, guess)) = want_operator {
                 report.decision = decision::INTERVENTION;
                 rec.decision = "intervention".into();
-                let (image, cloud) = match held.for_cycle(&cloud_sub, t.id) {
-                    Some(s) => {
-                        let at = (guess != shared_types::IDENTITY_4X4).then(|| position_of(&guess));
-                        render_intervention(
-                            &opts.intervention_dir,
-                            t.id,
-                            s,
-                            &item.part,
-                            reason::name(r),
-                            at,
-                        )
-                        .unwrap_or_else(|e| {
-                            tracing::warn!(error = %e, "intervention files not written");
-                            (String::new(), String::new())
-                        })
-                    }
-                    None => (String::new(), String::new()),
-                };
                 // The part model: its mesh (the settings file if the mesh cannot be named).
                 let model = hw::part::PartModel::load(&opts.parts_dir, &item.part)
                     .map(|m| m.mesh_path.display().to_string())
@@ -1171,27 +1121,49 @@ pub fn run_orders(
                             .display()
                             .to_string()
                     });
-                let req = InterventionRequest {
+                let request = InterventionRequest {
                     cycle_id: t.id,
                     capture_ns,
                     part: Name32::new(&item.part),
                     reason: r,
                     reserved: 0,
-                    image_path: Text256::new(&image),
-                    cloud_path: Text256::new(&cloud),
+                    image_path: Text256::new(""),
+                    cloud_path: Text256::new(""),
                     model_path: Text256::new(&model),
                     base_from_part_guess: guess,
-                    request_ns: monotonic_ns(),
+                    request_ns: 0,
                 };
-                ask_pub
-                    .send_copy(req)
-                    .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
-                journal.intervention(t.id, order_id, &item.part, reason::name(r), &image, &cloud);
-                summary.interventions.0 += 1;
-                tracing::info!(image = %image, cloud = %cloud, "human intervention requested");
-                phase = Phase::Operator {
-                    cycle_id: t.id,
-                    asked_ns: monotonic_ns(),
+                let asking = Box::new(Asking {
+                    request,
+                    order_id,
+                    part: item.part.clone(),
+                    reason: r,
+                });
+                // The files are written by the worker; the request goes out when they are.
+                let job = held.for_cycle(&cloud_sub, t.id).map(|s| {
+                    let h = *s.user_header();
+                    intervention::Job {
+                        dir: opts.intervention_dir.clone(),
+                        cycle: t.id,
+                        points: s.payload().to_vec(),
+                        width: h.width,
+                        part: item.part.clone(),
+                        why: reason::name(r).to_string(),
+                        guess: (guess != shared_types::IDENTITY_4X4).then(|| position_of(&guess)),
+                    }
+                });
+                let queued = match (job, &renderer) {
+                    (Some(job), Ok(w)) => w.submit(job).is_ok(),
+                    _ => false,
+                };
+                phase = if queued {
+                    Phase::Asking(asking)
+                } else {
+                    tracing::warn!(
+                        cycle_id = t.id,
+                        "intervention files not written: the frame is gone or the file worker is not running"
+                    );
+                    ask_now(*asking, (String::new(), String::new()), &mut summary)?
                 };
             } else if let Some(why) = want_randomize {
                 report.decision = decision::RANDOMIZE;
@@ -1302,6 +1274,36 @@ pub fn run_orders(
                 phase = Phase::Idle;
             }
             _ => {}
+        }
+        // The request waiting for its files goes out when they are written.
+        if let Phase::Asking(a) = &phase {
+            let cycle_id = a.request.cycle_id;
+            let files = match renderer.as_ref().map(|w| w.poll()) {
+                Ok(intervention::Poll::Pending) => None,
+                Ok(intervention::Poll::Ready(r)) if r.cycle != cycle_id => {
+                    tracing::debug!(
+                        cycle_id = r.cycle,
+                        "intervention files of another cycle ignored"
+                    );
+                    None
+                }
+                Ok(intervention::Poll::Ready(r)) => Some(r.files.unwrap_or_else(|e| {
+                    tracing::warn!(cycle_id, error = %e, "intervention files not written");
+                    (String::new(), String::new())
+                })),
+                Ok(intervention::Poll::Gone) | Err(_) => {
+                    tracing::warn!(
+                        cycle_id,
+                        "intervention file worker gone; asking without files"
+                    );
+                    Some((String::new(), String::new()))
+                }
+            };
+            if let Some(files) = files
+                && let Phase::Asking(a) = std::mem::replace(&mut phase, Phase::Idle)
+            {
+                phase = ask_now(*a, files, &mut summary)?;
+            }
         }
         // The operator.
         while let Ok(Some(a)) = answer_sub.receive() {
@@ -1433,6 +1435,12 @@ pub fn run_orders(
     let _ = journal.sync();
     if matches!(phase, Phase::Executing { .. }) {
         summary.picks_interrupted += 1;
+    }
+    if let Phase::Asking(a) = &phase {
+        tracing::info!(
+            cycle_id = a.request.cycle_id,
+            "stopped before the intervention request went out"
+        );
     }
     summary.restarts = stages.restarts();
     summary.orders_left = queue.len();
