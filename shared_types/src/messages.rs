@@ -691,6 +691,10 @@ pub struct CycleReport {
     pub capture_ns: u64,
     /// Stage end times indexed by [`stage`] kind (0 = not reached), ns.
     pub stage_end_ns: [u64; stage::COUNT],
+    /// When each stage took the cycle's input, by [`stage`] kind (0 = not reached), ns: the
+    /// time from the previous stage's end to this is hand-off and waiting, from this to the
+    /// stage's end its work (the ingest's start is the exposure).
+    pub stage_start_ns: [u64; stage::COUNT],
     /// Release time (0 = not released), ns.
     pub release_ns: u64,
     /// One of [`decision`].
@@ -701,7 +705,7 @@ pub struct CycleReport {
     /// opened).
     pub planner_generation: u64,
 }
-layout!(CycleReport, 16 + 8 * stage::COUNT + 8 + 8 + 8, 8);
+layout!(CycleReport, 16 + 16 * stage::COUNT + 8 + 8 + 8, 8);
 
 /// A request for a person (or the simulated operator) to locate a part (§7).
 #[repr(C)]

@@ -95,6 +95,7 @@ pub fn messages() -> Vec<Message> {
         message!(CaptureTrigger, "pickcell::CaptureTrigger", [cycle_id: "u64", "id the frame must carry"; trigger_ns: "u64", "ns";
             part: "u8[32]", "part type sought, UTF-8"]),
         message!(CycleReport, "pickcell::CycleReport", [cycle_id: "u64", ""; capture_ns: "u64", "ns"; stage_end_ns: "u64[7]", "ns, by stage kind";
+            stage_start_ns: "u64[7]", "ns, by stage kind: input taken";
             release_ns: "u64", "ns"; decision: "u32", "decision code"; late_stage: "u32", "stage kind, 0 = none";
             planner_generation: "u64", "generation whose plan it could release"]),
         message!(InterventionRequest, "pickcell::InterventionRequest", [cycle_id: "u64", ""; capture_ns: "u64", "ns"; part: "u8[32]", "UTF-8";

@@ -98,6 +98,8 @@ pub enum Event {
     Detections {
         /// Cycle.
         cycle_id: u64,
+        /// When the matcher took the frame, ns.
+        start_ns: u64,
         /// When the matcher finished, ns.
         end_ns: u64,
         /// Detections in the set.
@@ -314,6 +316,7 @@ impl Cycles {
                 {
                     o.framed = true;
                     o.report.capture_ns = capture_ns;
+                    o.report.stage_start_ns[stage::INGEST as usize] = capture_ns;
                     o.report.stage_end_ns[stage::INGEST as usize] = publish_ns;
                     if !r.await_detections {
                         self.close(cycle_id, End::Captured, now_ns, &mut out);
@@ -323,6 +326,7 @@ impl Cycles {
             }
             Event::Detections {
                 cycle_id,
+                start_ns,
                 end_ns,
                 found,
                 reason: why,
@@ -333,6 +337,7 @@ impl Cycles {
                     && r.await_detections
                 {
                     o.detected = true;
+                    o.report.stage_start_ns[stage::MATCHER as usize] = start_ns;
                     o.report.stage_end_ns[stage::MATCHER as usize] = end_ns;
                     if why == reason::SHED_STALE {
                         let stage = stage::MATCHER;
@@ -350,6 +355,7 @@ impl Cycles {
                     && r.await_verdict
                 {
                     o.verdict = Some(v);
+                    o.report.stage_start_ns[stage::GATE as usize] = v.stamp.start_ns;
                     o.report.stage_end_ns[stage::GATE as usize] = v.stamp.end_ns;
                     if v.reason == reason::SHED_STALE {
                         let stage = stage::GATE;
@@ -373,6 +379,7 @@ impl Cycles {
                         && o.plan.is_none()
                     {
                         o.plan = Some(p);
+                        o.report.stage_start_ns[stage::PLANNER as usize] = p.start_ns;
                         o.report.stage_end_ns[stage::PLANNER as usize] = p.end_ns;
                         if o.verdict.is_some() {
                             self.on_plan(p, now_ns, &mut out);
@@ -670,6 +677,7 @@ mod tests {
     fn dets(id: u64, at: u64) -> Event {
         Event::Detections {
             cycle_id: id,
+            start_ns: at.saturating_sub(50 * MS),
             end_ns: at,
             found: 1,
             reason: reason::NONE,
@@ -748,6 +756,11 @@ mod tests {
             t0 + 100 * MS
         );
         assert_eq!(e[0].report.capture_ns, t0 + 10 * MS);
+        // Each stage's start too: its hand-off and its work are told apart.
+        let start = e[0].report.stage_start_ns;
+        assert_eq!(start[stage::INGEST as usize], t0 + 10 * MS);
+        assert_eq!(start[stage::MATCHER as usize], t0 + 50 * MS);
+        assert_eq!(start[stage::PLANNER as usize], t0 + 10 * MS);
         assert_eq!(decide(&e[0], &ctx()), Action::Pick);
         // The same plan again: the cycle is closed.
         assert!(
@@ -919,6 +932,7 @@ mod tests {
         let e = c.on(
             Event::Detections {
                 cycle_id: 4,
+                start_ns: 455 * MS,
                 end_ns: 460 * MS,
                 found: 0,
                 reason: reason::SHED_STALE,

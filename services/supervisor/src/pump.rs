@@ -165,6 +165,7 @@ impl Bus {
                 ended.extend(cycles.on(
                     Event::Detections {
                         cycle_id: id,
+                        start_ns: set.stamp.start_ns,
                         end_ns: set.stamp.end_ns,
                         found: set.count,
                         reason: set.reason,

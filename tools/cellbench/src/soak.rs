@@ -85,8 +85,13 @@ pub fn soak(pickcell: &Path, minutes: f64, hz: f64, sample_s: f64, warmup_s: f64
     let mut next = Instant::now();
     let (mut ts, mut rss, mut shm, mut files) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut release_ms = Vec::new();
-    // Per stage kind: time from the previous stage's end (capture for the ingest... matcher).
+    // Per stage kind: time from the previous stage's end (the capture for the ingest) to its
+    // end, split into hand-off and waiting (to the stage's start) and the stage's work.
     let mut stage_ms: Vec<Vec<f64>> = vec![Vec::new(); stage::COUNT];
+    let mut wait_ms: Vec<Vec<f64>> = vec![Vec::new(); stage::COUNT];
+    let mut work_ms: Vec<Vec<f64>> = vec![Vec::new(); stage::COUNT];
+    // Released cycles: capture → release as waiting in all and work in all.
+    let (mut released_wait_ms, mut released_work_ms) = (Vec::new(), Vec::new());
     let mut decisions = std::collections::BTreeMap::<u32, usize>::new();
     let mut late = std::collections::BTreeMap::<u32, usize>::new();
     let mut shed = std::collections::BTreeMap::<u32, usize>::new();
@@ -105,13 +110,30 @@ pub fn soak(pickcell: &Path, minutes: f64, hz: f64, sample_s: f64, warmup_s: f64
                 release_ms.push(r.release_ns.saturating_sub(r.capture_ns) as f64 / 1e6);
             }
             let mut prev = r.capture_ns;
+            let (mut wait, mut work) = (0.0, 0.0);
             for k in [stage::INGEST, stage::MATCHER, stage::GATE, stage::PLANNER] {
-                let end = r.stage_end_ns[k as usize];
+                let (start, end) = (r.stage_start_ns[k as usize], r.stage_end_ns[k as usize]);
                 if end == 0 {
                     break;
                 }
-                stage_ms[k as usize].push(end.saturating_sub(prev) as f64 / 1e6);
+                let ms = |a: u64, b: u64| b.saturating_sub(a) as f64 / 1e6;
+                stage_ms[k as usize].push(ms(prev, end));
+                // A stage that took its input before the previous one ended (the planner
+                // starts on the verdict, not on the matcher's end) waited 0.
+                if start > 0 {
+                    let s = start.clamp(prev, end);
+                    wait_ms[k as usize].push(ms(prev, s));
+                    work_ms[k as usize].push(ms(s, end));
+                    wait += ms(prev, s);
+                    work += ms(s, end);
+                }
                 prev = end;
+            }
+            if r.release_ns > 0 {
+                // From the last stage's end to the release: the supervisor's hand-off.
+                wait += r.release_ns.saturating_sub(prev) as f64 / 1e6;
+                released_wait_ms.push(wait);
+                released_work_ms.push(work);
             }
         }
         if Instant::now() >= next {
@@ -199,23 +221,32 @@ pub fn soak(pickcell: &Path, minutes: f64, hz: f64, sample_s: f64, warmup_s: f64
     );
     println!("\n| span | cycles | p50 ms | p99 ms | max ms |");
     println!("|---|---|---|---|---|");
-    println!(
-        "| capture → release | {} | {:.1} | {:.1} | {:.1} |",
-        release_ms.len(),
-        quantile(&release_ms, 0.5),
-        quantile(&release_ms, 0.99),
-        quantile(&release_ms, 1.0)
-    );
-    for k in [stage::INGEST, stage::MATCHER, stage::GATE, stage::PLANNER] {
-        let v = &stage_ms[k as usize];
+    let row = |name: &str, v: &[f64]| {
         println!(
-            "| {} (from the previous stage's end) | {} | {:.1} | {:.1} | {:.1} |",
-            stage_name(k),
+            "| {name} | {} | {:.1} | {:.1} | {:.1} |",
             v.len(),
             quantile(v, 0.5),
             quantile(v, 0.99),
             quantile(v, 1.0)
+        )
+    };
+    row("capture → release", &release_ms);
+    row(
+        "… of which waiting and hand-off (released cycles)",
+        &released_wait_ms,
+    );
+    row("… of which stage work (released cycles)", &released_work_ms);
+    for k in [stage::INGEST, stage::MATCHER, stage::GATE, stage::PLANNER] {
+        let name = stage_name(k);
+        row(
+            &format!("{name} (from the previous stage's end)"),
+            &stage_ms[k as usize],
         );
+        row(
+            &format!("{name}: waiting and hand-off"),
+            &wait_ms[k as usize],
+        );
+        row(&format!("{name}: work"), &work_ms[k as usize]);
     }
     println!("\nthe cell's summary:\n{summary}");
     Ok(())
