@@ -1,5 +1,6 @@
 //! The matcher stage process: reads the newest cloud in place (zero copy), finds the part the
-//! cycle asks for, publishes a `DetectionSet`.
+//! cycle asks for, publishes a `DetectionSet`; on the cycle-stage skeleton of `runtime::stage`
+//! with the frame as its input.
 //!
 //! It never holds up ingest: the cloud subscription keeps one queued frame with safe overflow, so
 //! a slow match makes the matcher skip to the newest frame instead of back-pressuring the camera;
@@ -11,12 +12,11 @@ use domain::cloud::CloudView;
 use hw::geom::{iso_from_row_major, row_major_from_iso};
 use hw::part::PartModel;
 use runtime::config::CellConfig;
-use runtime::{Cell, CellOpenError, Heartbeater, keep_running, monotonic_ns};
+use runtime::{Cell, CellOpenError, monotonic_ns};
 use shared_types::{
-    CloudHeader, Detection, DetectionSet, MAX_DETECTIONS, PointXyz, StageStamp, catalogue, reason,
-    stage,
+    CloudHeader, Detection, DetectionSet, MAX_DETECTIONS, PointXyz, PoseHint, StageStamp,
+    catalogue, reason, stage,
 };
-use std::collections::HashMap;
 
 /// Matcher settings for a cell: its bin bounds the postures, its config the threads.
 pub fn params_for(cfg: &CellConfig) -> MatcherParams {
@@ -116,107 +116,121 @@ pub enum MatcherStartError {
     Cell(#[from] CellOpenError),
 }
 
-/// The stage loop; runs until SIGTERM/SIGINT.
-pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, MatcherStartError> {
-    let node = cell.node("matcher")?;
-    let sub = cell.cloud_subscriber(&node)?;
-    let publisher = cell.publisher::<DetectionSet>(&node, &catalogue::DETECTIONS)?;
-    let hints = cell.subscriber::<shared_types::PoseHint>(&node, &catalogue::POSE_HINTS)?;
-    let mut pending_hints: HashMap<u64, nalgebra::Isometry3<f64>> = HashMap::new();
-    let mut heartbeat = Heartbeater::new(
-        cell,
-        &node,
-        stage::MATCHER,
-        "matcher",
-        Duration::from_secs_f64(cfg.cell.heartbeat_ms * 1e-3),
-    )?;
-    let budget_ns = (cfg.matcher.budget_ms * 1e6) as u64;
-    let params = params_for(cfg);
-    let mut matchers: runtime::stage::PartCache<Matcher> = Default::default();
-    let mut last_cycle = 0;
-    let mut done = 0u64;
-    tracing::info!("matcher ready");
-    while keep_running(&node, Duration::from_millis(1)) {
-        heartbeat.tick(last_cycle);
-        let sample = match sub.receive() {
-            Ok(Some(s)) => s,
-            Ok(None) => continue,
-            Err(e) => {
-                tracing::warn!(error = ?e, "cloud not received");
-                continue;
-            }
-        };
-        let start_ns = monotonic_ns();
-        let h = *sample.user_header();
-        // Hints are sent before the capture they are for, so they are here by now.
-        while let Ok(Some(hs)) = hints.receive() {
-            match iso_from_row_major(&hs.base_from_part, 1e-3) {
-                Ok(p) => {
-                    pending_hints.insert(hs.cycle_id, p);
-                }
-                Err(e) => {
-                    tracing::warn!(cycle_id = hs.cycle_id, error = %e, "pose hint is not a pose; ignored")
-                }
-            }
+/// The matcher as a cycle stage: the frame in (zero copy), a `DetectionSet` out, one
+/// [`Matcher`] per part type; an operator's pose for the cycle (a `PoseHint`, sent before the
+/// capture it is for) comes as the side input and is refined instead of a search.
+pub struct MatcherStage<'a> {
+    cfg: &'a CellConfig,
+    params: MatcherParams,
+}
+
+impl<'a> MatcherStage<'a> {
+    /// The stage for cell `cfg`.
+    pub fn new(cfg: &'a CellConfig) -> Self {
+        MatcherStage {
+            cfg,
+            params: params_for(cfg),
         }
-        pending_hints.retain(|c, _| *c >= h.cycle_id);
-        let hint = pending_hints.remove(&h.cycle_id);
-        last_cycle = h.cycle_id;
-        let span = tracing::info_span!("cycle", cycle_id = h.cycle_id, stage = "matcher");
-        let _g = span.enter();
-        let part = h.part.as_str().to_string();
-        let shed = start_ns.saturating_sub(h.capture_ns) > budget_ns;
-        let set = if !cfg.matcher.automatic && hint.is_none() {
+    }
+}
+
+impl runtime::stage::CycleStage for MatcherStage<'_> {
+    type In = CloudHeader;
+    type Out = DetectionSet;
+    type Part = Matcher;
+    type Side = PoseHint;
+    type Kept = ();
+    const KIND: u32 = stage::MATCHER;
+    const NAME: &'static str = "matcher";
+    const FRAME_INPUT: bool = true;
+
+    fn input(&self) -> &'static catalogue::ServiceSpec {
+        &catalogue::CLOUD
+    }
+
+    fn output(&self) -> &'static catalogue::ServiceSpec {
+        &catalogue::DETECTIONS
+    }
+
+    fn side(&self) -> Option<&'static catalogue::ServiceSpec> {
+        Some(&catalogue::POSE_HINTS)
+    }
+
+    fn of_frame(&self, header: &CloudHeader) -> Option<CloudHeader> {
+        Some(*header)
+    }
+
+    fn budget_ns(&self) -> u64 {
+        (self.cfg.matcher.budget_ms * 1e6) as u64
+    }
+
+    fn prepare(&mut self, part: &str) -> Result<Matcher, String> {
+        PartModel::load(&self.cfg.parts_dir(), part)
+            .map_err(|e| e.to_string())
+            .and_then(|p| Matcher::new(&p, self.params.clone()).map_err(|e| e.to_string()))
+    }
+
+    fn answer(
+        &mut self,
+        h: &CloudHeader,
+        hint: Option<&PoseHint>,
+        frame: Option<runtime::stage::Frame<'_, ()>>,
+        m: &mut Matcher,
+        start_ns: u64,
+    ) -> DetectionSet {
+        let hint = hint.and_then(|hs| match iso_from_row_major(&hs.base_from_part, 1e-3) {
+            Ok(p) => Some(p),
+            Err(e) => {
+                tracing::warn!(error = %e, "pose hint is not a pose; ignored");
+                None
+            }
+        });
+        if !self.cfg.matcher.automatic && hint.is_none() {
             tracing::info!(
                 "automatic search off ([matcher] automatic = false): waiting for an operator's pose"
             );
-            no_detection(&h, start_ns, monotonic_ns(), reason::NO_MATCH)
-        } else if shed {
-            tracing::warn!(
-                age_ms = (start_ns - h.capture_ns) / 1_000_000,
-                "frame older than the matcher budget; shed"
-            );
-            no_detection(&h, start_ns, start_ns, reason::SHED_STALE)
-        } else {
-            let m = matchers.get(&part, |part| {
-                PartModel::load(&cfg.parts_dir(), part)
-                    .map_err(|e| e.to_string())
-                    .and_then(|p| Matcher::new(&p, params.clone()).map_err(|e| e.to_string()))
-            });
-            match m {
-                Ok(m) => {
-                    // The budget counts from capture: what is left of it bounds the search.
-                    let left =
-                        budget_ns.saturating_sub(monotonic_ns().saturating_sub(h.capture_ns));
-                    let deadline = std::time::Instant::now() + Duration::from_nanos(left);
-                    let out = match_frame(m, &h, sample.payload(), Some(deadline), hint.as_ref());
-                    let t = &out.timings;
-                    tracing::info!(
-                        hinted = hint.is_some(),
-                        found = out.found.len(),
-                        best_rho_mm = out.found.first().map(|f| f.rho_m * 1e3),
-                        why = %out.explanation,
-                        total_ms = t.total_s * 1e3,
-                        truncated = out.truncated,
-                        "match"
-                    );
-                    detection_set(&h, start_ns, &out, hint.as_ref())
-                }
-                Err(e) => {
-                    // Said once at error level when the part failed to prepare.
-                    tracing::debug!(part = %part, error = %e, "cannot match this part");
-                    no_detection(&h, start_ns, monotonic_ns(), reason::UNKNOWN_PART)
-                }
-            }
-        };
-        drop(sample);
-        if let Err(e) = publisher.send_copy(set) {
-            tracing::warn!(error = ?e, "detections not sent");
+            return no_detection(h, start_ns, monotonic_ns(), reason::NO_MATCH);
         }
-        done += 1;
+        let Some(runtime::stage::Frame::Live(sample)) = frame else {
+            // A frame input always comes with its frame; nothing to match otherwise.
+            return no_detection(h, start_ns, monotonic_ns(), reason::NO_MATCH);
+        };
+        // The budget counts from capture: what is left of it bounds the search.
+        let left = self
+            .budget_ns()
+            .saturating_sub(monotonic_ns().saturating_sub(h.capture_ns));
+        let deadline = std::time::Instant::now() + Duration::from_nanos(left);
+        let out = match_frame(m, h, sample.payload(), Some(deadline), hint.as_ref());
+        let t = &out.timings;
+        tracing::info!(
+            hinted = hint.is_some(),
+            found = out.found.len(),
+            best_rho_mm = out.found.first().map(|f| f.rho_m * 1e3),
+            why = %out.explanation,
+            total_ms = t.total_s * 1e3,
+            truncated = out.truncated,
+            "match"
+        );
+        detection_set(h, start_ns, &out, hint.as_ref())
     }
-    tracing::info!(frames = done, "matcher stopped");
-    Ok(done)
+
+    fn refuse(&mut self, h: &CloudHeader, why: Option<&str>, start_ns: u64) -> DetectionSet {
+        match why {
+            None => no_detection(h, start_ns, start_ns, reason::SHED_STALE),
+            Some(_) => no_detection(h, start_ns, monotonic_ns(), reason::UNKNOWN_PART),
+        }
+    }
+}
+
+/// The stage loop (the cycle-stage skeleton of `runtime::stage`, frame input); runs until
+/// SIGTERM/SIGINT.
+pub fn run(cfg: &CellConfig, cell: &Cell) -> Result<u64, MatcherStartError> {
+    let mut st = MatcherStage::new(cfg);
+    Ok(runtime::stage::run(
+        &mut st,
+        cell,
+        Duration::from_secs_f64(cfg.cell.heartbeat_ms * 1e-3),
+    )?)
 }
 
 #[cfg(test)]

@@ -1,12 +1,15 @@
-//! One skeleton for the stages that answer each cycle's message with one of their own (the gate,
-//! pickcell's planner, any other planner): it owns the ports, the heartbeat, shutdown, the cycle
-//! span, the cycle's frame and a typed per-part cache; a stage is its algorithm plus a
-//! [`CycleStage`] impl.
+//! One skeleton for the stages that answer each cycle's input with a message of their own (the
+//! matcher, the gate, pickcell's planner, any other planner): it owns the ports, the heartbeat,
+//! shutdown, the cycle span, the cycle's frame and a typed per-part cache; a stage is its
+//! algorithm plus a [`CycleStage`] impl.
 //!
 //! ```text
 //! input ──► wanted? ──► shed if older than the budget ──► part cache ──► answer ──► output
 //!             the cycle's frame (held, or kept) and side input ──┘
 //! ```
+//!
+//! The input is a message of the stage before, or the frame itself ([`CycleStage::FRAME_INPUT`]:
+//! the matcher, which takes the newest frame and never back-pressures the camera).
 //!
 //! The cycle's frame: by default the held one, taken from the cloud service up to the input's
 //! cycle when the input comes ([`HeldCloud`]); a stage that answers late in the cycle (a planner:
@@ -19,7 +22,7 @@ use core::fmt::Debug;
 use core::time::Duration;
 use iceoryx2::prelude::ZeroCopySend;
 use shared_types::catalogue::ServiceSpec;
-use shared_types::{DetectionSet, Name32, Verdict};
+use shared_types::{CloudHeader, DetectionSet, Name32, PoseHint, Verdict};
 use std::collections::{HashMap, VecDeque};
 
 /// A message that belongs to one cycle.
@@ -50,6 +53,31 @@ impl CycleMessage for Verdict {
     }
     fn capture_ns(&self) -> u64 {
         self.stamp.capture_ns
+    }
+    fn part(&self) -> &Name32 {
+        &self.part
+    }
+}
+
+impl CycleMessage for CloudHeader {
+    fn cycle_id(&self) -> u64 {
+        self.cycle_id
+    }
+    fn capture_ns(&self) -> u64 {
+        self.capture_ns
+    }
+    fn part(&self) -> &Name32 {
+        &self.part
+    }
+}
+
+/// A hint comes before its cycle's capture: it has no capture time of its own (0).
+impl CycleMessage for PoseHint {
+    fn cycle_id(&self) -> u64 {
+        self.cycle_id
+    }
+    fn capture_ns(&self) -> u64 {
+        0
     }
     fn part(&self) -> &Name32 {
         &self.part
@@ -88,6 +116,10 @@ pub trait CycleStage {
     /// Frames kept through [`CycleStage::keep`] for inputs still to come; 0: only the held
     /// frame, taken when the input comes.
     const KEPT_FRAMES: usize = 0;
+    /// The input is the frame itself: every frame the cloud service delivers (the newest; one
+    /// is queued) is an input, made into [`CycleStage::In`] by [`CycleStage::of_frame`], and
+    /// [`CycleStage::input`] is not read.
+    const FRAME_INPUT: bool = false;
 
     /// The service it reads.
     fn input(&self) -> &'static ServiceSpec;
@@ -95,6 +127,10 @@ pub trait CycleStage {
     fn output(&self) -> &'static ServiceSpec;
     /// The service of its side input, if it has one.
     fn side(&self) -> Option<&'static ServiceSpec> {
+        None
+    }
+    /// The input of a frame's cycle (with [`CycleStage::FRAME_INPUT`]); `None` skips the frame.
+    fn of_frame(&self, _header: &CloudHeader) -> Option<Self::In> {
         None
     }
     /// An input older than this from capture is shed, ns.
@@ -177,7 +213,11 @@ pub fn run<S: CycleStage>(
 ) -> Result<u64, CellOpenError> {
     let node = cell.node(S::NAME)?;
     let clouds = cell.cloud_subscriber(&node)?;
-    let input = cell.subscriber::<S::In>(&node, stage.input())?;
+    let input = if S::FRAME_INPUT {
+        None
+    } else {
+        Some(cell.subscriber::<S::In>(&node, stage.input())?)
+    };
     let side = match stage.side() {
         Some(spec) => Some(cell.subscriber::<S::Side>(&node, spec)?),
         None => None,
@@ -229,13 +269,31 @@ pub fn run<S: CycleStage>(
                 }
             }
         }
-        let msg = match input.receive() {
-            Ok(Some(s)) => *s.payload(),
-            Ok(None) => continue,
-            Err(e) => {
-                tracing::warn!(error = ?e, "input not received");
-                continue;
-            }
+        // With frame input, the frame is the input and this cycle's frame.
+        let mut live: Option<CloudSample> = None;
+        let msg = match &input {
+            Some(sub) => match sub.receive() {
+                Ok(Some(s)) => *s.payload(),
+                Ok(None) => continue,
+                Err(e) => {
+                    tracing::warn!(error = ?e, "input not received");
+                    continue;
+                }
+            },
+            None => match clouds.receive() {
+                Ok(Some(f)) => {
+                    let Some(m) = stage.of_frame(f.user_header()) else {
+                        continue;
+                    };
+                    live = Some(f);
+                    m
+                }
+                Ok(None) => continue,
+                Err(e) => {
+                    tracing::warn!(error = ?e, "cloud not received");
+                    continue;
+                }
+            },
         };
         if !stage.wants(&msg) {
             continue;
@@ -245,7 +303,9 @@ pub fn run<S: CycleStage>(
         last_cycle = c;
         let span = tracing::info_span!("cycle", cycle_id = c, stage = S::NAME);
         let _g = span.enter();
-        let frame = if S::KEPT_FRAMES > 0 {
+        let frame = if let Some(f) = &live {
+            Some(Frame::Live(f))
+        } else if S::KEPT_FRAMES > 0 {
             match &newest {
                 Some(f) if f.user_header().cycle_id == c => Some(Frame::Live(f)),
                 _ => kept
