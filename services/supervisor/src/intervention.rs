@@ -40,6 +40,8 @@ pub struct Rendered {
     pub cycle: u64,
     /// (image, cloud) paths, or the error text.
     pub files: Result<(String, String), String>,
+    /// How long writing them took (the time the loop would have stood still), s.
+    pub took_s: f64,
 }
 
 /// The worker thread that writes intervention files, one job at a time in order.
@@ -69,11 +71,13 @@ impl Renderer {
             .name("intervention-files".into())
             .spawn(move || {
                 for job in inbox {
+                    let t0 = std::time::Instant::now();
                     let files = render(&job);
                     if outbox
                         .send(Rendered {
                             cycle: job.cycle,
                             files,
+                            took_s: t0.elapsed().as_secs_f64(),
                         })
                         .is_err()
                     {

@@ -9,6 +9,7 @@
 //!   Later stages (matcher, gate, planner, arm) plug into the same loop.
 
 pub mod cycle;
+pub mod drive;
 pub mod examples;
 pub mod intervention;
 pub mod journal;
@@ -18,7 +19,7 @@ pub mod swap;
 pub mod truth;
 
 use core::time::Duration;
-use runtime::{Cell, CellOpenError, keep_running, monotonic_ns};
+use runtime::{Cell, CellOpenError, monotonic_ns};
 use shared_types::{
     CaptureTrigger, ControlResponse, CycleReport, Heartbeat, Release, catalogue, control, decision,
     stage, verdict,
@@ -596,129 +597,154 @@ fn drive(
     opts: &RunOptions,
 ) -> Result<RunSummary, SupervisorRunError> {
     let node = cell.node("supervisor")?;
-    let cloud_sub = cell.cloud_subscriber(&node)?;
-    let trig_pub = cell.publisher::<CaptureTrigger>(&node, &catalogue::CAPTURE_TRIGGER)?;
-    let release_pub = cell.publisher::<Release>(&node, &catalogue::RELEASES)?;
-    let report_pub = cell.publisher::<CycleReport>(&node, &catalogue::CYCLE_REPORTS)?;
-    let mut bus = pump::Bus::open(cell, &node)?;
-    let mut swapper = swap::Swapper::new(&opts.swap, stages.spec_of("planner").cloned());
-    let mut journal: Option<journal::Journal> = None;
-
-    let mut summary = RunSummary::default();
-    let mut next_cycle = opts.first_cycle_id;
-    // Order mode: the cycle in flight.
-    let mut pending: Option<u64> = None;
-    let mut cycles = cycle::Cycles::new(
-        cycle::Rules {
-            deadline_ns: opts.cycle_deadline.as_nanos() as u64,
-            accept_probability: opts.accept_probability,
-            active_generation: opts.active_generation,
-            await_detections: opts.await_detections,
-            await_verdict: opts.await_verdicts,
-            await_plan: opts.await_plans,
-            triggered: !opts.stream,
-        },
-        opts.first_cycle_id,
-    );
-    let mode = if opts.stream { "stream" } else { "order" };
+    let mut mode = StreamMode {
+        opts,
+        cloud_sub: cell.cloud_subscriber(&node)?,
+        trig_pub: cell.publisher::<CaptureTrigger>(&node, &catalogue::CAPTURE_TRIGGER)?,
+        release_pub: cell.publisher::<Release>(&node, &catalogue::RELEASES)?,
+        report_pub: cell.publisher::<CycleReport>(&node, &catalogue::CYCLE_REPORTS)?,
+        journal: None,
+        summary: RunSummary::default(),
+        next_cycle: opts.first_cycle_id,
+        pending: None,
+        name: if opts.stream { "stream" } else { "order" },
+    };
+    let mut l = drive::Loop {
+        cell,
+        node: &node,
+        bus: pump::Bus::open(cell, &node)?,
+        swapper: swap::Swapper::new(&opts.swap, stages.spec_of("planner").cloned()),
+        stages,
+        cycles: cycle::Cycles::new(
+            cycle::Rules {
+                deadline_ns: opts.cycle_deadline.as_nanos() as u64,
+                accept_probability: opts.accept_probability,
+                active_generation: opts.active_generation,
+                await_detections: opts.await_detections,
+                await_verdict: opts.await_verdicts,
+                await_plan: opts.await_plans,
+                triggered: !opts.stream,
+            },
+            opts.first_cycle_id,
+        ),
+        accept_probability: opts.accept_probability,
+    };
     tracing::info!(
         cell = cell.name(),
-        mode,
+        mode = mode.name,
         part = opts.part.as_str(),
         "cell running"
     );
-    loop {
-        // `frames` frames taken, and every cycle they opened ended.
-        let enough = opts.frames.is_some_and(|n| summary.frames >= n);
-        if enough && cycles.open_count() == 0 {
-            break;
-        }
-        if !keep_running(&node, Duration::from_millis(1)) {
-            summary.interrupted = true;
-            break;
-        }
-        let mut ended = Vec::new();
-        let news = bus.stage_events(cell, stages, &mut swapper, &mut cycles, |stage, cycles| {
-            ended.extend(cycles.on(
-                cycle::Event::StageRestarted {
-                    stage: order::stage_kind(stage),
-                },
-                monotonic_ns(),
-            ));
-        })?;
+    drive::run(&mut l, &mut mode)?;
+    Ok(mode.summary)
+}
+
+type Pub<T> = iceoryx2::port::publisher::Publisher<runtime::Ipc, T, ()>;
+
+/// The dry run (a capture at a time, `opts.part`) and stream mode (every frame the ingest
+/// streams is a cycle): frames, detections, verdicts and plans counted, plans released, no arm.
+struct StreamMode<'a> {
+    opts: &'a RunOptions,
+    cloud_sub: runtime::CloudSubscriber,
+    trig_pub: Pub<CaptureTrigger>,
+    release_pub: Pub<Release>,
+    report_pub: Pub<CycleReport>,
+    journal: Option<journal::Journal>,
+    summary: RunSummary,
+    next_cycle: u64,
+    /// The dry run's cycle in flight.
+    pending: Option<u64>,
+    name: &'static str,
+}
+
+impl StreamMode<'_> {
+    /// `frames` frames taken.
+    fn enough(&self) -> bool {
+        self.opts.frames.is_some_and(|n| self.summary.frames >= n)
+    }
+}
+
+impl drive::Mode for StreamMode<'_> {
+    fn name(&self) -> &'static str {
+        self.name
+    }
+
+    fn finished(&self, cycles: &cycle::Cycles) -> bool {
+        // Every cycle the frames opened ended too.
+        self.enough() && cycles.open_count() == 0
+    }
+
+    fn stage_down(
+        &mut self,
+        stage: &str,
+        cycles: &mut cycle::Cycles,
+        ended: &mut Vec<cycle::Ended>,
+    ) {
+        ended.extend(cycles.on(
+            cycle::Event::StageRestarted {
+                stage: order::stage_kind(stage),
+            },
+            monotonic_ns(),
+        ));
+    }
+
+    fn news(&mut self, news: pump::StageNews) -> Result<(), SupervisorRunError> {
         if let Some(why) = news.held {
-            summary.held = Some(why);
+            self.summary.held = Some(why);
         }
-        let status = |swapper: &swap::Swapper| {
+        Ok(())
+    }
+
+    fn response(&self, cycles: &cycle::Cycles) -> ControlResponse {
+        ControlResponse {
+            mode: if self.opts.stream { 2 } else { 1 },
+            last_cycle_id: self
+                .next_cycle
+                .saturating_sub(1)
+                .max(cycles.last_released()),
+            ..Default::default()
+        }
+    }
+
+    fn control(
+        &mut self,
+        r: &shared_types::ControlRequest,
+        _resp: &mut ControlResponse,
+        swapper: &swap::Swapper,
+    ) -> Option<String> {
+        let s = &self.summary;
+        (r.kind == control::STATUS).then(|| {
             format!(
-                "{}{mode} mode: {} frames, {} cycles, {} released, {} deadline misses; {}",
-                summary
-                    .held
+                "{}{} mode: {} frames, {} cycles, {} released, {} deadline misses; {}",
+                s.held
                     .as_deref()
                     .map_or(String::new(), |h| format!("HOLD: {h}; ")),
-                summary.frames,
-                summary.cycles,
-                summary.released,
-                summary.deadline_misses,
+                self.name,
+                s.frames,
+                s.cycles,
+                s.released,
+                s.deadline_misses,
                 swapper.status_line()
             )
-        };
-        let last_cycle_id = next_cycle.saturating_sub(1).max(cycles.last_released());
-        let shutdown = bus.serve(
-            &mut swapper,
-            stages,
-            mode,
-            || ControlResponse {
-                mode: if opts.stream { 2 } else { 1 },
-                last_cycle_id,
-                ..Default::default()
-            },
-            |r, _, swapper| (r.kind == control::STATUS).then(|| status(swapper)),
-        );
-        if shutdown {
-            summary.interrupted = true;
-            break;
-        }
-        // Holding: nothing starts (the cycles that ended still get their report below); the
-        // daemon waits to be stopped, a run with an end (`frames`) ends.
-        let holding = summary.held.is_some();
-        let ready = !holding
-            && bus.beats(stage::INGEST)
-            && (!opts.await_detections || bus.beats(stage::MATCHER))
-            && (!opts.await_verdicts || bus.beats(stage::GATE))
-            && (!opts.await_plans || bus.beats(stage::PLANNER));
-        if !opts.stream && pending.is_none() && ready && !enough {
-            let t = CaptureTrigger {
-                cycle_id: next_cycle,
-                trigger_ns: monotonic_ns(),
-                part: opts.part,
-            };
-            trig_pub.send_copy(t).map_err(port_err)?;
-            ended.extend(cycles.on(
-                cycle::Event::Triggered {
-                    cycle_id: next_cycle,
-                    hinted: false,
-                },
-                t.trigger_ns,
-            ));
-            pending = Some(next_cycle);
-            next_cycle += 1;
-        }
-        while let Ok(Some(s)) = cloud_sub.receive() {
+        })
+    }
+
+    fn frames(&mut self, cycles: &mut cycle::Cycles, ended: &mut Vec<cycle::Ended>) {
+        while let Ok(Some(s)) = self.cloud_sub.receive() {
             let h = *s.user_header();
             drop(s);
             let now = monotonic_ns();
             let span = tracing::info_span!("cycle", cycle_id = h.cycle_id);
             let _g = span.enter();
-            if pending.is_some_and(|id| id != h.cycle_id) {
+            if self.pending.is_some_and(|id| id != h.cycle_id) {
                 tracing::debug!(got = h.cycle_id, "stale frame ignored");
                 continue;
             }
-            if opts.frames.is_some_and(|n| summary.frames >= n) {
+            if self.enough() {
                 continue;
             }
-            summary.frames += 1;
-            summary
+            self.summary.frames += 1;
+            self.summary
                 .capture_to_receipt_ns
                 .push(now.saturating_sub(h.capture_ns));
             tracing::info!(
@@ -737,98 +763,136 @@ fn drive(
                 now,
             ));
         }
-        // Stage outputs: counted and logged here; those of an unknown or finished cycle are
-        // left out of the state machine.
-        let records = bus.outputs(
-            &mut cycles,
-            &mut swapper,
-            stages,
-            opts.accept_probability,
-            |o| observe(o, &mut summary),
-            &mut ended,
-        );
-        for r in records {
-            if journal.is_none()
-                && let Some(path) = &opts.journal_path
-            {
-                match journal::Journal::open(path) {
-                    Ok((j, _, _)) => journal = Some(j),
-                    Err(e) => {
-                        tracing::warn!(error = %e, "journal unavailable; planner swap not recorded")
-                    }
+    }
+
+    fn output(&mut self, o: pump::Output<'_>) -> bool {
+        // Counted and logged here; those of an unknown or finished cycle are left out of the
+        // state machine.
+        observe(o, &mut self.summary)
+    }
+
+    fn swapped(&mut self, r: swap::SwapRecord) {
+        if self.journal.is_none()
+            && let Some(path) = &self.opts.journal_path
+        {
+            match journal::Journal::open(path) {
+                Ok((j, _, _)) => self.journal = Some(j),
+                Err(e) => {
+                    tracing::warn!(error = %e, "journal unavailable; planner swap not recorded")
                 }
             }
-            if let Some(j) = &journal {
-                j.swap(&r);
-            }
-            summary.swaps.push(r);
         }
-        for e in ended {
-            let mut r = e.report;
-            let span = tracing::info_span!("cycle", cycle_id = e.cycle_id);
-            let _g = span.enter();
-            match e.end {
-                cycle::End::Released(p, _) => {
-                    let rel = Release {
-                        cycle_id: e.cycle_id,
-                        capture_ns: p.capture_ns,
-                        release_ns: r.release_ns,
-                        generation: p.generation,
-                        planner_id: p.planner_id,
-                        reserved: 0,
-                    };
-                    release_pub.send_copy(rel).map_err(port_err)?;
-                    summary.released += 1;
-                    summary
-                        .capture_to_release_ns
-                        .push(rel.release_ns.saturating_sub(p.capture_ns));
+        if let Some(j) = &self.journal {
+            j.swap(&r);
+        }
+        self.summary.swaps.push(r);
+    }
+
+    fn ended(&mut self, e: cycle::Ended) -> Result<(), SupervisorRunError> {
+        let (opts, summary) = (self.opts, &mut self.summary);
+        let mut r = e.report;
+        let span = tracing::info_span!("cycle", cycle_id = e.cycle_id);
+        let _g = span.enter();
+        match e.end {
+            cycle::End::Released(p, _) => {
+                let rel = Release {
+                    cycle_id: e.cycle_id,
+                    capture_ns: p.capture_ns,
+                    release_ns: r.release_ns,
+                    generation: p.generation,
+                    planner_id: p.planner_id,
+                    reserved: 0,
+                };
+                self.release_pub.send_copy(rel).map_err(port_err)?;
+                summary.released += 1;
+                summary
+                    .capture_to_release_ns
+                    .push(rel.release_ns.saturating_sub(p.capture_ns));
+            }
+            cycle::End::NoPlan(p, _) => {
+                if p.sigma_position_m <= opts.low_sigma_m {
+                    r.decision = decision::RANDOMIZE;
+                    summary.randomize += 1;
+                } else {
+                    r.decision = decision::INTERVENTION;
+                    summary.no_plan_intervention += 1;
                 }
-                cycle::End::NoPlan(p, _) => {
-                    if p.sigma_position_m <= opts.low_sigma_m {
-                        r.decision = decision::RANDOMIZE;
-                        summary.randomize += 1;
-                    } else {
-                        r.decision = decision::INTERVENTION;
-                        summary.no_plan_intervention += 1;
-                    }
-                }
-                cycle::End::Missed {
+            }
+            cycle::End::Missed {
+                late_stage,
+                over_ns,
+            } => {
+                summary.deadline_misses += 1;
+                tracing::warn!(
                     late_stage,
-                    over_ns,
-                } => {
-                    summary.deadline_misses += 1;
-                    tracing::warn!(
-                        late_stage,
-                        late_by_ms = over_ns as f64 / 1e6,
-                        "cycle missed its deadline"
-                    );
-                }
-                cycle::End::Shed { stage } => {
-                    *summary.shed.entry(stage).or_default() += 1;
-                    tracing::debug!(stage, "cycle shed by a stage that moved on");
-                }
-                cycle::End::Lost { stage } => {
-                    summary.lost += 1;
-                    tracing::warn!(stage, "cycle lost with a stage that died");
-                }
-                _ => {}
+                    late_by_ms = over_ns as f64 / 1e6,
+                    "cycle missed its deadline"
+                );
             }
-            summary.cycles += 1;
-            if pending == Some(e.cycle_id) {
-                pending = None;
+            cycle::End::Shed { stage } => {
+                *summary.shed.entry(stage).or_default() += 1;
+                tracing::debug!(stage, "cycle shed by a stage that moved on");
             }
-            if let Err(err) = report_pub.send_copy(r) {
-                tracing::warn!(error = ?err, "cycle report not sent");
+            cycle::End::Lost { stage } => {
+                summary.lost += 1;
+                tracing::warn!(stage, "cycle lost with a stage that died");
             }
+            _ => {}
+        }
+        summary.cycles += 1;
+        if self.pending == Some(e.cycle_id) {
+            self.pending = None;
+        }
+        if let Err(err) = self.report_pub.send_copy(r) {
+            tracing::warn!(error = ?err, "cycle report not sent");
+        }
+        Ok(())
+    }
+
+    fn turn(
+        &mut self,
+        bus: &pump::Bus,
+        cycles: &mut cycle::Cycles,
+        ended: &mut Vec<cycle::Ended>,
+    ) -> Result<drive::Flow, SupervisorRunError> {
+        let opts = self.opts;
+        // Holding: nothing starts (the cycles that ended got their report); the daemon waits
+        // to be stopped, a run with an end (`frames`) ends.
+        let holding = self.summary.held.is_some();
+        let ready = !holding
+            && bus.beats(stage::INGEST)
+            && (!opts.await_detections || bus.beats(stage::MATCHER))
+            && (!opts.await_verdicts || bus.beats(stage::GATE))
+            && (!opts.await_plans || bus.beats(stage::PLANNER));
+        if !opts.stream && self.pending.is_none() && ready && !self.enough() {
+            let t = CaptureTrigger {
+                cycle_id: self.next_cycle,
+                trigger_ns: monotonic_ns(),
+                part: opts.part,
+            };
+            self.trig_pub.send_copy(t).map_err(port_err)?;
+            ended.extend(cycles.on(
+                cycle::Event::Triggered {
+                    cycle_id: self.next_cycle,
+                    hinted: false,
+                },
+                t.trigger_ns,
+            ));
+            self.pending = Some(self.next_cycle);
+            self.next_cycle += 1;
         }
         if holding {
             if opts.frames.is_some() {
-                break;
+                return Ok(drive::Flow::Stop);
             }
             std::thread::sleep(Duration::from_millis(50));
         }
+        Ok(drive::Flow::Go)
     }
-    Ok(summary)
+
+    fn interrupted(&mut self) {
+        self.summary.interrupted = true;
+    }
 }
 
 /// The dry run's and stream mode's view of a stage output: counted and logged; true if the

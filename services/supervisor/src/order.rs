@@ -14,6 +14,7 @@
 //! without losing or repeating a part (an interrupted pick is settled from the simulated world's
 //! record of deliveries on restart).
 
+use crate::drive::Flow;
 use crate::intervention;
 use crate::journal::{CycleRecord, ItemRow, Journal, OpenPick, OrderRow};
 use crate::{Stages, SupervisorRunError, quantile};
@@ -21,7 +22,7 @@ use core::time::Duration;
 use domain::finepos::FinePositioningTable;
 use hw::geom::{iso_from_row_major, row_major_from_iso};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
-use runtime::{Cell, HeldCloud, keep_running, monotonic_ns};
+use runtime::{Cell, HeldCloud, monotonic_ns};
 use shared_types::{
     ArmCommand, ArmStatus, CaptureTrigger, ControlResponse, CycleReport, InterventionAnswer,
     InterventionRequest, Name32, PickOutcome, PoseHint, Release, Text256, Verdict, arm_command,
@@ -554,7 +555,8 @@ fn pick_strategy(opts: &OrderOptions, part: &str, v: &Verdict, it: &ItemRow) -> 
 }
 
 /// Runs order mode until no order is left (with `exit_when_idle`), a signal or a shutdown
-/// request. `orders` are the unfinished orders (resumed first).
+/// request. `orders` are the unfinished orders (resumed first). The supervisor's one loop
+/// ([`crate::drive`]) with order mode's turn ([`OrderMode`]).
 pub fn run_orders(
     cell: &Cell,
     stages: &mut Stages,
@@ -565,20 +567,19 @@ pub fn run_orders(
 ) -> Result<OrderSummary, SupervisorRunError> {
     let perr = |e: runtime::CellOpenError| SupervisorRunError::Cell(e);
     let node = cell.node("supervisor")?;
-    let cloud_sub = cell.cloud_subscriber(&node).map_err(perr)?;
-    let trig_pub = cell.publisher::<CaptureTrigger>(&node, &catalogue::CAPTURE_TRIGGER)?;
-    let release_pub = cell.publisher::<Release>(&node, &catalogue::RELEASES)?;
-    let cmd_pub = cell.publisher::<ArmCommand>(&node, &catalogue::ARM_COMMANDS)?;
-    let status_sub = cell.subscriber::<ArmStatus>(&node, &catalogue::ARM_STATUS)?;
-    let outcome_sub = cell.subscriber::<PickOutcome>(&node, &catalogue::PICK_OUTCOMES)?;
-    let report_pub = cell.publisher::<CycleReport>(&node, &catalogue::CYCLE_REPORTS)?;
-    let ask_pub =
-        cell.publisher::<InterventionRequest>(&node, &catalogue::INTERVENTION_REQUESTS)?;
-    let answer_sub =
-        cell.subscriber::<InterventionAnswer>(&node, &catalogue::INTERVENTION_ANSWERS)?;
-    let hint_pub = cell.publisher::<PoseHint>(&node, &catalogue::POSE_HINTS)?;
-    let mut bus = crate::pump::Bus::open(cell, &node)?;
-
+    let ports = Ports {
+        cloud_sub: cell.cloud_subscriber(&node).map_err(perr)?,
+        trig_pub: cell.publisher::<CaptureTrigger>(&node, &catalogue::CAPTURE_TRIGGER)?,
+        release_pub: cell.publisher::<Release>(&node, &catalogue::RELEASES)?,
+        cmd_pub: cell.publisher::<ArmCommand>(&node, &catalogue::ARM_COMMANDS)?,
+        status_sub: cell.subscriber::<ArmStatus>(&node, &catalogue::ARM_STATUS)?,
+        outcome_sub: cell.subscriber::<PickOutcome>(&node, &catalogue::PICK_OUTCOMES)?,
+        report_pub: cell.publisher::<CycleReport>(&node, &catalogue::CYCLE_REPORTS)?,
+        ask_pub: cell.publisher::<InterventionRequest>(&node, &catalogue::INTERVENTION_REQUESTS)?,
+        answer_sub: cell
+            .subscriber::<InterventionAnswer>(&node, &catalogue::INTERVENTION_ANSWERS)?,
+        hint_pub: cell.publisher::<PoseHint>(&node, &catalogue::POSE_HINTS)?,
+    };
     let mut summary = OrderSummary {
         last_cycle_id: first_cycle_id.saturating_sub(1),
         ..Default::default()
@@ -596,41 +597,111 @@ pub fn run_orders(
         tracing::info!(order = a.row.id, source = %a.row.source, slot, "order queued");
         queue.push_back(a);
     }
-    let mut next_cycle = first_cycle_id;
-    let mut phase = Phase::Idle;
-    let mut held = HeldCloud::default();
-    let mut hint: Option<([f64; 16], String)> = None;
-    let kept = crate::examples::ExampleStore::new(opts.examples.0.clone(), opts.examples.1);
-    // The frame of the pick under way, kept as a labelled example if the pick singulates.
-    let mut pick_frame: Option<crate::examples::Kept> = None;
-    let mut item_clock_ns = monotonic_ns();
-    // Every cycle's progress and end: the state machine of crate::cycle.
-    let mut cycles = crate::cycle::Cycles::new(
-        crate::cycle::Rules {
-            deadline_ns: opts.cycle_deadline.as_nanos() as u64,
-            accept_probability: opts.accept_probability,
-            active_generation: opts.active_generation,
-            await_detections: true,
-            await_verdict: true,
-            await_plan: true,
-            triggered: true,
-        },
-        first_cycle_id,
+    // Intervention files are written off the loop (crate::intervention).
+    let renderer = intervention::Renderer::start();
+    if let Err(e) = &renderer {
+        tracing::warn!(error = %e, "no intervention file worker: requests go out without image and cloud files");
+    }
+    let mut mode = OrderMode {
+        opts,
+        journal,
+        ports,
+        summary,
+        queue,
+        next_cycle: first_cycle_id,
+        phase: Phase::Idle,
+        held: HeldCloud::default(),
+        hint: None,
+        kept: crate::examples::ExampleStore::new(opts.examples.0.clone(), opts.examples.1),
+        pick_frame: None,
+        item_clock_ns: monotonic_ns(),
+        failed_picks: Vec::new(),
+        refusal_repiles: ((0, 0), 0),
+        picking: None,
+        renderer,
+    };
+    let mut l = crate::drive::Loop {
+        cell,
+        node: &node,
+        bus: crate::pump::Bus::open(cell, &node)?,
+        swapper: crate::swap::Swapper::new(&opts.swap, stages.spec_of("planner").cloned()),
+        stages,
+        // Every cycle's progress and end: the state machine of crate::cycle.
+        cycles: crate::cycle::Cycles::new(
+            crate::cycle::Rules {
+                deadline_ns: opts.cycle_deadline.as_nanos() as u64,
+                accept_probability: opts.accept_probability,
+                active_generation: opts.active_generation,
+                await_detections: true,
+                await_verdict: true,
+                await_plan: true,
+                triggered: true,
+            },
+            first_cycle_id,
+        ),
+        accept_probability: opts.accept_probability,
+    };
+    tracing::info!(
+        cell = cell.name(),
+        orders = mode.queue.len(),
+        "cell running (order mode)"
     );
-    let mut ended: Vec<crate::cycle::Ended> = Vec::new();
-    let mut swapper = crate::swap::Swapper::new(&opts.swap, stages.spec_of("planner").cloned());
-    let send = |r: &CycleReport| {
-        if let Err(e) = report_pub.send_copy(*r) {
+    crate::drive::run(&mut l, &mut mode)?;
+    let OrderMode {
+        mut summary,
+        phase,
+        queue,
+        ..
+    } = mode;
+    let _ = journal.sync();
+    if matches!(phase, Phase::Executing { .. }) {
+        summary.picks_interrupted += 1;
+    }
+    if let Phase::Asking(a) = &phase {
+        tracing::info!(
+            cycle_id = a.request.cycle_id,
+            "stopped before the intervention request went out"
+        );
+    }
+    summary.restarts = l.stages.restarts();
+    summary.orders_left = queue.len();
+    Ok(summary)
+}
+
+type Pub<T> = iceoryx2::port::publisher::Publisher<runtime::Ipc, T, ()>;
+type Sub<T> = iceoryx2::port::subscriber::Subscriber<runtime::Ipc, T, ()>;
+
+/// Order mode's own ports (the pump has the stage outputs, heartbeats and control).
+struct Ports {
+    cloud_sub: runtime::CloudSubscriber,
+    trig_pub: Pub<CaptureTrigger>,
+    release_pub: Pub<Release>,
+    cmd_pub: Pub<ArmCommand>,
+    status_sub: Sub<ArmStatus>,
+    outcome_sub: Sub<PickOutcome>,
+    report_pub: Pub<CycleReport>,
+    ask_pub: Pub<InterventionRequest>,
+    answer_sub: Sub<InterventionAnswer>,
+    hint_pub: Pub<PoseHint>,
+}
+
+impl Ports {
+    fn send(&self, r: &CycleReport) {
+        if let Err(e) = self.report_pub.send_copy(*r) {
             tracing::debug!(error = ?e, "cycle report not sent");
         }
-    };
-    // The randomize-bin action (Fig. 7), recorded.
-    let randomize = |id: u64,
-                     order_id: i64,
-                     why: &str,
-                     summary: &mut OrderSummary|
-     -> Result<Phase, SupervisorRunError> {
-        cmd_pub
+    }
+
+    /// The randomize-bin action (Fig. 7), recorded.
+    fn randomize(
+        &self,
+        journal: &Journal,
+        id: u64,
+        order_id: i64,
+        why: &str,
+        summary: &mut OrderSummary,
+    ) -> Result<Phase, SupervisorRunError> {
+        self.cmd_pub
             .send_copy(ArmCommand {
                 kind: arm_command::RANDOMIZE,
                 cycle_id: id,
@@ -644,22 +715,21 @@ pub fn run_orders(
             cycle_id: id,
             sent_ns: monotonic_ns(),
         })
-    };
-    // Intervention files are written off this loop (crate::intervention).
-    let renderer = intervention::Renderer::start();
-    if let Err(e) = &renderer {
-        tracing::warn!(error = %e, "no intervention file worker: requests go out without image and cloud files");
     }
-    // Asks a person (Fig. 7), recorded: the request with its files.
-    let ask_now = |a: Asking,
-                   (image, cloud): (String, String),
-                   summary: &mut OrderSummary|
-     -> Result<Phase, SupervisorRunError> {
+
+    /// Asks a person (Fig. 7), recorded: the request with its files.
+    fn ask_now(
+        &self,
+        journal: &Journal,
+        a: Asking,
+        (image, cloud): (String, String),
+        summary: &mut OrderSummary,
+    ) -> Result<Phase, SupervisorRunError> {
         let mut req = a.request;
         req.image_path = Text256::new(&image);
         req.cloud_path = Text256::new(&cloud);
         req.request_ns = monotonic_ns();
-        ask_pub
+        self.ask_pub
             .send_copy(req)
             .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
         journal.intervention(
@@ -676,39 +746,73 @@ pub fn run_orders(
             cycle_id: req.cycle_id,
             asked_ns: monotonic_ns(),
         })
-    };
-    tracing::info!(
-        cell = cell.name(),
-        orders = queue.len(),
-        "cell running (order mode)"
-    );
-    // Picks that failed since the last re-pile (part, estimated position), and the one under way.
-    let mut failed_picks: Vec<(String, [f64; 3])> = Vec::new();
-    // Re-piles for refused matches of one item since its last delivery or person asked.
-    let mut refusal_repiles: ((i64, u32), u32) = ((0, 0), 0);
-    let mut picking: Option<(String, [f64; 3])> = None;
-    loop {
-        if !keep_running(&node, Duration::from_millis(1)) {
-            summary.interrupted = true;
-            break;
-        }
+    }
+}
+
+/// Order mode: the orders' items one capture at a time, what each cycle's end leads to (Fig. 7:
+/// pick, re-pile, ask a person), the arm's outcomes and the operator's answers.
+struct OrderMode<'a> {
+    opts: &'a OrderOptions,
+    journal: &'a Journal,
+    ports: Ports,
+    summary: OrderSummary,
+    queue: VecDeque<Active>,
+    next_cycle: u64,
+    phase: Phase,
+    held: HeldCloud,
+    /// The operator's pose for the next capture, and who gave it.
+    hint: Option<([f64; 16], String)>,
+    kept: crate::examples::ExampleStore,
+    /// The frame of the pick under way, kept as a labelled example if the pick singulates.
+    pick_frame: Option<crate::examples::Kept>,
+    item_clock_ns: u64,
+    /// Picks that failed since the last re-pile (part, estimated position).
+    failed_picks: Vec<(String, [f64; 3])>,
+    /// Re-piles for refused matches of one item since its last delivery or person asked.
+    refusal_repiles: ((i64, u32), u32),
+    /// The pick under way (part, estimated position).
+    picking: Option<(String, [f64; 3])>,
+    renderer: std::io::Result<intervention::Renderer>,
+}
+
+impl crate::drive::Mode for OrderMode<'_> {
+    fn name(&self) -> &'static str {
+        "order"
+    }
+
+    fn stage_down(
+        &mut self,
+        s: &str,
+        cycles: &mut crate::cycle::Cycles,
+        ended: &mut Vec<crate::cycle::Ended>,
+    ) {
         // A stage that died with the cycle in flight ends it (through the state machine); the
-        // arm dying during a command is this mode's own.
-        let news = bus.stage_events(cell, stages, &mut swapper, &mut cycles, |s, cycles| {
-            if matches!(phase, Phase::Cycle(_)) {
-                ended.extend(cycles.on(
-                    crate::cycle::Event::StageRestarted {
-                        stage: stage_kind(s),
-                    },
-                    monotonic_ns(),
-                ));
-            }
-        })?;
+        // arm dying during a command is this mode's own (`news`).
+        if matches!(self.phase, Phase::Cycle(_)) {
+            ended.extend(cycles.on(
+                crate::cycle::Event::StageRestarted {
+                    stage: stage_kind(s),
+                },
+                monotonic_ns(),
+            ));
+        }
+    }
+
+    fn news(&mut self, news: crate::pump::StageNews) -> Result<(), SupervisorRunError> {
+        let OrderMode {
+            opts,
+            journal,
+            ports,
+            summary,
+            queue,
+            phase,
+            ..
+        } = self;
         if let Some(why) = news.held {
             summary.held = Some(why);
         }
         for s in news.down {
-            match &phase {
+            match &*phase {
                 // The arm died during a command: its outcome will never come. The world's
                 // record says whether the part was delivered before it died.
                 Phase::Executing { cycle_id, .. } if s == "arm" => {
@@ -740,125 +844,138 @@ pub fn run_orders(
                         }
                         summary.recovered += n;
                     }
-                    phase = Phase::Idle;
+                    *phase = Phase::Idle;
                 }
-                Phase::Randomizing { .. } if s == "arm" => phase = Phase::Idle,
+                Phase::Randomizing { .. } if s == "arm" => *phase = Phase::Idle,
                 _ => {}
             }
         }
-        while let Ok(Some(s)) = status_sub.receive() {
+        while let Ok(Some(s)) = ports.status_sub.receive() {
             summary.arm_loop = (s.period_p99_ns, s.jitter_p99_ns, s.overruns);
         }
         // A subscriber that attached since (a probe, an operator station) gets the kept history
         // now, not at the next send: an open request may wait a long time for one.
         {
             use iceoryx2::port::update_connections::UpdateConnections;
-            let _ = ask_pub.update_connections();
-            let _ = report_pub.update_connections();
+            let _ = ports.ask_pub.update_connections();
+            let _ = ports.report_pub.update_connections();
         }
-        // Control requests: status, order submission (swaps and shutdown: crate::pump).
-        let (done, total) = queue.front().map_or((0, 0), |a| {
+        Ok(())
+    }
+
+    fn response(&self, _cycles: &crate::cycle::Cycles) -> ControlResponse {
+        let (done, total) = self.queue.front().map_or((0, 0), |a| {
             (
                 a.row.items.iter().map(|i| i.delivered).sum::<u32>(),
                 a.row.items.iter().map(|i| i.count).sum::<u32>(),
             )
         });
-        let last_cycle_id = summary.last_cycle_id;
-        let shutdown = bus.serve(
-            &mut swapper,
-            stages,
-            "order",
-            || ControlResponse {
-                mode: 1,
-                last_cycle_id,
-                parts_done: done,
-                parts_total: total,
-                ..Default::default()
-            },
-            |r, resp, swapper| match r.kind {
-                control::STATUS if summary.held.is_some() => Some(format!(
-                    "HOLD: {}; {} parts delivered this run",
-                    summary.held.as_deref().unwrap_or_default(),
-                    summary.parts_delivered
-                )),
-                control::STATUS => {
-                    let now = match &phase {
-                        Phase::Idle => "idle",
-                        Phase::Cycle(_) => "perceiving",
-                        Phase::Executing { .. } => "picking",
-                        Phase::Randomizing { .. } => "randomizing the bin",
-                        Phase::Asking(_) => "writing an intervention request",
-                        Phase::Operator { .. } => "waiting for an operator",
-                    };
-                    let order = match queue.front().and_then(|a| a.item().map(|i| (a.row.id, i))) {
-                        Some((id, i)) => format!(
-                            "order {id}: '{}' {}/{} delivered, attempt {}; {now}; {} orders queued; {} parts delivered this run",
-                            i.part,
-                            i.delivered,
-                            i.count,
-                            i.attempts,
-                            queue.len(),
-                            summary.parts_delivered
-                        ),
-                        None => format!(
-                            "no order; {now}; {} parts delivered this run",
-                            summary.parts_delivered
-                        ),
-                    };
-                    Some(format!("{order}; {}", swapper.status_line()))
-                }
-                control::SUBMIT_ORDER => Some(
-                    match read_order_file(
-                        std::path::Path::new(r.argument.as_str()),
-                        &opts.parts_dir,
-                        &opts.calibration_dir,
-                    )
-                    .map_err(|e| e.to_string())
-                    .and_then(|items| {
-                        journal
-                            .submit_order(r.argument.as_str(), items.clone())
-                            .map(|id| (id, items))
-                            .map_err(|e| e.to_string())
-                    }) {
-                        Ok((id, items)) => {
-                            let n: u32 = items.iter().map(|i| i.count).sum();
-                            summary.parts_wanted += n as u64;
-                            queue.push_back(Active {
-                                row: OrderRow {
-                                    id,
-                                    source: r.argument.as_str().into(),
-                                    items,
-                                },
-                                cur: 0,
-                                slot: 0,
-                            });
-                            tracing::info!(order = id, parts = n, "order submitted");
-                            format!(
-                                "order {id} accepted: {n} parts, position {} in the queue",
-                                queue.len()
-                            )
-                        }
-                        Err(e) => {
-                            resp.code = 1;
-                            e
-                        }
-                    },
-                ),
-                _ => None,
-            },
-        );
-        if shutdown {
-            summary.interrupted = true;
+        ControlResponse {
+            mode: 1,
+            last_cycle_id: self.summary.last_cycle_id,
+            parts_done: done,
+            parts_total: total,
+            ..Default::default()
         }
-        if summary.interrupted {
-            break;
+    }
+
+    fn control(
+        &mut self,
+        r: &shared_types::ControlRequest,
+        resp: &mut ControlResponse,
+        swapper: &crate::swap::Swapper,
+    ) -> Option<String> {
+        let OrderMode {
+            opts,
+            journal,
+            summary,
+            queue,
+            phase,
+            ..
+        } = self;
+        let phase = &*phase;
+        match r.kind {
+            control::STATUS if summary.held.is_some() => Some(format!(
+                "HOLD: {}; {} parts delivered this run",
+                summary.held.as_deref().unwrap_or_default(),
+                summary.parts_delivered
+            )),
+            control::STATUS => {
+                let now = match phase {
+                    Phase::Idle => "idle",
+                    Phase::Cycle(_) => "perceiving",
+                    Phase::Executing { .. } => "picking",
+                    Phase::Randomizing { .. } => "randomizing the bin",
+                    Phase::Asking(_) => "writing an intervention request",
+                    Phase::Operator { .. } => "waiting for an operator",
+                };
+                let order = match queue.front().and_then(|a| a.item().map(|i| (a.row.id, i))) {
+                    Some((id, i)) => format!(
+                        "order {id}: '{}' {}/{} delivered, attempt {}; {now}; {} orders queued; {} parts delivered this run",
+                        i.part,
+                        i.delivered,
+                        i.count,
+                        i.attempts,
+                        queue.len(),
+                        summary.parts_delivered
+                    ),
+                    None => format!(
+                        "no order; {now}; {} parts delivered this run",
+                        summary.parts_delivered
+                    ),
+                };
+                Some(format!("{order}; {}", swapper.status_line()))
+            }
+            control::SUBMIT_ORDER => Some(
+                match read_order_file(
+                    std::path::Path::new(r.argument.as_str()),
+                    &opts.parts_dir,
+                    &opts.calibration_dir,
+                )
+                .map_err(|e| e.to_string())
+                .and_then(|items| {
+                    journal
+                        .submit_order(r.argument.as_str(), items.clone())
+                        .map(|id| (id, items))
+                        .map_err(|e| e.to_string())
+                }) {
+                    Ok((id, items)) => {
+                        let n: u32 = items.iter().map(|i| i.count).sum();
+                        summary.parts_wanted += n as u64;
+                        queue.push_back(Active {
+                            row: OrderRow {
+                                id,
+                                source: r.argument.as_str().into(),
+                                items,
+                            },
+                            cur: 0,
+                            slot: 0,
+                        });
+                        tracing::info!(order = id, parts = n, "order submitted");
+                        format!(
+                            "order {id} accepted: {n} parts, position {} in the queue",
+                            queue.len()
+                        )
+                    }
+                    Err(e) => {
+                        resp.code = 1;
+                        e
+                    }
+                },
+            ),
+            _ => None,
         }
-        // Results of the cycle in flight, through the cycle state machine (crate::cycle).
-        use crate::cycle::{Action, End, Event};
+    }
+
+    fn frames(&mut self, cycles: &mut crate::cycle::Cycles, ended: &mut Vec<crate::cycle::Ended>) {
+        use crate::cycle::Event;
+        let OrderMode {
+            ports, phase, held, ..
+        } = self;
         let now = monotonic_ns();
-        if let Phase::Cycle(t) = &mut phase
+        if let Phase::Cycle(t) = phase
             && !t.framed
-            && let Some(s) = held.for_cycle(&cloud_sub, t.id)
+            && let Some(s) = held.for_cycle(&ports.cloud_sub, t.id)
         {
             let h = s.user_header();
             t.framed = true;
@@ -871,88 +988,101 @@ pub fn run_orders(
                 now,
             ));
         }
-        // Every output goes to the state machine (its own rules leave out what is not the
-        // cycle in flight's).
-        for r in bus.outputs(
-            &mut cycles,
-            &mut swapper,
-            stages,
-            opts.accept_probability,
-            |_| true,
-            &mut ended,
-        ) {
-            journal.swap(&r);
-            summary.swaps.push(r);
-        }
+    }
 
-        for e in std::mem::take(&mut ended) {
-            // Only the cycle in flight has an order item to decide for.
-            let Phase::Cycle(t) = &phase else { continue };
-            if t.id != e.cycle_id {
-                continue;
-            }
-            let Phase::Cycle(t) = std::mem::replace(&mut phase, Phase::Idle) else {
-                continue;
-            };
-            let t = *t;
-            let mut report = e.report;
-            summary.cycles += 1;
-            let Some(order) = queue.front_mut() else {
-                continue;
-            };
-            let order_id = order.row.id;
-            let Some(idx) = order.row.items.get(order.cur).map(|i| i.idx) else {
-                continue;
-            };
-            let item = order.row.items[order.cur].clone();
-            let capture_ns = report.capture_ns;
-            let mut rec = CycleRecord {
-                cycle_id: t.id,
-                order_id,
-                item: idx,
-                part: item.part.clone(),
-                hinted: t.hinted,
-                match_ms: ms_since(capture_ns, report.stage_end_ns[stage::MATCHER as usize]),
-                gate_ms: ms_since(capture_ns, report.stage_end_ns[stage::GATE as usize]),
-                plan_ms: ms_since(capture_ns, report.stage_end_ns[stage::PLANNER as usize]),
-                release_ms: f64::NAN,
-                ..Default::default()
-            };
-            let span = tracing::info_span!("cycle", cycle_id = t.id, part = %item.part);
-            let _g = span.enter();
-            // The verdict the arm gets: a plan may pick another accepted detection than the
-            // verdict's, and the arm must get the estimate the plan was made for.
-            let verdict_of = |end: &End| match *end {
-                End::Released(p, mut v) => {
-                    if hw::geom::iso_from_row_major(&p.base_from_part, 1e-4).is_ok() {
-                        v.detection.base_from_part = p.base_from_part;
-                        v.sigma_position_m = p.sigma_position_m;
-                        v.sigma_rotation_rad = p.sigma_rotation_rad;
-                    }
-                    Some(v)
+    fn swapped(&mut self, r: crate::swap::SwapRecord) {
+        self.journal.swap(&r);
+        self.summary.swaps.push(r);
+    }
+
+    fn ended(&mut self, e: crate::cycle::Ended) -> Result<(), SupervisorRunError> {
+        use crate::cycle::{Action, End};
+        let OrderMode {
+            opts,
+            journal,
+            ports,
+            summary,
+            queue,
+            phase,
+            held,
+            kept,
+            pick_frame,
+            failed_picks,
+            refusal_repiles,
+            picking,
+            renderer,
+            ..
+        } = self;
+        // Only the cycle in flight has an order item to decide for.
+        // Only the cycle in flight has an order item to decide for.
+        let Phase::Cycle(t) = &*phase else {
+            return Ok(());
+        };
+        if t.id != e.cycle_id {
+            return Ok(());
+        }
+        let Phase::Cycle(t) = std::mem::replace(phase, Phase::Idle) else {
+            return Ok(());
+        };
+        let t = *t;
+        let mut report = e.report;
+        summary.cycles += 1;
+        let Some(order) = queue.front_mut() else {
+            return Ok(());
+        };
+        let order_id = order.row.id;
+        let Some(idx) = order.row.items.get(order.cur).map(|i| i.idx) else {
+            return Ok(());
+        };
+        let item = order.row.items[order.cur].clone();
+        let capture_ns = report.capture_ns;
+        let mut rec = CycleRecord {
+            cycle_id: t.id,
+            order_id,
+            item: idx,
+            part: item.part.clone(),
+            hinted: t.hinted,
+            match_ms: ms_since(capture_ns, report.stage_end_ns[stage::MATCHER as usize]),
+            gate_ms: ms_since(capture_ns, report.stage_end_ns[stage::GATE as usize]),
+            plan_ms: ms_since(capture_ns, report.stage_end_ns[stage::PLANNER as usize]),
+            release_ms: f64::NAN,
+            ..Default::default()
+        };
+        let span = tracing::info_span!("cycle", cycle_id = t.id, part = %item.part);
+        let _g = span.enter();
+        // The verdict the arm gets: a plan may pick another accepted detection than the
+        // verdict's, and the arm must get the estimate the plan was made for.
+        let verdict_of = |end: &End| match *end {
+            End::Released(p, mut v) => {
+                if hw::geom::iso_from_row_major(&p.base_from_part, 1e-4).is_ok() {
+                    v.detection.base_from_part = p.base_from_part;
+                    v.sigma_position_m = p.sigma_position_m;
+                    v.sigma_rotation_rad = p.sigma_rotation_rad;
                 }
-                End::Refused(v) | End::Accepted(v) | End::NoPlan(_, v) => Some(v),
-                _ => None,
-            };
-            let v_end = verdict_of(&e.end);
-            // Labelled frames for the journal refit: the matcher's refinement of an operator's
-            // pose (when it stayed near what the person gave, whatever the gate said), and the
-            // frame of a released pick (copied once the arm has its command, kept if it
-            // singulates).
-            let mut frame_copy = |label: [f64; 16], source: String| {
-                let pose = hw::geom::iso_from_row_major(&label, 1e-4).ok()?;
-                let s = held.for_cycle(&cloud_sub, t.id)?;
-                Some(crate::examples::Kept {
-                    cycle_id: t.id,
-                    header: *s.user_header(),
-                    points: s.payload().to_vec(),
-                    part: item.part.clone(),
-                    base_from_part: pose,
-                    source,
-                })
-            };
-            let mut operator_kept = false;
-            if kept.enabled()
+                Some(v)
+            }
+            End::Refused(v) | End::Accepted(v) | End::NoPlan(_, v) => Some(v),
+            _ => None,
+        };
+        let v_end = verdict_of(&e.end);
+        // Labelled frames for the journal refit: the matcher's refinement of an operator's
+        // pose (when it stayed near what the person gave, whatever the gate said), and the
+        // frame of a released pick (copied once the arm has its command, kept if it
+        // singulates).
+        let mut frame_copy = |label: [f64; 16], source: String| {
+            let pose = hw::geom::iso_from_row_major(&label, 1e-4).ok()?;
+            let s = held.for_cycle(&ports.cloud_sub, t.id)?;
+            Some(crate::examples::Kept {
+                cycle_id: t.id,
+                header: *s.user_header(),
+                points: s.payload().to_vec(),
+                part: item.part.clone(),
+                base_from_part: pose,
+                source,
+            })
+        };
+        let mut operator_kept = false;
+        if kept.enabled()
                 && let (Some((_, who)), Some(v)) = (&t.hint, &v_end)
                 && v.judged > 0
                 // The matcher's refinement stayed near the person's pose (its flag): it
@@ -962,221 +1092,249 @@ pub fn run_orders(
                     v.detection.base_from_part,
                     format!("operator {who}: the pose given, refined by the matcher"),
                 )
-            {
-                kept.keep(k);
-                operator_kept = true;
-            }
-            pick_frame = None;
-            // What to do next (Fig. 7, crate::cycle::decide). A failed pick leaves the bin as
-            // it was, so the same match and plan come back; a second try of the same thing
-            // would fail the same way (e.g. a wrong match the gate trusted): re-pile instead.
-            if refusal_repiles.0 != (order_id, idx) {
-                refusal_repiles = ((order_id, idx), 0);
-            }
-            let ctx = crate::cycle::Context {
-                operator: opts.operator || !opts.operator_timeout.is_zero(),
-                low_sigma_m: opts.low_sigma_m,
-                repile_first: refusal_repiles.1 < opts.repile_before_asking,
-                repeats_failed_pick: matches!(e.end, End::Released(..))
-                    && v_end.is_some_and(|v| {
-                        repeats(&failed_picks, &item.part, &v.detection.base_from_part)
-                    }),
-            };
-            let action = crate::cycle::decide(&e, &ctx);
-            rec.decision = match e.end {
-                End::Released(..) => "released",
-                End::Refused(_) => "low-confidence",
-                End::NoPlan(..) => "no-plan",
-                End::Missed { .. } => "deadline-missed",
-                End::Shed { .. } => "shed",
-                End::Lost { .. } => "stage-lost",
-                End::Captured | End::Detected { .. } | End::Accepted(_) => "perceived",
-            }
-            .into();
-            match e.end {
-                End::Refused(v) => {
-                    rec.reason = reason::name(v.reason).into();
-                    tracing::info!(
-                        reason = reason::name(v.reason),
-                        hinted = t.hinted,
-                        "low confidence"
-                    );
-                }
-                End::NoPlan(p, _) => {
-                    rec.reason = "no-plan".into();
-                    tracing::info!(sigma_mm = p.sigma_position_m * 1e3, "no plan");
-                }
-                End::Missed {
-                    late_stage,
-                    over_ns,
-                } => {
-                    rec.late_stage = late_stage;
-                    summary.deadline_misses += 1;
-                    tracing::warn!(
-                        late_stage,
-                        late_by_ms = over_ns as f64 / 1e6,
-                        "cycle missed its deadline; retrying"
-                    );
-                }
-                End::Lost { stage } => {
-                    rec.late_stage = stage;
-                    tracing::warn!(stage, "a stage died with the cycle in flight; retrying");
-                }
-                End::Shed { stage } => {
-                    rec.late_stage = stage;
-                    tracing::warn!(stage, "a stage skipped the cycle in flight; retrying");
-                }
-                _ => {}
-            }
-            let mut want_operator: Option<(u32, [f64; 16])> = None;
-            let mut want_randomize: Option<&'static str> = None;
-            match action {
-                Action::Pick => {
-                    let (End::Released(p, _), Some(v)) = (e.end, v_end) else {
-                        continue;
-                    };
-                    let rel = Release {
-                        cycle_id: t.id,
-                        capture_ns: p.capture_ns,
-                        release_ns: report.release_ns,
-                        generation: p.generation,
-                        planner_id: p.planner_id,
-                        reserved: 0,
-                    };
-                    release_pub
-                        .send_copy(rel)
-                        .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
-                    let lat = rel.release_ns.saturating_sub(rel.capture_ns);
-                    summary.capture_to_release_ns.push(lat);
-                    rec.release_ms = lat as f64 / 1e6;
-                    let (strategy, why) = pick_strategy(opts, &item.part, &v, &item);
-                    tracing::info!(capture_to_release_ms = lat as f64 / 1e6, strategy, %why, slot = order.slot, "plan released; picking");
-                    journal.cycle(rec.clone());
-                    journal.pick_started(t.id, order_id, idx, &item.part, order.slot, strategy);
-                    // The pick must be on record before the arm moves.
-                    if let Err(e) = journal.sync() {
-                        tracing::error!(error = %e, "journal unavailable; the pick is not executed");
-                        send(&report);
-                        continue;
-                    }
-                    let cmd = ArmCommand {
-                        kind: arm_command::EXECUTE,
-                        strategy,
-                        cycle_id: t.id,
-                        release: rel,
-                        base_from_destination: destination_pose(opts, order.slot),
-                        base_from_part_estimate: v.detection.base_from_part,
-                        sigma_position_m: v.sigma_position_m,
-                        sigma_rotation_rad: v.sigma_rotation_rad,
-                    };
-                    cmd_pub
-                        .send_copy(cmd)
-                        .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
-                    summary.picks += 1;
-                    // Copied after the command is out: the copy is not on the release path.
-                    if kept.enabled() && !operator_kept {
-                        pick_frame = frame_copy(
-                            v.detection.base_from_part,
-                            "a pick at this pose singulated".into(),
-                        );
-                    }
-                    picking = Some((item.part.clone(), position_of(&v.detection.base_from_part)));
-                    phase = Phase::Executing {
-                        cycle_id: t.id,
-                        sent_ns: monotonic_ns(),
-                    };
-                    send(&report);
-                    continue;
-                }
-                Action::AskOperator { reason: r } => {
-                    let guess = match v_end {
-                        Some(v) if v.judged > 0 => v.detection.base_from_part,
-                        _ => shared_types::IDENTITY_4X4,
-                    };
-                    want_operator = Some((r, guess));
-                    refusal_repiles.1 = 0;
-                }
-                Action::Randomize(why) => {
-                    if why == crate::cycle::Why::RefusedRepileFirst {
-                        refusal_repiles.1 += 1;
-                    }
-                    if why == crate::cycle::Why::RepeatOfFailedPick {
-                        rec.decision = "randomize".into();
-                        rec.reason = "repeat-of-failed-pick".into();
-                        tracing::warn!("a pick of this part at this pose failed already");
-                    }
-                    want_randomize = Some(why.text());
-                }
-                Action::Retry => {}
-            }
-            if let Some((r, guess)) = want_operator {
-                report.decision = decision::INTERVENTION;
-                rec.decision = "intervention".into();
-                // The part model: its mesh (the settings file if the mesh cannot be named).
-                let model = hw::part::PartModel::load(&opts.parts_dir, &item.part)
-                    .map(|m| m.mesh_path.display().to_string())
-                    .unwrap_or_else(|_| {
-                        opts.parts_dir
-                            .join(format!("{}.toml", item.part))
-                            .display()
-                            .to_string()
-                    });
-                let request = InterventionRequest {
-                    cycle_id: t.id,
-                    capture_ns,
-                    part: Name32::new(&item.part),
-                    reason: r,
-                    reserved: 0,
-                    image_path: Text256::new(""),
-                    cloud_path: Text256::new(""),
-                    model_path: Text256::new(&model),
-                    base_from_part_guess: guess,
-                    request_ns: 0,
-                };
-                let asking = Box::new(Asking {
-                    request,
-                    order_id,
-                    part: item.part.clone(),
-                    reason: r,
-                });
-                // The files are written by the worker; the request goes out when they are.
-                let job = held.for_cycle(&cloud_sub, t.id).map(|s| {
-                    let h = *s.user_header();
-                    intervention::Job {
-                        dir: opts.intervention_dir.clone(),
-                        cycle: t.id,
-                        points: s.payload().to_vec(),
-                        width: h.width,
-                        part: item.part.clone(),
-                        why: reason::name(r).to_string(),
-                        guess: (guess != shared_types::IDENTITY_4X4).then(|| position_of(&guess)),
-                    }
-                });
-                let queued = match (job, &renderer) {
-                    (Some(job), Ok(w)) => w.submit(job).is_ok(),
-                    _ => false,
-                };
-                phase = if queued {
-                    Phase::Asking(asking)
-                } else {
-                    tracing::warn!(
-                        cycle_id = t.id,
-                        "intervention files not written: the frame is gone or the file worker is not running"
-                    );
-                    ask_now(*asking, (String::new(), String::new()), &mut summary)?
-                };
-            } else if let Some(why) = want_randomize {
-                report.decision = decision::RANDOMIZE;
-                rec.decision = "randomize".into();
-                phase = randomize(t.id, order_id, why, &mut summary)?;
-            }
-            journal.cycle(rec);
-            send(&report);
+        {
+            kept.keep(k);
+            operator_kept = true;
         }
+        *pick_frame = None;
+        // What to do next (Fig. 7, crate::cycle::decide). A failed pick leaves the bin as
+        // it was, so the same match and plan come back; a second try of the same thing
+        // would fail the same way (e.g. a wrong match the gate trusted): re-pile instead.
+        if refusal_repiles.0 != (order_id, idx) {
+            *refusal_repiles = ((order_id, idx), 0);
+        }
+        let ctx = crate::cycle::Context {
+            operator: opts.operator || !opts.operator_timeout.is_zero(),
+            low_sigma_m: opts.low_sigma_m,
+            repile_first: refusal_repiles.1 < opts.repile_before_asking,
+            repeats_failed_pick: matches!(e.end, End::Released(..))
+                && v_end.is_some_and(|v| {
+                    repeats(failed_picks, &item.part, &v.detection.base_from_part)
+                }),
+        };
+        let action = crate::cycle::decide(&e, &ctx);
+        rec.decision = match e.end {
+            End::Released(..) => "released",
+            End::Refused(_) => "low-confidence",
+            End::NoPlan(..) => "no-plan",
+            End::Missed { .. } => "deadline-missed",
+            End::Shed { .. } => "shed",
+            End::Lost { .. } => "stage-lost",
+            End::Captured | End::Detected { .. } | End::Accepted(_) => "perceived",
+        }
+        .into();
+        match e.end {
+            End::Refused(v) => {
+                rec.reason = reason::name(v.reason).into();
+                tracing::info!(
+                    reason = reason::name(v.reason),
+                    hinted = t.hinted,
+                    "low confidence"
+                );
+            }
+            End::NoPlan(p, _) => {
+                rec.reason = "no-plan".into();
+                tracing::info!(sigma_mm = p.sigma_position_m * 1e3, "no plan");
+            }
+            End::Missed {
+                late_stage,
+                over_ns,
+            } => {
+                rec.late_stage = late_stage;
+                summary.deadline_misses += 1;
+                tracing::warn!(
+                    late_stage,
+                    late_by_ms = over_ns as f64 / 1e6,
+                    "cycle missed its deadline; retrying"
+                );
+            }
+            End::Lost { stage } => {
+                rec.late_stage = stage;
+                tracing::warn!(stage, "a stage died with the cycle in flight; retrying");
+            }
+            End::Shed { stage } => {
+                rec.late_stage = stage;
+                tracing::warn!(stage, "a stage skipped the cycle in flight; retrying");
+            }
+            _ => {}
+        }
+        let mut want_operator: Option<(u32, [f64; 16])> = None;
+        let mut want_randomize: Option<&'static str> = None;
+        match action {
+            Action::Pick => {
+                let (End::Released(p, _), Some(v)) = (e.end, v_end) else {
+                    return Ok(());
+                };
+                let rel = Release {
+                    cycle_id: t.id,
+                    capture_ns: p.capture_ns,
+                    release_ns: report.release_ns,
+                    generation: p.generation,
+                    planner_id: p.planner_id,
+                    reserved: 0,
+                };
+                ports
+                    .release_pub
+                    .send_copy(rel)
+                    .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
+                let lat = rel.release_ns.saturating_sub(rel.capture_ns);
+                summary.capture_to_release_ns.push(lat);
+                rec.release_ms = lat as f64 / 1e6;
+                let (strategy, why) = pick_strategy(opts, &item.part, &v, &item);
+                tracing::info!(capture_to_release_ms = lat as f64 / 1e6, strategy, %why, slot = order.slot, "plan released; picking");
+                journal.cycle(rec.clone());
+                journal.pick_started(t.id, order_id, idx, &item.part, order.slot, strategy);
+                // The pick must be on record before the arm moves.
+                if let Err(e) = journal.sync() {
+                    tracing::error!(error = %e, "journal unavailable; the pick is not executed");
+                    ports.send(&report);
+                    return Ok(());
+                }
+                let cmd = ArmCommand {
+                    kind: arm_command::EXECUTE,
+                    strategy,
+                    cycle_id: t.id,
+                    release: rel,
+                    base_from_destination: destination_pose(opts, order.slot),
+                    base_from_part_estimate: v.detection.base_from_part,
+                    sigma_position_m: v.sigma_position_m,
+                    sigma_rotation_rad: v.sigma_rotation_rad,
+                };
+                ports
+                    .cmd_pub
+                    .send_copy(cmd)
+                    .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
+                summary.picks += 1;
+                // Copied after the command is out: the copy is not on the release path.
+                if kept.enabled() && !operator_kept {
+                    *pick_frame = frame_copy(
+                        v.detection.base_from_part,
+                        "a pick at this pose singulated".into(),
+                    );
+                }
+                *picking = Some((item.part.clone(), position_of(&v.detection.base_from_part)));
+                *phase = Phase::Executing {
+                    cycle_id: t.id,
+                    sent_ns: monotonic_ns(),
+                };
+                ports.send(&report);
+                return Ok(());
+            }
+            Action::AskOperator { reason: r } => {
+                let guess = match v_end {
+                    Some(v) if v.judged > 0 => v.detection.base_from_part,
+                    _ => shared_types::IDENTITY_4X4,
+                };
+                want_operator = Some((r, guess));
+                refusal_repiles.1 = 0;
+            }
+            Action::Randomize(why) => {
+                if why == crate::cycle::Why::RefusedRepileFirst {
+                    refusal_repiles.1 += 1;
+                }
+                if why == crate::cycle::Why::RepeatOfFailedPick {
+                    rec.decision = "randomize".into();
+                    rec.reason = "repeat-of-failed-pick".into();
+                    tracing::warn!("a pick of this part at this pose failed already");
+                }
+                want_randomize = Some(why.text());
+            }
+            Action::Retry => {}
+        }
+        if let Some((r, guess)) = want_operator {
+            report.decision = decision::INTERVENTION;
+            rec.decision = "intervention".into();
+            // The part model: its mesh (the settings file if the mesh cannot be named).
+            let model = hw::part::PartModel::load(&opts.parts_dir, &item.part)
+                .map(|m| m.mesh_path.display().to_string())
+                .unwrap_or_else(|_| {
+                    opts.parts_dir
+                        .join(format!("{}.toml", item.part))
+                        .display()
+                        .to_string()
+                });
+            let request = InterventionRequest {
+                cycle_id: t.id,
+                capture_ns,
+                part: Name32::new(&item.part),
+                reason: r,
+                reserved: 0,
+                image_path: Text256::new(""),
+                cloud_path: Text256::new(""),
+                model_path: Text256::new(&model),
+                base_from_part_guess: guess,
+                request_ns: 0,
+            };
+            let asking = Box::new(Asking {
+                request,
+                order_id,
+                part: item.part.clone(),
+                reason: r,
+            });
+            // The files are written by the worker; the request goes out when they are.
+            let job = held.for_cycle(&ports.cloud_sub, t.id).map(|s| {
+                let h = *s.user_header();
+                intervention::Job {
+                    dir: opts.intervention_dir.clone(),
+                    cycle: t.id,
+                    points: s.payload().to_vec(),
+                    width: h.width,
+                    part: item.part.clone(),
+                    why: reason::name(r).to_string(),
+                    guess: (guess != shared_types::IDENTITY_4X4).then(|| position_of(&guess)),
+                }
+            });
+            let queued = match (job, &renderer) {
+                (Some(job), Ok(w)) => w.submit(job).is_ok(),
+                _ => false,
+            };
+            *phase = if queued {
+                Phase::Asking(asking)
+            } else {
+                tracing::warn!(
+                    cycle_id = t.id,
+                    "intervention files not written: the frame is gone or the file worker is not running"
+                );
+                ports.ask_now(journal, *asking, (String::new(), String::new()), summary)?
+            };
+        } else if let Some(why) = want_randomize {
+            report.decision = decision::RANDOMIZE;
+            rec.decision = "randomize".into();
+            *phase = ports.randomize(journal, t.id, order_id, why, summary)?;
+        }
+        journal.cycle(rec);
+        ports.send(&report);
+        Ok(())
+    }
+
+    fn turn(
+        &mut self,
+        bus: &crate::pump::Bus,
+        cycles: &mut crate::cycle::Cycles,
+        ended: &mut Vec<crate::cycle::Ended>,
+    ) -> Result<Flow, SupervisorRunError> {
+        let OrderMode {
+            opts,
+            journal,
+            ports,
+            summary,
+            queue,
+            next_cycle,
+            phase,
+            hint,
+            kept,
+            pick_frame,
+            item_clock_ns,
+            failed_picks,
+            refusal_repiles,
+            picking,
+            renderer,
+            ..
+        } = self;
         // The arm.
-        while let Ok(Some(o)) = outcome_sub.receive() {
+        while let Ok(Some(o)) = ports.outcome_sub.receive() {
             let o = *o;
-            match &phase {
+            match &*phase {
                 Phase::Executing { cycle_id, .. } if *cycle_id == o.stamp.cycle_id => {
                     let Some(order) = queue.front_mut() else {
                         break;
@@ -1210,8 +1368,8 @@ pub fn run_orders(
                         let now = monotonic_ns();
                         summary
                             .time_per_part_s
-                            .push(now.saturating_sub(item_clock_ns) as f64 * 1e-9);
-                        item_clock_ns = now;
+                            .push(now.saturating_sub(*item_clock_ns) as f64 * 1e-9);
+                        *item_clock_ns = now;
                         if let Some(k) = pick_frame.take()
                             && k.cycle_id == o.stamp.cycle_id
                         {
@@ -1223,8 +1381,8 @@ pub fn run_orders(
                             failed_picks.push(p);
                         }
                     }
-                    pick_frame = None;
-                    picking = None;
+                    *pick_frame = None;
+                    *picking = None;
                     tracing::info!(
                         outcome = outcome_name(o.outcome),
                         placement_error_mm = emm,
@@ -1249,12 +1407,12 @@ pub fn run_orders(
                     if let Err(e) = journal.sync() {
                         tracing::error!(error = %e, "journal unavailable");
                     }
-                    phase = Phase::Idle;
+                    *phase = Phase::Idle;
                 }
                 Phase::Randomizing { cycle_id, .. } if *cycle_id == o.stamp.cycle_id => {
                     tracing::info!(world_version = o.world_version, "bin re-piled");
                     failed_picks.clear();
-                    phase = Phase::Idle;
+                    *phase = Phase::Idle;
                 }
                 _ => tracing::debug!(
                     cycle_id = o.stamp.cycle_id,
@@ -1262,7 +1420,7 @@ pub fn run_orders(
                 ),
             }
         }
-        match &phase {
+        match &*phase {
             Phase::Executing { cycle_id, sent_ns } | Phase::Randomizing { cycle_id, sent_ns }
                 if monotonic_ns().saturating_sub(*sent_ns) > opts.arm_timeout.as_nanos() as u64 =>
             {
@@ -1271,12 +1429,12 @@ pub fn run_orders(
                     "no outcome from the arm in time; the command counts as lost"
                 );
                 *summary.pick_failures.entry(outcome::ABORTED).or_default() += 1;
-                phase = Phase::Idle;
+                *phase = Phase::Idle;
             }
             _ => {}
         }
         // The request waiting for its files goes out when they are written.
-        if let Phase::Asking(a) = &phase {
+        if let Phase::Asking(a) = &*phase {
             let cycle_id = a.request.cycle_id;
             let files = match renderer.as_ref().map(|w| w.poll()) {
                 Ok(intervention::Poll::Pending) => None,
@@ -1287,10 +1445,17 @@ pub fn run_orders(
                     );
                     None
                 }
-                Ok(intervention::Poll::Ready(r)) => Some(r.files.unwrap_or_else(|e| {
-                    tracing::warn!(cycle_id, error = %e, "intervention files not written");
-                    (String::new(), String::new())
-                })),
+                Ok(intervention::Poll::Ready(r)) => Some({
+                    tracing::info!(
+                        cycle_id,
+                        took_ms = r.took_s * 1e3,
+                        "intervention files written (off the loop)"
+                    );
+                    r.files.unwrap_or_else(|e| {
+                        tracing::warn!(cycle_id, error = %e, "intervention files not written");
+                        (String::new(), String::new())
+                    })
+                }),
                 Ok(intervention::Poll::Gone) | Err(_) => {
                     tracing::warn!(
                         cycle_id,
@@ -1300,15 +1465,15 @@ pub fn run_orders(
                 }
             };
             if let Some(files) = files
-                && let Phase::Asking(a) = std::mem::replace(&mut phase, Phase::Idle)
+                && let Phase::Asking(a) = std::mem::replace(phase, Phase::Idle)
             {
-                phase = ask_now(*a, files, &mut summary)?;
+                *phase = ports.ask_now(journal, *a, files, summary)?;
             }
         }
         // The operator.
-        while let Ok(Some(a)) = answer_sub.receive() {
+        while let Ok(Some(a)) = ports.answer_sub.receive() {
             let a = *a;
-            if let Phase::Operator { cycle_id, asked_ns } = &phase
+            if let Phase::Operator { cycle_id, asked_ns } = &*phase
                 && *cycle_id == a.cycle_id
             {
                 let after = monotonic_ns().saturating_sub(*asked_ns) as f64 * 1e-9;
@@ -1322,20 +1487,21 @@ pub fn run_orders(
                 );
                 if valid {
                     summary.interventions.1 += 1;
-                    hint = Some((a.base_from_part, a.operator.as_str().to_string()));
-                    phase = Phase::Idle;
+                    *hint = Some((a.base_from_part, a.operator.as_str().to_string()));
+                    *phase = Phase::Idle;
                 } else {
                     let order_id = queue.front().map_or(0, |o| o.row.id);
-                    phase = randomize(
+                    *phase = ports.randomize(
+                        journal,
                         a.cycle_id,
                         order_id,
                         "the operator did not find the part",
-                        &mut summary,
+                        summary,
                     )?;
                 }
             }
         }
-        if let Phase::Operator { cycle_id, asked_ns } = &phase
+        if let Phase::Operator { cycle_id, asked_ns } = &*phase
             && monotonic_ns().saturating_sub(*asked_ns) > opts.operator_timeout.as_nanos() as u64
         {
             let id = *cycle_id;
@@ -1344,22 +1510,23 @@ pub fn run_orders(
                 "no operator answer in time; randomizing the bin instead"
             );
             let order_id = queue.front().map_or(0, |o| o.row.id);
-            phase = randomize(id, order_id, "no operator answer in time", &mut summary)?;
+            *phase =
+                ports.randomize(journal, id, order_id, "no operator answer in time", summary)?;
         }
         // Holding: the pick or re-pile under way finishes, nothing new starts.
         if summary.held.is_some() && matches!(phase, Phase::Idle) {
             if opts.exit_when_idle {
-                break;
+                return Ok(Flow::Stop);
             }
-            continue;
+            return Ok(Flow::Go);
         }
         // Next capture, next item, next order.
         if matches!(phase, Phase::Idle) {
             let Some(order) = queue.front_mut() else {
                 if opts.exit_when_idle {
-                    break;
+                    return Ok(Flow::Stop);
                 }
-                continue;
+                return Ok(Flow::Go);
             };
             order.advance();
             let Some(cur) = order.row.items.get(order.cur).map(|_| order.cur) else {
@@ -1370,8 +1537,8 @@ pub fn run_orders(
                 tracing::info!(order = order.row.id, "order finished");
                 summary.orders_done += 1;
                 queue.pop_front();
-                hint = None;
-                continue;
+                *hint = None;
+                return Ok(Flow::Go);
             };
             let order_id = order.row.id;
             let it = &mut order.row.items[cur];
@@ -1382,23 +1549,24 @@ pub fn run_orders(
                     .gave_up
                     .push((order_id, it.part.clone(), it.delivered, it.count));
                 journal.item(order_id, it);
-                hint = None;
-                continue;
+                *hint = None;
+                return Ok(Flow::Go);
             }
             let ready = opts.needed.iter().all(|k| bus.beats(*k));
             if !ready {
-                continue;
+                return Ok(Flow::Go);
             }
             it.attempts += 1;
             journal.item(order_id, it);
-            let id = next_cycle;
-            next_cycle += 1;
+            let id = *next_cycle;
+            *next_cycle += 1;
             summary.last_cycle_id = id;
             let part = Name32::new(&it.part);
             let hinted = hint.is_some();
             let hint_kept = hint.clone();
             if let Some((pose, _)) = hint.take() {
-                hint_pub
+                ports
+                    .hint_pub
                     .send_copy(PoseHint {
                         cycle_id: id,
                         part,
@@ -1413,7 +1581,8 @@ pub fn run_orders(
                 trigger_ns: monotonic_ns(),
                 part,
             };
-            trig_pub
+            ports
+                .trig_pub
                 .send_copy(t)
                 .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
             tracing::debug!(cycle_id = id, part = %it.part, attempt = it.attempts, hinted, "capture");
@@ -1424,27 +1593,19 @@ pub fn run_orders(
                 },
                 t.trigger_ns,
             ));
-            phase = Phase::Cycle(Box::new(Track {
+            *phase = Phase::Cycle(Box::new(Track {
                 id,
                 hinted,
                 hint: hint_kept,
                 framed: false,
             }));
         }
+        Ok(Flow::Go)
     }
-    let _ = journal.sync();
-    if matches!(phase, Phase::Executing { .. }) {
-        summary.picks_interrupted += 1;
+
+    fn interrupted(&mut self) {
+        self.summary.interrupted = true;
     }
-    if let Phase::Asking(a) = &phase {
-        tracing::info!(
-            cycle_id = a.request.cycle_id,
-            "stopped before the intervention request went out"
-        );
-    }
-    summary.restarts = stages.restarts();
-    summary.orders_left = queue.len();
-    Ok(summary)
 }
 
 #[cfg(test)]

@@ -1,9 +1,8 @@
 //! What every mode's loop does with the cell's services each turn, in one place: heartbeats,
 //! stage deaths and restarts, the control server, the stage outputs (detections, verdicts,
-//! plans) into the cycle state machine ([`crate::cycle`]), and planner swaps. The dry run and
-//! stream mode ([`crate::run_cell`]) and order mode ([`crate::order::run_orders`]) each add only
-//! what is their own — triggers and frames, what a cycle's end leads to, their control
-//! requests — through the closures they pass.
+//! plans) into the cycle state machine ([`crate::cycle`]), and planner swaps. The one loop
+//! ([`crate::drive`]) turns it for every mode; a mode adds only what is its own — triggers and
+//! frames, what a cycle's end leads to, its control requests.
 
 use crate::cycle::{Cycles, Ended, Event, PlanIn};
 use crate::swap::{SwapRecord, Swapper};
