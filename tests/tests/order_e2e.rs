@@ -265,6 +265,8 @@ fn a_refit_from_the_journal_learns_the_frames_an_operator_answered() {
             ),
             ("accept-probability = 0.7", "accept-probability = 0.95"),
             ("operator-prior = 0.9", "operator-prior = 0"),
+            // The bins this test's assertions were made on: one re-pile before each ask.
+            ("repile-before-asking = 2", "repile-before-asking = 1"),
         ],
     );
     let cell = unique_cell("refit");

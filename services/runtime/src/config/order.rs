@@ -46,7 +46,7 @@ pub struct OrderSection {
     pub repile_before_asking: u32,
 }
 fn d_repile_first() -> u32 {
-    1
+    2
 }
 fn d_dest() -> [f64; 3] {
     [450.0, -300.0, 0.0]
