@@ -84,10 +84,8 @@ pub struct Loop<'a> {
     pub bus: Bus,
     /// Planner swaps.
     pub swapper: Swapper,
-    /// Every cycle's progress and end.
+    /// Every cycle's progress and end (its rules hold the accept level).
     pub cycles: Cycles,
-    /// A verdict is trusted at this probability or above.
-    pub accept_probability: f64,
 }
 
 /// Turns the loop for `mode` until it stops, is stopped, or a port fails.
@@ -127,7 +125,6 @@ pub fn run(l: &mut Loop, mode: &mut impl Mode) -> Result<(), SupervisorRunError>
             &mut l.cycles,
             &mut l.swapper,
             l.stages,
-            l.accept_probability,
             |o| mode.output(o),
             &mut ended,
         ) {

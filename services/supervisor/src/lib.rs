@@ -607,7 +607,6 @@ fn drive(
         summary: RunSummary::default(),
         next_cycle: opts.first_cycle_id,
         pending: None,
-        name: if opts.stream { "stream" } else { "order" },
     };
     let mut l = drive::Loop {
         cell,
@@ -627,11 +626,10 @@ fn drive(
             },
             opts.first_cycle_id,
         ),
-        accept_probability: opts.accept_probability,
     };
     tracing::info!(
         cell = cell.name(),
-        mode = mode.name,
+        mode = drive::Mode::name(&mode),
         part = opts.part.as_str(),
         "cell running"
     );
@@ -654,7 +652,6 @@ struct StreamMode<'a> {
     next_cycle: u64,
     /// The dry run's cycle in flight.
     pending: Option<u64>,
-    name: &'static str,
 }
 
 impl StreamMode<'_> {
@@ -666,7 +663,7 @@ impl StreamMode<'_> {
 
 impl drive::Mode for StreamMode<'_> {
     fn name(&self) -> &'static str {
-        self.name
+        if self.opts.stream { "stream" } else { "order" }
     }
 
     fn finished(&self, cycles: &cycle::Cycles) -> bool {
@@ -719,7 +716,7 @@ impl drive::Mode for StreamMode<'_> {
                 s.held
                     .as_deref()
                     .map_or(String::new(), |h| format!("HOLD: {h}; ")),
-                self.name,
+                drive::Mode::name(self),
                 s.frames,
                 s.cycles,
                 s.released,

@@ -639,7 +639,6 @@ pub fn run_orders(
             },
             first_cycle_id,
         ),
-        accept_probability: opts.accept_probability,
     };
     tracing::info!(
         cell = cell.name(),

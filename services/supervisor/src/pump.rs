@@ -144,13 +144,13 @@ impl Bus {
     }
 
     /// The stage outputs into the cycle state machine (what the mode lets through `seen`), the
-    /// swap's step, then the clock: every cycle that ended goes to `ended`.
+    /// swap's step, then the clock: every cycle that ended goes to `ended`. A verdict is
+    /// trusted at the state machine's accept level.
     pub fn outputs(
         &self,
         cycles: &mut Cycles,
         swapper: &mut Swapper,
         stages: &mut Stages,
-        accept_probability: f64,
         mut seen: impl FnMut(Output<'_>) -> bool,
         ended: &mut Vec<Ended>,
     ) -> Vec<SwapRecord> {
@@ -178,7 +178,7 @@ impl Bus {
             let id = v.stamp.cycle_id;
             let span = tracing::info_span!("cycle", cycle_id = id);
             let _g = span.enter();
-            let trusted = crate::cycle::trusted(&v, accept_probability);
+            let trusted = crate::cycle::trusted(&v, cycles.rules().accept_probability);
             if seen(Output::Verdict(&v, cycles.is_open(id), trusted)) {
                 swapper.on_verdict(&v, trusted);
                 ended.extend(cycles.on(Event::Verdict(v), monotonic_ns()));
