@@ -8,6 +8,7 @@ use crate::recording_frame;
 use gate::Gate;
 use hw::recording::Recording;
 use matcher::Matcher;
+use nalgebra::Isometry3;
 use std::path::{Path, PathBuf};
 
 /// Why a dataset could not be evaluated.
@@ -58,6 +59,13 @@ pub struct Judged {
     pub occluded: bool,
     /// The truth: the right part within 2 mm and 2° of a true instance.
     pub right: bool,
+    /// Position (m) and rotation (rad) error to the nearest true instance of the part (up to
+    /// its symmetry), if the frame holds one.
+    pub error: Option<(f64, f64)>,
+    /// The gate's features ([`gate::FEATURES`]) for the detection.
+    pub features: Vec<f64>,
+    /// The detection's pose.
+    pub base_from_part: Isometry3<f64>,
 }
 
 /// The folders holding a recording: each argument itself if it has `cloud.ply`, else its
@@ -128,6 +136,7 @@ fn judge_recording(
         let truths = r.truths(part);
         let found = crate::detections_of(m, &frame, &truths, r.partial);
         for f in &found {
+            let error = matcher::nearest_pose_error(&f.base_from_part, &truths, &m.model.symmetry);
             let right = crate::is_right(&f.base_from_part, &truths, &m.model.symmetry).is_some();
             // A partial label says nothing about the rest of the frame.
             if !right
@@ -151,6 +160,9 @@ fn judge_recording(
                 accepted: j.accept,
                 occluded: j.reason == shared_types::reason::OCCLUDED,
                 right,
+                error,
+                features: j.evidence.features(),
+                base_from_part: f.base_from_part,
             });
         }
     }
@@ -210,6 +222,9 @@ mod tests {
             accepted: p >= 0.7,
             occluded: false,
             right,
+            error: None,
+            features: Vec::new(),
+            base_from_part: Isometry3::identity(),
         }
     }
 

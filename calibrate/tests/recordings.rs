@@ -227,6 +227,14 @@ fn the_gate_is_evaluated_on_held_out_recordings() {
     );
     // Two wedges lie apart in each frame: the matcher finds some, the gate trusts some of those.
     assert!(c.right_accepted >= 1, "{c:?}");
+    // Each detection says why it was labelled so: its error to the nearest true wedge agrees
+    // with the label, and the features the gate weighed are all there.
+    for j in &judged {
+        let (e_m, e_rad) = j.error.expect("every frame holds wedges");
+        assert_eq!(j.right, e_m <= 0.002 && e_rad <= 2f64.to_radians(), "{j:?}");
+        assert_eq!(j.features.len(), gate::FEATURES.len());
+        assert!(j.features.iter().all(|v| v.is_finite()), "{j:?}");
+    }
     // A part without a calibration is a clear error, not a silent skip.
     let e = calibrate::dataset::evaluate(&cfg, &dirs, &["l-bracket".to_string()], &mut |_, _| {})
         .unwrap_err()

@@ -29,6 +29,14 @@ pub(crate) fn evaluate_gate(a: EvaluateGateArgs) -> Result<()> {
                     "accepted": j.accepted,
                     "occluded": j.occluded,
                     "right": j.right,
+                    "error-mm": j.error.map(|e| e.0 * 1e3),
+                    "error-deg": j.error.map(|e| e.1.to_degrees()),
+                    "base-from-part": j.base_from_part.to_homogeneous().transpose().as_slice(),
+                    "features": gate::FEATURES
+                        .iter()
+                        .zip(&j.features)
+                        .map(|(k, v)| (k.to_string(), serde_json::json!(v)))
+                        .collect::<serde_json::Map<_, _>>(),
                 })
             );
         }

@@ -171,7 +171,8 @@ struct EvaluateGateArgs {
     /// a part absent from a frame makes each of its detections wrong).
     #[arg(long, value_delimiter = ',')]
     part: Vec<String>,
-    /// Also print one JSON object per detection.
+    /// Also print one JSON object per detection: probability, verdict, label, the error to the
+    /// nearest true instance (`error-mm`, `error-deg`), the pose and every feature the gate weighed.
     #[arg(long)]
     json: bool,
 }
