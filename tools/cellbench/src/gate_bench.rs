@@ -313,6 +313,7 @@ impl GateBench {
             ("80 %", 1, 0.8),
             ("120 %", 1, 1.2),
             ("occluded", 5, 1.0),
+            ("four types", 6, 1.0),
         ];
         let mut all = Vec::new();
         let mut by_cat = Vec::new();

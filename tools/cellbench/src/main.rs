@@ -874,7 +874,8 @@ fn sub(transport: &str, name: &str, bytes: usize) -> Result<()> {
 
 /// The parts, counts and layout of bin `b` of complexity `class` for target `b % parts.len()`
 /// (1: four of the target apart; 2: five piled; 3: two each of two or three types piled, the
-/// target among them; 4: two each of two other types piled, the target absent).
+/// target among them; 4: two each of two other types piled, the target absent; 6: two each of
+/// four types piled, the target among them — the autonomy bench's bin).
 pub(crate) fn class_bin(
     parts: &[std::sync::Arc<hw::part::PartModel>],
     class: u32,
@@ -903,6 +904,14 @@ pub(crate) fn class_bin(
             } else {
                 (vec![parts[o1].clone(), parts[o2].clone()], vec![2, 2])
             };
+            (m, c, Layout::Piled)
+        }
+        6 => {
+            let n = parts.len();
+            let m: Vec<_> = (0..n.min(4))
+                .map(|k| parts[(target + k) % n].clone())
+                .collect();
+            let c = vec![2; m.len()];
             (m, c, Layout::Piled)
         }
         _ => {
