@@ -97,7 +97,8 @@ enum Cmd {
         #[arg(long, value_delimiter = ',', default_value = "shipped,generated")]
         parts: Vec<String>,
         /// Classes: 1 (one type apart), 2 (one type piled), 3 (mixed types piled), absent (the
-        /// target is not in the bin: success = no detection), lone (one part alone).
+        /// target is not in the bin: success = no detection), lone (one part alone), four (two
+        /// each of four types piled, the autonomy bench's bin; not in the default list).
         #[arg(long, value_delimiter = ',', default_value = "1,2,3,absent,lone")]
         classes: Vec<String>,
         /// Seeds of bins and generated parts start here (tune on one base, report on another).

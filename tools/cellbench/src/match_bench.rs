@@ -68,7 +68,7 @@ pub struct MatchBench {
     pub models: Vec<NoiseModel>,
     /// Part sets: "shipped", "generated".
     pub sets: Vec<String>,
-    /// Classes: "1", "2", "3", "absent", "lone".
+    /// Classes: "1", "2", "3", "absent", "lone", "four".
     pub classes: Vec<String>,
     /// Seed base (see the module doc).
     pub seed_base: u64,
@@ -344,7 +344,8 @@ impl MatchBench {
             "3" => (self.bins, 3),
             "absent" => (self.bins, 4),
             "lone" => (self.lone * parts.len(), 0),
-            other => bail!("unknown class '{other}': 1, 2, 3, absent or lone"),
+            "four" => (self.bins, 6),
+            other => bail!("unknown class '{other}': 1, 2, 3, absent, lone or four"),
         };
         for b in 0..frames {
             let target = b % parts.len();
