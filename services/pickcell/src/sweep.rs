@@ -41,7 +41,7 @@ pub(crate) fn sweep_uncertainty(a: SweepArgs) -> Result<()> {
         let mut buf = vec![PointXyz::NAN; w as usize * h as usize];
         c.capture(&mut buf)?;
         let pose = top.base_from_part;
-        let ps = planner::PlanScene::new(&buf, &model, &pose, 0.004, 0.002);
+        let ps = planner::PlanScene::new(&buf, &model, &pose, planner::PART_REMOVAL_M, 0.002);
         let est = |sp: f64| planner::Estimate {
             base_from_part: pose,
             sigma_position_m: sp,

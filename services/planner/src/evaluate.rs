@@ -172,6 +172,23 @@ impl DistanceBounds {
     }
 }
 
+/// How far around the estimated part the planner takes the frame's points for the part's own
+/// (`PlanScene::from_voxels`), at the least, m: what is left is the pile the gripper must clear.
+pub const PART_REMOVAL_M: f64 = 0.004;
+
+/// The removal band for an estimate of 1-σ position uncertainty `sigma_position_m`:
+/// [`PART_REMOVAL_M`] + 2σ, so the part's own surface, off by up to 2σ from where the estimate
+/// puts it, is not taken for an obstacle. One rule for the planner stage, the offline `pickcell
+/// plan` and the benches, so a bench measures the pile the cell plans in.
+pub fn part_removal_m(sigma_position_m: f64) -> f64 {
+    let s = if sigma_position_m.is_finite() {
+        sigma_position_m.clamp(0.0, 0.01)
+    } else {
+        0.0
+    };
+    PART_REMOVAL_M + 2.0 * s
+}
+
 /// The valid points of a frame thinned to one per voxel: made once per frame and shared by every
 /// detection planned in it (only the removal of the part differs between them).
 pub struct FrameVoxels {

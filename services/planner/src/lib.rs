@@ -18,7 +18,7 @@ pub mod stage;
 pub mod truth;
 
 pub use domain::gripper::Gripper;
-pub use evaluate::{Evaluation, FrameVoxels, PlanScene, evaluate};
+pub use evaluate::{Evaluation, FrameVoxels, PART_REMOVAL_M, PlanScene, evaluate, part_removal_m};
 pub use grasp::{Grasp, SynthesisParams, force_closure, synthesize};
 pub use hw::cloud_filter::FrameGeometry;
 pub use plan::{CandidatePlan, PlanWaypoint, candidate_plans};

@@ -310,7 +310,12 @@ impl runtime::stage::CycleStage for PlannerStage<'_> {
             if t_det + last > deadline {
                 break;
             }
-            let scene = PlanScene::from_voxels(voxels, &pr.model, &est.base_from_part, 0.004);
+            let scene = PlanScene::from_voxels(
+                voxels,
+                &pr.model,
+                &est.base_from_part,
+                crate::part_removal_m(est.sigma_position_m),
+            );
             let out = crate::plan_pick(
                 &pr.model,
                 &pr.grasps,

@@ -671,3 +671,35 @@ fn a_plan_beside_a_step_is_not_blocked_by_its_mixed_pixels() {
     );
     assert!(!clean.closer_than(&probe, 0.003));
 }
+
+#[test]
+fn the_part_s_own_surface_is_not_an_obstacle_within_twice_its_uncertainty() {
+    // The part's own surface as the camera saw it, 5 mm from where an estimate of σ 1 mm puts
+    // the part: within the band 4 mm + 2σ = 6 mm, so taken away as the part's own. With the bare
+    // 4 mm a face of it would stay, a phantom obstacle touching the estimated part.
+    let m = block();
+    let truth = Isometry3::translation(0.0, 0.0, 0.1);
+    let estimate = Isometry3::translation(0.005, 0.0, 0.1);
+    let surface: Vec<PointXyz> = m
+        .points
+        .iter()
+        .map(|p| {
+            let q = truth * p;
+            PointXyz {
+                x: q.x as f32,
+                y: q.y as f32,
+                z: q.z as f32,
+            }
+        })
+        .collect();
+    let voxels = FrameVoxels::new(&surface, 1e-4);
+    assert!(!voxels.is_empty());
+    let wide = PlanScene::from_voxels(&voxels, &m, &estimate, part_removal_m(0.001));
+    assert!(wide.is_empty(), "{} points left", wide.len());
+    let bare = PlanScene::from_voxels(&voxels, &m, &estimate, PART_REMOVAL_M);
+    assert!(!bare.is_empty());
+    // The band does not grow without bound, and a σ that is not a number adds nothing.
+    assert!((part_removal_m(1.0) - (PART_REMOVAL_M + 0.02)).abs() < 1e-12);
+    assert_eq!(part_removal_m(f64::NAN), PART_REMOVAL_M);
+    assert_eq!(part_removal_m(-1.0), PART_REMOVAL_M);
+}

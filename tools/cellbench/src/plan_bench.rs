@@ -65,7 +65,8 @@ pub fn plan_bench(bins: usize, trials: usize) -> Result<()> {
                 cfg.planner.mixed_pixel_deg,
                 0.002,
             );
-            let ps = planner::PlanScene::from_voxels(&voxels, &model, &pose, 0.004);
+            let ps =
+                planner::PlanScene::from_voxels(&voxels, &model, &pose, planner::PART_REMOVAL_M);
             setup.push(t.elapsed().as_secs_f64());
             let est = planner::Estimate {
                 base_from_part: pose,

@@ -160,7 +160,12 @@ fn one_setup(
             cfg.planner.mixed_pixel_deg,
             0.002,
         );
-        let ps = planner::PlanScene::from_voxels(&voxels, &models[t], &estimate, 0.004 + 2.0 * sp);
+        let ps = planner::PlanScene::from_voxels(
+            &voxels,
+            &models[t],
+            &estimate,
+            planner::part_removal_m(sp),
+        );
         let est = planner::Estimate {
             base_from_part: estimate,
             sigma_position_m: sp,
@@ -175,7 +180,8 @@ fn one_setup(
         };
         let mut clean = vec![PointXyz::NAN; (small.0 * small.1) as usize];
         SimCamera::new(cam_clean.clone(), scene.clone()).capture(&mut clean)?;
-        let oracle_ps = planner::PlanScene::new(&clean, &models[t], &truth, 0.004, 0.002);
+        let oracle_ps =
+            planner::PlanScene::new(&clean, &models[t], &truth, planner::PART_REMOVAL_M, 0.002);
         let oracle = planner::plan_pick(
             &models[t],
             &grasps[t],
