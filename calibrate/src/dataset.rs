@@ -137,7 +137,7 @@ fn judge_recording(
         let found = crate::detections_of(m, &frame, &truths, r.partial);
         for f in &found {
             let error = matcher::nearest_pose_error(&f.base_from_part, &truths, &m.model.symmetry);
-            let right = crate::is_right(&f.base_from_part, &truths, &m.model.symmetry).is_some();
+            let right = error.is_some_and(crate::right_error);
             // A partial label says nothing about the rest of the frame.
             if !right
                 && r.partial

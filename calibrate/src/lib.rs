@@ -283,8 +283,12 @@ pub fn is_right(
     truths: &[Isometry3<f64>],
     sym: &[nalgebra::UnitQuaternion<f64>],
 ) -> Option<(f64, f64)> {
-    matcher::nearest_pose_error(pose, truths, sym)
-        .filter(|e| e.0 <= 0.002 && e.1 <= 2f64.to_radians())
+    matcher::nearest_pose_error(pose, truths, sym).filter(|e| right_error(*e))
+}
+
+/// True if a (position m, rotation rad) error makes a detection right: within 2 mm and 2°.
+pub fn right_error(e: (f64, f64)) -> bool {
+    e.0 <= 0.002 && e.1 <= 2f64.to_radians()
 }
 
 /// The evidence of `pose` in `frame` for `model` (every model point), against `ideal`.

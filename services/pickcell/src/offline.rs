@@ -351,12 +351,7 @@ pub(crate) fn plan_cmd(a: PlanArgs) -> Result<()> {
         cfg.planner.mixed_pixel_deg,
         0.002,
     );
-    let scene = planner::PlanScene::from_voxels(
-        &voxels,
-        &model,
-        &best.base_from_part,
-        planner::part_removal_m(est.sigma_position_m),
-    );
+    let scene = planner::PlanScene::around(&voxels, &model, &est);
     let out = planner::plan_pick(&model, &grasps, &gripper, &scene, &est, &prm, None);
     // On a scene export: execute the best plan in the true scene.
     let truth = match (&m.scene, &out.best) {

@@ -302,6 +302,17 @@ impl PlanScene {
         )
     }
 
+    /// The frame's voxels without the part `model` where `est` puts it, within
+    /// [`part_removal_m`] of its uncertainty: the pile the cell plans this detection in.
+    pub fn around(voxels: &FrameVoxels, model: &Model, est: &crate::Estimate) -> PlanScene {
+        Self::from_voxels(
+            voxels,
+            model,
+            &est.base_from_part,
+            part_removal_m(est.sigma_position_m),
+        )
+    }
+
     /// The frame's voxels without those within `remove_m` of the part `model` at
     /// `base_from_part`: the bin without the part.
     pub fn from_voxels(

@@ -310,12 +310,7 @@ impl runtime::stage::CycleStage for PlannerStage<'_> {
             if t_det + last > deadline {
                 break;
             }
-            let scene = PlanScene::from_voxels(
-                voxels,
-                &pr.model,
-                &est.base_from_part,
-                crate::part_removal_m(est.sigma_position_m),
-            );
+            let scene = PlanScene::around(voxels, &pr.model, est);
             let out = crate::plan_pick(
                 &pr.model,
                 &pr.grasps,

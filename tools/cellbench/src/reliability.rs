@@ -160,17 +160,12 @@ fn one_setup(
             cfg.planner.mixed_pixel_deg,
             0.002,
         );
-        let ps = planner::PlanScene::from_voxels(
-            &voxels,
-            &models[t],
-            &estimate,
-            planner::part_removal_m(sp),
-        );
         let est = planner::Estimate {
             base_from_part: estimate,
             sigma_position_m: sp,
             sigma_rotation_rad: sr,
         };
+        let ps = planner::PlanScene::around(&voxels, &models[t], &est);
         // Does the true scene admit a singulating plan? The planner at the true pose with a
         // tiny σ (an oracle's estimate), its best plan executed in the true scene.
         let oracle_est = planner::Estimate {
