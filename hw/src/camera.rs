@@ -5,6 +5,7 @@ use crate::geom::{iso_from_row_major, row_major_from_iso};
 use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
 use shared_types::{Intrinsics, PointXyz};
+use std::mem::MaybeUninit;
 use std::path::{Path, PathBuf};
 
 /// What a camera reports about one frame.
@@ -75,8 +76,112 @@ pub trait Camera: Send {
     /// the dimensions just reported. Pixels with no return are written as [`PointXyz::NAN`].
     fn capture(&mut self, out: &mut [PointXyz]) -> Result<FrameInfo, CameraCaptureError>;
 
+    /// [`Camera::capture`] into memory that need not be initialised (a loaned shared-memory
+    /// sample), so a frame's 1.3 M points are written once, not pre-filled and then written.
+    /// The provided version fills the buffer with NaN and calls `capture`; a camera that
+    /// writes every pixel in order anyway overrides it and pushes each point through `out`.
+    fn capture_into<'a>(
+        &mut self,
+        out: FrameWriter<'a>,
+    ) -> Result<(FrameInfo, Frame<'a>), CameraCaptureError> {
+        let mut frame = out.fill(PointXyz::NAN);
+        let info = self.capture(frame.points_mut())?;
+        Ok((info, frame))
+    }
+
     /// The largest frame this camera will deliver, points.
     fn max_points(&self) -> usize;
+}
+
+/// Writes a frame's points in pixel order into a buffer that need not be initialised. The only
+/// way to get a [`Frame`] out of it is to have written every element, so the caller may treat
+/// the buffer as initialised once it holds the `Frame` (the ingest's loaned sample).
+#[derive(Debug)]
+pub struct FrameWriter<'a> {
+    out: &'a mut [MaybeUninit<PointXyz>],
+    written: usize,
+}
+
+impl<'a> FrameWriter<'a> {
+    /// A writer over `out`, whose contents are not read.
+    pub fn new(out: &'a mut [MaybeUninit<PointXyz>]) -> Self {
+        Self { out, written: 0 }
+    }
+
+    /// A writer over an initialised buffer (the plain [`Camera::capture`] path).
+    pub fn over(out: &'a mut [PointXyz]) -> Self {
+        let len = out.len();
+        // SAFETY: `MaybeUninit<T>` has the layout of `T`, and the writer only ever stores
+        // initialised points, so `out` stays initialised whatever happens.
+        let out = unsafe {
+            std::slice::from_raw_parts_mut(out.as_mut_ptr().cast::<MaybeUninit<PointXyz>>(), len)
+        };
+        Self { out, written: 0 }
+    }
+
+    /// Points the buffer holds (the frame must have exactly this many).
+    pub fn len(&self) -> usize {
+        self.out.len()
+    }
+
+    /// Whether the buffer holds no point.
+    pub fn is_empty(&self) -> bool {
+        self.out.is_empty()
+    }
+
+    /// Writes the next pixel's point; points past the end are ignored (and [`Self::finish`]
+    /// then refuses).
+    #[inline]
+    pub fn push(&mut self, p: PointXyz) {
+        if let Some(slot) = self.out.get_mut(self.written) {
+            slot.write(p);
+        }
+        self.written += 1;
+    }
+
+    /// The written frame, if exactly every element was written.
+    pub fn finish(self) -> Option<Frame<'a>> {
+        if self.written != self.out.len() {
+            return None;
+        }
+        let len = self.out.len();
+        // SAFETY: every one of the `len` elements was written by `push`.
+        let points = unsafe {
+            std::slice::from_raw_parts_mut(self.out.as_mut_ptr().cast::<PointXyz>(), len)
+        };
+        Some(Frame { points })
+    }
+
+    /// Every element set to `p` (then overwritten by a camera's `capture`).
+    pub fn fill(self, p: PointXyz) -> Frame<'a> {
+        for slot in self.out.iter_mut() {
+            slot.write(p);
+        }
+        let len = self.out.len();
+        // SAFETY: every element was just written.
+        let points = unsafe {
+            std::slice::from_raw_parts_mut(self.out.as_mut_ptr().cast::<PointXyz>(), len)
+        };
+        Frame { points }
+    }
+}
+
+/// A frame whose every point has been written through a [`FrameWriter`].
+#[derive(Debug)]
+pub struct Frame<'a> {
+    points: &'a mut [PointXyz],
+}
+
+impl Frame<'_> {
+    /// The points.
+    pub fn points(&self) -> &[PointXyz] {
+        self.points
+    }
+
+    /// The points, to post-process in place.
+    pub fn points_mut(&mut self) -> &mut [PointXyz] {
+        self.points
+    }
 }
 
 /// The `[camera]` table of `truth.toml` and of camera files: what a consumer needs to interpret
@@ -198,5 +303,48 @@ impl CameraInfo {
             return Err(bad("camera.width and camera.height must be positive".into()));
         }
         Ok(c)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pt(x: f32) -> PointXyz {
+        PointXyz { x, y: 0.0, z: 0.0 }
+    }
+
+    #[test]
+    fn a_frame_exists_only_once_every_point_was_written() {
+        let mut raw = vec![MaybeUninit::new(pt(7.0)); 3];
+        let mut w = FrameWriter::new(&mut raw);
+        w.push(pt(1.0));
+        w.push(pt(2.0));
+        assert!(w.finish().is_none(), "two of three written");
+
+        let mut w = FrameWriter::new(&mut raw);
+        for x in [1.0, 2.0, 3.0, 4.0] {
+            w.push(pt(x));
+        }
+        assert!(w.finish().is_none(), "four pushed into three");
+
+        let mut w = FrameWriter::new(&mut raw);
+        for x in [1.0, 2.0, 3.0] {
+            w.push(pt(x));
+        }
+        let f = w.finish().unwrap();
+        assert_eq!(f.points(), &[pt(1.0), pt(2.0), pt(3.0)]);
+    }
+
+    #[test]
+    fn writing_over_an_initialised_buffer_changes_it_in_place() {
+        let mut buf = vec![pt(7.0); 2];
+        let mut w = FrameWriter::over(&mut buf);
+        w.push(pt(1.0));
+        w.push(pt(2.0));
+        assert!(w.finish().is_some());
+        assert_eq!(buf, vec![pt(1.0), pt(2.0)]);
+        let f = FrameWriter::over(&mut buf).fill(PointXyz::NAN);
+        assert!(f.points().iter().all(|p| p.x.is_nan()));
     }
 }

@@ -6,13 +6,16 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use crate::arm::{Arm, ArmCommandError, TimedPose};
-use crate::camera::{Camera, CameraCaptureError};
+use crate::camera::{Camera, CameraCaptureError, FrameWriter};
 use nalgebra::{Isometry3, Translation3, Vector3};
 use shared_types::PointXyz;
+use std::mem::MaybeUninit;
 
 /// Camera contract: dimensions are announced before each capture and match the frame; a wrong
 /// buffer size is an error (never a panic, never a partial frame); every point is finite or
 /// all-NaN; `valid_points` counts the finite ones; capture times increase; the pose is rigid.
+/// The same holds for [`Camera::capture_into`] (the ingest's uninitialised loan), which must
+/// hand back the very buffer it was given, every point written.
 pub fn camera_suite<C: Camera>(mut camera: C, frames: usize) {
     let mut last_ns = 0;
     for f in 0..frames {
@@ -66,6 +69,28 @@ pub fn camera_suite<C: Camera>(mut camera: C, frames: usize) {
         last_ns = info.capture_ns;
         let r = info.base_from_camera.rotation.to_rotation_matrix();
         assert!((r.matrix().determinant() - 1.0).abs() < 1e-9);
+
+        // The uninitialised path: a sentinel stands for whatever the loan held.
+        let (w, h) = camera.next_frame_dims().unwrap();
+        let n = w as usize * h as usize;
+        let sentinel = PointXyz {
+            x: 7.0,
+            y: 7.0,
+            z: 7.0,
+        };
+        let mut raw = vec![MaybeUninit::new(sentinel); n];
+        let base = raw.as_ptr().cast::<PointXyz>();
+        let (info, frame) = camera.capture_into(FrameWriter::new(&mut raw)).unwrap();
+        assert_eq!(frame.points().as_ptr(), base, "frame {f}: another buffer");
+        assert_eq!(frame.points().len(), n);
+        assert!(
+            !frame.points().contains(&sentinel),
+            "frame {f}: capture_into left points unwritten"
+        );
+        let valid = frame.points().iter().filter(|p| p.is_valid()).count();
+        assert_eq!(info.valid_points as usize, valid, "frame {f}: valid_points");
+        assert!(info.capture_ns > last_ns);
+        last_ns = info.capture_ns;
     }
 }
 

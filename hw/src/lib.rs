@@ -33,7 +33,7 @@ pub mod sim_camera;
 pub mod world;
 
 pub use arm::{Arm, ArmCommandError, ArmState, SimArm, TimedPose};
-pub use camera::{Camera, CameraCaptureError, CameraInfo, FrameInfo};
+pub use camera::{Camera, CameraCaptureError, CameraInfo, Frame, FrameInfo, FrameWriter};
 
 /// A configuration value outside its allowed range.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

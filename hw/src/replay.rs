@@ -1,6 +1,6 @@
 //! A camera that replays recorded clouds (PLY files) so recorded data runs through the cell.
 
-use crate::camera::{Camera, CameraCaptureError, CameraInfo, FrameInfo};
+use crate::camera::{Camera, CameraCaptureError, CameraInfo, Frame, FrameInfo, FrameWriter};
 use crate::clock::monotonic_ns;
 use crate::ply::{Cloud, read_cloud};
 use nalgebra::Isometry3;
@@ -81,6 +81,14 @@ impl Camera for ReplayCamera {
     }
 
     fn capture(&mut self, out: &mut [PointXyz]) -> Result<FrameInfo, CameraCaptureError> {
+        self.capture_into(FrameWriter::over(out))
+            .map(|(info, _)| info)
+    }
+
+    fn capture_into<'a>(
+        &mut self,
+        mut out: FrameWriter<'a>,
+    ) -> Result<(FrameInfo, Frame<'a>), CameraCaptureError> {
         self.load_next()?;
         let Some(cloud) = self.pending.take() else {
             return Err(CameraCaptureError::Empty);
@@ -96,14 +104,23 @@ impl Camera for ReplayCamera {
                 height,
             });
         }
-        out.copy_from_slice(&cloud.points);
+        for p in &cloud.points {
+            out.push(*p);
+        }
+        let need = cloud.points.len();
+        let frame = out.finish().ok_or(CameraCaptureError::BufferSize {
+            got: need,
+            need,
+            width: cloud.width,
+            height: cloud.height,
+        })?;
         let capture_ns = monotonic_ns().max(self.last_ns + 1);
         self.last_ns = capture_ns;
         let intrinsics = match (&self.info, cloud.organised) {
             (Some(i), true) => i.intrinsics(),
             _ => Intrinsics::default(),
         };
-        Ok(FrameInfo {
+        let info = FrameInfo {
             width: cloud.width,
             height: cloud.height,
             intrinsics,
@@ -111,7 +128,8 @@ impl Camera for ReplayCamera {
             capture_ns,
             valid_points: cloud.points.iter().filter(|p| p.is_valid()).count() as u32,
             source: cloud_source::REPLAY,
-        })
+        };
+        Ok((info, frame))
     }
 
     fn max_points(&self) -> usize {

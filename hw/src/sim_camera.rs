@@ -16,7 +16,7 @@
 //! The matcher, gate and planner are measured on both (`cellbench match --noise-model …`), so
 //! nothing is tuned to the quirks of one renderer.
 
-use crate::camera::{Camera, CameraCaptureError, FrameInfo};
+use crate::camera::{Camera, CameraCaptureError, Frame, FrameInfo, FrameWriter};
 use crate::clock::monotonic_ns;
 use crate::scene::SimScene;
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
@@ -529,7 +529,7 @@ impl SimCamera {
 
     /// Turns the depth image into points with the configured sensor model, writing every element
     /// of `out`; returns the number of valid points.
-    fn points_into(&mut self, out: &mut [PointXyz]) -> u32 {
+    fn points_into(&mut self, out: &mut FrameWriter<'_>) -> u32 {
         match self.cfg.noise_model {
             NoiseModel::StructuredLight => self.structured_light(out),
             NoiseModel::ActiveStereo => self.active_stereo(out),
@@ -537,7 +537,7 @@ impl SimCamera {
     }
 
     /// The `structured-light` model: constant Gaussian depth noise, dropout at discontinuities.
-    fn structured_light(&mut self, out: &mut [PointXyz]) -> u32 {
+    fn structured_light(&mut self, out: &mut FrameWriter<'_>) -> u32 {
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(self.cfg.seed.wrapping_add(self.frame));
         let k = self.cfg.intrinsics();
         let (w, h) = (self.cfg.width as usize, self.cfg.height as usize);
@@ -557,46 +557,46 @@ impl SimCamera {
             for u in 0..w {
                 let i = v * w + u;
                 let z0 = d[i];
-                let out_i = &mut out[i];
-                if !(z0 >= zmin && z0 <= zmax) {
-                    *out_i = PointXyz::NAN;
-                    continue;
-                }
-                // A neighbour far nearer or farther (or missing) means a discontinuity.
-                let near_edge = [
-                    (u > 0).then(|| d[i - 1]),
-                    (u + 1 < w).then(|| d[i + 1]),
-                    (v > 0).then(|| d[i - w]),
-                    (v + 1 < h).then(|| d[i + w]),
-                ]
-                .iter()
-                .any(|n| n.is_none_or(|n| (n - z0).abs() > jump || n.is_nan()));
-                let p_drop = if near_edge {
-                    self.cfg.dropout_edge
-                } else {
-                    self.cfg.dropout_base
+                let p = 'pixel: {
+                    if !(z0 >= zmin && z0 <= zmax) {
+                        break 'pixel None;
+                    }
+                    // A neighbour far nearer or farther (or missing) means a discontinuity.
+                    let near_edge = [
+                        (u > 0).then(|| d[i - 1]),
+                        (u + 1 < w).then(|| d[i + 1]),
+                        (v > 0).then(|| d[i - w]),
+                        (v + 1 < h).then(|| d[i + w]),
+                    ]
+                    .iter()
+                    .any(|n| n.is_none_or(|n| (n - z0).abs() > jump || n.is_nan()));
+                    let p_drop = if near_edge {
+                        self.cfg.dropout_edge
+                    } else {
+                        self.cfg.dropout_base
+                    };
+                    if p_drop > 0.0 && rng.random::<f64>() < p_drop {
+                        break 'pixel None;
+                    }
+                    let n: f32 = rng.sample(StandardNormal);
+                    let z = z0 + sigma * n;
+                    let pc = Vector3::new((u as f32 - cx) / fx * z, (v as f32 - cy) / fy * z, z);
+                    let pb = r * pc + t;
+                    Some(PointXyz {
+                        x: pb.x,
+                        y: pb.y,
+                        z: pb.z,
+                    })
                 };
-                if p_drop > 0.0 && rng.random::<f64>() < p_drop {
-                    *out_i = PointXyz::NAN;
-                    continue;
-                }
-                let n: f32 = rng.sample(StandardNormal);
-                let z = z0 + sigma * n;
-                let pc = Vector3::new((u as f32 - cx) / fx * z, (v as f32 - cy) / fy * z, z);
-                let pb = r * pc + t;
-                *out_i = PointXyz {
-                    x: pb.x,
-                    y: pb.y,
-                    z: pb.z,
-                };
-                valid += 1;
+                valid += u32::from(p.is_some());
+                out.push(p.unwrap_or(PointXyz::NAN));
             }
         }
         valid
     }
 
     /// The `active-stereo` model ([`StereoModel`]).
-    fn active_stereo(&mut self, out: &mut [PointXyz]) -> u32 {
+    fn active_stereo(&mut self, out: &mut FrameWriter<'_>) -> u32 {
         let st = &self.cfg.stereo;
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(self.cfg.seed.wrapping_add(self.frame));
         let k = self.cfg.intrinsics();
@@ -666,95 +666,96 @@ impl SimCamera {
         for v in 0..h {
             for u in 0..w {
                 let i = v * w + u;
-                let out_i = &mut out[i];
-                *out_i = PointXyz::NAN;
                 let z0 = d[i];
-                if !(z0 >= zmin && z0 <= zmax) || holes[i] {
-                    continue;
-                }
-                // Nearest and farthest surface in the correlation window, and whether the
-                // window straddles a jump: a second difference across the pixel (zero on any
-                // plane, however steep) larger than the jump threshold, or no surface at all.
-                let (mut lo, mut hi, mut empty) = (z0, z0, false);
-                for vv in v.saturating_sub(win)..(v + win + 1).min(h) {
-                    for uu in u.saturating_sub(win)..(u + win + 1).min(w) {
-                        let z = d[vv * w + uu];
-                        if z.is_finite() {
-                            lo = lo.min(z);
-                            hi = hi.max(z);
-                        } else {
-                            empty = true;
+                let p = 'pixel: {
+                    if !(z0 >= zmin && z0 <= zmax) || holes[i] {
+                        break 'pixel None;
+                    }
+                    // Nearest and farthest surface in the correlation window, and whether the
+                    // window straddles a jump: a second difference across the pixel (zero on any
+                    // plane, however steep) larger than the jump threshold, or no surface at all.
+                    let (mut lo, mut hi, mut empty) = (z0, z0, false);
+                    for vv in v.saturating_sub(win)..(v + win + 1).min(h) {
+                        for uu in u.saturating_sub(win)..(u + win + 1).min(w) {
+                            let z = d[vv * w + uu];
+                            if z.is_finite() {
+                                lo = lo.min(z);
+                                hi = hi.max(z);
+                            } else {
+                                empty = true;
+                            }
                         }
                     }
-                }
-                let straddles = empty
-                    || (u >= win
-                        && v >= win
-                        && u + win < w
-                        && v + win < h
-                        && [
-                            (win, 0),
-                            (0, win * w),
-                            (win * w + win, 0),
-                            (win * w - win, 0),
-                        ]
-                        .iter()
-                        .any(|&(a, b)| {
-                            let step = a + b;
-                            let second = d[i + step] + d[i - step] - 2.0 * z0;
-                            second.abs() > jump
-                        }));
-                let mut z = z0;
-                if straddles {
-                    let x: f64 = rng.random();
-                    if x < st.dropout_jump
-                        || (empty && x < st.dropout_jump + st.mixed_pixel_probability)
-                    {
-                        // Nothing behind to mix with (no return there): the pixel is lost.
-                        continue;
-                    }
-                    if x < st.dropout_jump + st.mixed_pixel_probability {
-                        z = lo + (hi - lo) * rng.random::<f32>();
-                    }
-                } else {
-                    let c = incidence_cos(i);
-                    let p_drop = if c >= c0 {
-                        self.cfg.dropout_base
-                    } else if c <= c1 {
-                        1.0
+                    let straddles = empty
+                        || (u >= win
+                            && v >= win
+                            && u + win < w
+                            && v + win < h
+                            && [
+                                (win, 0),
+                                (0, win * w),
+                                (win * w + win, 0),
+                                (win * w - win, 0),
+                            ]
+                            .iter()
+                            .any(|&(a, b)| {
+                                let step = a + b;
+                                let second = d[i + step] + d[i - step] - 2.0 * z0;
+                                second.abs() > jump
+                            }));
+                    let mut z = z0;
+                    if straddles {
+                        let x: f64 = rng.random();
+                        if x < st.dropout_jump
+                            || (empty && x < st.dropout_jump + st.mixed_pixel_probability)
+                        {
+                            // Nothing behind to mix with (no return there): the pixel is lost.
+                            break 'pixel None;
+                        }
+                        if x < st.dropout_jump + st.mixed_pixel_probability {
+                            z = lo + (hi - lo) * rng.random::<f32>();
+                        }
                     } else {
-                        let s = ((c0 - c) / (c0 - c1)) as f64;
-                        self.cfg.dropout_base + (1.0 - self.cfg.dropout_base) * s * s
-                    };
-                    if p_drop > 0.0 && rng.random::<f64>() < p_drop {
-                        continue;
+                        let c = incidence_cos(i);
+                        let p_drop = if c >= c0 {
+                            self.cfg.dropout_base
+                        } else if c <= c1 {
+                            1.0
+                        } else {
+                            let s = ((c0 - c) / (c0 - c1)) as f64;
+                            self.cfg.dropout_base + (1.0 - self.cfg.dropout_base) * s * s
+                        };
+                        if p_drop > 0.0 && rng.random::<f64>() < p_drop {
+                            break 'pixel None;
+                        }
                     }
-                }
-                if !(z >= zmin && z <= zmax) {
-                    continue;
-                }
-                let n: f32 = rng.sample(StandardNormal);
-                let z = z + sigma_1m * z * z * n;
-                let (ju, jv): (f32, f32) = if jitter > 0.0 {
-                    (
-                        jitter * rng.sample::<f32, _>(StandardNormal),
-                        jitter * rng.sample::<f32, _>(StandardNormal),
-                    )
-                } else {
-                    (0.0, 0.0)
+                    if !(z >= zmin && z <= zmax) {
+                        break 'pixel None;
+                    }
+                    let n: f32 = rng.sample(StandardNormal);
+                    let z = z + sigma_1m * z * z * n;
+                    let (ju, jv): (f32, f32) = if jitter > 0.0 {
+                        (
+                            jitter * rng.sample::<f32, _>(StandardNormal),
+                            jitter * rng.sample::<f32, _>(StandardNormal),
+                        )
+                    } else {
+                        (0.0, 0.0)
+                    };
+                    let pc = Vector3::new(
+                        (u as f32 + ju - cx) / fx * z,
+                        (v as f32 + jv - cy) / fy * z,
+                        z,
+                    );
+                    let pb = r * pc + t;
+                    Some(PointXyz {
+                        x: pb.x,
+                        y: pb.y,
+                        z: pb.z,
+                    })
                 };
-                let pc = Vector3::new(
-                    (u as f32 + ju - cx) / fx * z,
-                    (v as f32 + jv - cy) / fy * z,
-                    z,
-                );
-                let pb = r * pc + t;
-                *out_i = PointXyz {
-                    x: pb.x,
-                    y: pb.y,
-                    z: pb.z,
-                };
-                valid += 1;
+                valid += u32::from(p.is_some());
+                out.push(p.unwrap_or(PointXyz::NAN));
             }
         }
         valid
@@ -767,6 +768,14 @@ impl Camera for SimCamera {
     }
 
     fn capture(&mut self, out: &mut [PointXyz]) -> Result<FrameInfo, CameraCaptureError> {
+        self.capture_into(FrameWriter::over(out))
+            .map(|(info, _)| info)
+    }
+
+    fn capture_into<'a>(
+        &mut self,
+        mut out: FrameWriter<'a>,
+    ) -> Result<(FrameInfo, Frame<'a>), CameraCaptureError> {
         let need = self.cfg.width as usize * self.cfg.height as usize;
         if out.len() != need {
             return Err(CameraCaptureError::BufferSize {
@@ -780,7 +789,14 @@ impl Camera for SimCamera {
         let capture_ns = monotonic_ns().max(self.last_ns + 1);
         self.last_ns = capture_ns;
         self.render_depth();
-        let valid_points = self.points_into(out);
+        let valid_points = self.points_into(&mut out);
+        // Both noise models write every pixel once, in order.
+        let mut frame = out.finish().ok_or(CameraCaptureError::BufferSize {
+            got: need,
+            need,
+            width: self.cfg.width,
+            height: self.cfg.height,
+        })?;
         self.frame += 1;
         let mut info = FrameInfo {
             width: self.cfg.width,
@@ -793,10 +809,10 @@ impl Camera for SimCamera {
         };
         let test = crate::cloud_filter::MixedPixelTest::new(self.cfg.mixed_pixel_filter_deg);
         if let (Some(test), Some(g)) = (test, crate::cloud_filter::FrameGeometry::of_info(&info)) {
-            let dropped = crate::cloud_filter::drop_mixed_pixels(out, &g, &test);
+            let dropped = crate::cloud_filter::drop_mixed_pixels(frame.points_mut(), &g, &test);
             info.valid_points = valid_points.saturating_sub(dropped as u32);
         }
-        Ok(info)
+        Ok((info, frame))
     }
 
     fn max_points(&self) -> usize {

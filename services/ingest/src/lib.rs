@@ -9,7 +9,7 @@
 
 use core::time::Duration;
 use hw::Camera;
-use hw::camera::{CameraCaptureError, CameraInfo, FrameInfo};
+use hw::camera::{CameraCaptureError, CameraInfo, Frame, FrameInfo, FrameWriter};
 use hw::geom::row_major_from_iso;
 use hw::replay::ReplayCamera;
 use hw::scene::SimScene;
@@ -139,6 +139,12 @@ impl Camera for WorldCamera {
     }
     fn capture(&mut self, out: &mut [PointXyz]) -> Result<FrameInfo, CameraCaptureError> {
         self.camera.capture(out)
+    }
+    fn capture_into<'a>(
+        &mut self,
+        out: FrameWriter<'a>,
+    ) -> Result<(FrameInfo, Frame<'a>), CameraCaptureError> {
+        self.camera.capture_into(out)
     }
     fn max_points(&self) -> usize {
         self.camera.max_points()
@@ -287,14 +293,30 @@ impl CloudPublisher {
             }
             .into());
         }
-        let mut sample = self
-            .publisher
-            .loan_slice(n)
-            .map_err(|e| IngestFrameError::Loan {
-                points: n,
-                message: format!("{e:?}"),
-            })?;
-        let info = camera.capture(sample.payload_mut())?;
+        // Loaned uninitialised: the camera writes every point once (a default-initialised
+        // loan wrote 1.3 M NaN points first, on the capture → release path).
+        let mut sample =
+            self.publisher
+                .loan_slice_uninit(n)
+                .map_err(|e| IngestFrameError::Loan {
+                    points: n,
+                    message: format!("{e:?}"),
+                })?;
+        let base = sample.payload_mut().as_ptr().cast::<PointXyz>();
+        let (info, frame) = camera.capture_into(FrameWriter::new(sample.payload_mut()))?;
+        if frame.points().as_ptr() != base || frame.points().len() != n {
+            // A camera may only hand back the frame it wrote into the loan.
+            return Err(CameraCaptureError::BufferSize {
+                got: frame.points().len(),
+                need: n,
+                width: w,
+                height: h,
+            }
+            .into());
+        }
+        // SAFETY: `frame` is the loaned buffer (checked above), and a `Frame` exists only once
+        // its `FrameWriter` has written every element.
+        let mut sample = unsafe { sample.assume_init() };
         let mut header = header_for(&info, cycle_id, part);
         header.publish_ns = monotonic_ns();
         *sample.user_header_mut() = header;

@@ -612,11 +612,62 @@ fn render(frames: usize, width: u32, height: u32) -> Result<()> {
         p50 / 1e6,
         p95 / 1e6
     );
+    // What the ingest's loan costs around the render: a default-initialised loan writes every
+    // point (NaN) before the camera writes it again; an uninitialised one is written once.
+    let mut raw = vec![std::mem::MaybeUninit::new(PointXyz::NAN); n];
+    let timed = |f: &mut dyn FnMut() -> Result<()>| -> Result<(f64, f64)> {
+        let mut t = Vec::with_capacity(frames);
+        for _ in 0..frames {
+            let t0 = monotonic_ns();
+            f()?;
+            t.push(monotonic_ns() - t0);
+        }
+        let (p50, p95, _) = quantiles(&mut t);
+        Ok((p50 / 1e6, p95 / 1e6))
+    };
+    let prefill = timed(&mut || {
+        let mut frame = hw::FrameWriter::new(&mut raw).fill(PointXyz::NAN);
+        cam.capture(frame.points_mut())?;
+        Ok(())
+    })?;
+    let once = timed(&mut || {
+        cam.capture_into(hw::FrameWriter::new(&mut raw))?;
+        Ok(())
+    })?;
+    let cell_name = format!("bench-render-{}", std::process::id());
+    let cell = Cell::new(&cell_name)?;
+    let node = cell.node("bench-render")?;
+    let svc = cell.cloud(&node)?;
+    let publisher = ingest::CloudPublisher::new(&cell, &svc, n)?;
+    let mut k = 0;
+    let published = timed(&mut || {
+        k += 1;
+        publisher.publish(cam.as_mut(), k, Default::default())?;
+        Ok(())
+    })?;
+    drop(publisher);
+    drop(svc);
+    drop(node);
+    cell.remove_leftovers();
+    for (what, (p50, p95)) in [
+        (
+            "NaN pre-fill, then capture (a default-initialised loan)",
+            prefill,
+        ),
+        (
+            "capture into an uninitialised buffer (the ingest now)",
+            once,
+        ),
+        ("ingest publish: loan, capture, send", published),
+    ] {
+        println!("  {what}: median {p50:.2} ms   p95 {p95:.2} ms");
+    }
     Ok(())
 }
 
-/// A camera that writes one point: the loaned frame is already initialised by `loan_slice`
-/// exactly as in the raw iceoryx2 path, so both producers leave the caches in the same state.
+/// A camera that writes one point: the loaned frame is initialised first (`Camera::capture_into`'s
+/// provided NaN fill) as `loan_slice` does in the raw iceoryx2 path, so both producers leave the
+/// caches in the same state.
 /// (A producer that rewrites every point of a 64 MiB frame with ordinary stores adds ~3 µs to the
 /// next delivery, whatever the transport: measured, see BENCHMARKS.md.)
 struct PatternCamera {
