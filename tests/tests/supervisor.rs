@@ -108,7 +108,7 @@ fn a_crashing_stage_is_restarted_with_backoff_then_the_cell_holds() {
     let cell = unique_cell("crash");
     let child = spawn_pickcell(&["run", "--config", cfg.to_str().unwrap(), "--cell", &cell]);
     let pid = child.id();
-    // Three deaths (200 ms of life each, restarts after 200 then 400 ms) take about 1.5 s;
+    // Three deaths (200 ms of life each, restarts at once then after 200 ms) take about 1 s;
     // the hold is checked well after.
     std::thread::sleep(Duration::from_secs(6));
     assert!(
@@ -128,9 +128,15 @@ fn a_crashing_stage_is_restarted_with_backoff_then_the_cell_holds() {
         err.contains("stage 'ingest' failed 3 times within 600 s (last: exit code 3); it is not restarted and the cell holds"),
         "{err}"
     );
-    assert!(
-        err.contains("backoff_ms=400"),
-        "the second restart waited twice as long\n{err}"
+    let backoffs: Vec<&str> = err
+        .lines()
+        .filter(|l| l.contains("stage died; restarting"))
+        .filter_map(|l| l.split("backoff_ms=").nth(1)?.split_whitespace().next())
+        .collect();
+    assert_eq!(
+        backoffs,
+        ["0", "200"],
+        "the first death is restarted at once, the next one soon after its start waits\n{err}"
     );
     // The summary is printed, with the hold.
     assert!(out.contains("frames") && out.contains("HOLD"), "{out}");
@@ -400,7 +406,7 @@ fn after_an_ingest_restart_in_stream_mode_cycle_ids_keep_increasing() {
         })
         .expect("an ingest process");
     signal(ingest, libc::SIGKILL);
-    // The restarted ingest streams again (200 ms backoff), for a while.
+    // The restarted ingest streams again (restarted at once), for a while.
     std::thread::sleep(Duration::from_millis(2500));
     sigterm(pid);
     let (status, out, err) = wait_output(daemon, Duration::from_secs(30));

@@ -72,7 +72,8 @@ struct Running {
     recent_restarts_ns: std::collections::VecDeque<u64>,
     /// Dead, to be started again at this time (the backoff).
     restart_at_ns: Option<u64>,
-    /// Deaths in a row, each within [`STABLE_NS`] of its start (the backoff's exponent).
+    /// Deaths in a row, each after the first within [`STABLE_NS`] of its start (the backoff's
+    /// exponent).
     quick_deaths: u32,
     /// Restarted when it dies; a trial (a planner in shadow) or a retiring process is not.
     restart: bool,
@@ -85,8 +86,8 @@ struct Retiring {
     kill_at_ns: u64,
 }
 
-/// A stage that ran this long before it died is restarted after the base backoff again: the
-/// backoff grows only for a crash loop, not for separate faults.
+/// A stage that ran this long before it died is restarted at once again: the backoff grows only
+/// for a crash loop, not for separate faults.
 const STABLE_NS: u64 = 10_000_000_000;
 
 /// Something that happened to a stage.
@@ -331,8 +332,8 @@ impl Stages {
         self.held.as_deref()
     }
 
-    /// Reaps exited stages and kills hung ones, restarting both after a backoff (doubling per
-    /// death within the restart window); a stage over its budget is left dead and the cell
+    /// Reaps exited stages and kills hung ones, restarting both (at once, or after a backoff
+    /// that doubles while a stage keeps dying soon after its start); a stage over its budget is left dead and the cell
     /// holds. `cell` cleans the dead nodes' shared memory before a restart.
     pub fn poll(&mut self, cell: &Cell) -> Result<Vec<StageEvent>, SupervisorRunError> {
         let mut events = Vec::new();
@@ -409,8 +410,12 @@ impl Stages {
             if now.saturating_sub(r.started_ns) >= STABLE_NS {
                 r.quick_deaths = 0;
             }
-            let backoff =
-                self.liveness.restart_backoff.as_nanos() as u64 * (1u64 << r.quick_deaths.min(5));
+            // A stage that had been running is restarted at once (its outage is the cell's
+            // outage); only deaths in a row soon after a start wait, base × 2^(n-1).
+            let backoff = match r.quick_deaths {
+                0 => 0,
+                n => self.liveness.restart_backoff.as_nanos() as u64 * (1u64 << (n - 1).min(5)),
+            };
             r.quick_deaths += 1;
             r.restart_at_ns = Some(now + backoff);
             tracing::warn!(stage = %r.spec.name, %cause, restart = r.restarts, backoff_ms = backoff / 1_000_000, cleaned_nodes = cleaned, "stage died; restarting");

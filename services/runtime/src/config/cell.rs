@@ -30,9 +30,10 @@ pub struct CellSection {
     /// Restarts older than this many seconds no longer count against `max-restarts`.
     #[serde(default = "d_restart_window")]
     pub restart_window_s: f64,
-    /// Wait before restarting a stage that died, doubled for each further death in a row of a
-    /// stage that ran less than 10 s (at most 32 times this), ms: a stage that dies at once is
-    /// not restarted in a tight loop, one that ran a while comes back after this again.
+    /// Wait before the second restart of a stage that keeps dying within 10 s of its start,
+    /// doubled for each further such death (at most 32 times this), ms. A stage that dies after
+    /// running longer (or for the first time) is restarted at once: a crash loop is not
+    /// restarted in a tight loop, a separate fault costs no wait.
     #[serde(default = "d_backoff")]
     pub restart_backoff_ms: f64,
     /// Folder of the cell's durable state (journal, simulated world, intervention files),
