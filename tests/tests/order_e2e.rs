@@ -71,7 +71,7 @@ fn config(
         ("fine-speed-mm-s = 60".into(), "fine-speed-mm-s = 400".into()),
         ("gripper-speed-mm-s = 150".into(), "gripper-speed-mm-s = 1000".into()),
         ("delay-ms = 500".into(), "delay-ms = 100".into()),
-        ("max-attempts = 8".into(), format!("max-attempts = {attempts}")),
+        ("max-attempts = 12".into(), format!("max-attempts = {attempts}")),
     ];
     rep.extend(extra.iter().map(|(a, b)| (a.to_string(), b.to_string())));
     let refs: Vec<(&str, &str)> = rep.iter().map(|(a, b)| (a.as_str(), b.as_str())).collect();
@@ -191,8 +191,24 @@ fn a_part_the_matcher_cannot_find_goes_through_the_simulated_operator() {
         out.contains("hinted=true"),
         "the matcher refined the operator's pose\n{out}"
     );
+    // Each pile is looked at twice (a retake) before it is re-piled, twice, then a person.
+    assert!(out.contains("retakes after refusal  3"), "{out}");
+    assert!(out.contains("randomize-bin          2"), "{out}");
     let j = journal(d.path(), &cell);
     assert_eq!(count_rows(&j, "interventions").unwrap(), 1);
+    let decisions: Vec<String> = rusqlite::Connection::open(&j)
+        .unwrap()
+        .prepare("SELECT decision FROM cycles ORDER BY id")
+        .unwrap()
+        .query_map([], |r| r.get(0))
+        .unwrap()
+        .map(|r| r.unwrap())
+        .collect();
+    assert_eq!(
+        decisions[..6],
+        ["retake", "randomize", "retake", "randomize", "retake", "intervention"],
+        "{decisions:?}"
+    );
     check_deliveries(d.path(), &cell, 1, &out);
     // The request carried the scene image and the cloud.
     let shots: Vec<_> =
@@ -265,8 +281,10 @@ fn a_refit_from_the_journal_learns_the_frames_an_operator_answered() {
             ),
             ("accept-probability = 0.7", "accept-probability = 0.95"),
             ("operator-prior = 0.9", "operator-prior = 0"),
-            // The bins this test's assertions were made on: one re-pile before each ask.
+            // The bins this test's assertions were made on: one re-pile before each ask, no
+            // retake.
             ("repile-before-asking = 2", "repile-before-asking = 1"),
+            ("retakes-before-repile = 1", "retakes-before-repile = 0"),
         ],
     );
     let cell = unique_cell("refit");

@@ -448,6 +448,7 @@ pub fn run_orders(
         accept_probability: cfg.gate.accept_probability,
         max_attempts: o.max_attempts,
         repile_before_asking: o.repile_before_asking,
+        retakes_before_repile: o.retakes_before_repile,
         active_generation: 1,
         swap,
         exit_when_idle,

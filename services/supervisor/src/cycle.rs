@@ -551,6 +551,9 @@ pub enum Action {
     Randomize(Why),
     /// Capture again (the cycle was late, shed or lost).
     Retry,
+    /// Capture the same bin again before re-piling it: the gate refused the match, and a
+    /// second look (its own sensor noise, its own match) costs a capture, not a re-pile.
+    Retake,
 }
 
 /// Why the bin is re-piled.
@@ -601,6 +604,9 @@ pub struct Context {
     /// A refused match re-piles the bin instead of asking a person (the item has re-piles for
     /// refusals left, `order.repile-before-asking`).
     pub repile_first: bool,
+    /// A refused match is looked at again before anything else (the bin has retakes left
+    /// since it was last re-piled, `order.retakes-before-repile`).
+    pub retake_first: bool,
 }
 
 /// Fig. 7 as one table: the action after cycle end `e`.
@@ -611,6 +617,7 @@ pub struct Context {
 /// | released | – | – | pick |
 /// | refused | no | operator | ask (the gate's reason) |
 /// | refused | yes | – | randomize |
+/// | refused | no | retakes left | retake |
 /// | refused | no | re-piles for refusals left | randomize |
 /// | no plan | – | σ ≤ low σ | randomize |
 /// | no plan | no | σ > low σ, operator | ask (no plan) |
@@ -630,6 +637,7 @@ pub fn decide(e: &Ended, c: &Context) -> Action {
         End::Released(..) if c.repeats_failed_pick => Action::Randomize(Why::RepeatOfFailedPick),
         End::Released(..) => Action::Pick,
         End::Refused(_) if e.hinted => Action::Randomize(Why::OperatorPoseRefused),
+        End::Refused(_) if c.retake_first => Action::Retake,
         End::Refused(_) if c.repile_first => Action::Randomize(Why::RefusedRepileFirst),
         End::Refused(v) => ask(v.reason),
         End::NoPlan(p, _) if p.sigma_position_m <= c.low_sigma_m => {
@@ -738,6 +746,7 @@ mod tests {
             low_sigma_m: 0.0005,
             repeats_failed_pick: false,
             repile_first: false,
+            retake_first: false,
         }
     }
 
@@ -799,6 +808,17 @@ mod tests {
         );
         assert_eq!(
             decide(&e[0], &first),
+            Action::Randomize(Why::OperatorPoseRefused)
+        );
+        // Refused, not hinted, retakes left → the same bin again before a re-pile or a
+        // person; the operator's pose refused still re-piles.
+        let look = Context {
+            retake_first: true,
+            ..first
+        };
+        assert_eq!(decide(&e1[0], &look), Action::Retake);
+        assert_eq!(
+            decide(&e[0], &look),
             Action::Randomize(Why::OperatorPoseRefused)
         );
         // Accepted but below the accept level → refused.

@@ -45,6 +45,9 @@ pub struct OrderOptions {
     /// A match the gate refuses re-piles the bin this many times (per part, since its item's
     /// last delivery or person asked) before a person is asked.
     pub repile_before_asking: u32,
+    /// A match the gate refuses is captured again this many times (per pile) before the bin
+    /// is re-piled or a person asked.
+    pub retakes_before_repile: u32,
     /// Planner generation whose plans may be released.
     pub active_generation: u64,
     /// How planner swaps are carried out.
@@ -108,6 +111,8 @@ pub struct OrderSummary {
     pub interventions: (u64, u64),
     /// Randomize-bin actions.
     pub randomizations: u64,
+    /// Captures of the same bin again after a refused match (before a re-pile).
+    pub retakes: u64,
     /// Cycles run, deadline misses.
     pub cycles: u64,
     /// Cycles that missed their deadline.
@@ -211,6 +216,7 @@ impl OrderSummary {
             self.interventions.0, self.interventions.1
         );
         s += &format!("  randomize-bin          {}\n", self.randomizations);
+        s += &format!("  retakes after refusal  {}\n", self.retakes);
         let tp: Vec<u64> = self
             .time_per_part_s
             .iter()
@@ -616,7 +622,7 @@ pub fn run_orders(
         pick_frame: None,
         item_clock_ns: monotonic_ns(),
         failed_picks: Vec::new(),
-        refusal_repiles: ((0, 0), 0),
+        refusals: Refusals::default(),
         picking: None,
         renderer,
     };
@@ -767,11 +773,22 @@ struct OrderMode<'a> {
     item_clock_ns: u64,
     /// Picks that failed since the last re-pile (part, estimated position).
     failed_picks: Vec<(String, [f64; 3])>,
-    /// Re-piles for refused matches of one item since its last delivery or person asked.
-    refusal_repiles: ((i64, u32), u32),
+    /// What refused matches of the item in hand have cost so far.
+    refusals: Refusals,
     /// The pick under way (part, estimated position).
     picking: Option<(String, [f64; 3])>,
     renderer: std::io::Result<intervention::Renderer>,
+}
+
+/// What refused matches of one order item have cost since its last delivery or person asked.
+#[derive(Debug, Default, Clone, Copy)]
+struct Refusals {
+    /// The item (order, index).
+    item: (i64, u32),
+    /// Re-piles for refused matches.
+    repiles: u32,
+    /// Captures of the same pile again after a refusal, since the last re-pile.
+    retakes: u32,
 }
 
 impl crate::drive::Mode for OrderMode<'_> {
@@ -1007,7 +1024,7 @@ impl crate::drive::Mode for OrderMode<'_> {
             kept,
             pick_frame,
             failed_picks,
-            refusal_repiles,
+            refusals,
             picking,
             renderer,
             ..
@@ -1099,13 +1116,17 @@ impl crate::drive::Mode for OrderMode<'_> {
         // What to do next (Fig. 7, crate::cycle::decide). A failed pick leaves the bin as
         // it was, so the same match and plan come back; a second try of the same thing
         // would fail the same way (e.g. a wrong match the gate trusted): re-pile instead.
-        if refusal_repiles.0 != (order_id, idx) {
-            *refusal_repiles = ((order_id, idx), 0);
+        if refusals.item != (order_id, idx) {
+            *refusals = Refusals {
+                item: (order_id, idx),
+                ..Refusals::default()
+            };
         }
         let ctx = crate::cycle::Context {
             operator: opts.operator || !opts.operator_timeout.is_zero(),
             low_sigma_m: opts.low_sigma_m,
-            repile_first: refusal_repiles.1 < opts.repile_before_asking,
+            repile_first: refusals.repiles < opts.repile_before_asking,
+            retake_first: refusals.retakes < opts.retakes_before_repile,
             repeats_failed_pick: matches!(e.end, End::Released(..))
                 && v_end.is_some_and(|v| {
                     repeats(failed_picks, &item.part, &v.detection.base_from_part)
@@ -1225,12 +1246,15 @@ impl crate::drive::Mode for OrderMode<'_> {
                     _ => shared_types::IDENTITY_4X4,
                 };
                 want_operator = Some((r, guess));
-                refusal_repiles.1 = 0;
+                refusals.repiles = 0;
+                refusals.retakes = 0;
             }
             Action::Randomize(why) => {
                 if why == crate::cycle::Why::RefusedRepileFirst {
-                    refusal_repiles.1 += 1;
+                    refusals.repiles += 1;
                 }
+                // A new pile: a new look's worth of retakes.
+                refusals.retakes = 0;
                 if why == crate::cycle::Why::RepeatOfFailedPick {
                     rec.decision = "randomize".into();
                     rec.reason = "repeat-of-failed-pick".into();
@@ -1239,6 +1263,15 @@ impl crate::drive::Mode for OrderMode<'_> {
                 want_randomize = Some(why.text());
             }
             Action::Retry => {}
+            Action::Retake => {
+                refusals.retakes += 1;
+                summary.retakes += 1;
+                rec.decision = "retake".into();
+                tracing::info!(
+                    retake = refusals.retakes,
+                    "match refused; capturing the same bin again before re-piling"
+                );
+            }
         }
         if let Some((r, guess)) = want_operator {
             report.decision = decision::INTERVENTION;
@@ -1325,7 +1358,7 @@ impl crate::drive::Mode for OrderMode<'_> {
             pick_frame,
             item_clock_ns,
             failed_picks,
-            refusal_repiles,
+            refusals,
             picking,
             renderer,
             ..
@@ -1353,7 +1386,8 @@ impl crate::drive::Mode for OrderMode<'_> {
                         it.delivered += 1;
                         // The attempt limit is per part: the next part starts afresh.
                         it.attempts = 0;
-                        refusal_repiles.1 = 0;
+                        refusals.repiles = 0;
+                        refusals.retakes = 0;
                         if it.delivered >= it.count {
                             it.state = "done".into();
                         }

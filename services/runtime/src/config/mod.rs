@@ -451,6 +451,12 @@ impl CellConfig {
             100.0,
         )?;
         r(
+            "order.retakes-before-repile",
+            o.retakes_before_repile as f64,
+            0.0,
+            100.0,
+        )?;
+        r(
             "order.destination-yaw-deg",
             o.destination_yaw_deg,
             -360.0,
@@ -747,7 +753,7 @@ mod tests {
         );
         let e = load(&text).unwrap_err().to_string();
         assert!(e.contains("order.destination-mm"), "{e}");
-        let text = EMBEDDED_CELL_TOML.replace("max-attempts = 8", "max-attempts = 0");
+        let text = EMBEDDED_CELL_TOML.replace("max-attempts = 12", "max-attempts = 0");
         assert!(
             load(&text)
                 .unwrap_err()

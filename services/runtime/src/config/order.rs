@@ -44,6 +44,14 @@ pub struct OrderSection {
     /// asked: a person's time for the cell's.
     #[serde(default = "d_repile_first")]
     pub repile_before_asking: u32,
+    /// A match the gate refuses is captured again this many times (per pile) before the bin
+    /// is re-piled or a person asked: a second look with its own sensor noise costs a capture,
+    /// a re-pile costs a randomize motion.
+    #[serde(default = "d_retakes")]
+    pub retakes_before_repile: u32,
+}
+fn d_retakes() -> u32 {
+    1
 }
 fn d_repile_first() -> u32 {
     2
@@ -55,7 +63,7 @@ fn d_pitch() -> [f64; 3] {
     [0.0, 60.0, 0.0]
 }
 fn d_attempts() -> u32 {
-    8
+    12
 }
 impl Default for OrderSection {
     fn default() -> Self {
@@ -66,6 +74,7 @@ impl Default for OrderSection {
             destination_yaw_deg: 0.0,
             max_attempts: d_attempts(),
             repile_before_asking: d_repile_first(),
+            retakes_before_repile: d_retakes(),
         }
     }
 }
