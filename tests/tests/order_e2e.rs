@@ -206,7 +206,14 @@ fn a_part_the_matcher_cannot_find_goes_through_the_simulated_operator() {
         .collect();
     assert_eq!(
         decisions[..6],
-        ["retake", "randomize", "retake", "randomize", "retake", "intervention"],
+        [
+            "retake",
+            "randomize",
+            "retake",
+            "randomize",
+            "retake",
+            "intervention"
+        ],
         "{decisions:?}"
     );
     check_deliveries(d.path(), &cell, 1, &out);
