@@ -581,12 +581,7 @@ impl SimCamera {
                     let n: f32 = rng.sample(StandardNormal);
                     let z = z0 + sigma * n;
                     let pc = Vector3::new((u as f32 - cx) / fx * z, (v as f32 - cy) / fy * z, z);
-                    let pb = r * pc + t;
-                    Some(PointXyz {
-                        x: pb.x,
-                        y: pb.y,
-                        z: pb.z,
-                    })
+                    Some(to_base(&r, &t, pc))
                 };
                 valid += u32::from(p.is_some());
                 out.push(p.unwrap_or(PointXyz::NAN));
@@ -747,18 +742,24 @@ impl SimCamera {
                         (v as f32 + jv - cy) / fy * z,
                         z,
                     );
-                    let pb = r * pc + t;
-                    Some(PointXyz {
-                        x: pb.x,
-                        y: pb.y,
-                        z: pb.z,
-                    })
+                    Some(to_base(&r, &t, pc))
                 };
                 valid += u32::from(p.is_some());
                 out.push(p.unwrap_or(PointXyz::NAN));
             }
         }
         valid
+    }
+}
+
+/// A camera-frame point in the base frame (`r`, `t`: base_from_camera).
+#[inline]
+fn to_base(r: &Matrix3<f32>, t: &Vector3<f32>, pc: Vector3<f32>) -> PointXyz {
+    let pb = r * pc + t;
+    PointXyz {
+        x: pb.x,
+        y: pb.y,
+        z: pb.z,
     }
 }
 
