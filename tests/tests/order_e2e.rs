@@ -71,7 +71,7 @@ fn config(
         ("fine-speed-mm-s = 60".into(), "fine-speed-mm-s = 400".into()),
         ("gripper-speed-mm-s = 150".into(), "gripper-speed-mm-s = 1000".into()),
         ("delay-ms = 500".into(), "delay-ms = 100".into()),
-        ("max-attempts = 12".into(), format!("max-attempts = {attempts}")),
+        ("max-attempts = 16".into(), format!("max-attempts = {attempts}")),
     ];
     rep.extend(extra.iter().map(|(a, b)| (a.to_string(), b.to_string())));
     let refs: Vec<(&str, &str)> = rep.iter().map(|(a, b)| (a.as_str(), b.as_str())).collect();

@@ -753,7 +753,7 @@ mod tests {
         );
         let e = load(&text).unwrap_err().to_string();
         assert!(e.contains("order.destination-mm"), "{e}");
-        let text = EMBEDDED_CELL_TOML.replace("max-attempts = 12", "max-attempts = 0");
+        let text = EMBEDDED_CELL_TOML.replace("max-attempts = 16", "max-attempts = 0");
         assert!(
             load(&text)
                 .unwrap_err()

@@ -37,7 +37,8 @@ pub struct OrderSection {
     /// Direction of the destination's X axis (the pinch axis at release) about the vertical, deg.
     #[serde(default)]
     pub destination_yaw_deg: f64,
-    /// Pick attempts (cycles) per part before the item is given up.
+    /// Captures per part (each a cycle: a look at a fresh pile or a retake) before the item is
+    /// given up.
     #[serde(default = "d_attempts")]
     pub max_attempts: u32,
     /// A match the gate refuses re-piles the bin this many times (per part) before a person is
@@ -63,7 +64,7 @@ fn d_pitch() -> [f64; 3] {
     [0.0, 60.0, 0.0]
 }
 fn d_attempts() -> u32 {
-    12
+    16
 }
 impl Default for OrderSection {
     fn default() -> Self {
