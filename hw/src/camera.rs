@@ -141,24 +141,24 @@ impl<'a> FrameWriter<'a> {
 
     /// The written frame, if exactly every element was written.
     pub fn finish(self) -> Option<Frame<'a>> {
-        if self.written != self.out.len() {
-            return None;
-        }
-        let len = self.out.len();
-        // SAFETY: every one of the `len` elements was written by `push`.
-        let points = unsafe {
-            std::slice::from_raw_parts_mut(self.out.as_mut_ptr().cast::<PointXyz>(), len)
-        };
-        Some(Frame { points })
+        (self.written == self.out.len()).then(|| self.into_frame())
     }
 
     /// Every element set to `p` (then overwritten by a camera's `capture`).
-    pub fn fill(self, p: PointXyz) -> Frame<'a> {
+    pub fn fill(mut self, p: PointXyz) -> Frame<'a> {
         for slot in self.out.iter_mut() {
             slot.write(p);
         }
+        self.written = self.out.len();
+        self.into_frame()
+    }
+
+    /// The buffer as points; only called once `written` covers every element.
+    fn into_frame(self) -> Frame<'a> {
+        debug_assert_eq!(self.written, self.out.len());
         let len = self.out.len();
-        // SAFETY: every element was just written.
+        // SAFETY: callers reach here only once all `len` elements were written (`finish`
+        // checks it, `fill` has just written them).
         let points = unsafe {
             std::slice::from_raw_parts_mut(self.out.as_mut_ptr().cast::<PointXyz>(), len)
         };

@@ -333,8 +333,9 @@ impl Stages {
     }
 
     /// Reaps exited stages and kills hung ones, restarting both (at once, or after a backoff
-    /// that doubles while a stage keeps dying soon after its start); a stage over its budget is left dead and the cell
-    /// holds. `cell` cleans the dead nodes' shared memory before a restart.
+    /// that doubles while a stage keeps dying soon after its start); a stage over its budget
+    /// is left dead and the cell holds. `cell` cleans the dead nodes' shared memory before a
+    /// restart.
     pub fn poll(&mut self, cell: &Cell) -> Result<Vec<StageEvent>, SupervisorRunError> {
         let mut events = Vec::new();
         self.reap_retiring(&mut events);
