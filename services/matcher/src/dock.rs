@@ -151,7 +151,8 @@ pub const ICP_TANGENTIAL_WEIGHT: f64 = 0.3;
 
 /// Point-to-plane ICP from `pose`, with a weak point-to-point term in the plane
 /// ([`ICP_TANGENTIAL_WEIGHT`]); returns the refined pose, the point-to-plane residual σ (m) and
-/// the 6 × 6 information matrix JᵀJ (rotation first, then translation).
+/// the 6 × 6 information matrix JᵀJ (rotation about the base origin first, then translation),
+/// and the same of the point-to-plane rows alone in the last step ([`refine_planes`]).
 pub fn refine(
     scene: &ScoreScene,
     model: &Model,
@@ -160,14 +161,31 @@ pub fn refine(
     prm: &ScoreParams,
     iterations: usize,
 ) -> (Isometry3<f64>, f64, Matrix6<f64>) {
+    let (p, s, i, _) = refine_planes(scene, model, pose, subset, prm, iterations);
+    (p, s, i)
+}
+
+/// [`refine`], also returning the information of the point-to-plane rows alone: what the seen
+/// surfaces' shapes fix of the pose (a single flat face fixes nothing in its plane), without the
+/// tangential pull that holds it there.
+pub fn refine_planes(
+    scene: &ScoreScene,
+    model: &Model,
+    pose: &Isometry3<f64>,
+    subset: &[usize],
+    prm: &ScoreParams,
+    iterations: usize,
+) -> (Isometry3<f64>, f64, Matrix6<f64>, Matrix6<f64>) {
     let mut pose = *pose;
     let mut sigma = f64::INFINITY;
     let mut info = Matrix6::zeros();
+    let mut plane_info = Matrix6::zeros();
     let cam_base = scene.camera_from_base.inverse() * Point3::origin();
     for it in 0..iterations {
         let gate = if it < iterations / 2 { 0.006 } else { 0.003 };
         let cam_model = pose.inverse() * cam_base;
         let mut jtj = Matrix6::zeros();
+        let mut jtp = Matrix6::zeros();
         let mut jtr = Vector6::zeros();
         let mut sr2 = 0.0;
         let mut n = 0usize;
@@ -208,6 +226,7 @@ pub fn refine(
             };
             let j = row(&nq);
             jtj += j * j.transpose();
+            jtp += j * j.transpose();
             jtr += j * r;
             let t1 = nq
                 .cross(&if nq.x.abs() < 0.9 {
@@ -240,11 +259,12 @@ pub fn refine(
         );
         sigma = (sr2 / (n as f64 - 6.0).max(1.0)).sqrt();
         info = jtj;
+        plane_info = jtp;
         if w.norm() < 1e-6 && t.norm() < 1e-7 {
             break;
         }
     }
-    (pose, sigma, info)
+    (pose, sigma, info, plane_info)
 }
 
 /// Model edges up to the model's symmetry: one representative per orbit.

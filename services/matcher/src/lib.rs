@@ -7,14 +7,18 @@
 //! for every compatible (scene edge, model edge) pair, dock the model and line-search the
 //! translation along the edge for the lowest ρ (mean nearest-neighbour distance of the visible
 //! model points), both kinds ranked by the same score → beyond the paper: point-to-plane ICP
-//! refinement of the best candidates, several distinct instances (non-maximum suppression), and
-//! a per-detection pose uncertainty from the ICP residual and information matrix.
+//! refinement of the best candidates; a face the camera sees whole (a part lying flat under an
+//! overhead camera) then places the posture in the face's plane by its area's centroid and axes,
+//! weighed against what ICP's surfaces fix there (`face`); several distinct instances
+//! (non-maximum suppression), and a per-detection pose uncertainty from the ICP residual and
+//! information matrix.
 //!
 //! Everything here runs in-process on a [`features::CloudView`]; the stage process wiring is in
 //! the `stage` module.
 
 pub mod boundary;
 pub mod dock;
+pub mod face;
 pub mod features;
 pub mod stage;
 
@@ -91,6 +95,9 @@ pub struct MatcherParams {
     /// beyond its outline: the plane belongs to a larger object (a wrong part type, or a piece
     /// of a bigger part that looks like this one).
     pub max_overhang: f64,
+    /// After the polish, a face seen whole is aligned in its plane by its area's centroid and
+    /// axes (`face`); `None` leaves every posture as ICP made it.
+    pub face: Option<face::FaceParams>,
 }
 
 impl Default for MatcherParams {
@@ -121,6 +128,7 @@ impl Default for MatcherParams {
             filtered_penalty_m: 0.004,
             outline_margin_m: 0.003,
             max_overhang: 0.05,
+            face: Some(face::FaceParams::default()),
         }
     }
 }
@@ -254,16 +262,15 @@ impl Matcher {
         })
     }
 
-    /// The outline test: the share of the scene's planar surface, among the segments that support
-    /// the posture, that lies beyond the model's outline (farther than `outline_margin_m` from
-    /// every model point). A real part's face ends at its outline; a plane that carries on is a
-    /// larger object that happens to contain a piece shaped like the model. Returns the worst
-    /// segment's share (0 when no segment supports enough points).
-    fn overhang(&self, pose: &Isometry3<f64>, scene: &ScoreScene, feat: &FeatureImage) -> f64 {
-        let prm = &self.params;
+    /// Which scene segments the visible model points at `pose` land on (through their nearest
+    /// scene point, so organised and unorganised clouds are treated alike): (segment, points).
+    fn segment_hits(
+        &self,
+        pose: &Isometry3<f64>,
+        scene: &ScoreScene,
+        feat: &FeatureImage,
+    ) -> Vec<(usize, usize)> {
         let cam_model = pose.inverse() * (scene.camera_from_base.inverse() * Point3::origin());
-        // Which scene segments the visible model points land on (through their nearest scene
-        // point, so organised and unorganised clouds are treated alike).
         let mut hits: Vec<(usize, usize)> = Vec::new();
         for &i in &self.all {
             let q = self.model.points[i];
@@ -271,7 +278,7 @@ impl Matcher {
                 continue;
             }
             let (d, k) = scene.nearest(&(pose * q));
-            if d > prm.score.support_m {
+            if d > self.params.score.support_m {
                 continue;
             }
             let Some(&l) = scene
@@ -289,6 +296,17 @@ impl Matcher {
                 None => hits.push((l, 1)),
             }
         }
+        hits
+    }
+
+    /// The outline test: the share of the scene's planar surface, among the segments that support
+    /// the posture, that lies beyond the model's outline (farther than `outline_margin_m` from
+    /// every model point). A real part's face ends at its outline; a plane that carries on is a
+    /// larger object that happens to contain a piece shaped like the model. Returns the worst
+    /// segment's share (0 when no segment supports enough points).
+    fn overhang(&self, pose: &Isometry3<f64>, scene: &ScoreScene, feat: &FeatureImage) -> f64 {
+        let prm = &self.params;
+        let hits = self.segment_hits(pose, scene, feat);
         let part_from_base = pose.inverse();
         let margin2 = (prm.outline_margin_m * prm.outline_margin_m) as f32;
         let mut worst = 0.0f64;
@@ -724,13 +742,48 @@ impl Matcher {
                 return None;
             }
             // A polish with every model point; if it finds too few correspondences, keep the first.
-            let (p2, s2, i2) = refine(&scene, &self.model, p1, &self.all, &prm.score, 5);
+            let (p2, s2, i2, planes) =
+                dock::refine_planes(&scene, &self.model, p1, &self.all, &prm.score, 5);
             let (pose, sigma, info) = if s2.is_finite() {
                 (p2, s2, i2)
             } else {
                 (*p1, *s1, *i1)
             };
-            let sc = score(&scene, &self.model, &pose, &self.all, &prm.score);
+            let mut sc = score(&scene, &self.model, &pose, &self.all, &prm.score);
+            let mut pose = pose;
+            // A face seen whole places the posture in its plane where ICP cannot (`face`).
+            if let Some(fp) = &prm.face
+                && s2.is_finite()
+                && let Some((l, _)) = self
+                    .segment_hits(&pose, &scene, &feat)
+                    .into_iter()
+                    .filter(|h| h.1 >= 30)
+                    .max_by_key(|h| h.1)
+                && let Some(seg) = feat.segments.get(l)
+                && !face::pinned(&planes, sigma, &seg.normal, fp)
+            {
+                let mut moved = pose;
+                let mut any = false;
+                for _ in 0..2 {
+                    let Some(fit) = face::align(
+                        &self.model,
+                        &moved,
+                        &scene,
+                        &seg.normal,
+                        &seg.centroid,
+                        fs,
+                        fp,
+                    ) else {
+                        break;
+                    };
+                    moved = fit.fuse(&moved, &planes, sigma, fp);
+                    any = true;
+                }
+                if any {
+                    sc = score(&scene, &self.model, &moved, &self.all, &prm.score);
+                    pose = moved;
+                }
+            }
             let (sp, sr) = uncertainty(sigma, &info);
             Some(Found {
                 // Measured below, only for the postures that get that far.

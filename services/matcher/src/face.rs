@@ -1,0 +1,662 @@
+//! In-plane alignment of a face the camera sees whole.
+//!
+//! ICP on a flat face seen from the front holds the face in its plane but barely within it: the
+//! only in-plane pull comes from the face's outline, and the outline is where a depth camera is
+//! worst (mixed pixels, lateral jitter, dropout on the side walls). A part lying flat under an
+//! overhead stereo camera is the case: detections slide 1–5 mm along the face. The face's area,
+//! though, is seen with thousands of points, and the area's centroid and principal axes do not
+//! depend on the noise at its edge. When the scene's segment under a posture is one face of the
+//! model, unoccluded, this moves the posture in the face's plane so that the face's centroid and
+//! principal axes are the segment's.
+
+use domain::cloud::camera_centre;
+use domain::model::Model;
+use domain::visibility::ScoreScene;
+use nalgebra::{
+    Isometry3, Matrix2, Matrix6, Point3, Translation3, Unit, UnitQuaternion, Vector2, Vector3,
+    Vector6,
+};
+
+/// Limits of the alignment.
+#[derive(Debug, Clone, Copy)]
+pub struct FaceParams {
+    /// A model triangle belongs to the face when its normal is within this of the segment's, rad.
+    pub normal_tolerance_rad: f64,
+    /// … and its centroid within this of the segment's plane, metres.
+    pub plane_tolerance_m: f64,
+    /// The segment's area as a share of the model face's: below the first the face is not seen
+    /// whole (or split between segments), above the second the segment is more than this face.
+    pub area_ratio: [f64; 2],
+    /// Most of the face's area that something nearer may hide.
+    pub max_hidden: f64,
+    /// Spacing of the samples of the model face, metres.
+    pub sample_m: f64,
+    /// The largest shift the alignment may make, metres (farther, it is another face).
+    pub max_shift_m: f64,
+    /// The scene's face is looked for this far around the model face's footprint, metres.
+    pub search_margin_m: f64,
+    /// A scene point within this of the segment's plane is on the face, metres.
+    pub on_plane_m: f64,
+    /// The largest turn it may make, rad.
+    pub max_turn_rad: f64,
+    /// How well the face's centroid places the face in its plane (1 σ), metres.
+    pub sigma_shift_m: f64,
+    /// How well its axes turn it (1 σ), rad.
+    pub sigma_turn_rad: f64,
+    /// The ICP residual σ is taken as at least this when the two are weighed, metres.
+    pub min_sigma_m: f64,
+    /// The face is not consulted when the surfaces' in-plane information is this many times
+    /// its own ([`pinned`]).
+    pub pinned_ratio: f64,
+    /// The face's principal axes are used for the turn only when its second moments differ by
+    /// this ratio (a nearly round face has no axis to align).
+    pub min_axis_ratio: f64,
+}
+
+impl Default for FaceParams {
+    fn default() -> Self {
+        FaceParams {
+            normal_tolerance_rad: 8f64.to_radians(),
+            plane_tolerance_m: 0.002,
+            area_ratio: [0.8, 1.05],
+            max_hidden: 0.5,
+            sample_m: 0.001,
+            sigma_shift_m: 0.001,
+            sigma_turn_rad: 3f64.to_radians(),
+            min_sigma_m: 0.0003,
+            pinned_ratio: 25.0,
+            max_shift_m: 0.004,
+            search_margin_m: 0.005,
+            on_plane_m: 0.002,
+            max_turn_rad: 8f64.to_radians(),
+            min_axis_ratio: 1.15,
+        }
+    }
+}
+
+/// Area, centroid and central second moments of a planar region in a 2-D basis.
+#[derive(Debug, Clone, Copy)]
+struct Moments {
+    area: f64,
+    centroid: Vector2<f64>,
+    second: Matrix2<f64>,
+}
+
+#[derive(Default)]
+struct Acc {
+    area: f64,
+    first: Vector2<f64>,
+    second: Matrix2<f64>,
+}
+
+impl Acc {
+    fn finish(&self) -> Option<Moments> {
+        if self.area <= 0.0 {
+            return None;
+        }
+        let c = self.first / self.area;
+        Some(Moments {
+            area: self.area,
+            centroid: c,
+            second: self.second / self.area - c * c.transpose(),
+        })
+    }
+}
+
+/// The direction of the larger principal axis, rad in (−π/2, π/2], and the ratio of the two
+/// second moments.
+fn axis(m: &Matrix2<f64>) -> (f64, f64) {
+    let phi = 0.5 * (2.0 * m[(0, 1)]).atan2(m[(0, 0)] - m[(1, 1)]);
+    let tr = m[(0, 0)] + m[(1, 1)];
+    let det = m[(0, 0)] * m[(1, 1)] - m[(0, 1)] * m[(0, 1)];
+    let disc = (tr * tr / 4.0 - det).max(0.0).sqrt();
+    let (l1, l2) = (tr / 2.0 + disc, tr / 2.0 - disc);
+    (phi, if l2 > 0.0 { l1 / l2 } else { f64::INFINITY })
+}
+
+/// Wraps an angle between two axes into (−π/2, π/2].
+fn axis_difference(a: f64) -> f64 {
+    let mut d = a % std::f64::consts::PI;
+    if d > std::f64::consts::FRAC_PI_2 {
+        d -= std::f64::consts::PI;
+    } else if d <= -std::f64::consts::FRAC_PI_2 {
+        d += std::f64::consts::PI;
+    }
+    d
+}
+
+/// The posture moved in the plane through `on_plane` with unit `normal` (a scene segment's, the
+/// normal towards the camera) so that the seen part of the model face lying on that plane has the
+/// centroid and principal axes of the scene's surface there, or `None` when that surface is not
+/// the face (another size, mostly hidden, too far off) — then the posture is left as it was.
+///
+/// `pixel_step`: every this many pixels of the image are looked at.
+pub fn align(
+    model: &Model,
+    pose: &Isometry3<f64>,
+    scene: &ScoreScene,
+    normal: &Vector3<f64>,
+    on_plane: &Point3<f64>,
+    pixel_step: usize,
+    prm: &FaceParams,
+) -> Option<FaceFit> {
+    let k = scene.intrinsics.filter(|k| k.fx > 0.0 && k.fy > 0.0)?;
+    let n = normal.try_normalize(1e-9)?;
+    let c = *on_plane;
+    // A basis of the plane.
+    let u = if n.x.abs() < 0.9 {
+        Vector3::x().cross(&n).normalize()
+    } else {
+        Vector3::y().cross(&n).normalize()
+    };
+    let v = n.cross(&u);
+    let flat = |p: &Point3<f64>| {
+        let d = p - c;
+        Vector2::new(d.dot(&u), d.dot(&v))
+    };
+    let cos_tol = prm.normal_tolerance_rad.cos();
+
+    // The model face: the triangles lying on the segment's plane, facing the same way, sampled
+    // finely; a sample hidden by something nearer is not part of what the camera can see of the
+    // face, so the comparison is between the seen part of the face and the scene's.
+    let project = |p: &Point3<f64>| {
+        let pc = scene.camera_from_base * p;
+        (pc.z > 0.0).then(|| (k.fx * pc.x / pc.z + k.cx, k.fy * pc.y / pc.z + k.cy))
+    };
+    let verts = model.mesh.vertices();
+    let h = prm.sample_m;
+    let mut mf = Acc::default();
+    let (mut face_area, mut hidden_area) = (0.0, 0.0);
+    let (mut lo, mut hi) = (
+        Vector2::repeat(f64::INFINITY),
+        Vector2::repeat(f64::NEG_INFINITY),
+    );
+    let mut face_pts: Vec<Vector2<f64>> = Vec::new();
+    let (mut umin, mut vmin, mut umax, mut vmax) = (f64::INFINITY, f64::INFINITY, 0.0f64, 0.0f64);
+    for t in model.mesh.indices() {
+        let [a, b, cc] = t.map(|i| {
+            let q = verts[i as usize];
+            pose * Point3::new(q.x as f64, q.y as f64, q.z as f64)
+        });
+        let cr = (b - a).cross(&(cc - a));
+        let area = 0.5 * cr.norm();
+        if area <= 0.0 || (cr / (2.0 * area)).dot(&n).abs() < cos_tol {
+            continue;
+        }
+        let g = Point3::from((a.coords + b.coords + cc.coords) / 3.0);
+        if (g - c).dot(&n).abs() > prm.plane_tolerance_m {
+            continue;
+        }
+        face_area += area;
+        // n² equal sub-triangles; each one's centroid stands for its area.
+        let longest = (b - a).norm().max((cc - b).norm()).max((a - cc).norm());
+        let m = ((longest / h).ceil() as usize).clamp(1, 400);
+        let w = area / (m * m) as f64;
+        let (e1, e2) = ((b - a) / m as f64, (cc - a) / m as f64);
+        for i in 0..m {
+            for j in 0..m - i {
+                let up = [(i as f64 + 1.0 / 3.0, j as f64 + 1.0 / 3.0)];
+                let down = [(i as f64 + 2.0 / 3.0, j as f64 + 2.0 / 3.0)];
+                let both = if j + 1 < m - i {
+                    &[up[0], down[0]][..]
+                } else {
+                    &up[..]
+                };
+                for &(x, y) in both {
+                    let p = a + e1 * x + e2 * y;
+                    if scene.occluded_by_scene(&p, 0.003) {
+                        hidden_area += w;
+                        continue;
+                    }
+                    let f = flat(&p);
+                    mf.area += w;
+                    mf.first += w * f;
+                    mf.second += w * f * f.transpose();
+                    lo = lo.inf(&f);
+                    hi = hi.sup(&f);
+                    face_pts.push(f);
+                    let (pu, pv) = project(&p)?;
+                    (umin, vmin, umax, vmax) =
+                        (umin.min(pu), vmin.min(pv), umax.max(pu), vmax.max(pv));
+                }
+            }
+        }
+    }
+    if face_area <= 0.0 || hidden_area > prm.max_hidden * face_area {
+        tracing::trace!(
+            face_area_mm2 = face_area * 1e6,
+            hidden = hidden_area / face_area.max(1e-12),
+            "face: hidden"
+        );
+        return None;
+    }
+    let mf = mf.finish()?;
+    let cell = prm.sample_m.max(0.0005);
+    let margin = prm.search_margin_m;
+    let reach = (margin / cell).ceil() as i64 + 2;
+    lo -= Vector2::repeat(margin + 2.0 * cell);
+    let gw = ((hi.x - lo.x + margin) / cell).ceil() as i64 + 2;
+    let gh = ((hi.y - lo.y + margin) / cell).ceil() as i64 + 2;
+    let cells = (gw * gh).max(0) as usize;
+    let mut on = vec![false; cells];
+    for f in &face_pts {
+        let (gx, gy) = (((f.x - lo.x) / cell) as i64, ((f.y - lo.y) / cell) as i64);
+        if gx >= 0 && gy >= 0 && gx < gw && gy < gh {
+            on[(gy * gw + gx) as usize] = true;
+        }
+    }
+    // Grown by the margin: a disk stamped on every cell at the edge of the face's cells.
+    let mut near = on.clone();
+    let r2 = (margin / cell).powi(2);
+    let at = |x: i64, y: i64| x >= 0 && y >= 0 && x < gw && y < gh && on[(y * gw + x) as usize];
+    for gy in 0..gh {
+        for gx in 0..gw {
+            if !at(gx, gy) || (at(gx - 1, gy) && at(gx + 1, gy) && at(gx, gy - 1) && at(gx, gy + 1))
+            {
+                continue;
+            }
+            for dy in -reach..=reach {
+                for dx in -reach..=reach {
+                    let (x, y) = (gx + dx, gy + dy);
+                    if x < 0 || y < 0 || x >= gw || y >= gh || ((dx * dx + dy * dy) as f64) > r2 {
+                        continue;
+                    }
+                    near[(y * gw + x) as usize] = true;
+                }
+            }
+        }
+    }
+    let in_reach = |f: &Vector2<f64>| {
+        let (x, y) = (((f.x - lo.x) / cell) as i64, ((f.y - lo.y) / cell) as i64);
+        x >= 0 && y >= 0 && x < gw && y < gh && near[(y * gw + x) as usize]
+    };
+
+    // The scene's face: the pixels near the model face's footprint that lie on the segment's
+    // plane, each weighted by the area its pixel covers on the plane. Mixed pixels at the
+    // outline lie off the plane on both sides alike, so they shift neither centroid nor axes.
+    let view = &scene.view;
+    let cam = camera_centre(&scene.camera_from_base.inverse());
+    let axis_c = scene.camera_from_base.inverse().rotation * Vector3::z();
+    let step = pixel_step.max(1);
+    let pixel_sr = (step * step) as f64 / (k.fx * k.fy);
+    let depth = (scene.camera_from_base * c).z.max(1e-3);
+    let pad = (margin + 2.0 * cell) * k.fx.max(k.fy) / depth;
+    let u0 = (umin - pad).floor().max(0.0) as usize;
+    let v0 = (vmin - pad).floor().max(0.0) as usize;
+    let u1 = ((umax + pad).ceil() as usize).min(view.width.saturating_sub(1));
+    let v1 = ((vmax + pad).ceil() as usize).min(view.height.saturating_sub(1));
+    let mut sf = Acc::default();
+    for v in (v0..=v1).step_by(step) {
+        for u in (u0..=u1).step_by(step) {
+            let Some(q) = view.points.get(v * view.width + u) else {
+                continue;
+            };
+            if !q.is_valid() {
+                continue;
+            }
+            let p = Point3::new(q.x as f64, q.y as f64, q.z as f64);
+            if (p - c).dot(&n).abs() > prm.on_plane_m {
+                continue;
+            }
+            let f = flat(&p);
+            if !in_reach(&f) {
+                continue;
+            }
+            let ray = p - cam;
+            let d = ray.norm();
+            if d <= 0.0 {
+                continue;
+            }
+            let r = ray / d;
+            let cos_in = r.dot(&n).abs().max(0.2);
+            let cos_ax = r.dot(&axis_c).max(0.1);
+            let w = pixel_sr * cos_ax.powi(3) * d * d / cos_in;
+            sf.area += w;
+            sf.first += w * f;
+            sf.second += w * f * f.transpose();
+        }
+    }
+    let sf = sf.finish()?;
+    let ratio = sf.area / mf.area;
+    if ratio < prm.area_ratio[0] || ratio > prm.area_ratio[1] {
+        tracing::trace!(ratio, "face: not seen whole");
+        return None;
+    }
+    let shift = sf.centroid - mf.centroid;
+    if shift.norm() > prm.max_shift_m {
+        tracing::trace!(shift_mm = shift.norm() * 1e3, "face: too far");
+        return None;
+    }
+    let (phi_m, ratio_m) = axis(&mf.second);
+    let (phi_s, _) = axis(&sf.second);
+    let turn = if ratio_m >= prm.min_axis_ratio {
+        axis_difference(phi_s - phi_m)
+    } else {
+        0.0
+    };
+    if turn.abs() > prm.max_turn_rad {
+        tracing::trace!(turn_deg = turn.to_degrees(), "face: turn too large");
+        return None;
+    }
+    tracing::trace!(
+        ratio,
+        shift_mm = shift.norm() * 1e3,
+        turn_deg = turn.to_degrees(),
+        "face aligned"
+    );
+    let pivot = c + u * mf.centroid.x + v * mf.centroid.y;
+    Some(FaceFit {
+        normal: n,
+        pivot,
+        shift: u * shift.x + v * shift.y,
+        turn,
+        in_plane: [u, v],
+    })
+}
+
+/// True when ICP's surfaces already hold the posture in the plane with `normal` far better than
+/// a face could (`plane_info` and `sigma` as for [`FaceFit::fuse`]): both in-plane directions
+/// carry more than `pinned_ratio` times the face's information, so the face would hardly move it.
+pub fn pinned(
+    plane_info: &Matrix6<f64>,
+    sigma: f64,
+    normal: &Vector3<f64>,
+    prm: &FaceParams,
+) -> bool {
+    if !sigma.is_finite() || sigma <= 0.0 {
+        return false;
+    }
+    let Some(n) = normal.try_normalize(1e-9) else {
+        return false;
+    };
+    let u = if n.x.abs() < 0.9 {
+        Vector3::x().cross(&n).normalize()
+    } else {
+        Vector3::y().cross(&n).normalize()
+    };
+    let v = n.cross(&u);
+    // The translational block, with the rotations left free (its Schur complement): what the
+    // surfaces fix of a translation whatever the turn.
+    let l = plane_info / sigma.max(prm.min_sigma_m).powi(2);
+    let (a, b, c) = (
+        l.fixed_view::<3, 3>(0, 0).into_owned(),
+        l.fixed_view::<3, 3>(0, 3).into_owned(),
+        l.fixed_view::<3, 3>(3, 3).into_owned(),
+    );
+    let Some(ai) = (a + nalgebra::Matrix3::identity() * 1e-9).try_inverse() else {
+        return false;
+    };
+    let t = c - b.transpose() * ai * b;
+    let face = 1.0 / (prm.sigma_shift_m * prm.sigma_shift_m);
+    [u, v]
+        .iter()
+        .all(|d| (d.transpose() * t * d)[(0, 0)] > prm.pinned_ratio * face)
+}
+
+/// What the face says of a posture: turn it by `turn` about `normal` through `pivot`, then move
+/// it by `shift` (in the face's plane).
+#[derive(Debug, Clone, Copy)]
+pub struct FaceFit {
+    /// The face's normal (towards the camera).
+    pub normal: Vector3<f64>,
+    /// The seen model face's centroid, base frame.
+    pub pivot: Point3<f64>,
+    /// In-plane shift of the centroid onto the scene's, metres.
+    pub shift: Vector3<f64>,
+    /// Turn about the normal, rad.
+    pub turn: f64,
+    /// A basis of the face's plane.
+    pub in_plane: [Vector3<f64>; 2],
+}
+
+impl FaceFit {
+    /// `pose` moved all the way to what the face says.
+    pub fn apply(&self, pose: &Isometry3<f64>) -> Isometry3<f64> {
+        self.moved(pose, self.turn, &self.shift)
+    }
+
+    fn moved(&self, pose: &Isometry3<f64>, turn: f64, shift: &Vector3<f64>) -> Isometry3<f64> {
+        let rot = UnitQuaternion::from_axis_angle(&Unit::new_normalize(self.normal), turn);
+        let to = self.pivot.coords + shift;
+        Isometry3::from_parts(Translation3::from(to - rot * self.pivot.coords), rot) * pose
+    }
+
+    /// `pose` moved as far as the face's evidence weighs against what ICP's surfaces fixed:
+    /// `plane_info` is the point-to-plane information JᵀJ of the ICP at `pose` (rotation about
+    /// the base origin first, then translation) and `sigma` its residual σ. Where the seen
+    /// surfaces hold the pose in the face's plane (side walls seen obliquely) the face moves it
+    /// little; where only the face is seen (it fixes nothing in its own plane) the face decides.
+    pub fn fuse(
+        &self,
+        pose: &Isometry3<f64>,
+        plane_info: &Matrix6<f64>,
+        sigma: f64,
+        prm: &FaceParams,
+    ) -> Isometry3<f64> {
+        if !sigma.is_finite() || sigma <= 0.0 {
+            return self.apply(pose);
+        }
+        let s2 = sigma.max(prm.min_sigma_m).powi(2);
+        let lambda = plane_info / s2;
+        // The face measures the pivot's in-plane motion and the turn about the normal:
+        // m = H x for a small motion x = (w, t) acting as p ↦ p + w × p + t.
+        let g = self.pivot.coords;
+        let [u, v] = self.in_plane;
+        let row = |a: Vector3<f64>, b: Vector3<f64>| Vector6::new(a.x, a.y, a.z, b.x, b.y, b.z);
+        let rows = [
+            (row(g.cross(&u), u), self.shift.dot(&u), prm.sigma_shift_m),
+            (row(g.cross(&v), v), self.shift.dot(&v), prm.sigma_shift_m),
+            (
+                row(self.normal, Vector3::zeros()),
+                self.turn,
+                prm.sigma_turn_rad,
+            ),
+        ];
+        let mut f = Matrix6::zeros();
+        let mut fm = Vector6::zeros();
+        for (h, m, sd) in rows {
+            let w = 1.0 / (sd * sd);
+            f += h * h.transpose() * w;
+            fm += h * (m * w);
+        }
+        let Some(x) = (lambda + f).cholesky().map(|c| c.solve(&fm)) else {
+            return *pose;
+        };
+        let w = Vector3::new(x[0], x[1], x[2]);
+        let t = Vector3::new(x[3], x[4], x[5]);
+        let dr = UnitQuaternion::from_scaled_axis(w);
+        Isometry3::from_parts(
+            Translation3::from(dr * pose.translation.vector + t),
+            dr * pose.rotation,
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use domain::cloud::CloudView;
+    use hw::Camera;
+    use hw::part::PartModel;
+    use hw::scene::SimScene;
+    use hw::sim_camera::{NoiseModel, SimCamera, SimCameraConfig};
+    use kiddo::ImmutableKdTree;
+    use shared_types::PointXyz;
+    use std::sync::Arc;
+
+    /// A generated part alone, lying flat, seen straight down from 1 m: the model, its true pose,
+    /// the frame and the camera.
+    fn lone_from_above(
+        k: usize,
+        noise: NoiseModel,
+    ) -> (Model, Isometry3<f64>, Vec<PointXyz>, hw::FrameInfo) {
+        let dir = tempfile::tempdir().unwrap();
+        let names = hw::partgen::write_set(dir.path(), 7, 3).unwrap();
+        let part = Arc::new(PartModel::load(dir.path(), &names[k]).unwrap());
+        let scene = SimScene::lone(part.clone(), 0.4).unwrap();
+        let truth = scene.parts[0].base_from_part;
+        let cfg = SimCameraConfig {
+            width: 640,
+            height: 512,
+            focal_length_px: 700.0,
+            position_mm: [0.0, 0.0, 1000.0],
+            look_at_mm: [0.0, 0.0, 0.0],
+            noise_model: noise,
+            seed: 3,
+            ..Default::default()
+        };
+        let mut cam = SimCamera::new(cfg, scene);
+        let mut pts = vec![PointXyz::NAN; 640 * 512];
+        let info = cam.capture(&mut pts).unwrap();
+        let model = Model::new(&part, domain::model::DEFAULT_SPACING_M).unwrap();
+        (model, truth, pts, info)
+    }
+
+    fn scene_of<'a>(pts: &'a [PointXyz], info: &hw::FrameInfo) -> ScoreScene<'a> {
+        let tree_points: Vec<[f32; 3]> = pts
+            .iter()
+            .filter(|p| p.is_valid())
+            .map(|p| [p.x, p.y, p.z])
+            .collect();
+        ScoreScene {
+            view: CloudView {
+                points: pts,
+                width: 640,
+                height: 512,
+                camera: camera_centre(&info.base_from_camera),
+                pixel_m: 1.0 / info.intrinsics.fx,
+            },
+            tree: ImmutableKdTree::new_from_slice(&tree_points).unwrap(),
+            tree_normals: vec![Vector3::zeros(); tree_points.len()],
+            tree_feature: vec![0; tree_points.len()],
+            tree_points,
+            camera_from_base: info.base_from_camera.inverse(),
+            intrinsics: Some(info.intrinsics),
+        }
+    }
+
+    /// The top of a part lying flat: the highest vertex's height.
+    fn top(model: &Model, pose: &Isometry3<f64>) -> Point3<f64> {
+        let z = model
+            .vertices
+            .iter()
+            .map(|v| (pose * v).z)
+            .fold(f64::NEG_INFINITY, f64::max);
+        Point3::new(pose.translation.x, pose.translation.y, z)
+    }
+
+    /// A posture slid 2 mm along the top face and turned 3° about its normal, as ICP leaves a
+    /// flat part under an overhead stereo camera, comes back to the true pose, with either sensor
+    /// model, for a polygon extrusion and a plate with a hole.
+    #[test]
+    fn a_slid_flat_part_is_put_back_on_its_face() {
+        for noise in [NoiseModel::StructuredLight, NoiseModel::ActiveStereo] {
+            for k in [0, 1] {
+                let (model, truth, pts, info) = lone_from_above(k, noise);
+                let scene = scene_of(&pts, &info);
+                let on = top(&model, &truth);
+                let slide = Isometry3::from_parts(
+                    Translation3::new(0.0016, -0.0012, 0.0),
+                    UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 3f64.to_radians()),
+                );
+                let c = truth.translation.vector;
+                let off = Translation3::from(c) * slide * Translation3::from(-c) * truth;
+                let (e0, r0) = crate::pose_error(&off, &truth, &[]);
+                let prm = FaceParams::default();
+                let mut pose = off;
+                for _ in 0..2 {
+                    pose = align(&model, &pose, &scene, &Vector3::z(), &on, 1, &prm)
+                        .unwrap_or_else(|| panic!("{noise:?} part {k}: not aligned"))
+                        .apply(&pose);
+                }
+                let (e, r) = crate::pose_error(&pose, &truth, &[]);
+                assert!(
+                    e < 0.8e-3 && r < 1.5f64.to_radians(),
+                    "{noise:?} part {k}: {:.2} mm {:.2}° → {:.2} mm {:.2}°",
+                    e0 * 1e3,
+                    r0.to_degrees(),
+                    e * 1e3,
+                    r.to_degrees()
+                );
+            }
+        }
+    }
+
+    /// A model whose face is not the surface seen (the part scaled to 85 %) is left alone.
+    #[test]
+    fn a_face_of_another_size_is_left_alone() {
+        let (model, truth, pts, info) = lone_from_above(1, NoiseModel::StructuredLight);
+        let scene = scene_of(&pts, &info);
+        let dir = tempfile::tempdir().unwrap();
+        let names = hw::partgen::write_set(dir.path(), 7, 3).unwrap();
+        let small = PartModel::load(dir.path(), &names[1]).unwrap().scaled(0.85);
+        let small = Model::new(&small, domain::model::DEFAULT_SPACING_M).unwrap();
+        let on = top(&model, &truth);
+        // The small plate's top on the big one's top.
+        let lift = on.z - top(&small, &truth).z;
+        let pose = Translation3::new(0.0, 0.0, lift) * truth;
+        assert!(
+            align(
+                &small,
+                &pose,
+                &scene,
+                &Vector3::z(),
+                &on,
+                1,
+                &FaceParams::default()
+            )
+            .is_none()
+        );
+    }
+}
+
+#[cfg(test)]
+mod fuse_tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    fn fit() -> FaceFit {
+        FaceFit {
+            normal: Vector3::z(),
+            pivot: Point3::new(0.05, -0.02, 0.03),
+            shift: Vector3::new(0.002, -0.001, 0.0),
+            turn: 2f64.to_radians(),
+            in_plane: [Vector3::x(), Vector3::y()],
+        }
+    }
+
+    fn pose() -> Isometry3<f64> {
+        Isometry3::new(Vector3::new(0.05, -0.02, 0.02), Vector3::new(0.0, 0.0, 0.4))
+    }
+
+    /// Where ICP's surfaces fix nothing in the face's plane (one flat face: only the height and
+    /// the two tilts are held), the fused posture is the face's.
+    #[test]
+    fn a_lone_face_decides_its_plane() {
+        let mut info = Matrix6::zeros();
+        // Point-to-plane rows of points on the plane z = 0.03 around the pivot: normal (0, 0, 1).
+        for (x, y) in [(0.04, -0.03), (0.06, -0.03), (0.05, -0.01), (0.045, -0.015)] {
+            let p = Vector3::new(x, y, 0.03);
+            let n = Vector3::z();
+            let j = Vector6::from_iterator(p.cross(&n).iter().copied().chain(n.iter().copied()));
+            info += j * j.transpose() * 1e3;
+        }
+        let f = fit();
+        let fused = f.fuse(&pose(), &info, 0.0005, &FaceParams::default());
+        let full = f.apply(&pose());
+        let (e, r) = crate::pose_error(&fused, &full, &[]);
+        assert!(e < 5e-5 && r < 0.05f64.to_radians(), "{e} m {r} rad");
+    }
+
+    /// Where the surfaces pin the posture (information far beyond the face's σ), it hardly moves.
+    #[test]
+    fn surfaces_that_pin_the_pose_outweigh_the_face() {
+        let info = Matrix6::identity() * 1e6;
+        let f = fit();
+        let fused = f.fuse(&pose(), &info, 0.0005, &FaceParams::default());
+        let (e, r) = crate::pose_error(&fused, &pose(), &[]);
+        let (e_full, _) = crate::pose_error(&f.apply(&pose()), &pose(), &[]);
+        assert!(e < 0.1 * e_full && r < 0.2f64.to_radians(), "{e} m {r} rad");
+    }
+}
