@@ -319,7 +319,13 @@ pub fn align(
     let sf = sf.finish()?;
     let ratio = sf.area / mf.area;
     if ratio < prm.area_ratio[0] || ratio > prm.area_ratio[1] {
-        tracing::trace!(ratio, "face: not seen whole");
+        tracing::trace!(
+            ratio,
+            model_mm2 = mf.area * 1e6,
+            hidden_mm2 = hidden_area * 1e6,
+            scene_mm2 = sf.area * 1e6,
+            "face: not seen whole"
+        );
         return None;
     }
     let shift = sf.centroid - mf.centroid;
