@@ -225,8 +225,18 @@ fn the_gate_is_evaluated_on_held_out_recordings() {
         c.right_accepted + c.right_refused + c.wrong_accepted + c.wrong_refused,
         judged.len()
     );
-    // Two wedges lie apart in each frame: the matcher finds some, the gate trusts some of those.
-    assert!(c.right_accepted >= 1, "{c:?}");
+    // Two wedges lie apart in each frame: the matcher finds some, and the gate trusts the best
+    // right one more than any wrong one. (Not "accepted at 0.7": a calibration of five frames
+    // moves by a few hundredths with any change to the matcher, and the level is the cell's.)
+    let best = |right: bool| {
+        judged
+            .iter()
+            .filter(|j| j.right == right)
+            .map(|j| j.probability)
+            .fold(f64::NEG_INFINITY, f64::max)
+    };
+    assert!(c.right_accepted + c.right_refused >= 1, "{c:?}");
+    assert!(best(true) > best(false), "{c:?}: {judged:?}");
     // Each detection says why it was labelled so: its error to the nearest true wedge agrees
     // with the label, and the features the gate weighed are all there.
     for j in &judged {
