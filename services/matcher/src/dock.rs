@@ -150,25 +150,12 @@ pub fn docked_pose(
 pub const ICP_TANGENTIAL_WEIGHT: f64 = 0.3;
 
 /// Point-to-plane ICP from `pose`, with a weak point-to-point term in the plane
-/// ([`ICP_TANGENTIAL_WEIGHT`]); returns the refined pose, the point-to-plane residual σ (m) and
-/// the 6 × 6 information matrix JᵀJ (rotation about the base origin first, then translation),
-/// and the same of the point-to-plane rows alone in the last step ([`refine_planes`]).
+/// ([`ICP_TANGENTIAL_WEIGHT`]); returns the refined pose, the point-to-plane residual σ (m), the
+/// 6 × 6 information matrix JᵀJ (rotation about the base origin first, then translation), and
+/// the same of the point-to-plane rows alone in the last step: what the seen surfaces' shapes fix
+/// of the pose (a single flat face fixes nothing in its plane), without the tangential pull that
+/// holds it there.
 pub fn refine(
-    scene: &ScoreScene,
-    model: &Model,
-    pose: &Isometry3<f64>,
-    subset: &[usize],
-    prm: &ScoreParams,
-    iterations: usize,
-) -> (Isometry3<f64>, f64, Matrix6<f64>) {
-    let (p, s, i, _) = refine_planes(scene, model, pose, subset, prm, iterations);
-    (p, s, i)
-}
-
-/// [`refine`], also returning the information of the point-to-plane rows alone: what the seen
-/// surfaces' shapes fix of the pose (a single flat face fixes nothing in its plane), without the
-/// tangential pull that holds it there.
-pub fn refine_planes(
     scene: &ScoreScene,
     model: &Model,
     pose: &Isometry3<f64>,

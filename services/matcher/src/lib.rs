@@ -726,7 +726,7 @@ impl Matcher {
             if late() {
                 return None;
             }
-            let (p1, s1, i1) = refine(
+            let (p1, s1, i1, _) = refine(
                 &scene,
                 &self.model,
                 pose,
@@ -742,8 +742,7 @@ impl Matcher {
                 return None;
             }
             // A polish with every model point; if it finds too few correspondences, keep the first.
-            let (p2, s2, i2, planes) =
-                dock::refine_planes(&scene, &self.model, p1, &self.all, &prm.score, 5);
+            let (p2, s2, i2, planes) = refine(&scene, &self.model, p1, &self.all, &prm.score, 5);
             let (pose, sigma, info) = if s2.is_finite() {
                 (p2, s2, i2)
             } else {
