@@ -4,10 +4,12 @@
 //! only in-plane pull comes from the face's outline, and the outline is where a depth camera is
 //! worst (mixed pixels, lateral jitter, dropout on the side walls). A part lying flat under an
 //! overhead stereo camera is the case: detections slide 1–5 mm along the face. The face's area,
-//! though, is seen with thousands of points, and the area's centroid and principal axes do not
-//! depend on the noise at its edge. When the scene's segment under a posture is one face of the
-//! model, unoccluded, this moves the posture in the face's plane so that the face's centroid and
-//! principal axes are the segment's.
+//! though, is seen with thousands of points, and the area's centroid and principal axes hardly
+//! depend on the noise at its edge. When the scene's surface on a model face's plane around the
+//! posture is that face (the same area, give or take what the outline loses; its hidden part left
+//! out of both), [`align`] measures the shift and turn that put the face's centroid and axes on
+//! the scene's, and [`FaceFit::fuse`] weighs that measurement against what ICP's point-to-plane
+//! rows fix: the face decides in its plane only where nothing else does.
 
 use domain::cloud::camera_centre;
 use domain::model::Model;
@@ -24,8 +26,9 @@ pub struct FaceParams {
     pub normal_tolerance_rad: f64,
     /// … and its centroid within this of the segment's plane, metres.
     pub plane_tolerance_m: f64,
-    /// The segment's area as a share of the model face's: below the first the face is not seen
-    /// whole (or split between segments), above the second the segment is more than this face.
+    /// The scene's surface on the face's plane around the face, as a share of the seen model
+    /// face's area: below the first the face is not seen whole, above the second the surface is
+    /// more than this face (a neighbour of the same height, a larger object).
     pub area_ratio: [f64; 2],
     /// Most of the face's area that something nearer may hide.
     pub max_hidden: f64,
