@@ -19,6 +19,16 @@ use nalgebra::{
     Vector6,
 };
 
+/// Two unit vectors spanning the plane with unit normal `n`.
+fn plane_basis(n: &Vector3<f64>) -> [Vector3<f64>; 2] {
+    let u = if n.x.abs() < 0.9 {
+        Vector3::x().cross(n).normalize()
+    } else {
+        Vector3::y().cross(n).normalize()
+    };
+    [u, n.cross(&u)]
+}
+
 /// Limits of the alignment.
 #[derive(Debug, Clone, Copy)]
 pub struct FaceParams {
@@ -146,13 +156,7 @@ pub fn align(
     let k = scene.intrinsics.filter(|k| k.fx > 0.0 && k.fy > 0.0)?;
     let n = normal.try_normalize(1e-9)?;
     let c = *on_plane;
-    // A basis of the plane.
-    let u = if n.x.abs() < 0.9 {
-        Vector3::x().cross(&n).normalize()
-    } else {
-        Vector3::y().cross(&n).normalize()
-    };
-    let v = n.cross(&u);
+    let [u, v] = plane_basis(&n);
     let flat = |p: &Point3<f64>| {
         let d = p - c;
         Vector2::new(d.dot(&u), d.dot(&v))
@@ -378,12 +382,7 @@ pub fn pinned(
     let Some(n) = normal.try_normalize(1e-9) else {
         return false;
     };
-    let u = if n.x.abs() < 0.9 {
-        Vector3::x().cross(&n).normalize()
-    } else {
-        Vector3::y().cross(&n).normalize()
-    };
-    let v = n.cross(&u);
+    let [u, v] = plane_basis(&n);
     // The translational block, with the rotations left free (its Schur complement): what the
     // surfaces fix of a translation whatever the turn.
     let l = plane_info / sigma.max(prm.min_sigma_m).powi(2);
