@@ -102,6 +102,47 @@ impl Default for BinConfig {
 }
 
 impl BinConfig {
+    /// The bin's floor and walls as boxes: (pose of the box centre, half extents), metres.
+    pub fn boxes(&self) -> Vec<(Isometry3<f64>, Vector3<f64>)> {
+        let lx = self.inner_length_mm * 1e-3 / 2.0;
+        let ly = self.inner_width_mm * 1e-3 / 2.0;
+        let h = self.wall_height_mm * 1e-3;
+        let t = self.wall_thickness_mm * 1e-3;
+        let at = |x: f64, y: f64, z: f64| {
+            Isometry3::from_parts(Translation3::new(x, y, z), UnitQuaternion::identity())
+        };
+        vec![
+            // Floor slab (top face at z = 0), extending under the walls: the table around the
+            // bin is not modelled, so pixels outside the bin see nothing (NaN), as with a
+            // camera whose working range ends below the bin.
+            (
+                at(0.0, 0.0, -t / 2.0),
+                Vector3::new(lx + t, ly + t, t / 2.0),
+            ),
+            (
+                at(lx + t / 2.0, 0.0, h / 2.0),
+                Vector3::new(t / 2.0, ly + t, h / 2.0),
+            ),
+            (
+                at(-lx - t / 2.0, 0.0, h / 2.0),
+                Vector3::new(t / 2.0, ly + t, h / 2.0),
+            ),
+            (
+                at(0.0, ly + t / 2.0, h / 2.0),
+                Vector3::new(lx, t / 2.0, h / 2.0),
+            ),
+            (
+                at(0.0, -ly - t / 2.0, h / 2.0),
+                Vector3::new(lx, t / 2.0, h / 2.0),
+            ),
+        ]
+    }
+
+    /// The walls of [`BinConfig::boxes`] (without the floor slab).
+    pub fn walls(&self) -> Vec<(Isometry3<f64>, Vector3<f64>)> {
+        self.boxes().split_off(1)
+    }
+
     /// Range checks; returns (key, allowed range, value) of the first violation.
     pub fn validate(&self) -> Result<(), crate::ParamError> {
         crate::check_range("bin.inner-length-mm", self.inner_length_mm, 50.0, 5000.0)?;
@@ -282,38 +323,7 @@ impl SimScene {
 
     /// Boxes of the static world: (pose of the box centre, half extents), metres.
     pub fn static_boxes(&self) -> Vec<(Isometry3<f64>, Vector3<f64>)> {
-        let lx = self.bin.inner_length_mm * 1e-3 / 2.0;
-        let ly = self.bin.inner_width_mm * 1e-3 / 2.0;
-        let h = self.bin.wall_height_mm * 1e-3;
-        let t = self.bin.wall_thickness_mm * 1e-3;
-        let at = |x: f64, y: f64, z: f64| {
-            Isometry3::from_parts(Translation3::new(x, y, z), UnitQuaternion::identity())
-        };
-        vec![
-            // Floor slab (top face at z = 0), extending under the walls: the table around the
-            // bin is not modelled, so pixels outside the bin see nothing (NaN), as with a
-            // camera whose working range ends below the bin.
-            (
-                at(0.0, 0.0, -t / 2.0),
-                Vector3::new(lx + t, ly + t, t / 2.0),
-            ),
-            (
-                at(lx + t / 2.0, 0.0, h / 2.0),
-                Vector3::new(t / 2.0, ly + t, h / 2.0),
-            ),
-            (
-                at(-lx - t / 2.0, 0.0, h / 2.0),
-                Vector3::new(t / 2.0, ly + t, h / 2.0),
-            ),
-            (
-                at(0.0, ly + t / 2.0, h / 2.0),
-                Vector3::new(lx, t / 2.0, h / 2.0),
-            ),
-            (
-                at(0.0, -ly - t / 2.0, h / 2.0),
-                Vector3::new(lx, t / 2.0, h / 2.0),
-            ),
-        ]
+        self.bin.boxes()
     }
 
     fn drop_part(

@@ -348,10 +348,10 @@ pub(crate) fn plan_cmd(a: PlanArgs) -> Result<()> {
     let voxels = planner::FrameVoxels::without_mixed_pixels(
         &off.cloud.points,
         geometry.as_ref(),
-        cfg.planner.mixed_pixel_deg,
+        cfg.planner_mixed_pixel_deg(),
         0.002,
     );
-    let scene = planner::PlanScene::around(&voxels, &model, &est);
+    let scene = planner::PlanScene::around(&voxels, &model, &est).with_bin(&cfg.bin);
     let out = planner::plan_pick(&model, &grasps, &gripper, &scene, &est, &prm, None);
     // On a scene export: execute the best plan in the true scene.
     let truth = match (&m.scene, &out.best) {

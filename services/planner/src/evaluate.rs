@@ -26,12 +26,22 @@ use rand_distr::{Distribution, Normal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use shared_types::{PointXyz, phase};
 
-/// The bin without the part, as a KD-tree.
+/// The bin without the part: the frame's points as a KD-tree, and the bin's own floor and walls
+/// where the cell's configuration gives them ([`PlanScene::with_bin`]).
 pub struct PlanScene {
     tree: Option<ImmutableKdTree<f32, 3>>,
     points: Vec<[f32; 3]>,
     /// Lower bounds of the distance to the nearest point, to skip most KD-tree queries.
     bounds: DistanceBounds,
+    /// The bin's floor and walls: (box centre, half extents), base frame, metres. They are
+    /// there whether the camera sees them or not (the floor beside a part lying on it is in the
+    /// part's shadow from an oblique camera, just where its fingers go). The gripper is checked
+    /// against all of them.
+    statics: Vec<(Isometry3<f64>, Vector3<f64>)>,
+    /// The walls alone (`statics` without the floor), what the carried part is checked against:
+    /// a part lifted off the floor cannot meet it again, while a trial's part pose may well
+    /// reach below it (the sampled error knows no floor), which is no collision.
+    walls: Vec<(Isometry3<f64>, Vector3<f64>)>,
 }
 
 /// A coarse grid of Chebyshev cell distances to the nearest occupied cell, capped at
@@ -357,19 +367,50 @@ impl PlanScene {
             tree,
             points,
             bounds,
+            statics: Vec::new(),
+            walls: Vec::new(),
         }
     }
 
-    /// True if a bin point lies closer than `r` to `p`.
-    pub fn closer_than(&self, p: &Point3<f64>, r: f64) -> bool {
-        self.bounds.lower_bound(p) < r && self.nearest(p) < r
+    /// The same scene with the bin's floor and walls as exact obstacles besides the points.
+    pub fn with_bin(mut self, bin: &hw::scene::BinConfig) -> PlanScene {
+        self.statics = bin.boxes();
+        self.walls = bin.walls();
+        self
     }
 
-    /// The distance from `p` to the nearest bin point where it is below `r`, else a lower bound
-    /// of it that is at least `r` (cheap far from the pile).
+    /// Distance from `p` to the nearest of the bin's walls (∞ without them).
+    fn static_distance(&self, p: &Point3<f64>) -> f64 {
+        Self::box_distance(&self.walls, p)
+    }
+
+    fn box_distance(boxes: &[(Isometry3<f64>, Vector3<f64>)], p: &Point3<f64>) -> f64 {
+        boxes
+            .iter()
+            .map(|(iso, half)| {
+                let q = iso.inverse_transform_point(p);
+                Vector3::new(
+                    (q.x.abs() - half.x).max(0.0),
+                    (q.y.abs() - half.y).max(0.0),
+                    (q.z.abs() - half.z).max(0.0),
+                )
+                .norm()
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    /// True if a bin point (or a wall of the bin) lies closer than `r` to `p`.
+    pub fn closer_than(&self, p: &Point3<f64>, r: f64) -> bool {
+        self.static_distance(p) < r
+            || (self.bounds.lower_bound(p) < r && self.points_nearest(p) < r)
+    }
+
+    /// The distance from `p` to the nearest bin point (or a wall) where it is below
+    /// `r`, else a lower bound of it that is at least `r` (cheap far from the pile).
     pub fn nearest_below(&self, p: &Point3<f64>, r: f64) -> f64 {
         let lb = self.bounds.lower_bound(p);
-        if lb >= r { lb } else { self.nearest(p) }
+        let pts = if lb >= r { lb } else { self.points_nearest(p) };
+        pts.min(self.static_distance(p))
     }
 
     /// Points kept.
@@ -382,13 +423,29 @@ impl PlanScene {
         self.points.is_empty()
     }
 
-    /// Highest bin point within `r` (horizontally) of the segment from `a` to `b`'s vertical
-    /// projection (−∞ if none): above it, nothing can be hit.
+    /// Highest bin point (or top of a wall) within `r` (horizontally) of the
+    /// segment from `a` to `b`'s vertical projection (−∞ if none): above it, nothing can be hit.
     pub fn top_near(&self, a: &Point3<f64>, b: &Point3<f64>, r: f64) -> f64 {
         let (ax, ay, bx, by) = (a.x, a.y, b.x, b.y);
         let (dx, dy) = (bx - ax, by - ay);
         let l2 = dx * dx + dy * dy;
         let mut top = f64::NEG_INFINITY;
+        for (iso, half) in &self.walls {
+            // Axis-aligned boxes: the horizontal distance from the segment to the footprint,
+            // bounded below by the distance to its bounding circle.
+            let c = iso.translation.vector;
+            let reach = r + half.x.hypot(half.y);
+            let (px, py) = (c.x - ax, c.y - ay);
+            let t = if l2 > 0.0 {
+                ((px * dx + py * dy) / l2).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            let (ex, ey) = (px - t * dx, py - t * dy);
+            if ex * ex + ey * ey <= reach * reach {
+                top = top.max(c.z + half.z);
+            }
+        }
         for q in &self.points {
             let (px, py) = (q[0] as f64 - ax, q[1] as f64 - ay);
             let t = if l2 > 0.0 {
@@ -431,8 +488,13 @@ impl PlanScene {
         (norm > 0.002).then(|| [-mx / norm, -my / norm])
     }
 
-    /// Distance from `p` to the nearest bin point (∞ for an empty scene).
+    /// Distance from `p` to the nearest bin point or wall of the bin (∞ for an empty scene).
     pub fn nearest(&self, p: &Point3<f64>) -> f64 {
+        self.points_nearest(p).min(self.static_distance(p))
+    }
+
+    /// Distance from `p` to the nearest of the frame's points (∞ for none).
+    fn points_nearest(&self, p: &Point3<f64>) -> f64 {
         match &self.tree {
             Some(t) if !self.points.is_empty() => (t
                 .query(&[p.x as f32, p.y as f32, p.z as f32])
@@ -444,16 +506,44 @@ impl PlanScene {
         }
     }
 
-    /// Clearance between a gripper box at `base_from_tool` and the bin, exact below `cap`
-    /// (returns at least `cap` when the box is farther than that).
+    /// Clearance between a gripper box at `base_from_tool` and the bin (its points, floor and
+    /// walls), exact below `cap` (returns at least `cap` when the box is farther than that).
     pub fn box_clearance(&self, b: &ToolBox, base_from_tool: &Isometry3<f64>, cap: f64) -> f64 {
+        self.bin_box_clearance(b, base_from_tool, cap)
+            .min(self.pile_box_clearance(b, base_from_tool, cap))
+    }
+
+    /// [`PlanScene::box_clearance`] to the bin's floor and walls alone (∞ without them).
+    pub fn bin_box_clearance(&self, b: &ToolBox, base_from_tool: &Isometry3<f64>, cap: f64) -> f64 {
+        let base_from_box = base_from_tool * b.tool_from_box;
+        let c = base_from_box * Point3::origin();
+        if Self::box_distance(&self.statics, &c) - b.radius() >= cap {
+            return f64::INFINITY;
+        }
+        let cube = b.cuboid();
+        self.statics
+            .iter()
+            .map(|(iso, half)| {
+                let s = parry3d::shape::Cuboid::new(half.cast::<f32>());
+                domain::world::gap(&base_from_box, &cube, iso, &s)
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    /// [`PlanScene::box_clearance`] to the frame's points alone (the pile).
+    pub fn pile_box_clearance(
+        &self,
+        b: &ToolBox,
+        base_from_tool: &Isometry3<f64>,
+        cap: f64,
+    ) -> f64 {
         let Some(t) = &self.tree else {
             return f64::INFINITY;
         };
         let base_from_box = base_from_tool * b.tool_from_box;
         let c = base_from_box * Point3::origin();
         let r = b.radius();
-        let lower = self.nearest(&c) - r;
+        let lower = self.points_nearest(&c) - r;
         if lower >= cap {
             return lower;
         }
@@ -904,6 +994,8 @@ mod bound_tests {
             tree,
             bounds: DistanceBounds::new(&points, BOUND_CELL_M),
             points,
+            statics: Vec::new(),
+            walls: Vec::new(),
         };
         let mut useful = 0;
         for _ in 0..20_000 {

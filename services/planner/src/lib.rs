@@ -186,8 +186,11 @@ pub fn plan_pick(
     // Cheap geometric screens before any Monte Carlo: of the reachable grasps (approach within
     // the tilt cone), those whose finger tips at the grasp pose, or whose gripper at the
     // pre-grasp pose, come closer to the pile than the clearance cannot work whatever the part's
-    // pose. The rest are ranked by how much room they leave (capped), then by quality, so the
-    // candidates do not all share one blocked approach.
+    // pose. The rest are ranked by how much room they leave to the pile (capped), then by
+    // quality, so the candidates do not all share one blocked approach. The bin's floor and
+    // walls are only a screen, not a rank: they are where the configuration says, so a finger
+    // 4 mm over the floor is as sure of its clearance as one 12 mm over it, while the pile's
+    // points are a noisy, partial picture.
     let room_cap = 0.012;
     // Each grasp at the first screened depth that clears: the pad centred on the contacts
     // where it can be, nearer the finger tips only where it must be (a part lying low). Ranking
@@ -198,16 +201,21 @@ pub fn plan_pick(
         let open = plan::approach_opening(g, gripper, prm);
         // The finger tips (the pads), the part of the gripper that reaches deepest.
         let [_, f1, f2] = gripper.boxes(open);
-        let tips = [f1, f2]
+        let (tips, tips_bin) = [f1, f2]
             .iter()
             .map(|f| {
                 let mut tip = *f;
                 tip.half.z = gripper.pad_length_m / 2.0;
                 tip.tool_from_box.translation.z = 0.0;
-                scene.box_clearance(&tip, &grasp, room_cap)
+                (
+                    scene.pile_box_clearance(&tip, &grasp, room_cap),
+                    scene.bin_box_clearance(&tip, &grasp, room_cap),
+                )
             })
-            .fold(f64::INFINITY, f64::min);
-        if tips < prm.clearance_m {
+            .fold((f64::INFINITY, f64::INFINITY), |a, b| {
+                (a.0.min(b.0), a.1.min(b.1))
+            });
+        if tips.min(tips_bin) < prm.clearance_m {
             return None;
         }
         let z = grasp.rotation * nalgebra::Vector3::z();
@@ -218,9 +226,14 @@ pub fn plan_pick(
         let whole = gripper
             .boxes(open)
             .iter()
-            .map(|b| scene.box_clearance(b, &pre, room_cap))
+            .map(|b| scene.pile_box_clearance(b, &pre, room_cap))
             .fold(f64::INFINITY, f64::min);
-        (whole >= prm.clearance_m).then_some(tips.min(whole).min(room_cap))
+        let whole_bin = gripper
+            .boxes(open)
+            .iter()
+            .map(|b| scene.bin_box_clearance(b, &pre, room_cap))
+            .fold(f64::INFINITY, f64::min);
+        (whole.min(whole_bin) >= prm.clearance_m).then_some(tips.min(whole).min(room_cap))
     };
     let reachable: Vec<&Grasp> = grasps
         .iter()

@@ -267,7 +267,7 @@ impl runtime::stage::CycleStage for PlannerStage<'_> {
     /// In order mode the newest frame is the cycle's and stays as it came, so the voxel pass
     /// is off the matcher's time.
     fn keep(&mut self, frame: &runtime::CloudSample) -> Option<crate::FrameVoxels> {
-        Some(voxels_of(frame, self.cfg.planner.mixed_pixel_deg))
+        Some(voxels_of(frame, self.cfg.planner_mixed_pixel_deg()))
     }
 
     fn prepare(&mut self, part: &str) -> Result<Prepared, String> {
@@ -292,7 +292,7 @@ impl runtime::stage::CycleStage for PlannerStage<'_> {
         let voxels = match frame {
             Some(runtime::stage::Frame::Kept(k)) => k,
             Some(runtime::stage::Frame::Live(s)) => {
-                live = voxels_of(s, self.cfg.planner.mixed_pixel_deg);
+                live = voxels_of(s, self.cfg.planner_mixed_pixel_deg());
                 &live
             }
             None => return none("the cloud of this cycle is no longer available"),
@@ -310,7 +310,7 @@ impl runtime::stage::CycleStage for PlannerStage<'_> {
             if t_det + last > deadline {
                 break;
             }
-            let scene = PlanScene::around(voxels, &pr.model, est);
+            let scene = PlanScene::around(voxels, &pr.model, est).with_bin(&self.cfg.bin);
             let out = crate::plan_pick(
                 &pr.model,
                 &pr.grasps,

@@ -130,6 +130,65 @@ fn a_clear_bin_gives_p_fail_zero_and_a_wall_in_the_way_gives_one() {
     assert!(!out.released && !out.explanation.is_empty());
 }
 
+/// The least clearance of any gripper box at any waypoint of `plan` to `judge`.
+fn least_clearance(plan: &CandidatePlan, g: &Gripper, judge: &PlanScene) -> f64 {
+    plan.waypoints
+        .iter()
+        .flat_map(|w| {
+            g.boxes(w.opening_m)
+                .map(|b| judge.box_clearance(&b, &w.base_from_tool, 1.0))
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+#[test]
+fn the_bins_floor_and_walls_count_where_the_camera_does_not_see_them() {
+    let (m, grasps, g, resting_pose) = setup();
+    let prm = PlannerParams {
+        trials: 20,
+        ..Default::default()
+    };
+    let bin = hw::scene::BinConfig::default();
+    // The block resting against the inner wall at +x; the camera saw nothing of the bin (the
+    // floor in the block's shadow, the wall edge-on): no points at all.
+    let half_x = m.vertices.iter().map(|v| v.x).fold(0.0f64, f64::max);
+    let pose = Isometry3::from_parts(
+        Translation3::new(
+            bin.inner_length_mm * 5e-4 - half_x - 0.0005,
+            0.0,
+            resting_pose.translation.z,
+        ),
+        Default::default(),
+    );
+    let judge = PlanScene::new(&[], &m, &pose, 0.002, 0.002).with_bin(&bin);
+    // A box 2 mm over the floor, far from the walls: 2 mm from the bin, unseen or not.
+    let tip = g.boxes(0.05)[0];
+    let over_floor =
+        Isometry3::translation(0.0, 0.1, 0.002 + tip.half.z) * tip.tool_from_box.inverse();
+    let c = judge.box_clearance(&tip, &over_floor, 1.0);
+    assert!((c - 0.002).abs() < 2e-4, "clearance to the floor {c}");
+    // The carried part meets the walls, not the floor it was lifted off.
+    let inner_y = bin.inner_width_mm * 5e-4;
+    assert!((judge.nearest(&Point3::new(0.0, inner_y - 0.001, 0.05)) - 0.001).abs() < 1e-9);
+    assert!(judge.nearest(&Point3::new(0.0, 0.0, 0.001)) > 0.1);
+    let blind = PlanScene::new(&[], &m, &pose, 0.002, 0.002);
+    assert!(blind.box_clearance(&tip, &over_floor, 1.0) >= 1.0);
+    // Without the bin some candidate puts a finger into the wall; with it none is released.
+    let cands = candidate_plans(&grasps, &g, &pose, &prm);
+    assert!(
+        cands
+            .iter()
+            .any(|c| least_clearance(c, &g, &judge) < prm.clearance_m),
+        "no candidate meets the wall: the test shows nothing"
+    );
+    let e = est(pose, 0.0005, 0.005);
+    let out = plan_pick(&m, &grasps, &g, &judge, &e, &prm, None);
+    let (plan, _) = out.best.as_ref().expect(&out.explanation);
+    assert!(out.released, "{}", out.explanation);
+    let c = least_clearance(plan, &g, &judge);
+    assert!(c >= prm.clearance_m, "released plan {c} m from the bin");
+}
+
 #[test]
 fn phase_rules_catch_the_part_under_a_finger_and_the_part_off_the_pads() {
     let (m, grasps, g, pose) = setup();

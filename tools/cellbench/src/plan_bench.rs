@@ -62,11 +62,12 @@ pub fn plan_bench(bins: usize, trials: usize) -> Result<()> {
             let voxels = planner::FrameVoxels::without_mixed_pixels(
                 &buf,
                 planner::FrameGeometry::of_info(&info).as_ref(),
-                cfg.planner.mixed_pixel_deg,
+                cfg.planner_mixed_pixel_deg(),
                 0.002,
             );
             let ps =
-                planner::PlanScene::from_voxels(&voxels, &model, &pose, planner::PART_REMOVAL_M);
+                planner::PlanScene::from_voxels(&voxels, &model, &pose, planner::PART_REMOVAL_M)
+                    .with_bin(&cfg.bin);
             setup.push(t.elapsed().as_secs_f64());
             let est = planner::Estimate {
                 base_from_part: pose,

@@ -157,7 +157,7 @@ fn one_setup(
         let voxels = planner::FrameVoxels::without_mixed_pixels(
             &buf,
             planner::FrameGeometry::of_info(&info).as_ref(),
-            cfg.planner.mixed_pixel_deg,
+            cfg.planner.mixed_pixel_deg_for(Some(cam_cfg.noise_model)),
             0.002,
         );
         let est = planner::Estimate {
@@ -165,7 +165,7 @@ fn one_setup(
             sigma_position_m: sp,
             sigma_rotation_rad: sr,
         };
-        let ps = planner::PlanScene::around(&voxels, &models[t], &est);
+        let ps = planner::PlanScene::around(&voxels, &models[t], &est).with_bin(&cfg.bin);
         // Does the true scene admit a singulating plan? The planner at the true pose with a
         // tiny σ (an oracle's estimate), its best plan executed in the true scene.
         let oracle_est = planner::Estimate {
@@ -176,7 +176,8 @@ fn one_setup(
         let mut clean = vec![PointXyz::NAN; (small.0 * small.1) as usize];
         SimCamera::new(cam_clean.clone(), scene.clone()).capture(&mut clean)?;
         let oracle_ps =
-            planner::PlanScene::new(&clean, &models[t], &truth, planner::PART_REMOVAL_M, 0.002);
+            planner::PlanScene::new(&clean, &models[t], &truth, planner::PART_REMOVAL_M, 0.002)
+                .with_bin(&cfg.bin);
         let oracle = planner::plan_pick(
             &models[t],
             &grasps[t],

@@ -263,6 +263,17 @@ impl CellConfig {
         )
     }
 
+    /// The angle of the planner's mixed-pixel filter (`planner.mixed-pixel-deg`) for the
+    /// configured camera ([`PlannerSection::mixed_pixel_deg_for`]; a recording, whose sensor
+    /// is not known, as a stereo camera).
+    pub fn planner_mixed_pixel_deg(&self) -> f64 {
+        let model = match &self.camera {
+            CameraSection::Sim(s) => Some(s.noise_model),
+            CameraSection::Replay(_) => None,
+        };
+        self.planner.mixed_pixel_deg_for(model)
+    }
+
     /// `config/cell.toml` of the working directory if there is one, else the embedded default.
     pub fn default_location() -> Result<CellConfig, ConfigLoadError> {
         let local = Path::new("config/cell.toml");
@@ -396,7 +407,9 @@ impl CellConfig {
         r("planner.safe-height-mm", p.safe_height_mm, 1.0, 2000.0)?;
         r("planner.candidates", p.candidates as f64, 1.0, 10_000.0)?;
         r("planner.max-tilt-deg", p.max_tilt_deg, 0.0, 89.0)?;
-        r("planner.mixed-pixel-deg", p.mixed_pixel_deg, 0.0, 30.0)?;
+        if let Some(d) = p.mixed_pixel_deg {
+            r("planner.mixed-pixel-deg", d, 0.0, 30.0)?;
+        }
         r(
             "planner.screened-grasps",
             p.screened_grasps as f64,
@@ -789,9 +802,15 @@ mod tests {
         let bad = text.replace("mixed-pixel-filter-deg = 0", "mixed-pixel-filter-deg = 45");
         let e = load(&bad).unwrap_err().to_string();
         assert!(e.contains("camera.mixed-pixel-filter-deg"), "{e}");
-        let bad = text.replace("mixed-pixel-deg = 10", "mixed-pixel-deg = -1");
+        let bad = text.replace("# mixed-pixel-deg = 10", "mixed-pixel-deg = -1");
         let e = load(&bad).unwrap_err().to_string();
         assert!(e.contains("planner.mixed-pixel-deg"), "{e}");
+        // Unset, the planner's mixed-pixel filter follows the sensor; set, it is as set.
+        assert_eq!(c.planner_mixed_pixel_deg(), 10.0);
+        let sl = load(&text.replace("\"active-stereo\"", "\"structured-light\"")).unwrap();
+        assert_eq!(sl.planner_mixed_pixel_deg(), 0.0);
+        let set = load(&text.replace("# mixed-pixel-deg = 10", "mixed-pixel-deg = 4")).unwrap();
+        assert_eq!(set.planner_mixed_pixel_deg(), 4.0);
         let bad = text.replace("\"active-stereo\"", "\"lidar\"");
         let e = load(&bad).unwrap_err().to_string();
         assert!(e.contains("lidar") && e.contains("active-stereo"), "{e}");

@@ -47,9 +47,10 @@ pub struct PlannerSection {
     /// Points of an organised frame treated as mixed ("flying") pixels and left out of the pile
     /// the plans are checked against: points inside a depth jump (a neighbour clearly nearer on
     /// one side, one clearly farther on the other) that runs within this angle of the point's
-    /// viewing ray (0 = keep every point; `hw::cloud_filter`).
-    #[serde(default = "d_mixed_deg")]
-    pub mixed_pixel_deg: f64,
+    /// viewing ray (0 = keep every point; `hw::cloud_filter`). Unset: as the camera's sensor
+    /// needs ([`crate::CellConfig::planner_mixed_pixel_deg`]).
+    #[serde(default)]
+    pub mixed_pixel_deg: Option<f64>,
     /// Grasps screened for room to the pile before any Monte Carlo (in quality order).
     #[serde(default = "d_screened")]
     pub screened_grasps: u32,
@@ -80,9 +81,6 @@ fn d_swap_timeout() -> f64 {
 fn d_tilt() -> f64 {
     50.0
 }
-fn d_mixed_deg() -> f64 {
-    10.0
-}
 fn d_screened() -> u32 {
     400
 }
@@ -110,6 +108,22 @@ fn d_plan_budget() -> f64 {
 fn d_sigma_split() -> f64 {
     2.0
 }
+impl PlannerSection {
+    /// The angle of the mixed-pixel filter, degrees, for frames of a camera with sensor model
+    /// `model`: as configured, else as that sensor needs. A stereo camera (and a camera of
+    /// unknown kind, `None`) returns mixed pixels in the air beside every edge: 10°. A
+    /// structured-light camera decodes each pixel on its own and returns none, so the filter
+    /// would only take away real walls seen at grazing incidence, the walls fingers go beside:
+    /// 0 (off).
+    pub fn mixed_pixel_deg_for(&self, model: Option<hw::sim_camera::NoiseModel>) -> f64 {
+        match (self.mixed_pixel_deg, model) {
+            (Some(d), _) => d,
+            (None, Some(hw::sim_camera::NoiseModel::StructuredLight)) => 0.0,
+            (None, _) => 10.0,
+        }
+    }
+}
+
 impl Default for PlannerSection {
     fn default() -> Self {
         Self {
@@ -125,7 +139,7 @@ impl Default for PlannerSection {
             low_sigma_mm: d_sigma_split(),
             grasp_cache_dir: String::new(),
             max_tilt_deg: d_tilt(),
-            mixed_pixel_deg: d_mixed_deg(),
+            mixed_pixel_deg: None,
             screened_grasps: d_screened(),
             sequential_stop: true,
             swap_shadow_cycles: d_shadow_cycles(),
