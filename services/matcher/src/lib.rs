@@ -95,6 +95,10 @@ pub struct MatcherParams {
     /// beyond its outline: the plane belongs to a larger object (a wrong part type, or a piece
     /// of a bigger part that looks like this one).
     pub max_overhang: f64,
+    /// A detection is refused when more than this share of the model points the camera should
+    /// see lie where it saw farther (free space where the posture claims surface): a sub-shape
+    /// of another part fitted on it leaves some of its own surface hanging in the air.
+    pub max_seen_through: f64,
     /// After the polish, a face seen whole is aligned in its plane by its area's centroid and
     /// axes (`face`); `None` leaves every posture as ICP made it.
     pub face: Option<face::FaceParams>,
@@ -128,6 +132,7 @@ impl Default for MatcherParams {
             filtered_penalty_m: 0.004,
             outline_margin_m: 0.003,
             max_overhang: 0.05,
+            max_seen_through: 0.08,
             face: Some(face::FaceParams::default()),
         }
     }
@@ -801,6 +806,7 @@ impl Matcher {
         let mut found: Vec<Found> = Vec::new();
         // Why postures were refused, for the explanation when none is left.
         let (mut poor_fit, mut hidden, mut implausible, mut beyond_outline) = (0, 0, 0, 0);
+        let mut in_free_space = 0;
         let mut best_rho = f64::INFINITY;
         let mut tried: Vec<Isometry3<f64>> = Vec::new();
         let mut polished_poses: Vec<Isometry3<f64>> = Vec::new();
@@ -880,6 +886,11 @@ impl Matcher {
                     beyond_outline += 1;
                     continue;
                 }
+                let seen = f.census.consistent + f.census.seen_through;
+                if f.census.seen_through as f64 > prm.max_seen_through * seen.max(1) as f64 {
+                    in_free_space += 1;
+                    continue;
+                }
                 found.push(f);
                 if found.len() >= prm.max_instances {
                     break;
@@ -914,6 +925,12 @@ impl Matcher {
                 if implausible > 0 {
                     why.push(format!(
                         "{implausible} reached below the floor or outside the bin"
+                    ));
+                }
+                if in_free_space > 0 {
+                    why.push(format!(
+                        "{in_free_space} put more than {:.0} % of the surface the camera should see where it saw through (free space)",
+                        prm.max_seen_through * 100.0
                     ));
                 }
                 if beyond_outline > 0 {

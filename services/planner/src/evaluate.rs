@@ -431,18 +431,10 @@ impl PlanScene {
         let l2 = dx * dx + dy * dy;
         let mut top = f64::NEG_INFINITY;
         for (iso, half) in &self.walls {
-            // Axis-aligned boxes: the horizontal distance from the segment to the footprint,
-            // bounded below by the distance to its bounding circle.
             let c = iso.translation.vector;
-            let reach = r + half.x.hypot(half.y);
-            let (px, py) = (c.x - ax, c.y - ay);
-            let t = if l2 > 0.0 {
-                ((px * dx + py * dy) / l2).clamp(0.0, 1.0)
-            } else {
-                0.0
-            };
-            let (ex, ey) = (px - t * dx, py - t * dy);
-            if ex * ex + ey * ey <= reach * reach {
+            let lo = [c.x - half.x, c.y - half.y];
+            let hi = [c.x + half.x, c.y + half.y];
+            if segment_to_rectangle(&[ax, ay], &[bx, by], &lo, &hi) <= r {
                 top = top.max(c.z + half.z);
             }
         }
@@ -561,6 +553,55 @@ impl PlanScene {
         }
         best
     }
+}
+
+/// Distance in the plane from the segment `a`–`b` to the axis-aligned rectangle `lo`–`hi`
+/// (0 where they meet): apart, the nearest pair has an endpoint of the segment or a corner of
+/// the rectangle in it.
+fn segment_to_rectangle(a: &[f64; 2], b: &[f64; 2], lo: &[f64; 2], hi: &[f64; 2]) -> f64 {
+    // Liang–Barsky: does any part of the segment lie inside?
+    let d = [b[0] - a[0], b[1] - a[1]];
+    let (mut t0, mut t1) = (0.0f64, 1.0f64);
+    let mut inside = true;
+    for k in 0..2 {
+        if d[k].abs() < 1e-15 {
+            if a[k] < lo[k] || a[k] > hi[k] {
+                inside = false;
+            }
+        } else {
+            let (u, v) = ((lo[k] - a[k]) / d[k], (hi[k] - a[k]) / d[k]);
+            t0 = t0.max(u.min(v));
+            t1 = t1.min(u.max(v));
+        }
+    }
+    if inside && t0 <= t1 {
+        return 0.0;
+    }
+    let to_rect = |p: &[f64; 2]| {
+        let dx = (lo[0] - p[0]).max(0.0).max(p[0] - hi[0]);
+        let dy = (lo[1] - p[1]).max(0.0).max(p[1] - hi[1]);
+        dx.hypot(dy)
+    };
+    let to_seg = |p: &[f64; 2]| {
+        let l2 = d[0] * d[0] + d[1] * d[1];
+        let t = if l2 > 0.0 {
+            (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1]) / l2).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        (p[0] - a[0] - t * d[0]).hypot(p[1] - a[1] - t * d[1])
+    };
+    let corners = [
+        [lo[0], lo[1]],
+        [lo[0], hi[1]],
+        [hi[0], lo[1]],
+        [hi[0], hi[1]],
+    ];
+    corners
+        .iter()
+        .map(to_seg)
+        .chain([to_rect(a), to_rect(b)])
+        .fold(f64::INFINITY, f64::min)
 }
 
 /// The result of evaluating one plan.
@@ -911,6 +952,27 @@ fn phase_slot(p: u32) -> usize {
 mod bound_tests {
     use super::*;
     use rand::Rng;
+
+    #[test]
+    fn segment_to_rectangle_is_the_planar_distance() {
+        let (lo, hi) = ([0.0, 0.0], [1.0, 2.0]);
+        // Crossing, inside, beside an edge, off a corner.
+        assert_eq!(
+            segment_to_rectangle(&[-1.0, 1.0], &[2.0, 1.0], &lo, &hi),
+            0.0
+        );
+        assert_eq!(
+            segment_to_rectangle(&[0.2, 0.2], &[0.3, 0.3], &lo, &hi),
+            0.0
+        );
+        let d = segment_to_rectangle(&[1.5, -1.0], &[1.5, 3.0], &lo, &hi);
+        assert!((d - 0.5).abs() < 1e-12, "{d}");
+        let d = segment_to_rectangle(&[2.0, 3.0], &[3.0, 3.0], &lo, &hi);
+        assert!((d - 2f64.sqrt()).abs() < 1e-12, "{d}");
+        // A corner nearest the middle of a slanted segment.
+        let d = segment_to_rectangle(&[1.0, 3.0], &[2.0, 2.0], &lo, &hi);
+        assert!((d - 0.5f64.sqrt()).abs() < 1e-12, "{d}");
+    }
 
     /// The approach check's bounds change no verdict: the trials that fail the approach are
     /// exactly those where some part point comes within the clearance of the gripper at some

@@ -10,10 +10,12 @@ use shared_types::{CycleReport, catalogue, decision, stage};
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-/// Resident memory (KiB) of `root` and every process below it.
-fn tree_rss_kib(root: u32) -> u64 {
+/// Resident memory (KiB) of `root` and every process below it, each named by its command line
+/// (the program's file name and its first two arguments: `pickcell stage matcher`), so a stage
+/// restarted under a new pid keeps its name.
+fn tree_rss_kib(root: u32) -> Vec<(String, u64)> {
     let Ok(dir) = std::fs::read_dir("/proc") else {
-        return 0;
+        return Vec::new();
     };
     // (pid, ppid, rss) of every process, then the tree under `root`.
     let procs: Vec<(u32, u32, u64)> = dir
@@ -30,14 +32,29 @@ fn tree_rss_kib(root: u32) -> u64 {
             Some((pid, ppid, rss))
         })
         .collect();
+    let name = |pid: u32| {
+        let raw = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+        let mut args = raw
+            .split(|b| *b == 0)
+            .filter(|a| !a.is_empty())
+            .map(|a| String::from_utf8_lossy(a).into_owned());
+        let prog = args
+            .next()
+            .map(|p| p.rsplit('/').next().unwrap_or(&p).to_string())
+            .unwrap_or_else(|| format!("pid {pid}"));
+        std::iter::once(prog)
+            .chain(args.take(2))
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
     let mut inside = vec![root];
-    let mut total = 0;
+    let mut out = Vec::new();
     let mut i = 0;
     while i < inside.len() {
         let p = inside[i];
         for &(pid, ppid, rss) in &procs {
             if pid == p {
-                total += rss;
+                out.push((name(pid), rss));
             }
             if ppid == p && !inside.contains(&pid) {
                 inside.push(pid);
@@ -45,7 +62,7 @@ fn tree_rss_kib(root: u32) -> u64 {
         }
         i += 1;
     }
-    total
+    out
 }
 
 /// Bytes and number of the cell's files in /dev/shm.
@@ -84,6 +101,8 @@ pub fn soak(pickcell: &Path, minutes: f64, hz: f64, sample_s: f64, warmup_s: f64
     let every = Duration::from_secs_f64(sample_s.max(0.5));
     let mut next = Instant::now();
     let (mut ts, mut rss, mut shm, mut files) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    // Per process name: (sample index, RSS KiB).
+    let mut per_process = std::collections::BTreeMap::<String, Vec<(usize, f64)>>::new();
     let mut release_ms = Vec::new();
     // Per stage kind: time from the previous stage's end (the capture for the ingest) to its
     // end, split into hand-off and waiting (to the stage's start) and the stage's work.
@@ -140,7 +159,16 @@ pub fn soak(pickcell: &Path, minutes: f64, hz: f64, sample_s: f64, warmup_s: f64
             next += every;
             let (b, n) = shm_of(&c);
             ts.push(t0.elapsed().as_secs_f64());
-            rss.push(tree_rss_kib(cell.pid()) as f64);
+            let tree = tree_rss_kib(cell.pid());
+            rss.push(tree.iter().map(|(_, k)| *k as f64).sum());
+            // Same-named processes (none today) are summed.
+            let mut by_name = std::collections::BTreeMap::<String, f64>::new();
+            for (n, k) in tree {
+                *by_name.entry(n).or_default() += k as f64;
+            }
+            for (n, k) in by_name {
+                per_process.entry(n).or_default().push((ts.len() - 1, k));
+            }
             shm.push(b as f64 / 1024.0);
             files.push(n as f64);
         }
@@ -171,6 +199,21 @@ pub fn soak(pickcell: &Path, minutes: f64, hz: f64, sample_s: f64, warmup_s: f64
             v.first().copied().unwrap_or(f64::NAN),
             y.first().copied().unwrap_or(f64::NAN),
             v.last().copied().unwrap_or(f64::NAN),
+            slope(&x, &y)
+        );
+    }
+    println!("\n| process | RSS after warm-up | last sample | slope after warm-up |");
+    println!("|---|---|---|---|");
+    for (name, samples) in &per_process {
+        let (x, y): (Vec<f64>, Vec<f64>) = samples
+            .iter()
+            .filter(|(i, _)| ts[*i] >= warmup_s)
+            .map(|(i, k)| (ts[*i] / 60.0, *k))
+            .unzip();
+        println!(
+            "| {name} | {:.0} KiB | {:.0} KiB | {:+.1} KiB/min |",
+            y.first().copied().unwrap_or(f64::NAN),
+            y.last().copied().unwrap_or(f64::NAN),
             slope(&x, &y)
         );
     }
