@@ -161,6 +161,13 @@ pub struct Found {
     pub inside: f64,
 }
 
+/// True when more than `max_share` of the model points the camera should see at a posture lie
+/// where it saw farther (`MatcherParams::max_seen_through`).
+pub fn claims_free_space(census: &domain::visibility::Census, max_share: f64) -> bool {
+    let seen = census.consistent + census.seen_through;
+    census.seen_through as f64 > max_share * seen.max(1) as f64
+}
+
 /// Where the time went, seconds.
 #[derive(Debug, Clone, Default)]
 pub struct Timings {
@@ -886,8 +893,7 @@ impl Matcher {
                     beyond_outline += 1;
                     continue;
                 }
-                let seen = f.census.consistent + f.census.seen_through;
-                if f.census.seen_through as f64 > prm.max_seen_through * seen.max(1) as f64 {
+                if claims_free_space(&f.census, prm.max_seen_through) {
                     in_free_space += 1;
                     continue;
                 }
@@ -1040,6 +1046,29 @@ pub fn nearest_pose_error<'a>(
 mod tests {
     use super::*;
     use hw::Camera;
+
+    #[test]
+    fn the_free_space_test_refuses_what_hangs_in_the_air_and_keeps_right_detections() {
+        use domain::visibility::Census;
+        // A right calibration block of the matcher bench (tuning seeds: 11 of 316 visible
+        // points seen through) and a posture at the absent-type detections' upper quartile
+        // (13 % seen through).
+        let right = Census {
+            consistent: 305,
+            seen_through: 11,
+            ..Default::default()
+        };
+        let absent = Census {
+            consistent: 348,
+            seen_through: 52,
+            ..Default::default()
+        };
+        let p = MatcherParams::default().max_seen_through;
+        assert!(!claims_free_space(&right, p));
+        assert!(claims_free_space(&absent, p));
+        // Nothing seen: nothing claimed.
+        assert!(!claims_free_space(&Census::default(), p));
+    }
     use hw::part::PartModel;
     use hw::scene::{BinConfig, Layout, SimScene};
     use hw::sim_camera::{SimCamera, SimCameraConfig};
