@@ -380,7 +380,7 @@ impl PlanScene {
     }
 
     /// Distance from `p` to the nearest of the bin's walls (∞ without them).
-    fn static_distance(&self, p: &Point3<f64>) -> f64 {
+    fn wall_distance(&self, p: &Point3<f64>) -> f64 {
         Self::box_distance(&self.walls, p)
     }
 
@@ -401,8 +401,7 @@ impl PlanScene {
 
     /// True if a bin point (or a wall of the bin) lies closer than `r` to `p`.
     pub fn closer_than(&self, p: &Point3<f64>, r: f64) -> bool {
-        self.static_distance(p) < r
-            || (self.bounds.lower_bound(p) < r && self.points_nearest(p) < r)
+        self.wall_distance(p) < r || (self.bounds.lower_bound(p) < r && self.points_nearest(p) < r)
     }
 
     /// The distance from `p` to the nearest bin point (or a wall) where it is below
@@ -410,7 +409,7 @@ impl PlanScene {
     pub fn nearest_below(&self, p: &Point3<f64>, r: f64) -> f64 {
         let lb = self.bounds.lower_bound(p);
         let pts = if lb >= r { lb } else { self.points_nearest(p) };
-        pts.min(self.static_distance(p))
+        pts.min(self.wall_distance(p))
     }
 
     /// Points kept.
@@ -482,7 +481,7 @@ impl PlanScene {
 
     /// Distance from `p` to the nearest bin point or wall of the bin (∞ for an empty scene).
     pub fn nearest(&self, p: &Point3<f64>) -> f64 {
-        self.points_nearest(p).min(self.static_distance(p))
+        self.points_nearest(p).min(self.wall_distance(p))
     }
 
     /// Distance from `p` to the nearest of the frame's points (∞ for none).
