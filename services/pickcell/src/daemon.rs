@@ -198,8 +198,8 @@ pub(crate) fn run(a: RunArgs, json_logs: bool) -> Result<()> {
         );
         println!(
             "  capture → detections   p50 {:.2} ms   p99 {:.2} ms",
-            ms(supervisor::quantile(&s.capture_to_detection_ns, 0.5)),
-            ms(supervisor::quantile(&s.capture_to_detection_ns, 0.99)),
+            ms(s.capture_to_detection_ns.quantile(0.5)),
+            ms(s.capture_to_detection_ns.quantile(0.99)),
         );
     }
     if gate_on {
@@ -221,8 +221,8 @@ pub(crate) fn run(a: RunArgs, json_logs: bool) -> Result<()> {
         );
         println!(
             "  capture → verdict      p50 {:.2} ms   p99 {:.2} ms",
-            ms(supervisor::quantile(&s.capture_to_verdict_ns, 0.5)),
-            ms(supervisor::quantile(&s.capture_to_verdict_ns, 0.99)),
+            ms(s.capture_to_verdict_ns.quantile(0.5)),
+            ms(s.capture_to_verdict_ns.quantile(0.99)),
         );
     }
     if planner_on {
@@ -239,8 +239,8 @@ pub(crate) fn run(a: RunArgs, json_logs: bool) -> Result<()> {
         );
         println!(
             "  capture → release      p50 {:.2} ms   p99 {:.2} ms",
-            ms(supervisor::quantile(&s.capture_to_release_ns, 0.5)),
-            ms(supervisor::quantile(&s.capture_to_release_ns, 0.99)),
+            ms(s.capture_to_release_ns.quantile(0.5)),
+            ms(s.capture_to_release_ns.quantile(0.99)),
         );
     }
     println!("  deadline misses        {}", s.deadline_misses);
@@ -270,9 +270,9 @@ pub(crate) fn run(a: RunArgs, json_logs: bool) -> Result<()> {
     print!("{}", supervisor::swap::report_lines(&s.swaps));
     println!(
         "  capture → supervisor   p50 {:.2} ms   p99 {:.2} ms   max {:.2} ms",
-        ms(supervisor::quantile(&s.capture_to_receipt_ns, 0.5)),
-        ms(supervisor::quantile(&s.capture_to_receipt_ns, 0.99)),
-        ms(s.capture_to_receipt_ns.iter().copied().max().unwrap_or(0)),
+        ms(s.capture_to_receipt_ns.quantile(0.5)),
+        ms(s.capture_to_receipt_ns.quantile(0.99)),
+        ms(s.capture_to_receipt_ns.max()),
     );
     if s.interrupted {
         println!("  stopped by signal");

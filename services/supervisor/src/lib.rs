@@ -541,20 +541,20 @@ pub struct RunSummary {
     pub deadline_misses: u64,
     /// Stage restarts.
     pub restarts: u32,
-    /// Capture → supervisor-receipt latency of each frame, ns.
-    pub capture_to_receipt_ns: Vec<u64>,
+    /// Capture → supervisor-receipt latency of the frames, ns.
+    pub capture_to_receipt_ns: Latencies,
     /// Cycles completed (frames, or detection sets when a matcher runs).
     pub cycles: u64,
     /// Cycles with at least one detection.
     pub detected: u64,
-    /// Capture → detections-received latency of each cycle, ns.
-    pub capture_to_detection_ns: Vec<u64>,
+    /// Capture → detections-received latency of the cycles, ns.
+    pub capture_to_detection_ns: Latencies,
     /// Cycles whose verdict accepted a detection.
     pub accepted: u64,
     /// Cycles whose verdict trusted no detection, by reason code.
     pub low_confidence: HashMap<u32, u64>,
-    /// Capture → verdict-received latency of each cycle, ns.
-    pub capture_to_verdict_ns: Vec<u64>,
+    /// Capture → verdict-received latency of the cycles, ns.
+    pub capture_to_verdict_ns: Latencies,
     /// Plans released to the arm.
     pub released: u64,
     /// Cycles ending in "no plan, low σ: randomize the bin".
@@ -563,8 +563,8 @@ pub struct RunSummary {
     pub no_plan_intervention: u64,
     /// Plans not released because they came from an inactive generation.
     pub stale_generation: u64,
-    /// Capture → release latency of each released plan, ns.
-    pub capture_to_release_ns: Vec<u64>,
+    /// Capture → release latency of the released plans, ns.
+    pub capture_to_release_ns: Latencies,
     /// Cycles a stage skipped for a newer one (stream mode sheds by design), by stage kind.
     pub shed: HashMap<u32, u64>,
     /// Cycles lost because a stage died with them in flight.
@@ -749,7 +749,7 @@ impl drive::Mode for StreamMode<'_> {
             self.summary.frames += 1;
             self.summary
                 .capture_to_receipt_ns
-                .push(now.saturating_sub(h.capture_ns));
+                .record(now.saturating_sub(h.capture_ns));
             tracing::info!(
                 valid_points = h.valid_points,
                 width = h.width,
@@ -810,7 +810,7 @@ impl drive::Mode for StreamMode<'_> {
                 summary.released += 1;
                 summary
                     .capture_to_release_ns
-                    .push(rel.release_ns.saturating_sub(p.capture_ns));
+                    .record(rel.release_ns.saturating_sub(p.capture_ns));
             }
             cycle::End::NoPlan(p, _) => {
                 if p.sigma_position_m <= opts.low_sigma_m {
@@ -909,7 +909,7 @@ fn observe(o: pump::Output<'_>, summary: &mut RunSummary) -> bool {
                 return false;
             }
             let latency = now.saturating_sub(set.stamp.capture_ns);
-            summary.capture_to_detection_ns.push(latency);
+            summary.capture_to_detection_ns.record(latency);
             if set.count > 0 {
                 summary.detected += 1;
             }
@@ -938,7 +938,7 @@ fn observe(o: pump::Output<'_>, summary: &mut RunSummary) -> bool {
                 return false;
             }
             let latency = now.saturating_sub(v.stamp.capture_ns);
-            summary.capture_to_verdict_ns.push(latency);
+            summary.capture_to_verdict_ns.record(latency);
             if trusted {
                 summary.accepted += 1;
             } else {
@@ -981,6 +981,56 @@ fn observe(o: pump::Output<'_>, summary: &mut RunSummary) -> bool {
     }
 }
 
+/// Latencies of a run in fixed memory, ns: an HDR histogram (three significant digits, 1 µs to
+/// one hour; longer ones count as an hour), so a cell that streams for months keeps its
+/// percentiles without keeping every sample (a `Vec` per cycle grew the daemon by 8 bytes per
+/// cycle and latency, ≈ 0.4 MB in a 30-minute soak at 10 Hz).
+#[derive(Debug, Clone)]
+pub struct Latencies {
+    /// `None` only if the histogram could not be made (its bounds are constants that can).
+    hist: Option<hdrhistogram::Histogram<u64>>,
+}
+
+impl Default for Latencies {
+    fn default() -> Self {
+        Self {
+            hist: hdrhistogram::Histogram::new_with_bounds(1_000, 3_600_000_000_000, 3).ok(),
+        }
+    }
+}
+
+impl Latencies {
+    /// Records one latency, ns.
+    pub fn record(&mut self, ns: u64) {
+        if let Some(h) = &mut self.hist {
+            h.saturating_record(ns.max(1));
+        }
+    }
+
+    /// Latencies recorded.
+    pub fn len(&self) -> u64 {
+        self.hist.as_ref().map_or(0, |h| h.len())
+    }
+
+    /// True when none was recorded.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The p-quantile (0..1), ns (within the histogram's three digits), or 0 when empty.
+    pub fn quantile(&self, p: f64) -> u64 {
+        match &self.hist {
+            Some(h) if !h.is_empty() => h.value_at_quantile(p.clamp(0.0, 1.0)),
+            _ => 0,
+        }
+    }
+
+    /// The largest latency recorded, ns, or 0.
+    pub fn max(&self) -> u64 {
+        self.hist.as_ref().map_or(0, |h| h.max())
+    }
+}
+
 /// p-quantile (0..1) of `v` (sorted copy), or 0 for an empty slice.
 pub fn quantile(v: &[u64], p: f64) -> u64 {
     if v.is_empty() {
@@ -989,4 +1039,38 @@ pub fn quantile(v: &[u64], p: f64) -> u64 {
     let mut s = v.to_vec();
     s.sort_unstable();
     s[((s.len() - 1) as f64 * p).round() as usize]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The histogram's percentiles agree with the exact ones of the samples to its three digits,
+    /// and an empty one reads 0.
+    #[test]
+    fn latencies_keep_percentiles_without_the_samples() {
+        let mut l = Latencies::default();
+        assert!(l.is_empty());
+        assert_eq!((l.quantile(0.5), l.max()), (0, 0));
+        // 1 ms … 1000 ms, shuffled by a stride coprime with the count.
+        let samples: Vec<u64> = (0..1000u64)
+            .map(|i| (i * 389 % 1000 + 1) * 1_000_000)
+            .collect();
+        for &s in &samples {
+            l.record(s);
+        }
+        assert_eq!(l.len(), 1000);
+        for p in [0.5, 0.99] {
+            let exact = quantile(&samples, p) as f64;
+            let got = l.quantile(p) as f64;
+            assert!(
+                (got - exact).abs() <= 0.002 * exact,
+                "p{p}: {got} vs {exact}"
+            );
+        }
+        assert!((l.max() as f64 - 1e9).abs() <= 1e6, "{}", l.max());
+        // Longer than the histogram's hour: kept, as an hour.
+        l.record(u64::MAX);
+        assert_eq!(l.len(), 1001);
+    }
 }

@@ -118,7 +118,7 @@ pub struct OrderSummary {
     /// Cycles that missed their deadline.
     pub deadline_misses: u64,
     /// Capture → release of released plans, ns.
-    pub capture_to_release_ns: Vec<u64>,
+    pub capture_to_release_ns: crate::Latencies,
     /// Items given up: (order, part, delivered, wanted).
     pub gave_up: Vec<(i64, String, u32, u32)>,
     /// Picks settled on restart from the world's record.
@@ -233,8 +233,8 @@ impl OrderSummary {
         );
         s += &format!(
             "  capture → release      p50 {:.2} ms   p99 {:.2} ms\n",
-            ms(quantile(&self.capture_to_release_ns, 0.5)),
-            ms(quantile(&self.capture_to_release_ns, 0.99))
+            ms(self.capture_to_release_ns.quantile(0.5)),
+            ms(self.capture_to_release_ns.quantile(0.99))
         );
         s += &format!(
             "  arm control loop       period p99 {:.3} ms, jitter p99 {:.3} ms, {} overruns\n",
@@ -1198,7 +1198,7 @@ impl crate::drive::Mode for OrderMode<'_> {
                     .send_copy(rel)
                     .map_err(|e| SupervisorRunError::Port(format!("{e:?}")))?;
                 let lat = rel.release_ns.saturating_sub(rel.capture_ns);
-                summary.capture_to_release_ns.push(lat);
+                summary.capture_to_release_ns.record(lat);
                 rec.release_ms = lat as f64 / 1e6;
                 let (strategy, why) = pick_strategy(opts, &item.part, &v, &item);
                 tracing::info!(capture_to_release_ms = lat as f64 / 1e6, strategy, %why, slot = order.slot, "plan released; picking");

@@ -10,26 +10,50 @@ use shared_types::{CycleReport, catalogue, decision, stage};
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-/// Resident memory (KiB) of `root` and every process below it, each named by its command line
+/// Resident memory of one process (KiB), split as the kernel counts it: a leak grows `anon`
+/// (heap, stacks); `shmem` is the shared payload pages a process has touched, which every
+/// stage maps and which stop growing once every slot has been used.
+#[derive(Clone, Copy, Default)]
+struct Resident {
+    total: u64,
+    anon: u64,
+    file: u64,
+    shmem: u64,
+}
+
+impl Resident {
+    fn from_status(status: &str) -> Self {
+        let field = |key: &str| {
+            status
+                .lines()
+                .find(|l| l.starts_with(key))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse().ok())
+                .unwrap_or(0)
+        };
+        Self {
+            total: field("VmRSS:"),
+            anon: field("RssAnon:"),
+            file: field("RssFile:"),
+            shmem: field("RssShmem:"),
+        }
+    }
+}
+
+/// Resident memory of `root` and every process below it, each named by its command line
 /// (the program's file name and its first two arguments: `pickcell stage matcher`), so a stage
 /// restarted under a new pid keeps its name.
-fn tree_rss_kib(root: u32) -> Vec<(String, u64)> {
+fn tree_rss_kib(root: u32) -> Vec<(String, Resident)> {
     let Ok(dir) = std::fs::read_dir("/proc") else {
         return Vec::new();
     };
     // (pid, ppid, rss) of every process, then the tree under `root`.
-    let procs: Vec<(u32, u32, u64)> = dir
+    let procs: Vec<(u32, u32, Resident)> = dir
         .flatten()
         .filter_map(|e| {
             let pid: u32 = e.file_name().to_str()?.parse().ok()?;
             let ppid = parent_of(&std::fs::read_to_string(e.path().join("stat")).ok()?)?;
             let status = std::fs::read_to_string(e.path().join("status")).ok()?;
-            let rss = status
-                .lines()
-                .find(|l| l.starts_with("VmRSS:"))
-                .and_then(|l| l.split_whitespace().nth(1)?.parse().ok())
-                .unwrap_or(0);
-            Some((pid, ppid, rss))
+            Some((pid, ppid, Resident::from_status(&status)))
         })
         .collect();
     let name = |pid: u32| {
@@ -100,9 +124,11 @@ pub fn soak(pickcell: &Path, minutes: f64, hz: f64, sample_s: f64, warmup_s: f64
     let total = Duration::from_secs_f64(minutes * 60.0);
     let every = Duration::from_secs_f64(sample_s.max(0.5));
     let mut next = Instant::now();
-    let (mut ts, mut rss, mut shm, mut files) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    // Per process name: (sample index, RSS KiB).
-    let mut per_process = std::collections::BTreeMap::<String, Vec<(usize, f64)>>::new();
+    let (mut ts, mut shm, mut files) = (Vec::new(), Vec::new(), Vec::new());
+    // The cell's processes summed: total, anonymous, file-backed and shared resident KiB.
+    let (mut rss, mut anon, mut file, mut shmem) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    // Per process name: (sample index, resident memory).
+    let mut per_process = std::collections::BTreeMap::<String, Vec<(usize, Resident)>>::new();
     let mut release_ms = Vec::new();
     // Per stage kind: time from the previous stage's end (the capture for the ingest) to its
     // end, split into hand-off and waiting (to the stage's start) and the stage's work.
@@ -160,11 +186,19 @@ pub fn soak(pickcell: &Path, minutes: f64, hz: f64, sample_s: f64, warmup_s: f64
             let (b, n) = shm_of(&c);
             ts.push(t0.elapsed().as_secs_f64());
             let tree = tree_rss_kib(cell.pid());
-            rss.push(tree.iter().map(|(_, k)| *k as f64).sum());
+            let sum = |f: fn(&Resident) -> u64| tree.iter().map(|(_, r)| f(r) as f64).sum::<f64>();
+            rss.push(sum(|r| r.total));
+            anon.push(sum(|r| r.anon));
+            file.push(sum(|r| r.file));
+            shmem.push(sum(|r| r.shmem));
             // Same-named processes (none today) are summed.
-            let mut by_name = std::collections::BTreeMap::<String, f64>::new();
+            let mut by_name = std::collections::BTreeMap::<String, Resident>::new();
             for (n, k) in tree {
-                *by_name.entry(n).or_default() += k as f64;
+                let e = by_name.entry(n).or_default();
+                e.total += k.total;
+                e.anon += k.anon;
+                e.file += k.file;
+                e.shmem += k.shmem;
             }
             for (n, k) in by_name {
                 per_process.entry(n).or_default().push((ts.len() - 1, k));
@@ -190,6 +224,13 @@ pub fn soak(pickcell: &Path, minutes: f64, hz: f64, sample_s: f64, warmup_s: f64
     println!("|---|---|---|---|---|");
     for (name, v, unit) in [
         ("RSS of the cell's processes", &rss, "KiB"),
+        (
+            "… anonymous (heap, stacks: a leak grows here)",
+            &anon,
+            "KiB",
+        ),
+        ("… file-backed (the binaries)", &file, "KiB"),
+        ("… shared memory (payload pages touched)", &shmem, "KiB"),
         ("cell's /dev/shm files, size", &shm, "KiB"),
         ("cell's /dev/shm files, count", &files, "files"),
     ] {
@@ -202,19 +243,30 @@ pub fn soak(pickcell: &Path, minutes: f64, hz: f64, sample_s: f64, warmup_s: f64
             slope(&x, &y)
         );
     }
-    println!("\n| process | RSS after warm-up | last sample | slope after warm-up |");
-    println!("|---|---|---|---|");
+    println!(
+        "\n| process | RSS after warm-up | last sample | slope after warm-up | anonymous: after warm-up → last, slope | shared: after warm-up → last, slope |"
+    );
+    println!("|---|---|---|---|---|---|");
     for (name, samples) in &per_process {
-        let (x, y): (Vec<f64>, Vec<f64>) = samples
+        let kept: Vec<(f64, Resident)> = samples
             .iter()
             .filter(|(i, _)| ts[*i] >= warmup_s)
-            .map(|(i, k)| (ts[*i] / 60.0, *k))
-            .unzip();
+            .map(|(i, r)| (ts[*i] / 60.0, *r))
+            .collect();
+        let trend = |f: fn(&Resident) -> u64| {
+            let x: Vec<f64> = kept.iter().map(|(t, _)| *t).collect();
+            let y: Vec<f64> = kept.iter().map(|(_, r)| f(r) as f64).collect();
+            (
+                y.first().copied().unwrap_or(f64::NAN),
+                y.last().copied().unwrap_or(f64::NAN),
+                slope(&x, &y),
+            )
+        };
+        let (t0, t1, ts_) = trend(|r| r.total);
+        let (a0, a1, as_) = trend(|r| r.anon);
+        let (s0, s1, ss) = trend(|r| r.shmem);
         println!(
-            "| {name} | {:.0} KiB | {:.0} KiB | {:+.1} KiB/min |",
-            y.first().copied().unwrap_or(f64::NAN),
-            y.last().copied().unwrap_or(f64::NAN),
-            slope(&x, &y)
+            "| {name} | {t0:.0} KiB | {t1:.0} KiB | {ts_:+.1} KiB/min | {a0:.0} → {a1:.0} KiB, {as_:+.1} KiB/min | {s0:.0} → {s1:.0} KiB, {ss:+.1} KiB/min |"
         );
     }
     let name_of = |d: u32| match d {
