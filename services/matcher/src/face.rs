@@ -52,6 +52,9 @@ pub struct FaceParams {
     pub on_plane_m: f64,
     /// The largest turn it may make, rad.
     pub max_turn_rad: f64,
+    /// The largest turn at which the outline's handedness is still judged, rad (a turned-over
+    /// face lies farther off the scene's axes than a right one ICP has fitted).
+    pub max_told_turn_rad: f64,
     /// How well the face's centroid places the face in its plane (1 σ), metres.
     pub sigma_shift_m: f64,
     /// How well its axes turn it (1 σ), rad.
@@ -64,6 +67,12 @@ pub struct FaceParams {
     /// The face's principal axes are used for the turn only when its second moments differ by
     /// this ratio (a nearly round face has no axis to align).
     pub min_axis_ratio: f64,
+    /// The outline's handedness is judged only when its lopsidedness (third moments over size³)
+    /// is at least this, and the outlines disagree by at least this much.
+    pub min_skew: f64,
+    /// … and a half turn or a mirror image fits the scene's outline this many times better than
+    /// the face as it lies.
+    pub skew_ratio: f64,
 }
 
 impl Default for FaceParams {
@@ -82,17 +91,22 @@ impl Default for FaceParams {
             search_margin_m: 0.005,
             on_plane_m: 0.002,
             max_turn_rad: 8f64.to_radians(),
+            max_told_turn_rad: 30f64.to_radians(),
             min_axis_ratio: 1.15,
+            min_skew: 0.03,
+            skew_ratio: 1.5,
         }
     }
 }
 
-/// Area, centroid and central second moments of a planar region in a 2-D basis.
+/// Area, centroid and central second and third moments of a planar region in a 2-D basis.
 #[derive(Debug, Clone, Copy)]
 struct Moments {
     area: f64,
     centroid: Vector2<f64>,
     second: Matrix2<f64>,
+    /// E[x³], E[x²y], E[xy²], E[y³] about the centroid.
+    third: [f64; 4],
 }
 
 #[derive(Default)]
@@ -100,20 +114,86 @@ struct Acc {
     area: f64,
     first: Vector2<f64>,
     second: Matrix2<f64>,
+    third: [f64; 4],
 }
 
 impl Acc {
+    fn add(&mut self, w: f64, f: Vector2<f64>) {
+        self.area += w;
+        self.first += w * f;
+        self.second += w * f * f.transpose();
+        let (x, y) = (f.x, f.y);
+        for (t, m) in self
+            .third
+            .iter_mut()
+            .zip([x * x * x, x * x * y, x * y * y, y * y * y])
+        {
+            *t += w * m;
+        }
+    }
+
     fn finish(&self) -> Option<Moments> {
         if self.area <= 0.0 {
             return None;
         }
         let c = self.first / self.area;
+        let raw2 = self.second / self.area;
+        let [m30, m21, m12, m03] = self.third.map(|t| t / self.area);
+        let (a, b) = (c.x, c.y);
+        let (m20, m11, m02) = (raw2[(0, 0)], raw2[(0, 1)], raw2[(1, 1)]);
         Some(Moments {
             area: self.area,
             centroid: c,
-            second: self.second / self.area - c * c.transpose(),
+            second: raw2 - c * c.transpose(),
+            third: [
+                m30 - 3.0 * a * m20 + 2.0 * a * a * a,
+                m21 - 2.0 * a * m11 - b * m20 + 2.0 * a * a * b,
+                m12 - 2.0 * b * m11 - a * m02 + 2.0 * a * b * b,
+                m03 - 3.0 * b * m02 + 2.0 * b * b * b,
+            ],
         })
     }
+
+    /// The third moments in axes turned by `theta` (x′ along (cos θ, sin θ)), divided by the
+    /// cube of the region's size (√ of the second moments' trace): what an outline's lopsidedness
+    /// looks like, whatever its size and in-plane turn.
+    fn skew(m: &Moments, theta: f64) -> Option<[f64; 4]> {
+        let size = (m.second[(0, 0)] + m.second[(1, 1)]).sqrt();
+        if size <= 0.0 {
+            return None;
+        }
+        let (c, s) = (theta.cos(), theta.sin());
+        let [t30, t21, t12, t03] = m.third;
+        let rot = [
+            c * c * c * t30 + 3.0 * c * c * s * t21 + 3.0 * c * s * s * t12 + s * s * s * t03,
+            -c * c * s * t30
+                + (c * c * c - 2.0 * c * s * s) * t21
+                + (2.0 * c * c * s - s * s * s) * t12
+                + c * s * s * t03,
+            c * s * s * t30
+                + (s * s * s - 2.0 * c * c * s) * t21
+                + (c * c * c - 2.0 * c * s * s) * t12
+                + c * c * s * t03,
+            -s * s * s * t30 + 3.0 * s * s * c * t21 - 3.0 * s * c * c * t12 + c * c * c * t03,
+        ];
+        Some(rot.map(|t| t / size.powi(3)))
+    }
+}
+
+/// How the scene's outline of a face relates to the seen model face's, beyond what their
+/// centroids and axes can tell (an outline, its mirror image and its half turn share both): from
+/// the third moments. A flat polygon extrusion turned over shows its other face, the mirror
+/// image of the one the camera sees; ICP and the centroid and axes fit it as well as the right
+/// way up.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Handedness {
+    /// The outlines agree, or the face is too symmetric to tell.
+    Same,
+    /// The scene's outline is the model face's turned by a half turn about the normal.
+    HalfTurn,
+    /// The scene's outline is the model face's mirrored about this in-plane axis (unit, base
+    /// frame, through the seen face's centroid): the part lies turned over about it.
+    Mirrored(Vector3<f64>),
 }
 
 /// The direction of the larger principal axis, rad in (−π/2, π/2], and the ratio of the two
@@ -216,9 +296,7 @@ pub fn align(
                         continue;
                     }
                     let f = flat(&p);
-                    mf.area += w;
-                    mf.first += w * f;
-                    mf.second += w * f * f.transpose();
+                    mf.add(w, f);
                     lo = lo.inf(&f);
                     hi = hi.sup(&f);
                     face_pts.push(f);
@@ -318,9 +396,7 @@ pub fn align(
             let cos_in = r.dot(&n).abs().max(0.2);
             let cos_ax = r.dot(&axis_c).max(0.1);
             let w = pixel_sr * cos_ax.powi(3) * d * d / cos_in;
-            sf.area += w;
-            sf.first += w * f;
-            sf.second += w * f * f.transpose();
+            sf.add(w, f);
         }
     }
     let sf = sf.finish()?;
@@ -347,7 +423,55 @@ pub fn align(
     } else {
         0.0
     };
-    if turn.abs() > prm.max_turn_rad {
+    if turn.abs() > prm.max_told_turn_rad {
+        tracing::trace!(turn_deg = turn.to_degrees(), "face: turn too large");
+        return None;
+    }
+    // Both outlines' lopsidedness in the model face's principal axes (the scene's turned by the
+    // turn found): equal when the face is the right way round, of opposite sign under a half
+    // turn, one axis's odd terms flipped when mirrored.
+    let handedness = match (ratio_m >= prm.min_axis_ratio)
+        .then(|| Some((Acc::skew(&mf, phi_m)?, Acc::skew(&sf, phi_m + turn)?)))
+        .flatten()
+    {
+        Some((tm, ts)) if tm.iter().map(|t| t * t).sum::<f64>().sqrt() >= prm.min_skew => {
+            let d = |sign: [f64; 4]| {
+                ts.iter()
+                    .zip(tm.iter().zip(sign))
+                    .map(|(s, (m, g))| (s - g * m).powi(2))
+                    .sum::<f64>()
+                    .sqrt()
+            };
+            let same = d([1.0; 4]);
+            let alternatives = [
+                (d([-1.0; 4]), Handedness::HalfTurn),
+                (
+                    d([1.0, -1.0, 1.0, -1.0]),
+                    Handedness::Mirrored(u * phi_m.cos() + v * phi_m.sin()),
+                ),
+                (
+                    d([-1.0, 1.0, -1.0, 1.0]),
+                    Handedness::Mirrored(-u * phi_m.sin() + v * phi_m.cos()),
+                ),
+            ];
+            let (best, h) = alternatives
+                .into_iter()
+                .min_by(|a, b| a.0.total_cmp(&b.0))
+                .unwrap_or((f64::INFINITY, Handedness::Same));
+            tracing::trace!(same, best, ?h, "face: handedness");
+            if same > prm.skew_ratio * best && same >= prm.min_skew {
+                h
+            } else {
+                Handedness::Same
+            }
+        }
+        _ => Handedness::Same,
+    };
+    // A turn beyond what the face may make is worth reporting only when the outline says the
+    // posture is turned (ICP leaves a turned-over face up to 20° off the scene's axes): the
+    // turned posture is then polished afresh, and this fit is not fused.
+    let placed = turn.abs() <= prm.max_turn_rad;
+    if !placed && handedness == Handedness::Same {
         tracing::trace!(turn_deg = turn.to_degrees(), "face: turn too large");
         return None;
     }
@@ -355,6 +479,7 @@ pub fn align(
         ratio,
         shift_mm = shift.norm() * 1e3,
         turn_deg = turn.to_degrees(),
+        ?handedness,
         "face aligned"
     );
     let pivot = c + u * mf.centroid.x + v * mf.centroid.y;
@@ -364,6 +489,8 @@ pub fn align(
         shift: u * shift.x + v * shift.y,
         turn,
         in_plane: [u, v],
+        handedness,
+        placed,
     })
 }
 
@@ -415,9 +542,43 @@ pub struct FaceFit {
     pub turn: f64,
     /// A basis of the face's plane.
     pub in_plane: [Vector3<f64>; 2],
+    /// Whether the face's outline is the scene's the right way round.
+    pub handedness: Handedness,
+    /// False when the turn is more than the face may make ([`FaceParams::max_turn_rad`]): the
+    /// fit then only says how the posture is turned, and is not to be fused.
+    pub placed: bool,
 }
 
 impl FaceFit {
+    /// `pose` (the posture this fit was measured on) turned the way its face's outline says
+    /// — a half turn about the face's normal, or turned over about the mirror axis with its
+    /// highest point kept at the same height above the face's plane — or `None` when the face
+    /// is the right way round.
+    pub fn turned(&self, model: &Model, pose: &Isometry3<f64>) -> Option<Isometry3<f64>> {
+        // On the scene's face first (centroid and axes), then turned about the scene face's
+        // axis through its centroid.
+        let placed = self.apply(pose);
+        let spin = UnitQuaternion::from_axis_angle(&Unit::new_normalize(self.normal), self.turn);
+        let axis = match self.handedness {
+            Handedness::Same => return None,
+            Handedness::HalfTurn => self.normal,
+            Handedness::Mirrored(a) => spin * a,
+        };
+        let centre = self.pivot + self.shift;
+        let rot = UnitQuaternion::from_axis_angle(&Unit::new_normalize(axis), std::f64::consts::PI);
+        let about = Translation3::from(centre.coords);
+        let turned = about * rot * about.inverse() * placed;
+        let top = |p: &Isometry3<f64>| {
+            model
+                .vertices
+                .iter()
+                .map(|v| (p * v - centre).dot(&self.normal))
+                .fold(f64::NEG_INFINITY, f64::max)
+        };
+        let lift = top(&placed) - top(&turned);
+        Some(Translation3::from(self.normal * lift) * turned)
+    }
+
     /// `pose` moved all the way to what the face says.
     pub fn apply(&self, pose: &Isometry3<f64>) -> Isometry3<f64> {
         self.moved(pose, self.turn, &self.shift)
@@ -591,6 +752,88 @@ mod tests {
         }
     }
 
+    /// A flat part turned over (about an axis in its top face, its top kept at the same
+    /// height) or by a half turn in its face sits on the seen face with the same centroid and
+    /// axes; the outline's third moments tell, and the turned posture comes back to the truth.
+    /// The true pose is left as it is. Both sensor models; the polygon extrusion and the plate.
+    #[test]
+    fn a_part_turned_over_or_round_is_told_by_its_outline() {
+        for noise in [NoiseModel::StructuredLight, NoiseModel::ActiveStereo] {
+            for k in [0, 1] {
+                let (model, truth, pts, info) = lone_from_above(k, noise);
+                let scene = scene_of(&pts, &info);
+                let on = top(&model, &truth);
+                let prm = FaceParams::default();
+                let fit = |pose: &Isometry3<f64>| {
+                    align(&model, pose, &scene, &Vector3::z(), &on, 1, &prm)
+                        .unwrap_or_else(|| panic!("{noise:?} part {k}: not aligned"))
+                };
+                assert_eq!(
+                    fit(&truth).handedness,
+                    Handedness::Same,
+                    "{noise:?} part {k}"
+                );
+                // ICP leaves a turned-over face with its axes on the scene face's: turned over
+                // about one of the seen top face's principal axes (from the frame's points on
+                // it, not the bin's rim at the same height), through its centroid.
+                let on_top: Vec<Vector2<f64>> = pts
+                    .iter()
+                    .filter(|p| {
+                        p.is_valid()
+                            && (p.z as f64 - on.z).abs() < 0.0015
+                            && (p.x as f64 - on.x).hypot(p.y as f64 - on.y) < 0.1
+                    })
+                    .map(|p| Vector2::new(p.x as f64, p.y as f64))
+                    .collect();
+                let mean = on_top.iter().sum::<Vector2<f64>>() / on_top.len() as f64;
+                let cov = on_top
+                    .iter()
+                    .map(|p| (p - mean) * (p - mean).transpose())
+                    .sum::<Matrix2<f64>>();
+                let (phi, _) = axis(&cov);
+
+                let c = Point3::new(mean.x, mean.y, on.z);
+                let major = Vector3::new(phi.cos(), phi.sin(), 0.0);
+                let minor = Vector3::new(-phi.sin(), phi.cos(), 0.0);
+                for (name, axis) in [
+                    ("turned over", major),
+                    ("turned over", minor),
+                    ("half turn", Vector3::z()),
+                ] {
+                    let r = UnitQuaternion::from_axis_angle(
+                        &Unit::new_normalize(axis),
+                        std::f64::consts::PI,
+                    );
+                    let about = Translation3::from(c.coords);
+                    let mut wrong = about * r * about.inverse() * truth;
+                    // Its top on the true top.
+                    wrong = Translation3::new(0.0, 0.0, on.z - top(&model, &wrong).z) * wrong;
+                    let (e0, r0) = crate::pose_error(&wrong, &truth, &[]);
+                    let f = fit(&wrong);
+                    let mut back = f.turned(&model, &wrong).unwrap_or_else(|| {
+                        panic!("{noise:?} part {k} {name} about {axis:?}: not told ({e0:.4} m {r0:.2} rad)")
+                    });
+                    // Turned about the face's own axis, which the flip's axis only approximates:
+                    // then aligned as the matcher does.
+                    for _ in 0..2 {
+                        let f = fit(&back);
+                        assert_eq!(f.handedness, Handedness::Same, "{noise:?} part {k} {name}");
+                        back = f.apply(&back);
+                    }
+                    let (e, r) = crate::pose_error(&back, &truth, &[]);
+                    assert!(
+                        e < 1e-3 && r < 2f64.to_radians(),
+                        "{noise:?} part {k} {name}: {:.2} mm {:.1}° → {:.2} mm {:.1}°",
+                        e0 * 1e3,
+                        r0.to_degrees(),
+                        e * 1e3,
+                        r.to_degrees()
+                    );
+                }
+            }
+        }
+    }
+
     /// A model whose face is not the surface seen (the part scaled to 85 %) is left alone.
     #[test]
     fn a_face_of_another_size_is_left_alone() {
@@ -631,6 +874,8 @@ mod fuse_tests {
             shift: Vector3::new(0.002, -0.001, 0.0),
             turn: 2f64.to_radians(),
             in_plane: [Vector3::x(), Vector3::y()],
+            handedness: Handedness::Same,
+            placed: true,
         }
     }
 

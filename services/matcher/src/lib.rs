@@ -102,6 +102,10 @@ pub struct MatcherParams {
     /// After the polish, a face seen whole is aligned in its plane by its area's centroid and
     /// axes (`face`); `None` leaves every posture as ICP made it.
     pub face: Option<face::FaceParams>,
+    /// A posture whose face outline says it lies turned (`face::Handedness`) is replaced by the
+    /// turned posture when that one, polished, costs at most this many times as much: the
+    /// score barely tells the two apart (a near-symmetric outline), the outline does.
+    pub turned_cost_ratio: f64,
 }
 
 impl Default for MatcherParams {
@@ -134,6 +138,7 @@ impl Default for MatcherParams {
             max_overhang: 0.05,
             max_seen_through: 0.08,
             face: Some(face::FaceParams::default()),
+            turned_cost_ratio: 1.25,
         }
     }
 }
@@ -749,6 +754,52 @@ impl Matcher {
             let sc = score(&scene, &self.model, &p1, &self.coarse, &prm.score);
             Some((sc.rho + prm.filtered_penalty_m * sc.filtered, p1, s1, i1))
         };
+        // A face seen whole places the posture in its plane where ICP cannot (`face`); returns
+        // the posture moved and the last fit, whose outline may say the posture is turned.
+        let face_step = |pose: Isometry3<f64>,
+                         planes: &Matrix6<f64>,
+                         sigma: f64|
+         -> (Isometry3<f64>, Option<(face::FaceFit, Isometry3<f64>)>) {
+            let Some(fp) = &prm.face else {
+                return (pose, None);
+            };
+            let Some(seg) = self
+                .segment_hits(&pose, &scene, &feat)
+                .into_iter()
+                .filter(|h| h.1 >= 30)
+                .max_by_key(|h| h.1)
+                .and_then(|(l, _)| feat.segments.get(l))
+            else {
+                return (pose, None);
+            };
+            if face::pinned(planes, sigma, &seg.normal, fp) {
+                return (pose, None);
+            }
+            let mut moved = pose;
+            let mut last = None;
+            for _ in 0..2 {
+                let Some(fit) = face::align(
+                    &self.model,
+                    &moved,
+                    &scene,
+                    &seg.normal,
+                    &seg.centroid,
+                    fs,
+                    fp,
+                ) else {
+                    break;
+                };
+                let placed = fit.placed;
+                let next = fit.fuse(&moved, planes, sigma, fp);
+                last = Some((fit, moved));
+                if !placed {
+                    break;
+                }
+                moved = next;
+            }
+            (moved, last)
+        };
+        let cost = |sc: &domain::visibility::Score| sc.rho + prm.filtered_penalty_m * sc.filtered;
         let polish_one = |(p1, s1, i1): &(Isometry3<f64>, f64, Matrix6<f64>)| -> Option<Found> {
             if late() {
                 return None;
@@ -760,41 +811,37 @@ impl Matcher {
             } else {
                 (*p1, *s1, *i1)
             };
-            let mut sc = score(&scene, &self.model, &pose, &self.all, &prm.score);
-            let mut pose = pose;
-            // A face seen whole places the posture in its plane where ICP cannot (`face`).
-            if let Some(fp) = &prm.face
-                && s2.is_finite()
-                && let Some((l, _)) = self
-                    .segment_hits(&pose, &scene, &feat)
-                    .into_iter()
-                    .filter(|h| h.1 >= 30)
-                    .max_by_key(|h| h.1)
-                && let Some(seg) = feat.segments.get(l)
-                && !face::pinned(&planes, sigma, &seg.normal, fp)
-            {
-                let mut moved = pose;
-                let mut any = false;
-                for _ in 0..2 {
-                    let Some(fit) = face::align(
-                        &self.model,
-                        &moved,
-                        &scene,
-                        &seg.normal,
-                        &seg.centroid,
-                        fs,
-                        fp,
-                    ) else {
-                        break;
-                    };
-                    moved = fit.fuse(&moved, &planes, sigma, fp);
-                    any = true;
-                }
-                if any {
-                    sc = score(&scene, &self.model, &moved, &self.all, &prm.score);
-                    pose = moved;
+            let (mut pose, mut sigma, mut info) = (pose, sigma, info);
+            if s2.is_finite() {
+                let (moved, fit) = face_step(pose, &planes, sigma);
+                pose = moved;
+                // The outline says the part lies turned (over, or by a half turn in its face):
+                // the turned posture, polished again, replaces this one when its own outline is
+                // the right way round and it fits the scene about as well.
+                if let Some((fit, at)) = fit
+                    && let Some(turned) = fit.turned(&self.model, &at)
+                {
+                    let (q2, t2, j2, qplanes) =
+                        refine(&scene, &self.model, &turned, &self.all, &prm.score, 5);
+                    if t2.is_finite() {
+                        let (q, qfit) = face_step(q2, &qplanes, t2);
+                        let right_way =
+                            qfit.is_some_and(|(f, _)| f.handedness == face::Handedness::Same);
+                        let before = score(&scene, &self.model, &pose, &self.all, &prm.score);
+                        let after = score(&scene, &self.model, &q, &self.all, &prm.score);
+                        tracing::trace!(
+                            right_way,
+                            before_mm = cost(&before) * 1e3,
+                            after_mm = cost(&after) * 1e3,
+                            "outline says turned"
+                        );
+                        if right_way && cost(&after) <= prm.turned_cost_ratio * cost(&before) {
+                            (pose, sigma, info) = (q, t2, j2);
+                        }
+                    }
                 }
             }
+            let sc = score(&scene, &self.model, &pose, &self.all, &prm.score);
             let (sp, sr) = uncertainty(sigma, &info);
             Some(Found {
                 // Measured below, only for the postures that get that far.
