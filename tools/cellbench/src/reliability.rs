@@ -29,6 +29,8 @@ pub fn plan_truth(
         bail!("needs the simulated camera")
     };
     let scratch = std::env::temp_dir().join(format!("cellbench-plan-truth-{}", std::process::id()));
+    let mut pooled = Calibration::default();
+    let mut setups = 0;
     for set in sets {
         let (dir, names) = match set.as_str() {
             "shipped" => (cfg.parts_dir(), cfg.all_part_names()?),
@@ -52,13 +54,82 @@ pub fn plan_truth(
                     pose.name,
                     model.name()
                 );
-                one_setup(&cfg, &cam, cases, &dir, &names)?;
+                pooled.add(&one_setup(&cfg, &cam, cases, &dir, &names)?);
+                setups += 1;
                 println!();
             }
         }
     }
     let _ = std::fs::remove_dir_all(&scratch);
+    if setups > 1 {
+        println!(
+            "## all {setups} setups pooled ({} cases): predicted success vs truly singulated",
+            setups * cases
+        );
+        pooled.print();
+    }
     Ok(())
+}
+
+/// Upper edges of the buckets of predicted success (the first starts at 0).
+const EDGES: [f64; 6] = [0.0, 0.5, 0.8, 0.95, 0.99, 1.0 + 1e-9];
+
+/// Predicted success against the truth, by bucket: cases, true successes and the sum of the
+/// predictions of each bucket of `EDGES`.
+#[derive(Default, Clone)]
+struct Calibration {
+    buckets: [(usize, usize, f64); 5],
+}
+
+impl Calibration {
+    fn record(&mut self, pred: f64, ok: bool) {
+        if let Some(k) = (0..self.buckets.len()).find(|&k| pred >= EDGES[k] && pred < EDGES[k + 1])
+        {
+            let b = &mut self.buckets[k];
+            b.0 += 1;
+            b.1 += usize::from(ok);
+            b.2 += pred;
+        }
+    }
+
+    fn add(&mut self, other: &Calibration) {
+        for (a, b) in self.buckets.iter_mut().zip(&other.buckets) {
+            a.0 += b.0;
+            a.1 += b.1;
+            a.2 += b.2;
+        }
+    }
+
+    /// The table, with each bucket's gap (truly singulated − mean predicted) and the binomial
+    /// standard error of its true rate, so a gap can be read against the noise of its count.
+    fn print(&self) {
+        println!(
+            "  predicted success   cases   mean predicted   truly singulated   gap     ± 1 s.e."
+        );
+        for (k, (n, ok, sum)) in self.buckets.iter().enumerate() {
+            if *n == 0 {
+                println!(
+                    "  [{:.2}, {:.2})        {n:5}                –                  –",
+                    EDGES[k],
+                    EDGES[k + 1].min(1.0)
+                );
+                continue;
+            }
+            let (mean, rate) = (sum / *n as f64, *ok as f64 / *n as f64);
+            let se = (rate * (1.0 - rate) / *n as f64)
+                .sqrt()
+                .max(0.5 / *n as f64);
+            println!(
+                "  [{:.2}, {:.2})        {n:5}   {:>12.1} %   {ok:5} = {:>5.1} %   {:+5.1}   {:4.1}",
+                EDGES[k],
+                EDGES[k + 1].min(1.0),
+                100.0 * mean,
+                100.0 * rate,
+                100.0 * (rate - mean),
+                100.0 * se
+            );
+        }
+    }
 }
 
 /// `cases` cases seen by the camera `cam_cfg`.
@@ -68,7 +139,7 @@ fn one_setup(
     cases: usize,
     parts_dir: &std::path::Path,
     names: &[String],
-) -> Result<()> {
+) -> Result<Calibration> {
     let gripper = cfg.gripper.gripper();
     let prm = planner::stage::params_for(cfg);
     let parts: Vec<Arc<PartModel>> = names
@@ -84,10 +155,7 @@ fn one_setup(
         .map(|m| planner::synthesize(m, &gripper, &planner::SynthesisParams::default()))
         .collect();
     let sigmas = [(0.001, 1.0), (0.003, 2.0), (0.006, 3.0), (0.010, 4.0)];
-    // Buckets of predicted success: [lo, hi) → (cases, true successes).
-    let edges = [0.0, 0.5, 0.8, 0.95, 0.99, 1.0 + 1e-9];
-    let mut buckets = vec![(0usize, 0usize); edges.len() - 1];
-    let mut pred_sum = vec![0.0f64; edges.len() - 1];
+    let mut calibration = Calibration::default();
     let (mut released, mut released_ok, mut no_plan) = (0usize, 0usize, 0usize);
     let (mut admitted, mut admitted_released) = (0usize, 0usize);
     let mut plan_s: Vec<f64> = Vec::new();
@@ -223,11 +291,7 @@ fn one_setup(
         } else {
             1.0 - planner::evaluate(plan, &ps, &models[t], &gripper, &est, &full, 0).p_fail
         };
-        if let Some(k) = (0..buckets.len()).find(|&k| pred >= edges[k] && pred < edges[k + 1]) {
-            buckets[k].0 += 1;
-            buckets[k].1 += usize::from(ok);
-            pred_sum[k] += pred;
-        }
+        calibration.record(pred, ok);
         if out.released {
             released += 1;
             released_ok += usize::from(ok);
@@ -266,24 +330,7 @@ fn one_setup(
     println!(
         "planner calibration over {cases} cases (σ cycled over 1 mm/1°, 3 mm/2°, 6 mm/3°, 10 mm/4°; the estimate disturbed by that σ):"
     );
-    println!("  predicted success   cases   mean predicted   truly singulated");
-    for (k, (n, ok)) in buckets.iter().enumerate() {
-        println!(
-            "  [{:.2}, {:.2})        {n:5}   {:>14}   {ok:5} = {}",
-            edges[k],
-            edges[k + 1].min(1.0),
-            if *n > 0 {
-                format!("{:.1} %", 100.0 * pred_sum[k] / *n as f64)
-            } else {
-                "–".into()
-            },
-            if *n > 0 {
-                format!("{:.1} %", 100.0 * *ok as f64 / *n as f64)
-            } else {
-                "–".into()
-            }
-        );
-    }
+    calibration.print();
     println!(
         "  released plans: {released}, truly singulated {released_ok} = {}; no plan at all: {no_plan}",
         if released > 0 {
@@ -326,5 +373,5 @@ fn one_setup(
             q(0.95)
         );
     }
-    Ok(())
+    Ok(calibration)
 }
