@@ -109,6 +109,33 @@ struct Moments {
     third: [f64; 4],
 }
 
+impl Moments {
+    /// The third moments in axes turned by `theta` (x′ along (cos θ, sin θ)), divided by the
+    /// cube of the region's size (√ of the second moments' trace): what an outline's lopsidedness
+    /// looks like, whatever its size and in-plane turn.
+    fn skew(&self, theta: f64) -> Option<[f64; 4]> {
+        let size = (self.second[(0, 0)] + self.second[(1, 1)]).sqrt();
+        if size <= 0.0 {
+            return None;
+        }
+        let (c, s) = (theta.cos(), theta.sin());
+        let [t30, t21, t12, t03] = self.third;
+        let rot = [
+            c * c * c * t30 + 3.0 * c * c * s * t21 + 3.0 * c * s * s * t12 + s * s * s * t03,
+            -c * c * s * t30
+                + (c * c * c - 2.0 * c * s * s) * t21
+                + (2.0 * c * c * s - s * s * s) * t12
+                + c * s * s * t03,
+            c * s * s * t30
+                + (s * s * s - 2.0 * c * c * s) * t21
+                + (c * c * c - 2.0 * c * s * s) * t12
+                + c * c * s * t03,
+            -s * s * s * t30 + 3.0 * s * s * c * t21 - 3.0 * s * c * c * t12 + c * c * c * t03,
+        ];
+        Some(rot.map(|t| t / size.powi(3)))
+    }
+}
+
 #[derive(Default)]
 struct Acc {
     area: f64,
@@ -152,31 +179,6 @@ impl Acc {
                 m03 - 3.0 * b * m02 + 2.0 * b * b * b,
             ],
         })
-    }
-
-    /// The third moments in axes turned by `theta` (x′ along (cos θ, sin θ)), divided by the
-    /// cube of the region's size (√ of the second moments' trace): what an outline's lopsidedness
-    /// looks like, whatever its size and in-plane turn.
-    fn skew(m: &Moments, theta: f64) -> Option<[f64; 4]> {
-        let size = (m.second[(0, 0)] + m.second[(1, 1)]).sqrt();
-        if size <= 0.0 {
-            return None;
-        }
-        let (c, s) = (theta.cos(), theta.sin());
-        let [t30, t21, t12, t03] = m.third;
-        let rot = [
-            c * c * c * t30 + 3.0 * c * c * s * t21 + 3.0 * c * s * s * t12 + s * s * s * t03,
-            -c * c * s * t30
-                + (c * c * c - 2.0 * c * s * s) * t21
-                + (2.0 * c * c * s - s * s * s) * t12
-                + c * s * s * t03,
-            c * s * s * t30
-                + (s * s * s - 2.0 * c * c * s) * t21
-                + (c * c * c - 2.0 * c * s * s) * t12
-                + c * c * s * t03,
-            -s * s * s * t30 + 3.0 * s * s * c * t21 - 3.0 * s * c * c * t12 + c * c * c * t03,
-        ];
-        Some(rot.map(|t| t / size.powi(3)))
     }
 }
 
@@ -430,10 +432,12 @@ pub fn align(
     // Both outlines' lopsidedness in the model face's principal axes (the scene's turned by the
     // turn found): equal when the face is the right way round, of opposite sign under a half
     // turn, one axis's odd terms flipped when mirrored.
-    let handedness = match (ratio_m >= prm.min_axis_ratio)
-        .then(|| Some((Acc::skew(&mf, phi_m)?, Acc::skew(&sf, phi_m + turn)?)))
-        .flatten()
-    {
+    let skews = if ratio_m >= prm.min_axis_ratio {
+        mf.skew(phi_m).zip(sf.skew(phi_m + turn))
+    } else {
+        None
+    };
+    let handedness = match skews {
         Some((tm, ts)) if tm.iter().map(|t| t * t).sum::<f64>().sqrt() >= prm.min_skew => {
             let d = |sign: [f64; 4]| {
                 ts.iter()

@@ -812,6 +812,8 @@ impl Matcher {
                 (*p1, *s1, *i1)
             };
             let (mut pose, mut sigma, mut info) = (pose, sigma, info);
+            // The final posture's score, when the turned-posture check already made it.
+            let mut scored = None;
             if s2.is_finite() {
                 let (moved, fit) = face_step(pose, &planes, sigma);
                 pose = moved;
@@ -837,11 +839,15 @@ impl Matcher {
                         );
                         if right_way && cost(&after) <= prm.turned_cost_ratio * cost(&before) {
                             (pose, sigma, info) = (q, t2, j2);
+                            scored = Some(after);
+                        } else {
+                            scored = Some(before);
                         }
                     }
                 }
             }
-            let sc = score(&scene, &self.model, &pose, &self.all, &prm.score);
+            let sc =
+                scored.unwrap_or_else(|| score(&scene, &self.model, &pose, &self.all, &prm.score));
             let (sp, sr) = uncertainty(sigma, &info);
             Some(Found {
                 // Measured below, only for the postures that get that far.

@@ -21,6 +21,15 @@ struct Resident {
     shmem: u64,
 }
 
+impl std::ops::AddAssign for Resident {
+    fn add_assign(&mut self, o: Resident) {
+        self.total += o.total;
+        self.anon += o.anon;
+        self.file += o.file;
+        self.shmem += o.shmem;
+    }
+}
+
 impl Resident {
     fn from_status(status: &str) -> Self {
         let field = |key: &str| {
@@ -194,11 +203,7 @@ pub fn soak(pickcell: &Path, minutes: f64, hz: f64, sample_s: f64, warmup_s: f64
             // Same-named processes (none today) are summed.
             let mut by_name = std::collections::BTreeMap::<String, Resident>::new();
             for (n, k) in tree {
-                let e = by_name.entry(n).or_default();
-                e.total += k.total;
-                e.anon += k.anon;
-                e.file += k.file;
-                e.shmem += k.shmem;
+                *by_name.entry(n).or_default() += k;
             }
             for (n, k) in by_name {
                 per_process.entry(n).or_default().push((ts.len() - 1, k));
