@@ -39,9 +39,11 @@ pub struct PlanScene {
     /// against all of them.
     statics: Vec<(Isometry3<f64>, Vector3<f64>)>,
     /// The walls alone (`statics` without the floor), what the carried part is checked against:
-    /// a part lifted off the floor cannot meet it again, while a trial's part pose may well
-    /// reach below it (the sampled error knows no floor), which is no collision.
+    /// a part lifted off the floor cannot meet it again.
     walls: Vec<(Isometry3<f64>, Vector3<f64>)>,
+    /// Height of the bin's floor (base frame), where the configuration gives the bin: no part
+    /// lies below it, so a trial pose that sinks into it is lifted onto it ([`onto_floor`]).
+    floor_z: Option<f64>,
 }
 
 /// A coarse grid of Chebyshev cell distances to the nearest occupied cell, capped at
@@ -369,12 +371,15 @@ impl PlanScene {
             bounds,
             statics: Vec::new(),
             walls: Vec::new(),
+            floor_z: None,
         }
     }
 
     /// The same scene with the bin's floor and walls as exact obstacles besides the points.
     pub fn with_bin(mut self, bin: &hw::scene::BinConfig) -> PlanScene {
         self.statics = bin.boxes();
+        // `BinConfig::boxes`: the floor slab's top face is the base frame's z = 0.
+        self.floor_z = Some(0.0);
         self.walls = bin.walls();
         self
     }
@@ -645,6 +650,25 @@ pub fn trial_pose(est: &Estimate, rng: &mut Xoshiro256PlusPlus) -> Isometry3<f64
     )
 }
 
+/// `pose` raised until the lowest of `vertices` (part frame) is no lower than `floor_z`: the
+/// sampled error knows no floor, the part does. A part lying on the floor is known far better
+/// downwards than N(0, σ) says, and a trial that sinks it into the floor (its contacts below the
+/// pads, its side walls low beside the finger tips) fails where the part cannot be.
+pub fn onto_floor(pose: Isometry3<f64>, vertices: &[Point3<f64>], floor_z: f64) -> Isometry3<f64> {
+    let lowest = vertices
+        .iter()
+        .map(|v| (pose * v).z)
+        .fold(f64::INFINITY, f64::min);
+    if lowest < floor_z {
+        Isometry3::from_parts(
+            Translation3::from(pose.translation.vector + Vector3::z() * (floor_z - lowest)),
+            pose.rotation,
+        )
+    } else {
+        pose
+    }
+}
+
 /// The generator of trial `i` of plan `plan`: independent of how trials are split over threads.
 fn trial_rng(seed: u64, plan: u64, i: u64) -> Xoshiro256PlusPlus {
     // SplitMix64 of the three, so neighbouring indices give unrelated streams.
@@ -812,6 +836,10 @@ pub fn evaluate(
     let run = |i: usize| -> Option<usize> {
         let mut rng = trial_rng(prm.seed, plan_index, i as u64);
         let truth = trial_pose(est, &mut rng);
+        let truth = match scene.floor_z {
+            Some(z) => onto_floor(truth, &model.vertices, z),
+            None => truth,
+        };
         let rel = est.base_from_part.inverse() * truth;
         let disp = rel.translation.vector.norm() + rel.rotation.angle() * model.radius;
         for (wi, (w, (tool_from_base, boxes))) in plan.waypoints.iter().zip(&frames).enumerate() {
@@ -953,6 +981,32 @@ mod bound_tests {
     use rand::Rng;
 
     #[test]
+    fn a_trial_pose_below_the_floor_is_lifted_onto_it_and_one_above_is_kept() {
+        // A 20 mm cube's corners, centred on the part origin.
+        let v: Vec<Point3<f64>> = (0..8)
+            .map(|k| {
+                let s = |b: usize| if k & b == 0 { -0.01 } else { 0.01 };
+                Point3::new(s(1), s(2), s(4))
+            })
+            .collect();
+        let tilt = UnitQuaternion::from_scaled_axis(Vector3::new(0.1, 0.0, 0.0));
+        let sunk = Isometry3::from_parts(Translation3::new(0.01, 0.02, 0.006), tilt);
+        let lifted = onto_floor(sunk, &v, 0.0);
+        let lowest = v
+            .iter()
+            .map(|p| (lifted * p).z)
+            .fold(f64::INFINITY, f64::min);
+        assert!(lowest.abs() < 1e-12, "lowest corner at {lowest}");
+        // Only raised: same rotation, same x and y.
+        assert_eq!(lifted.rotation, sunk.rotation);
+        assert_eq!(lifted.translation.x, sunk.translation.x);
+        assert_eq!(lifted.translation.y, sunk.translation.y);
+        assert!(lifted.translation.z > sunk.translation.z);
+        let above = Isometry3::from_parts(Translation3::new(0.0, 0.0, 0.03), tilt);
+        assert_eq!(onto_floor(above, &v, 0.0), above);
+    }
+
+    #[test]
     fn segment_to_rectangle_is_the_planar_distance() {
         let (lo, hi) = ([0.0, 0.0], [1.0, 2.0]);
         // Crossing, inside, beside an edge, off a corner.
@@ -1057,6 +1111,7 @@ mod bound_tests {
             points,
             statics: Vec::new(),
             walls: Vec::new(),
+            floor_z: None,
         };
         let mut useful = 0;
         for _ in 0..20_000 {

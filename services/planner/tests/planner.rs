@@ -564,6 +564,54 @@ fn a_thin_plate_lying_on_the_floor_is_pinched_near_the_finger_tips() {
 }
 
 #[test]
+fn trials_do_not_sink_a_plate_into_the_floor_it_lies_on() {
+    // An 8 mm plate on the floor, pinched by its upper edge near the finger tips, at 1 mm / 1°.
+    // N(0, σ) puts the plate lower than the floor in half the trials, its contacts then below
+    // the pads' ends: failures where the plate cannot be. With the bin given, the floor holds
+    // it up, and the same plan on the same trial streams fails no more often.
+    let dir = tempfile::tempdir().unwrap();
+    let part = hw::partgen::GeneratedPart {
+        name: "test-plate".into(),
+        family: hw::partgen::Family::HolePlate,
+        mesh: hw::partgen::hole_plate(80.0, 50.0, 8.0, [25.0, 12.0], [15.0, 0.0]),
+        description: "an 80 × 50 × 8 mm plate with a hole".into(),
+    };
+    hw::partgen::write(dir.path(), &part).unwrap();
+    let m = Model::new(&PartModel::load(dir.path(), "test-plate").unwrap(), 0.002).unwrap();
+    let g = Gripper::default();
+    let grasps = synthesize(&m, &g, &SynthesisParams::default());
+    let pose = resting(&m);
+    let bin = hw::scene::BinConfig::default();
+    let cloud = floor(None);
+    let blind = PlanScene::new(&cloud, &m, &pose, 0.002, 0.002);
+    let with_floor = PlanScene::new(&cloud, &m, &pose, 0.002, 0.002).with_bin(&bin);
+    let prm = PlannerParams {
+        sequential: false,
+        trials: 400,
+        ..Default::default()
+    };
+    let e = est(pose, 0.001, 1f64.to_radians());
+    let out = plan_pick(&m, &grasps, &g, &with_floor, &e, &prm, None);
+    let (plan, _) = out.best.expect(&out.explanation);
+    let a = evaluate(&plan, &blind, &m, &g, &e, &prm, 3);
+    let b = evaluate(&plan, &with_floor, &m, &g, &e, &prm, 3);
+    // The blind scene has no bin to meet: only the part itself can fail a trial there, and the
+    // floor-aware one adds the floor, yet fails less.
+    assert!(
+        a.failures[1] > 0,
+        "no trial put the contacts off the pads without the floor: the test shows nothing ({:?})",
+        a.failures
+    );
+    assert!(
+        b.failures[1] < a.failures[1],
+        "grasp failures with the floor {} vs without {}",
+        b.failures[1],
+        a.failures[1]
+    );
+    assert!(b.p_fail <= a.p_fail, "{:?} vs {:?}", b.failures, a.failures);
+}
+
+#[test]
 fn a_part_under_an_overhang_leaves_sideways() {
     let (m, grasps, g, pose) = setup();
     let top = m

@@ -30,6 +30,8 @@ pub fn plan_truth(
     };
     let scratch = std::env::temp_dir().join(format!("cellbench-plan-truth-{}", std::process::id()));
     let mut pooled = Calibration::default();
+    // The same, per σ level: pooled buckets mix levels whose errors may differ in sign.
+    let mut pooled_sigma: [Calibration; 4] = Default::default();
     let mut setups = 0;
     for set in sets {
         let (dir, names) = match set.as_str() {
@@ -54,7 +56,11 @@ pub fn plan_truth(
                     pose.name,
                     model.name()
                 );
-                pooled.add(&one_setup(&cfg, &cam, cases, &dir, &names)?);
+                let (all, by_sigma) = one_setup(&cfg, &cam, cases, &dir, &names)?;
+                pooled.add(&all);
+                for (p, c) in pooled_sigma.iter_mut().zip(&by_sigma) {
+                    p.add(c);
+                }
                 setups += 1;
                 println!();
             }
@@ -67,9 +73,16 @@ pub fn plan_truth(
             setups * cases
         );
         pooled.print();
+        for (c, (sp, sd)) in pooled_sigma.iter().zip(SIGMAS) {
+            println!("  σ {:.0} mm / {sd:.0}° alone:", sp * 1e3);
+            c.print();
+        }
     }
     Ok(())
 }
+
+/// The σ levels the cases cycle over: (position m, rotation °).
+const SIGMAS: [(f64, f64); 4] = [(0.001, 1.0), (0.003, 2.0), (0.006, 3.0), (0.010, 4.0)];
 
 /// Upper edges of the buckets of predicted success (the first starts at 0).
 const EDGES: [f64; 6] = [0.0, 0.5, 0.8, 0.95, 0.99, 1.0 + 1e-9];
@@ -139,7 +152,7 @@ fn one_setup(
     cases: usize,
     parts_dir: &std::path::Path,
     names: &[String],
-) -> Result<Calibration> {
+) -> Result<(Calibration, [Calibration; 4])> {
     let gripper = cfg.gripper.gripper();
     let prm = planner::stage::params_for(cfg);
     let parts: Vec<Arc<PartModel>> = names
@@ -154,8 +167,9 @@ fn one_setup(
         .iter()
         .map(|m| planner::synthesize(m, &gripper, &planner::SynthesisParams::default()))
         .collect();
-    let sigmas = [(0.001, 1.0), (0.003, 2.0), (0.006, 3.0), (0.010, 4.0)];
+    let sigmas = SIGMAS;
     let mut calibration = Calibration::default();
+    let mut by_sigma: [Calibration; 4] = Default::default();
     let (mut released, mut released_ok, mut no_plan) = (0usize, 0usize, 0usize);
     let (mut admitted, mut admitted_released) = (0usize, 0usize);
     let mut plan_s: Vec<f64> = Vec::new();
@@ -273,6 +287,14 @@ fn one_setup(
             admitted_released += usize::from(out.released);
             per_sigma[level].0 += 1;
             per_sigma[level].1 += usize::from(out.released);
+            if !out.released && std::env::var_os("CELLBENCH_VERBOSE").is_some() {
+                eprintln!(
+                    "case {c} ({}, σ {:.0} mm): the true scene admits a plan, none released: {}",
+                    names[t],
+                    sp * 1e3,
+                    out.explanation
+                );
+            }
         }
         let Some((plan, e)) = &out.best else {
             no_plan += 1;
@@ -292,6 +314,24 @@ fn one_setup(
             1.0 - planner::evaluate(plan, &ps, &models[t], &gripper, &est, &full, 0).p_fail
         };
         calibration.record(pred, ok);
+        by_sigma[c % sigmas.len()].record(pred, ok);
+        if std::env::var_os("CELLBENCH_VERBOSE").is_some() {
+            eprintln!(
+                "case {c} ({}, σ {:.0} mm): predicted {pred:.3} over {} trials (failures approach / grasp / extraction {:?}), true scene {} (phase {:?}, met {})",
+                names[t],
+                sp * 1e3,
+                e.trials,
+                e.failures,
+                if ok { "singulated" } else { "failed" },
+                outcome.failed_phase,
+                match outcome.met {
+                    Some(domain::world::Met::Part(i)) if i == ti => "the part".to_string(),
+                    Some(domain::world::Met::Part(_)) => "a neighbour".to_string(),
+                    Some(m) => format!("{m:?}"),
+                    None => "-".to_string(),
+                }
+            );
+        }
         if out.released {
             released += 1;
             released_ok += usize::from(ok);
@@ -373,5 +413,5 @@ fn one_setup(
             q(0.95)
         );
     }
-    Ok(calibration)
+    Ok((calibration, by_sigma))
 }
