@@ -15,6 +15,7 @@
 //! points whose estimated clearance is within that of the threshold are measured again.
 
 use crate::plan::CandidatePlan;
+use crate::sight::FrameSight;
 use crate::{Estimate, PlannerParams};
 use domain::gripper::{Gripper, ToolBox, distance_to_boxes};
 use domain::model::Model;
@@ -25,6 +26,7 @@ use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use shared_types::{PointXyz, phase};
+use std::sync::Arc;
 
 /// The bin without the part: the frame's points as a KD-tree, and the bin's own floor and walls
 /// where the cell's configuration gives them ([`PlanScene::with_bin`]).
@@ -44,6 +46,9 @@ pub struct PlanScene {
     /// Height of the bin's floor (base frame), where the configuration gives the bin: no part
     /// lies below it, so a trial pose that sinks into it is lifted onto it ([`onto_floor`]).
     floor_z: Option<f64>,
+    /// What the camera saw, where the frame gives it ([`FrameVoxels::with_sight`]): trial poses
+    /// the observation rules out are drawn again ([`crate::sight`]).
+    sight: Option<Arc<FrameSight>>,
 }
 
 /// A coarse grid of Chebyshev cell distances to the nearest occupied cell, capped at
@@ -205,6 +210,8 @@ pub fn part_removal_m(sigma_position_m: f64) -> f64 {
 /// detection planned in it (only the removal of the part differs between them).
 pub struct FrameVoxels {
     points: Vec<[f32; 3]>,
+    /// The frame's depth per pixel block, for the trials' check against the observation.
+    sight: Option<Arc<FrameSight>>,
 }
 
 impl FrameVoxels {
@@ -229,6 +236,13 @@ impl FrameVoxels {
             }
             _ => Self::new(cloud, voxel_m),
         }
+    }
+
+    /// The same voxels with what the camera saw of the frame (trial poses the frame rules out
+    /// are then drawn again; `None` leaves the trials unchecked).
+    pub fn with_sight(mut self, sight: Option<FrameSight>) -> FrameVoxels {
+        self.sight = sight.map(Arc::new);
+        self
     }
 
     /// The points left.
@@ -263,7 +277,10 @@ impl FrameVoxels {
         }
         let mut points = Vec::new();
         if lo[0] > hi[0] {
-            return FrameVoxels { points };
+            return FrameVoxels {
+                points,
+                sight: None,
+            };
         }
         let valid = cloud.iter().enumerate().filter(|(_, p)| p.is_valid());
         let dims = [0, 1, 2].map(|a| (hi[a] - lo[a] + 1) as u64);
@@ -292,7 +309,10 @@ impl FrameVoxels {
                 }
             }
         }
-        FrameVoxels { points }
+        FrameVoxels {
+            points,
+            sight: None,
+        }
     }
 }
 
@@ -372,6 +392,7 @@ impl PlanScene {
             statics: Vec::new(),
             walls: Vec::new(),
             floor_z: None,
+            sight: voxels.sight.clone(),
         }
     }
 
@@ -669,6 +690,55 @@ pub fn onto_floor(pose: Isometry3<f64>, vertices: &[Point3<f64>], floor_z: f64) 
     }
 }
 
+/// Draws of a trial pose before the least ruled-out one is taken: at a σ far larger than the
+/// estimate's real error nearly every draw is ruled out, and the trials must still end.
+const MAX_DRAWS: usize = 16;
+
+/// Model points used for the trials' check against the observation: about 400 of the 2 mm
+/// samples, evenly spread (half face the camera: a share to half a per cent, at a few µs a
+/// check, against the few tens of µs a trial takes).
+fn sight_subset(model: &Model) -> Vec<usize> {
+    let step = model.points.len().div_ceil(400).max(1);
+    (0..model.points.len()).step_by(step).collect()
+}
+
+/// One trial's true pose: N(estimate, σ) lifted onto the floor, drawn again (up to
+/// [`MAX_DRAWS`] times) while the frame's sight rules it out — more of the model's seen surface
+/// than `max_seen_through` lies where the camera looked past it. Without a sight (or with the
+/// check off, `max_seen_through` ≥ 1) the first draw stands.
+pub fn draw_trial(
+    scene: &PlanScene,
+    model: &Model,
+    est: &Estimate,
+    subset: &[usize],
+    max_seen_through: f64,
+    rng: &mut Xoshiro256PlusPlus,
+) -> Isometry3<f64> {
+    let one = |rng: &mut Xoshiro256PlusPlus| {
+        let t = trial_pose(est, rng);
+        match scene.floor_z {
+            Some(z) => onto_floor(t, &model.vertices, z),
+            None => t,
+        }
+    };
+    let first = one(rng);
+    let Some(sight) = scene.sight.as_deref().filter(|_| max_seen_through < 1.0) else {
+        return first;
+    };
+    let mut best = (f64::INFINITY, first);
+    let mut pose = first;
+    for _ in 0..MAX_DRAWS {
+        match sight.seen_through_share(model, &pose, subset) {
+            None => return pose,
+            Some(s) if s <= max_seen_through => return pose,
+            Some(s) if s < best.0 => best = (s, pose),
+            Some(_) => {}
+        }
+        pose = one(rng);
+    }
+    best.1
+}
+
 /// The generator of trial `i` of plan `plan`: independent of how trials are split over threads.
 fn trial_rng(seed: u64, plan: u64, i: u64) -> Xoshiro256PlusPlus {
     // SplitMix64 of the three, so neighbouring indices give unrelated streams.
@@ -833,13 +903,17 @@ pub fn evaluate(
             })
         })
         .collect();
+    let sight_subset = sight_subset(model);
     let run = |i: usize| -> Option<usize> {
         let mut rng = trial_rng(prm.seed, plan_index, i as u64);
-        let truth = trial_pose(est, &mut rng);
-        let truth = match scene.floor_z {
-            Some(z) => onto_floor(truth, &model.vertices, z),
-            None => truth,
-        };
+        let truth = draw_trial(
+            scene,
+            model,
+            est,
+            &sight_subset,
+            prm.max_seen_through,
+            &mut rng,
+        );
         let rel = est.base_from_part.inverse() * truth;
         let disp = rel.translation.vector.norm() + rel.rotation.angle() * model.radius;
         for (wi, (w, (tool_from_base, boxes))) in plan.waypoints.iter().zip(&frames).enumerate() {
@@ -1112,6 +1186,7 @@ mod bound_tests {
             statics: Vec::new(),
             walls: Vec::new(),
             floor_z: None,
+            sight: None,
         };
         let mut useful = 0;
         for _ in 0..20_000 {

@@ -14,6 +14,7 @@ pub mod cache;
 pub mod evaluate;
 pub mod grasp;
 pub mod plan;
+pub mod sight;
 pub mod stage;
 pub mod truth;
 
@@ -22,6 +23,7 @@ pub use evaluate::{Evaluation, FrameVoxels, PART_REMOVAL_M, PlanScene, evaluate,
 pub use grasp::{Grasp, SynthesisParams, force_closure, synthesize};
 pub use hw::cloud_filter::FrameGeometry;
 pub use plan::{CandidatePlan, PlanWaypoint, candidate_plans};
+pub use sight::FrameSight;
 
 use domain::model::Model;
 use nalgebra::Isometry3;
@@ -91,6 +93,13 @@ pub struct PlannerParams {
     pub sequential: bool,
     /// Grasps screened for clearance before any Monte Carlo (in quality order).
     pub screened: usize,
+    /// A trial pose is ruled out by the frame (and drawn again) when more than this share of
+    /// the model's surface facing the camera lies where the camera saw farther ([`sight`]);
+    /// 1 (the default) turns the check off. 0.08 is the matcher's limit for a posture
+    /// (`MatcherParams::max_seen_through`), for the same question. Off by default: with it,
+    /// plans at σ 3 mm are released several times as often, but fewer of them singulate
+    /// (BENCHMARKS.md, plan-truth 2026-12-21).
+    pub max_seen_through: f64,
 }
 
 impl Default for PlannerParams {
@@ -110,6 +119,7 @@ impl Default for PlannerParams {
             wide_approach: false,
             sequential: true,
             screened: 400,
+            max_seen_through: 1.0,
         }
     }
 }
@@ -149,6 +159,9 @@ pub struct PlanOutcome {
 
 /// Offset of the trial streams of confirmation runs (no plan index comes near it).
 const CONFIRM_STREAM: u64 = 1 << 32;
+
+/// The trial stream of the report of a best plan not released (beyond every confirmation).
+const REPORT_STREAM: u64 = 1 << 33;
 
 /// Plans a pick of `model` at `estimate` among the bin points of `scene`, stopping at
 /// `deadline` with the best plan so far.
@@ -362,9 +375,30 @@ pub fn plan_pick(
             }
         }
     }
+    // Only a confirmed plan (full trials on the confirmation stream) gets here above τ_s.
+    let released = out
+        .best
+        .as_ref()
+        .is_some_and(|(_, e)| e.trials >= prm.trials && 1.0 - e.p_fail >= prm.success_threshold);
+    // A best plan not released is reported by fresh full trials, within the budget: judged on
+    // the sample it was chosen by (the winner's curse), or on the few trials the sequential
+    // stop left it, its chances read higher or coarser than they are, and the explanation and
+    // `cellbench plan-truth`'s calibration read them. It stays unreleased whatever they say: a
+    // second chance at τ_s would be a selection on noise again.
+    if !released
+        && deadline.is_none_or(|d| Instant::now() <= d)
+        && let Some((c, e)) = out.best.as_mut().filter(|(_, e)| e.blocked_at.is_none())
+    {
+        let full = PlannerParams {
+            sequential: false,
+            ..*prm
+        };
+        let again = evaluate(c, scene, model, gripper, estimate, &full, REPORT_STREAM);
+        out.trials_run += again.trials;
+        *e = again;
+    }
     if let Some((p, e)) = &out.best {
-        // Only a confirmed plan (full trials on the confirmation stream) gets here above τ_s.
-        out.released = e.trials >= prm.trials && 1.0 - e.p_fail >= prm.success_threshold;
+        out.released = released;
         if !out.released {
             let blocked = e.blocked_at.map_or(String::new(), |i| {
                 let w = &p.waypoints[i];

@@ -37,6 +37,7 @@ pub fn params_for(cfg: &CellConfig) -> PlannerParams {
         max_tilt_rad: p.max_tilt_deg.to_radians(),
         screened: p.screened_grasps as usize,
         sequential: p.sequential_stop,
+        max_seen_through: p.max_seen_through,
         wide_approach: cfg.gripper.approach == "wide",
         ..Default::default()
     }
@@ -267,7 +268,11 @@ impl runtime::stage::CycleStage for PlannerStage<'_> {
     /// In order mode the newest frame is the cycle's and stays as it came, so the voxel pass
     /// is off the matcher's time.
     fn keep(&mut self, frame: &runtime::CloudSample) -> Option<crate::FrameVoxels> {
-        Some(voxels_of(frame, self.cfg.planner_mixed_pixel_deg()))
+        Some(voxels_of(
+            frame,
+            self.cfg.planner_mixed_pixel_deg(),
+            self.prm.max_seen_through < 1.0,
+        ))
     }
 
     fn prepare(&mut self, part: &str) -> Result<Prepared, String> {
@@ -292,7 +297,11 @@ impl runtime::stage::CycleStage for PlannerStage<'_> {
         let voxels = match frame {
             Some(runtime::stage::Frame::Kept(k)) => k,
             Some(runtime::stage::Frame::Live(s)) => {
-                live = voxels_of(s, self.cfg.planner_mixed_pixel_deg());
+                live = voxels_of(
+                    s,
+                    self.cfg.planner_mixed_pixel_deg(),
+                    self.prm.max_seen_through < 1.0,
+                );
                 &live
             }
             None => return none("the cloud of this cycle is no longer available"),
@@ -392,12 +401,18 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
 const FRAMES_KEPT: usize = 8;
 
 /// `sample` thinned to 2 mm voxels without its mixed pixels.
-fn voxels_of(sample: &runtime::CloudSample, mixed_deg: f64) -> crate::FrameVoxels {
+/// `sight`: keep what the camera saw too (only when the trials are checked against it: a pass
+/// over every pixel).
+fn voxels_of(sample: &runtime::CloudSample, mixed_deg: f64, sight: bool) -> crate::FrameVoxels {
     let h = sample.user_header();
     let cloud = sample.payload();
     let geometry =
         crate::FrameGeometry::of_frame(cloud.len(), h.width, h.height, &h.base_from_camera);
-    crate::FrameVoxels::without_mixed_pixels(cloud, geometry.as_ref(), mixed_deg, 0.002)
+    crate::FrameVoxels::without_mixed_pixels(cloud, geometry.as_ref(), mixed_deg, 0.002).with_sight(
+        sight
+            .then(|| crate::FrameSight::of_frame(h, cloud))
+            .flatten(),
+    )
 }
 
 fn empty_outcome() -> PlanOutcome {

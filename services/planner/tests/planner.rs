@@ -810,3 +810,36 @@ fn the_part_s_own_surface_is_not_an_obstacle_within_twice_its_uncertainty() {
     assert_eq!(part_removal_m(f64::NAN), PART_REMOVAL_M);
     assert_eq!(part_removal_m(-1.0), PART_REMOVAL_M);
 }
+
+#[test]
+fn a_best_plan_not_released_is_reported_on_fresh_full_trials() {
+    // σ 12 mm / 8° on a block on the floor: no plan reaches τ_s, and the sequential stop drops
+    // every plan after a batch or two. The best is then judged again on every trial (on a
+    // stream no candidate used) and stays unreleased.
+    let (m, grasps, g, pose) = setup();
+    let scene = PlanScene::new(&floor(None), &m, &pose, 0.002, 0.002)
+        .with_bin(&hw::scene::BinConfig::default());
+    let prm = PlannerParams::default();
+    assert!(prm.sequential);
+    let e = est(pose, 0.012, 8f64.to_radians());
+    let out = plan_pick(&m, &grasps, &g, &scene, &e, &prm, None);
+    assert!(!out.released, "{}", out.explanation);
+    let (_, reported) = out.best.expect("a best plan");
+    // Without the report the sequential stop's 10–20 trials would stand for it.
+    assert_eq!(reported.trials, prm.trials, "{:?}", reported.failures);
+    assert!(
+        reported.blocked_at.is_none(),
+        "the bin blocks the best plan"
+    );
+    assert!(
+        reported.p_fail > 0.0 && reported.p_fail < 1.0,
+        "{:?}",
+        reported.failures
+    );
+    assert!(
+        out.explanation
+            .contains(&format!("of {} trials", prm.trials)),
+        "{}",
+        out.explanation
+    );
+}

@@ -17,6 +17,8 @@ pub fn plan_bench(bins: usize, trials: usize) -> Result<()> {
         bail!("needs the simulated camera")
     };
     let gripper = planner::Gripper::default();
+    // The trials' check against the frame, as configured (`--set planner.max-seen-through=…`).
+    let prm_sight = planner::stage::params_for(&cfg).max_seen_through;
     let names = cfg.all_part_names()?;
     println!(
         "planner timing, {} x {} frames, {trials} trials per plan",
@@ -64,6 +66,11 @@ pub fn plan_bench(bins: usize, trials: usize) -> Result<()> {
                 planner::FrameGeometry::of_info(&info).as_ref(),
                 cfg.planner_mixed_pixel_deg(),
                 0.002,
+            )
+            .with_sight(
+                (prm_sight < 1.0)
+                    .then(|| planner::FrameSight::of_info(&info, &buf))
+                    .flatten(),
             );
             let ps =
                 planner::PlanScene::from_voxels(&voxels, &model, &pose, planner::PART_REMOVAL_M)
@@ -85,6 +92,7 @@ pub fn plan_bench(bins: usize, trials: usize) -> Result<()> {
                     trials,
                     threads,
                     sequential,
+                    max_seen_through: prm_sight,
                     ..Default::default()
                 };
                 let cands = planner::candidate_plans(&grasps, &gripper, &pose, &prm);

@@ -241,7 +241,25 @@ fn one_setup(
             planner::FrameGeometry::of_info(&info).as_ref(),
             cfg.planner.mixed_pixel_deg_for(Some(cam_cfg.noise_model)),
             0.002,
+        )
+        .with_sight(
+            (prm.max_seen_through < 1.0)
+                .then(|| planner::FrameSight::of_info(&info, &buf))
+                .flatten(),
         );
+        // For the verbose lines: how much of the true and the estimated pose the frame rules out.
+        let shares = planner::FrameSight::of_info(&info, &buf).map(|s| {
+            let all: Vec<usize> = (0..models[t].points.len()).step_by(3).collect();
+            let f = |p: &Isometry3<f64>| {
+                s.seen_through_share(&models[t], p, &all)
+                    .map_or("–".to_string(), |x| format!("{:.1} %", 100.0 * x))
+            };
+            format!(
+                "seen through: truth {}, estimate {}",
+                f(&truth),
+                f(&estimate)
+            )
+        });
         let est = planner::Estimate {
             base_from_part: estimate,
             sigma_position_m: sp,
@@ -302,8 +320,9 @@ fn one_setup(
         };
         let outcome = planner::truth::execute_in_truth(&scene, ti, plan, &gripper, prm.clearance_m);
         let ok = outcome.success;
-        // The prediction of the best plan over every trial (a plan the sequential stop dropped
-        // early has only a few behind its estimate).
+        // The prediction the planner reports: a released plan's confirmation, else the best
+        // plan's fresh full trials (`plan_pick`); a plan cut short by a deadline would have
+        // only a few behind it (none here: the bench gives none) and is judged again.
         let full = planner::PlannerParams {
             sequential: false,
             ..prm
@@ -348,8 +367,30 @@ fn one_setup(
                     .entry(format!("{phase} / {:?}", plan.extraction))
                     .or_default() += 1;
                 if std::env::var_os("CELLBENCH_VERBOSE").is_some() {
+                    // The same plan in the frame's pile without the part where it truly is (no
+                    // band): does it fail there too, or did the pile lack what it met?
+                    let known = planner::PlanScene::new(
+                        &buf,
+                        &models[t],
+                        &truth,
+                        planner::PART_REMOVAL_M,
+                        0.002,
+                    )
+                    .with_bin(&cfg.bin);
+                    let exact = planner::Estimate {
+                        base_from_part: truth,
+                        sigma_position_m: 0.0,
+                        sigma_rotation_rad: 0.0,
+                    };
+                    let e_known =
+                        planner::evaluate(plan, &known, &models[t], &gripper, &exact, &full, 0);
                     eprintln!(
-                        "case {c} ({}, σ {:.0} mm): released at {:.3}, failed in {phase}, extraction {:?}, min clearance {:.2} mm to {}",
+                        "case {c}: in the frame's pile without the part at its true pose the plan fails {:.0} % (failures {:?})",
+                        100.0 * e_known.p_fail,
+                        e_known.failures
+                    );
+                    eprintln!(
+                        "case {c} ({}, σ {:.0} mm): released at {:.3}, failed in {phase}, extraction {:?}, min clearance {:.2} mm to {}; {}",
                         names[t],
                         sp * 1e3,
                         1.0 - e.p_fail,
@@ -361,7 +402,8 @@ fn one_setup(
                                 "the target".to_string(),
                             Some(domain::world::Met::Part(i)) => format!("part {i}"),
                             None => "–".to_string(),
-                        }
+                        },
+                        shares.as_deref().unwrap_or("no sight"),
                     );
                 }
             }

@@ -416,6 +416,7 @@ impl CellConfig {
             1.0,
             100_000.0,
         )?;
+        r("planner.max-seen-through", p.max_seen_through, 0.0, 1.0)?;
         r("planner.threads", p.threads as f64, 1.0, 64.0)?;
         r("planner.budget-ms", p.budget_ms, 1.0, 600_000.0)?;
         r("planner.low-sigma-mm", p.low_sigma_mm, 0.0, 1000.0)?;
@@ -685,6 +686,12 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("success-threshold"), "{e}");
+        let e = with(&["planner.max-seen-through=-0.1"])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("max-seen-through"), "{e}");
+        let c = with(&["planner.max-seen-through=0.08"]).unwrap();
+        assert_eq!(c.planner.max_seen_through, 0.08);
         let e = with(&["planner.trials.x=1"]).unwrap_err().to_string();
         assert!(e.contains("not a section"), "{e}");
         let e = with(&["planner.trials"]).unwrap_err().to_string();

@@ -57,6 +57,12 @@ pub struct PlannerSection {
     /// Drop a plan as soon as its failures make the success threshold unreachable.
     #[serde(default = "d_true")]
     pub sequential_stop: bool,
+    /// A Monte-Carlo trial pose is ruled out by the frame, and drawn again, when more than this
+    /// share of the part's surface facing the camera lies where the camera saw past it (free
+    /// space where the trial puts the part; 0.08 is the matcher's limit for a posture). 1 (the
+    /// default) = off.
+    #[serde(default = "d_max_seen_through")]
+    pub max_seen_through: f64,
     /// A planner swapped in (`pickcell swap planner`) becomes active after planning this many
     /// cycles in a row in shadow within the budget and the cycle deadline.
     #[serde(default = "d_shadow_cycles")]
@@ -80,6 +86,9 @@ fn d_swap_timeout() -> f64 {
 }
 fn d_tilt() -> f64 {
     50.0
+}
+fn d_max_seen_through() -> f64 {
+    1.0
 }
 fn d_screened() -> u32 {
     400
@@ -142,6 +151,7 @@ impl Default for PlannerSection {
             mixed_pixel_deg: None,
             screened_grasps: d_screened(),
             sequential_stop: true,
+            max_seen_through: d_max_seen_through(),
             swap_shadow_cycles: d_shadow_cycles(),
             swap_timeout_s: d_swap_timeout(),
             swap_truth_min: d_swap_truth_min(),
