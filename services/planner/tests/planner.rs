@@ -65,6 +65,24 @@ fn setup() -> (Model, Vec<Grasp>, Gripper, Isometry3<f64>) {
     (m, grasps, g, pose)
 }
 
+/// An 80 × 50 × 8 mm generated plate with a hole, its grasps, the gripper, and its pose lying on
+/// the floor.
+fn plate_setup() -> (Model, Vec<Grasp>, Gripper, Isometry3<f64>) {
+    let dir = tempfile::tempdir().unwrap();
+    let part = hw::partgen::GeneratedPart {
+        name: "test-plate".into(),
+        family: hw::partgen::Family::HolePlate,
+        mesh: hw::partgen::hole_plate(80.0, 50.0, 8.0, [25.0, 12.0], [15.0, 0.0]),
+        description: "an 80 × 50 × 8 mm plate with a hole".into(),
+    };
+    hw::partgen::write(dir.path(), &part).unwrap();
+    let m = Model::new(&PartModel::load(dir.path(), "test-plate").unwrap(), 0.002).unwrap();
+    let g = Gripper::default();
+    let grasps = synthesize(&m, &g, &SynthesisParams::default());
+    let pose = resting(&m);
+    (m, grasps, g, pose)
+}
+
 #[test]
 fn a_block_has_high_quality_grasps_across_parallel_faces() {
     let (m, grasps, g, _) = setup();
@@ -515,18 +533,7 @@ fn a_thin_plate_lying_on_the_floor_is_pinched_near_the_finger_tips() {
     // An 8 mm plate on the floor: with the pads centred on contacts at most 8 mm up, the finger
     // tips would go 10 mm lower, into the floor, for every grasp across it. Held nearer the
     // tips (the contacts in the pad's lower part), its upper edge can be pinched.
-    let dir = tempfile::tempdir().unwrap();
-    let part = hw::partgen::GeneratedPart {
-        name: "test-plate".into(),
-        family: hw::partgen::Family::HolePlate,
-        mesh: hw::partgen::hole_plate(80.0, 50.0, 8.0, [25.0, 12.0], [15.0, 0.0]),
-        description: "an 80 × 50 × 8 mm plate with a hole".into(),
-    };
-    hw::partgen::write(dir.path(), &part).unwrap();
-    let m = Model::new(&PartModel::load(dir.path(), "test-plate").unwrap(), 0.002).unwrap();
-    let g = Gripper::default();
-    let grasps = synthesize(&m, &g, &SynthesisParams::default());
-    let pose = resting(&m);
+    let (m, grasps, g, pose) = plate_setup();
     let scene = PlanScene::new(&floor(None), &m, &pose, 0.002, 0.002);
     let e = est(pose, 0.0005, 0.5f64.to_radians());
     let prm = PlannerParams::default();
@@ -569,18 +576,7 @@ fn trials_do_not_sink_a_plate_into_the_floor_it_lies_on() {
     // N(0, σ) puts the plate lower than the floor in half the trials, its contacts then below
     // the pads' ends: failures where the plate cannot be. With the bin given, the floor holds
     // it up, and the same plan on the same trial streams fails no more often.
-    let dir = tempfile::tempdir().unwrap();
-    let part = hw::partgen::GeneratedPart {
-        name: "test-plate".into(),
-        family: hw::partgen::Family::HolePlate,
-        mesh: hw::partgen::hole_plate(80.0, 50.0, 8.0, [25.0, 12.0], [15.0, 0.0]),
-        description: "an 80 × 50 × 8 mm plate with a hole".into(),
-    };
-    hw::partgen::write(dir.path(), &part).unwrap();
-    let m = Model::new(&PartModel::load(dir.path(), "test-plate").unwrap(), 0.002).unwrap();
-    let g = Gripper::default();
-    let grasps = synthesize(&m, &g, &SynthesisParams::default());
-    let pose = resting(&m);
+    let (m, grasps, g, pose) = plate_setup();
     let bin = hw::scene::BinConfig::default();
     let cloud = floor(None);
     let blind = PlanScene::new(&cloud, &m, &pose, 0.002, 0.002);
