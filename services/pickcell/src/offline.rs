@@ -351,19 +351,15 @@ pub(crate) fn plan_cmd(a: PlanArgs) -> Result<()> {
         cfg.planner_mixed_pixel_deg(),
         0.002,
     )
-    .with_sight(
-        (prm.max_seen_through < 1.0)
-            .then(|| {
-                planner::FrameSight::new(
-                    &off.cloud.points,
-                    off.cloud.width as usize,
-                    off.cloud.height as usize,
-                    &off.pose,
-                    &off.intrinsics,
-                )
-            })
-            .flatten(),
-    );
+    .with_sight(&prm, || {
+        planner::FrameSight::new(
+            &off.cloud.points,
+            off.cloud.width as usize,
+            off.cloud.height as usize,
+            &off.pose,
+            &off.intrinsics,
+        )
+    });
     let scene = planner::PlanScene::around(&voxels, &model, &est).with_bin(&cfg.bin);
     let out = planner::plan_pick(&model, &grasps, &gripper, &scene, &est, &prm, None);
     // On a scene export: execute the best plan in the true scene.

@@ -238,10 +238,15 @@ impl FrameVoxels {
         }
     }
 
-    /// The same voxels with what the camera saw of the frame (trial poses the frame rules out
-    /// are then drawn again; `None` leaves the trials unchecked).
-    pub fn with_sight(mut self, sight: Option<FrameSight>) -> FrameVoxels {
-        self.sight = sight.map(Arc::new);
+    /// The same voxels with what the camera saw of the frame, made by `sight` if `prm` checks
+    /// the trials against it (trial poses the frame rules out are then drawn again; `None`
+    /// leaves the trials unchecked).
+    pub fn with_sight(
+        mut self,
+        prm: &PlannerParams,
+        sight: impl FnOnce() -> Option<FrameSight>,
+    ) -> FrameVoxels {
+        self.sight = prm.checks_sight().then(sight).flatten().map(Arc::new);
         self
     }
 
@@ -903,7 +908,11 @@ pub fn evaluate(
             })
         })
         .collect();
-    let sight_subset = sight_subset(model);
+    let sight_subset = if scene.sight.is_some() && prm.checks_sight() {
+        sight_subset(model)
+    } else {
+        Vec::new()
+    };
     let run = |i: usize| -> Option<usize> {
         let mut rng = trial_rng(prm.seed, plan_index, i as u64);
         let truth = draw_trial(

@@ -102,6 +102,14 @@ pub struct PlannerParams {
     pub max_seen_through: f64,
 }
 
+impl PlannerParams {
+    /// True if the trials are checked against the frame ([`sight`]): only then is a frame's
+    /// sight worth its pass over every pixel.
+    pub fn checks_sight(&self) -> bool {
+        self.max_seen_through < 1.0
+    }
+}
+
 impl Default for PlannerParams {
     fn default() -> Self {
         Self {

@@ -116,11 +116,6 @@ impl FrameSight {
         )
     }
 
-    /// The camera centre, base frame.
-    pub fn camera(&self) -> Point3<f64> {
-        self.camera_from_base.inverse() * Point3::origin()
-    }
-
     /// Of the model points `subset` of `model` in `pose` that face the camera and are not hidden
     /// by something nearer, the share the camera saw through (a block without a return counts
     /// as not seen through); `None` if fewer than a handful
@@ -294,10 +289,14 @@ mod tests {
             sigma_rotation_rad: 2f64.to_radians(),
         };
         let bin = hw::scene::BinConfig::default();
+        let checking = crate::PlannerParams {
+            max_seen_through: 0.08,
+            ..Default::default()
+        };
         let voxels = FrameVoxels::new(&cloud, 0.002);
         let blind = PlanScene::around(&voxels, &m, &est).with_bin(&bin);
-        let seeing =
-            PlanScene::around(&voxels.with_sight(Some(s.clone())), &m, &est).with_bin(&bin);
+        let seeing = PlanScene::around(&voxels.with_sight(&checking, || Some(s.clone())), &m, &est)
+            .with_bin(&bin);
         let subset: Vec<usize> = (0..m.points.len()).step_by(6).collect();
         let run = |scene: &PlanScene| {
             let mut rng = Xoshiro256PlusPlus::seed_from_u64(5);

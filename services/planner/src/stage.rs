@@ -271,7 +271,7 @@ impl runtime::stage::CycleStage for PlannerStage<'_> {
         Some(voxels_of(
             frame,
             self.cfg.planner_mixed_pixel_deg(),
-            self.prm.max_seen_through < 1.0,
+            &self.prm,
         ))
     }
 
@@ -297,11 +297,7 @@ impl runtime::stage::CycleStage for PlannerStage<'_> {
         let voxels = match frame {
             Some(runtime::stage::Frame::Kept(k)) => k,
             Some(runtime::stage::Frame::Live(s)) => {
-                live = voxels_of(
-                    s,
-                    self.cfg.planner_mixed_pixel_deg(),
-                    self.prm.max_seen_through < 1.0,
-                );
+                live = voxels_of(s, self.cfg.planner_mixed_pixel_deg(), &self.prm);
                 &live
             }
             None => return none("the cloud of this cycle is no longer available"),
@@ -401,18 +397,18 @@ pub fn run(cfg: &CellConfig, cell: &Cell, generation: u64) -> Result<u64, Planne
 const FRAMES_KEPT: usize = 8;
 
 /// `sample` thinned to 2 mm voxels without its mixed pixels.
-/// `sight`: keep what the camera saw too (only when the trials are checked against it: a pass
-/// over every pixel).
-fn voxels_of(sample: &runtime::CloudSample, mixed_deg: f64, sight: bool) -> crate::FrameVoxels {
+/// With what the camera saw too if `prm` checks the trials against it.
+fn voxels_of(
+    sample: &runtime::CloudSample,
+    mixed_deg: f64,
+    prm: &PlannerParams,
+) -> crate::FrameVoxels {
     let h = sample.user_header();
     let cloud = sample.payload();
     let geometry =
         crate::FrameGeometry::of_frame(cloud.len(), h.width, h.height, &h.base_from_camera);
-    crate::FrameVoxels::without_mixed_pixels(cloud, geometry.as_ref(), mixed_deg, 0.002).with_sight(
-        sight
-            .then(|| crate::FrameSight::of_frame(h, cloud))
-            .flatten(),
-    )
+    crate::FrameVoxels::without_mixed_pixels(cloud, geometry.as_ref(), mixed_deg, 0.002)
+        .with_sight(prm, || crate::FrameSight::of_frame(h, cloud))
 }
 
 fn empty_outcome() -> PlanOutcome {

@@ -18,7 +18,7 @@ pub fn plan_bench(bins: usize, trials: usize) -> Result<()> {
     };
     let gripper = planner::Gripper::default();
     // The trials' check against the frame, as configured (`--set planner.max-seen-through=…`).
-    let prm_sight = planner::stage::params_for(&cfg).max_seen_through;
+    let cell_prm = planner::stage::params_for(&cfg);
     let names = cfg.all_part_names()?;
     println!(
         "planner timing, {} x {} frames, {trials} trials per plan",
@@ -67,11 +67,7 @@ pub fn plan_bench(bins: usize, trials: usize) -> Result<()> {
                 cfg.planner_mixed_pixel_deg(),
                 0.002,
             )
-            .with_sight(
-                (prm_sight < 1.0)
-                    .then(|| planner::FrameSight::of_info(&info, &buf))
-                    .flatten(),
-            );
+            .with_sight(&cell_prm, || planner::FrameSight::of_info(&info, &buf));
             let ps =
                 planner::PlanScene::from_voxels(&voxels, &model, &pose, planner::PART_REMOVAL_M)
                     .with_bin(&cfg.bin);
@@ -92,7 +88,7 @@ pub fn plan_bench(bins: usize, trials: usize) -> Result<()> {
                     trials,
                     threads,
                     sequential,
-                    max_seen_through: prm_sight,
+                    max_seen_through: cell_prm.max_seen_through,
                     ..Default::default()
                 };
                 let cands = planner::candidate_plans(&grasps, &gripper, &pose, &prm);

@@ -242,24 +242,22 @@ fn one_setup(
             cfg.planner.mixed_pixel_deg_for(Some(cam_cfg.noise_model)),
             0.002,
         )
-        .with_sight(
-            (prm.max_seen_through < 1.0)
-                .then(|| planner::FrameSight::of_info(&info, &buf))
-                .flatten(),
-        );
+        .with_sight(&prm, || planner::FrameSight::of_info(&info, &buf));
         // For the verbose lines: how much of the true and the estimated pose the frame rules out.
-        let shares = planner::FrameSight::of_info(&info, &buf).map(|s| {
-            let all: Vec<usize> = (0..models[t].points.len()).step_by(3).collect();
-            let f = |p: &Isometry3<f64>| {
-                s.seen_through_share(&models[t], p, &all)
-                    .map_or("–".to_string(), |x| format!("{:.1} %", 100.0 * x))
-            };
-            format!(
-                "seen through: truth {}, estimate {}",
-                f(&truth),
-                f(&estimate)
-            )
-        });
+        let shares = || {
+            planner::FrameSight::of_info(&info, &buf).map(|s| {
+                let all: Vec<usize> = (0..models[t].points.len()).step_by(3).collect();
+                let f = |p: &Isometry3<f64>| {
+                    s.seen_through_share(&models[t], p, &all)
+                        .map_or("–".to_string(), |x| format!("{:.1} %", 100.0 * x))
+                };
+                format!(
+                    "seen through: truth {}, estimate {}",
+                    f(&truth),
+                    f(&estimate)
+                )
+            })
+        };
         let est = planner::Estimate {
             base_from_part: estimate,
             sigma_position_m: sp,
@@ -403,7 +401,7 @@ fn one_setup(
                             Some(domain::world::Met::Part(i)) => format!("part {i}"),
                             None => "–".to_string(),
                         },
-                        shares.as_deref().unwrap_or("no sight"),
+                        shares().as_deref().unwrap_or("no sight"),
                     );
                 }
             }
