@@ -198,6 +198,14 @@ enum Cmd {
         /// Seed of the generated part types.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Trial poses per case on which the best plan is judged both by the planner and by the
+        /// true world with the part moved there (0: not done).
+        #[arg(long, default_value_t = 0)]
+        truth_mc: usize,
+        /// The estimate's error: `isotropic` (every axis, the default) or `lateral` (x, y and the
+        /// turn about the vertical only; the planner still samples every axis).
+        #[arg(long, default_value = "isotropic")]
+        estimate_error: String,
     },
     /// Fault injection: SIGKILL each stage of a streaming cell many times; recovery times and
     /// the cell's own accounting.
@@ -446,6 +454,8 @@ fn main() -> Result<()> {
             noise_models,
             parts_set,
             seed,
+            truth_mc,
+            estimate_error,
         } => reliability::plan_truth(
             cases,
             &poses
@@ -458,6 +468,14 @@ fn main() -> Result<()> {
                 .collect::<Result<Vec<_>>>()?,
             &parts_set,
             seed,
+            &reliability::TruthOptions {
+                truth_mc,
+                lateral_error: match estimate_error.as_str() {
+                    "isotropic" => false,
+                    "lateral" => true,
+                    other => bail!("unknown --estimate-error '{other}': isotropic or lateral"),
+                },
+            },
         ),
         Cmd::Faults {
             kills,

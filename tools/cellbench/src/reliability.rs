@@ -23,6 +23,7 @@ pub fn plan_truth(
     models: &[hw::sim_camera::NoiseModel],
     sets: &[String],
     seed: u64,
+    opts: &TruthOptions,
 ) -> Result<()> {
     let cfg = crate::base_config()?;
     let runtime::config::CameraSection::Sim(base_cam) = cfg.camera.clone() else {
@@ -32,6 +33,7 @@ pub fn plan_truth(
     let mut pooled = Calibration::default();
     // The same, per σ level: pooled buckets mix levels whose errors may differ in sign.
     let mut pooled_sigma: [Calibration; 4] = Default::default();
+    let mut pooled_mc: [McTally; 4] = Default::default();
     let mut setups = 0;
     for set in sets {
         let (dir, names) = match set.as_str() {
@@ -56,9 +58,12 @@ pub fn plan_truth(
                     pose.name,
                     model.name()
                 );
-                let (all, by_sigma) = one_setup(&cfg, &cam, cases, &dir, &names)?;
+                let (all, by_sigma, mc) = one_setup(&cfg, &cam, cases, &dir, &names, opts)?;
                 pooled.add(&all);
                 for (p, c) in pooled_sigma.iter_mut().zip(&by_sigma) {
+                    p.add(c);
+                }
+                for (p, c) in pooled_mc.iter_mut().zip(&mc) {
                     p.add(c);
                 }
                 setups += 1;
@@ -77,8 +82,81 @@ pub fn plan_truth(
             println!("  σ {:.0} mm / {sd:.0}° alone:", sp * 1e3);
             c.print();
         }
+        if opts.truth_mc > 0 {
+            McTally::print_all(&pooled_mc, opts.truth_mc);
+        }
     }
     Ok(())
+}
+
+/// What `plan-truth` does besides the calibration.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct TruthOptions {
+    /// Trial poses per case judged both by the planner and in the true world with the part
+    /// moved there (0: none): do the planner's rules of success agree with the world's?
+    pub truth_mc: usize,
+    /// The estimate's error only across the floor (x, y and the turn about the vertical),
+    /// none in height or tilt — the planner still samples every axis. Isolates the error
+    /// components whose effect the true pose (lying on something) and the trials do not share.
+    pub lateral_error: bool,
+}
+
+/// Per σ level, for `--truth-mc`: the case's best plan judged on `n` trial poses by the planner
+/// (the exact pose in its pile) and by the true world (the part moved to that pose).
+#[derive(Default, Clone)]
+struct McTally {
+    cases: usize,
+    predicted: f64,
+    truly: usize,
+    planner_ok: usize,
+    world_ok: usize,
+    planner_ok_world_fails: usize,
+    planner_fails_world_ok: usize,
+    trials: usize,
+    /// Cases where the planner's verdict at the true pose is the true scene's outcome.
+    agree_at_truth: usize,
+}
+
+impl McTally {
+    fn add(&mut self, o: &McTally) {
+        self.cases += o.cases;
+        self.predicted += o.predicted;
+        self.truly += o.truly;
+        self.planner_ok += o.planner_ok;
+        self.world_ok += o.world_ok;
+        self.planner_ok_world_fails += o.planner_ok_world_fails;
+        self.planner_fails_world_ok += o.planner_fails_world_ok;
+        self.trials += o.trials;
+        self.agree_at_truth += o.agree_at_truth;
+    }
+
+    fn print_all(t: &[McTally; 4], n: usize) {
+        println!(
+            "  the best plans on {n} trial poses each, judged by the planner and by the true world with the part moved there:"
+        );
+        println!(
+            "  σ          cases   predicted   at the true pose   trials: planner ok   world ok   planner ok, world not   world ok, planner not   planner right at the true pose"
+        );
+        for (m, (sp, sd)) in t.iter().zip(SIGMAS) {
+            if m.cases == 0 {
+                continue;
+            }
+            let pc = |a: usize, b: usize| 100.0 * a as f64 / b.max(1) as f64;
+            println!(
+                "  {:2.0} mm/{sd:.0}°  {:5}   {:7.1} %   {:12.1} %   {:14.1} %   {:6.1} %   {:19.1} %   {:19.1} %   {} of {}",
+                sp * 1e3,
+                m.cases,
+                100.0 * m.predicted / m.cases as f64,
+                pc(m.truly, m.cases),
+                pc(m.planner_ok, m.trials),
+                pc(m.world_ok, m.trials),
+                pc(m.planner_ok_world_fails, m.trials),
+                pc(m.planner_fails_world_ok, m.trials),
+                m.agree_at_truth,
+                m.cases
+            );
+        }
+    }
 }
 
 /// The σ levels the cases cycle over: (position m, rotation °).
@@ -152,7 +230,8 @@ fn one_setup(
     cases: usize,
     parts_dir: &std::path::Path,
     names: &[String],
-) -> Result<(Calibration, [Calibration; 4])> {
+    opts: &TruthOptions,
+) -> Result<(Calibration, [Calibration; 4], [McTally; 4])> {
     let gripper = cfg.gripper.gripper();
     let prm = planner::stage::params_for(cfg);
     let parts: Vec<Arc<PartModel>> = names
@@ -170,6 +249,7 @@ fn one_setup(
     let sigmas = SIGMAS;
     let mut calibration = Calibration::default();
     let mut by_sigma: [Calibration; 4] = Default::default();
+    let mut mc: [McTally; 4] = Default::default();
     let (mut released, mut released_ok, mut no_plan) = (0usize, 0usize, 0usize);
     let (mut admitted, mut admitted_released) = (0usize, 0usize);
     let mut plan_s: Vec<f64> = Vec::new();
@@ -226,6 +306,11 @@ fn one_setup(
         };
         let dt = Vector3::new(n(sp, &mut rng), n(sp, &mut rng), n(sp, &mut rng));
         let dr = Vector3::new(n(sr, &mut rng), n(sr, &mut rng), n(sr, &mut rng));
+        let (dt, dr) = if opts.lateral_error {
+            (Vector3::new(dt.x, dt.y, 0.0), Vector3::new(0.0, 0.0, dr.z))
+        } else {
+            (dt, dr)
+        };
         let truth = top.base_from_part;
         let estimate = Isometry3::from_parts(
             Translation3::from(truth.translation.vector + dt),
@@ -331,6 +416,43 @@ fn one_setup(
             1.0 - planner::evaluate(plan, &ps, &models[t], &gripper, &est, &full, 0).p_fail
         };
         calibration.record(pred, ok);
+        if opts.truth_mc > 0 {
+            let m = &mut mc[level];
+            m.cases += 1;
+            m.predicted += pred;
+            m.truly += usize::from(ok);
+            // One trial each, on the trial poses the planner itself draws (floor lift included).
+            let one = planner::PlannerParams {
+                trials: 1,
+                sequential: false,
+                ..prm
+            };
+            let at = |pose: Isometry3<f64>| planner::Estimate {
+                base_from_part: pose,
+                sigma_position_m: 0.0,
+                sigma_rotation_rad: 0.0,
+            };
+            let planner_ok = |pose: Isometry3<f64>| {
+                planner::evaluate(plan, &ps, &models[t], &gripper, &at(pose), &one, 0).p_fail < 0.5
+            };
+            m.agree_at_truth += usize::from(planner_ok(truth) == ok);
+            let mut mrng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(0x4d43 ^ c as u64);
+            let mut moved = scene.clone();
+            for _ in 0..opts.truth_mc {
+                let pose =
+                    planner::evaluate::draw_trial(&ps, &models[t], &est, &[], 1.0, &mut mrng);
+                let p_ok = planner_ok(pose);
+                moved.parts[ti].base_from_part = pose;
+                let w_ok =
+                    planner::truth::execute_in_truth(&moved, ti, plan, &gripper, prm.clearance_m)
+                        .success;
+                m.trials += 1;
+                m.planner_ok += usize::from(p_ok);
+                m.world_ok += usize::from(w_ok);
+                m.planner_ok_world_fails += usize::from(p_ok && !w_ok);
+                m.planner_fails_world_ok += usize::from(!p_ok && w_ok);
+            }
+        }
         by_sigma[c % sigmas.len()].record(pred, ok);
         if std::env::var_os("CELLBENCH_VERBOSE").is_some() {
             eprintln!(
@@ -453,5 +575,8 @@ fn one_setup(
             q(0.95)
         );
     }
-    Ok((calibration, by_sigma))
+    if opts.truth_mc > 0 {
+        McTally::print_all(&mc, opts.truth_mc);
+    }
+    Ok((calibration, by_sigma, mc))
 }
