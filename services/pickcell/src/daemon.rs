@@ -180,7 +180,10 @@ pub(crate) fn run(a: RunArgs, json_logs: bool) -> Result<()> {
         journal_path: Some(cfg.journal_path(&cell_name)),
     };
     let result = supervisor::run_cell(&cell, stages, &opts);
-    cell.remove_leftovers();
+    // Every process of the cell has ended: remove all it left, as the next start of the cell
+    // would. The dead-node cleanup alone left a crashed stage's node files once (a stage that
+    // crashed as the cell stopped, under load: a node iceoryx2 did not list as dead).
+    let _ = cell.reset_stale();
     let s = result?;
     let ms = |ns: u64| ns as f64 / 1e6;
     println!(

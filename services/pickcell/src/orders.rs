@@ -476,7 +476,10 @@ pub fn run_orders(
     let result = supervisor::order::run_orders(cell, &mut stages, &opts, &journal, orders, first);
     stages.shutdown();
     cell.cleanup_dead_nodes();
-    cell.remove_leftovers();
+    // Every process of the cell has ended: remove all it left, as the next start of the cell
+    // would. The dead-node cleanup alone left a crashed stage's node files once (a stage that
+    // crashed as the cell stopped, under load: a node iceoryx2 did not list as dead).
+    let _ = cell.reset_stale();
     let mut s = result?;
     s.recovered += recovered;
     println!(
