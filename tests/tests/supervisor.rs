@@ -69,6 +69,32 @@ fn sigterm_stops_every_child_and_leaves_no_shared_memory() {
     );
 }
 
+/// A stopped cell removes every file of its prefix, not only what the dead-node cleanup finds: a
+/// stage that crashed as the cell stopped once left its node's files (under load in CI), which
+/// iceoryx2 did not list as a dead node. The stray file stands for those.
+#[test]
+fn a_stopped_cell_removes_files_no_dead_node_accounts_for() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = small_config(d.path(), &[], "");
+    let cell = unique_cell("stray");
+    let child = streaming_cell(&cell, &cfg);
+    let pid = child.id();
+    let stray = format!(
+        "/dev/shm/{}0123456789abcdef.node_monitor",
+        runtime::cell_prefix(&cell)
+    );
+    std::fs::write(&stray, b"").unwrap();
+    std::thread::sleep(Duration::from_millis(200));
+    sigterm(pid);
+    let (status, _out, err) = wait_output(child, Duration::from_secs(20));
+    assert!(status.success(), "exit {status:?}\n{err}");
+    assert!(
+        !std::path::Path::new(&stray).exists(),
+        "{stray} left behind"
+    );
+    assert!(leftovers(&cell).is_empty(), "{:?}", leftovers(&cell));
+}
+
 #[test]
 fn order_mode_runs_the_requested_frames_and_exits_clean() {
     let d = tempfile::tempdir().unwrap();
