@@ -476,9 +476,7 @@ pub fn run_orders(
     let result = supervisor::order::run_orders(cell, &mut stages, &opts, &journal, orders, first);
     stages.shutdown();
     cell.cleanup_dead_nodes();
-    // Every process of the cell has ended: remove all it left, as the next start of the cell
-    // would. The dead-node cleanup alone left a crashed stage's node files once (a stage that
-    // crashed as the cell stopped, under load: a node iceoryx2 did not list as dead).
+    // As at the end of stream mode (`daemon::run`): everything of the cell, not only dead nodes.
     let _ = cell.reset_stale();
     let mut s = result?;
     s.recovered += recovered;

@@ -702,7 +702,7 @@ const MAX_DRAWS: usize = 16;
 /// Model points used for the trials' check against the observation: about 400 of the 2 mm
 /// samples, evenly spread (half face the camera: a share to half a per cent, at a few µs a
 /// check, against the few tens of µs a trial takes).
-fn sight_subset(model: &Model) -> Vec<usize> {
+pub fn sight_subset(model: &Model) -> Vec<usize> {
     let step = model.points.len().div_ceil(400).max(1);
     (0..model.points.len()).step_by(step).collect()
 }

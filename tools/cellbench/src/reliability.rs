@@ -421,7 +421,8 @@ fn one_setup(
             m.cases += 1;
             m.predicted += pred;
             m.truly += usize::from(ok);
-            // One trial each, on the trial poses the planner itself draws (floor lift included).
+            // One trial each, on trial poses drawn as the planner draws them (floor lift, and the
+            // sight check where configured).
             let one = planner::PlannerParams {
                 trials: 1,
                 sequential: false,
@@ -436,11 +437,22 @@ fn one_setup(
                 planner::evaluate(plan, &ps, &models[t], &gripper, &at(pose), &one, 0).p_fail < 0.5
             };
             m.agree_at_truth += usize::from(planner_ok(truth) == ok);
+            let subset = if prm.checks_sight() {
+                planner::evaluate::sight_subset(&models[t])
+            } else {
+                Vec::new()
+            };
             let mut mrng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(0x4d43 ^ c as u64);
             let mut moved = scene.clone();
             for _ in 0..opts.truth_mc {
-                let pose =
-                    planner::evaluate::draw_trial(&ps, &models[t], &est, &[], 1.0, &mut mrng);
+                let pose = planner::evaluate::draw_trial(
+                    &ps,
+                    &models[t],
+                    &est,
+                    &subset,
+                    prm.max_seen_through,
+                    &mut mrng,
+                );
                 let p_ok = planner_ok(pose);
                 moved.parts[ti].base_from_part = pose;
                 let w_ok =
