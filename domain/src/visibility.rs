@@ -307,3 +307,141 @@ pub fn score(
         census: c,
     }
 }
+
+/// Settings of [`continuation`].
+#[derive(Debug, Clone, Copy)]
+pub struct ContinuationParams {
+    /// How far beyond a face's edge the scene is probed, metres: past the mixed pixels a depth
+    /// camera returns across a jump.
+    pub probe_m: f64,
+    /// Spacing of the probes along an edge, metres.
+    pub step_m: f64,
+    /// A probed scene point this close to the face's plane carries the face on, metres.
+    pub plane_tolerance_m: f64,
+    /// Faces seen at a cosine of incidence below this are not probed (their plane is poorly
+    /// measured edge-on).
+    pub min_incidence_cos: f64,
+    /// The face must be seen at its edge: the scene on the edge's pixel within this depth of
+    /// the face, metres; and a probe whose scene point is this much nearer is hidden by
+    /// something in front (no evidence either way).
+    pub depth_tolerance_m: f64,
+}
+
+impl Default for ContinuationParams {
+    fn default() -> Self {
+        Self {
+            probe_m: 0.005,
+            step_m: 0.003,
+            plane_tolerance_m: 0.0015,
+            min_incidence_cos: 0.3,
+            depth_tolerance_m: 0.0025,
+        }
+    }
+}
+
+/// What the scene does just beyond the edges of a posture's seen faces ([`continuation`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Continuation {
+    /// Probes where the scene carries on in the face's plane.
+    pub continued: usize,
+    /// Probes where it drops away or turns (the face ends there, as a real part's face does).
+    pub ended: usize,
+}
+
+impl Continuation {
+    /// Share of the decided probes where the scene carries on (0 when none was decided).
+    pub fn share(&self) -> f64 {
+        self.continued as f64 / (self.continued + self.ended).max(1) as f64
+    }
+}
+
+/// Probes the scene just beyond every edge where a seen face of `model` in `pose` ends (its
+/// silhouette edges), on the organised image: a real part's face ends at its outline — beyond
+/// it the camera sees the part's next face, something lower, or something in front — while a
+/// posture fitted inside a larger object's face (a small plate on a large one, a short
+/// extrusion on a long one) has the scene carry on in its plane across its edges. Needs an
+/// organised cloud (all zero otherwise).
+pub fn continuation(
+    scene: &ScoreScene,
+    model: &Model,
+    pose: &Isometry3<f64>,
+    prm: &ContinuationParams,
+) -> Continuation {
+    let mut out = Continuation::default();
+    let Some(k) = scene.intrinsics.filter(|k| k.fx > 0.0) else {
+        return out;
+    };
+    if !scene.view.organised() {
+        return out;
+    }
+    // The scene point on the pixel of `p` (base frame) and `p` in the camera frame.
+    let look = |p: &Point3<f64>| -> Option<(Point3<f64>, Point3<f64>)> {
+        let pc = scene.camera_from_base * p;
+        if pc.z <= 0.0 {
+            return None;
+        }
+        let u = (k.fx * pc.x / pc.z + k.cx).round();
+        let v = (k.fy * pc.y / pc.z + k.cy).round();
+        if u < 0.0 || v < 0.0 || u >= scene.view.width as f64 || v >= scene.view.height as f64 {
+            return None;
+        }
+        let q = scene.view.points[v as usize * scene.view.width + u as usize];
+        q.is_valid().then(|| {
+            (
+                scene.camera_from_base * Point3::new(q.x as f64, q.y as f64, q.z as f64),
+                pc,
+            )
+        })
+    };
+    let cam = camera_in_part(scene, pose);
+    for e in &model.silhouette_edges {
+        let len = e.length();
+        if len < 2.0 * prm.step_m {
+            continue;
+        }
+        let mid = Point3::from((e.a.coords + e.b.coords) / 2.0);
+        let to_cam = cam - mid;
+        if e.normal.dot(&to_cam) < prm.min_incidence_cos * to_cam.norm() {
+            continue;
+        }
+        let n_c = scene.camera_from_base.rotation * (pose.rotation * e.normal);
+        let dir = (e.b - e.a) / len;
+        let steps = (len / prm.step_m).floor() as usize;
+        for i in 1..steps {
+            let a = e.a + dir * (i as f64 * prm.step_m);
+            // Seen at its edge: just inside the face, the scene lies on it.
+            let inside = pose * (a - e.outward * (0.3 * prm.probe_m));
+            let Some((qi, pi)) = look(&inside) else {
+                continue;
+            };
+            if (qi.z - pi.z).abs() > prm.depth_tolerance_m {
+                continue;
+            }
+            let a_c = scene.camera_from_base * (pose * a);
+            let Some((q, s)) = look(&(pose * (a + e.outward * prm.probe_m))) else {
+                continue;
+            };
+            if q.z < s.z - prm.depth_tolerance_m {
+                continue; // something in front: no evidence
+            }
+            // In the face's plane and at the probe, not in front of it.
+            let carries_on = n_c.dot(&(q - a_c)).abs() <= prm.plane_tolerance_m
+                && q.z >= s.z - prm.plane_tolerance_m;
+            // A surface the face's edge only touches (the floor under a slightly tilted face)
+            // is near the plane at the probe too, but rises out of it on the face's outer side
+            // farther on, where a larger face carries on in it (or has ended: farther away).
+            let touches = || {
+                look(&(pose * (a + e.outward * (2.0 * prm.probe_m)))).is_some_and(|(q2, s2)| {
+                    q2.z >= s2.z - prm.depth_tolerance_m
+                        && n_c.dot(&(q2 - a_c)) > 0.5 * prm.plane_tolerance_m
+                })
+            };
+            if carries_on && !touches() {
+                out.continued += 1;
+            } else {
+                out.ended += 1;
+            }
+        }
+    }
+    out
+}

@@ -864,6 +864,45 @@ mod tests {
             .is_none()
         );
     }
+
+    /// The scene carries on across the edges of a posture fitted inside a larger face, and not
+    /// across those of the part itself: a generated plate and extrusion alone under an overhead
+    /// camera, with either sensor model, and the same part shrunk to half its size with its top face in
+    /// the true top face's plane (the absent-type detections the matcher refuses by it).
+    #[test]
+    fn the_scene_carries_on_beyond_a_smaller_face_fitted_inside_a_larger_one() {
+        use domain::visibility::{ContinuationParams, continuation};
+        let dir = tempfile::tempdir().unwrap();
+        let names = hw::partgen::write_set(dir.path(), 7, 3).unwrap();
+        for noise in [NoiseModel::StructuredLight, NoiseModel::ActiveStereo] {
+            for k in [0, 1] {
+                let (model, truth, pts, info) = lone_from_above(k, noise);
+                let scene = scene_of(&pts, &info);
+                let prm = ContinuationParams::default();
+                let own = continuation(&scene, &model, &truth, &prm);
+                assert!(
+                    own.ended > 10 && own.share() < 0.05,
+                    "{noise:?} part {k}, true pose: {own:?}"
+                );
+                let part = PartModel::load(dir.path(), &names[k]).unwrap();
+                let small =
+                    Model::new(&part.scaled(0.5), domain::model::DEFAULT_SPACING_M).unwrap();
+                // The shrunk part's top face at the true top, over the true face's centre.
+                let lift = top(&model, &truth).z - top(&small, &truth).z;
+                let centre = |m: &Model| {
+                    let n = m.points.len() as f64;
+                    m.points.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n
+                };
+                let shift = truth.rotation * (centre(&model) - centre(&small));
+                let inside = Translation3::new(shift.x, shift.y, lift) * truth;
+                let fitted = continuation(&scene, &small, &inside, &prm);
+                assert!(
+                    fitted.continued + fitted.ended > 10 && fitted.share() > 0.6,
+                    "{noise:?} part {k}, shrunk inside the face: {fitted:?}"
+                );
+            }
+        }
+    }
 }
 
 #[cfg(test)]

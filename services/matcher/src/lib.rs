@@ -99,6 +99,12 @@ pub struct MatcherParams {
     /// see lie where it saw farther (free space where the posture claims surface): a sub-shape
     /// of another part fitted on it leaves some of its own surface hanging in the air.
     pub max_seen_through: f64,
+    /// A detection is refused when the scene carries on in the plane of its seen faces across
+    /// more than this share of their edges (`domain::visibility::continuation`): the posture
+    /// lies inside a larger object's face.
+    pub max_continued: f64,
+    /// How the edges are probed for [`MatcherParams::max_continued`].
+    pub continuation: domain::visibility::ContinuationParams,
     /// After the polish, a face seen whole is aligned in its plane by its area's centroid and
     /// axes (`face`); `None` leaves every posture as ICP made it.
     pub face: Option<face::FaceParams>,
@@ -137,6 +143,8 @@ impl Default for MatcherParams {
             outline_margin_m: 0.003,
             max_overhang: 0.05,
             max_seen_through: 0.08,
+            max_continued: 0.2,
+            continuation: domain::visibility::ContinuationParams::default(),
             face: Some(face::FaceParams::default()),
             turned_cost_ratio: 1.25,
         }
@@ -164,6 +172,9 @@ pub struct Found {
     /// Observed scene points inside the solid (deeper than `MatcherParams::inside_depth_m`),
     /// as a fraction of the visible model points: the camera cannot see into a solid part.
     pub inside: f64,
+    /// What the scene does just beyond the edges of the seen faces (see
+    /// `MatcherParams::max_continued`).
+    pub continuation: domain::visibility::Continuation,
 }
 
 /// True when more than `max_share` of the model points the camera should see at a posture lie
@@ -853,6 +864,7 @@ impl Matcher {
                 // Measured below, only for the postures that get that far.
                 overhang: 0.0,
                 inside: 0.0,
+                continuation: Default::default(),
                 base_from_part: pose,
                 rho_m: sc.rho,
                 filtered_fraction: sc.filtered,
@@ -867,6 +879,7 @@ impl Matcher {
         // Why postures were refused, for the explanation when none is left.
         let (mut poor_fit, mut hidden, mut implausible, mut beyond_outline) = (0, 0, 0, 0);
         let mut in_free_space = 0;
+        let mut carried_on = 0;
         let mut best_rho = f64::INFINITY;
         let mut tried: Vec<Isometry3<f64>> = Vec::new();
         let mut polished_poses: Vec<Isometry3<f64>> = Vec::new();
@@ -950,6 +963,16 @@ impl Matcher {
                     in_free_space += 1;
                     continue;
                 }
+                f.continuation = domain::visibility::continuation(
+                    &scene,
+                    &self.model,
+                    &f.base_from_part,
+                    &prm.continuation,
+                );
+                if f.continuation.share() > prm.max_continued {
+                    carried_on += 1;
+                    continue;
+                }
                 found.push(f);
                 if found.len() >= prm.max_instances {
                     break;
@@ -990,6 +1013,12 @@ impl Matcher {
                     why.push(format!(
                         "{in_free_space} put more than {:.0} % of the surface the camera should see where it saw through (free space)",
                         prm.max_seen_through * 100.0
+                    ));
+                }
+                if carried_on > 0 {
+                    why.push(format!(
+                        "{carried_on} lay inside a larger face: the scene carries on in the plane of their faces across more than {:.0} % of their edges",
+                        prm.max_continued * 100.0
                     ));
                 }
                 if beyond_outline > 0 {

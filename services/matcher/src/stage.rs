@@ -248,6 +248,7 @@ mod tests {
             census: Default::default(),
             overhang: 0.0,
             inside: 0.0,
+            continuation: Default::default(),
         }
     }
 

@@ -471,11 +471,13 @@ impl MatchBench {
                                 .unwrap_or((f64::NAN, f64::NAN));
                             let c = &f.census;
                             format!(
-                                "rho {:.2} filt {:.2} over {:.2} inside {:.3} err {:.1}mm/{:.0}° [back {} graz {} g-shallow {} g-through {} self {} hid {} shallow {} through {} cons {} supp {}]",
+                                "rho {:.2} filt {:.2} over {:.2} inside {:.3} cont {}/{} err {:.1}mm/{:.0}° [back {} graz {} g-shallow {} g-through {} self {} hid {} shallow {} through {} cons {} supp {}]",
                                 f.rho_m * 1e3,
                                 f.filtered_fraction,
                                 f.overhang,
                                 f.inside,
+                                f.continuation.continued,
+                                f.continuation.continued + f.continuation.ended,
                                 e.0 * 1e3,
                                 e.1.to_degrees(),
                                 c.back_facing, c.grazing, c.grazing_shallow, c.grazing_through, c.self_hidden, c.hidden, c.hidden_shallow, c.seen_through, c.consistent, c.supported
