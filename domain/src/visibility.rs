@@ -425,16 +425,16 @@ pub fn continuation(
                 continue; // something in front: no evidence
             }
             // In the face's plane and at the probe, not in front of it.
-            let carries_on = n_c.dot(&(q - a_c)).abs() <= prm.plane_tolerance_m
-                && q.z >= s.z - prm.plane_tolerance_m;
-            // A surface the face's edge only touches (the floor under a slightly tilted face)
-            // is near the plane at the probe too, but rises out of it on the face's outer side
-            // farther on, where a larger face carries on in it (or has ended: farther away).
+            let h1 = n_c.dot(&(q - a_c));
+            let carries_on =
+                h1.abs() <= prm.plane_tolerance_m && q.z >= s.z - prm.plane_tolerance_m;
+            // A surface that crosses the face's plane near the edge (the floor under a tilted
+            // face whose edge rests a few millimetres above it) is near the plane at the probe
+            // too, but rises out of it towards the face's outer side farther on, where a larger
+            // face stays in it (or has ended: then the scene lies behind the plane).
             let touches = || {
-                look(&(pose * (a + e.outward * (2.0 * prm.probe_m)))).is_some_and(|(q2, s2)| {
-                    q2.z >= s2.z - prm.depth_tolerance_m
-                        && n_c.dot(&(q2 - a_c)) > 0.5 * prm.plane_tolerance_m
-                })
+                look(&(pose * (a + e.outward * (2.0 * prm.probe_m))))
+                    .is_some_and(|(q2, _)| n_c.dot(&(q2 - a_c)) - h1 > 0.5 * prm.plane_tolerance_m)
             };
             if carries_on && !touches() {
                 out.continued += 1;

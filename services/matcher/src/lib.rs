@@ -143,7 +143,7 @@ impl Default for MatcherParams {
             outline_margin_m: 0.003,
             max_overhang: 0.05,
             max_seen_through: 0.08,
-            max_continued: 0.2,
+            max_continued: 0.12,
             continuation: domain::visibility::ContinuationParams::default(),
             face: Some(face::FaceParams::default()),
             turned_cost_ratio: 1.25,
