@@ -88,32 +88,50 @@ impl ScoreScene<'_> {
     /// [`Self::sight`] and how far behind the observed surface the point lies, metres (0 unless
     /// hidden).
     fn sight_gap(&self, p: &Point3<f64>, tol: f64) -> (Sight, f64) {
+        match self.look(p) {
+            Look::NoImage => (Sight::Unknown, 0.0),
+            // Behind the camera or outside the image: not seen.
+            Look::OffImage => (Sight::Hidden, f64::INFINITY),
+            Look::Pixel { seen: None, .. } => (Sight::Unknown, 0.0),
+            Look::Pixel {
+                at: pc,
+                seen: Some(qc),
+            } => {
+                if qc.z < pc.z - tol {
+                    (Sight::Hidden, pc.z - qc.z)
+                } else if qc.z > pc.z + tol {
+                    (Sight::SeenThrough, 0.0)
+                } else {
+                    (Sight::Consistent, 0.0)
+                }
+            }
+        }
+    }
+
+    /// The pixel ray through `p` (base frame) on the organised image: `p` and the scene point
+    /// that pixel returned, both in the camera frame.
+    fn look(&self, p: &Point3<f64>) -> Look {
         let Some(k) = self.intrinsics.filter(|k| k.fx > 0.0) else {
-            return (Sight::Unknown, 0.0);
+            return Look::NoImage;
         };
         if !self.view.organised() {
-            return (Sight::Unknown, 0.0);
+            return Look::NoImage;
         }
         let pc = self.camera_from_base * p;
         if pc.z <= 0.0 {
-            return (Sight::Hidden, f64::INFINITY);
+            return Look::OffImage;
         }
         let u = (k.fx * pc.x / pc.z + k.cx).round();
         let v = (k.fy * pc.y / pc.z + k.cy).round();
         if u < 0.0 || v < 0.0 || u >= self.view.width as f64 || v >= self.view.height as f64 {
-            return (Sight::Hidden, f64::INFINITY); // outside the image: not seen
+            return Look::OffImage;
         }
         let q = self.view.points[v as usize * self.view.width + u as usize];
-        if !q.is_valid() {
-            return (Sight::Unknown, 0.0);
-        }
-        let qc = self.camera_from_base * Point3::new(q.x as f64, q.y as f64, q.z as f64);
-        if qc.z < pc.z - tol {
-            (Sight::Hidden, pc.z - qc.z)
-        } else if qc.z > pc.z + tol {
-            (Sight::SeenThrough, 0.0)
-        } else {
-            (Sight::Consistent, 0.0)
+        Look::Pixel {
+            at: pc,
+            seen: q
+                .is_valid()
+                .then(|| self.camera_from_base * Point3::new(q.x as f64, q.y as f64, q.z as f64)),
         }
     }
 
@@ -122,6 +140,20 @@ impl ScoreScene<'_> {
     pub fn occluded_by_scene(&self, p: &Point3<f64>, tol: f64) -> bool {
         self.sight(p, tol) == Sight::Hidden
     }
+}
+
+/// A point's pixel ray ([`ScoreScene::look`]).
+enum Look {
+    /// No organised image (or no intrinsics) to look in.
+    NoImage,
+    /// Behind the camera or outside the image.
+    OffImage,
+    /// On a pixel: the point in the camera frame, and what the pixel returned (camera frame),
+    /// if anything.
+    Pixel {
+        at: Point3<f64>,
+        seen: Option<Point3<f64>>,
+    },
 }
 
 /// What the camera saw along a model point's pixel ray.
@@ -368,30 +400,11 @@ pub fn continuation(
     prm: &ContinuationParams,
 ) -> Continuation {
     let mut out = Continuation::default();
-    let Some(k) = scene.intrinsics.filter(|k| k.fx > 0.0) else {
-        return out;
-    };
-    if !scene.view.organised() {
-        return out;
-    }
-    // The scene point on the pixel of `p` (base frame) and `p` in the camera frame.
-    let look = |p: &Point3<f64>| -> Option<(Point3<f64>, Point3<f64>)> {
-        let pc = scene.camera_from_base * p;
-        if pc.z <= 0.0 {
-            return None;
-        }
-        let u = (k.fx * pc.x / pc.z + k.cx).round();
-        let v = (k.fy * pc.y / pc.z + k.cy).round();
-        if u < 0.0 || v < 0.0 || u >= scene.view.width as f64 || v >= scene.view.height as f64 {
-            return None;
-        }
-        let q = scene.view.points[v as usize * scene.view.width + u as usize];
-        q.is_valid().then(|| {
-            (
-                scene.camera_from_base * Point3::new(q.x as f64, q.y as f64, q.z as f64),
-                pc,
-            )
-        })
+    // The scene point on the pixel of `p` (base frame) and `p`, both in the camera frame; none
+    // without an organised image, so nothing is decided there.
+    let look = |p: &Point3<f64>| match scene.look(p) {
+        Look::Pixel { at, seen: Some(q) } => Some((q, at)),
+        _ => None,
     };
     let cam = camera_in_part(scene, pose);
     for e in &model.silhouette_edges {
