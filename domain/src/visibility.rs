@@ -60,12 +60,15 @@ pub struct Census {
     /// Of those, hidden less than `ScoreParams::occluder_min_m` behind the observed surface: the
     /// model would sit inside whatever the camera saw there.
     pub hidden_shallow: usize,
-    /// The camera saw farther than the point (free space where the model claims surface).
+    /// The camera saw farther than the point (free space where the model claims surface), on a
+    /// silhouette's rim or not.
     pub seen_through: usize,
     /// At the observed depth (or no return / unorganised), scored by distance.
     pub consistent: usize,
     /// Of those, within `ScoreParams::support_m` of the scene.
     pub supported: usize,
+    /// Seen steeply on a pixel that returned nothing: filtered out of ρ.
+    pub no_return: usize,
 }
 
 impl ScoreScene<'_> {
@@ -92,20 +95,45 @@ impl ScoreScene<'_> {
             Look::NoImage => (Sight::Unknown, 0.0),
             // Behind the camera or outside the image: not seen.
             Look::OffImage => (Sight::Hidden, f64::INFINITY),
-            Look::Pixel { seen: None, .. } => (Sight::Unknown, 0.0),
+            Look::Pixel { seen: None, .. } => (Sight::NoReturn, 0.0),
             Look::Pixel {
                 at: pc,
                 seen: Some(qc),
+                pixel,
             } => {
                 if qc.z < pc.z - tol {
                     (Sight::Hidden, pc.z - qc.z)
                 } else if qc.z > pc.z + tol {
-                    (Sight::SeenThrough, 0.0)
+                    if self.returned_near(pixel, pc.z, tol) {
+                        (Sight::RimThrough, 0.0)
+                    } else {
+                        (Sight::SeenThrough, 0.0)
+                    }
                 } else {
                     (Sight::Consistent, 0.0)
                 }
             }
         }
+    }
+
+    /// True when a pixel within [`SILHOUETTE_BAND_PX`] of `pixel` returned a surface at depth
+    /// `z` (camera frame, within `tol`): the point lies on the rim of a surface the camera did
+    /// see there, so seeing farther on its own pixel may be what every depth camera does at a
+    /// silhouette (the outline placed to a pixel, lateral jitter, a stereo correlation window
+    /// straddling the jump) rather than free space.
+    fn returned_near(&self, (u, v): (usize, usize), z: f64, tol: f64) -> bool {
+        let r = SILHOUETTE_BAND_PX;
+        let (w, h) = (self.view.width, self.view.height);
+        (v.saturating_sub(r)..(v + r + 1).min(h)).any(|y| {
+            (u.saturating_sub(r)..(u + r + 1).min(w)).any(|x| {
+                let q = self.view.points[y * w + x];
+                q.is_valid()
+                    && ((self.camera_from_base * Point3::new(q.x as f64, q.y as f64, q.z as f64)).z
+                        - z)
+                        .abs()
+                        <= tol
+            })
+        })
     }
 
     /// The pixel ray through `p` (base frame) on the organised image: `p` and the scene point
@@ -128,6 +156,7 @@ impl ScoreScene<'_> {
         }
         let q = self.view.points[v as usize * self.view.width + u as usize];
         Look::Pixel {
+            pixel: (u as usize, v as usize),
             at: pc,
             seen: q
                 .is_valid()
@@ -142,6 +171,10 @@ impl ScoreScene<'_> {
     }
 }
 
+/// How far from a model point's pixel (pixels, each way) a return at the point's depth puts a point
+/// seen through on a silhouette's rim ([`ScoreScene::returned_near`]).
+pub const SILHOUETTE_BAND_PX: usize = 1;
+
 /// A point's pixel ray ([`ScoreScene::look`]).
 enum Look {
     /// No organised image (or no intrinsics) to look in.
@@ -153,6 +186,7 @@ enum Look {
     Pixel {
         at: Point3<f64>,
         seen: Option<Point3<f64>>,
+        pixel: (usize, usize),
     },
 }
 
@@ -163,10 +197,16 @@ enum Sight {
     Hidden,
     /// The camera saw farther than the point: the model claims a surface where there is none.
     SeenThrough,
+    /// The camera saw farther than the point, and a pixel next to it saw a surface at its depth
+    /// (the rim of a silhouette).
+    RimThrough,
     /// The observed surface is at the point.
     Consistent,
-    /// No return at that pixel, or an unorganised cloud.
+    /// An unorganised cloud (no image to look in).
     Unknown,
+    /// The pixel returned nothing (dropout, a specular hole, a surface seen too obliquely for
+    /// this sensor).
+    NoReturn,
 }
 
 /// Scoring settings.
@@ -187,6 +227,12 @@ pub struct ScoreParams {
     /// not visible (filtered): depth cameras return little, and that little unreliable, from
     /// surfaces seen nearly edge-on (the side walls of a part under an overhead camera).
     pub min_incidence_cos: f64,
+    /// A model point on a pixel that returned nothing is left out of ρ when its surface is seen
+    /// at a cosine of incidence below this (depth cameras lose the return from steep surfaces:
+    /// a stereo camera's texture is stretched, a structured-light pattern too dim), and scored
+    /// by the distance to the nearest return when it faces the camera more squarely, where a
+    /// hole is not what the sensor does to that surface and so speaks against the posture.
+    pub no_return_cos: f64,
 }
 
 impl Default for ScoreParams {
@@ -198,6 +244,7 @@ impl Default for ScoreParams {
             occluder_min_m: 0.008,
             support_m: 0.0015,
             min_incidence_cos: 0.1,
+            no_return_cos: 0.5,
         }
     }
 }
@@ -222,9 +269,22 @@ pub enum PointFate {
     Hidden(f64),
     /// The camera saw farther than the point: free space where the model claims surface.
     SeenThrough,
-    /// Seen (at the observed depth, or no return / unorganised), this far from the nearest scene
+    /// The camera saw farther than the point, but a pixel next to its own saw a surface at its
+    /// depth: on a silhouette's rim, where depth cameras place the outline to a pixel and mix
+    /// the two surfaces' depths. Free space for the free-space test (a posture hanging a pixel
+    /// or two beyond a real edge looks just the same), but scored in ρ by the distance to the
+    /// nearest scene point (metres, and its tree index), not as the worst a point can score:
+    /// the right posture of a part seen at 1 m has dozens of these along its outline.
+    RimThrough(f64, usize),
+    /// Seen (at the observed depth, or an unorganised cloud), this far from the nearest scene
     /// point (metres) and that point's tree index.
     Seen(f64, usize),
+    /// Its pixel returned nothing and its surface is seen steeply (below
+    /// `ScoreParams::no_return_cos`); this far from the nearest scene point (metres) and that
+    /// point's tree index. Filtered out of ρ: scoring it by the distance to the nearest return
+    /// would charge the posture for what the sensor does to steep surfaces (a stereo camera
+    /// returns little from side walls seen at 75–85°, which the scorer still counts visible).
+    NoReturn(f64, usize),
 }
 
 /// Classifies model point `i` of `model` in `pose`; `cam_model` is the camera centre in the part
@@ -258,15 +318,27 @@ pub fn point_fate(
     if facing <= prm.min_incidence_cos * to_cam.norm() {
         return PointFate::Grazing {
             hidden_gap: (sight.0 == Sight::Hidden).then_some(sight.1),
-            seen_through: sight.0 == Sight::SeenThrough,
+            seen_through: matches!(sight.0, Sight::SeenThrough | Sight::RimThrough),
         };
     }
     match sight {
         (Sight::Hidden, gap) => PointFate::Hidden(gap),
         (Sight::SeenThrough, _) => PointFate::SeenThrough,
+        (Sight::RimThrough, _) => {
+            let (d, k) = scene.nearest(&p);
+            PointFate::RimThrough(d, k)
+        }
         (Sight::Consistent | Sight::Unknown, _) => {
             let (d, k) = scene.nearest(&p);
             PointFate::Seen(d, k)
+        }
+        (Sight::NoReturn, _) => {
+            let (d, k) = scene.nearest(&p);
+            if facing < prm.no_return_cos * to_cam.norm() {
+                PointFate::NoReturn(d, k)
+            } else {
+                PointFate::Seen(d, k)
+            }
         }
     }
 }
@@ -316,6 +388,12 @@ pub fn score(
                 sum += prm.cutoff_m;
                 visible += 1;
             }
+            PointFate::RimThrough(d, _) => {
+                c.seen_through += 1;
+                sum += d.min(prm.cutoff_m);
+                visible += 1;
+            }
+            PointFate::NoReturn(..) => c.no_return += 1,
             PointFate::Seen(d, _) => {
                 c.consistent += 1;
                 if d <= prm.support_m {
@@ -403,7 +481,9 @@ pub fn continuation(
     // The scene point on the pixel of `p` (base frame) and `p`, both in the camera frame; none
     // without an organised image, so nothing is decided there.
     let look = |p: &Point3<f64>| match scene.look(p) {
-        Look::Pixel { at, seen: Some(q) } => Some((q, at)),
+        Look::Pixel {
+            at, seen: Some(q), ..
+        } => Some((q, at)),
         _ => None,
     };
     let cam = camera_in_part(scene, pose);

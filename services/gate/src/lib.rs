@@ -488,14 +488,17 @@ pub fn observe(
                 footprint.push(p);
                 surface.push((p, n));
             }
-            PointFate::SeenThrough => {
+            // The gate's calibration judges every point seen through alike.
+            PointFate::SeenThrough | PointFate::RimThrough(..) => {
                 facing += 1;
                 footprint.push(p);
                 surface.push((p, n));
                 seen_through += 1;
                 dist.push(f64::INFINITY);
             }
-            PointFate::Seen(d, k) => {
+            // The gate was calibrated scoring no-return pixels by distance, as before the
+            // matcher left them out of ρ; it keeps that until it is recalibrated on the change.
+            PointFate::Seen(d, k) | PointFate::NoReturn(d, k) => {
                 facing += 1;
                 footprint.push(p);
                 surface.push((p, n));

@@ -664,6 +664,15 @@ mod tests {
         k: usize,
         noise: NoiseModel,
     ) -> (Model, Isometry3<f64>, Vec<PointXyz>, hw::FrameInfo) {
+        lone_seen_from(k, noise, [0.0, 0.0, 1000.0])
+    }
+
+    /// [`lone_from_above`] with the camera at `position_mm`, looking at the origin.
+    fn lone_seen_from(
+        k: usize,
+        noise: NoiseModel,
+        position_mm: [f64; 3],
+    ) -> (Model, Isometry3<f64>, Vec<PointXyz>, hw::FrameInfo) {
         let dir = tempfile::tempdir().unwrap();
         let names = hw::partgen::write_set(dir.path(), 7, 3).unwrap();
         let part = Arc::new(PartModel::load(dir.path(), &names[k]).unwrap());
@@ -673,7 +682,7 @@ mod tests {
             width: 640,
             height: 512,
             focal_length_px: 700.0,
-            position_mm: [0.0, 0.0, 1000.0],
+            position_mm,
             look_at_mm: [0.0, 0.0, 0.0],
             noise_model: noise,
             seed: 3,
@@ -869,6 +878,109 @@ mod tests {
     /// across those of the part itself: a generated plate and extrusion alone under an overhead
     /// camera, with either sensor model, and the same part shrunk to half its size with its top face in
     /// the true top face's plane (the absent-type detections the matcher refuses by it).
+    /// Of a posture's model points (`domain::visibility::point_fate`): seen through off any
+    /// rim, seen through on a silhouette's rim, steep on a pixel without a return, and scored
+    /// by distance on a pixel without a return.
+    fn fates(scene: &ScoreScene, model: &Model, pose: &Isometry3<f64>) -> [usize; 4] {
+        use domain::visibility::{PointFate, ScoreParams, camera_in_part, point_fate};
+        let prm = ScoreParams::default();
+        let cam = camera_in_part(scene, pose);
+        let mut n = [0; 4];
+        for i in 0..model.points.len() {
+            match point_fate(scene, model, pose, &cam, i, &prm) {
+                PointFate::SeenThrough => n[0] += 1,
+                PointFate::RimThrough(..) => n[1] += 1,
+                PointFate::NoReturn(..) => n[2] += 1,
+                PointFate::Seen(..) => {
+                    n[3] += usize::from(pixel_of(scene, &(pose * model.points[i])).is_some_and(
+                        |(u, v)| !scene.view.points[v * scene.view.width + u].is_valid(),
+                    ))
+                }
+                _ => {}
+            }
+        }
+        n
+    }
+
+    /// The pixel `p` (base frame) falls on.
+    fn pixel_of(scene: &ScoreScene, p: &Point3<f64>) -> Option<(usize, usize)> {
+        let k = scene.intrinsics?;
+        let c = scene.camera_from_base * p;
+        let (u, v) = (k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy);
+        (u >= 0.0
+            && v >= 0.0
+            && (u as usize) < scene.view.width
+            && (v as usize) < scene.view.height)
+            .then(|| (u.round() as usize, v.round() as usize))
+    }
+
+    /// Blanks the 9 × 9 pixels around the centre of the part's top face (a specular hole).
+    fn punch_top(
+        pts: &mut [PointXyz],
+        model: &Model,
+        truth: &Isometry3<f64>,
+        info: &hw::FrameInfo,
+    ) {
+        let (cu, cv) = pixel_of(&scene_of(pts, info), &top(model, truth)).unwrap();
+        for v in cv - 4..=cv + 4 {
+            for u in cu - 4..=cu + 4 {
+                pts[v * 640 + u] = PointXyz::NAN;
+            }
+        }
+    }
+
+    #[test]
+    fn a_silhouette_rim_is_not_free_space_and_a_posture_hanging_beyond_the_edge_is() {
+        for noise in [NoiseModel::StructuredLight, NoiseModel::ActiveStereo] {
+            for k in [0, 1] {
+                let (model, truth, pts, info) = lone_from_above(k, noise);
+                let scene = scene_of(&pts, &info);
+                let [free, rim, ..] = fates(&scene, &model, &truth);
+                // The true pose: what the camera saw farther lies on the outline's rim (every
+                // sensor places an edge to a pixel; stereo mixes the two depths there).
+                assert!(
+                    free <= 2 && rim > 0,
+                    "{noise:?} part {k}: truth {free} free, {rim} rim"
+                );
+                // Moved 6 mm sideways it hangs over the floor: free space, off the rim.
+                let hanging = Translation3::new(0.006, 0.0, 0.0) * truth;
+                let [free, rim, ..] = fates(&scene, &model, &hanging);
+                assert!(
+                    free >= 40 && free > rim / 2,
+                    "{noise:?} part {k}: hanging {free} free, {rim} rim"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn a_hole_in_a_face_seen_squarely_speaks_against_a_posture_and_one_in_a_steep_face_does_not() {
+        for noise in [NoiseModel::StructuredLight, NoiseModel::ActiveStereo] {
+            // From above, the top face is seen squarely: its points on the hole are scored.
+            let (model, truth, mut pts, info) = lone_from_above(0, noise);
+            let [.., steep, scored] = fates(&scene_of(&pts, &info), &model, &truth);
+            punch_top(&mut pts, &model, &truth, &info);
+            let [.., steep_h, scored_h] = fates(&scene_of(&pts, &info), &model, &truth);
+            assert_eq!(steep_h, steep, "{noise:?} from above");
+            assert!(
+                scored_h >= scored + 10,
+                "{noise:?} from above: {scored} → {scored_h}"
+            );
+            // From 70° off vertical the same face is steep (cos 0.34): its hole is left out.
+            let s = 70f64.to_radians();
+            let (model, truth, mut pts, info) =
+                lone_seen_from(0, noise, [0.0, -1000.0 * s.sin(), 1000.0 * s.cos()]);
+            let [.., steep, scored] = fates(&scene_of(&pts, &info), &model, &truth);
+            punch_top(&mut pts, &model, &truth, &info);
+            let [.., steep_h, scored_h] = fates(&scene_of(&pts, &info), &model, &truth);
+            assert!(
+                steep_h >= steep + 10,
+                "{noise:?} from 70°: {steep} → {steep_h}"
+            );
+            assert_eq!(scored_h, scored, "{noise:?} from 70°");
+        }
+    }
+
     #[test]
     fn the_scene_carries_on_beyond_a_smaller_face_fitted_inside_a_larger_one() {
         use domain::visibility::{ContinuationParams, continuation};

@@ -180,7 +180,9 @@ pub struct Found {
 /// True when more than `max_share` of the model points the camera should see at a posture lie
 /// where it saw farther (`MatcherParams::max_seen_through`).
 pub fn claims_free_space(census: &domain::visibility::Census, max_share: f64) -> bool {
-    let seen = census.consistent + census.seen_through;
+    // Steep surfaces without a return count as shown: whether the camera returns from a steep
+    // face says nothing about free space, and leaving them out would weigh the rest more.
+    let seen = census.consistent + census.seen_through + census.no_return;
     census.seen_through as f64 > max_share * seen.max(1) as f64
 }
 

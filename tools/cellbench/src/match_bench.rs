@@ -471,7 +471,7 @@ impl MatchBench {
                                 .unwrap_or((f64::NAN, f64::NAN));
                             let c = &f.census;
                             format!(
-                                "rho {:.2} filt {:.2} over {:.2} inside {:.3} cont {}/{} err {:.1}mm/{:.0}° [back {} graz {} g-shallow {} g-through {} self {} hid {} shallow {} through {} cons {} supp {}]",
+                                "rho {:.2} filt {:.2} over {:.2} inside {:.3} cont {}/{} err {:.1}mm/{:.0}° [back {} graz {} g-shallow {} g-through {} self {} hid {} shallow {} through {} cons {} supp {} no-return {}]",
                                 f.rho_m * 1e3,
                                 f.filtered_fraction,
                                 f.overhang,
@@ -480,11 +480,67 @@ impl MatchBench {
                                 f.continuation.continued + f.continuation.ended,
                                 e.0 * 1e3,
                                 e.1.to_degrees(),
-                                c.back_facing, c.grazing, c.grazing_shallow, c.grazing_through, c.self_hidden, c.hidden, c.hidden_shallow, c.seen_through, c.consistent, c.supported
+                                c.back_facing, c.grazing, c.grazing_shallow, c.grazing_through, c.self_hidden, c.hidden, c.hidden_shallow, c.seen_through, c.consistent, c.supported, c.no_return
                             )
                         })
                         .collect::<Vec<_>>()
                 );
+            }
+            // Why a present part was missed: the acceptance rules started from the truth tell
+            // a search failure (the truth passes) from a rule that refuses it; the same polish
+            // with the ρ, free-space and filtered limits lifted shows what the rule saw.
+            if std::env::var_os("CELLBENCH_VERBOSE").is_some() && class_no != 4 && !r.correct {
+                let lifted = matcher::Matcher::new(
+                    &parts[target],
+                    matcher::MatcherParams {
+                        max_rho_m: 1.0,
+                        max_seen_through: 1.0,
+                        max_filtered: 1.0,
+                        ..m.params.clone()
+                    },
+                )
+                .ok();
+                for truth in truths.iter().take(2) {
+                    let strict =
+                        m.refine_from(view, &info.base_from_camera, intrinsics, truth, None);
+                    let verdict = if strict.found.is_empty() {
+                        strict.explanation
+                    } else {
+                        "accepted".into()
+                    };
+                    let seen = lifted.as_ref().and_then(|l| {
+                        l.refine_from(view, &info.base_from_camera, intrinsics, truth, None)
+                            .found
+                            .first()
+                            .cloned()
+                    });
+                    match seen {
+                        Some(f) => {
+                            let e = matcher::nearest_pose_error(
+                                &f.base_from_part,
+                                &truths,
+                                &m.model.symmetry,
+                            )
+                            .unwrap_or((f64::NAN, f64::NAN));
+                            let c = &f.census;
+                            eprintln!(
+                                "  from the truth: {verdict}; rho {:.2} filt {:.2} cont {}/{} err {:.1}mm/{:.1}° [graz {} through {} cons {} supp {} no-return {}]",
+                                f.rho_m * 1e3,
+                                f.filtered_fraction,
+                                f.continuation.continued,
+                                f.continuation.continued + f.continuation.ended,
+                                e.0 * 1e3,
+                                e.1.to_degrees(),
+                                c.grazing,
+                                c.seen_through,
+                                c.consistent,
+                                c.supported,
+                                c.no_return
+                            );
+                        }
+                        None => eprintln!("  from the truth: {verdict}"),
+                    }
+                }
             }
             let e = t.by_part.entry(name.clone()).or_default();
             e.0 += r.correct as usize;
