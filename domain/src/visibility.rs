@@ -63,7 +63,8 @@ pub struct Census {
     /// The camera saw farther than the point (free space where the model claims surface), on a
     /// silhouette's rim or not.
     pub seen_through: usize,
-    /// At the observed depth (or no return / unorganised), scored by distance.
+    /// At the observed depth (or no return on a surface seen squarely, or an unorganised
+    /// cloud), scored by distance.
     pub consistent: usize,
     /// Of those, within `ScoreParams::support_m` of the scene.
     pub supported: usize,
@@ -273,18 +274,18 @@ pub enum PointFate {
     /// depth: on a silhouette's rim, where depth cameras place the outline to a pixel and mix
     /// the two surfaces' depths. Free space for the free-space test (a posture hanging a pixel
     /// or two beyond a real edge looks just the same), but scored in ρ by the distance to the
-    /// nearest scene point (metres, and its tree index), not as the worst a point can score:
-    /// the right posture of a part seen at 1 m has dozens of these along its outline.
-    RimThrough(f64, usize),
+    /// nearest scene point (metres), not as the worst a point can score: the right posture of
+    /// a part seen at 1 m has dozens of these along its outline.
+    RimThrough(f64),
     /// Seen (at the observed depth, or an unorganised cloud), this far from the nearest scene
     /// point (metres) and that point's tree index.
     Seen(f64, usize),
     /// Its pixel returned nothing and its surface is seen steeply (below
-    /// `ScoreParams::no_return_cos`); this far from the nearest scene point (metres) and that
-    /// point's tree index. Filtered out of ρ: scoring it by the distance to the nearest return
-    /// would charge the posture for what the sensor does to steep surfaces (a stereo camera
-    /// returns little from side walls seen at 75–85°, which the scorer still counts visible).
-    NoReturn(f64, usize),
+    /// `ScoreParams::no_return_cos`). Filtered out of ρ: scoring it by the distance to the
+    /// nearest return would charge the posture for what the sensor does to steep surfaces (a
+    /// stereo camera returns little from side walls seen at 75–85°, which the scorer still
+    /// counts visible).
+    NoReturn,
 }
 
 /// Classifies model point `i` of `model` in `pose`; `cam_model` is the camera centre in the part
@@ -324,21 +325,15 @@ pub fn point_fate(
     match sight {
         (Sight::Hidden, gap) => PointFate::Hidden(gap),
         (Sight::SeenThrough, _) => PointFate::SeenThrough,
-        (Sight::RimThrough, _) => {
-            let (d, k) = scene.nearest(&p);
-            PointFate::RimThrough(d, k)
-        }
+        (Sight::RimThrough, _) => PointFate::RimThrough(scene.nearest(&p).0),
         (Sight::Consistent | Sight::Unknown, _) => {
             let (d, k) = scene.nearest(&p);
             PointFate::Seen(d, k)
         }
+        (Sight::NoReturn, _) if facing < prm.no_return_cos * to_cam.norm() => PointFate::NoReturn,
         (Sight::NoReturn, _) => {
             let (d, k) = scene.nearest(&p);
-            if facing < prm.no_return_cos * to_cam.norm() {
-                PointFate::NoReturn(d, k)
-            } else {
-                PointFate::Seen(d, k)
-            }
+            PointFate::Seen(d, k)
         }
     }
 }
@@ -388,12 +383,12 @@ pub fn score(
                 sum += prm.cutoff_m;
                 visible += 1;
             }
-            PointFate::RimThrough(d, _) => {
+            PointFate::RimThrough(d) => {
                 c.seen_through += 1;
                 sum += d.min(prm.cutoff_m);
                 visible += 1;
             }
-            PointFate::NoReturn(..) => c.no_return += 1,
+            PointFate::NoReturn => c.no_return += 1,
             PointFate::Seen(d, _) => {
                 c.consistent += 1;
                 if d <= prm.support_m {

@@ -497,8 +497,12 @@ pub fn observe(
                 dist.push(f64::INFINITY);
             }
             // The gate was calibrated scoring no-return pixels by distance, as before the
-            // matcher left them out of ρ; it keeps that until it is recalibrated on the change.
-            PointFate::Seen(d, k) | PointFate::NoReturn(d, k) => {
+            // matcher left the steep ones out of ρ; it keeps that until it is recalibrated.
+            fate @ (PointFate::Seen(..) | PointFate::NoReturn) => {
+                let (d, k) = match fate {
+                    PointFate::Seen(d, k) => (d, k),
+                    _ => scene.nearest(&p),
+                };
                 facing += 1;
                 footprint.push(p);
                 surface.push((p, n));

@@ -874,10 +874,6 @@ mod tests {
         );
     }
 
-    /// The scene carries on across the edges of a posture fitted inside a larger face, and not
-    /// across those of the part itself: a generated plate and extrusion alone under an overhead
-    /// camera, with either sensor model, and the same part shrunk to half its size with its top face in
-    /// the true top face's plane (the absent-type detections the matcher refuses by it).
     /// Of a posture's model points (`domain::visibility::point_fate`): seen through off any
     /// rim, seen through on a silhouette's rim, steep on a pixel without a return, and scored
     /// by distance on a pixel without a return.
@@ -890,7 +886,7 @@ mod tests {
             match point_fate(scene, model, pose, &cam, i, &prm) {
                 PointFate::SeenThrough => n[0] += 1,
                 PointFate::RimThrough(..) => n[1] += 1,
-                PointFate::NoReturn(..) => n[2] += 1,
+                PointFate::NoReturn => n[2] += 1,
                 PointFate::Seen(..) => {
                     n[3] += usize::from(pixel_of(scene, &(pose * model.points[i])).is_some_and(
                         |(u, v)| !scene.view.points[v * scene.view.width + u].is_valid(),
@@ -981,6 +977,10 @@ mod tests {
         }
     }
 
+    /// The scene carries on across the edges of a posture fitted inside a larger face, and not
+    /// across those of the part itself: a generated plate and extrusion alone under an overhead
+    /// camera, with either sensor model, and the same part shrunk to half its size with its top face in
+    /// the true top face's plane (the absent-type detections the matcher refuses by it).
     #[test]
     fn the_scene_carries_on_beyond_a_smaller_face_fitted_inside_a_larger_one() {
         use domain::visibility::{ContinuationParams, continuation};

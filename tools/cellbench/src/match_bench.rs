@@ -466,23 +466,7 @@ impl MatchBench {
                     out.explanation,
                     out.found
                         .iter()
-                        .map(|f| {
-                            let e = matcher::nearest_pose_error(&f.base_from_part, &truths, &m.model.symmetry)
-                                .unwrap_or((f64::NAN, f64::NAN));
-                            let c = &f.census;
-                            format!(
-                                "rho {:.2} filt {:.2} over {:.2} inside {:.3} cont {}/{} err {:.1}mm/{:.0}° [back {} graz {} g-shallow {} g-through {} self {} hid {} shallow {} through {} cons {} supp {} no-return {}]",
-                                f.rho_m * 1e3,
-                                f.filtered_fraction,
-                                f.overhang,
-                                f.inside,
-                                f.continuation.continued,
-                                f.continuation.continued + f.continuation.ended,
-                                e.0 * 1e3,
-                                e.1.to_degrees(),
-                                c.back_facing, c.grazing, c.grazing_shallow, c.grazing_through, c.self_hidden, c.hidden, c.hidden_shallow, c.seen_through, c.consistent, c.supported, c.no_return
-                            )
-                        })
+                        .map(|f| describe(f, &truths, &m.model.symmetry))
                         .collect::<Vec<_>>()
                 );
             }
@@ -515,29 +499,10 @@ impl MatchBench {
                             .cloned()
                     });
                     match seen {
-                        Some(f) => {
-                            let e = matcher::nearest_pose_error(
-                                &f.base_from_part,
-                                &truths,
-                                &m.model.symmetry,
-                            )
-                            .unwrap_or((f64::NAN, f64::NAN));
-                            let c = &f.census;
-                            eprintln!(
-                                "  from the truth: {verdict}; rho {:.2} filt {:.2} cont {}/{} err {:.1}mm/{:.1}° [graz {} through {} cons {} supp {} no-return {}]",
-                                f.rho_m * 1e3,
-                                f.filtered_fraction,
-                                f.continuation.continued,
-                                f.continuation.continued + f.continuation.ended,
-                                e.0 * 1e3,
-                                e.1.to_degrees(),
-                                c.grazing,
-                                c.seen_through,
-                                c.consistent,
-                                c.supported,
-                                c.no_return
-                            );
-                        }
+                        Some(f) => eprintln!(
+                            "  from the truth: {verdict}; {}",
+                            describe(&f, &truths, &m.model.symmetry)
+                        ),
                         None => eprintln!("  from the truth: {verdict}"),
                     }
                 }
@@ -644,4 +609,38 @@ fn run_peer(dir: &Path, frames: &[Exported], parts: &[Arc<PartModel>]) -> Result
         res.push(r);
     }
     Ok(res)
+}
+
+/// One detection for the verbose bench: its fit, the refusal tests' figures, its error against
+/// the nearest true instance and where its model points went.
+fn describe(
+    f: &matcher::Found,
+    truths: &[nalgebra::Isometry3<f64>],
+    symmetry: &[nalgebra::UnitQuaternion<f64>],
+) -> String {
+    let e = matcher::nearest_pose_error(&f.base_from_part, truths, symmetry)
+        .unwrap_or((f64::NAN, f64::NAN));
+    let c = &f.census;
+    format!(
+        "rho {:.2} filt {:.2} over {:.2} inside {:.3} cont {}/{} err {:.1}mm/{:.0}° [back {} graz {} g-shallow {} g-through {} self {} hid {} shallow {} through {} cons {} supp {} no-return {}]",
+        f.rho_m * 1e3,
+        f.filtered_fraction,
+        f.overhang,
+        f.inside,
+        f.continuation.continued,
+        f.continuation.continued + f.continuation.ended,
+        e.0 * 1e3,
+        e.1.to_degrees(),
+        c.back_facing,
+        c.grazing,
+        c.grazing_shallow,
+        c.grazing_through,
+        c.self_hidden,
+        c.hidden,
+        c.hidden_shallow,
+        c.seen_through,
+        c.consistent,
+        c.supported,
+        c.no_return
+    )
 }
