@@ -391,6 +391,7 @@ fn load_config(a: &ConfigArgs) -> Result<CellConfig> {
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     runtime::init_tracing(cli.json_logs);
+    runtime::keep_freed_memory();
     let r = match cli.command {
         Cmd::Run(a) => run(a, cli.json_logs),
         Cmd::Scene {

@@ -558,6 +558,26 @@ impl Heartbeater {
     }
 }
 
+/// Lets the allocator keep freed blocks of up to 32 MiB for the next frame instead of handing
+/// them back to the kernel. Every frame allocates the same large buffers (normals, labels, the
+/// KD-tree's points: tens of MiB at 1280 × 1024); glibc maps blocks over 128 KiB afresh and
+/// unmaps them on free, so each frame paid a page fault per 4 KiB page (measured with `perf stat`
+/// on `cellbench match`: 11 700 faults and ≈ 40 ms of kernel time per frame). The memory kept is
+/// bounded by one frame's peak, so a long-lived stage stays flat (the soak bench checks it).
+/// A no-op on other C libraries.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        const KEEP_BYTES: libc::c_int = 32 << 20; // glibc's largest mmap threshold on 64-bit
+        // SAFETY: mallopt only sets allocator parameters; called before the process has threads
+        // or after, it takes the allocator's own lock.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, KEEP_BYTES);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, 4 * KEEP_BYTES);
+        }
+    }
+}
+
 /// Sets up tracing: human-readable to stderr by default, JSON lines with `json`. The filter is
 /// `info` unless `RUST_LOG` says otherwise (a developer convenience, not configuration).
 pub fn init_tracing(json: bool) {

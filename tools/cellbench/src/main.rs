@@ -368,6 +368,7 @@ fn near_miss(s: &str) -> Result<Option<(f64, f64)>> {
 
 fn main() -> Result<()> {
     runtime::init_tracing(false);
+    runtime::keep_freed_memory();
     let cli = Cli::parse();
     let set = cli.set.clone();
     SETTINGS.get_or_init(|| cli.set);
