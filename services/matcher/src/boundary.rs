@@ -140,6 +140,19 @@ fn end_points(
             if l >= segs.len() || segs[l].indices.len() < prm.min_segment_points {
                 continue;
             }
+            // Most pixels lie inside their face: no neighbour to walk towards.
+            let iw = w as usize;
+            if u > 0
+                && u + 1 < w
+                && v > 0
+                && v + 1 < h
+                && label[i - 1] == l
+                && label[i + 1] == l
+                && label[i - iw] == l
+                && label[i + iw] == l
+            {
+                continue;
+            }
             let (n, d) = planes[l];
             for (du, dv) in [(1i64, 0i64), (-1, 0), (0, 1), (0, -1)] {
                 let (nu, nv) = (u + du, v + dv);

@@ -181,6 +181,15 @@ pub fn pca(
         m += d * d.transpose();
     }
     m /= pts.len() as f64;
+    Some(plane_of_scatter(m, c))
+}
+
+/// The plane of a scatter matrix (covariance) about `centroid`: (normal, centroid, variances
+/// smallest first).
+fn plane_of_scatter(
+    m: Matrix3<f64>,
+    centroid: Vector3<f64>,
+) -> (Vector3<f64>, Vector3<f64>, [f64; 3]) {
     let e = SymmetricEigen::new(m);
     let mut idx = [0usize, 1, 2];
     idx.sort_by(|&a, &b| e.eigenvalues[a].total_cmp(&e.eigenvalues[b]));
@@ -189,7 +198,7 @@ pub fn pca(
         e.eigenvalues[idx[1]],
         e.eigenvalues[idx[2]],
     ];
-    Some((e.eigenvectors.column(idx[0]).into_owned(), c, var))
+    (e.eigenvectors.column(idx[0]).into_owned(), centroid, var)
 }
 
 fn knn_normals(c: &CloudView, prm: &FeatureParams) -> Vec<Normal> {
@@ -286,9 +295,13 @@ pub fn segments(
         stack.clear();
         stack.push(seed);
         label[seed] = id;
-        // Sums in f64 (a segment can have 10⁵ points), tests in f32.
+        // Sums in f64 (a segment can have 10⁵ points), tests in f32. The point sums are taken
+        // about the seed, so the scatter matrix from them keeps its precision: the plane comes
+        // from these moments without a second pass over the members.
         let mut sum_n = Vector3::<f64>::zeros();
         let mut sum_p = Vector3::<f64>::zeros();
+        let mut sum_pp = Matrix3::<f64>::zeros();
+        let origin = c.point(seed).unwrap_or_else(Vector3::zeros);
         let (mut mean_n, mut mean_p) = (Vector3::<f32>::zeros(), Vector3::<f32>::zeros());
         while let Some(i) = stack.pop() {
             members.push(i);
@@ -296,12 +309,14 @@ pub fn segments(
                 continue;
             };
             sum_n += ni.cast::<f64>();
-            sum_p += pi.cast::<f64>();
+            let d = pi.cast::<f64>() - origin;
+            sum_p += d;
+            sum_pp += d * d.transpose();
             // The segment's plane moves little once it has a few dozen points: refresh it at
             // every point while small, then every 16th.
             if members.len() < 64 || members.len() % 16 == 0 {
                 mean_n = sum_n.normalize().cast();
-                mean_p = (sum_p / members.len() as f64).cast();
+                mean_p = (origin + sum_p / members.len() as f64).cast();
             }
             let tol = (prm.plane_tolerance_m.max(0.0) + if members.len() < 20 { 0.01 } else { 0.0 })
                 as f32;
@@ -322,18 +337,20 @@ pub fn segments(
                 }
             };
             if c.organised() {
+                // The row neighbours go on the stack last, so the growth runs along rows: the
+                // next pixels' label, normal and point share cache lines with this one's.
                 let (u, v, w) = (i % c.width, i / c.width, c.width);
-                if u > 0 {
-                    try_push(i - 1, &mut stack);
-                }
-                if u + 1 < w {
-                    try_push(i + 1, &mut stack);
-                }
                 if v > 0 {
                     try_push(i - w, &mut stack);
                 }
                 if v + 1 < c.height {
                     try_push(i + w, &mut stack);
+                }
+                if u > 0 {
+                    try_push(i - 1, &mut stack);
+                }
+                if u + 1 < w {
+                    try_push(i + 1, &mut stack);
                 }
             } else if let Some((Some(t), pts)) = &tree {
                 let r2 = (prm.radius_m * prm.radius_m) as f32;
@@ -347,8 +364,11 @@ pub fn segments(
             }
         }
         let plane = (members.len() >= prm.min_segment_points)
-            .then(|| pca(members.iter().filter_map(|&i| c.point(i))))
-            .flatten()
+            .then(|| {
+                let k = members.len() as f64;
+                let mean = sum_p / k;
+                plane_of_scatter(sum_pp / k - mean * mean.transpose(), origin + mean)
+            })
             // A strip (one pixel wide along a ridge) is not a plane: its normal is undefined.
             .filter(|(_, _, var)| var[1].sqrt() >= prm.min_segment_width_m);
         let Some((mut normal, centroid, _)) = plane else {
@@ -361,7 +381,7 @@ pub fn segments(
             normal = -normal;
         }
         segs.push(Segment {
-            indices: members.clone(),
+            indices: std::mem::take(&mut members),
             normal,
             centroid: Point3::from(centroid),
         });
