@@ -84,13 +84,8 @@ impl ScoreScene<'_> {
         ((r.distance as f64).sqrt(), r.item as usize)
     }
 
-    /// What the organised cloud saw along the pixel ray through `p`.
-    fn sight(&self, p: &Point3<f64>, tol: f64) -> Sight {
-        self.sight_gap(p, tol).0
-    }
-
-    /// [`Self::sight`] and how far behind the observed surface the point lies, metres (0 unless
-    /// hidden).
+    /// What the organised cloud saw along the pixel ray through `p`, and how far behind the
+    /// observed surface the point lies, metres (0 unless hidden).
     fn sight_gap(&self, p: &Point3<f64>, tol: f64) -> (Sight, f64) {
         match self.look(p) {
             Look::NoImage => (Sight::Unknown, 0.0),
@@ -168,7 +163,9 @@ impl ScoreScene<'_> {
     /// True if something nearer than `p` (by more than `tol`, metres) hides it from the camera.
     #[inline]
     pub fn occluded_by_scene(&self, p: &Point3<f64>, tol: f64) -> bool {
-        self.sight(p, tol) == Sight::Hidden
+        // Only the depth comparison of `sight_gap`: whether a point seen through lies on a rim
+        // does not matter here, and ICP asks this of every point in every iteration.
+        matches!(self.look(p), Look::Pixel { at, seen: Some(qc), .. } if qc.z < at.z - tol)
     }
 }
 
