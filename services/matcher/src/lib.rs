@@ -579,18 +579,34 @@ impl Matcher {
             );
         }
         let t = Instant::now();
-        let edges = features::edges(&fview, &segs, &label, &prm.features);
         let inside_bin = |p: &Point3<f64>| {
             prm.bin_half_extent_m
                 .is_none_or(|[hx, hy]| p.x.abs() <= hx && p.y.abs() <= hy)
         };
-        let bedges: Vec<boundary::BoundaryEdge> = match (&prm.boundary, hint) {
-            (Some(bp), None) => boundary::boundary_edges(&fview, &segs, &label, bp)
-                .into_iter()
-                // A face ending outside the bin (a wall's top) is not a part's.
-                .filter(|e| inside_bin(&e.point))
-                .collect(),
-            _ => Vec::new(),
+        let boundary_edges = || -> Vec<boundary::BoundaryEdge> {
+            match (&prm.boundary, hint) {
+                (Some(bp), None) => boundary::boundary_edges(&fview, &segs, &label, bp)
+                    .into_iter()
+                    // A face ending outside the bin (a wall's top) is not a part's.
+                    .filter(|e| inside_bin(&e.point))
+                    .collect(),
+                _ => Vec::new(),
+            }
+        };
+        // The two kinds of edge read the same segments and nothing else: one thread each.
+        let two_kinds = crossbeam::scope(|s| {
+            let bedges = s.spawn(|_| boundary_edges());
+            let edges = features::edges(&fview, &segs, &label, &prm.features);
+            bedges.join().ok().map(|b| (edges, b))
+        });
+        let Ok(Some((edges, bedges))) = two_kinds else {
+            return none(
+                reason::EMPTY_CLOUD,
+                "the scene's edges could not be extracted (worker thread failed)".into(),
+                tm,
+                segs.len(),
+                0,
+            );
         };
         tm.edges_s = t.elapsed().as_secs_f64();
         if edges.is_empty() && bedges.is_empty() && hint.is_none() {
