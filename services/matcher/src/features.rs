@@ -245,27 +245,52 @@ fn knn_normals(c: &CloudView, prm: &FeatureParams) -> Vec<Normal> {
     out
 }
 
-/// `f` over `items` on up to `threads` threads (contiguous chunks), results in order.
+/// `f` over `items` on up to `threads` threads, results in order. Items are handed out in small
+/// runs as threads get free, not in one contiguous share each: the items of a search differ
+/// widely in cost (a candidate that gets the turned-posture check costs several of one that does
+/// not), and with fixed shares one thread sat idle while the other finished.
 pub(crate) fn par_map<T: Sync, R: Send>(
     items: &[T],
     threads: usize,
     f: impl Fn(&T) -> R + Sync,
 ) -> Vec<R> {
-    let per = items.len().div_ceil(threads.max(1)).max(1);
-    let f = &f;
-    let mut out = Vec::with_capacity(items.len());
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let threads = threads.clamp(1, items.len().max(1));
+    if threads == 1 {
+        return items.iter().map(f).collect();
+    }
+    // Runs of about an eighth of a thread's share: few enough hand-outs for cheap items.
+    let run = (items.len() / (threads * 8)).max(1);
+    let next = AtomicUsize::new(0);
+    let (f, next) = (&f, &next);
+    let mut parts: Vec<Vec<(usize, R)>> = Vec::with_capacity(threads);
     let _ = crossbeam::scope(|s| {
-        let handles: Vec<_> = items
-            .chunks(per)
-            .map(|chunk| s.spawn(move |_| chunk.iter().map(f).collect::<Vec<R>>()))
+        let handles: Vec<_> = (0..threads)
+            .map(|_| {
+                s.spawn(move |_| {
+                    let mut out = Vec::new();
+                    loop {
+                        let start = next.fetch_add(run, Ordering::Relaxed);
+                        if start >= items.len() {
+                            break;
+                        }
+                        for (i, item) in items.iter().enumerate().skip(start).take(run) {
+                            out.push((i, f(item)));
+                        }
+                    }
+                    out
+                })
+            })
             .collect();
         for h in handles {
             if let Ok(v) = h.join() {
-                out.extend(v);
+                parts.push(v);
             }
         }
     });
-    out
+    let mut all: Vec<(usize, R)> = parts.into_iter().flatten().collect();
+    all.sort_unstable_by_key(|x| x.0);
+    all.into_iter().map(|x| x.1).collect()
 }
 
 /// Planar segments by region growing; also returns the segment label of every point

@@ -685,71 +685,53 @@ impl Matcher {
         };
         let threads = prm.threads.max(1);
         let quick_pts: Vec<usize> = self.coarse.iter().copied().step_by(4).collect();
-        let chunk = jobs.len().div_ceil(threads).max(1);
+        let scene_ref = &scene;
+        let dock_one = |((rot, on_line, dir, lo, hi), a): &(dock::Docking, Point3<f64>)|
+         -> (Option<(f64, Isometry3<f64>)>, u32) {
+            if late() {
+                return (None, 0);
+            }
+            let mut n = 0u32;
+            let steps = ((hi - lo) / prm.step_m).ceil().max(0.0) as usize;
+            let poses = (0..=steps).filter_map(|k| {
+                let sv = (lo + k as f64 * prm.step_m).min(*hi);
+                let pose = docked_pose(rot, on_line, dir, a, sv);
+                self.plausible(&pose).then_some(pose)
+            });
+            let cost = |pose: &Isometry3<f64>, pts: &[usize]| {
+                let sc = score(scene_ref, &self.model, pose, pts, &coarse_prm);
+                (sc.filtered < prm.max_filtered)
+                    .then_some(sc.rho + prm.filtered_penalty_m * sc.filtered)
+            };
+            // A long search is screened with a quarter of the points; the best two offsets are
+            // then scored like every short search.
+            let finalists: Vec<Isometry3<f64>> = if steps > 3 {
+                let mut quick: Vec<(f64, Isometry3<f64>)> = poses
+                    .filter_map(|p| {
+                        n += 1;
+                        cost(&p, &quick_pts).map(|c| (c, p))
+                    })
+                    .collect();
+                quick.sort_by(|x, y| x.0.total_cmp(&y.0));
+                quick.into_iter().take(2).map(|q| q.1).collect()
+            } else {
+                poses.collect()
+            };
+            let best = finalists
+                .iter()
+                .filter_map(|p| {
+                    n += 1;
+                    cost(p, &self.coarse).map(|c| (c, *p))
+                })
+                .min_by(|x, y| x.0.total_cmp(&y.0));
+            (best, n)
+        };
         let mut cands: Vec<(f64, Isometry3<f64>)> = Vec::new();
         let mut evaluated = 0u32;
-        let _ = crossbeam::scope(|s| {
-            let handles: Vec<_> = jobs
-                .chunks(chunk)
-                .map(|part| {
-                    let scene = &scene;
-                    let coarse = &self.coarse;
-                    let quick_pts = &quick_pts;
-                    let model = &self.model;
-                    s.spawn(move |_| {
-                        let mut out = Vec::new();
-                        let mut n = 0u32;
-                        for ((rot, on_line, dir, lo, hi), a) in part {
-                            if late() {
-                                break;
-                            }
-                            let steps = ((hi - lo) / prm.step_m).ceil().max(0.0) as usize;
-                            let poses = (0..=steps).filter_map(|k| {
-                                let sv = (lo + k as f64 * prm.step_m).min(*hi);
-                                let pose = docked_pose(rot, on_line, dir, a, sv);
-                                self.plausible(&pose).then_some(pose)
-                            });
-                            let cost = |pose: &Isometry3<f64>, pts: &[usize]| {
-                                let sc = score(scene, model, pose, pts, &coarse_prm);
-                                (sc.filtered < prm.max_filtered)
-                                    .then_some(sc.rho + prm.filtered_penalty_m * sc.filtered)
-                            };
-                            // A long search is screened with a quarter of the points; the best
-                            // two offsets are then scored like every short search.
-                            let finalists: Vec<Isometry3<f64>> = if steps > 3 {
-                                let mut quick: Vec<(f64, Isometry3<f64>)> = poses
-                                    .filter_map(|p| {
-                                        n += 1;
-                                        cost(&p, quick_pts).map(|c| (c, p))
-                                    })
-                                    .collect();
-                                quick.sort_by(|x, y| x.0.total_cmp(&y.0));
-                                quick.into_iter().take(2).map(|q| q.1).collect()
-                            } else {
-                                poses.collect()
-                            };
-                            let best = finalists
-                                .iter()
-                                .filter_map(|p| {
-                                    n += 1;
-                                    cost(p, coarse).map(|c| (c, *p))
-                                })
-                                .min_by(|x, y| x.0.total_cmp(&y.0));
-                            if let Some(best) = best {
-                                out.push(best);
-                            }
-                        }
-                        (out, n)
-                    })
-                })
-                .collect();
-            for h in handles {
-                if let Ok((o, n)) = h.join() {
-                    cands.extend(o);
-                    evaluated += n;
-                }
-            }
-        });
+        for (best, n) in par_map(&jobs, threads, dock_one) {
+            cands.extend(best);
+            evaluated += n;
+        }
         if let Some(h) = hint {
             cands.push((0.0, h));
             evaluated += 1;
