@@ -300,7 +300,16 @@ impl runtime::stage::CycleStage for PlannerStage<'_> {
                 live = voxels_of(s, self.cfg.planner_mixed_pixel_deg(), &self.prm);
                 &live
             }
-            None => return none("the cloud of this cycle is no longer available"),
+            // The frame was replaced before its verdict came (the camera streams faster than
+            // matcher and gate answer) or this planner started after it: the cycle is shed by
+            // the planner, as the gate sheds one whose frame is gone. "No plan" would tell the
+            // supervisor that the part cannot be picked there and have the bin randomized.
+            None => {
+                tracing::warn!("the cloud of this cycle is no longer available; cycle shed");
+                let mut p = self.no_plan(v, start_ns);
+                p.reason = reason::SHED_STALE;
+                return p;
+            }
         };
         if estimates.is_empty() {
             return none("the verdict's pose is not a rigid transform");
@@ -421,5 +430,59 @@ fn empty_outcome() -> PlanOutcome {
         why: [0; 5],
         truncated: false,
         time_s: 0.0,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use runtime::stage::CycleStage;
+    use shared_types::{Detection, Name32};
+
+    /// A verdict whose frame the planner no longer has is shed, not "no plan": the supervisor
+    /// randomizes the bin on "no plan" for a well-located part, and there was nothing wrong
+    /// with the part — the camera had streamed on (seen in the soak: 74 randomizes in 4 minutes,
+    /// every one of them this).
+    #[test]
+    fn a_verdict_whose_frame_is_gone_sheds_the_cycle_instead_of_asking_for_a_randomize() {
+        let cfg = CellConfig::embedded().unwrap();
+        let mut st = PlannerStage {
+            cfg: &cfg,
+            gripper: cfg.gripper.gripper(),
+            synth: SynthesisParams::default(),
+            prm: params_for(&cfg),
+            planner_id: 1,
+            generation: 1,
+            budget: Duration::from_millis(300),
+        };
+        let part = hw::part::PartModel::load(&cfg.parts_dir(), "shaft").unwrap();
+        let mut pr = Prepared {
+            model: Model::new(&part, 0.002).unwrap(),
+            grasps: Vec::new(),
+        };
+        let v = Verdict {
+            stamp: StageStamp {
+                cycle_id: 7,
+                capture_ns: 1,
+                start_ns: 2,
+                end_ns: 3,
+            },
+            part: Name32::new("shaft"),
+            verdict: verdict::ACCEPT,
+            reason: reason::NONE,
+            detection: Detection::default(),
+            dissimilarity: 0.0,
+            sigma_position_m: 0.001,
+            sigma_rotation_rad: 0.01,
+            judged: 1,
+            accepted: 1,
+            probability: 0.99,
+            accepted_mask: 1,
+            reserved: 0,
+        };
+        let p = st.answer(&v, None, None, &mut pr, 4);
+        assert_eq!(p.reason, reason::SHED_STALE, "{}", reason::name(p.reason));
+        assert_eq!(p.stamp.cycle_id, 7);
+        assert_eq!(p.waypoint_count, 0);
     }
 }
