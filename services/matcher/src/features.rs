@@ -293,6 +293,20 @@ pub(crate) fn par_map<T: Sync, R: Send>(
     all.into_iter().map(|x| x.1).collect()
 }
 
+/// `a` on this thread while `b` runs on a second one; `None` if the second thread failed.
+pub(crate) fn on_two_threads<A, B: Send>(
+    a: impl FnOnce() -> A,
+    b: impl FnOnce() -> B + Send,
+) -> Option<(A, B)> {
+    crossbeam::scope(|s| {
+        let second = s.spawn(|_| b());
+        let first = a();
+        second.join().ok().map(|b| (first, b))
+    })
+    .ok()
+    .flatten()
+}
+
 /// Planar segments by region growing; also returns the segment label of every point
 /// (`usize::MAX` = none).
 pub fn segments(

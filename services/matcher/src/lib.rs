@@ -28,7 +28,7 @@ use dock::{
 use domain::cloud::CloudView;
 use domain::model::Model;
 use domain::visibility::{ScoreParams, ScoreScene, score};
-use features::{FeatureParams, par_map};
+use features::{FeatureParams, on_two_threads, par_map};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{Isometry3, Matrix6, Point3, SymmetricEigen, UnitQuaternion, Vector3};
 use shared_types::{Intrinsics, PointXyz, reason};
@@ -550,15 +550,10 @@ impl Matcher {
             let (segs, label) = features::segments(&fview, &normals, &prm.features);
             (segs, label, t.elapsed().as_secs_f64())
         };
-        let both = crossbeam::scope(|s| {
-            let tree = s.spawn(|_| build_tree());
-            let grown = grow();
-            tree.join().ok().map(|t| (grown, t))
-        });
-        let Ok(Some((
+        let Some((
             (segs, label, segments_s),
             (tree_points, tree_normals, tree_feature, tree, tree_s),
-        ))) = both
+        )) = on_two_threads(grow, build_tree)
         else {
             return none(
                 reason::EMPTY_CLOUD,
@@ -594,12 +589,11 @@ impl Matcher {
             }
         };
         // The two kinds of edge read the same segments and nothing else: one thread each.
-        let two_kinds = crossbeam::scope(|s| {
-            let bedges = s.spawn(|_| boundary_edges());
-            let edges = features::edges(&fview, &segs, &label, &prm.features);
-            bedges.join().ok().map(|b| (edges, b))
-        });
-        let Ok(Some((edges, bedges))) = two_kinds else {
+        let two_kinds = on_two_threads(
+            || features::edges(&fview, &segs, &label, &prm.features),
+            boundary_edges,
+        );
+        let Some((edges, bedges)) = two_kinds else {
             return none(
                 reason::EMPTY_CLOUD,
                 "the scene's edges could not be extracted (worker thread failed)".into(),
@@ -685,7 +679,6 @@ impl Matcher {
         };
         let threads = prm.threads.max(1);
         let quick_pts: Vec<usize> = self.coarse.iter().copied().step_by(4).collect();
-        let scene_ref = &scene;
         let dock_one = |((rot, on_line, dir, lo, hi), a): &(dock::Docking, Point3<f64>)|
          -> (Option<(f64, Isometry3<f64>)>, u32) {
             if late() {
@@ -699,7 +692,7 @@ impl Matcher {
                 self.plausible(&pose).then_some(pose)
             });
             let cost = |pose: &Isometry3<f64>, pts: &[usize]| {
-                let sc = score(scene_ref, &self.model, pose, pts, &coarse_prm);
+                let sc = score(&scene, &self.model, pose, pts, &coarse_prm);
                 (sc.filtered < prm.max_filtered)
                     .then_some(sc.rho + prm.filtered_penalty_m * sc.filtered)
             };
