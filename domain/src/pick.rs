@@ -40,6 +40,8 @@ pub struct PickTruth {
     pub tool_from_part: Isometry3<f64>,
     /// Why, for the log.
     pub why: &'static str,
+    /// What the gripper or the carried part touched when the pick failed by a collision.
+    pub met: Option<crate::world::Met>,
 }
 
 /// The steps of `plan` the arm would execute (widths within `gripper`'s opening) and the index
@@ -68,7 +70,7 @@ pub fn plan_steps(plan: &Plan, gripper: &Gripper) -> Result<(Vec<Step>, usize), 
 pub fn simulate_pick(scene: &SimScene, gripper: &Gripper, steps: &[Step], part: &str) -> PickTruth {
     let true_world = TrueWorld::new(scene);
     let world = |pose: &Isometry3<f64>, shape: &dyn Shape, skip: Option<usize>| {
-        true_world.clearance(pose, shape, skip)
+        true_world.nearest(pose, shape, skip)
     };
     let fail = |o: u32, ph: u32, k: usize, why: &'static str| PickTruth {
         outcome: o,
@@ -77,6 +79,11 @@ pub fn simulate_pick(scene: &SimScene, gripper: &Gripper, steps: &[Step], part: 
         held: None,
         tool_from_part: Isometry3::identity(),
         why,
+        met: None,
+    };
+    let hit = |o: u32, ph: u32, k: usize, why: &'static str, met: crate::world::Met| PickTruth {
+        met: Some(met),
+        ..fail(o, ph, k, why)
     };
     let mut held: Option<(usize, Isometry3<f64>, f64)> = None;
     let mut open_m = gripper.max_opening_m;
@@ -141,19 +148,22 @@ pub fn simulate_pick(scene: &SimScene, gripper: &Gripper, steps: &[Step], part: 
         let skip = held.map(|h| h.0);
         for b in gripper.boxes(s.width_m) {
             let pose = s.base_from_tool * b.tool_from_box;
-            if world(&pose, &b.cuboid(), skip) < CONTACT_M {
+            let (d, met) = world(&pose, &b.cuboid(), skip);
+            if d < CONTACT_M {
                 return match held {
-                    None => fail(
+                    None => hit(
                         outcome::FAIL_APPROACH,
                         phase::APPROACH,
                         k,
                         "the gripper hit the bin or a part on the way in",
+                        met,
                     ),
-                    Some(_) => fail(
+                    Some(_) => hit(
                         outcome::FAIL_EXTRACTION,
                         phase::EXTRACTION,
                         k,
                         "the gripper hit something while grasping or extracting",
+                        met,
                     ),
                 };
             }
@@ -167,12 +177,14 @@ pub fn simulate_pick(scene: &SimScene, gripper: &Gripper, steps: &[Step], part: 
                 }
                 let carried = s.base_from_tool * tool_from_part;
                 let model = scene.parts[i].model;
-                if world(&carried, scene.shape(model).as_ref(), Some(i)) < CONTACT_M {
-                    return fail(
+                let (d, met) = world(&carried, scene.shape(model).as_ref(), Some(i));
+                if d < CONTACT_M {
+                    return hit(
                         outcome::FAIL_EXTRACTION,
                         phase::EXTRACTION,
                         k,
                         "the part caught on the pile while extracting (tangle or collision)",
+                        met,
                     );
                 }
             }
@@ -186,6 +198,7 @@ pub fn simulate_pick(scene: &SimScene, gripper: &Gripper, steps: &[Step], part: 
             held: Some(i),
             tool_from_part,
             why: "singulated",
+            met: None,
         },
         None => fail(
             outcome::FAIL_GRASP,
@@ -256,16 +269,17 @@ mod tests {
         );
         let deep = simulate_pick(&s, &g, &steps(0.0, 0.005), "calibration-block");
         assert_eq!(
-            deep.outcome,
-            outcome::FAIL_APPROACH,
+            (deep.outcome, deep.met),
+            (outcome::FAIL_APPROACH, Some(crate::world::Met::Bin)),
             "fingers into the floor: {deep:?}"
         );
         let onto = simulate_pick(&s, &g, &steps(0.045, 0.02), "calibration-block");
         assert_eq!(
-            onto.outcome,
-            outcome::FAIL_APPROACH,
+            (onto.outcome, onto.met),
+            (outcome::FAIL_APPROACH, Some(crate::world::Met::Part(0))),
             "a finger onto the block: {onto:?}"
         );
+        assert_eq!(ok.met, None);
         let other = simulate_pick(&s, &g, &steps(0.0, 0.02), "shaft");
         assert_eq!(other.outcome, outcome::FAIL_GRASP, "{other:?}");
         assert_eq!(other.why, "the fingers closed on a part of another type");

@@ -9,6 +9,10 @@
 //! wherever between the two surfaces it landed. A true edge keeps its points: the foreground's
 //! edge pixel has no nearer neighbour, the background's no farther one. Surfaces seen at grazing
 //! incidence beyond the angle look the same and go too (stereo returns almost nothing there).
+//! [`MixedPixelTest::is_beside_a_surface`] tells the mixed pixels whose nearer side is a
+//! surface point of the frame (that edge is marked by its own points) from those with only
+//! other mixed pixels in front of them (the top of a thin wall seen from above, whose every
+//! pixel the camera's window straddles): a planner can drop the first and must keep the second.
 
 use shared_types::PointXyz;
 
@@ -76,9 +80,31 @@ impl MixedPixelTest {
 
     /// True if the point at pixel `i` of `cloud` (laid out as `g`) is a mixed pixel.
     pub fn is_mixed(&self, cloud: &[PointXyz], g: &FrameGeometry, i: usize) -> bool {
-        let Some(p) = cloud.get(i).copied().filter(PointXyz::is_valid) else {
-            return false;
-        };
+        self.jump(cloud, g, i, false).is_some()
+    }
+
+    /// True if the pixel is mixed and the nearer neighbour of a pair that makes it so is a
+    /// surface point (not itself mixed): the point hangs in the air beside an edge whose own
+    /// points the frame has. A mixed pixel without one (a run of them: the top of a thin wall
+    /// seen from above, whose every pixel the camera's window straddles; an edge the camera
+    /// frayed) is all the frame says of what is there, and this says no.
+    pub fn is_beside_a_surface(&self, cloud: &[PointXyz], g: &FrameGeometry, i: usize) -> bool {
+        self.jump(cloud, g, i, true).is_some()
+    }
+
+    /// For a mixed pixel: its unit viewing ray, how far along it (negative: towards the camera)
+    /// the nearer neighbour of a pair that makes it mixed lies, and that neighbour. With
+    /// `on_surface`, the nearest such neighbour that is not itself mixed (`None` if there is
+    /// none); else that of the first pair found. A pixel that is not mixed is looked at in full
+    /// either way.
+    fn jump(
+        &self,
+        cloud: &[PointXyz],
+        g: &FrameGeometry,
+        i: usize,
+        on_surface: bool,
+    ) -> Option<([f32; 3], f32, PointXyz)> {
+        let p = cloud.get(i).copied().filter(PointXyz::is_valid)?;
         let ray = [
             p.x - g.camera_m[0] as f32,
             p.y - g.camera_m[1] as f32,
@@ -86,7 +112,7 @@ impl MixedPixelTest {
         ];
         let len = (ray[0] * ray[0] + ray[1] * ray[1] + ray[2] * ray[2]).sqrt();
         if len.is_nan() || len <= 0.0 {
-            return false;
+            return None;
         }
         let ray = ray.map(|r| r / len);
         let (u, v) = ((i % g.width) as isize, (i / g.width) as isize);
@@ -99,25 +125,27 @@ impl MixedPixelTest {
                 if uu < 0 || vv < 0 || uu >= g.width as isize || vv >= g.height as isize {
                     break;
                 }
-                let q = cloud[vv as usize * g.width + uu as usize];
+                let j = vv as usize * g.width + uu as usize;
+                let q = cloud[j];
                 if !q.is_valid() {
                     continue;
                 }
                 let t = (q.x - p.x) * ray[0] + (q.y - p.y) * ray[1] + (q.z - p.z) * ray[2];
                 if t.abs() > MARGIN_M {
-                    *slot = Some((q, t));
+                    *slot = Some((q, t, j));
                 }
             }
             out
         };
+        let mut found: Vec<(f32, PointXyz, usize)> = Vec::new();
         for (du, dv) in [(1isize, 0isize), (0, 1), (1, 1), (1, -1)] {
             let before = side(du, dv, -1);
             if before.iter().all(Option::is_none) {
                 continue;
             }
             let after = side(du, dv, 1);
-            for (a, ta) in before.iter().flatten() {
-                for (b, tb) in after.iter().flatten() {
+            for (a, ta, ja) in before.iter().flatten() {
+                for (b, tb, jb) in after.iter().flatten() {
                     // One nearer, one farther, and the jump between them along the ray.
                     if ta.signum() == tb.signum() {
                         continue;
@@ -126,12 +154,26 @@ impl MixedPixelTest {
                     let dot = d[0] * ray[0] + d[1] * ray[1] + d[2] * ray[2];
                     let d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
                     if dot * dot > self.cos2 * d2 {
-                        return true;
+                        let near = if ta < tb {
+                            (*ta, *a, *ja)
+                        } else {
+                            (*tb, *b, *jb)
+                        };
+                        if !on_surface {
+                            return Some((ray, near.0, near.1));
+                        }
+                        found.push(near);
                     }
                 }
             }
         }
-        false
+        // Nearest first; beside a curtain of mixed pixels the nearer one of a pair may be
+        // another of them, hanging in the air as much as this one.
+        found.sort_by(|a, b| a.0.total_cmp(&b.0));
+        found
+            .into_iter()
+            .find(|&(_, _, j)| !self.is_mixed(cloud, g, j))
+            .map(|(t, q, _)| (ray, t, q))
     }
 }
 
@@ -213,5 +255,74 @@ mod tests {
         assert_eq!(drop_mixed_pixels(&mut cloud, &g, &test), 2);
         assert!(!cloud[3].is_valid() && !cloud[10].is_valid());
         assert!(cloud[2].is_valid() && cloud[4].is_valid());
+    }
+
+    #[test]
+    fn a_mixed_pixel_beside_a_surface_goes_and_one_with_none_in_front_stays() {
+        let g = FrameGeometry {
+            width: 9,
+            height: 2,
+            camera_m: [0.0, 0.0, 1.0],
+        };
+        let test = MixedPixelTest::new(10.0).unwrap();
+        let frame = |row: &[PointXyz]| {
+            let mut cloud = row.to_vec();
+            cloud.extend(row.iter().map(|q| p(q.x, 0.001, q.z)));
+            cloud
+        };
+        let floor = |x: f32| p(x, 0.0, 0.0);
+        // Edge, a point half-way down the jump, floor: the mixed one has the edge in front.
+        let edge = frame(&[
+            p(-0.003, 0.0, 0.05),
+            p(-0.002, 0.0, 0.05),
+            p(-0.001, 0.0, 0.05),
+            p(0.0, 0.0, 0.025),
+            floor(0.001),
+            floor(0.002),
+            floor(0.003),
+            floor(0.004),
+            floor(0.005),
+        ]);
+        let beside: Vec<usize> = (0..9)
+            .filter(|&i| test.is_beside_a_surface(&edge, &g, i))
+            .collect();
+        assert_eq!(beside, vec![3]);
+        // A face seen almost edge-on, 10 mm higher with every pixel up to its top at 50 mm
+        // (a wall at grazing incidence: each pixel has a nearer neighbour one way and a farther
+        // one the other, all mixed by the test). Within two pixels of the top the top is the
+        // surface in front and they go; farther down every nearer neighbour is mixed too, no
+        // surface is within the camera's window, and they stay: they are all the frame has of
+        // the face.
+        let ramp = frame(&[
+            floor(-0.004),
+            floor(-0.003),
+            p(-0.002, 0.0, 0.010),
+            p(-0.001, 0.0, 0.020),
+            p(0.0, 0.0, 0.030),
+            p(0.001, 0.0, 0.040),
+            p(0.002, 0.0, 0.050),
+            floor(0.003),
+            floor(0.004),
+        ]);
+        assert!((2..=5).all(|i| test.is_mixed(&ramp, &g, i)));
+        let beside: Vec<usize> = (0..9)
+            .filter(|&i| test.is_beside_a_surface(&ramp, &g, i))
+            .collect();
+        assert_eq!(beside, vec![4, 5]);
+        // A thin wall with its top seen (a surface point at 55 mm): the mixed pixel beside it
+        // goes, the top stays.
+        let seen = frame(&[
+            floor(-0.004),
+            floor(-0.003),
+            floor(-0.002),
+            p(-0.001, 0.0, 0.030),
+            p(0.0, 0.0, 0.055),
+            floor(0.001),
+            floor(0.002),
+            floor(0.003),
+            floor(0.004),
+        ]);
+        assert!(test.is_beside_a_surface(&seen, &g, 3));
+        assert!(!test.is_beside_a_surface(&seen, &g, 4));
     }
 }

@@ -136,7 +136,11 @@ pub fn execute(
                 waypoint: truth.steps_done as u32,
                 delivered: None,
                 placement: PlanarError::default(),
-                why: truth.why.into(),
+                why: format!(
+                    "{}{}",
+                    truth.why,
+                    failure_detail(scene, &truth, plan.part.as_str(), &estimate)
+                ),
             },
         };
     };
@@ -241,6 +245,58 @@ pub fn execute(
     }
 }
 
+/// What the simulator knows of a failed pick and the cell cannot: what was touched, and how far
+/// the cell's estimate lay from the nearest true part of the planned type (up to the part's
+/// symmetry). Traces a released plan that failed to its cause: a wrong pose, or a pile the
+/// planner did not see.
+fn failure_detail(
+    scene: &SimScene,
+    truth: &PickTruth,
+    part: &str,
+    estimate: &Isometry3<f64>,
+) -> String {
+    let nearest = scene
+        .parts
+        .iter()
+        .enumerate()
+        .filter(|(_, p)| scene.models[p.model].name == part)
+        .map(|(i, p)| {
+            let model = &scene.models[p.model];
+            let turn = model
+                .symmetry_rotations()
+                .into_iter()
+                .map(|g| (estimate.rotation * g).angle_to(&p.base_from_part.rotation))
+                .fold(f64::INFINITY, f64::min);
+            let shift = (estimate.translation.vector - p.base_from_part.translation.vector).norm();
+            (i, shift, turn)
+        })
+        .min_by(|a, b| a.1.total_cmp(&b.1));
+    let met = match truth.met {
+        Some(domain::world::Met::Bin) => "; met the bin".to_string(),
+        Some(domain::world::Met::Part(i)) if nearest.is_some_and(|n| n.0 == i) => {
+            format!("; met the part it went for (instance {i})")
+        }
+        Some(domain::world::Met::Part(i)) => format!(
+            "; met instance {i} ({})",
+            scene
+                .parts
+                .get(i)
+                .and_then(|p| scene.models.get(p.model))
+                .map_or("?", |m| m.name.as_str())
+        ),
+        None => String::new(),
+    };
+    let off = match nearest {
+        Some((i, shift, turn)) => format!(
+            "; the estimate lay {:.1} mm / {:.1}° from instance {i}",
+            shift * 1e3,
+            turn.to_degrees()
+        ),
+        None => format!("; no '{part}' is in the bin"),
+    };
+    format!("{met}{off}")
+}
+
 /// The randomize-bin action: the closed gripper sweeps through the pile twice and goes home
 /// (the simulator then re-piles the remaining parts).
 pub fn randomize(scene: &SimScene, start: (Isometry3<f64>, f64), ctx: &JobContext) -> Job {
@@ -268,5 +324,54 @@ pub fn go_home(start: (Isometry3<f64>, f64), ctx: &JobContext) -> Job {
     Job {
         path,
         result: JobResult::plain(outcome::SUCCESS, "home"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use domain::world::Met;
+    use hw::part::PartModel;
+    use std::sync::Arc;
+
+    #[test]
+    fn a_failed_pick_says_what_it_met_and_how_far_the_estimate_was_off() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts");
+        let m = Arc::new(PartModel::load(&dir, "calibration-block").unwrap());
+        let scene = SimScene::lone(m, 0.3).unwrap();
+        let truth_pose = scene.parts[0].base_from_part;
+        let estimate = Isometry3::from_parts(
+            Translation3::from(truth_pose.translation.vector + Vector3::new(0.002, 0.0, 0.0)),
+            truth_pose.rotation,
+        );
+        let failed = |met| PickTruth {
+            outcome: outcome::FAIL_APPROACH,
+            failed_phase: phase::APPROACH,
+            steps_done: 3,
+            held: None,
+            tool_from_part: Isometry3::identity(),
+            why: "the gripper hit the bin or a part on the way in",
+            met,
+        };
+        let own = failure_detail(
+            &scene,
+            &failed(Some(Met::Part(0))),
+            "calibration-block",
+            &estimate,
+        );
+        assert_eq!(
+            own,
+            "; met the part it went for (instance 0); the estimate lay 2.0 mm / 0.0° from instance 0"
+        );
+        let bin = failure_detail(
+            &scene,
+            &failed(Some(Met::Bin)),
+            "calibration-block",
+            &estimate,
+        );
+        assert!(bin.starts_with("; met the bin;"), "{bin}");
+        let absent = failure_detail(&scene, &failed(None), "shaft", &estimate);
+        assert_eq!(absent, "; no 'shaft' is in the bin");
     }
 }

@@ -479,11 +479,16 @@ pub(crate) fn plan_cmd(a: PlanArgs) -> Result<()> {
     }
     if let Some(t) = truth {
         println!(
-            "  in the true scene: {} (smallest clearance {:.1} mm{})",
+            "  in the true scene: {} (smallest clearance {:.1} mm{}{})",
             if t.success { "singulated" } else { "FAILED" },
             t.min_clearance_m * 1e3,
             t.failed_phase
-                .map_or(String::new(), |p| format!(", failed in phase {p}"))
+                .map_or(String::new(), |p| format!(", failed in phase {p}")),
+            match t.met {
+                Some(domain::world::Met::Bin) => ", to the bin".to_string(),
+                Some(domain::world::Met::Part(i)) => format!(", to true part instance {i}"),
+                None => String::new(),
+            }
         );
     }
     Ok(())

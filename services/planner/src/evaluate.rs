@@ -220,10 +220,14 @@ impl FrameVoxels {
         Self::thinned(cloud, voxel_m, |_| true)
     }
 
-    /// As [`FrameVoxels::new`], without the mixed pixels of an organised frame
-    /// ([`hw::cloud_filter`]: points inside a depth jump within `mixed_deg` of the viewing ray;
-    /// 0 keeps every point): they hang in the air beside edges, where fingers go. Only a point that would
-    /// stand for its voxel is tested, so the test costs one look per voxel, not per pixel.
+    /// As [`FrameVoxels::new`], without the mixed pixels of an organised frame that hang beside
+    /// a surface the frame has ([`hw::cloud_filter`]: points inside a depth jump within
+    /// `mixed_deg` of the viewing ray whose nearer side is a surface point; 0 keeps every
+    /// point): they hang in the air beside edges, where fingers go, and the edge's own points
+    /// mark it. A mixed pixel with no surface point in front of it within two pixels stays: it
+    /// is all the frame has there (the top of a thin wall seen from above, a frayed edge), and
+    /// dropping those took whole walls out of the pile. Only a point that would stand for its
+    /// voxel is tested, so the test costs one look per voxel, not per pixel.
     pub fn without_mixed_pixels(
         cloud: &[PointXyz],
         frame: Option<&FrameGeometry>,
@@ -232,7 +236,7 @@ impl FrameVoxels {
     ) -> FrameVoxels {
         match (frame, MixedPixelTest::new(mixed_deg)) {
             (Some(g), Some(test)) if g.width.saturating_mul(g.height) == cloud.len() => {
-                Self::thinned(cloud, voxel_m, |i| !test.is_mixed(cloud, g, i))
+                Self::thinned(cloud, voxel_m, |i| !test.is_beside_a_surface(cloud, g, i))
             }
             _ => Self::new(cloud, voxel_m),
         }
