@@ -53,11 +53,6 @@ impl<'a> TrueWorld<'a> {
         TrueWorld { scene, statics }
     }
 
-    /// Clearance of `shape` at `pose` to the world, leaving out part `skip`.
-    pub fn clearance(&self, pose: &Isometry3<f64>, shape: &dyn Shape, skip: Option<usize>) -> f64 {
-        self.nearest(pose, shape, skip).0
-    }
-
     /// Clearance of `shape` at `pose` to the world, leaving out part `skip`, and what it is to.
     pub fn nearest(
         &self,

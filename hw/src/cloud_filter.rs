@@ -80,7 +80,7 @@ impl MixedPixelTest {
 
     /// True if the point at pixel `i` of `cloud` (laid out as `g`) is a mixed pixel.
     pub fn is_mixed(&self, cloud: &[PointXyz], g: &FrameGeometry, i: usize) -> bool {
-        self.jump(cloud, g, i, false).is_some()
+        self.judge(cloud, g, i, false)
     }
 
     /// True if the pixel is mixed and the nearer neighbour of a pair that makes it so is a
@@ -89,22 +89,16 @@ impl MixedPixelTest {
     /// seen from above, whose every pixel the camera's window straddles; an edge the camera
     /// frayed) is all the frame says of what is there, and this says no.
     pub fn is_beside_a_surface(&self, cloud: &[PointXyz], g: &FrameGeometry, i: usize) -> bool {
-        self.jump(cloud, g, i, true).is_some()
+        self.judge(cloud, g, i, true)
     }
 
-    /// For a mixed pixel: its unit viewing ray, how far along it (negative: towards the camera)
-    /// the nearer neighbour of a pair that makes it mixed lies, and that neighbour. With
-    /// `on_surface`, the nearest such neighbour that is not itself mixed (`None` if there is
-    /// none); else that of the first pair found. A pixel that is not mixed is looked at in full
-    /// either way.
-    fn jump(
-        &self,
-        cloud: &[PointXyz],
-        g: &FrameGeometry,
-        i: usize,
-        on_surface: bool,
-    ) -> Option<([f32; 3], f32, PointXyz)> {
-        let p = cloud.get(i).copied().filter(PointXyz::is_valid)?;
+    /// True if pixel `i` is mixed; with `beside_surface`, only if the nearer neighbour of some
+    /// pair that makes it so is not itself mixed. A pixel that is not mixed is looked at in
+    /// full either way.
+    fn judge(&self, cloud: &[PointXyz], g: &FrameGeometry, i: usize, beside_surface: bool) -> bool {
+        let Some(p) = cloud.get(i).copied().filter(PointXyz::is_valid) else {
+            return false;
+        };
         let ray = [
             p.x - g.camera_m[0] as f32,
             p.y - g.camera_m[1] as f32,
@@ -112,12 +106,12 @@ impl MixedPixelTest {
         ];
         let len = (ray[0] * ray[0] + ray[1] * ray[1] + ray[2] * ray[2]).sqrt();
         if len.is_nan() || len <= 0.0 {
-            return None;
+            return false;
         }
         let ray = ray.map(|r| r / len);
         let (u, v) = ((i % g.width) as isize, (i / g.width) as isize);
         // The neighbours `k` = 1, 2 pixels away on one side: (point, depth along p's ray
-        // relative to p), for those clearly nearer or farther than p.
+        // relative to p, pixel), for those clearly nearer or farther than p.
         let side = |du: isize, dv: isize, sign: isize| {
             let mut out = [None; 2];
             for (k, slot) in (1..=2isize).zip(out.iter_mut()) {
@@ -137,7 +131,6 @@ impl MixedPixelTest {
             }
             out
         };
-        let mut found: Vec<(f32, PointXyz, usize)> = Vec::new();
         for (du, dv) in [(1isize, 0isize), (0, 1), (1, 1), (1, -1)] {
             let before = side(du, dv, -1);
             if before.iter().all(Option::is_none) {
@@ -154,26 +147,17 @@ impl MixedPixelTest {
                     let dot = d[0] * ray[0] + d[1] * ray[1] + d[2] * ray[2];
                     let d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
                     if dot * dot > self.cos2 * d2 {
-                        let near = if ta < tb {
-                            (*ta, *a, *ja)
-                        } else {
-                            (*tb, *b, *jb)
-                        };
-                        if !on_surface {
-                            return Some((ray, near.0, near.1));
+                        // Beside a curtain of mixed pixels the nearer one of a pair may be
+                        // another of them, hanging in the air as much as this one.
+                        let nearer = if ta < tb { *ja } else { *jb };
+                        if !beside_surface || !self.is_mixed(cloud, g, nearer) {
+                            return true;
                         }
-                        found.push(near);
                     }
                 }
             }
         }
-        // Nearest first; beside a curtain of mixed pixels the nearer one of a pair may be
-        // another of them, hanging in the air as much as this one.
-        found.sort_by(|a, b| a.0.total_cmp(&b.0));
-        found
-            .into_iter()
-            .find(|&(_, _, j)| !self.is_mixed(cloud, g, j))
-            .map(|(t, q, _)| (ray, t, q))
+        false
     }
 }
 
@@ -209,6 +193,18 @@ mod tests {
         PointXyz { x, y, z }
     }
 
+    /// A frame of two image rows seen from 1 m straight above: `row` and the same 1 mm over.
+    fn two_rows(row: &[PointXyz]) -> (FrameGeometry, Vec<PointXyz>) {
+        let g = FrameGeometry {
+            width: row.len(),
+            height: 2,
+            camera_m: [0.0, 0.0, 1.0],
+        };
+        let mut cloud = row.to_vec();
+        cloud.extend(row.iter().map(|q| p(q.x, 0.001, q.z)));
+        (g, cloud)
+    }
+
     #[test]
     fn geometry_only_for_organised_frames_with_a_finite_camera() {
         let mut m = [0.0; 16];
@@ -233,12 +229,7 @@ mod tests {
     fn a_point_between_an_edge_and_the_floor_is_mixed_and_the_edge_is_not() {
         // One image row seen from 1 m straight above: a top at 50 mm, one point half-way
         // down the jump, then the floor; 1 mm between pixels.
-        let g = FrameGeometry {
-            width: 7,
-            height: 2,
-            camera_m: [0.0, 0.0, 1.0],
-        };
-        let row = [
+        let (g, mut cloud) = two_rows(&[
             p(-0.003, 0.0, 0.05),
             p(-0.002, 0.0, 0.05),
             p(-0.001, 0.0, 0.05),
@@ -246,9 +237,7 @@ mod tests {
             p(0.001, 0.0, 0.0),
             p(0.002, 0.0, 0.0),
             p(0.003, 0.0, 0.0),
-        ];
-        let mut cloud: Vec<PointXyz> = row.to_vec();
-        cloud.extend(row.iter().map(|q| p(q.x, 0.001, q.z)));
+        ]);
         let test = MixedPixelTest::new(10.0).unwrap();
         let mixed: Vec<usize> = (0..7).filter(|&i| test.is_mixed(&cloud, &g, i)).collect();
         assert_eq!(mixed, vec![3]);
@@ -259,20 +248,10 @@ mod tests {
 
     #[test]
     fn a_mixed_pixel_beside_a_surface_goes_and_one_with_none_in_front_stays() {
-        let g = FrameGeometry {
-            width: 9,
-            height: 2,
-            camera_m: [0.0, 0.0, 1.0],
-        };
         let test = MixedPixelTest::new(10.0).unwrap();
-        let frame = |row: &[PointXyz]| {
-            let mut cloud = row.to_vec();
-            cloud.extend(row.iter().map(|q| p(q.x, 0.001, q.z)));
-            cloud
-        };
         let floor = |x: f32| p(x, 0.0, 0.0);
         // Edge, a point half-way down the jump, floor: the mixed one has the edge in front.
-        let edge = frame(&[
+        let (g, edge) = two_rows(&[
             p(-0.003, 0.0, 0.05),
             p(-0.002, 0.0, 0.05),
             p(-0.001, 0.0, 0.05),
@@ -293,7 +272,7 @@ mod tests {
         // surface in front and they go; farther down every nearer neighbour is mixed too, no
         // surface is within the camera's window, and they stay: they are all the frame has of
         // the face.
-        let ramp = frame(&[
+        let (_, ramp) = two_rows(&[
             floor(-0.004),
             floor(-0.003),
             p(-0.002, 0.0, 0.010),
@@ -311,7 +290,7 @@ mod tests {
         assert_eq!(beside, vec![4, 5]);
         // A thin wall with its top seen (a surface point at 55 mm): the mixed pixel beside it
         // goes, the top stays.
-        let seen = frame(&[
+        let (_, seen) = two_rows(&[
             floor(-0.004),
             floor(-0.003),
             floor(-0.002),
