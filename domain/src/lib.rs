@@ -5,6 +5,8 @@
 //! - [`cloud`]: a view of one frame's points as every stage reads it;
 //! - [`model`]: the part model as perception uses it (surface samples, sharp and silhouette
 //!   edges, the collision mesh);
+//! - [`grid`]: exact nearest-point queries over a frame's points (the scene index the scorer
+//!   asks);
 //! - [`visibility`]: what the camera would see of a part in a posture (the matcher's score and
 //!   the gate's evidence);
 //! - [`gripper`]: the parallel-jaw gripper's geometry;
@@ -17,6 +19,7 @@
 
 pub mod cloud;
 pub mod finepos;
+pub mod grid;
 pub mod gripper;
 pub mod model;
 pub mod pick;

@@ -5,8 +5,8 @@
 //! judges a match by it.
 
 use crate::cloud::CloudView;
+use crate::grid::PointGrid;
 use crate::model::Model;
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{Isometry3, Point3, Vector3};
 use parry3d::query::{Ray, RayCast};
 use shared_types::Intrinsics;
@@ -15,14 +15,15 @@ use shared_types::Intrinsics;
 pub struct ScoreScene<'a> {
     /// The cloud.
     pub view: CloudView<'a>,
-    /// KD-tree over (a subsample of) the valid scene points.
-    pub tree: ImmutableKdTree<f32, 3>,
-    /// Tree points.
-    pub tree_points: Vec<[f32; 3]>,
+    /// Index over (a subsample of) the valid scene points, `index_points` (exact nearest-point
+    /// queries; see [`crate::grid`] for why a grid and not a KD-tree).
+    pub grid: PointGrid,
+    /// The indexed points.
+    pub index_points: Vec<[f32; 3]>,
     /// Normal at each tree point (zero if undefined).
-    pub tree_normals: Vec<Vector3<f64>>,
+    pub index_normals: Vec<Vector3<f64>>,
     /// Index of each tree point in the feature image (the cloud, or its subsample).
-    pub tree_feature: Vec<u32>,
+    pub index_feature: Vec<u32>,
     /// Maps base to camera coordinates.
     pub camera_from_base: Isometry3<f64>,
     /// Intrinsics, for the occlusion test in organised clouds.
@@ -73,15 +74,23 @@ pub struct Census {
 }
 
 impl ScoreScene<'_> {
-    /// Distance and tree index of the nearest scene point.
+    /// Distance and index (into `index_points`) of the nearest scene point; (∞, `usize::MAX`)
+    /// when the scene has no point.
+    #[inline]
     pub fn nearest(&self, p: &Point3<f64>) -> (f64, usize) {
-        let q = [p.x as f32, p.y as f32, p.z as f32];
-        let r = self
-            .tree
-            .query(&q)
-            .nearest_one::<SquaredEuclidean<f32>>()
-            .execute();
-        ((r.distance as f64).sqrt(), r.item as usize)
+        match self.grid.nearest(&[p.x as f32, p.y as f32, p.z as f32]) {
+            Some((d2, i)) => ((d2 as f64).sqrt(), i as usize),
+            None => (f64::INFINITY, usize::MAX),
+        }
+    }
+
+    /// Distance and index of the nearest scene point if it lies within `max_m`: cheaper than
+    /// [`ScoreScene::nearest`] where anything farther is discarded anyway.
+    #[inline]
+    pub fn nearest_within(&self, p: &Point3<f64>, max_m: f64) -> Option<(f64, usize)> {
+        self.grid
+            .nearest_within(&[p.x as f32, p.y as f32, p.z as f32], max_m as f32)
+            .map(|(d2, i)| ((d2 as f64).sqrt(), i as usize))
     }
 
     /// What the organised cloud saw along the pixel ray through `p`, and how far behind the
@@ -145,14 +154,21 @@ impl ScoreScene<'_> {
         if pc.z <= 0.0 {
             return Look::OffImage;
         }
-        let u = (k.fx * pc.x / pc.z + k.cx).round();
-        let v = (k.fy * pc.y / pc.z + k.cy).round();
-        if u < 0.0 || v < 0.0 || u >= self.view.width as f64 || v >= self.view.height as f64 {
+        let u = k.fx * pc.x / pc.z + k.cx;
+        let v = k.fy * pc.y / pc.z + k.cy;
+        // The nearest pixel centre, rounding half up: `f64::round` is a library call on the
+        // baseline x86-64 target, and this runs for every model point in every posture. The
+        // comparisons also send NaN off the image.
+        let (w, h) = (self.view.width as f64, self.view.height as f64);
+        if !(u >= -0.5 && v >= -0.5 && u < w - 0.5 && v < h - 0.5) {
             return Look::OffImage;
         }
-        let q = self.view.points[v as usize * self.view.width + u as usize];
+        let (u, v) = ((u + 0.5) as usize, (v + 0.5) as usize);
+        let Some(&q) = self.view.points.get(v * self.view.width + u) else {
+            return Look::OffImage;
+        };
         Look::Pixel {
-            pixel: (u as usize, v as usize),
+            pixel: (u, v),
             at: pc,
             seen: q
                 .is_valid()

@@ -22,7 +22,6 @@ pub use evidence::{Evidence, FEATURES};
 use domain::cloud::CloudView;
 use domain::model::Model;
 use domain::visibility::{PointFate, ScoreParams, ScoreScene, camera_in_part, point_fate};
-use kiddo::ImmutableKdTree;
 use nalgebra::{Isometry3, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 use shared_types::{Intrinsics, reason};
@@ -448,15 +447,12 @@ pub fn observe(
     if near.is_empty() {
         return empty(1.0);
     }
-    let Ok(tree) = ImmutableKdTree::<f32, 3>::new_from_slice(&near) else {
-        return empty(1.0);
-    };
     let scene = ScoreScene {
         view,
-        tree,
-        tree_normals: vec![Vector3::zeros(); near.len()],
-        tree_feature: vec![0; near.len()],
-        tree_points: near,
+        grid: domain::grid::PointGrid::new(&near, domain::grid::DEFAULT_CELL_M),
+        index_normals: vec![Vector3::zeros(); near.len()],
+        index_feature: vec![0; near.len()],
+        index_points: near,
         camera_from_base: base_from_camera.inverse(),
         intrinsics: (intrinsics.fx > 0.0 && view.organised()).then_some(intrinsics),
     };
@@ -510,7 +506,12 @@ pub fn observe(
                 // footprint sideways: the lateral part of a point-to-point distance is the
                 // scene's sampling (it varies with the viewing angle), not a fit error, and
                 // the ideal signature has none (point-to-plane, §4.2).
-                let t = scene.tree_points[k];
+                // An empty scene has no nearest point (k = usize::MAX): off is then infinite.
+                let t = scene
+                    .index_points
+                    .get(k)
+                    .copied()
+                    .unwrap_or([f32::INFINITY; 3]);
                 let off = Vector3::new(t[0] as f64, t[1] as f64, t[2] as f64) - p.coords;
                 let along = off.dot(&n);
                 let lateral = (off - n * along).norm();
@@ -575,7 +576,7 @@ pub fn observe(
             1.0
         },
         continuation,
-        inside: evidence::inside(model, pose, &scene.tree_points, dist.len(), 0.003),
+        inside: evidence::inside(model, pose, &scene.index_points, dist.len(), 0.003),
     }
 }
 

@@ -4,7 +4,7 @@
 //! normals, the model is rotated so its two face normals meet the scene's (both assignments),
 //! its edge is put on the scene edge's line, and a line search over the translation s along the
 //! edge minimises ρ: the mean distance from the visible model points Q_f to their nearest scene
-//! point (kiddo KD-tree). Visibility: back-facing model points, points hidden by the model itself
+//! point (`domain::grid`). Visibility: back-facing model points, points hidden by the model itself
 //! (ray cast against its mesh) and points hidden by other objects (the organised cloud sees
 //! something nearer along that pixel's ray) are filtered out; their share is the filtered
 //! fraction of §4.2.
@@ -186,19 +186,18 @@ pub fn refine(
             if scene.occluded_by_scene(&p, prm.occlusion_tolerance_m) {
                 continue;
             }
-            let (d, k) = scene.nearest(&p);
-            if d > gate {
+            let Some((_, k)) = scene.nearest_within(&p, gate) else {
                 continue;
-            }
+            };
             // The scene's normal where it has one; within a normal baseline of a jump it has
             // none, and the model's own normal stands in (the points there hold the outline).
-            let ns = scene.tree_normals[k];
+            let ns = scene.index_normals[k];
             let nq = if ns.norm_squared() >= 0.5 {
                 ns
             } else {
                 pose.rotation * model.normals[i]
             };
-            let tp = scene.tree_points[k];
+            let tp = scene.index_points[k];
             let s = Vector3::new(tp[0] as f64, tp[1] as f64, tp[2] as f64);
             let diff = s - p.coords;
             let r = diff.dot(&nq);

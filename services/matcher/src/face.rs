@@ -654,7 +654,6 @@ mod tests {
     use hw::part::PartModel;
     use hw::scene::SimScene;
     use hw::sim_camera::{NoiseModel, SimCamera, SimCameraConfig};
-    use kiddo::ImmutableKdTree;
     use shared_types::PointXyz;
     use std::sync::Arc;
 
@@ -696,7 +695,7 @@ mod tests {
     }
 
     fn scene_of<'a>(pts: &'a [PointXyz], info: &hw::FrameInfo) -> ScoreScene<'a> {
-        let tree_points: Vec<[f32; 3]> = pts
+        let index_points: Vec<[f32; 3]> = pts
             .iter()
             .filter(|p| p.is_valid())
             .map(|p| [p.x, p.y, p.z])
@@ -709,10 +708,10 @@ mod tests {
                 camera: camera_centre(&info.base_from_camera),
                 pixel_m: 1.0 / info.intrinsics.fx,
             },
-            tree: ImmutableKdTree::new_from_slice(&tree_points).unwrap(),
-            tree_normals: vec![Vector3::zeros(); tree_points.len()],
-            tree_feature: vec![0; tree_points.len()],
-            tree_points,
+            grid: domain::grid::PointGrid::new(&index_points, domain::grid::DEFAULT_CELL_M),
+            index_normals: vec![Vector3::zeros(); index_points.len()],
+            index_feature: vec![0; index_points.len()],
+            index_points,
             camera_from_base: info.base_from_camera.inverse(),
             intrinsics: Some(info.intrinsics),
         }

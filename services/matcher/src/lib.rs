@@ -26,6 +26,7 @@ use dock::{
     boundary_docking, distinct_edges, distinct_silhouette_edges, docked_pose, dockings, refine,
 };
 use domain::cloud::CloudView;
+use domain::grid::PointGrid;
 use domain::model::Model;
 use domain::visibility::{ScoreParams, ScoreScene, score};
 use features::{FeatureParams, on_two_threads, par_map};
@@ -79,8 +80,9 @@ pub struct MatcherParams {
     pub bin_half_extent_m: Option<[f64; 2]>,
     /// Features are extracted on an image subsampled to about this pixel size, metres.
     pub feature_spacing_m: f64,
-    /// Scene points are subsampled for the KD-tree to about this spacing, metres.
-    pub tree_spacing_m: f64,
+    /// Scene points are subsampled for the scene index (`domain::grid`) to about this spacing,
+    /// metres.
+    pub index_spacing_m: f64,
     /// Scoring settings.
     pub score: ScoreParams,
     /// Worker threads for the coarse search.
@@ -133,7 +135,7 @@ impl Default for MatcherParams {
             inside_depth_m: 0.003,
             nms_distance_m: 0.02,
             max_instances: shared_types::MAX_DETECTIONS,
-            tree_spacing_m: 0.0012,
+            index_spacing_m: 0.0012,
             feature_spacing_m: 0.0006,
             floor_z_m: Some(0.0),
             bin_half_extent_m: Some([0.25, 0.2]),
@@ -195,8 +197,8 @@ pub struct Timings {
     pub segments_s: f64,
     /// Edges (two-plane and boundary).
     pub edges_s: f64,
-    /// KD-tree build.
-    pub tree_s: f64,
+    /// Scene index build (`domain::grid`).
+    pub index_s: f64,
     /// Docking and line search.
     pub docking_s: f64,
     /// ICP refinement and final scoring.
@@ -307,12 +309,12 @@ impl Matcher {
             if self.model.normals[i].dot(&(cam_model - q)) <= 0.0 {
                 continue;
             }
-            let (d, k) = scene.nearest(&(pose * q));
-            if d > self.params.score.support_m {
+            let Some((_, k)) = scene.nearest_within(&(pose * q), self.params.score.support_m)
+            else {
                 continue;
-            }
+            };
             let Some(&l) = scene
-                .tree_feature
+                .index_feature
                 .get(k)
                 .and_then(|&fi| feat.label.get(fi as usize))
             else {
@@ -380,28 +382,24 @@ impl Matcher {
     fn inside(&self, pose: &Isometry3<f64>, scene: &ScoreScene, visible: usize) -> f64 {
         let c = pose.translation.vector;
         let r = self.model.radius as f32;
-        let near = scene
-            .tree
-            .query(&[c.x as f32, c.y as f32, c.z as f32])
-            .within::<SquaredEuclidean<f32>>(r * r)
-            .execute();
         let part_from_base = pose.inverse();
         let depth = self.params.inside_depth_m as f32;
         let mut inside = 0usize;
-        for n in near {
-            let t = scene.tree_points[n.item as usize];
-            let q = part_from_base * Point3::new(t[0] as f64, t[1] as f64, t[2] as f64);
-            let q = q.cast::<f32>();
-            let (proj, _) =
-                parry3d::query::PointQueryWithLocation::project_local_point_and_get_location(
-                    &self.model.mesh,
-                    &q,
-                    false,
-                );
-            if proj.is_inside && (proj.point - q).norm() > depth {
-                inside += 1;
-            }
-        }
+        scene
+            .grid
+            .for_each_within(&[c.x as f32, c.y as f32, c.z as f32], r, |_, t| {
+                let q = part_from_base * Point3::new(t[0] as f64, t[1] as f64, t[2] as f64);
+                let q = q.cast::<f32>();
+                let (proj, _) =
+                    parry3d::query::PointQueryWithLocation::project_local_point_and_get_location(
+                        &self.model.mesh,
+                        &q,
+                        false,
+                    );
+                if proj.is_inside && (proj.point - q).norm() > depth {
+                    inside += 1;
+                }
+            });
         inside as f64 / visible.max(1) as f64
     }
 
@@ -507,41 +505,48 @@ impl Matcher {
         let t = Instant::now();
         let normals = features::normals(&fview, &prm.features);
         tm.normals_s = t.elapsed().as_secs_f64();
-        // The KD-tree over the scene does not depend on the segments: build it on a second thread
-        // while this one grows them (region growing is sequential).
-        let build_tree = || {
+        // The scene index does not depend on the segments: build it on a second thread while
+        // this one grows them (region growing is sequential).
+        let build_index = || {
             let t = Instant::now();
-            // Keep the scene's point spacing near `tree_spacing_m` whatever the resolution.
+            // Keep the scene's point spacing near `index_spacing_m` whatever the resolution.
             let stride = if view.organised() {
-                view.px(prm.tree_spacing_m).max(1)
+                view.px(prm.index_spacing_m).max(1)
             } else {
                 1
             };
-            let mut tree_points = Vec::new();
-            let mut tree_normals = Vec::new();
-            let mut tree_feature = Vec::new();
-            for (i, p) in view.points.iter().enumerate() {
-                let keep = !view.organised()
-                    || ((i % view.width).is_multiple_of(stride)
-                        && (i / view.width).is_multiple_of(stride));
-                if keep && p.is_valid() {
-                    tree_points.push([p.x, p.y, p.z]);
+            let mut index_points = Vec::new();
+            let mut index_normals = Vec::new();
+            let mut index_feature = Vec::new();
+            // Only the kept pixels are visited (rows and columns on the stride).
+            let (rows, cols) = if view.organised() {
+                (view.height, view.width)
+            } else {
+                (1, view.points.len())
+            };
+            let width = if view.organised() { view.width } else { cols };
+            for v in (0..rows).step_by(stride) {
+                for u in (0..cols).step_by(stride) {
+                    let i = v * width + u;
+                    let Some(p) = view.points.get(i).filter(|p| p.is_valid()) else {
+                        continue;
+                    };
+                    index_points.push([p.x, p.y, p.z]);
                     let fi = if fs > 1 {
-                        ((i / view.width) / fs).min(hs - 1) * ws
-                            + ((i % view.width) / fs).min(ws - 1)
+                        (v / fs).min(hs - 1) * ws + (u / fs).min(ws - 1)
                     } else {
                         i
                     };
-                    tree_normals.push(normals[fi].map_or_else(Vector3::zeros, |n| n.cast()));
-                    tree_feature.push(fi as u32);
+                    index_normals.push(normals[fi].map_or_else(Vector3::zeros, |n| n.cast()));
+                    index_feature.push(fi as u32);
                 }
             }
-            let tree = ImmutableKdTree::<f32, 3>::new_from_slice(&tree_points).ok();
+            let grid = PointGrid::new(&index_points, domain::grid::DEFAULT_CELL_M);
             (
-                tree_points,
-                tree_normals,
-                tree_feature,
-                tree,
+                index_points,
+                index_normals,
+                index_feature,
+                grid,
                 t.elapsed().as_secs_f64(),
             )
         };
@@ -552,8 +557,8 @@ impl Matcher {
         };
         let Some((
             (segs, label, segments_s),
-            (tree_points, tree_normals, tree_feature, tree, tree_s),
-        )) = on_two_threads(grow, build_tree)
+            (index_points, index_normals, index_feature, grid, index_s),
+        )) = on_two_threads(grow, build_index)
         else {
             return none(
                 reason::EMPTY_CLOUD,
@@ -564,7 +569,7 @@ impl Matcher {
             );
         };
         tm.segments_s = segments_s;
-        tm.tree_s = tree_s;
+        tm.index_s = index_s;
         for sg in &segs {
             tracing::trace!(
                 at_mm = ?(sg.centroid.coords * 1e3).as_slice(),
@@ -616,21 +621,12 @@ impl Matcher {
                 0,
             );
         }
-        let Some(tree) = tree else {
-            return none(
-                reason::EMPTY_CLOUD,
-                "cannot index the cloud".into(),
-                tm,
-                segs.len(),
-                edges.len(),
-            );
-        };
         let scene = ScoreScene {
             view,
-            tree,
-            tree_points,
-            tree_normals,
-            tree_feature,
+            grid,
+            index_points,
+            index_normals,
+            index_feature,
             camera_from_base: base_from_camera.inverse(),
             intrinsics: (intrinsics.fx > 0.0).then_some(intrinsics),
         };
@@ -1383,7 +1379,7 @@ mod tests {
                 }
             })
             .collect();
-        let tree_points: Vec<[f32; 3]> = pts.iter().map(|p| [p.x, p.y, p.z]).collect();
+        let index_points: Vec<[f32; 3]> = pts.iter().map(|p| [p.x, p.y, p.z]).collect();
         let camera = Isometry3::new(Vector3::new(0.0, -0.4, 0.9), Vector3::zeros());
         let scene = ScoreScene {
             view: CloudView {
@@ -1393,10 +1389,10 @@ mod tests {
                 camera: camera * Point3::origin(),
                 pixel_m: 0.0,
             },
-            tree: ImmutableKdTree::new_from_slice(&tree_points).unwrap(),
-            tree_normals: vec![Vector3::zeros(); pts.len()],
-            tree_feature: (0..pts.len() as u32).collect(),
-            tree_points,
+            grid: PointGrid::new(&index_points, domain::grid::DEFAULT_CELL_M),
+            index_normals: vec![Vector3::zeros(); pts.len()],
+            index_feature: (0..pts.len() as u32).collect(),
+            index_points,
             camera_from_base: camera.inverse(),
             intrinsics: None,
         };

@@ -525,7 +525,7 @@ pub(crate) fn match_cmd(a: MatchArgs) -> Result<()> {
     }
     let t = &out.timings;
     println!(
-        "{}: {} detection(s) in {:.1} ms ({} segments, {} edges, {} candidates; normals {:.1}, segments {:.1}, edges {:.1}, tree {:.1}, docking {:.1}, refinement {:.1} ms)",
+        "{}: {} detection(s) in {:.1} ms ({} segments, {} edges, {} candidates; normals {:.1}, segments {:.1}, edges {:.1}, index {:.1}, docking {:.1}, refinement {:.1} ms)",
         a.part,
         out.found.len(),
         t.total_s * 1e3,
@@ -535,7 +535,7 @@ pub(crate) fn match_cmd(a: MatchArgs) -> Result<()> {
         t.normals_s * 1e3,
         t.segments_s * 1e3,
         t.edges_s * 1e3,
-        t.tree_s * 1e3,
+        t.index_s * 1e3,
         t.docking_s * 1e3,
         t.refine_s * 1e3
     );

@@ -302,7 +302,7 @@ impl MatchBench {
         println!("mean time per phase, ms:");
         println!();
         println!(
-            "| camera | sensor | parts | class | normals | segments | edges | tree | docking | refinement |"
+            "| camera | sensor | parts | class | normals | segments | edges | index | docking | refinement |"
         );
         println!("|---|---|---|---|---|---|---|---|---|---|");
         for l in phase_lines {
@@ -399,7 +399,7 @@ impl MatchBench {
                     tm.normals_s,
                     tm.segments_s,
                     tm.edges_s,
-                    tm.tree_s,
+                    tm.index_s,
                     tm.docking_s,
                     tm.refine_s,
                 ],
