@@ -202,8 +202,11 @@ impl PointGrid {
                     break;
                 }
             }
-            for dz in -k..=k {
-                for dy in -k..=k {
+            // Only the rows of the ring inside the grid: a query far outside it costs rings,
+            // not cells.
+            let [_, ny, nz] = self.dims.map(|d| d as i64);
+            for dz in (-k).max(-c[2])..=k.min(nz - 1 - c[2]) {
+                for dy in (-k).max(-c[1])..=k.min(ny - 1 - c[1]) {
                     let (y, z) = (c[1] + dy, c[2] + dz);
                     if dz.abs() == k || dy.abs() == k {
                         self.scan_row(q, c[0] - k, c[0] + k, y, z, &mut best);

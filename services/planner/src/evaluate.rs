@@ -17,6 +17,7 @@
 use crate::plan::CandidatePlan;
 use crate::sight::FrameSight;
 use crate::{Estimate, PlannerParams};
+use domain::grid::PointGrid;
 use domain::gripper::{Gripper, ToolBox, distance_to_boxes};
 use domain::model::Model;
 use hw::cloud_filter::{FrameGeometry, MixedPixelTest};
@@ -28,12 +29,13 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 use shared_types::{PointXyz, phase};
 use std::sync::Arc;
 
-/// The bin without the part: the frame's points as a KD-tree, and the bin's own floor and walls
-/// where the cell's configuration gives them ([`PlanScene::with_bin`]).
+/// The bin without the part: the frame's points indexed for nearest-point queries
+/// (`domain::grid`), and the bin's own floor and walls where the cell's configuration gives them
+/// ([`PlanScene::with_bin`]).
 pub struct PlanScene {
-    tree: Option<ImmutableKdTree<f32, 3>>,
+    grid: PointGrid,
     points: Vec<[f32; 3]>,
-    /// Lower bounds of the distance to the nearest point, to skip most KD-tree queries.
+    /// Lower bounds of the distance to the nearest point, to skip most exact queries.
     bounds: DistanceBounds,
     /// The bin's floor and walls: (box centre, half extents), base frame, metres. They are
     /// there whether the camera sees them or not (the floor beside a part lying on it is in the
@@ -275,22 +277,25 @@ impl FrameVoxels {
             t - ((t as f64) > f) as i64
         };
         let key = |p: &PointXyz| [cell(p.x), cell(p.y), cell(p.z)];
-        let mut lo = [i64::MAX; 3];
-        let mut hi = [i64::MIN; 3];
+        // The box of the keys is the keys of the points' box (a cell index grows with its
+        // coordinate), so this pass only compares floats.
+        let mut lo_f = [f32::INFINITY; 3];
+        let mut hi_f = [f32::NEG_INFINITY; 3];
         for p in cloud.iter().filter(|p| p.is_valid()) {
-            let k = key(p);
-            for a in 0..3 {
-                lo[a] = lo[a].min(k[a]);
-                hi[a] = hi[a].max(k[a]);
+            for (a, v) in [p.x, p.y, p.z].into_iter().enumerate() {
+                lo_f[a] = lo_f[a].min(v);
+                hi_f[a] = hi_f[a].max(v);
             }
         }
         let mut points = Vec::new();
-        if lo[0] > hi[0] {
+        if lo_f[0] > hi_f[0] {
             return FrameVoxels {
                 points,
                 sight: None,
             };
         }
+        let lo = [cell(lo_f[0]), cell(lo_f[1]), cell(lo_f[2])];
+        let hi = [cell(hi_f[0]), cell(hi_f[1]), cell(hi_f[2])];
         let valid = cloud.iter().enumerate().filter(|(_, p)| p.is_valid());
         let dims = [0, 1, 2].map(|a| (hi[a] - lo[a] + 1) as u64);
         let cells = dims[0].saturating_mul(dims[1]).saturating_mul(dims[2]);
@@ -392,10 +397,10 @@ impl PlanScene {
                 (d2 as f64) > remove_m * remove_m
             })
             .collect();
-        let tree = ImmutableKdTree::<f32, 3>::new_from_slice(&points).ok();
+        let grid = PointGrid::new(&points, PILE_CELL_M);
         let bounds = DistanceBounds::new(&points, BOUND_CELL_M);
         PlanScene {
-            tree,
+            grid,
             points,
             bounds,
             statics: Vec::new(),
@@ -436,7 +441,12 @@ impl PlanScene {
 
     /// True if a bin point (or a wall of the bin) lies closer than `r` to `p`.
     pub fn closer_than(&self, p: &Point3<f64>, r: f64) -> bool {
-        self.wall_distance(p) < r || (self.bounds.lower_bound(p) < r && self.points_nearest(p) < r)
+        self.wall_distance(p) < r
+            || (self.bounds.lower_bound(p) < r
+                && self
+                    .grid
+                    .nearest_within(&[p.x as f32, p.y as f32, p.z as f32], r as f32)
+                    .is_some_and(|(d2, _)| (d2 as f64).sqrt() < r))
     }
 
     /// The distance from `p` to the nearest bin point (or a wall) where it is below
@@ -521,15 +531,24 @@ impl PlanScene {
 
     /// Distance from `p` to the nearest of the frame's points (∞ for none).
     fn points_nearest(&self, p: &Point3<f64>) -> f64 {
-        match &self.tree {
-            Some(t) if !self.points.is_empty() => (t
-                .query(&[p.x as f32, p.y as f32, p.z as f32])
-                .nearest_one::<SquaredEuclidean<f32>>()
-                .execute()
-                .distance as f64)
-                .sqrt(),
-            _ => f64::INFINITY,
-        }
+        self.grid
+            .nearest(&[p.x as f32, p.y as f32, p.z as f32])
+            .map_or(f64::INFINITY, |(d2, _)| (d2 as f64).sqrt())
+    }
+
+    /// The distance from `p` to the nearest of the frame's points if below `r`, else `r` (a
+    /// lower bound): the search stops at `r`, however far the pile is.
+    fn points_nearest_below(&self, p: &Point3<f64>, r: f64) -> f64 {
+        self.grid
+            .nearest_within(&[p.x as f32, p.y as f32, p.z as f32], r as f32)
+            .map_or(r, |(d2, _)| (d2 as f64).sqrt().min(r))
+    }
+
+    /// The distance from `p` to the nearest bin point (or a wall) if below `r`, else a lower
+    /// bound of it that is at least `r`: for questions asked far above the pile, where only
+    /// whether the answer reaches `r` matters.
+    pub fn nearest_capped(&self, p: &Point3<f64>, r: f64) -> f64 {
+        self.points_nearest_below(p, r).min(self.wall_distance(p))
     }
 
     /// Clearance between a gripper box at `base_from_tool` and the bin (its points, floor and
@@ -563,28 +582,25 @@ impl PlanScene {
         base_from_tool: &Isometry3<f64>,
         cap: f64,
     ) -> f64 {
-        let Some(t) = &self.tree else {
+        if self.points.is_empty() {
             return f64::INFINITY;
-        };
+        }
         let base_from_box = base_from_tool * b.tool_from_box;
         let c = base_from_box * Point3::origin();
         let r = b.radius();
-        let lower = self.points_nearest(&c) - r;
+        // No point within the box's sphere + cap: the box is at least cap away.
+        let lower = self.points_nearest_below(&c, r + cap) - r;
         if lower >= cap {
             return lower;
         }
         let reach = (r + cap) as f32;
         let tool_from_base = base_from_tool.inverse();
         let mut best = cap;
-        for n in t
-            .query(&[c.x as f32, c.y as f32, c.z as f32])
-            .within::<SquaredEuclidean<f32>>(reach * reach)
-            .execute()
-        {
-            let q = self.points[n.item as usize];
-            let pt = tool_from_base * Point3::new(q[0] as f64, q[1] as f64, q[2] as f64);
-            best = best.min(b.distance(&pt));
-        }
+        self.grid
+            .for_each_within(&[c.x as f32, c.y as f32, c.z as f32], reach, |_, q| {
+                let pt = tool_from_base * Point3::new(q[0] as f64, q[1] as f64, q[2] as f64);
+                best = best.min(b.distance(&pt));
+            });
         best
     }
 }
@@ -844,7 +860,10 @@ pub fn evaluate(
                 let carried = w.base_from_tool * grasp_inv * est.base_from_part;
                 let c = carried * Point3::origin();
                 let above = c.z - model.radius - top;
-                let lb = (scene.nearest(&c) - model.radius).max(above);
+                // Only whether the lower bound reaches clr + 1 cm decides; a capped answer
+                // (still a lower bound) lets the search stop there, far above the pile.
+                let lb =
+                    (scene.nearest_capped(&c, model.radius + clr + 0.02) - model.radius).max(above);
                 if lb >= clr + 0.01 {
                     return Lift::Far(lb);
                 }
@@ -1038,6 +1057,10 @@ pub fn evaluate(
 /// (above the 3 mm default clearance).
 const BOUND_CELL_M: f32 = 0.005;
 
+/// Cell of the pile's point index (`domain::grid`), metres: 2.5 × the 2 mm voxels, so the 27
+/// cells around a query near the pile hold a few dozen points.
+const PILE_CELL_M: f32 = 0.005;
+
 /// Below the clearance plus this, a point's estimated clearance to the gripper during the
 /// approach is measured exactly (above it the origin's bound serves): trials displace points by
 /// a few σ, far less.
@@ -1191,9 +1214,8 @@ mod bound_tests {
                 ]
             })
             .collect();
-        let tree = ImmutableKdTree::<f32, 3>::new_from_slice(&points).ok();
         let scene = PlanScene {
-            tree,
+            grid: PointGrid::new(&points, PILE_CELL_M),
             bounds: DistanceBounds::new(&points, BOUND_CELL_M),
             points,
             statics: Vec::new(),

@@ -113,7 +113,7 @@ pub fn plan_bench(bins: usize, trials: usize) -> Result<()> {
     };
     let n = one.len();
     println!(
-        "scene preparation (cloud minus part, 2 mm voxels, KD-tree): median {:.1} ms",
+        "scene preparation (cloud minus part, 2 mm voxels, point index): median {:.1} ms",
         q(&mut setup, 0.5)
     );
     println!(
