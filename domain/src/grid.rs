@@ -20,6 +20,9 @@ pub struct PointGrid {
     starts: Vec<u32>,
     points: Vec<[f32; 3]>,
     ids: Vec<u32>,
+    /// Points far outside the bulk of the cloud (a stray return metres away), searched one by
+    /// one: boxed in with the rest, they would make every cell huge.
+    outliers: Vec<([f32; 3], u32)>,
 }
 
 /// Relative slack on the search's bounds (a few f32 epsilons).
@@ -39,34 +42,39 @@ impl PointGrid {
     /// point by its index in `points`.
     pub fn new(points: &[[f32; 3]], cell_m: f32) -> PointGrid {
         let finite = |p: &[f32; 3]| p.iter().all(|c| c.is_finite());
-        let mut lo = [f32::INFINITY; 3];
-        let mut hi = [f32::NEG_INFINITY; 3];
-        for p in points.iter().filter(|p| finite(p)) {
-            for a in 0..3 {
-                lo[a] = lo[a].min(p[a]);
-                hi[a] = hi[a].max(p[a]);
-            }
-        }
-        if lo[0] > hi[0] {
+        let h0 = if cell_m.is_finite() && cell_m > 1e-6 {
+            cell_m
+        } else {
+            DEFAULT_CELL_M
+        };
+        let Some((lo, hi)) = core_box(points) else {
             return PointGrid {
                 origin: [0.0; 3],
-                cell_m: cell_m.max(1e-6),
-                inv_cell: 1.0 / cell_m.max(1e-6),
+                cell_m: h0,
+                inv_cell: 1.0 / h0,
                 dims: [0; 3],
                 starts: vec![0],
                 points: Vec::new(),
                 ids: Vec::new(),
+                outliers: Vec::new(),
             };
-        }
+        };
+        let inside = |p: &[f32; 3]| (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a]);
+        let outliers: Vec<([f32; 3], u32)> = points
+            .iter()
+            .enumerate()
+            .filter(|(_, p)| finite(p) && !inside(p))
+            .map(|(i, p)| (*p, i as u32))
+            .collect();
         let extent = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
-        let cells_for = |h: f32| -> usize {
+        let cells_for = |h: f32| -> f64 {
             extent
                 .iter()
-                .map(|e| (e / h).floor() as usize + 1)
+                .map(|e| ((e / h) as f64).floor() + 1.0)
                 .product()
         };
-        let mut h = cell_m.max(1e-6);
-        while cells_for(h) > MAX_CELLS {
+        let mut h = h0;
+        while cells_for(h) > MAX_CELLS as f64 {
             h *= 1.25;
         }
         let inv = 1.0 / h;
@@ -80,7 +88,7 @@ impl PointGrid {
         let cells: Vec<u32> = points
             .iter()
             .map(|p| {
-                if finite(p) {
+                if finite(p) && inside(p) {
                     cell_of(p) as u32
                 } else {
                     u32::MAX
@@ -114,17 +122,18 @@ impl PointGrid {
             starts,
             points: sorted,
             ids,
+            outliers,
         }
     }
 
     /// Points indexed.
     pub fn len(&self) -> usize {
-        self.points.len()
+        self.points.len() + self.outliers.len()
     }
 
     /// True when no point is indexed.
     pub fn is_empty(&self) -> bool {
-        self.points.is_empty()
+        self.points.is_empty() && self.outliers.is_empty()
     }
 
     /// The cell edge used, metres.
@@ -160,7 +169,7 @@ impl PointGrid {
             let d = [p[0] - q[0], p[1] - q[1], p[2] - q[2]];
             let d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
             if d2 < best.0 {
-                *best = (d2, (a + k) as u32);
+                *best = (d2, self.ids[a + k]);
             }
         }
     }
@@ -168,7 +177,7 @@ impl PointGrid {
     /// The nearest point within `max_m` of `q` (exact): its squared distance and index, or
     /// `None` when no point lies that close (or `q` is not finite).
     pub fn nearest_within(&self, q: &[f32; 3], max_m: f32) -> Option<(f32, u32)> {
-        if self.points.is_empty() || !q.iter().all(|c| c.is_finite()) || max_m.is_nan() {
+        if self.is_empty() || !q.iter().all(|c| c.is_finite()) || max_m.is_nan() {
             return None;
         }
         let c = self.cell_coords(q);
@@ -182,6 +191,14 @@ impl PointGrid {
             },
             u32::MAX,
         );
+        // The stray points first: a query near one of them then ends the ring search at once.
+        for (p, id) in &self.outliers {
+            let d = [p[0] - q[0], p[1] - q[1], p[2] - q[2]];
+            let d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
+            if d2 < best.0 {
+                best = (d2, *id);
+            }
+        }
         // How far the query lies from the nearest face of its own cell: with it, every point
         // of ring k (the cells at Chebyshev distance k) lies at least (k − 1) cell edges + this
         // away, so the search ends when that is no nearer than the best so far, or the rings
@@ -194,7 +211,11 @@ impl PointGrid {
             .fold(f32::INFINITY, f32::min);
         let far = self.dims.iter().map(|&d| d as i64).max().unwrap_or(0)
             + c.iter().map(|v| v.abs()).max().unwrap_or(0);
-        let mut k: i64 = 0;
+        // Rings that lie wholly outside the grid hold nothing: start at the first that reaches it.
+        let mut k: i64 = (0..3)
+            .map(|a| (-c[a]).max(c[a] - (self.dims[a] as i64 - 1)).max(0))
+            .max()
+            .unwrap_or(0);
         loop {
             if k >= 1 {
                 let lower = (k - 1) as f32 * self.cell_m + inner;
@@ -218,7 +239,7 @@ impl PointGrid {
             }
             k += 1;
         }
-        (best.1 != u32::MAX && best.0 <= limit2).then(|| (best.0, self.ids[best.1 as usize]))
+        (best.1 != u32::MAX && best.0 <= limit2).then_some(best)
     }
 
     /// The nearest point to `q` however far (exact): squared distance and index, `None` only
@@ -229,10 +250,19 @@ impl PointGrid {
 
     /// Calls `f(index, point)` for every point within `r_m` of `q`, in no particular order.
     pub fn for_each_within(&self, q: &[f32; 3], r_m: f32, mut f: impl FnMut(u32, &[f32; 3])) {
-        if self.points.is_empty() || !q.iter().all(|c| c.is_finite()) || r_m.is_nan() {
+        if self.is_empty() || !q.iter().all(|c| c.is_finite()) || r_m.is_nan() {
             return;
         }
         let r2 = r_m * r_m;
+        for (p, id) in &self.outliers {
+            let d = [p[0] - q[0], p[1] - q[1], p[2] - q[2]];
+            if d[0] * d[0] + d[1] * d[1] + d[2] * d[2] <= r2 {
+                f(*id, p);
+            }
+        }
+        if self.points.is_empty() {
+            return;
+        }
         let lo = self.cell_coords(&[q[0] - r_m, q[1] - r_m, q[2] - r_m]);
         let hi = self.cell_coords(&[q[0] + r_m, q[1] + r_m, q[2] + r_m]);
         let [nx, ny, nz] = self.dims.map(|d| d as i64);
@@ -256,6 +286,61 @@ impl PointGrid {
             }
         }
     }
+}
+
+/// Most points left out of the grid as outliers: more than this many far points are a wide
+/// scene, not strays, and are boxed in with the rest.
+const MAX_OUTLIERS: usize = 64;
+
+/// The box the grid covers: the finite points' box, or, when a few points lie far outside the
+/// bulk (at most [`MAX_OUTLIERS`]), the bulk's box — per axis the 0.5 % and 99.5 % quantiles of a
+/// sample, widened by their spread and 5 cm. `None` without a finite point.
+fn core_box(points: &[[f32; 3]]) -> Option<([f32; 3], [f32; 3])> {
+    let finite = |p: &&[f32; 3]| p.iter().all(|c| c.is_finite());
+    let mut lo = [f32::INFINITY; 3];
+    let mut hi = [f32::NEG_INFINITY; 3];
+    let mut n = 0usize;
+    for p in points.iter().filter(finite) {
+        n += 1;
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    if n == 0 {
+        return None;
+    }
+    let stride = (points.len() / 4096).max(1);
+    let sample: Vec<[f32; 3]> = points
+        .iter()
+        .step_by(stride)
+        .filter(finite)
+        .copied()
+        .collect();
+    if sample.len() < 16 {
+        return Some((lo, hi));
+    }
+    let mut core_lo = lo;
+    let mut core_hi = hi;
+    for a in 0..3 {
+        let mut v: Vec<f32> = sample.iter().map(|p| p[a]).collect();
+        v.sort_by(f32::total_cmp);
+        let k = v.len() / 200;
+        let (qlo, qhi) = (v[k], v[v.len() - 1 - k]);
+        let margin = (qhi - qlo) + 0.05;
+        core_lo[a] = lo[a].max(qlo - margin);
+        core_hi[a] = hi[a].min(qhi + margin);
+    }
+    let out = points
+        .iter()
+        .filter(finite)
+        .filter(|p| (0..3).any(|a| p[a] < core_lo[a] || p[a] > core_hi[a]))
+        .count();
+    Some(if out <= MAX_OUTLIERS {
+        (core_lo, core_hi)
+    } else {
+        (lo, hi)
+    })
 }
 
 #[cfg(test)]
@@ -297,6 +382,27 @@ mod tests {
     }
 
     #[test]
+    fn a_stray_point_far_away_does_not_make_the_cells_huge() {
+        // A bin of points and one stray return a kilometre off (a user's recording).
+        let mut pts: Vec<[f32; 3]> = (0..2000)
+            .map(|i| [(i % 50) as f32 * 0.002, (i / 50) as f32 * 0.002, 0.0])
+            .collect();
+        pts.push([1000.0, -1000.0, 500.0]);
+        let g = PointGrid::new(&pts, 0.003);
+        assert!(g.cell_m() < 0.004, "cell {} m", g.cell_m());
+        assert_eq!(g.len(), pts.len());
+        assert_eq!(g.nearest(&[999.0, -999.0, 499.0]).map(|r| r.1), Some(2000));
+        assert_eq!(g.nearest(&[0.0011, 0.0, 0.0]).map(|r| r.1), Some(1));
+        let mut n = 0;
+        g.for_each_within(&[1000.0, -1000.0, 500.0], 0.001, |i, _| {
+            assert_eq!(i, 2000);
+            n += 1;
+        });
+        assert_eq!(n, 1);
+        assert!(g.nearest_within(&[999.0, -999.0, 499.0], 1.0).is_none());
+    }
+
+    #[test]
     fn within_a_radius_means_within_it() {
         let pts: Vec<[f32; 3]> = (0..100).map(|i| [i as f32 * 0.001, 0.0, 0.0]).collect();
         let g = PointGrid::new(&pts, 0.003);
@@ -318,10 +424,16 @@ mod tests {
         #[test]
         fn nearest_is_exact(
             pts in prop::collection::vec(prop::array::uniform3(-0.2f32..0.2), 1..300),
+            far in prop::collection::vec(prop::array::uniform3(-1000f32..1000.0), 0..3),
             qs in prop::collection::vec(prop::array::uniform3(-0.5f32..0.5), 1..40),
             cell in 0.001f32..0.1,
             r in 0.0f32..0.3,
         ) {
+            // A few stray points far away too (kept out of the cells as outliers).
+            let mut pts = pts;
+            pts.extend(far.iter().copied());
+            let mut qs = qs;
+            qs.extend(far.iter().map(|p| [p[0] + 0.1, p[1], p[2]]));
             let g = PointGrid::new(&pts, cell);
             for q in &qs {
                 let want = brute(&pts, q);
