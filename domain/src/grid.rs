@@ -147,29 +147,29 @@ impl PointGrid {
         [0, 1, 2].map(|a| ((q[a] - self.origin[a]) * self.inv_cell).floor() as i64)
     }
 
+    /// The points of cells `x0..=x1` of row (`y`, `z`), clipped to the grid: a range of
+    /// `points` (empty outside the grid).
+    #[inline]
+    fn row_range(&self, x0: i64, x1: i64, y: i64, z: i64) -> std::ops::Range<usize> {
+        let [nx, ny, nz] = self.dims.map(|d| d as i64);
+        let (x0, x1) = (x0.max(0), x1.min(nx - 1));
+        if y < 0 || y >= ny || z < 0 || z >= nz || x0 > x1 {
+            return 0..0;
+        }
+        let row = (z * ny + y) * nx;
+        self.starts[(row + x0) as usize] as usize..self.starts[(row + x1 + 1) as usize] as usize
+    }
+
     /// Scans the points of cells `x0..=x1` of row (`y`, `z`), keeping the nearest in `best`.
     #[inline]
     fn scan_row(&self, q: &[f32; 3], x0: i64, x1: i64, y: i64, z: i64, best: &mut (f32, u32)) {
-        let [nx, ny, nz] = self.dims.map(|d| d as i64);
-        if y < 0 || y >= ny || z < 0 || z >= nz {
-            return;
-        }
-        let (x0, x1) = (x0.max(0), x1.min(nx - 1));
-        if x0 > x1 {
-            return;
-        }
-        let row = (z * ny + y) * nx;
-        let (a, b) = (
-            self.starts[(row + x0) as usize] as usize,
-            self.starts[(row + x1 + 1) as usize] as usize,
-        );
+        let r = self.row_range(x0, x1, y, z);
         // Skipping cells that cannot beat the best so far costs more than scanning their few
         // points (measured: the matcher's refinement 22 → 29 ms per frame with such pruning).
-        for (k, p) in self.points[a..b].iter().enumerate() {
-            let d = [p[0] - q[0], p[1] - q[1], p[2] - q[2]];
-            let d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
+        for (k, p) in self.points[r.clone()].iter().enumerate() {
+            let d2 = dist2(p, q);
             if d2 < best.0 {
-                *best = (d2, self.ids[a + k]);
+                *best = (d2, self.ids[r.start + k]);
             }
         }
     }
@@ -193,8 +193,7 @@ impl PointGrid {
         );
         // The stray points first: a query near one of them then ends the ring search at once.
         for (p, id) in &self.outliers {
-            let d = [p[0] - q[0], p[1] - q[1], p[2] - q[2]];
-            let d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
+            let d2 = dist2(p, q);
             if d2 < best.0 {
                 best = (d2, *id);
             }
@@ -255,8 +254,7 @@ impl PointGrid {
         }
         let r2 = r_m * r_m;
         for (p, id) in &self.outliers {
-            let d = [p[0] - q[0], p[1] - q[1], p[2] - q[2]];
-            if d[0] * d[0] + d[1] * d[1] + d[2] * d[2] <= r2 {
+            if dist2(p, q) <= r2 {
                 f(*id, p);
             }
         }
@@ -265,27 +263,26 @@ impl PointGrid {
         }
         let lo = self.cell_coords(&[q[0] - r_m, q[1] - r_m, q[2] - r_m]);
         let hi = self.cell_coords(&[q[0] + r_m, q[1] + r_m, q[2] + r_m]);
-        let [nx, ny, nz] = self.dims.map(|d| d as i64);
+        let [_, ny, nz] = self.dims.map(|d| d as i64);
         for z in lo[2].max(0)..=hi[2].min(nz - 1) {
             for y in lo[1].max(0)..=hi[1].min(ny - 1) {
-                let (x0, x1) = (lo[0].max(0), hi[0].min(nx - 1));
-                if x0 > x1 {
-                    continue;
-                }
-                let row = (z * ny + y) * nx;
-                let (a, b) = (
-                    self.starts[(row + x0) as usize] as usize,
-                    self.starts[(row + x1 + 1) as usize] as usize,
-                );
-                for (k, p) in self.points[a..b].iter().enumerate() {
-                    let d = [p[0] - q[0], p[1] - q[1], p[2] - q[2]];
-                    if d[0] * d[0] + d[1] * d[1] + d[2] * d[2] <= r2 {
-                        f(self.ids[a + k], p);
+                let r = self.row_range(lo[0], hi[0], y, z);
+                for (k, p) in self.points[r.clone()].iter().enumerate() {
+                    if dist2(p, q) <= r2 {
+                        f(self.ids[r.start + k], p);
                     }
                 }
             }
         }
     }
+}
+
+/// Squared distance, in the order every answer of the grid computes it (so equal points give
+/// equal answers).
+#[inline]
+fn dist2(p: &[f32; 3], q: &[f32; 3]) -> f32 {
+    let d = [p[0] - q[0], p[1] - q[1], p[2] - q[2]];
+    d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
 }
 
 /// Most points left out of the grid as outliers: more than this many far points are a wide
