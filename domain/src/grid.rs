@@ -47,7 +47,7 @@ impl PointGrid {
         } else {
             DEFAULT_CELL_M
         };
-        let Some((lo, hi)) = core_box(points) else {
+        let Some((lo, hi, outliers)) = core_box(points) else {
             return PointGrid {
                 origin: [0.0; 3],
                 cell_m: h0,
@@ -60,12 +60,6 @@ impl PointGrid {
             };
         };
         let inside = |p: &[f32; 3]| (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a]);
-        let outliers: Vec<([f32; 3], u32)> = points
-            .iter()
-            .enumerate()
-            .filter(|(_, p)| finite(p) && !inside(p))
-            .map(|(i, p)| (*p, i as u32))
-            .collect();
         let extent = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
         let cells_for = |h: f32| -> f64 {
             extent
@@ -289,10 +283,14 @@ fn dist2(p: &[f32; 3], q: &[f32; 3]) -> f32 {
 /// scene, not strays, and are boxed in with the rest.
 const MAX_OUTLIERS: usize = 64;
 
-/// The box the grid covers: the finite points' box, or, when a few points lie far outside the
-/// bulk (at most [`MAX_OUTLIERS`]), the bulk's box — per axis the 0.5 % and 99.5 % quantiles of a
-/// sample, widened by their spread and 5 cm. `None` without a finite point.
-fn core_box(points: &[[f32; 3]]) -> Option<([f32; 3], [f32; 3])> {
+/// The points outside a box, with their indices.
+type Outliers = Vec<([f32; 3], u32)>;
+
+/// The box the grid covers and the finite points outside it: the finite points' box (none
+/// outside), or, when a few points lie far outside the bulk (at most [`MAX_OUTLIERS`]), the
+/// bulk's box — per axis the 0.5 % and 99.5 % quantiles of a sample, widened by their spread and
+/// 5 cm — and those few. `None` without a finite point.
+fn core_box(points: &[[f32; 3]]) -> Option<([f32; 3], [f32; 3], Outliers)> {
     let finite = |p: &&[f32; 3]| p.iter().all(|c| c.is_finite());
     let mut lo = [f32::INFINITY; 3];
     let mut hi = [f32::NEG_INFINITY; 3];
@@ -315,7 +313,7 @@ fn core_box(points: &[[f32; 3]]) -> Option<([f32; 3], [f32; 3])> {
         .copied()
         .collect();
     if sample.len() < 16 {
-        return Some((lo, hi));
+        return Some((lo, hi, Vec::new()));
     }
     let mut core_lo = lo;
     let mut core_hi = hi;
@@ -328,16 +326,16 @@ fn core_box(points: &[[f32; 3]]) -> Option<([f32; 3], [f32; 3])> {
         core_lo[a] = lo[a].max(qlo - margin);
         core_hi[a] = hi[a].min(qhi + margin);
     }
-    let out = points
-        .iter()
-        .filter(finite)
-        .filter(|p| (0..3).any(|a| p[a] < core_lo[a] || p[a] > core_hi[a]))
-        .count();
-    Some(if out <= MAX_OUTLIERS {
-        (core_lo, core_hi)
-    } else {
-        (lo, hi)
-    })
+    let mut out = Vec::new();
+    for (i, p) in points.iter().enumerate().filter(|(_, p)| finite(p)) {
+        if (0..3).any(|a| p[a] < core_lo[a] || p[a] > core_hi[a]) {
+            if out.len() == MAX_OUTLIERS {
+                return Some((lo, hi, Vec::new()));
+            }
+            out.push((*p, i as u32));
+        }
+    }
+    Some((core_lo, core_hi, out))
 }
 
 #[cfg(test)]

@@ -250,6 +250,11 @@ mod tests {
     fn a_mixed_pixel_beside_a_surface_goes_and_one_with_none_in_front_stays() {
         let test = MixedPixelTest::new(10.0).unwrap();
         let floor = |x: f32| p(x, 0.0, 0.0);
+        let beside = |cloud: &[PointXyz], g: &FrameGeometry| -> Vec<usize> {
+            (0..9)
+                .filter(|&i| test.is_beside_a_surface(cloud, g, i))
+                .collect()
+        };
         // Edge, a point half-way down the jump, floor: the mixed one has the edge in front.
         let (g, edge) = two_rows(&[
             p(-0.003, 0.0, 0.05),
@@ -262,10 +267,7 @@ mod tests {
             floor(0.004),
             floor(0.005),
         ]);
-        let beside: Vec<usize> = (0..9)
-            .filter(|&i| test.is_beside_a_surface(&edge, &g, i))
-            .collect();
-        assert_eq!(beside, vec![3]);
+        assert_eq!(beside(&edge, &g), vec![3]);
         // A face seen almost edge-on, 10 mm higher with every pixel up to its top at 50 mm
         // (a wall at grazing incidence: each pixel has a nearer neighbour one way and a farther
         // one the other, all mixed by the test). Within two pixels of the top the top is the
@@ -284,10 +286,7 @@ mod tests {
             floor(0.004),
         ]);
         assert!((2..=5).all(|i| test.is_mixed(&ramp, &g, i)));
-        let beside: Vec<usize> = (0..9)
-            .filter(|&i| test.is_beside_a_surface(&ramp, &g, i))
-            .collect();
-        assert_eq!(beside, vec![4, 5]);
+        assert_eq!(beside(&ramp, &g), vec![4, 5]);
         // A thin wall with its top seen (a surface point at 55 mm): the mixed pixel beside it
         // goes, the top stays.
         let (_, seen) = two_rows(&[
