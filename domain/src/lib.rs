@@ -23,5 +23,6 @@ pub mod grid;
 pub mod gripper;
 pub mod model;
 pub mod pick;
+pub mod support;
 pub mod visibility;
 pub mod world;

@@ -64,6 +64,9 @@ pub struct Census {
     /// The camera saw farther than the point (free space where the model claims surface), on a
     /// silhouette's rim or not.
     pub seen_through: usize,
+    /// Of those, on a silhouette's rim with the pixel's depth between the point's and a farther
+    /// surface beside it: a mixed pixel, what a camera makes at a real outline.
+    pub mixed_rim: usize,
     /// At the observed depth (or no return on a surface seen squarely, or an unorganised
     /// cloud), scored by distance.
     pub consistent: usize,
@@ -110,7 +113,12 @@ impl ScoreScene<'_> {
                     (Sight::Hidden, pc.z - qc.z)
                 } else if qc.z > pc.z + tol {
                     if self.returned_near(pixel, pc.z, tol) {
-                        (Sight::RimThrough, 0.0)
+                        (
+                            Sight::RimThrough {
+                                mixed: self.farther_near(pixel, qc.z, tol),
+                            },
+                            0.0,
+                        )
                     } else {
                         (Sight::SeenThrough, 0.0)
                     }
@@ -137,6 +145,25 @@ impl ScoreScene<'_> {
                         - z)
                         .abs()
                         <= tol
+            })
+        })
+    }
+
+    /// True when a pixel within [`MIXED_BAND_PX`] of `pixel` returned a surface farther than
+    /// depth `z` (camera frame) by more than `tol`: a rim pixel whose own depth lies between
+    /// the posture's surface and a farther surface beside it is a mixed pixel (a stereo
+    /// correlation window or a time-of-flight footprint straddling the jump), which a camera
+    /// makes at a real part's outline; a surface that is not there leaves its pixels on the
+    /// background itself.
+    fn farther_near(&self, (u, v): (usize, usize), z: f64, tol: f64) -> bool {
+        let r = MIXED_BAND_PX;
+        let (w, h) = (self.view.width, self.view.height);
+        (v.saturating_sub(r)..(v + r + 1).min(h)).any(|y| {
+            (u.saturating_sub(r)..(u + r + 1).min(w)).any(|x| {
+                let q = self.view.points[y * w + x];
+                q.is_valid()
+                    && (self.camera_from_base * Point3::new(q.x as f64, q.y as f64, q.z as f64)).z
+                        > z + tol
             })
         })
     }
@@ -189,6 +216,11 @@ impl ScoreScene<'_> {
 /// seen through on a silhouette's rim ([`ScoreScene::returned_near`]).
 pub const SILHOUETTE_BAND_PX: usize = 1;
 
+/// How far from a rim point's pixel (pixels, each way) a farther return makes that pixel a mixed
+/// pixel ([`ScoreScene::farther_near`]): the correlation window's half size and a pixel more,
+/// since the background pixel next to a mixed one is often mixed or lost itself.
+pub const MIXED_BAND_PX: usize = 2;
+
 /// A point's pixel ray ([`ScoreScene::look`]).
 enum Look {
     /// No organised image (or no intrinsics) to look in.
@@ -213,7 +245,10 @@ enum Sight {
     SeenThrough,
     /// The camera saw farther than the point, and a pixel next to it saw a surface at its depth
     /// (the rim of a silhouette).
-    RimThrough,
+    RimThrough {
+        /// The pixel's depth lies between the point's and a farther surface seen beside it.
+        mixed: bool,
+    },
     /// The observed surface is at the point.
     Consistent,
     /// An unorganised cloud (no image to look in).
@@ -288,8 +323,10 @@ pub enum PointFate {
     /// the two surfaces' depths. Free space for the free-space test (a posture hanging a pixel
     /// or two beyond a real edge looks just the same), but scored in ρ by the distance to the
     /// nearest scene point (metres), not as the worst a point can score: the right posture of
-    /// a part seen at 1 m has dozens of these along its outline.
-    RimThrough(f64),
+    /// a part seen at 1 m has dozens of these along its outline. The flag: the pixel's depth
+    /// lies between the point's and a farther surface seen beside it (a mixed pixel), which
+    /// the free-space test does not count (`Census::mixed_rim`).
+    RimThrough(f64, bool),
     /// Seen (at the observed depth, or an unorganised cloud), this far from the nearest scene
     /// point (metres) and that point's tree index.
     Seen(f64, usize),
@@ -332,13 +369,13 @@ pub fn point_fate(
     if facing <= prm.min_incidence_cos * to_cam.norm() {
         return PointFate::Grazing {
             hidden_gap: (sight.0 == Sight::Hidden).then_some(sight.1),
-            seen_through: matches!(sight.0, Sight::SeenThrough | Sight::RimThrough),
+            seen_through: matches!(sight.0, Sight::SeenThrough | Sight::RimThrough { .. }),
         };
     }
     match sight {
         (Sight::Hidden, gap) => PointFate::Hidden(gap),
         (Sight::SeenThrough, _) => PointFate::SeenThrough,
-        (Sight::RimThrough, _) => PointFate::RimThrough(scene.nearest(&p).0),
+        (Sight::RimThrough { mixed }, _) => PointFate::RimThrough(scene.nearest(&p).0, mixed),
         (Sight::Consistent | Sight::Unknown, _) => {
             let (d, k) = scene.nearest(&p);
             PointFate::Seen(d, k)
@@ -396,8 +433,9 @@ pub fn score(
                 sum += prm.cutoff_m;
                 visible += 1;
             }
-            PointFate::RimThrough(d) => {
+            PointFate::RimThrough(d, mixed) => {
                 c.seen_through += 1;
+                c.mixed_rim += mixed as usize;
                 sum += d.min(prm.cutoff_m);
                 visible += 1;
             }

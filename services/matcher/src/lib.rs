@@ -67,6 +67,11 @@ pub struct MatcherParams {
     pub max_filtered: f64,
     /// An observed point this far inside the posture's solid contradicts it, metres.
     pub inside_depth_m: f64,
+    /// A detection is refused when more scene points than this share of its visible model
+    /// points lie inside its solid (`Found::inside`): the camera cannot see into a part, so the
+    /// posture claims matter where the camera saw through it (a wrong part type whose seen
+    /// faces fit). Right detections of the matcher bench's tuning seeds: at most 0.006.
+    pub max_inside: f64,
     /// Instances closer than this (centre distance) are the same instance, metres.
     pub nms_distance_m: f64,
     /// Most instances returned.
@@ -107,6 +112,12 @@ pub struct MatcherParams {
     pub max_continued: f64,
     /// How the edges are probed for [`MatcherParams::max_continued`].
     pub continuation: domain::visibility::ContinuationParams,
+    /// A detection is refused when its lowest point hangs more than this above every surface
+    /// the camera saw around its outline, and above the floor (`domain::support`): nothing seen
+    /// holds it up, as when a part's face is fitted on another object's top face.
+    pub max_float_m: f64,
+    /// How the ring around the outline is looked at for [`MatcherParams::max_float_m`].
+    pub support: domain::support::SupportParams,
     /// After the polish, a face seen whole is aligned in its plane by its area's centroid and
     /// axes (`face`); `None` leaves every posture as ICP made it.
     pub face: Option<face::FaceParams>,
@@ -133,6 +144,7 @@ impl Default for MatcherParams {
             max_rho_m: 0.0025,
             max_filtered: 0.9,
             inside_depth_m: 0.003,
+            max_inside: 0.05,
             nms_distance_m: 0.02,
             max_instances: shared_types::MAX_DETECTIONS,
             index_spacing_m: 0.0012,
@@ -144,9 +156,11 @@ impl Default for MatcherParams {
             filtered_penalty_m: 0.004,
             outline_margin_m: 0.003,
             max_overhang: 0.05,
-            max_seen_through: 0.08,
+            max_seen_through: 0.06,
             max_continued: 0.12,
             continuation: domain::visibility::ContinuationParams::default(),
+            max_float_m: 0.008,
+            support: domain::support::SupportParams::default(),
             face: Some(face::FaceParams::default()),
             turned_cost_ratio: 1.25,
         }
@@ -177,7 +191,14 @@ pub struct Found {
     /// What the scene does just beyond the edges of the seen faces (see
     /// `MatcherParams::max_continued`).
     pub continuation: domain::visibility::Continuation,
+    /// How far the posture's lowest point hangs above the highest surface the camera saw
+    /// around its outline, metres (0 on the floor, NaN where the cloud is not organised; see
+    /// `MatcherParams::max_float_m`).
+    pub float_m: f64,
 }
+
+/// Ring pixels with a return [`domain::support::support`] needs before it decides anything.
+const MIN_RING_POINTS: usize = 20;
 
 /// True when more than `max_share` of the model points the camera should see at a posture lie
 /// where it saw farther (`MatcherParams::max_seen_through`).
@@ -185,7 +206,10 @@ pub fn claims_free_space(census: &domain::visibility::Census, max_share: f64) ->
     // Steep surfaces without a return count as shown: whether the camera returns from a steep
     // face says nothing about free space, and leaving them out would weigh the rest more.
     let seen = census.consistent + census.seen_through + census.no_return;
-    census.seen_through as f64 > max_share * seen.max(1) as f64
+    // A mixed pixel on the rim is what the camera makes at a real outline (its depth between
+    // the part's and the background's), not free space: a narrow face seen by a stereo camera
+    // has a fifth of its points on such rims at the true pose.
+    (census.seen_through - census.mixed_rim) as f64 > max_share * seen.max(1) as f64
 }
 
 /// Where the time went, seconds.
@@ -854,6 +878,7 @@ impl Matcher {
                 overhang: 0.0,
                 inside: 0.0,
                 continuation: Default::default(),
+                float_m: f64::NAN,
                 base_from_part: pose,
                 rho_m: sc.rho,
                 filtered_fraction: sc.filtered,
@@ -869,6 +894,8 @@ impl Matcher {
         let (mut poor_fit, mut hidden, mut implausible, mut beyond_outline) = (0, 0, 0, 0);
         let mut in_free_space = 0;
         let mut carried_on = 0;
+        let mut floating = 0;
+        let mut inside_solid = 0;
         let mut best_rho = f64::INFINITY;
         let mut tried: Vec<Isometry3<f64>> = Vec::new();
         let mut polished_poses: Vec<Isometry3<f64>> = Vec::new();
@@ -948,6 +975,10 @@ impl Matcher {
                     beyond_outline += 1;
                     continue;
                 }
+                if f.inside > prm.max_inside {
+                    inside_solid += 1;
+                    continue;
+                }
                 if claims_free_space(&f.census, prm.max_seen_through) {
                     in_free_space += 1;
                     continue;
@@ -960,6 +991,19 @@ impl Matcher {
                 );
                 if f.continuation.share() > prm.max_continued {
                     carried_on += 1;
+                    continue;
+                }
+                f.float_m = domain::support::support(
+                    &scene,
+                    &self.model,
+                    &f.base_from_part,
+                    prm.floor_z_m,
+                    &prm.support,
+                )
+                .filter(|s| s.ring_points >= MIN_RING_POINTS)
+                .map_or(f64::NAN, |s| s.float_m());
+                if f.float_m > prm.max_float_m {
+                    floating += 1;
                     continue;
                 }
                 found.push(f);
@@ -1002,6 +1046,18 @@ impl Matcher {
                     why.push(format!(
                         "{in_free_space} put more than {:.0} % of the surface the camera should see where it saw through (free space)",
                         prm.max_seen_through * 100.0
+                    ));
+                }
+                if inside_solid > 0 {
+                    why.push(format!(
+                        "{inside_solid} had more than {:.0} % as many scene points inside their solid as seen surface points (the camera saw into them: matter where there is none)",
+                        prm.max_inside * 100.0
+                    ));
+                }
+                if floating > 0 {
+                    why.push(format!(
+                        "{floating} would hang more than {:.0} mm above every surface the camera saw around them (nothing holds them up: a face fitted on another object's top)",
+                        prm.max_float_m * 1e3
                     ));
                 }
                 if carried_on > 0 {
@@ -1112,6 +1168,9 @@ pub fn nearest_pose_error<'a>(
         .map(|t| pose_error(est, t, symmetry))
         .min_by(|a, b| a.0.total_cmp(&b.0))
 }
+
+#[cfg(test)]
+mod support_tests;
 
 #[cfg(test)]
 mod tests {

@@ -249,6 +249,7 @@ mod tests {
             overhang: 0.0,
             inside: 0.0,
             continuation: Default::default(),
+            float_m: 0.0,
         }
     }
 

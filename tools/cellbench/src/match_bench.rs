@@ -622,7 +622,8 @@ fn describe(
         .unwrap_or((f64::NAN, f64::NAN));
     let c = &f.census;
     format!(
-        "rho {:.2} filt {:.2} over {:.2} inside {:.3} cont {}/{} err {:.1}mm/{:.0}° [back {} graz {} g-shallow {} g-through {} self {} hid {} shallow {} through {} cons {} supp {} no-return {}]",
+        "float {:.1} rho {:.2} filt {:.2} over {:.2} inside {:.3} cont {}/{} err {:.1}mm/{:.0}° [back {} graz {} g-shallow {} g-through {} self {} hid {} shallow {} through {} mixed {} cons {} supp {} no-return {}]",
+        f.float_m * 1e3,
         f.rho_m * 1e3,
         f.filtered_fraction,
         f.overhang,
@@ -639,6 +640,7 @@ fn describe(
         c.hidden,
         c.hidden_shallow,
         c.seen_through,
+        c.mixed_rim,
         c.consistent,
         c.supported,
         c.no_return
