@@ -273,7 +273,8 @@ fn a_refit_from_the_journal_learns_the_frames_an_operator_answered() {
     // Calibrated on the structured-light model, run on the active-stereo one at a strict accept
     // level, with every part located by a person first (no automatic search) whose answers the
     // gate gives no prior weight: it doubts the pose the operator gave (refined by the matcher)
-    // until it learns from that frame.
+    // until it learns from that frame. (The level: with the matcher of 2026-12-23 the two
+    // answered frames are judged 0.91 and 0.96 before the refit and 0.97 and 0.99 after it.)
     let cfg = config(
         d.path(),
         d.path(),
@@ -286,7 +287,7 @@ fn a_refit_from_the_journal_learns_the_frames_an_operator_answered() {
                 "noise-model = \"structured-light\"",
                 "noise-model = \"active-stereo\"",
             ),
-            ("accept-probability = 0.7", "accept-probability = 0.95"),
+            ("accept-probability = 0.7", "accept-probability = 0.97"),
             ("operator-prior = 0.9", "operator-prior = 0"),
             // The bins this test's assertions were made on: one re-pile before each ask, no
             // retake.
