@@ -134,19 +134,8 @@ impl ScoreScene<'_> {
     /// see there, so seeing farther on its own pixel may be what every depth camera does at a
     /// silhouette (the outline placed to a pixel, lateral jitter, a stereo correlation window
     /// straddling the jump) rather than free space.
-    fn returned_near(&self, (u, v): (usize, usize), z: f64, tol: f64) -> bool {
-        let r = SILHOUETTE_BAND_PX;
-        let (w, h) = (self.view.width, self.view.height);
-        (v.saturating_sub(r)..(v + r + 1).min(h)).any(|y| {
-            (u.saturating_sub(r)..(u + r + 1).min(w)).any(|x| {
-                let q = self.view.points[y * w + x];
-                q.is_valid()
-                    && ((self.camera_from_base * Point3::new(q.x as f64, q.y as f64, q.z as f64)).z
-                        - z)
-                        .abs()
-                        <= tol
-            })
-        })
+    fn returned_near(&self, pixel: (usize, usize), z: f64, tol: f64) -> bool {
+        self.any_depth_near(pixel, SILHOUETTE_BAND_PX, |d| (d - z).abs() <= tol)
     }
 
     /// True when a pixel within [`MIXED_BAND_PX`] of `pixel` returned a surface farther than
@@ -155,15 +144,21 @@ impl ScoreScene<'_> {
     /// correlation window or a time-of-flight footprint straddling the jump), which a camera
     /// makes at a real part's outline; a surface that is not there leaves its pixels on the
     /// background itself.
-    fn farther_near(&self, (u, v): (usize, usize), z: f64, tol: f64) -> bool {
-        let r = MIXED_BAND_PX;
+    fn farther_near(&self, pixel: (usize, usize), z: f64, tol: f64) -> bool {
+        self.any_depth_near(pixel, MIXED_BAND_PX, |d| d > z + tol)
+    }
+
+    /// True when a pixel within `r` of `pixel` (each way) returned a point whose camera-frame
+    /// depth satisfies `test`.
+    fn any_depth_near(&self, (u, v): (usize, usize), r: usize, test: impl Fn(f64) -> bool) -> bool {
         let (w, h) = (self.view.width, self.view.height);
         (v.saturating_sub(r)..(v + r + 1).min(h)).any(|y| {
             (u.saturating_sub(r)..(u + r + 1).min(w)).any(|x| {
                 let q = self.view.points[y * w + x];
                 q.is_valid()
-                    && (self.camera_from_base * Point3::new(q.x as f64, q.y as f64, q.z as f64)).z
-                        > z + tol
+                    && test(
+                        (self.camera_from_base * Point3::new(q.x as f64, q.y as f64, q.z as f64)).z,
+                    )
             })
         })
     }

@@ -646,7 +646,7 @@ impl FaceFit {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
     use domain::cloud::CloudView;
@@ -694,7 +694,8 @@ mod tests {
         (model, truth, pts, info)
     }
 
-    fn scene_of<'a>(pts: &'a [PointXyz], info: &hw::FrameInfo) -> ScoreScene<'a> {
+    /// The scorer's scene of a 640 × 512 frame.
+    pub(crate) fn scene_of<'a>(pts: &'a [PointXyz], info: &hw::FrameInfo) -> ScoreScene<'a> {
         let index_points: Vec<[f32; 3]> = pts
             .iter()
             .filter(|p| p.is_valid())

@@ -1023,54 +1023,65 @@ impl Matcher {
                     self.model.name
                 )
             } else {
-                let mut why = Vec::new();
-                if poor_fit > 0 {
-                    why.push(format!(
-                        "{poor_fit} fit poorly (best ρ {:.2} mm, limit {:.2} mm)",
-                        best_rho * 1e3,
-                        prm.max_rho_m * 1e3
-                    ));
-                }
-                if hidden > 0 {
-                    why.push(format!(
-                        "{hidden} left more than {:.0} % of the model unseen",
-                        prm.max_filtered * 100.0
-                    ));
-                }
-                if implausible > 0 {
-                    why.push(format!(
-                        "{implausible} reached below the floor or outside the bin"
-                    ));
-                }
-                if in_free_space > 0 {
-                    why.push(format!(
-                        "{in_free_space} put more than {:.0} % of the surface the camera should see where it saw through (free space)",
-                        prm.max_seen_through * 100.0
-                    ));
-                }
-                if inside_solid > 0 {
-                    why.push(format!(
-                        "{inside_solid} had more than {:.0} % as many scene points inside their solid as seen surface points (the camera saw into them: matter where there is none)",
-                        prm.max_inside * 100.0
-                    ));
-                }
-                if floating > 0 {
-                    why.push(format!(
-                        "{floating} would hang more than {:.0} mm above every surface the camera saw around them (nothing holds them up: a face fitted on another object's top)",
-                        prm.max_float_m * 1e3
-                    ));
-                }
-                if carried_on > 0 {
-                    why.push(format!(
-                        "{carried_on} lay inside a larger face: the scene carries on in the plane of their faces across more than {:.0} % of their edges",
-                        prm.max_continued * 100.0
-                    ));
-                }
-                if beyond_outline > 0 {
-                    why.push(format!(
-                        "{beyond_outline} lay on a plane that carries on beyond the part's outline (a larger object, likely another part type)"
-                    ));
-                }
+                // Each cause of refusal with how many postures it refused.
+                let causes = [
+                    (
+                        poor_fit,
+                        format!(
+                            "fit poorly (best ρ {:.2} mm, limit {:.2} mm)",
+                            best_rho * 1e3,
+                            prm.max_rho_m * 1e3
+                        ),
+                    ),
+                    (
+                        hidden,
+                        format!(
+                            "left more than {:.0} % of the model unseen",
+                            prm.max_filtered * 100.0
+                        ),
+                    ),
+                    (
+                        implausible,
+                        "reached below the floor or outside the bin".to_string(),
+                    ),
+                    (
+                        in_free_space,
+                        format!(
+                            "put more than {:.0} % of the surface the camera should see where it saw through (free space)",
+                            prm.max_seen_through * 100.0
+                        ),
+                    ),
+                    (
+                        inside_solid,
+                        format!(
+                            "had more than {:.0} % as many scene points inside their solid as seen surface points (the camera saw into them: matter where there is none)",
+                            prm.max_inside * 100.0
+                        ),
+                    ),
+                    (
+                        floating,
+                        format!(
+                            "would hang more than {:.0} mm above every surface the camera saw around them (nothing holds them up: a face fitted on another object's top)",
+                            prm.max_float_m * 1e3
+                        ),
+                    ),
+                    (
+                        carried_on,
+                        format!(
+                            "lay inside a larger face: the scene carries on in the plane of their faces across more than {:.0} % of their edges",
+                            prm.max_continued * 100.0
+                        ),
+                    ),
+                    (
+                        beyond_outline,
+                        "lay on a plane that carries on beyond the part's outline (a larger object, likely another part type)".to_string(),
+                    ),
+                ];
+                let mut why: Vec<String> = causes
+                    .iter()
+                    .filter(|(n, _)| *n > 0)
+                    .map(|(n, text)| format!("{n} {text}"))
+                    .collect();
                 if why.is_empty() {
                     why.push("the search was cut short by its deadline".into());
                 }

@@ -1,11 +1,12 @@
 //! The support test and the mixed-pixel rule of the free-space test, on rendered frames.
 
 #![allow(clippy::unwrap_used)]
-use crate::tests::{frame, view_of};
+use crate::face::tests::scene_of;
+use crate::tests::frame;
 use crate::{MatcherParams, claims_free_space};
 use domain::model::Model;
 use domain::support::{SupportParams, support};
-use domain::visibility::{ScoreParams, ScoreScene, score};
+use domain::visibility::{ScoreParams, score};
 use hw::Camera;
 use hw::part::PartModel;
 use hw::scene::{BinConfig, Layout, PlacedPart, SimScene};
@@ -16,23 +17,6 @@ use std::sync::Arc;
 
 fn parts_dir() -> std::path::PathBuf {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts")
-}
-
-fn scene_of<'a>(pts: &'a [PointXyz], info: &hw::FrameInfo, w: usize, h: usize) -> ScoreScene<'a> {
-    let index_points: Vec<[f32; 3]> = pts
-        .iter()
-        .filter(|p| p.is_valid())
-        .map(|p| [p.x, p.y, p.z])
-        .collect();
-    ScoreScene {
-        view: view_of(pts, info, w, h),
-        grid: domain::grid::PointGrid::new(&index_points, domain::grid::DEFAULT_CELL_M),
-        index_normals: vec![Vector3::zeros(); index_points.len()],
-        index_feature: vec![0; index_points.len()],
-        index_points,
-        camera_from_base: info.base_from_camera.inverse(),
-        intrinsics: Some(info.intrinsics),
-    }
 }
 
 /// `parts` at `poses`, seen straight down from 1 m with `noise`, 640 × 512.
@@ -94,7 +78,7 @@ fn a_part_on_the_floor_rests_and_the_same_part_lifted_into_the_air_hangs() {
             let model = Model::new(&part, domain::model::DEFAULT_SPACING_M).unwrap();
             let pose = resting(&model, UnitQuaternion::identity(), 0.03, -0.02);
             let (_, pts, info) = from_above(&[name], &[pose], noise);
-            let scene = scene_of(&pts, &info, 640, 512);
+            let scene = scene_of(&pts, &info);
             let prm = SupportParams::default();
             let on = support(&scene, &model, &pose, Some(0.0), &prm).unwrap();
             assert!(
@@ -136,7 +120,7 @@ fn a_part_lying_on_another_is_held_up_by_it() {
         * resting(&hex, UnitQuaternion::identity(), 0.0, 0.0);
     for noise in [NoiseModel::StructuredLight, NoiseModel::ActiveStereo] {
         let (_, pts, info) = from_above(&["calibration-block", "hex-prism"], &[b, h], noise);
-        let scene = scene_of(&pts, &info, 640, 512);
+        let scene = scene_of(&pts, &info);
         let s = support(&scene, &hex, &h, Some(0.0), &SupportParams::default()).unwrap();
         assert!(
             !s.on_floor && s.float_m() < 0.004,
@@ -154,7 +138,7 @@ fn true_poses_in_piles_are_held_up() {
     let limit = MatcherParams::default().max_float_m;
     for seed in 1..=3 {
         let (scene, pts, info) = frame(&names, &[2, 2, 2], Layout::Piled, seed, 640, 512);
-        let score_scene = scene_of(&pts, &info, 640, 512);
+        let score_scene = scene_of(&pts, &info);
         for p in &scene.parts {
             let model =
                 Model::new(&scene.models[p.model], domain::model::DEFAULT_SPACING_M).unwrap();
@@ -191,7 +175,7 @@ fn mixed_pixels_on_a_real_outline_are_not_free_space() {
     let rot = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2);
     let truth = resting(&hex, rot, 0.02, 0.01);
     let (_, pts, info) = from_above(&["hex-prism"], &[truth], NoiseModel::ActiveStereo);
-    let scene = scene_of(&pts, &info, 640, 512);
+    let scene = scene_of(&pts, &info);
     let all: Vec<usize> = (0..hex.points.len()).collect();
     let limit = MatcherParams::default().max_seen_through;
     let at_truth = score(&scene, &hex, &truth, &all, &ScoreParams::default()).census;
@@ -229,7 +213,7 @@ fn a_posture_sunk_into_what_the_camera_saw_has_the_scene_inside_it() {
     let limit = MatcherParams::default().max_inside;
     for noise in [NoiseModel::StructuredLight, NoiseModel::ActiveStereo] {
         let (_, pts, info) = from_above(&["calibration-block"], &[b], noise);
-        let scene = scene_of(&pts, &info, 640, 512);
+        let scene = scene_of(&pts, &info);
         let all: Vec<usize> = (0..m.model.points.len()).collect();
         let share = |pose: &Isometry3<f64>| {
             let c = score(&scene, &m.model, pose, &all, &ScoreParams::default()).census;
