@@ -19,6 +19,7 @@
 
 pub mod cloud;
 pub mod finepos;
+pub mod footprint;
 pub mod grid;
 pub mod gripper;
 pub mod model;

@@ -13,7 +13,8 @@ use nalgebra::Isometry3;
 /// Settings of [`support`].
 #[derive(Debug, Clone, Copy)]
 pub struct SupportParams {
-    /// The ring around the part's image footprint starts this far out, pixels: nearer, a
+    /// The ring around the part's image footprint starts this far out, pixels (beyond the
+    /// samples' splat; `domain::footprint`): nearer, a
     /// depth camera's mixed pixels and the outline's jitter lie between the part and what is
     /// behind it.
     pub ring_inner_px: usize,
@@ -100,79 +101,20 @@ pub fn support(
         px.push((u.round() as i64, v.round() as i64));
     }
     let splat = splat.min(8) as i64;
-    let pad = splat + prm.ring_outer_px as i64;
-    let (w, h) = (view.width as i64, view.height as i64);
-    let u0 = px.iter().map(|p| p.0).min()? - pad;
-    let v0 = px.iter().map(|p| p.1).min()? - pad;
-    let u1 = px.iter().map(|p| p.0).max()? + pad;
-    let v1 = px.iter().map(|p| p.1).max()? + pad;
-    let (bw, bh) = ((u1 - u0 + 1) as usize, (v1 - v0 + 1) as usize);
-    if bw * bh > 4_000_000 {
-        return None; // a part filling the image: no ring to look at
-    }
-    // Chessboard distance to the footprint, in two passes.
-    const FAR: u16 = u16::MAX;
-    let mut d = vec![FAR; bw * bh];
-    for &(u, v) in &px {
-        for y in (v - splat)..=(v + splat) {
-            for x in (u - splat)..=(u + splat) {
-                d[(y - v0) as usize * bw + (x - u0) as usize] = 0;
-            }
-        }
-    }
-    for y in 0..bh {
-        for x in 0..bw {
-            let mut m = d[y * bw + x];
-            if x > 0 {
-                m = m.min(d[y * bw + x - 1].saturating_add(1));
-            }
-            if y > 0 {
-                m = m.min(d[(y - 1) * bw + x].saturating_add(1));
-                if x > 0 {
-                    m = m.min(d[(y - 1) * bw + x - 1].saturating_add(1));
-                }
-                if x + 1 < bw {
-                    m = m.min(d[(y - 1) * bw + x + 1].saturating_add(1));
-                }
-            }
-            d[y * bw + x] = m;
-        }
-    }
-    for y in (0..bh).rev() {
-        for x in (0..bw).rev() {
-            let mut m = d[y * bw + x];
-            if x + 1 < bw {
-                m = m.min(d[y * bw + x + 1].saturating_add(1));
-            }
-            if y + 1 < bh {
-                m = m.min(d[(y + 1) * bw + x].saturating_add(1));
-                if x + 1 < bw {
-                    m = m.min(d[(y + 1) * bw + x + 1].saturating_add(1));
-                }
-                if x > 0 {
-                    m = m.min(d[(y + 1) * bw + x - 1].saturating_add(1));
-                }
-            }
-            d[y * bw + x] = m;
-        }
-    }
-    let (lo, hi) = (prm.ring_inner_px as u16, prm.ring_outer_px as u16);
     let (mut ring_top_m, mut ring_points) = (f64::NEG_INFINITY, 0usize);
-    for y in 0..bh {
-        let iy = v0 + y as i64;
-        if iy < 0 || iy >= h {
-            continue;
-        }
-        for x in 0..bw {
-            let ix = u0 + x as i64;
-            if ix < 0 || ix >= w || !(lo..=hi).contains(&d[y * bw + x]) {
-                continue;
-            }
-            let p = view.points[iy as usize * view.width + ix as usize];
-            if p.is_valid() {
-                ring_points += 1;
-                ring_top_m = ring_top_m.max(p.z as f64);
-            }
+    let ring = crate::footprint::ring_pixels(
+        &px,
+        splat + prm.ring_inner_px as i64 - 1,
+        splat + prm.ring_outer_px as i64,
+        crate::footprint::Reach::Square,
+        view.width,
+        view.height,
+    );
+    for (u, v) in ring {
+        let p = view.points[v * view.width + u];
+        if p.is_valid() {
+            ring_points += 1;
+            ring_top_m = ring_top_m.max(p.z as f64);
         }
     }
     Some(Support {

@@ -187,36 +187,17 @@ pub fn continuation(
     }
     let r_fill = ((0.0015 / per_px).ceil() as i64).max(1);
     let r_ring = r_fill + ((ring_m / per_px).ceil() as i64).max(1);
-    let (u0, u1) = (
-        px.iter().map(|p| p.0).min().unwrap_or(0) - r_ring,
-        px.iter().map(|p| p.0).max().unwrap_or(0) + r_ring,
+    let ring_px = domain::footprint::ring_pixels(
+        &px,
+        r_fill,
+        r_ring,
+        domain::footprint::Reach::Disc,
+        view.width,
+        view.height,
     );
-    let (v0, v1) = (
-        px.iter().map(|p| p.1).min().unwrap_or(0) - r_ring,
-        px.iter().map(|p| p.1).max().unwrap_or(0) + r_ring,
-    );
-    let (bw, bh) = ((u1 - u0 + 1) as usize, (v1 - v0 + 1) as usize);
-    if bw * bh > 4_000_000 {
+    if ring_px.is_empty() {
         return 0.0;
     }
-    // 0 = outside, 1 = ring, 2 = footprint.
-    let mut mask = vec![0u8; bw * bh];
-    let mut splat = |r: i64, val: u8| {
-        for &(u, v) in &px {
-            for dv in -r..=r {
-                for du in -r..=r {
-                    if du * du + dv * dv > r * r {
-                        continue;
-                    }
-                    let (x, y) = ((u + du - u0) as usize, (v + dv - v0) as usize);
-                    let m = &mut mask[y * bw + x];
-                    *m = (*m).max(val);
-                }
-            }
-        }
-    };
-    splat(r_ring, 1);
-    splat(r_fill, 2);
     let pts: Vec<[f32; 3]> = surface
         .iter()
         .map(|(p, _)| [p.x as f32, p.y as f32, p.z as f32])
@@ -227,37 +208,27 @@ pub fn continuation(
     let reach2 = ((ring_m + 0.004) * (ring_m + 0.004)) as f32;
     let k_normal = ((0.002 / per_px).round() as usize).max(1);
     let (mut ring, mut cont) = (0usize, 0usize);
-    for y in 0..bh {
-        for x in 0..bw {
-            if mask[y * bw + x] != 1 {
-                continue;
-            }
-            let (u, v) = (x as i64 + u0, y as i64 + v0);
-            if u < 0 || v < 0 || u as usize >= view.width || v as usize >= view.height {
-                continue;
-            }
-            let Some(q) = at(view, u as usize, v as usize) else {
-                continue;
-            };
-            ring += 1;
-            let nn = tree
-                .query(&[q.x as f32, q.y as f32, q.z as f32])
-                .nearest_one::<kiddo::SquaredEuclidean<f32>>()
-                .execute();
-            if nn.distance > reach2 {
-                continue;
-            }
-            let (p, n) = surface[nn.item as usize];
-            // On the face's plane, or a little in front of it (an enveloping object's face),
-            // and parallel to it: the floor meeting a side face crosses its plane at an angle.
-            let h = (q - p.coords).dot(&n);
-            if h >= -plane_m
-                && h <= envelope_m
-                && scene_normal(view, u as usize, v as usize, k_normal)
-                    .is_some_and(|ns| ns.dot(&n).abs() >= 0.9)
-            {
-                cont += 1;
-            }
+    for &(u, v) in &ring_px {
+        let Some(q) = at(view, u, v) else {
+            continue;
+        };
+        ring += 1;
+        let nn = tree
+            .query(&[q.x as f32, q.y as f32, q.z as f32])
+            .nearest_one::<kiddo::SquaredEuclidean<f32>>()
+            .execute();
+        if nn.distance > reach2 {
+            continue;
+        }
+        let (p, n) = surface[nn.item as usize];
+        // On the face's plane, or a little in front of it (an enveloping object's face),
+        // and parallel to it: the floor meeting a side face crosses its plane at an angle.
+        let h = (q - p.coords).dot(&n);
+        if h >= -plane_m
+            && h <= envelope_m
+            && scene_normal(view, u, v, k_normal).is_some_and(|ns| ns.dot(&n).abs() >= 0.9)
+        {
+            cont += 1;
         }
     }
     if ring == 0 {
