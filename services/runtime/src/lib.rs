@@ -339,6 +339,7 @@ impl Cell {
     /// Removes the shared-memory resources of this cell's dead nodes; returns how many were
     /// cleaned.
     pub fn cleanup_dead_nodes(&self) -> u64 {
+        self.remove_unsized_files(Duration::from_secs(5));
         let mut n = 0;
         let _ = Node::<Ipc>::list(&self.iox, |state| {
             if let NodeState::Dead(view) = state
@@ -349,6 +350,32 @@ impl Cell {
             CallbackProgression::Continue
         });
         n
+    }
+
+    /// Removes this cell's files in `/dev/shm` that are still empty `min_age` after they were
+    /// made. iceoryx2 creates a shared-memory file and sizes it at once; a process killed in
+    /// between leaves it empty, and iceoryx2 0.10's open of it (as the stale-node cleanup does)
+    /// then waits forever — the next run of the cell hung at start (a SIGKILLed daemon, seen in
+    /// `after_a_sigkilled_daemon_the_next_run_starts_and_cleans_up`). Returns the files removed.
+    fn remove_unsized_files(&self, min_age: Duration) -> usize {
+        let prefix = cell_prefix(&self.name);
+        let Ok(rd) = std::fs::read_dir("/dev/shm") else {
+            return 0;
+        };
+        rd.filter_map(|e| e.ok())
+            .filter(|e| {
+                e.file_name().to_string_lossy().starts_with(&prefix)
+                    && e.metadata().is_ok_and(|m| {
+                        m.is_file()
+                            && m.len() == 0
+                            && m.modified()
+                                .ok()
+                                .and_then(|t| t.elapsed().ok())
+                                .is_some_and(|age| age >= min_age)
+                    })
+            })
+            .filter(|e| std::fs::remove_file(e.path()).is_ok())
+            .count()
     }
 
     /// Removes what iceoryx2 keeps per prefix after the last node is gone (its 16-byte node
@@ -644,5 +671,34 @@ mod tests {
         Cell::new(&format!("{name}b")).unwrap().remove_leftovers();
         let left = a.shm_files();
         assert!(left.is_empty(), "left in /dev/shm: {left:?}");
+    }
+
+    #[test]
+    fn an_empty_file_left_by_a_killed_process_is_removed_and_a_fresh_one_kept() {
+        let name = format!("t-unsized-{}", std::process::id());
+        let cell = Cell::new(&name).unwrap();
+        let prefix = cell_prefix(&name);
+        let old = std::path::PathBuf::from(format!("/dev/shm/{prefix}abc_1.dynamic"));
+        let fresh = std::path::PathBuf::from(format!("/dev/shm/{prefix}abc_2.dynamic"));
+        let f = std::fs::File::create(&old).unwrap();
+        f.set_modified(std::time::SystemTime::now() - Duration::from_secs(60))
+            .unwrap();
+        std::fs::File::create(&fresh).unwrap();
+        // Another cell's empty file is not this cell's to remove.
+        let other = std::path::PathBuf::from(format!(
+            "/dev/shm/{}abc.dynamic",
+            cell_prefix(&format!("{name}x"))
+        ));
+        let g = std::fs::File::create(&other).unwrap();
+        g.set_modified(std::time::SystemTime::now() - Duration::from_secs(60))
+            .unwrap();
+        cell.cleanup_dead_nodes();
+        let (o, fr, ot) = (old.exists(), fresh.exists(), other.exists());
+        for p in [&old, &fresh, &other] {
+            let _ = std::fs::remove_file(p);
+        }
+        assert!(!o, "the old empty file was kept");
+        assert!(fr, "a file still being made was removed");
+        assert!(ot, "another cell's file was removed");
     }
 }
