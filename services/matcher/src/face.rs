@@ -59,6 +59,15 @@ pub struct FaceParams {
     pub sigma_shift_m: f64,
     /// How well its axes turn it (1 σ), rad.
     pub sigma_turn_rad: f64,
+    /// The weight of the turn a face without axes gets from its outline's harmonic, as a 1 σ,
+    /// rad. Below what the harmonic achieves (on the shipped hexagonal prism lying flat under an
+    /// overhead camera at 1280 × 1024, 20 yaws: mean error 0.37° with structured light, 0.75°
+    /// with active stereo, the largest 0.9° and 1.9°), because what it is weighed against is
+    /// worse than it claims: ICP's rotation about the face's normal comes from the outline's
+    /// mixed pixels matched to side walls the camera does not see, and left flat hexagons
+    /// 2–5° off while its information said ≈ 0.7° (gate bench, overhead stereo; 1° there left
+    /// 8 wrong detections accepted, 0.3° 6).
+    pub sigma_harmonic_turn_rad: f64,
     /// The ICP residual σ is taken as at least this when the two are weighed, metres.
     pub min_sigma_m: f64,
     /// The face is not consulted when the surfaces' in-plane information is this many times
@@ -67,6 +76,12 @@ pub struct FaceParams {
     /// The face's principal axes are used for the turn only when its second moments differ by
     /// this ratio (a nearly round face has no axis to align).
     pub min_axis_ratio: f64,
+    /// A face without principal axes is turned by its lowest angular harmonic of order three up
+    /// to this one ([`harmonic_turn`])…
+    pub max_harmonic: u32,
+    /// … whose strength (|Σ w zⁿ| over Σ w |z|ⁿ) is at least this (a regular hexagon's sixth:
+    /// 0.24, a square's fourth: 0.43; the second of a face at `min_axis_ratio`: 0.07).
+    pub min_harmonic: f64,
     /// The outline's handedness is judged only when its lopsidedness (third moments over size³)
     /// is at least this, and the outlines disagree by at least this much.
     pub min_skew: f64,
@@ -85,6 +100,7 @@ impl Default for FaceParams {
             sample_m: 0.001,
             sigma_shift_m: 0.001,
             sigma_turn_rad: 3f64.to_radians(),
+            sigma_harmonic_turn_rad: 0.3f64.to_radians(),
             min_sigma_m: 0.0003,
             pinned_ratio: 25.0,
             max_shift_m: 0.004,
@@ -93,6 +109,8 @@ impl Default for FaceParams {
             max_turn_rad: 8f64.to_radians(),
             max_told_turn_rad: 30f64.to_radians(),
             min_axis_ratio: 1.15,
+            max_harmonic: 8,
+            min_harmonic: 0.07,
             min_skew: 0.03,
             skew_ratio: 1.5,
         }
@@ -220,6 +238,93 @@ fn axis_difference(a: f64) -> f64 {
     d
 }
 
+/// Angular bins of [`outline`].
+const OUTLINE_BINS: usize = 120;
+
+/// The region's outline seen from `centre`: the farthest point in each of [`OUTLINE_BINS`]
+/// equal angular bins (`None` where the bin holds none). A hole inside the region (a specular
+/// hole in a face facing a stereo camera, a dropout) does not change it, where it would change
+/// the region's own moments.
+fn outline(pts: &[(f64, Vector2<f64>)], centre: &Vector2<f64>) -> Vec<Option<f64>> {
+    let mut far = vec![None; OUTLINE_BINS];
+    let tau = 2.0 * std::f64::consts::PI;
+    for (_, p) in pts {
+        let d = p - centre;
+        let r = d.norm();
+        if r <= 0.0 {
+            continue;
+        }
+        let at = ((d.y.atan2(d.x).rem_euclid(tau) / tau) * OUTLINE_BINS as f64) as usize;
+        if let Some(f) = far.get_mut(at.min(OUTLINE_BINS - 1)) {
+            *f = Some(f.map_or(r, |x: f64| x.max(r)));
+        }
+    }
+    far
+}
+
+/// The angular harmonic of order `n` of the region inside an outline (filled out to it from
+/// the centre: ∫ zⁿ dA = Σ r^(n+2)/(n+2) e^(inθ) Δθ over the bins), over the bins both outlines
+/// fill, and the most it could be (its magnitude were all the area at one angle).
+fn harmonic(outline: &[Option<f64>], both: &[Option<f64>], n: u32) -> (Vector2<f64>, f64) {
+    let (mut sum, mut most) = (Vector2::zeros(), 0.0);
+    for (i, (r, o)) in outline.iter().zip(both).enumerate() {
+        let (Some(r), Some(_)) = (r, o) else {
+            continue;
+        };
+        let w = r.powi(n as i32 + 2);
+        let a = n as f64 * (i as f64 + 0.5) * 2.0 * std::f64::consts::PI / OUTLINE_BINS as f64;
+        sum += Vector2::new(a.cos(), a.sin()) * w;
+        most += w;
+    }
+    (sum, most)
+}
+
+/// The turn about the normal that brings the model face's lowest clear angular harmonic of order
+/// three or more (its order n: the turns by 2π/n that leave the face alone) onto the scene's,
+/// in (−π/n, π/n]; `None` when the face has none up to [`FaceParams::max_harmonic`] (a disc) or
+/// the scene's region shows none. The order is the `whole` face's (every sample, hidden or not:
+/// a hidden corner or a sector the scene lacks would make a lower one appear); the turn compares
+/// the seen part of the face, `model`, with the scene, both by their outlines ([`outline`]) over
+/// the angles both fill.
+fn harmonic_turn(
+    whole: &[(f64, Vector2<f64>)],
+    model: &[(f64, Vector2<f64>)],
+    model_centre: &Vector2<f64>,
+    scene: &[(f64, Vector2<f64>)],
+    scene_centre: &Vector2<f64>,
+    prm: &FaceParams,
+) -> Option<f64> {
+    let wc = {
+        let area: f64 = whole.iter().map(|(w, _)| w).sum();
+        if area <= 0.0 {
+            return None;
+        }
+        whole.iter().map(|(w, p)| p * *w).sum::<Vector2<f64>>() / area
+    };
+    let wo = outline(whole, &wc);
+    let n = (3..=prm.max_harmonic).find(|&n| {
+        let (m, most) = harmonic(&wo, &wo, n);
+        most > 0.0 && m.norm() >= prm.min_harmonic * most
+    })?;
+    let (mo, so) = (outline(model, model_centre), outline(scene, scene_centre));
+    let (m, m_most) = harmonic(&mo, &so, n);
+    let (s, s_most) = harmonic(&so, &mo, n);
+    let clear =
+        |v: Vector2<f64>, most: f64| most > 0.0 && v.norm() >= 0.5 * prm.min_harmonic * most;
+    if !clear(m, m_most) || !clear(s, s_most) {
+        return None;
+    }
+    let mut d = s.y.atan2(s.x) - m.y.atan2(m.x);
+    let tau = 2.0 * std::f64::consts::PI;
+    d = (d + std::f64::consts::PI).rem_euclid(tau) - std::f64::consts::PI;
+    tracing::trace!(
+        n,
+        turn_deg = (d / n as f64).to_degrees(),
+        "face: turned by its harmonic"
+    );
+    Some(d / n as f64)
+}
+
 /// The posture moved in the plane through `on_plane` with unit `normal` (a scene segment's, the
 /// normal towards the camera) so that the seen part of the model face lying on that plane has the
 /// centroid and principal axes of the scene's surface there, or `None` when that surface is not
@@ -260,7 +365,9 @@ pub fn align(
         Vector2::repeat(f64::INFINITY),
         Vector2::repeat(f64::NEG_INFINITY),
     );
-    let mut face_pts: Vec<Vector2<f64>> = Vec::new();
+    let mut face_pts: Vec<(f64, Vector2<f64>)> = Vec::new();
+    // Every sample, hidden or not: the face's own turn symmetry.
+    let mut whole: Vec<(f64, Vector2<f64>)> = Vec::new();
     let (mut umin, mut vmin, mut umax, mut vmax) = (f64::INFINITY, f64::INFINITY, 0.0f64, 0.0f64);
     for t in model.mesh.indices() {
         let [a, b, cc] = t.map(|i| {
@@ -293,6 +400,7 @@ pub fn align(
                 };
                 for &(x, y) in both {
                     let p = a + e1 * x + e2 * y;
+                    whole.push((w, flat(&p)));
                     if scene.occluded_by_scene(&p, 0.003) {
                         hidden_area += w;
                         continue;
@@ -301,7 +409,7 @@ pub fn align(
                     mf.add(w, f);
                     lo = lo.inf(&f);
                     hi = hi.sup(&f);
-                    face_pts.push(f);
+                    face_pts.push((w, f));
                     let (pu, pv) = project(&p)?;
                     (umin, vmin, umax, vmax) =
                         (umin.min(pu), vmin.min(pv), umax.max(pu), vmax.max(pv));
@@ -326,7 +434,7 @@ pub fn align(
     let gh = ((hi.y - lo.y + margin) / cell).ceil() as i64 + 2;
     let cells = (gw * gh).max(0) as usize;
     let mut on = vec![false; cells];
-    for f in &face_pts {
+    for (_, f) in &face_pts {
         let (gx, gy) = (((f.x - lo.x) / cell) as i64, ((f.y - lo.y) / cell) as i64);
         if gx >= 0 && gy >= 0 && gx < gw && gy < gh {
             on[(gy * gw + gx) as usize] = true;
@@ -373,6 +481,7 @@ pub fn align(
     let u1 = ((umax + pad).ceil() as usize).min(view.width.saturating_sub(1));
     let v1 = ((vmax + pad).ceil() as usize).min(view.height.saturating_sub(1));
     let mut sf = Acc::default();
+    let mut scene_pts: Vec<(f64, Vector2<f64>)> = Vec::new();
     for v in (v0..=v1).step_by(step) {
         for u in (u0..=u1).step_by(step) {
             let Some(q) = view.points.get(v * view.width + u) else {
@@ -399,6 +508,7 @@ pub fn align(
             let cos_ax = r.dot(&axis_c).max(0.1);
             let w = pixel_sr * cos_ax.powi(3) * d * d / cos_in;
             sf.add(w, f);
+            scene_pts.push((w, f));
         }
     }
     let sf = sf.finish()?;
@@ -420,10 +530,23 @@ pub fn align(
     }
     let (phi_m, ratio_m) = axis(&mf.second);
     let (phi_s, _) = axis(&sf.second);
-    let turn = if ratio_m >= prm.min_axis_ratio {
-        axis_difference(phi_s - phi_m)
+    let (turn, sigma_turn_rad) = if ratio_m >= prm.min_axis_ratio {
+        (axis_difference(phi_s - phi_m), prm.sigma_turn_rad)
     } else {
-        0.0
+        // No principal axis (a square, a hexagon: any face with a turn symmetry of order three
+        // or more has round second moments): the lowest angular harmonic the face has tells
+        // its turn, modulo that symmetry.
+        match harmonic_turn(
+            &whole,
+            &face_pts,
+            &mf.centroid,
+            &scene_pts,
+            &sf.centroid,
+            prm,
+        ) {
+            Some(t) => (t, prm.sigma_harmonic_turn_rad),
+            None => (0.0, prm.sigma_turn_rad),
+        }
     };
     if turn.abs() > prm.max_told_turn_rad {
         tracing::trace!(turn_deg = turn.to_degrees(), "face: turn too large");
@@ -492,6 +615,7 @@ pub fn align(
         pivot,
         shift: u * shift.x + v * shift.y,
         turn,
+        sigma_turn_rad,
         in_plane: [u, v],
         handedness,
         placed,
@@ -544,6 +668,8 @@ pub struct FaceFit {
     pub shift: Vector3<f64>,
     /// Turn about the normal, rad.
     pub turn: f64,
+    /// How well the turn is known (1 σ), rad.
+    pub sigma_turn_rad: f64,
     /// A basis of the face's plane.
     pub in_plane: [Vector3<f64>; 2],
     /// Whether the face's outline is the scene's the right way round.
@@ -622,7 +748,7 @@ impl FaceFit {
             (
                 row(self.normal, Vector3::zeros()),
                 self.turn,
-                prm.sigma_turn_rad,
+                self.sigma_turn_rad,
             ),
         ];
         let mut f = Matrix6::zeros();
@@ -675,26 +801,40 @@ pub(crate) mod tests {
         let dir = tempfile::tempdir().unwrap();
         let names = hw::partgen::write_set(dir.path(), 7, 3).unwrap();
         let part = Arc::new(PartModel::load(dir.path(), &names[k]).unwrap());
-        let scene = SimScene::lone(part.clone(), 0.4).unwrap();
+        lone_part_seen_from(part, noise, position_mm, 0.4, 3, 1)
+    }
+
+    /// `part` alone, lying flat turned by `yaw`, seen from `position_mm` (looking at the
+    /// origin), the camera's noise drawn from `seed`, at 640 × 512 (focal length 700 px) times
+    /// `scale`.
+    fn lone_part_seen_from(
+        part: Arc<PartModel>,
+        noise: NoiseModel,
+        position_mm: [f64; 3],
+        yaw: f64,
+        seed: u64,
+        scale: u32,
+    ) -> (Model, Isometry3<f64>, Vec<PointXyz>, hw::FrameInfo) {
+        let scene = SimScene::lone(part.clone(), yaw).unwrap();
         let truth = scene.parts[0].base_from_part;
         let cfg = SimCameraConfig {
-            width: 640,
-            height: 512,
-            focal_length_px: 700.0,
+            width: 640 * scale,
+            height: 512 * scale,
+            focal_length_px: 700.0 * scale as f64,
             position_mm,
             look_at_mm: [0.0, 0.0, 0.0],
             noise_model: noise,
-            seed: 3,
+            seed,
             ..Default::default()
         };
         let mut cam = SimCamera::new(cfg, scene);
-        let mut pts = vec![PointXyz::NAN; 640 * 512];
+        let mut pts = vec![PointXyz::NAN; (640 * 512 * scale * scale) as usize];
         let info = cam.capture(&mut pts).unwrap();
         let model = Model::new(&part, domain::model::DEFAULT_SPACING_M).unwrap();
         (model, truth, pts, info)
     }
 
-    /// The scorer's scene of a 640 × 512 frame.
+    /// The scorer's scene of a frame.
     pub(crate) fn scene_of<'a>(pts: &'a [PointXyz], info: &hw::FrameInfo) -> ScoreScene<'a> {
         let index_points: Vec<[f32; 3]> = pts
             .iter()
@@ -704,8 +844,8 @@ pub(crate) mod tests {
         ScoreScene {
             view: CloudView {
                 points: pts,
-                width: 640,
-                height: 512,
+                width: info.width as usize,
+                height: info.height as usize,
                 camera: camera_centre(&info.base_from_camera),
                 pixel_m: 1.0 / info.intrinsics.fx,
             },
@@ -762,6 +902,50 @@ pub(crate) mod tests {
                     r.to_degrees()
                 );
             }
+        }
+    }
+
+    /// A face with no principal axis (the shipped hexagonal prism's, lying flat under an overhead
+    /// camera at the cell's 1280 × 1024) is turned by its sixth angular harmonic: a posture
+    /// turned 3° either way about the prism's axis comes back to within 1.2° (structured light)
+    /// and 2.5° (active stereo) at every one of ten yaws, and within 0.6° / 1.2° on average
+    /// (the harmonic is told modulo 60°; without it the turn stays at 3°).
+    #[test]
+    fn a_hexagon_seen_from_above_is_turned_back_by_its_outline() {
+        let parts = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts");
+        let part = Arc::new(PartModel::load(&parts, "hex-prism").unwrap());
+        let prm = FaceParams::default();
+        for (noise, worst, mean) in [
+            (NoiseModel::StructuredLight, 1.2, 0.6),
+            (NoiseModel::ActiveStereo, 2.5, 1.2),
+        ] {
+            let mut sum = 0.0;
+            let mut n = 0;
+            for seed in 3..13u64 {
+                let yaw = (seed as f64 * 0.77).sin() * 3.0;
+                let (model, truth, pts, info) =
+                    lone_part_seen_from(part.clone(), noise, [0.0, 0.0, 1000.0], yaw, seed, 2);
+                let scene = scene_of(&pts, &info);
+                let on = top(&model, &truth);
+                for turn_deg in [3.0f64, -3.0] {
+                    let c = truth.translation.vector;
+                    let rot =
+                        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), turn_deg.to_radians());
+                    let off = Translation3::from(c) * rot * Translation3::from(-c) * truth;
+                    let fit = align(&model, &off, &scene, &Vector3::z(), &on, 1, &prm)
+                        .unwrap_or_else(|| panic!("{noise:?} seed {seed}: not aligned"));
+                    let (_, r) = crate::pose_error(&fit.apply(&off), &truth, &model.symmetry);
+                    let r = r.to_degrees();
+                    assert!(
+                        r < worst,
+                        "{noise:?} seed {seed}, turned {turn_deg}°: {r:.2}° off after the fit"
+                    );
+                    sum += r;
+                    n += 1;
+                }
+            }
+            let mean_deg = sum / n as f64;
+            assert!(mean_deg < mean, "{noise:?}: {mean_deg:.2}° off on average");
         }
     }
 
@@ -1028,6 +1212,7 @@ mod fuse_tests {
             pivot: Point3::new(0.05, -0.02, 0.03),
             shift: Vector3::new(0.002, -0.001, 0.0),
             turn: 2f64.to_radians(),
+            sigma_turn_rad: FaceParams::default().sigma_turn_rad,
             in_plane: [Vector3::x(), Vector3::y()],
             handedness: Handedness::Same,
             placed: true,

@@ -397,7 +397,7 @@ impl GateBench {
                         && right != (j.probability >= cfg.gate.accept_probability)
                     {
                         eprintln!(
-                            "{} {label} bin {b} {}: p = {:.3}; {}",
+                            "{} {label} bin {b} {}: p = {:.3}; {}{}",
                             if right {
                                 "false reject"
                             } else {
@@ -405,7 +405,8 @@ impl GateBench {
                             },
                             parts[target].name,
                             j.probability,
-                            j.explanation
+                            j.explanation,
+                            error_detail(&f.base_from_part, &truths, &m.model.symmetry)
                         );
                     }
                     cs.push(Case {
@@ -421,4 +422,51 @@ impl GateBench {
         }
         Ok((all, by_cat))
     }
+}
+
+/// How a detection is off the nearest true instance (by position), modulo the symmetry: the
+/// position error in the base frame and the rotation error's angle and axis in the part's frame
+/// (a flat part turned about its own axis, a bar slid along its length), for the verbose output.
+fn error_detail(
+    est: &nalgebra::Isometry3<f64>,
+    truths: &[nalgebra::Isometry3<f64>],
+    symmetry: &[nalgebra::UnitQuaternion<f64>],
+) -> String {
+    let Some(t) = truths.iter().min_by(|a, b| {
+        let d =
+            |p: &nalgebra::Isometry3<f64>| (p.translation.vector - est.translation.vector).norm();
+        d(a).total_cmp(&d(b))
+    }) else {
+        return String::new();
+    };
+    let id = [nalgebra::UnitQuaternion::identity()];
+    let group = if symmetry.is_empty() {
+        &id[..]
+    } else {
+        symmetry
+    };
+    let Some((angle, axis)) = group
+        .iter()
+        .map(|g| {
+            let d = (t.rotation * g).inverse() * est.rotation;
+            (
+                d.angle(),
+                d.axis().map(|a| a.into_inner()).unwrap_or_default(),
+            )
+        })
+        .min_by(|a, b| a.0.total_cmp(&b.0))
+    else {
+        return String::new();
+    };
+    let dp = (est.translation.vector - t.translation.vector) * 1e3;
+    format!(
+        " [off by ({:.2}, {:.2}, {:.2}) mm and {:.2}° about ({:.2}, {:.2}, {:.2}) of the part]",
+        dp.x,
+        dp.y,
+        dp.z,
+        angle.to_degrees(),
+        axis.x,
+        axis.y,
+        axis.z
+    )
 }
