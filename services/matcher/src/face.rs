@@ -82,6 +82,9 @@ pub struct FaceParams {
     /// … whose strength (|Σ w zⁿ| over Σ w |z|ⁿ) is at least this (a regular hexagon's sixth:
     /// 0.24, a square's fourth: 0.43; the second of a face at `min_axis_ratio`: 0.07).
     pub min_harmonic: f64,
+    /// An angle where the scene's outline and the seen model face's differ by more than this
+    /// is left out of the harmonic, metres (a turn of 8° moves a 25 mm corner 3.5 mm).
+    pub outline_agreement_m: f64,
     /// The outline's handedness is judged only when its lopsidedness (third moments over size³)
     /// is at least this, and the outlines disagree by at least this much.
     pub min_skew: f64,
@@ -111,6 +114,7 @@ impl Default for FaceParams {
             min_axis_ratio: 1.15,
             max_harmonic: 8,
             min_harmonic: 0.07,
+            outline_agreement_m: 0.003,
             min_skew: 0.03,
             skew_ratio: 1.5,
         }
@@ -306,7 +310,17 @@ fn harmonic_turn(
         let (m, most) = harmonic(&wo, &wo, n);
         most > 0.0 && m.norm() >= prm.min_harmonic * most
     })?;
-    let (mo, so) = (outline(model, model_centre), outline(scene, scene_centre));
+    let (mut mo, mut so) = (outline(model, model_centre), outline(scene, scene_centre));
+    // A bin where the scene's outline runs far beyond the model's (a neighbour's face at the
+    // same height, touching) or falls far short (something nearer hides it) is not this face's
+    // outline: left out of both.
+    for (m, s) in mo.iter_mut().zip(so.iter_mut()) {
+        if let (Some(a), Some(b)) = (*m, *s)
+            && (a - b).abs() > prm.outline_agreement_m
+        {
+            (*m, *s) = (None, None);
+        }
+    }
     let (m, m_most) = harmonic(&mo, &so, n);
     let (s, s_most) = harmonic(&so, &mo, n);
     let clear =
