@@ -79,8 +79,9 @@ pub struct FaceParams {
     /// A face without principal axes is turned by its lowest angular harmonic of order three up
     /// to this one ([`harmonic_turn`])…
     pub max_harmonic: u32,
-    /// … whose strength (|Σ w zⁿ| over Σ w |z|ⁿ) is at least this (a regular hexagon's sixth:
-    /// 0.24, a square's fourth: 0.43; the second of a face at `min_axis_ratio`: 0.07).
+    /// … whose strength (|∫ zⁿ dA| over ∫ |z|ⁿ dA of the face filled out to its outline,
+    /// [`harmonic`]) is at least this (a regular hexagon's sixth: 0.24, a square's fourth:
+    /// 0.43; the second of a face at `min_axis_ratio`: 0.07).
     pub min_harmonic: f64,
     /// An angle where the scene's outline and the seen model face's differ by more than this
     /// is left out of the harmonic, metres (a turn of 8° moves a 25 mm corner 3.5 mm).
