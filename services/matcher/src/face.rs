@@ -311,14 +311,21 @@ fn harmonic_turn(
         let (m, most) = harmonic(&wo, &wo, n);
         most > 0.0 && m.norm() >= prm.min_harmonic * most
     })?;
-    let (mut mo, mut so) = (outline(model, model_centre), outline(scene, scene_centre));
-    // A bin where the scene's outline runs far beyond the model's (a neighbour's face at the
-    // same height, touching) or falls far short (something nearer hides it) is not this face's
-    // outline: left out of both.
-    for (m, s) in mo.iter_mut().zip(so.iter_mut()) {
-        if let (Some(a), Some(b)) = (*m, *s)
-            && (a - b).abs() > prm.outline_agreement_m
-        {
+    // All three outlines from the whole face's centre (the scene's moved with the seen parts'
+    // centroids). Where something nearer hides part of the face, the seen part ends at the
+    // occluder's edge, which stays where it is whatever the posture's turn: only the angles
+    // where the seen outline is the face's own edge are compared.
+    let (mut mo, mut so) = (
+        outline(model, &wc),
+        outline(scene, &(scene_centre + (wc - model_centre))),
+    );
+    for ((m, s), w) in mo.iter_mut().zip(so.iter_mut()).zip(&wo) {
+        let own_edge = matches!((*m, w), (Some(a), Some(b)) if (a - b).abs() <= 0.25 * prm.outline_agreement_m);
+        // A bin where the scene's outline runs far beyond the model's (a neighbour's face at
+        // the same height, touching) or falls far short is not this face's outline either.
+        let agrees =
+            matches!((*m, *s), (Some(a), Some(b)) if (a - b).abs() <= prm.outline_agreement_m);
+        if !own_edge || !agrees {
             (*m, *s) = (None, None);
         }
     }
@@ -545,23 +552,37 @@ pub fn align(
     }
     let (phi_m, ratio_m) = axis(&mf.second);
     let (phi_s, _) = axis(&sf.second);
-    let (turn, sigma_turn_rad) = if ratio_m >= prm.min_axis_ratio {
-        (axis_difference(phi_s - phi_m), prm.sigma_turn_rad)
-    } else {
-        // No principal axis (a square, a hexagon: any face with a turn symmetry of order three
-        // or more has round second moments): the lowest angular harmonic the face has tells
-        // its turn, modulo that symmetry.
-        match harmonic_turn(
+    // A face with no principal axis (a square, a hexagon: any face with a turn symmetry of
+    // order three or more has round second moments) is turned by the lowest angular harmonic it
+    // has, modulo that symmetry — also when part of it is hidden and the seen part has axes:
+    // those axes turn it only as weakly as any face's (σ 3°), the harmonic as well as a whole
+    // face's.
+    let round = {
+        let mut a = Acc::default();
+        for (w, f) in &whole {
+            a.add(*w, *f);
+        }
+        a.finish()
+            .is_some_and(|m| axis(&m.second).1 < prm.min_axis_ratio)
+    };
+    let by_harmonic = if round {
+        harmonic_turn(
             &whole,
             &face_pts,
             &mf.centroid,
             &scene_pts,
             &sf.centroid,
             prm,
-        ) {
-            Some(t) => (t, prm.sigma_harmonic_turn_rad),
-            None => (0.0, prm.sigma_turn_rad),
+        )
+    } else {
+        None
+    };
+    let (turn, sigma_turn_rad) = match by_harmonic {
+        Some(t) => (t, prm.sigma_harmonic_turn_rad),
+        None if ratio_m >= prm.min_axis_ratio => {
+            (axis_difference(phi_s - phi_m), prm.sigma_turn_rad)
         }
+        None => (0.0, prm.sigma_turn_rad),
     };
     if turn.abs() > prm.max_told_turn_rad {
         tracing::trace!(turn_deg = turn.to_degrees(), "face: turn too large");
