@@ -985,6 +985,89 @@ pub(crate) mod tests {
         }
     }
 
+    /// A hexagon partly hidden by something nearer (a block held 10 mm above it, over its
+    /// outer third) is still turned by its harmonic, not by its seen part's axes (which it has:
+    /// with the rule "harmonic only where the seen part has no axes" this test fails). At the
+    /// true pose the turn found is within 1° of 0, and a posture turned 3° either way comes back
+    /// as well as a whole hexagon's (`a_hexagon_seen_from_above_is_turned_back_by_its_outline`),
+    /// with either sensor model. (Leaving out the occluder's edge is not what this set-up
+    /// tests: here the result is the same without it; it mattered in a pile of prisms, see
+    /// BENCHMARKS.md, Matcher, 2026-12-23 evening.)
+    #[test]
+    fn a_partly_hidden_hexagon_is_turned_by_its_own_edges() {
+        let parts = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts");
+        let hex = Arc::new(PartModel::load(&parts, "hex-prism").unwrap());
+        let block = Arc::new(PartModel::load(&parts, "calibration-block").unwrap());
+        let prm = FaceParams::default();
+        for (noise, worst) in [
+            (NoiseModel::StructuredLight, 1.2),
+            (NoiseModel::ActiveStereo, 2.5),
+        ] {
+            for (seed, yaw) in [(3u64, 0.4), (4, 1.3), (5, -0.7)] {
+                let lone = SimScene::lone(hex.clone(), yaw).unwrap();
+                let truth = lone.parts[0].base_from_part;
+                // The block's bottom 10 mm above the prism's top, its edge 8 mm past the centre.
+                let over = Isometry3::translation(0.048, 0.0, 0.050);
+                let scene = SimScene::from_parts(
+                    &hw::scene::BinConfig::default(),
+                    vec![hex.clone(), block.clone()],
+                    vec![
+                        hw::scene::PlacedPart {
+                            model: 0,
+                            base_from_part: truth,
+                        },
+                        hw::scene::PlacedPart {
+                            model: 1,
+                            base_from_part: over,
+                        },
+                    ],
+                )
+                .unwrap();
+                let cfg = SimCameraConfig {
+                    width: 1280,
+                    height: 1024,
+                    focal_length_px: 1400.0,
+                    position_mm: [0.0, 0.0, 1000.0],
+                    look_at_mm: [0.0, 0.0, 0.0],
+                    noise_model: noise,
+                    seed,
+                    ..Default::default()
+                };
+                let mut cam = SimCamera::new(cfg, scene);
+                let mut pts = vec![PointXyz::NAN; 1280 * 1024];
+                let info = cam.capture(&mut pts).unwrap();
+                let model = Model::new(&hex, domain::model::DEFAULT_SPACING_M).unwrap();
+                let scene = scene_of(&pts, &info);
+                let on = top(&model, &truth);
+                let at_truth = align(&model, &truth, &scene, &Vector3::z(), &on, 1, &prm)
+                    .unwrap_or_else(|| panic!("{noise:?} seed {seed}: not aligned at the truth"));
+                assert_eq!(
+                    at_truth.sigma_turn_rad, prm.sigma_harmonic_turn_rad,
+                    "{noise:?} seed {seed}: not turned by the harmonic"
+                );
+                assert!(
+                    at_truth.turn.abs() < 1f64.to_radians(),
+                    "{noise:?} seed {seed}: turned {:.2}° at the truth",
+                    at_truth.turn.to_degrees()
+                );
+                for turn_deg in [3.0f64, -3.0] {
+                    let c = truth.translation.vector;
+                    let rot =
+                        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), turn_deg.to_radians());
+                    let off = Translation3::from(c) * rot * Translation3::from(-c) * truth;
+                    let fit = align(&model, &off, &scene, &Vector3::z(), &on, 1, &prm)
+                        .unwrap_or_else(|| panic!("{noise:?} seed {seed}: not aligned"));
+                    let (_, r) = crate::pose_error(&fit.apply(&off), &truth, &model.symmetry);
+                    assert!(
+                        r.to_degrees() < worst,
+                        "{noise:?} seed {seed}, turned {turn_deg}°: {:.2}° off after the fit",
+                        r.to_degrees()
+                    );
+                }
+            }
+        }
+    }
+
     /// A flat part turned over (about an axis in its top face, its top kept at the same
     /// height) or by a half turn in its face sits on the seen face with the same centroid and
     /// axes; the outline's third moments tell, and the turned posture comes back to the truth.
