@@ -853,6 +853,20 @@ pub(crate) mod tests {
     ) -> (Model, Isometry3<f64>, Vec<PointXyz>, hw::FrameInfo) {
         let scene = SimScene::lone(part.clone(), yaw).unwrap();
         let truth = scene.parts[0].base_from_part;
+        let (pts, info) = render(scene, noise, position_mm, seed, scale);
+        let model = Model::new(&part, domain::model::DEFAULT_SPACING_M).unwrap();
+        (model, truth, pts, info)
+    }
+
+    /// `scene` seen from `position_mm` (looking at the origin) at 640 × 512 (focal length
+    /// 700 px) times `scale`, the camera's noise drawn from `seed`.
+    fn render(
+        scene: SimScene,
+        noise: NoiseModel,
+        position_mm: [f64; 3],
+        seed: u64,
+        scale: u32,
+    ) -> (Vec<PointXyz>, hw::FrameInfo) {
         let cfg = SimCameraConfig {
             width: 640 * scale,
             height: 512 * scale,
@@ -866,8 +880,35 @@ pub(crate) mod tests {
         let mut cam = SimCamera::new(cfg, scene);
         let mut pts = vec![PointXyz::NAN; (640 * 512 * scale * scale) as usize];
         let info = cam.capture(&mut pts).unwrap();
-        let model = Model::new(&part, domain::model::DEFAULT_SPACING_M).unwrap();
-        (model, truth, pts, info)
+        (pts, info)
+    }
+
+    /// How far (degrees, modulo the symmetry) the posture `truth` turned by `turn_deg` about the
+    /// vertical through its origin is still off after one face alignment on the plane through
+    /// `on`.
+    fn turned_back(
+        model: &Model,
+        truth: &Isometry3<f64>,
+        scene: &ScoreScene,
+        on: &Point3<f64>,
+        turn_deg: f64,
+    ) -> f64 {
+        let c = truth.translation.vector;
+        let rot = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), turn_deg.to_radians());
+        let off = Translation3::from(c) * rot * Translation3::from(-c) * truth;
+        let fit = align(
+            model,
+            &off,
+            scene,
+            &Vector3::z(),
+            on,
+            1,
+            &FaceParams::default(),
+        )
+        .unwrap_or_else(|| panic!("turned {turn_deg}°: not aligned"));
+        crate::pose_error(&fit.apply(&off), truth, &model.symmetry)
+            .1
+            .to_degrees()
     }
 
     /// The scorer's scene of a frame.
@@ -950,7 +991,6 @@ pub(crate) mod tests {
     fn a_hexagon_seen_from_above_is_turned_back_by_its_outline() {
         let parts = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts");
         let part = Arc::new(PartModel::load(&parts, "hex-prism").unwrap());
-        let prm = FaceParams::default();
         for (noise, worst, mean) in [
             (NoiseModel::StructuredLight, 1.2, 0.6),
             (NoiseModel::ActiveStereo, 2.5, 1.2),
@@ -964,14 +1004,7 @@ pub(crate) mod tests {
                 let scene = scene_of(&pts, &info);
                 let on = top(&model, &truth);
                 for turn_deg in [3.0f64, -3.0] {
-                    let c = truth.translation.vector;
-                    let rot =
-                        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), turn_deg.to_radians());
-                    let off = Translation3::from(c) * rot * Translation3::from(-c) * truth;
-                    let fit = align(&model, &off, &scene, &Vector3::z(), &on, 1, &prm)
-                        .unwrap_or_else(|| panic!("{noise:?} seed {seed}: not aligned"));
-                    let (_, r) = crate::pose_error(&fit.apply(&off), &truth, &model.symmetry);
-                    let r = r.to_degrees();
+                    let r = turned_back(&model, &truth, &scene, &on, turn_deg);
                     assert!(
                         r < worst,
                         "{noise:?} seed {seed}, turned {turn_deg}°: {r:.2}° off after the fit"
@@ -1023,19 +1056,7 @@ pub(crate) mod tests {
                     ],
                 )
                 .unwrap();
-                let cfg = SimCameraConfig {
-                    width: 1280,
-                    height: 1024,
-                    focal_length_px: 1400.0,
-                    position_mm: [0.0, 0.0, 1000.0],
-                    look_at_mm: [0.0, 0.0, 0.0],
-                    noise_model: noise,
-                    seed,
-                    ..Default::default()
-                };
-                let mut cam = SimCamera::new(cfg, scene);
-                let mut pts = vec![PointXyz::NAN; 1280 * 1024];
-                let info = cam.capture(&mut pts).unwrap();
+                let (pts, info) = render(scene, noise, [0.0, 0.0, 1000.0], seed, 2);
                 let model = Model::new(&hex, domain::model::DEFAULT_SPACING_M).unwrap();
                 let scene = scene_of(&pts, &info);
                 let on = top(&model, &truth);
@@ -1051,17 +1072,10 @@ pub(crate) mod tests {
                     at_truth.turn.to_degrees()
                 );
                 for turn_deg in [3.0f64, -3.0] {
-                    let c = truth.translation.vector;
-                    let rot =
-                        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), turn_deg.to_radians());
-                    let off = Translation3::from(c) * rot * Translation3::from(-c) * truth;
-                    let fit = align(&model, &off, &scene, &Vector3::z(), &on, 1, &prm)
-                        .unwrap_or_else(|| panic!("{noise:?} seed {seed}: not aligned"));
-                    let (_, r) = crate::pose_error(&fit.apply(&off), &truth, &model.symmetry);
+                    let r = turned_back(&model, &truth, &scene, &on, turn_deg);
                     assert!(
-                        r.to_degrees() < worst,
-                        "{noise:?} seed {seed}, turned {turn_deg}°: {:.2}° off after the fit",
-                        r.to_degrees()
+                        r < worst,
+                        "{noise:?} seed {seed}, turned {turn_deg}°: {r:.2}° off after the fit"
                     );
                 }
             }
