@@ -287,26 +287,20 @@ fn harmonic(outline: &[Option<f64>], both: &[Option<f64>], n: u32) -> (Vector2<f
 /// The turn about the normal that brings the model face's lowest clear angular harmonic of order
 /// three or more (its order n: the turns by 2π/n that leave the face alone) onto the scene's,
 /// in (−π/n, π/n]; `None` when the face has none up to [`FaceParams::max_harmonic`] (a disc) or
-/// the scene's region shows none. The order is the `whole` face's (every sample, hidden or not:
-/// a hidden corner or a sector the scene lacks would make a lower one appear); the turn compares
-/// the seen part of the face, `model`, with the scene, both by their outlines ([`outline`]) over
-/// the angles both fill.
+/// the scene's region shows none. The order is the `whole` face's (every sample, hidden or not,
+/// about its centroid `wc`: a hidden corner or a sector the scene lacks would make a lower one
+/// appear); the turn compares the seen part of the face, `model`, with the scene, both by their
+/// outlines ([`outline`]) over the angles where the seen outline is the face's own edge.
 fn harmonic_turn(
     whole: &[(f64, Vector2<f64>)],
+    wc: &Vector2<f64>,
     model: &[(f64, Vector2<f64>)],
     model_centre: &Vector2<f64>,
     scene: &[(f64, Vector2<f64>)],
     scene_centre: &Vector2<f64>,
     prm: &FaceParams,
 ) -> Option<f64> {
-    let wc = {
-        let area: f64 = whole.iter().map(|(w, _)| w).sum();
-        if area <= 0.0 {
-            return None;
-        }
-        whole.iter().map(|(w, p)| p * *w).sum::<Vector2<f64>>() / area
-    };
-    let wo = outline(whole, &wc);
+    let wo = outline(whole, wc);
     let n = (3..=prm.max_harmonic).find(|&n| {
         let (m, most) = harmonic(&wo, &wo, n);
         most > 0.0 && m.norm() >= prm.min_harmonic * most
@@ -316,7 +310,7 @@ fn harmonic_turn(
     // occluder's edge, which stays where it is whatever the posture's turn: only the angles
     // where the seen outline is the face's own edge are compared.
     let (mut mo, mut so) = (
-        outline(model, &wc),
+        outline(model, wc),
         outline(scene, &(scene_centre + (wc - model_centre))),
     );
     for ((m, s), w) in mo.iter_mut().zip(so.iter_mut()).zip(&wo) {
@@ -557,25 +551,24 @@ pub fn align(
     // has, modulo that symmetry — also when part of it is hidden and the seen part has axes:
     // those axes turn it only as weakly as any face's (σ 3°), the harmonic as well as a whole
     // face's.
-    let round = {
+    let whole_face = {
         let mut a = Acc::default();
         for (w, f) in &whole {
             a.add(*w, *f);
         }
         a.finish()
-            .is_some_and(|m| axis(&m.second).1 < prm.min_axis_ratio)
     };
-    let by_harmonic = if round {
-        harmonic_turn(
+    let by_harmonic = match whole_face {
+        Some(wf) if axis(&wf.second).1 < prm.min_axis_ratio => harmonic_turn(
             &whole,
+            &wf.centroid,
             &face_pts,
             &mf.centroid,
             &scene_pts,
             &sf.centroid,
             prm,
-        )
-    } else {
-        None
+        ),
+        _ => None,
     };
     let (turn, sigma_turn_rad) = match by_harmonic {
         Some(t) => (t, prm.sigma_harmonic_turn_rad),

@@ -1140,6 +1140,30 @@ pub fn same_instance(
     e_pos < pos_m && e_rot < rot_rad
 }
 
+/// `truth · g` for the symmetry g that brings it closest in orientation to `est`: the same
+/// pose of the part, written as near `est` as its symmetry allows.
+pub fn closest_equivalent(
+    est: &Isometry3<f64>,
+    truth: &Isometry3<f64>,
+    symmetry: &[UnitQuaternion<f64>],
+) -> Isometry3<f64> {
+    let id = [UnitQuaternion::identity()];
+    let group = if symmetry.is_empty() {
+        &id[..]
+    } else {
+        symmetry
+    };
+    group
+        .iter()
+        .map(|g| truth * Isometry3::from_parts(nalgebra::Translation3::identity(), *g))
+        .min_by(|a, b| {
+            est.rotation
+                .angle_to(&a.rotation)
+                .total_cmp(&est.rotation.angle_to(&b.rotation))
+        })
+        .unwrap_or(*truth)
+}
+
 /// Position and rotation error between an estimate and the truth, modulo the symmetry group:
 /// min over symmetries g of the error between `est` and `truth · g`.
 pub fn pose_error(
@@ -1147,37 +1171,37 @@ pub fn pose_error(
     truth: &Isometry3<f64>,
     symmetry: &[UnitQuaternion<f64>],
 ) -> (f64, f64) {
-    let mut best = (f64::INFINITY, f64::INFINITY);
-    let id = [UnitQuaternion::identity()];
-    let group = if symmetry.is_empty() {
-        &id[..]
-    } else {
-        symmetry
-    };
-    for g in group {
-        let t = truth * Isometry3::from_parts(nalgebra::Translation3::identity(), *g);
-        // The part origin lies on every symmetry axis, so position error is symmetry-free; the
-        // rotation error is the angle between the orientations.
-        let ep = (est.translation.vector - t.translation.vector).norm();
-        let er = est.rotation.angle_to(&t.rotation);
-        if er < best.1 {
-            best = (ep, er);
-        }
-    }
-    best
+    let t = closest_equivalent(est, truth, symmetry);
+    // The part origin lies on every symmetry axis, so position error is symmetry-free; the
+    // rotation error is the angle between the orientations.
+    (
+        (est.translation.vector - t.translation.vector).norm(),
+        est.rotation.angle_to(&t.rotation),
+    )
 }
 
-/// The error of `est` against the nearest of `truths` (by position), modulo the symmetry group;
+/// The nearest of `truths` to `est` (by position) as [`closest_equivalent`] writes it; `None`
+/// if there is no truth.
+pub fn nearest_equivalent<'a>(
+    est: &Isometry3<f64>,
+    truths: impl IntoIterator<Item = &'a Isometry3<f64>>,
+    symmetry: &[UnitQuaternion<f64>],
+) -> Option<Isometry3<f64>> {
+    let d = |t: &Isometry3<f64>| (t.translation.vector - est.translation.vector).norm();
+    truths
+        .into_iter()
+        .min_by(|a, b| d(a).total_cmp(&d(b)))
+        .map(|t| closest_equivalent(est, t, symmetry))
+}
+
+/// The error of `est` against the nearest of `truths` (by position), modulo the symmetry;
 /// `None` if there is no truth.
 pub fn nearest_pose_error<'a>(
     est: &Isometry3<f64>,
     truths: impl IntoIterator<Item = &'a Isometry3<f64>>,
     symmetry: &[UnitQuaternion<f64>],
 ) -> Option<(f64, f64)> {
-    truths
-        .into_iter()
-        .map(|t| pose_error(est, t, symmetry))
-        .min_by(|a, b| a.0.total_cmp(&b.0))
+    nearest_equivalent(est, truths, symmetry).map(|t| pose_error(est, &t, &[]))
 }
 
 #[cfg(test)]

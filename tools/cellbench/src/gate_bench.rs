@@ -432,39 +432,18 @@ fn error_detail(
     truths: &[nalgebra::Isometry3<f64>],
     symmetry: &[nalgebra::UnitQuaternion<f64>],
 ) -> String {
-    let Some(t) = truths.iter().min_by(|a, b| {
-        let d =
-            |p: &nalgebra::Isometry3<f64>| (p.translation.vector - est.translation.vector).norm();
-        d(a).total_cmp(&d(b))
-    }) else {
+    let Some(t) = matcher::nearest_equivalent(est, truths, symmetry) else {
         return String::new();
     };
-    let id = [nalgebra::UnitQuaternion::identity()];
-    let group = if symmetry.is_empty() {
-        &id[..]
-    } else {
-        symmetry
-    };
-    let Some((angle, axis)) = group
-        .iter()
-        .map(|g| {
-            let d = (t.rotation * g).inverse() * est.rotation;
-            (
-                d.angle(),
-                d.axis().map(|a| a.into_inner()).unwrap_or_default(),
-            )
-        })
-        .min_by(|a, b| a.0.total_cmp(&b.0))
-    else {
-        return String::new();
-    };
+    let d = t.rotation.inverse() * est.rotation;
+    let axis = d.axis().map(|a| a.into_inner()).unwrap_or_default();
     let dp = (est.translation.vector - t.translation.vector) * 1e3;
     format!(
         " [off by ({:.2}, {:.2}, {:.2}) mm and {:.2}° about ({:.2}, {:.2}, {:.2}) of the part]",
         dp.x,
         dp.y,
         dp.z,
-        angle.to_degrees(),
+        d.angle().to_degrees(),
         axis.x,
         axis.y,
         axis.z
