@@ -397,7 +397,7 @@ impl GateBench {
                         && right != (j.probability >= cfg.gate.accept_probability)
                     {
                         eprintln!(
-                            "{} {label} bin {b} {}: p = {:.3}; {}{}",
+                            "{} {label} bin {b} {}: p = {:.3}; {}{}{}",
                             if right {
                                 "false reject"
                             } else {
@@ -406,7 +406,12 @@ impl GateBench {
                             parts[target].name,
                             j.probability,
                             j.explanation,
-                            error_detail(&f.base_from_part, &truths, &m.model.symmetry)
+                            error_detail(&f.base_from_part, &truths, &m.model.symmetry),
+                            if right {
+                                String::new()
+                            } else {
+                                nearest_part(&scene, &f.base_from_part, seed)
+                            }
                         );
                     }
                     cs.push(Case {
@@ -427,6 +432,27 @@ impl GateBench {
 /// How a detection is off the nearest true instance (by position), modulo the symmetry: the
 /// position error in the base frame and the rotation error's angle and axis in the part's frame
 /// (a flat part turned about its own axis, a bar slid along its length), for the verbose output.
+/// Where a wrong detection lies among the bin's parts of every type, for a person reading the
+/// verbose lines: the part whose origin is nearest and how far, and the bin's seed (to render
+/// the frame again: `SimScene::generate` with this bench's layout and that seed).
+fn nearest_part(scene: &SimScene, est: &nalgebra::Isometry3<f64>, seed: u64) -> String {
+    let near = scene
+        .parts
+        .iter()
+        .map(|p| {
+            let d = (p.base_from_part.translation.vector - est.translation.vector).norm();
+            (d, &scene.models[p.model].name)
+        })
+        .min_by(|a, b| a.0.total_cmp(&b.0));
+    match near {
+        Some((d, name)) => format!(
+            " [nearest part of any type: {name}, {:.0} mm from the estimate's origin; bin seed {seed}]",
+            d * 1e3
+        ),
+        None => format!(" [bin seed {seed}]"),
+    }
+}
+
 fn error_detail(
     est: &nalgebra::Isometry3<f64>,
     truths: &[nalgebra::Isometry3<f64>],
