@@ -68,6 +68,13 @@ pub struct FaceParams {
     /// 2–5° off while its information said ≈ 0.7° (gate bench, overhead stereo; 1° there left
     /// 8 wrong detections accepted, 0.3° 6).
     pub sigma_harmonic_turn_rad: f64,
+    /// A face with axes is turned by its outline ([`outline_turn`]) when its outline lies at
+    /// least this many pixels from its centre (RMS): resolved that finely the outline is the
+    /// finer measure of the turn (1280 × 1024 at 1 m, generated parts and the calibration block
+    /// lying flat: 0.24° / 0.37° off on average with structured light / stereo), coarser it is not
+    /// (640 × 512: 0.98°, and a slid extrusion left 3° off while its least-squares σ claimed
+    /// 0.2°; the axes were right there).
+    pub min_outline_radius_px: f64,
     /// The ICP residual σ is taken as at least this when the two are weighed, metres.
     pub min_sigma_m: f64,
     /// The face is not consulted when the surfaces' in-plane information is this many times
@@ -105,6 +112,7 @@ impl Default for FaceParams {
             sigma_shift_m: 0.001,
             sigma_turn_rad: 3f64.to_radians(),
             sigma_harmonic_turn_rad: 0.3f64.to_radians(),
+            min_outline_radius_px: 25.0,
             min_sigma_m: 0.0003,
             pinned_ratio: 25.0,
             max_shift_m: 0.004,
@@ -341,6 +349,117 @@ fn harmonic_turn(
     Some(d / n as f64)
 }
 
+/// The turn about the normal that lays the seen model face's outline onto the scene's, with
+/// its 1 σ, for a face of any shape: the turn within ±[`FaceParams::max_turn_rad`] with the
+/// least mean squared difference of the two outlines ([`outline`], from the whole face's centre
+/// `wc`) over the angles where the seen outline is the face's own edge and the scene's agrees
+/// with it, refined by a parabola. σ is a one-parameter least-squares fit's (the residual over
+/// the curvature and the angles compared), at least [`FaceParams::sigma_harmonic_turn_rad`]:
+/// neighbouring angles share their errors, so the formula flatters (at 640 × 512 it claimed 0.2°
+/// for a turn 3° off), which is why a face resolved coarser than
+/// [`FaceParams::min_outline_radius_px`] (`pixel_m`: a pixel's footprint on the face) is left
+/// to its axes. `None` then, when fewer than 60° of outline can be compared, or when the best
+/// turn lies at the range's end (a larger turn is the axes' to find). Where a face's second moments give it axes, those axes turn it only weakly
+/// (σ 3°: under stereo they are pulled by the same outline losses as ICP), and ICP's turn about
+/// the normal of a part lying flat under an overhead camera comes from the outline's mixed
+/// pixels matched to side walls it does not see; the outline itself, bin by bin, is the
+/// better-measured thing.
+#[allow(clippy::too_many_arguments)]
+fn outline_turn(
+    whole: &[(f64, Vector2<f64>)],
+    wc: &Vector2<f64>,
+    model: &[(f64, Vector2<f64>)],
+    model_centre: &Vector2<f64>,
+    scene: &[(f64, Vector2<f64>)],
+    scene_centre: &Vector2<f64>,
+    pixel_m: f64,
+    prm: &FaceParams,
+) -> Option<(f64, f64)> {
+    let so = outline(scene, &(scene_centre + (wc - model_centre)));
+    // The angles compared: chosen once, at no turn, so every turn is judged on the same ones.
+    let (mo, wo) = (outline(model, wc), outline(whole, wc));
+    // Resolved finely enough: the face's outline radius this many pixels at least.
+    let radii: Vec<f64> = wo.iter().flatten().copied().collect();
+    let r_rms = (radii.iter().map(|r| r * r).sum::<f64>() / radii.len().max(1) as f64).sqrt();
+    if r_rms < prm.min_outline_radius_px * pixel_m {
+        return None;
+    }
+    let mask: Vec<bool> = (0..OUTLINE_BINS)
+        .map(|i| {
+            let own = matches!((mo[i], wo[i]), (Some(a), Some(b)) if (a - b).abs() <= 0.25 * prm.outline_agreement_m);
+            let agrees = matches!((mo[i], so[i]), (Some(a), Some(b)) if (a - b).abs() <= prm.outline_agreement_m);
+            own && agrees
+        })
+        .collect();
+    let bins = mask.iter().filter(|m| **m).count();
+    if bins < OUTLINE_BINS / 6 {
+        return None;
+    }
+    // The model's outline at a fine angular step (0.25°), once: a turn by whole fine steps only
+    // shifts it, so no turn needs the samples again.
+    let fine_per_bin = 12usize;
+    let fine_bins = OUTLINE_BINS * fine_per_bin;
+    let tau = 2.0 * std::f64::consts::PI;
+    let mut fine = vec![None::<f64>; fine_bins];
+    for (_, q) in model {
+        let d = q - wc;
+        let r = d.norm();
+        if r <= 0.0 {
+            continue;
+        }
+        let at = ((d.y.atan2(d.x).rem_euclid(tau) / tau) * fine_bins as f64) as usize;
+        if let Some(f) = fine.get_mut(at.min(fine_bins - 1)) {
+            *f = Some(f.map_or(r, |x: f64| x.max(r)));
+        }
+    }
+    let cost_steps = |i: i64| -> Option<f64> {
+        let (mut sum, mut n) = (0.0, 0usize);
+        for b in (0..OUTLINE_BINS).filter(|&b| mask[b]) {
+            let mut m: Option<f64> = None;
+            for j in 0..fine_per_bin {
+                let at = ((b * fine_per_bin + j) as i64 - i).rem_euclid(fine_bins as i64) as usize;
+                if let Some(r) = fine[at] {
+                    m = Some(m.map_or(r, |x| x.max(r)));
+                }
+            }
+            if let (Some(x), Some(y)) = (m, so[b]) {
+                sum += (x - y).powi(2);
+                n += 1;
+            }
+        }
+        // A turn that leaves half the compared angles without a model outline is not judged.
+        (n * 2 >= bins).then(|| sum / n as f64)
+    };
+    // Every fourth fine step over the range, then every step around the best of those.
+    let step = tau / fine_bins as f64;
+    let coarse = 4i64;
+    let k = (prm.max_turn_rad / step / coarse as f64).floor() as i64 * coarse;
+    let best = |range: &mut dyn Iterator<Item = i64>| {
+        range
+            .filter_map(|i| cost_steps(i).map(|c| (i, c)))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+    };
+    let (ic, _) = best(&mut (-k..=k).step_by(coarse as usize))?;
+    let (i0, c0) = best(&mut ((ic - coarse + 1).max(-k)..=(ic + coarse - 1).min(k)))?;
+    if i0.abs() >= k {
+        return None;
+    }
+    let (cm, cp) = (cost_steps(i0 - 1)?, cost_steps(i0 + 1)?);
+    let curv = (cm + cp - 2.0 * c0) / (step * step);
+    if curv <= 0.0 {
+        return None;
+    }
+    let turn = i0 as f64 * step - (cp - cm) / (2.0 * step * curv);
+    let sigma = (2.0 * c0.max(1e-12) / (bins as f64 * curv)).sqrt();
+    tracing::trace!(
+        turn_deg = turn.to_degrees(),
+        sigma_deg = sigma.to_degrees(),
+        bins,
+        "face: turned by its outline"
+    );
+    Some((turn, sigma.max(prm.sigma_harmonic_turn_rad)))
+}
+
 /// The posture moved in the plane through `on_plane` with unit `normal` (a scene segment's, the
 /// normal towards the camera) so that the seen part of the model face lying on that plane has the
 /// centroid and principal axes of the scene's surface there, or `None` when that surface is not
@@ -570,12 +689,28 @@ pub fn align(
         ),
         _ => None,
     };
-    let (turn, sigma_turn_rad) = match by_harmonic {
-        Some(t) => (t, prm.sigma_harmonic_turn_rad),
-        None if ratio_m >= prm.min_axis_ratio => {
+    // A face with axes is turned by its outline where the outline can tell, by its axes where
+    // it cannot (a turn beyond the outline's range: the turned-over check needs it).
+    let by_outline = match whole_face {
+        Some(wf) if by_harmonic.is_none() && ratio_m >= prm.min_axis_ratio => outline_turn(
+            &whole,
+            &wf.centroid,
+            &face_pts,
+            &mf.centroid,
+            &scene_pts,
+            &sf.centroid,
+            depth / k.fx,
+            prm,
+        ),
+        _ => None,
+    };
+    let (turn, sigma_turn_rad) = match (by_harmonic, by_outline) {
+        (Some(t), _) => (t, prm.sigma_harmonic_turn_rad),
+        (None, Some(t)) => t,
+        (None, _) if ratio_m >= prm.min_axis_ratio => {
             (axis_difference(phi_s - phi_m), prm.sigma_turn_rad)
         }
-        None => (0.0, prm.sigma_turn_rad),
+        (None, _) => (0.0, prm.sigma_turn_rad),
     };
     if turn.abs() > prm.max_told_turn_rad {
         tracing::trace!(turn_deg = turn.to_degrees(), "face: turn too large");
@@ -972,6 +1107,69 @@ pub(crate) mod tests {
                     r.to_degrees()
                 );
             }
+        }
+    }
+
+    /// A face with principal axes (generated polygon extrusions, a plate with a hole, the
+    /// calibration block's 80 × 60 top), lying flat under an overhead camera at the cell's
+    /// 1280 × 1024, is turned by its outline: from 3° either way, at five yaws, with either sensor
+    /// model, the fit lays it back within 1° (0.5° on average; measured 0.24° / 0.37°, at most
+    /// 0.76°), and its turn weighs with a σ under 1° — where the axes' turn weighed 3° and ICP's
+    /// turn about the normal decided (the gate bench's false accepts of flat parts 2–6° off).
+    #[test]
+    fn a_face_with_axes_seen_from_above_is_turned_by_its_outline() {
+        let dir = tempfile::tempdir().unwrap();
+        let names = hw::partgen::write_set(dir.path(), 11, 3).unwrap();
+        let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts");
+        let parts: Vec<Arc<PartModel>> = [names[0].as_str(), names[1].as_str()]
+            .iter()
+            .map(|n| Arc::new(PartModel::load(dir.path(), n).unwrap()))
+            .chain([Arc::new(
+                PartModel::load(&shipped, "calibration-block").unwrap(),
+            )])
+            .collect();
+        for noise in [NoiseModel::StructuredLight, NoiseModel::ActiveStereo] {
+            let (mut sum, mut n) = (0.0, 0);
+            for part in &parts {
+                for seed in 3..8u64 {
+                    let yaw = (seed as f64 * 0.77).sin() * 3.0;
+                    let (model, truth, pts, info) =
+                        lone_part_seen_from(part.clone(), noise, [0.0, 0.0, 1000.0], yaw, seed, 2);
+                    let scene = scene_of(&pts, &info);
+                    let on = top(&model, &truth);
+                    for turn_deg in [3.0f64, -3.0] {
+                        let c = truth.translation.vector;
+                        let rot = UnitQuaternion::from_axis_angle(
+                            &Vector3::z_axis(),
+                            turn_deg.to_radians(),
+                        );
+                        let off = Translation3::from(c) * rot * Translation3::from(-c) * truth;
+                        let fit = align(
+                            &model,
+                            &off,
+                            &scene,
+                            &Vector3::z(),
+                            &on,
+                            1,
+                            &FaceParams::default(),
+                        )
+                        .unwrap_or_else(|| panic!("{}: not aligned", part.name));
+                        let r = crate::pose_error(&fit.apply(&off), &truth, &model.symmetry)
+                            .1
+                            .to_degrees();
+                        assert!(
+                            r < 1.0 && fit.sigma_turn_rad < 1f64.to_radians(),
+                            "{noise:?} {} seed {seed}, turned {turn_deg}°: {r:.2}° off after the fit, weighing σ {:.2}°",
+                            part.name,
+                            fit.sigma_turn_rad.to_degrees()
+                        );
+                        sum += r;
+                        n += 1;
+                    }
+                }
+            }
+            let mean_deg = sum / n as f64;
+            assert!(mean_deg < 0.5, "{noise:?}: {mean_deg:.2}° off on average");
         }
     }
 
