@@ -259,7 +259,12 @@ const OUTLINE_BINS: usize = 120;
 /// hole in a face facing a stereo camera, a dropout) does not change it, where it would change
 /// the region's own moments.
 fn outline(pts: &[(f64, Vector2<f64>)], centre: &Vector2<f64>) -> Vec<Option<f64>> {
-    let mut far = vec![None; OUTLINE_BINS];
+    outline_in(pts, centre, OUTLINE_BINS)
+}
+
+/// [`outline`] in `bins` equal angular bins.
+fn outline_in(pts: &[(f64, Vector2<f64>)], centre: &Vector2<f64>, bins: usize) -> Vec<Option<f64>> {
+    let mut far = vec![None; bins];
     let tau = 2.0 * std::f64::consts::PI;
     for (_, p) in pts {
         let d = p - centre;
@@ -267,8 +272,8 @@ fn outline(pts: &[(f64, Vector2<f64>)], centre: &Vector2<f64>) -> Vec<Option<f64
         if r <= 0.0 {
             continue;
         }
-        let at = ((d.y.atan2(d.x).rem_euclid(tau) / tau) * OUTLINE_BINS as f64) as usize;
-        if let Some(f) = far.get_mut(at.min(OUTLINE_BINS - 1)) {
+        let at = ((d.y.atan2(d.x).rem_euclid(tau) / tau) * bins as f64) as usize;
+        if let Some(f) = far.get_mut(at.min(bins - 1)) {
             *f = Some(f.map_or(r, |x: f64| x.max(r)));
         }
     }
@@ -292,45 +297,75 @@ fn harmonic(outline: &[Option<f64>], both: &[Option<f64>], n: u32) -> (Vector2<f
     (sum, most)
 }
 
+/// The three outlines a face's turn is measured by, all from the whole face's centre `wc` (the
+/// scene's moved with the seen parts' centroids), and the angles where they may be compared:
+/// where something nearer hides part of the face, the seen part ends at the occluder's edge,
+/// which stays where it is whatever the posture's turn, so only the angles where the seen
+/// outline is the face's own edge count; and an angle where the scene's outline runs far beyond
+/// the model's (a neighbour's face at the same height, touching) or falls far short is not this
+/// face's outline either.
+struct Outlines {
+    /// The whole face's (every sample, hidden or not).
+    whole: Vec<Option<f64>>,
+    /// The seen part of the model face's.
+    model: Vec<Option<f64>>,
+    /// The scene's.
+    scene: Vec<Option<f64>>,
+    /// Angles where the seen outline is the face's own edge and the scene's agrees with it.
+    compared: Vec<bool>,
+}
+
+impl Outlines {
+    fn new(
+        whole: &[(f64, Vector2<f64>)],
+        wc: &Vector2<f64>,
+        model: &[(f64, Vector2<f64>)],
+        model_centre: &Vector2<f64>,
+        scene: &[(f64, Vector2<f64>)],
+        scene_centre: &Vector2<f64>,
+        prm: &FaceParams,
+    ) -> Outlines {
+        let (wo, mo, so) = (
+            outline(whole, wc),
+            outline(model, wc),
+            outline(scene, &(scene_centre + (wc - model_centre))),
+        );
+        let near = |a: Option<f64>, b: Option<f64>, tol: f64| matches!((a, b), (Some(a), Some(b)) if (a - b).abs() <= tol);
+        let compared = (0..OUTLINE_BINS)
+            .map(|i| {
+                near(mo[i], wo[i], 0.25 * prm.outline_agreement_m)
+                    && near(mo[i], so[i], prm.outline_agreement_m)
+            })
+            .collect();
+        Outlines {
+            whole: wo,
+            model: mo,
+            scene: so,
+            compared,
+        }
+    }
+}
+
 /// The turn about the normal that brings the model face's lowest clear angular harmonic of order
 /// three or more (its order n: the turns by 2π/n that leave the face alone) onto the scene's,
 /// in (−π/n, π/n]; `None` when the face has none up to [`FaceParams::max_harmonic`] (a disc) or
-/// the scene's region shows none. The order is the `whole` face's (every sample, hidden or not,
-/// about its centroid `wc`: a hidden corner or a sector the scene lacks would make a lower one
-/// appear); the turn compares the seen part of the face, `model`, with the scene, both by their
-/// outlines ([`outline`]) over the angles where the seen outline is the face's own edge.
-fn harmonic_turn(
-    whole: &[(f64, Vector2<f64>)],
-    wc: &Vector2<f64>,
-    model: &[(f64, Vector2<f64>)],
-    model_centre: &Vector2<f64>,
-    scene: &[(f64, Vector2<f64>)],
-    scene_centre: &Vector2<f64>,
-    prm: &FaceParams,
-) -> Option<f64> {
-    let wo = outline(whole, wc);
+/// the scene's region shows none. The order is the whole face's (every sample, hidden or not:
+/// a hidden corner or a sector the scene lacks would make a lower one appear); the turn compares
+/// the seen part of the face with the scene, both by their outlines, over the angles
+/// [`Outlines`] compares.
+fn harmonic_turn(o: &Outlines, prm: &FaceParams) -> Option<f64> {
+    let wo = &o.whole;
     let n = (3..=prm.max_harmonic).find(|&n| {
-        let (m, most) = harmonic(&wo, &wo, n);
+        let (m, most) = harmonic(wo, wo, n);
         most > 0.0 && m.norm() >= prm.min_harmonic * most
     })?;
-    // All three outlines from the whole face's centre (the scene's moved with the seen parts'
-    // centroids). Where something nearer hides part of the face, the seen part ends at the
-    // occluder's edge, which stays where it is whatever the posture's turn: only the angles
-    // where the seen outline is the face's own edge are compared.
-    let (mut mo, mut so) = (
-        outline(model, wc),
-        outline(scene, &(scene_centre + (wc - model_centre))),
-    );
-    for ((m, s), w) in mo.iter_mut().zip(so.iter_mut()).zip(&wo) {
-        let own_edge = matches!((*m, w), (Some(a), Some(b)) if (a - b).abs() <= 0.25 * prm.outline_agreement_m);
-        // A bin where the scene's outline runs far beyond the model's (a neighbour's face at
-        // the same height, touching) or falls far short is not this face's outline either.
-        let agrees =
-            matches!((*m, *s), (Some(a), Some(b)) if (a - b).abs() <= prm.outline_agreement_m);
-        if !own_edge || !agrees {
-            (*m, *s) = (None, None);
-        }
-    }
+    let only_compared = |v: &[Option<f64>]| -> Vec<Option<f64>> {
+        v.iter()
+            .zip(&o.compared)
+            .map(|(r, c)| r.filter(|_| *c))
+            .collect()
+    };
+    let (mo, so) = (only_compared(&o.model), only_compared(&o.scene));
     let (m, m_most) = harmonic(&mo, &so, n);
     let (s, s_most) = harmonic(&so, &mo, n);
     let clear =
@@ -351,46 +386,34 @@ fn harmonic_turn(
 
 /// The turn about the normal that lays the seen model face's outline onto the scene's, with
 /// its 1 σ, for a face of any shape: the turn within ±[`FaceParams::max_turn_rad`] with the
-/// least mean squared difference of the two outlines ([`outline`], from the whole face's centre
-/// `wc`) over the angles where the seen outline is the face's own edge and the scene's agrees
-/// with it, refined by a parabola. σ is a one-parameter least-squares fit's (the residual over
+/// least mean squared difference of the scene's outline and the seen model face's (`model`, its
+/// samples, outlined again finely from the whole face's centre `wc`) over the angles
+/// [`Outlines`] compares, refined by a parabola. σ is a one-parameter least-squares fit's (the residual over
 /// the curvature and the angles compared), at least [`FaceParams::sigma_harmonic_turn_rad`]:
 /// neighbouring angles share their errors, so the formula flatters (at 640 × 512 it claimed 0.2°
 /// for a turn 3° off), which is why a face resolved coarser than
 /// [`FaceParams::min_outline_radius_px`] (`pixel_m`: a pixel's footprint on the face) is left
 /// to its axes. `None` then, when fewer than 60° of outline can be compared, or when the best
-/// turn lies at the range's end (a larger turn is the axes' to find). Where a face's second moments give it axes, those axes turn it only weakly
-/// (σ 3°: under stereo they are pulled by the same outline losses as ICP), and ICP's turn about
-/// the normal of a part lying flat under an overhead camera comes from the outline's mixed
-/// pixels matched to side walls it does not see; the outline itself, bin by bin, is the
-/// better-measured thing.
-#[allow(clippy::too_many_arguments)]
+/// turn lies at the range's end (a larger turn is the axes' to find). Where a face's second
+/// moments give it axes, those axes turn it only weakly (σ 3°: under stereo they are pulled by
+/// the same outline losses as ICP), and ICP's turn about the normal of a part lying flat under
+/// an overhead camera comes from the outline's mixed pixels matched to side walls it does not
+/// see; the outline itself, bin by bin, is the better-measured thing.
 fn outline_turn(
-    whole: &[(f64, Vector2<f64>)],
-    wc: &Vector2<f64>,
+    o: &Outlines,
     model: &[(f64, Vector2<f64>)],
-    model_centre: &Vector2<f64>,
-    scene: &[(f64, Vector2<f64>)],
-    scene_centre: &Vector2<f64>,
+    wc: &Vector2<f64>,
     pixel_m: f64,
     prm: &FaceParams,
 ) -> Option<(f64, f64)> {
-    let so = outline(scene, &(scene_centre + (wc - model_centre)));
-    // The angles compared: chosen once, at no turn, so every turn is judged on the same ones.
-    let (mo, wo) = (outline(model, wc), outline(whole, wc));
     // Resolved finely enough: the face's outline radius this many pixels at least.
-    let radii: Vec<f64> = wo.iter().flatten().copied().collect();
+    let radii: Vec<f64> = o.whole.iter().flatten().copied().collect();
     let r_rms = (radii.iter().map(|r| r * r).sum::<f64>() / radii.len().max(1) as f64).sqrt();
     if r_rms < prm.min_outline_radius_px * pixel_m {
         return None;
     }
-    let mask: Vec<bool> = (0..OUTLINE_BINS)
-        .map(|i| {
-            let own = matches!((mo[i], wo[i]), (Some(a), Some(b)) if (a - b).abs() <= 0.25 * prm.outline_agreement_m);
-            let agrees = matches!((mo[i], so[i]), (Some(a), Some(b)) if (a - b).abs() <= prm.outline_agreement_m);
-            own && agrees
-        })
-        .collect();
+    // The angles compared are chosen once, at no turn, so every turn is judged on the same ones.
+    let (mask, so) = (&o.compared, &o.scene);
     let bins = mask.iter().filter(|m| **m).count();
     if bins < OUTLINE_BINS / 6 {
         return None;
@@ -400,18 +423,7 @@ fn outline_turn(
     let fine_per_bin = 12usize;
     let fine_bins = OUTLINE_BINS * fine_per_bin;
     let tau = 2.0 * std::f64::consts::PI;
-    let mut fine = vec![None::<f64>; fine_bins];
-    for (_, q) in model {
-        let d = q - wc;
-        let r = d.norm();
-        if r <= 0.0 {
-            continue;
-        }
-        let at = ((d.y.atan2(d.x).rem_euclid(tau) / tau) * fine_bins as f64) as usize;
-        if let Some(f) = fine.get_mut(at.min(fine_bins - 1)) {
-            *f = Some(f.map_or(r, |x: f64| x.max(r)));
-        }
-    }
+    let fine = outline_in(model, wc, fine_bins);
     let cost_steps = |i: i64| -> Option<f64> {
         let (mut sum, mut n) = (0.0, 0usize);
         for b in (0..OUTLINE_BINS).filter(|&b| mask[b]) {
@@ -677,8 +689,8 @@ pub fn align(
         }
         a.finish()
     };
-    let by_harmonic = match whole_face {
-        Some(wf) if axis(&wf.second).1 < prm.min_axis_ratio => harmonic_turn(
+    let outlines = whole_face.map(|wf| {
+        let o = Outlines::new(
             &whole,
             &wf.centroid,
             &face_pts,
@@ -686,22 +698,19 @@ pub fn align(
             &scene_pts,
             &sf.centroid,
             prm,
-        ),
+        );
+        (wf, o)
+    });
+    let by_harmonic = match &outlines {
+        Some((wf, o)) if axis(&wf.second).1 < prm.min_axis_ratio => harmonic_turn(o, prm),
         _ => None,
     };
     // A face with axes is turned by its outline where the outline can tell, by its axes where
     // it cannot (a turn beyond the outline's range: the turned-over check needs it).
-    let by_outline = match whole_face {
-        Some(wf) if by_harmonic.is_none() && ratio_m >= prm.min_axis_ratio => outline_turn(
-            &whole,
-            &wf.centroid,
-            &face_pts,
-            &mf.centroid,
-            &scene_pts,
-            &sf.centroid,
-            depth / k.fx,
-            prm,
-        ),
+    let by_outline = match &outlines {
+        Some((wf, o)) if by_harmonic.is_none() && ratio_m >= prm.min_axis_ratio => {
+            outline_turn(o, &face_pts, &wf.centroid, depth / k.fx, prm)
+        }
         _ => None,
     };
     let (turn, sigma_turn_rad) = match (by_harmonic, by_outline) {
@@ -1021,6 +1030,17 @@ pub(crate) mod tests {
         on: &Point3<f64>,
         turn_deg: f64,
     ) -> f64 {
+        turned_back_fit(model, truth, scene, on, turn_deg).0
+    }
+
+    /// [`turned_back`], and the fit that turned it.
+    fn turned_back_fit(
+        model: &Model,
+        truth: &Isometry3<f64>,
+        scene: &ScoreScene,
+        on: &Point3<f64>,
+        turn_deg: f64,
+    ) -> (f64, FaceFit) {
         let c = truth.translation.vector;
         let rot = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), turn_deg.to_radians());
         let off = Translation3::from(c) * rot * Translation3::from(-c) * truth;
@@ -1034,9 +1054,21 @@ pub(crate) mod tests {
             &FaceParams::default(),
         )
         .unwrap_or_else(|| panic!("turned {turn_deg}°: not aligned"));
-        crate::pose_error(&fit.apply(&off), truth, &model.symmetry)
+        let r = crate::pose_error(&fit.apply(&off), truth, &model.symmetry)
             .1
-            .to_degrees()
+            .to_degrees();
+        (r, fit)
+    }
+
+    /// `part` lying flat under an overhead camera at the cell's 1280 × 1024, turned by a yaw the
+    /// noise seed `seed` also gives.
+    fn flat_from_above(
+        part: &Arc<PartModel>,
+        noise: NoiseModel,
+        seed: u64,
+    ) -> (Model, Isometry3<f64>, Vec<PointXyz>, hw::FrameInfo) {
+        let yaw = (seed as f64 * 0.77).sin() * 3.0;
+        lone_part_seen_from(part.clone(), noise, [0.0, 0.0, 1000.0], yaw, seed, 2)
     }
 
     /// The scorer's scene of a frame.
@@ -1132,31 +1164,11 @@ pub(crate) mod tests {
             let (mut sum, mut n) = (0.0, 0);
             for part in &parts {
                 for seed in 3..8u64 {
-                    let yaw = (seed as f64 * 0.77).sin() * 3.0;
-                    let (model, truth, pts, info) =
-                        lone_part_seen_from(part.clone(), noise, [0.0, 0.0, 1000.0], yaw, seed, 2);
+                    let (model, truth, pts, info) = flat_from_above(part, noise, seed);
                     let scene = scene_of(&pts, &info);
                     let on = top(&model, &truth);
                     for turn_deg in [3.0f64, -3.0] {
-                        let c = truth.translation.vector;
-                        let rot = UnitQuaternion::from_axis_angle(
-                            &Vector3::z_axis(),
-                            turn_deg.to_radians(),
-                        );
-                        let off = Translation3::from(c) * rot * Translation3::from(-c) * truth;
-                        let fit = align(
-                            &model,
-                            &off,
-                            &scene,
-                            &Vector3::z(),
-                            &on,
-                            1,
-                            &FaceParams::default(),
-                        )
-                        .unwrap_or_else(|| panic!("{}: not aligned", part.name));
-                        let r = crate::pose_error(&fit.apply(&off), &truth, &model.symmetry)
-                            .1
-                            .to_degrees();
+                        let (r, fit) = turned_back_fit(&model, &truth, &scene, &on, turn_deg);
                         assert!(
                             r < 1.0 && fit.sigma_turn_rad < 1f64.to_radians(),
                             "{noise:?} {} seed {seed}, turned {turn_deg}°: {r:.2}° off after the fit, weighing σ {:.2}°",
@@ -1189,9 +1201,7 @@ pub(crate) mod tests {
             let mut sum = 0.0;
             let mut n = 0;
             for seed in 3..13u64 {
-                let yaw = (seed as f64 * 0.77).sin() * 3.0;
-                let (model, truth, pts, info) =
-                    lone_part_seen_from(part.clone(), noise, [0.0, 0.0, 1000.0], yaw, seed, 2);
+                let (model, truth, pts, info) = flat_from_above(&part, noise, seed);
                 let scene = scene_of(&pts, &info);
                 let on = top(&model, &truth);
                 for turn_deg in [3.0f64, -3.0] {
