@@ -388,8 +388,9 @@ fn harmonic_turn(o: &Outlines, prm: &FaceParams) -> Option<f64> {
 /// its 1 σ, for a face of any shape: the turn within ±[`FaceParams::max_turn_rad`] with the
 /// least mean squared difference of the scene's outline and the seen model face's (`model`, its
 /// samples, outlined again finely from the whole face's centre `wc`) over the angles
-/// [`Outlines`] compares, refined by a parabola. σ is a one-parameter least-squares fit's (the residual over
-/// the curvature and the angles compared), at least [`FaceParams::sigma_harmonic_turn_rad`]:
+/// [`Outlines`] compares, refined by a parabola. σ is a one-parameter least-squares fit's (the
+/// residual over the curvature and the angles compared), at least
+/// [`FaceParams::sigma_harmonic_turn_rad`]:
 /// neighbouring angles share their errors, so the formula flatters (at 640 × 512 it claimed 0.2°
 /// for a turn 3° off), which is why a face resolved coarser than
 /// [`FaceParams::min_outline_radius_px`] (`pixel_m`: a pixel's footprint on the face) is left
@@ -407,8 +408,12 @@ fn outline_turn(
     prm: &FaceParams,
 ) -> Option<(f64, f64)> {
     // Resolved finely enough: the face's outline radius this many pixels at least.
-    let radii: Vec<f64> = o.whole.iter().flatten().copied().collect();
-    let r_rms = (radii.iter().map(|r| r * r).sum::<f64>() / radii.len().max(1) as f64).sqrt();
+    let (r2, count) = o
+        .whole
+        .iter()
+        .flatten()
+        .fold((0.0, 0usize), |(s, n), r| (s + r * r, n + 1));
+    let r_rms = (r2 / count.max(1) as f64).sqrt();
     if r_rms < prm.min_outline_radius_px * pixel_m {
         return None;
     }
@@ -689,18 +694,21 @@ pub fn align(
         }
         a.finish()
     };
-    let outlines = whole_face.map(|wf| {
-        let o = Outlines::new(
-            &whole,
-            &wf.centroid,
-            &face_pts,
-            &mf.centroid,
-            &scene_pts,
-            &sf.centroid,
-            prm,
-        );
-        (wf, o)
-    });
+    // Outlined only for a face one of the two turns may use: round as a whole, or with axes.
+    let outlines = whole_face
+        .filter(|wf| axis(&wf.second).1 < prm.min_axis_ratio || ratio_m >= prm.min_axis_ratio)
+        .map(|wf| {
+            let o = Outlines::new(
+                &whole,
+                &wf.centroid,
+                &face_pts,
+                &mf.centroid,
+                &scene_pts,
+                &sf.centroid,
+                prm,
+            );
+            (wf, o)
+        });
     let by_harmonic = match &outlines {
         Some((wf, o)) if axis(&wf.second).1 < prm.min_axis_ratio => harmonic_turn(o, prm),
         _ => None,
@@ -1020,20 +1028,9 @@ pub(crate) mod tests {
         (pts, info)
     }
 
-    /// How far (degrees, modulo the symmetry) the posture `truth` turned by `turn_deg` about the
-    /// vertical through its origin is still off after one face alignment on the plane through
-    /// `on`.
-    fn turned_back(
-        model: &Model,
-        truth: &Isometry3<f64>,
-        scene: &ScoreScene,
-        on: &Point3<f64>,
-        turn_deg: f64,
-    ) -> f64 {
-        turned_back_fit(model, truth, scene, on, turn_deg).0
-    }
-
-    /// [`turned_back`], and the fit that turned it.
+    /// How far (degrees, modulo the symmetry) `truth` turned by `turn_deg` about the vertical
+    /// through its origin is still off after one face alignment on the plane through `on`, and
+    /// the fit that turned it.
     fn turned_back_fit(
         model: &Model,
         truth: &Isometry3<f64>,
@@ -1205,7 +1202,7 @@ pub(crate) mod tests {
                 let scene = scene_of(&pts, &info);
                 let on = top(&model, &truth);
                 for turn_deg in [3.0f64, -3.0] {
-                    let r = turned_back(&model, &truth, &scene, &on, turn_deg);
+                    let r = turned_back_fit(&model, &truth, &scene, &on, turn_deg).0;
                     assert!(
                         r < worst,
                         "{noise:?} seed {seed}, turned {turn_deg}°: {r:.2}° off after the fit"
@@ -1273,7 +1270,7 @@ pub(crate) mod tests {
                     at_truth.turn.to_degrees()
                 );
                 for turn_deg in [3.0f64, -3.0] {
-                    let r = turned_back(&model, &truth, &scene, &on, turn_deg);
+                    let r = turned_back_fit(&model, &truth, &scene, &on, turn_deg).0;
                     assert!(
                         r < worst,
                         "{noise:?} seed {seed}, turned {turn_deg}°: {r:.2}° off after the fit"
