@@ -764,16 +764,46 @@ pub fn draw_trial(
     best.1
 }
 
+/// The trial streams' seed for one estimate: the planner's seed mixed with the estimate's pose
+/// and σ. With the planner's seed alone every detection's plans were judged on the same offsets,
+/// so whatever that one sample got wrong (kind or harsh at a σ level) every prediction of the
+/// cell shared; now each estimate has its own sample, and the same estimate still gets the same
+/// trials (a seed fixes the result).
+fn stream_seed(seed: u64, est: &Estimate) -> u64 {
+    let t = est.base_from_part.translation.vector;
+    let q = est.base_from_part.rotation.coords;
+    [
+        t.x,
+        t.y,
+        t.z,
+        q.x,
+        q.y,
+        q.z,
+        q.w,
+        est.sigma_position_m,
+        est.sigma_rotation_rad,
+    ]
+    .iter()
+    .fold(seed, |h, v| {
+        mix64((h ^ v.to_bits()).wrapping_add(0x9E37_79B9_7F4A_7C15))
+    })
+}
+
+/// SplitMix64's finaliser: nearby inputs give unrelated outputs.
+fn mix64(mut z: u64) -> u64 {
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
 /// The generator of trial `i` of plan `plan`: independent of how trials are split over threads.
 fn trial_rng(seed: u64, plan: u64, i: u64) -> Xoshiro256PlusPlus {
     // SplitMix64 of the three, so neighbouring indices give unrelated streams.
-    let mut z = seed
+    let z = seed
         .wrapping_mul(0x9E37_79B9_7F4A_7C15)
         .wrapping_add(plan.wrapping_mul(0xBF58_476D_1CE4_E5B9))
         .wrapping_add(i.wrapping_mul(0x94D0_49BB_1331_11EB));
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    Xoshiro256PlusPlus::seed_from_u64(z ^ (z >> 31))
+    Xoshiro256PlusPlus::seed_from_u64(mix64(z))
 }
 
 /// Model points used for the part in collision checks: every 3rd of the 2 mm surface samples.
@@ -936,8 +966,9 @@ pub fn evaluate(
     } else {
         Vec::new()
     };
+    let streams = stream_seed(prm.seed, est);
     let run = |i: usize| -> Option<usize> {
-        let mut rng = trial_rng(prm.seed, plan_index, i as u64);
+        let mut rng = trial_rng(streams, plan_index, i as u64);
         let truth = draw_trial(
             scene,
             model,
@@ -1091,6 +1122,36 @@ mod bound_tests {
     use rand::Rng;
 
     #[test]
+    fn two_estimates_are_judged_on_their_own_trial_offsets_and_one_estimate_on_the_same() {
+        let est = |x: f64| Estimate {
+            base_from_part: Isometry3::from_parts(
+                Translation3::new(x, 0.02, 0.05),
+                UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.0, 0.7)),
+            ),
+            sigma_position_m: 0.003,
+            sigma_rotation_rad: 2f64.to_radians(),
+        };
+        // The trial's offset from its estimate, in the part's frame.
+        let offsets = |e: &Estimate| -> Vec<Isometry3<f64>> {
+            (0..20)
+                .map(|i| {
+                    let pose = trial_pose(e, &mut trial_rng(stream_seed(1, e), 0, i));
+                    e.base_from_part.inverse() * pose
+                })
+                .collect()
+        };
+        let (a, b) = (est(0.1), est(0.1 + 1e-6));
+        assert_eq!(offsets(&a), offsets(&a));
+        // With the planner's seed alone, estimates 1 µm apart got the very same offsets.
+        let apart = offsets(&a)
+            .iter()
+            .zip(offsets(&b))
+            .filter(|(p, q)| (p.translation.vector - q.translation.vector).norm() > 1e-4)
+            .count();
+        assert!(apart >= 15, "only {apart} of 20 offsets differ");
+    }
+
+    #[test]
     fn a_trial_pose_below_the_floor_is_lifted_onto_it_and_one_above_is_kept() {
         // A 20 mm cube's corners, centred on the part origin.
         let v: Vec<Point3<f64>> = (0..8)
@@ -1177,7 +1238,10 @@ mod bound_tests {
             let e = evaluate(plan, &scene, &model, &gripper, &est, &prm, k as u64);
             let brute = (0..prm.trials)
                 .filter(|&i| {
-                    let truth = trial_pose(&est, &mut trial_rng(prm.seed, k as u64, i as u64));
+                    let truth = trial_pose(
+                        &est,
+                        &mut trial_rng(stream_seed(prm.seed, &est), k as u64, i as u64),
+                    );
                     plan.waypoints
                         .iter()
                         .filter(|w| w.phase == phase::APPROACH)
