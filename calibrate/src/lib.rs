@@ -19,7 +19,9 @@
 pub mod dataset;
 
 use domain::cloud::{CloudView, camera_centre};
-use gate::calibration::{CalibratedCamera, Calibration, CalibrationSaveError, FORMAT_VERSION};
+use gate::calibration::{
+    CalibratedCamera, Calibration, CalibrationSaveError, FORMAT_VERSION, NOISE_REFERENCE_MM,
+};
 use gate::classifier::Logistic;
 use gate::{FEATURES, Grid, observe, signature};
 use hw::Camera;
@@ -312,8 +314,26 @@ pub fn evidence_at(
         grid,
         ideal,
         &score,
+        Some(NOISE_REFERENCE_MM * 1e-3),
     );
     (obs.evidence(sigma_p_m), obs)
+}
+
+/// What the distances around `pose` in `frame` are divided by ([`gate::noise_scale`] against
+/// [`NOISE_REFERENCE_MM`]): the ideal signature's distances are scaled as the judged ones are.
+pub fn frame_noise_scale(
+    model: &domain::model::Model,
+    frame: &FrameRef,
+    pose: &Isometry3<f64>,
+) -> f64 {
+    let noise = gate::evidence::surface_noise_m(
+        &frame.view,
+        &frame.intrinsics,
+        &frame.base_from_camera.inverse(),
+        &(pose * Point3::origin()),
+        model.radius,
+    );
+    gate::noise_scale(noise, Some(NOISE_REFERENCE_MM * 1e-3))
 }
 
 /// Labels every detection in one frame against `truths`, and adds a near miss (the pose moved
@@ -460,7 +480,17 @@ fn lone_ideal(
         if let Some(best) = out.found.first()
             && is_right(&best.base_from_part, &truths, &m.model.symmetry).is_some()
         {
-            dist.extend(ideal_distances(&m.model, &best.base_from_part, &buf, 0.0));
+            let frame = FrameRef {
+                view: view_of(&buf, cam, &info),
+                base_from_camera: info.base_from_camera,
+                intrinsics: info.intrinsics,
+            };
+            let s = frame_noise_scale(&m.model, &frame, &best.base_from_part);
+            dist.extend(
+                ideal_distances(&m.model, &best.base_from_part, &buf, 0.0)
+                    .into_iter()
+                    .map(|d| d / s),
+            );
         }
     }
     if dist.is_empty() {
@@ -535,6 +565,7 @@ pub fn fit(
         mean_filtered_fraction: right.iter().map(|e| e.filtered).sum::<f64>() / n,
         dissimilarities: ds,
         classifier,
+        noise_reference_mm: Some(NOISE_REFERENCE_MM),
     })
 }
 
@@ -820,12 +851,12 @@ fn recorded_detections(
             .iter()
             .filter(|d| is_right(&d.base_from_part, &truths, &m.model.symmetry).is_some())
         {
-            dist.extend(ideal_distances(
-                &m.model,
-                &d.base_from_part,
-                &r.cloud.points,
-                0.0,
-            ));
+            let s = frame_noise_scale(&m.model, &frame, &d.base_from_part);
+            dist.extend(
+                ideal_distances(&m.model, &d.base_from_part, &r.cloud.points, 0.0)
+                    .into_iter()
+                    .map(|d| d / s),
+            );
         }
         found.push(f);
         progress(k + 1);

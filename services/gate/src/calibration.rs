@@ -99,6 +99,12 @@ impl CalibratedCamera {
 /// Version of the calibration file format (2: classifier over the evidence).
 pub const FORMAT_VERSION: u32 = 2;
 
+/// The reference surface noise of new calibrations, mm: the default structured-light
+/// camera's depth noise, so its distances read as measured where it sees a surface straight on
+/// (seen obliquely, only the cosine of the noise along the ray is off the surface: the measured
+/// noise is lower and the distances are stretched to match).
+pub const NOISE_REFERENCE_MM: f64 = 0.3;
+
 /// A part's gate calibration (`<calibration-dir>/<part>.toml`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case", deny_unknown_fields)]
@@ -119,6 +125,11 @@ pub struct Calibration {
     pub samples: usize,
     /// Of those, correct matches (the dissimilarities below).
     pub matched: usize,
+    /// The surface noise (1 σ, mm) the distances of the calibration and of every judged frame
+    /// are expressed in: each frame's are divided by its measured noise over this
+    /// ([`crate::noise_scale`]). Absent in calibrations made before (distances as measured).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub noise_reference_mm: Option<f64>,
     /// The camera of the reference clouds.
     pub camera: CalibratedCamera,
     /// Largest d_t of the signatures, mm.
@@ -243,6 +254,13 @@ impl Calibration {
             return Err(bad(format!(
                 "mu = {}, sigma = {}: need finite values and sigma > 0",
                 c.mu, c.sigma
+            )));
+        }
+        if let Some(r) = c.noise_reference_mm
+            && !(r.is_finite() && r > 0.0)
+        {
+            return Err(bad(format!(
+                "noise-reference-mm = {r} must be positive (or absent)"
             )));
         }
         if c.ideal.iter().any(|v| !(0.0..=1.0).contains(v)) {

@@ -112,6 +112,68 @@ pub fn scene_normal(view: &CloudView, u: usize, v: usize, k: usize) -> Option<Ve
     (r - l).cross(&(up - d)).try_normalize(1e-18)
 }
 
+/// The scene's point-to-plane noise around `centre` (1 σ, metres), measured on the frame itself:
+/// at about 2 300 pixels within `radius_m` of it in the image, the second difference of the
+/// points 1.5 mm to either side (along the rows and the columns) taken along the local normal.
+/// On any plane, however steep or foreshortened, that is zero; with independent noise of σ on
+/// each point it is N(0, 6 σ²), so σ = 1.4826 · median |·| / √6. Depth jumps and edges give
+/// large values, beyond 3 mm they are left out and the median ignores the rest of them. `None`
+/// for an unorganised cloud or fewer than 100 measurable pixels. Why: the gate compares
+/// distances with what its calibration saw; a camera noisier or smoother than the calibration's
+/// shifts every right match's distances, and the frame says by how much.
+pub fn surface_noise_m(
+    view: &CloudView,
+    k: &Intrinsics,
+    camera_from_base: &Isometry3<f64>,
+    centre: &Point3<f64>,
+    radius_m: f64,
+) -> Option<f64> {
+    let c = camera_from_base * centre;
+    if !view.organised() || k.fx <= 0.0 || c.z <= 0.0 {
+        return None;
+    }
+    let (u0, v0) = (k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy);
+    let r = (k.fx * radius_m / c.z).clamp(8.0, 400.0);
+    let s = view.px(0.0015).max(1);
+    let stride = ((2.0 * r) / 48.0).max(1.0) as usize;
+    let (w, h) = (view.width, view.height);
+    if w <= 2 * s || h <= 2 * s {
+        return None;
+    }
+    let clamp = |x: f64, hi: usize| (x.round().max(s as f64) as usize).min(hi - 1 - s);
+    let (ua, ub) = (clamp(u0 - r, w), clamp(u0 + r, w));
+    let (va, vb) = (clamp(v0 - r, h), clamp(v0 + r, h));
+    let mut res = Vec::with_capacity(4800);
+    for v in (va..=vb).step_by(stride) {
+        for u in (ua..=ub).step_by(stride) {
+            let (Some(p), Some(l), Some(rr), Some(d), Some(up)) = (
+                at(view, u, v),
+                at(view, u - s, v),
+                at(view, u + s, v),
+                at(view, u, v - s),
+                at(view, u, v + s),
+            ) else {
+                continue;
+            };
+            let Some(n) = (rr - l).cross(&(up - d)).try_normalize(1e-18) else {
+                continue;
+            };
+            for e in [l + rr - 2.0 * p, d + up - 2.0 * p] {
+                let x = e.dot(&n).abs();
+                if x < 0.003 {
+                    res.push(x);
+                }
+            }
+        }
+    }
+    if res.len() < 100 {
+        return None;
+    }
+    let m = res.len() / 2;
+    let (_, med, _) = res.select_nth_unstable_by(m, f64::total_cmp);
+    Some(1.4826 * *med / 6f64.sqrt())
+}
+
 /// Observed points deeper than `depth_m` inside the solid at `pose`, per `visible` point.
 /// `near` are scene points around the part (base frame).
 pub fn inside(

@@ -113,6 +113,12 @@ pub struct Observation {
     pub rho_m: f64,
     /// ξ(0.5 mm).
     pub xi_05: f64,
+    /// The scene's point-to-plane noise around the part (1 σ, metres;
+    /// [`evidence::surface_noise_m`]), `None` where it cannot be measured.
+    pub noise_m: Option<f64>,
+    /// What the distances were divided by: that noise over the calibration's reference noise
+    /// (1 for a calibration without one, or where the noise is not measured).
+    pub noise_scale: f64,
 }
 
 impl Observation {
@@ -131,8 +137,15 @@ impl Observation {
             normal_disagreement: 1.0 - self.normal_agreement,
             inside: self.inside,
             xi_05: self.xi_05,
+            // In the units of the reference camera, like the distances: a fit's σ grows with
+            // the noise of what it fitted.
             sigma_position_mm: if sigma_p_m.is_finite() {
                 sigma_p_m * 1e3
+                    / if self.noise_scale > 0.0 {
+                        self.noise_scale
+                    } else {
+                        1.0
+                    }
             } else {
                 100.0
             },
@@ -292,6 +305,7 @@ impl Gate {
             &self.calibration.grid(),
             &self.calibration.ideal,
             &self.score,
+            self.calibration.noise_reference_mm.map(|x| x * 1e-3),
         )
     }
 
@@ -412,6 +426,9 @@ pub const LATERAL_M: f64 = 0.0015;
 /// visible point where the camera saw free space beyond it counts as unmatched at every d_t.
 /// A nearest scene point within [`LATERAL_M`] sideways is measured along the model's normal
 /// (so a correct match's signature is comparable with the point-to-plane ideal).
+/// With `noise_reference_m` every distance is divided by [`noise_scale`] of the frame around the
+/// part: the distances are then in the units of a camera whose noise is the reference, so a
+/// calibration made on one sensor judges another's frames on the same footing.
 #[allow(clippy::too_many_arguments)]
 pub fn observe(
     model: &Model,
@@ -423,6 +440,7 @@ pub fn observe(
     grid: &Grid,
     ideal: &[f64],
     prm: &ScoreParams,
+    noise_reference_m: Option<f64>,
 ) -> Observation {
     let centre = pose * Point3::origin();
     let reach = model.radius + grid.max_m + 0.005;
@@ -438,10 +456,16 @@ pub fn observe(
             d[0] * d[0] + d[1] * d[1] + d[2] * d[2] <= r2
         })
         .collect();
+    let camera_from_base = base_from_camera.inverse();
+    let noise_m =
+        evidence::surface_noise_m(&view, &intrinsics, &camera_from_base, &centre, model.radius);
+    let scale = noise_scale(noise_m, noise_reference_m);
     let empty = |filtered: f64| Observation {
         signature: vec![0.0; grid.steps],
         filtered_fraction: filtered,
         normal_agreement: 1.0,
+        noise_m,
+        noise_scale: scale,
         ..Default::default()
     };
     if near.is_empty() {
@@ -453,7 +477,7 @@ pub fn observe(
         index_normals: vec![Vector3::zeros(); near.len()],
         index_feature: vec![0; near.len()],
         index_points: near,
-        camera_from_base: base_from_camera.inverse(),
+        camera_from_base,
         intrinsics: (intrinsics.fx > 0.0 && view.organised()).then_some(intrinsics),
     };
     let cam = camera_in_part(&scene, pose);
@@ -465,7 +489,9 @@ pub fn observe(
     let (mut seen_through, mut supported) = (0usize, 0usize);
     let (mut facing, mut hidden_shallow) = (0usize, 0usize);
     let (mut agree, mut agree_n) = (0.0, 0usize);
-    let k_normal = view.px(0.002).max(1);
+    // Normals over a baseline that grows with the noise, so their scatter (noise over
+    // baseline) reads the same on every camera.
+    let k_normal = view.px(0.002 * scale).max(1);
     for &i in subset {
         let fate = point_fate(&scene, model, pose, &cam, i, prm);
         let p = pose * model.points[i];
@@ -484,7 +510,18 @@ pub fn observe(
                 footprint.push(p);
                 surface.push((p, n));
             }
-            // The gate's calibration judges every point seen through alike.
+            // A mixed pixel on the rim (its depth between the point's and the surface beside
+            // it: what a stereo camera makes along every outline, where a structured-light one
+            // drops the pixel) is no evidence of free space: scored by its distance to the
+            // nearest scene point, as the matcher's ρ scores it.
+            PointFate::RimThrough(d, true) => {
+                facing += 1;
+                footprint.push(p);
+                surface.push((p, n));
+                let dd = d / scale;
+                supported += usize::from(dd <= SUPPORT_M);
+                dist.push(dd);
+            }
             PointFate::SeenThrough | PointFate::RimThrough(..) => {
                 facing += 1;
                 footprint.push(p);
@@ -515,7 +552,7 @@ pub fn observe(
                 let off = Vector3::new(t[0] as f64, t[1] as f64, t[2] as f64) - p.coords;
                 let along = off.dot(&n);
                 let lateral = (off - n * along).norm();
-                let dd = if lateral <= LATERAL_M { along.abs() } else { d };
+                let dd = if lateral <= LATERAL_M { along.abs() } else { d } / scale;
                 if dd <= SUPPORT_M {
                     supported += 1;
                     // Normals on every third supported point: enough for a mean.
@@ -577,6 +614,19 @@ pub fn observe(
         },
         continuation,
         inside: evidence::inside(model, pose, &scene.index_points, dist.len(), 0.003),
+        noise_m,
+        noise_scale: scale,
+    }
+}
+
+/// The factor a frame's distances are divided by: its measured surface noise over the
+/// calibration's reference, within [0.25, 4] (a frame far outside that is not made comparable
+/// by a scale, and a wild measurement must not turn misfits into fits); 1 without a reference
+/// (a calibration of format 2) or a measurement.
+pub fn noise_scale(noise_m: Option<f64>, reference_m: Option<f64>) -> f64 {
+    match (noise_m, reference_m) {
+        (Some(n), Some(r)) if n.is_finite() && r.is_finite() && r > 0.0 => (n / r).clamp(0.25, 4.0),
+        _ => 1.0,
     }
 }
 

@@ -88,6 +88,7 @@ fn a_perfect_match_has_the_ideal_signature() {
         &grid,
         &ideal,
         &score,
+        None,
     );
     let worst = obs
         .signature
@@ -139,19 +140,23 @@ fn view<'a>(buf: &'a [PointXyz], info: &hw::FrameInfo) -> CloudView<'a> {
     }
 }
 
+/// The gate's verdict on `pose`, reported with the σ its calibration's right matches had: what
+/// the matcher reports for such a match (a σ of 0 lies far outside every calibration example,
+/// where the classifier's log σ term only extrapolates).
 fn judge(
     g: &Gate,
     buf: &[PointXyz],
     info: &hw::FrameInfo,
     pose: &Isometry3<f64>,
 ) -> gate::Judgement {
+    let c = &g.calibration;
     g.judge(
         view(buf, info),
         &info.base_from_camera,
         info.intrinsics,
         pose,
-        0.0,
-        0.0,
+        c.sigma_position_mm * 1e-3,
+        c.sigma_rotation_deg.to_radians(),
     )
 }
 
@@ -297,5 +302,79 @@ fn shipped_calibrations_cover_every_part() {
         assert_eq!(c.part, name);
         assert!(c.matched >= 5 && c.mu > 0.5 && c.mu < 1.2, "{name}: {c:?}");
         assert_eq!(c.dissimilarities.len(), c.matched);
+    }
+}
+
+/// The frame's own surface noise, as the gate measures it around a part, for a camera at
+/// `position_mm` with `model` and structured-light depth noise `sl_noise_mm`.
+fn measured_noise_mm(
+    position_mm: [f64; 3],
+    model: hw::sim_camera::NoiseModel,
+    sl_noise_mm: f64,
+    seed: u64,
+) -> f64 {
+    let scene = SimScene::generate(
+        &BinConfig::default(),
+        vec![Arc::new(part("calibration-block"))],
+        &[1],
+        Layout::Separated,
+        seed,
+    )
+    .unwrap();
+    let cfg = runtime::CellConfig::embedded().unwrap();
+    let runtime::config::CameraSection::Sim(cam) = cfg.camera else {
+        panic!("the default camera is simulated")
+    };
+    let cam = SimCameraConfig {
+        seed,
+        position_mm,
+        noise_model: model,
+        depth_noise_mm: sl_noise_mm,
+        ..cam
+    };
+    let mut c = SimCamera::new(cam.clone(), scene.clone());
+    let mut buf = vec![PointXyz::NAN; (cam.width * cam.height) as usize];
+    let info = c.capture(&mut buf).unwrap();
+    let pose = scene.parts[0].base_from_part;
+    gate::evidence::surface_noise_m(
+        &view(&buf, &info),
+        &info.intrinsics,
+        &info.base_from_camera.inverse(),
+        &(pose * Point3::origin()),
+        0.06,
+    )
+    .expect("a full frame around a part is measurable")
+        * 1e3
+}
+
+#[test]
+fn the_frame_tells_its_own_surface_noise() {
+    use hw::sim_camera::NoiseModel::{ActiveStereo, StructuredLight};
+    let (overhead, oblique) = ([0.0, 0.0, 1000.0], [0.0, -450.0, 850.0]);
+    for (i, pos) in [overhead, oblique].into_iter().enumerate() {
+        // Constant depth noise along the ray: the measured point-to-plane noise follows it,
+        // below it on surfaces seen obliquely, where only the cosine reaches the normal (the
+        // oblique camera sees the floor and the block's sides at 30–60°).
+        let lo = measured_noise_mm(pos, StructuredLight, 0.3, 21 + i as u64);
+        let hi = measured_noise_mm(pos, StructuredLight, 0.6, 21 + i as u64);
+        assert!(
+            (0.15..=0.33).contains(&lo),
+            "camera {i}: σ 0.3 mm read as {lo:.3} mm"
+        );
+        assert!(
+            (1.7..=2.2).contains(&(hi / lo)),
+            "camera {i}: twice the noise read {:.2}×",
+            hi / lo
+        );
+        // The stereo model adds lateral jitter (off-plane on every tilted surface) to its
+        // 0.35 mm-at-1-m depth noise: measured above the structured light's 0.3 mm.
+        let st = measured_noise_mm(pos, ActiveStereo, 0.3, 21 + i as u64);
+        assert!(
+            st > lo && st < 4.0 * lo,
+            "camera {i}: stereo {st:.3} mm against {lo:.3} mm"
+        );
+        eprintln!(
+            "camera {i}: structured light 0.3 / 0.6 mm → {lo:.3} / {hi:.3} mm, stereo {st:.3} mm"
+        );
     }
 }

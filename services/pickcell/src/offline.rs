@@ -206,6 +206,8 @@ pub(crate) fn gate_cmd(a: MatchArgs) -> Result<()> {
                         .collect::<serde_json::Map<String, serde_json::Value>>(),
                     "dissimilarity": j.observation.dissimilarity,
                     "filtered-fraction": j.observation.filtered_fraction,
+                    "surface-noise-m": j.observation.noise_m,
+                    "noise-scale": j.observation.noise_scale,
                     "signature": j.observation.signature,
                     "signature-d-t-m": (0..grid.steps).map(|k| grid.threshold(k)).collect::<Vec<_>>(),
                     "rho-m": f.rho_m,
