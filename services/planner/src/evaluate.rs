@@ -245,14 +245,14 @@ impl FrameVoxels {
     }
 
     /// The same voxels with what the camera saw of the frame, made by `sight` if `prm` checks
-    /// the trials against it (trial poses the frame rules out are then drawn again; `None`
-    /// leaves the trials unchecked).
+    /// the trials or the estimate against it (trial poses the frame rules out are then drawn
+    /// again, an estimate it contradicts is not planned for; `None` checks neither).
     pub fn with_sight(
         mut self,
         prm: &PlannerParams,
         sight: impl FnOnce() -> Option<FrameSight>,
     ) -> FrameVoxels {
-        self.sight = prm.checks_sight().then(sight).flatten().map(Arc::new);
+        self.sight = prm.needs_sight().then(sight).flatten().map(Arc::new);
         self
     }
 
@@ -408,6 +408,24 @@ impl PlanScene {
             floor_z: None,
             sight: voxels.sight.clone(),
         }
+    }
+
+    /// The share of `model`'s camera-facing surface at the estimated pose that lies where the
+    /// camera saw farther, if the frame's sight is here, the check is on
+    /// (`PlannerParams::max_estimate_seen_through` < 1) and the share is beyond it.
+    pub fn estimate_seen_through(
+        &self,
+        model: &Model,
+        estimate: &Estimate,
+        prm: &PlannerParams,
+    ) -> Option<f64> {
+        if prm.max_estimate_seen_through >= 1.0 {
+            return None;
+        }
+        self.sight
+            .as_deref()?
+            .seen_through_share(model, &estimate.base_from_part, &sight_subset(model))
+            .filter(|&s| s > prm.max_estimate_seen_through)
     }
 
     /// The same scene with the bin's floor and walls as exact obstacles besides the points.

@@ -100,13 +100,26 @@ pub struct PlannerParams {
     /// plans at σ 3 mm are released several times as often, but fewer of them singulate
     /// (BENCHMARKS.md, plan-truth 2026-12-21).
     pub max_seen_through: f64,
+    /// Nothing is planned for an estimate when more than this share of the model's surface
+    /// facing the camera at the estimated pose lies where the camera saw farther ([`sight`]):
+    /// the frame contradicts the estimate beyond what its σ explains, and trials drawn around
+    /// it describe where the part is not. 1 (the default) turns the check off: at 0.3 it stopped
+    /// 6 of 9 released failures of one bench sample but half the σ 3 mm releases with them, and
+    /// on cases nothing was chosen on the planner was at 99.7 % without it (BENCHMARKS.md,
+    /// plan-truth 2026-12-24).
+    pub max_estimate_seen_through: f64,
 }
 
 impl PlannerParams {
-    /// True if the trials are checked against the frame ([`sight`]): only then is a frame's
-    /// sight worth its pass over every pixel.
+    /// True if the trials are checked against the frame ([`sight`]).
     pub fn checks_sight(&self) -> bool {
         self.max_seen_through < 1.0
+    }
+
+    /// True if the frame's sight is used at all (the trials or the estimate are checked against
+    /// it): only then is it worth its pass over every pixel.
+    pub fn needs_sight(&self) -> bool {
+        self.checks_sight() || self.max_estimate_seen_through < 1.0
     }
 }
 
@@ -128,6 +141,7 @@ impl Default for PlannerParams {
             sequential: true,
             screened: 400,
             max_seen_through: 1.0,
+            max_estimate_seen_through: 1.0,
         }
     }
 }
@@ -202,6 +216,15 @@ pub fn plan_pick(
             "the pose uncertainty is not usable (σ = {} m, {} rad)",
             estimate.sigma_position_m, estimate.sigma_rotation_rad
         );
+        return out;
+    }
+    if let Some(share) = scene.estimate_seen_through(model, estimate, prm) {
+        out.explanation = format!(
+            "the frame contradicts the estimate: {:.0} % of the part's surface facing the camera lies where the camera saw past it (limit {:.0} %, planner.max-estimate-seen-through), so trials around it would describe where the part is not; a better pose is needed",
+            share * 1e2,
+            prm.max_estimate_seen_through * 1e2
+        );
+        out.time_s = t0.elapsed().as_secs_f64();
         return out;
     }
     // Cheap geometric screens before any Monte Carlo: of the reachable grasps (approach within

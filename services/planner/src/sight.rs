@@ -277,6 +277,46 @@ mod tests {
     }
 
     #[test]
+    fn an_estimate_the_frame_contradicts_is_not_planned_for() {
+        // The block seen from straight above; an estimate 10 mm above it puts its whole top
+        // face in the air over the one the camera saw. With the check that estimate gets no
+        // plan and says why; at the true pose (and with the check off) the planner plans.
+        let m = block();
+        let (s, cloud, truth) = sight(&m);
+        let g = crate::Gripper::default();
+        let grasps = crate::synthesize(&m, &g, &crate::SynthesisParams::default());
+        let bin = hw::scene::BinConfig::default();
+        let plan = |pose: Isometry3<f64>, limit: f64| {
+            let prm = crate::PlannerParams {
+                trials: 40,
+                max_estimate_seen_through: limit,
+                ..Default::default()
+            };
+            let est = Estimate {
+                base_from_part: pose,
+                sigma_position_m: 0.001,
+                sigma_rotation_rad: 1f64.to_radians(),
+            };
+            let voxels = FrameVoxels::new(&cloud, 0.002).with_sight(&prm, || Some(s.clone()));
+            let scene = PlanScene::around(&voxels, &m, &est).with_bin(&bin);
+            crate::plan_pick(&m, &grasps, &g, &scene, &est, &prm, None)
+        };
+        let up = Isometry3::translation(0.0, 0.0, 0.01) * truth;
+        let refused = plan(up, 0.3);
+        assert!(refused.best.is_none() && !refused.released);
+        assert!(
+            refused.explanation.contains("contradicts the estimate"),
+            "{}",
+            refused.explanation
+        );
+        let unchecked = plan(up, 1.0);
+        assert!(unchecked.plans_evaluated > 0, "{}", unchecked.explanation);
+        let at_truth = plan(truth, 0.3);
+        assert!(at_truth.plans_evaluated > 0, "{}", at_truth.explanation);
+        assert!(!at_truth.explanation.contains("contradicts"));
+    }
+
+    #[test]
     fn trials_are_drawn_where_the_frame_allows_the_part() {
         // An estimate 5 mm off the truth with σ 5 mm: most raw draws put the block partly over
         // the floor the camera saw; with the sight they are drawn again, so the trials sit

@@ -38,6 +38,7 @@ pub fn params_for(cfg: &CellConfig) -> PlannerParams {
         screened: p.screened_grasps as usize,
         sequential: p.sequential_stop,
         max_seen_through: p.max_seen_through,
+        max_estimate_seen_through: p.max_estimate_seen_through,
         wide_approach: cfg.gripper.approach == "wide",
         ..Default::default()
     }

@@ -206,6 +206,10 @@ enum Cmd {
         /// turn about the vertical only; the planner still samples every axis).
         #[arg(long, default_value = "isotropic")]
         estimate_error: String,
+        /// Seed of the cases (bins and estimate errors): 0 is the set every figure before
+        /// 2026-12-24 was measured on; another value gives cases no change was chosen on.
+        #[arg(long, default_value_t = 0)]
+        case_seed: u64,
     },
     /// Fault injection: SIGKILL each stage of a streaming cell many times; recovery times and
     /// the cell's own accounting.
@@ -457,6 +461,7 @@ fn main() -> Result<()> {
             seed,
             truth_mc,
             estimate_error,
+            case_seed,
         } => reliability::plan_truth(
             cases,
             &poses
@@ -471,6 +476,7 @@ fn main() -> Result<()> {
             seed,
             &reliability::TruthOptions {
                 truth_mc,
+                case_seed,
                 lateral_error: match estimate_error.as_str() {
                     "isotropic" => false,
                     "lateral" => true,

@@ -99,6 +99,8 @@ pub struct TruthOptions {
     /// none in height or tilt — the planner still samples every axis. Isolates the error
     /// components whose effect the true pose (lying on something) and the trials do not share.
     pub lateral_error: bool,
+    /// Seed of the cases: the bins and the estimates' errors (0: the original set).
+    pub case_seed: u64,
 }
 
 /// Per σ level, for `--truth-mc`: the case's best plan judged on `n` trial poses by the planner
@@ -259,7 +261,7 @@ fn one_setup(
     let mut by_type = vec![(0usize, 0usize, 0usize); parts.len()];
     // Released plans that failed in the true scene, by (failed phase, extraction).
     let mut failed: std::collections::BTreeMap<String, usize> = Default::default();
-    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(77);
+    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(77 ^ opts.case_seed);
     let small = (cam_cfg.width / 2, cam_cfg.height / 2);
     let mut cam_small = cam_cfg.clone();
     cam_small.width = small.0;
@@ -289,7 +291,7 @@ fn one_setup(
             vec![parts[t].clone()],
             &[4],
             layout,
-            5000 + c as u64,
+            5000 + opts.case_seed.wrapping_mul(1_000_003) + c as u64,
         )?;
         let Some((ti, top)) = scene.parts.iter().enumerate().max_by(|a, b| {
             a.1.base_from_part

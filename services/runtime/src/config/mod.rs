@@ -417,6 +417,12 @@ impl CellConfig {
             100_000.0,
         )?;
         r("planner.max-seen-through", p.max_seen_through, 0.0, 1.0)?;
+        r(
+            "planner.max-estimate-seen-through",
+            p.max_estimate_seen_through,
+            0.0,
+            1.0,
+        )?;
         r("planner.threads", p.threads as f64, 1.0, 64.0)?;
         r("planner.budget-ms", p.budget_ms, 1.0, 600_000.0)?;
         r("planner.low-sigma-mm", p.low_sigma_mm, 0.0, 1000.0)?;

@@ -63,6 +63,10 @@ pub struct PlannerSection {
     /// default) = off.
     #[serde(default = "d_max_seen_through")]
     pub max_seen_through: f64,
+    /// Nothing is planned for an estimate that puts more than this share of the part's
+    /// camera-facing surface where the camera saw past it: the frame contradicts it. 1 = off.
+    #[serde(default = "d_max_estimate_seen_through")]
+    pub max_estimate_seen_through: f64,
     /// A planner swapped in (`pickcell swap planner`) becomes active after planning this many
     /// cycles in a row in shadow within the budget and the cycle deadline.
     #[serde(default = "d_shadow_cycles")]
@@ -88,6 +92,9 @@ fn d_tilt() -> f64 {
     50.0
 }
 fn d_max_seen_through() -> f64 {
+    1.0
+}
+fn d_max_estimate_seen_through() -> f64 {
     1.0
 }
 fn d_screened() -> u32 {
@@ -152,6 +159,7 @@ impl Default for PlannerSection {
             screened_grasps: d_screened(),
             sequential_stop: true,
             max_seen_through: d_max_seen_through(),
+            max_estimate_seen_through: d_max_estimate_seen_through(),
             swap_shadow_cycles: d_shadow_cycles(),
             swap_timeout_s: d_swap_timeout(),
             swap_truth_min: d_swap_truth_min(),
