@@ -270,11 +270,13 @@ fn a_refit_from_the_journal_learns_the_frames_an_operator_answered() {
         calib.join("calibration-block.toml"),
     )
     .unwrap();
-    // Calibrated on the structured-light model, run on the active-stereo one at a strict accept
-    // level, with every part located by a person first (no automatic search) whose answers the
-    // gate gives no prior weight: it doubts the pose the operator gave (refined by the matcher)
-    // until it learns from that frame. (The level: with the matcher of 2026-12-23 the two
-    // answered frames are judged 0.91 and 0.96 before the refit and 0.97 and 0.99 after it.)
+    // Calibrated on the structured-light model, run on an active-stereo camera with large
+    // specular holes on every face within 40° of facing it (what the calibration never saw; the
+    // gate's noise units make plain stereo noise no longer a reason to doubt), at a strict
+    // accept level, with every part located by a person first (no automatic search) whose
+    // answers the gate gives no prior weight: it doubts the pose the operator gave (refined by
+    // the matcher) until it learns from that frame. (The level: on 2026-12-24 the answered
+    // frame is judged 0.81 before the refit and 0.93 after it.)
     let cfg = config(
         d.path(),
         d.path(),
@@ -285,9 +287,9 @@ fn a_refit_from_the_journal_learns_the_frames_an_operator_answered() {
             ("automatic = true", "automatic = false"),
             (
                 "noise-model = \"structured-light\"",
-                "noise-model = \"active-stereo\"",
+                "noise-model = \"active-stereo\"\nstereo = { specular-angle-deg = 40.0, specular-hole-rate = 0.02, specular-hole-radius-px = 10.0 }",
             ),
-            ("accept-probability = 0.7", "accept-probability = 0.97"),
+            ("accept-probability = 0.7", "accept-probability = 0.9"),
             ("operator-prior = 0.9", "operator-prior = 0"),
             // The bins this test's assertions were made on: one re-pile before each ask, no
             // retake.
