@@ -107,6 +107,16 @@ fn a_perfect_match_has_the_ideal_signature() {
 
 /// A full-size frame of one `name` part (its mesh scaled by `scale`) resting on the floor.
 fn frame(name: &str, scale: f64, seed: u64) -> (SimScene, Vec<PointXyz>, hw::FrameInfo) {
+    frame_with(name, scale, seed, |c| c)
+}
+
+/// [`frame`] with the default camera changed by `camera`.
+fn frame_with(
+    name: &str,
+    scale: f64,
+    seed: u64,
+    camera: impl FnOnce(SimCameraConfig) -> SimCameraConfig,
+) -> (SimScene, Vec<PointXyz>, hw::FrameInfo) {
     let mut p = part(name);
     for v in &mut p.mesh.vertices {
         v.coords *= scale;
@@ -123,7 +133,7 @@ fn frame(name: &str, scale: f64, seed: u64) -> (SimScene, Vec<PointXyz>, hw::Fra
     let runtime::config::CameraSection::Sim(cam) = cfg.camera else {
         panic!("the default camera is simulated")
     };
-    let cam = SimCameraConfig { seed, ..cam };
+    let cam = camera(SimCameraConfig { seed, ..cam });
     let mut c = SimCamera::new(cam.clone(), scene.clone());
     let mut buf = vec![PointXyz::NAN; (cam.width * cam.height) as usize];
     let info = c.capture(&mut buf).unwrap();
@@ -313,28 +323,12 @@ fn measured_noise_mm(
     sl_noise_mm: f64,
     seed: u64,
 ) -> f64 {
-    let scene = SimScene::generate(
-        &BinConfig::default(),
-        vec![Arc::new(part("calibration-block"))],
-        &[1],
-        Layout::Separated,
-        seed,
-    )
-    .unwrap();
-    let cfg = runtime::CellConfig::embedded().unwrap();
-    let runtime::config::CameraSection::Sim(cam) = cfg.camera else {
-        panic!("the default camera is simulated")
-    };
-    let cam = SimCameraConfig {
-        seed,
+    let (scene, buf, info) = frame_with("calibration-block", 1.0, seed, |c| SimCameraConfig {
         position_mm,
         noise_model: model,
         depth_noise_mm: sl_noise_mm,
-        ..cam
-    };
-    let mut c = SimCamera::new(cam.clone(), scene.clone());
-    let mut buf = vec![PointXyz::NAN; (cam.width * cam.height) as usize];
-    let info = c.capture(&mut buf).unwrap();
+        ..c
+    });
     let pose = scene.parts[0].base_from_part;
     gate::evidence::surface_noise_m(
         &view(&buf, &info),
