@@ -154,16 +154,30 @@ impl PointGrid {
         self.starts[(row + x0) as usize] as usize..self.starts[(row + x1 + 1) as usize] as usize
     }
 
-    /// Scans the points of cells `x0..=x1` of row (`y`, `z`), keeping the nearest in `best`.
+    /// Scans the points of cells `x0..=x1` of row (`y`, `z`) that `keep` accepts, keeping the
+    /// nearest in `best`.
     #[inline]
-    fn scan_row(&self, q: &[f32; 3], x0: i64, x1: i64, y: i64, z: i64, best: &mut (f32, u32)) {
+    #[allow(clippy::too_many_arguments)]
+    fn scan_row(
+        &self,
+        q: &[f32; 3],
+        x0: i64,
+        x1: i64,
+        y: i64,
+        z: i64,
+        best: &mut (f32, u32),
+        keep: &impl Fn(u32) -> bool,
+    ) {
         let r = self.row_range(x0, x1, y, z);
         // Skipping cells that cannot beat the best so far costs more than scanning their few
         // points (measured: the matcher's refinement 22 → 29 ms per frame with such pruning).
         for (k, p) in self.points[r.clone()].iter().enumerate() {
             let d2 = dist2(p, q);
             if d2 < best.0 {
-                *best = (d2, self.ids[r.start + k]);
+                let id = self.ids[r.start + k];
+                if keep(id) {
+                    *best = (d2, id);
+                }
             }
         }
     }
@@ -171,6 +185,18 @@ impl PointGrid {
     /// The nearest point within `max_m` of `q` (exact): its squared distance and index, or
     /// `None` when no point lies that close (or `q` is not finite).
     pub fn nearest_within(&self, q: &[f32; 3], max_m: f32) -> Option<(f32, u32)> {
+        self.nearest_within_where(q, max_m, |_| true)
+    }
+
+    /// [`PointGrid::nearest_within`] among the points whose index `keep` accepts: one index of
+    /// a frame serves several questions that each leave some of its points out (the planner's
+    /// pile without the part it plans for).
+    pub fn nearest_within_where(
+        &self,
+        q: &[f32; 3],
+        max_m: f32,
+        keep: impl Fn(u32) -> bool,
+    ) -> Option<(f32, u32)> {
         if self.is_empty() || !q.iter().all(|c| c.is_finite()) || max_m.is_nan() {
             return None;
         }
@@ -188,7 +214,7 @@ impl PointGrid {
         // The stray points first: a query near one of them then ends the ring search at once.
         for (p, id) in &self.outliers {
             let d2 = dist2(p, q);
-            if d2 < best.0 {
+            if d2 < best.0 && keep(*id) {
                 best = (d2, *id);
             }
         }
@@ -223,10 +249,10 @@ impl PointGrid {
                 for dy in (-k).max(-c[1])..=k.min(ny - 1 - c[1]) {
                     let (y, z) = (c[1] + dy, c[2] + dz);
                     if dz.abs() == k || dy.abs() == k {
-                        self.scan_row(q, c[0] - k, c[0] + k, y, z, &mut best);
+                        self.scan_row(q, c[0] - k, c[0] + k, y, z, &mut best, &keep);
                     } else {
-                        self.scan_row(q, c[0] - k, c[0] - k, y, z, &mut best);
-                        self.scan_row(q, c[0] + k, c[0] + k, y, z, &mut best);
+                        self.scan_row(q, c[0] - k, c[0] - k, y, z, &mut best, &keep);
+                        self.scan_row(q, c[0] + k, c[0] + k, y, z, &mut best, &keep);
                     }
                 }
             }
@@ -437,6 +463,14 @@ mod tests {
                 let within = g.nearest_within(q, r);
                 let want_within = want.filter(|w| w.0 <= r * r);
                 prop_assert_eq!(within.map(|x| x.0), want_within.map(|x| x.0));
+                // Every third point left out (the planner's pile without its part).
+                let kept: Vec<[f32; 3]> = pts.iter().enumerate().map(|(i, p)| {
+                    if i % 3 == 0 { [f32::NAN; 3] } else { *p }
+                }).collect();
+                let got = g.nearest_within_where(q, r, |i| i % 3 != 0);
+                let want = brute(&kept, q).filter(|w| w.0 <= r * r);
+                prop_assert_eq!(got.map(|x| x.0), want.map(|x| x.0));
+                prop_assert!(got.is_none_or(|(_, i)| i % 3 != 0));
                 let mut n = 0;
                 g.for_each_within(q, r, |_, _| n += 1);
                 let m = pts.iter().filter(|p| {

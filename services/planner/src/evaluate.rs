@@ -33,10 +33,15 @@ use std::sync::Arc;
 /// (`domain::grid`), and the bin's own floor and walls where the cell's configuration gives them
 /// ([`PlanScene::with_bin`]).
 pub struct PlanScene {
-    grid: PointGrid,
-    points: Vec<[f32; 3]>,
-    /// Lower bounds of the distance to the nearest point, to skip most exact queries.
-    bounds: DistanceBounds,
+    /// The frame's voxels and their index, shared by every detection planned in the frame.
+    pile: Arc<PileIndex>,
+    /// The pile's points taken for the part's own, a bit per point of `pile.points` (empty:
+    /// none).
+    removed: Vec<u64>,
+    /// How many bits of `removed` are set.
+    n_removed: usize,
+    /// The distance bounds without the removed points, where there are any (else the pile's).
+    bounds: Option<DistanceBounds>,
     /// The bin's floor and walls: (box centre, half extents), base frame, metres. They are
     /// there whether the camera sees them or not (the floor beside a part lying on it is in the
     /// part's shadow from an oblique camera, just where its fingers go). The gripper is checked
@@ -94,81 +99,80 @@ impl DistanceBounds {
             lo[2] - k as f32 * cell_m,
         ];
         let dims = [0, 1, 2].map(|a| ((hi[a] - lo[a]) / cell_m) as usize + 2 * k + 1);
-        let cap = k as u8;
         let idx = |x: usize, y: usize, z: usize| (z * dims[1] + y) * dims[0] + x;
         let mut occ = vec![false; dims[0] * dims[1] * dims[2]];
         for p in points {
             let c = [0, 1, 2].map(|a| (((p[a] - origin[a]) / cell_m) as usize).min(dims[a] - 1));
             occ[idx(c[0], c[1], c[2])] = true;
         }
-        // Along x: the exact 1-D distance to the nearest occupied cell (two sweeps).
-        let mut g = vec![cap; occ.len()];
-        for z in 0..dims[2] {
-            for y in 0..dims[1] {
-                let mut d = cap;
-                for x in 0..dims[0] {
-                    let i = idx(x, y, z);
-                    d = if occ[i] {
-                        0
-                    } else {
-                        d.saturating_add(1).min(cap)
-                    };
-                    g[i] = d;
-                }
-                let mut d = cap;
-                for x in (0..dims[0]).rev() {
-                    let i = idx(x, y, z);
-                    d = if occ[i] {
-                        0
-                    } else {
-                        d.saturating_add(1).min(cap)
-                    };
-                    g[i] = g[i].min(d);
-                }
-            }
-        }
-        // Along y, then z: r(j) = min over |o| ≤ cap of max(|o|, g(j + o)), which composes the
-        // axes into the Chebyshev distance.
-        let mut line = Vec::new();
-        for axis in [1usize, 2] {
-            let (n_axis, stride) = if axis == 1 {
-                (dims[1], dims[0])
-            } else {
-                (dims[2], dims[0] * dims[1])
-            };
-            let others: Vec<usize> = if axis == 1 {
-                (0..dims[2])
-                    .flat_map(|z| (0..dims[0]).map(move |x| idx(x, 0, z)))
-                    .collect()
-            } else {
-                (0..dims[1])
-                    .flat_map(|y| (0..dims[0]).map(move |x| idx(x, y, 0)))
-                    .collect()
-            };
-            for base in others {
-                line.clear();
-                line.extend((0..n_axis).map(|j| g[base + j * stride]));
-                for j in 0..n_axis {
-                    let mut r = line[j];
-                    for o in 1..=k.min(r as usize) {
-                        let o8 = o as u8;
-                        if j >= o {
-                            r = r.min(o8.max(line[j - o]));
-                        }
-                        if j + o < n_axis {
-                            r = r.min(o8.max(line[j + o]));
-                        }
-                    }
-                    g[base + j * stride] = r;
-                }
-            }
-        }
         DistanceBounds {
             origin,
             cell_m,
             dims,
-            cells: g,
+            cells: chebyshev_capped(&occ, dims, k),
         }
+    }
+
+    /// The cell of `p` (clamped into the grid).
+    fn cell_of(&self, p: &[f32; 3]) -> [usize; 3] {
+        [0, 1, 2].map(|a| {
+            let f = (p[a] - self.origin[a]) / self.cell_m;
+            if f.is_nan() || f < 0.0 {
+                0
+            } else {
+                (f as usize).min(self.dims[a].saturating_sub(1))
+            }
+        })
+    }
+
+    /// The same bounds without the points of `points` that `gone` names, all of which lie in
+    /// the box `lo`–`hi`: only cells within [`DistanceBounds::MAX_CELLS`] of that box can
+    /// change, and their values depend only on cells as far again, so only that much of the
+    /// grid is computed again (the part's neighbourhood instead of the whole bin).
+    fn without(
+        &self,
+        points: &[[f32; 3]],
+        gone: impl Fn(usize) -> bool,
+        lo: &[f32; 3],
+        hi: &[f32; 3],
+    ) -> DistanceBounds {
+        let mut out = DistanceBounds {
+            origin: self.origin,
+            cell_m: self.cell_m,
+            dims: self.dims,
+            cells: self.cells.clone(),
+        };
+        if self.cells.is_empty() {
+            return out;
+        }
+        let k = Self::MAX_CELLS;
+        let (c_lo, c_hi) = (self.cell_of(lo), self.cell_of(hi));
+        // Cells whose value may change (`v`), and the cells those values depend on (`w`).
+        let v_lo = c_lo.map(|c| c.saturating_sub(k));
+        let v_hi = [0, 1, 2].map(|a| (c_hi[a] + k).min(self.dims[a] - 1));
+        let w_lo = c_lo.map(|c| c.saturating_sub(2 * k));
+        let w_hi = [0, 1, 2].map(|a| (c_hi[a] + 2 * k).min(self.dims[a] - 1));
+        let wd = [0, 1, 2].map(|a| w_hi[a] - w_lo[a] + 1);
+        let widx =
+            |c: [usize; 3]| ((c[2] - w_lo[2]) * wd[1] + c[1] - w_lo[1]) * wd[0] + c[0] - w_lo[0];
+        let mut occ = vec![false; wd[0] * wd[1] * wd[2]];
+        for (i, p) in points.iter().enumerate() {
+            // The same cell as `new` gives the point (its index, clamped into the grid).
+            let c = [0, 1, 2]
+                .map(|a| (((p[a] - self.origin[a]) / self.cell_m) as usize).min(self.dims[a] - 1));
+            if (0..3).all(|a| c[a] >= w_lo[a] && c[a] <= w_hi[a]) && !gone(i) {
+                occ[widx(c)] = true;
+            }
+        }
+        let local = chebyshev_capped(&occ, wd, k);
+        for z in v_lo[2]..=v_hi[2] {
+            for y in v_lo[1]..=v_hi[1] {
+                for x in v_lo[0]..=v_hi[0] {
+                    out.cells[(z * self.dims[1] + y) * self.dims[0] + x] = local[widx([x, y, z])];
+                }
+            }
+        }
+        out
     }
 
     /// A lower bound of the distance from `p` to the nearest point (0 near the points).
@@ -191,6 +195,76 @@ impl DistanceBounds {
     }
 }
 
+/// The Chebyshev distance in cells from every cell of a `dims` grid to the nearest cell `occ`
+/// marks, capped at `k` (cells outside the grid count as empty).
+fn chebyshev_capped(occ: &[bool], dims: [usize; 3], k: usize) -> Vec<u8> {
+    let cap = k as u8;
+    let idx = |x: usize, y: usize, z: usize| (z * dims[1] + y) * dims[0] + x;
+    // Along x: the exact 1-D distance to the nearest occupied cell (two sweeps).
+    let mut g = vec![cap; occ.len()];
+    for z in 0..dims[2] {
+        for y in 0..dims[1] {
+            let mut d = cap;
+            for x in 0..dims[0] {
+                let i = idx(x, y, z);
+                d = if occ[i] {
+                    0
+                } else {
+                    d.saturating_add(1).min(cap)
+                };
+                g[i] = d;
+            }
+            let mut d = cap;
+            for x in (0..dims[0]).rev() {
+                let i = idx(x, y, z);
+                d = if occ[i] {
+                    0
+                } else {
+                    d.saturating_add(1).min(cap)
+                };
+                g[i] = g[i].min(d);
+            }
+        }
+    }
+    // Along y, then z: r(j) = min over |o| ≤ cap of max(|o|, g(j + o)), which composes the
+    // axes into the Chebyshev distance.
+    let mut line = Vec::new();
+    for axis in [1usize, 2] {
+        let (n_axis, stride) = if axis == 1 {
+            (dims[1], dims[0])
+        } else {
+            (dims[2], dims[0] * dims[1])
+        };
+        let others: Vec<usize> = if axis == 1 {
+            (0..dims[2])
+                .flat_map(|z| (0..dims[0]).map(move |x| idx(x, 0, z)))
+                .collect()
+        } else {
+            (0..dims[1])
+                .flat_map(|y| (0..dims[0]).map(move |x| idx(x, y, 0)))
+                .collect()
+        };
+        for base in others {
+            line.clear();
+            line.extend((0..n_axis).map(|j| g[base + j * stride]));
+            for j in 0..n_axis {
+                let mut r = line[j];
+                for o in 1..=k.min(r as usize) {
+                    let o8 = o as u8;
+                    if j >= o {
+                        r = r.min(o8.max(line[j - o]));
+                    }
+                    if j + o < n_axis {
+                        r = r.min(o8.max(line[j + o]));
+                    }
+                }
+                g[base + j * stride] = r;
+            }
+        }
+    }
+    g
+}
+
 /// How far around the estimated part the planner takes the frame's points for the part's own
 /// (`PlanScene::from_voxels`), at the least, m: what is left is the pile the gripper must clear.
 pub const PART_REMOVAL_M: f64 = 0.004;
@@ -208,15 +282,43 @@ pub fn part_removal_m(sigma_position_m: f64) -> f64 {
     PART_REMOVAL_M + 2.0 * s
 }
 
-/// The valid points of a frame thinned to one per voxel: made once per frame and shared by every
-/// detection planned in it (only the removal of the part differs between them).
+/// The valid points of a frame thinned to one per voxel and indexed: made once per frame and
+/// shared by every detection planned in it (only the removal of the part differs between them).
 pub struct FrameVoxels {
-    points: Vec<[f32; 3]>,
+    pile: Arc<PileIndex>,
     /// The frame's depth per pixel block, for the trials' check against the observation.
     sight: Option<Arc<FrameSight>>,
 }
 
+/// A frame's voxels with their point index and distance bounds, built once per frame (≈ 10 ms
+/// of the planner's ≈ 20 ms preparation per 1280 × 1024 frame): a detection's pile is this with
+/// its part's points marked as removed, not a new index.
+struct PileIndex {
+    points: Vec<[f32; 3]>,
+    grid: PointGrid,
+    /// Lower bounds of the distance to the nearest point, to skip most exact queries.
+    bounds: DistanceBounds,
+}
+
+impl PileIndex {
+    fn new(points: Vec<[f32; 3]>) -> PileIndex {
+        PileIndex {
+            grid: PointGrid::new(&points, PILE_CELL_M),
+            bounds: DistanceBounds::new(&points, BOUND_CELL_M),
+            points,
+        }
+    }
+}
+
 impl FrameVoxels {
+    /// The points themselves as voxels (already thinned, or a test's few).
+    fn of_points(points: Vec<[f32; 3]>) -> FrameVoxels {
+        FrameVoxels {
+            pile: Arc::new(PileIndex::new(points)),
+            sight: None,
+        }
+    }
+
     /// One point per `voxel_m` cube of the valid points of `cloud` (the first seen).
     pub fn new(cloud: &[PointXyz], voxel_m: f64) -> FrameVoxels {
         Self::thinned(cloud, voxel_m, |_| true)
@@ -258,12 +360,12 @@ impl FrameVoxels {
 
     /// The points left.
     pub fn len(&self) -> usize {
-        self.points.len()
+        self.pile.points.len()
     }
 
     /// True if no point is left.
     pub fn is_empty(&self) -> bool {
-        self.points.is_empty()
+        self.pile.points.is_empty()
     }
 
     /// One point per voxel among the valid points whose index `keep` accepts.
@@ -289,10 +391,7 @@ impl FrameVoxels {
         }
         let mut points = Vec::new();
         if lo_f[0] > hi_f[0] {
-            return FrameVoxels {
-                points,
-                sight: None,
-            };
+            return FrameVoxels::of_points(points);
         }
         let lo = [cell(lo_f[0]), cell(lo_f[1]), cell(lo_f[2])];
         let hi = [cell(hi_f[0]), cell(hi_f[1]), cell(hi_f[2])];
@@ -323,10 +422,7 @@ impl FrameVoxels {
                 }
             }
         }
-        FrameVoxels {
-            points,
-            sight: None,
-        }
+        FrameVoxels::of_points(points)
     }
 }
 
@@ -367,47 +463,94 @@ impl PlanScene {
         base_from_part: &Isometry3<f64>,
         remove_m: f64,
     ) -> PlanScene {
+        let pile = voxels.pile.clone();
         let mp: Vec<[f32; 3]> = model
             .points
             .iter()
             .map(|p| [p.x as f32, p.y as f32, p.z as f32])
             .collect();
-        let model_tree = ImmutableKdTree::<f32, 3>::new_from_slice(&mp).ok();
-        let centre = base_from_part * Point3::origin();
-        let inv = base_from_part.inverse();
-        let r2 = (model.radius + remove_m).powi(2);
-        let points: Vec<[f32; 3]> = voxels
-            .points
-            .iter()
-            .copied()
-            .filter(|p| {
-                let q = Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-                if (q - centre).norm_squared() > r2 {
-                    return true;
-                }
-                let Some(t) = &model_tree else {
-                    return true;
-                };
-                let m = inv * q;
-                let d2 = t
+        let mut removed = Vec::new();
+        let mut n_removed = 0;
+        let mut bounds = None;
+        if let Ok(model_tree) = ImmutableKdTree::<f32, 3>::new_from_slice(&mp)
+            && remove_m.is_finite()
+            && !pile.points.is_empty()
+        {
+            let centre = base_from_part * Point3::origin();
+            let inv = base_from_part.inverse();
+            let reach = (model.radius + remove_m) as f32;
+            let mut bits = vec![0u64; pile.points.len().div_ceil(64)];
+            let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+            let c = [centre.x as f32, centre.y as f32, centre.z as f32];
+            // Only points within the part's sphere (and the band) can be its own.
+            pile.grid.for_each_within(&c, reach, |id, q| {
+                let m = inv * Point3::new(q[0] as f64, q[1] as f64, q[2] as f64);
+                let d2 = model_tree
                     .query(&[m.x as f32, m.y as f32, m.z as f32])
                     .nearest_one::<SquaredEuclidean<f32>>()
                     .execute()
                     .distance;
-                (d2 as f64) > remove_m * remove_m
-            })
-            .collect();
-        let grid = PointGrid::new(&points, PILE_CELL_M);
-        let bounds = DistanceBounds::new(&points, BOUND_CELL_M);
+                if (d2 as f64) <= remove_m * remove_m {
+                    bits[id as usize / 64] |= 1 << (id % 64);
+                    n_removed += 1;
+                    for a in 0..3 {
+                        lo[a] = lo[a].min(q[a]);
+                        hi[a] = hi[a].max(q[a]);
+                    }
+                }
+            });
+            if n_removed > 0 {
+                let gone = |i: usize| bits[i / 64] >> (i % 64) & 1 == 1;
+                bounds = Some(pile.bounds.without(&pile.points, gone, &lo, &hi));
+                removed = bits;
+            }
+        }
         PlanScene {
-            grid,
-            points,
+            pile,
+            removed,
+            n_removed,
             bounds,
             statics: Vec::new(),
             walls: Vec::new(),
             floor_z: None,
             sight: voxels.sight.clone(),
         }
+    }
+
+    /// `points` as the whole pile, nothing removed.
+    #[cfg(test)]
+    fn of_points(points: Vec<[f32; 3]>) -> PlanScene {
+        PlanScene {
+            pile: FrameVoxels::of_points(points).pile,
+            removed: Vec::new(),
+            n_removed: 0,
+            bounds: None,
+            statics: Vec::new(),
+            walls: Vec::new(),
+            floor_z: None,
+            sight: None,
+        }
+    }
+
+    /// True if the pile's point `id` was taken for the part's own.
+    #[inline]
+    fn is_removed(&self, id: u32) -> bool {
+        !self.removed.is_empty() && self.removed[id as usize / 64] >> (id % 64) & 1 == 1
+    }
+
+    /// The distance bounds of the pile without the part.
+    fn bounds(&self) -> &DistanceBounds {
+        self.bounds.as_ref().unwrap_or(&self.pile.bounds)
+    }
+
+    /// The pile's points left (without the part's).
+    fn kept_points(&self) -> impl Iterator<Item = &[f32; 3]> {
+        self.pile
+            .points
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| !self.is_removed(*i as u32))
+            .map(|(_, p)| p)
     }
 
     /// The share of `model`'s camera-facing surface at the estimated pose that lies where the
@@ -460,29 +603,32 @@ impl PlanScene {
     /// True if a bin point (or a wall of the bin) lies closer than `r` to `p`.
     pub fn closer_than(&self, p: &Point3<f64>, r: f64) -> bool {
         self.wall_distance(p) < r
-            || (self.bounds.lower_bound(p) < r
+            || (self.bounds().lower_bound(p) < r
                 && self
+                    .pile
                     .grid
-                    .nearest_within(&[p.x as f32, p.y as f32, p.z as f32], r as f32)
+                    .nearest_within_where(&[p.x as f32, p.y as f32, p.z as f32], r as f32, |i| {
+                        !self.is_removed(i)
+                    })
                     .is_some_and(|(d2, _)| (d2 as f64).sqrt() < r))
     }
 
     /// The distance from `p` to the nearest bin point (or a wall) where it is below
     /// `r`, else a lower bound of it that is at least `r` (cheap far from the pile).
     pub fn nearest_below(&self, p: &Point3<f64>, r: f64) -> f64 {
-        let lb = self.bounds.lower_bound(p);
+        let lb = self.bounds().lower_bound(p);
         let pts = if lb >= r { lb } else { self.points_nearest(p) };
         pts.min(self.wall_distance(p))
     }
 
     /// Points kept.
     pub fn len(&self) -> usize {
-        self.points.len()
+        self.pile.points.len() - self.n_removed
     }
 
     /// True if no point is left (an empty bin cloud).
     pub fn is_empty(&self) -> bool {
-        self.points.is_empty()
+        self.len() == 0
     }
 
     /// Highest bin point (or top of a wall) within `r` (horizontally) of the
@@ -500,7 +646,7 @@ impl PlanScene {
                 top = top.max(c.z + half.z);
             }
         }
-        for q in &self.points {
+        for q in self.kept_points() {
             let (px, py) = (q[0] as f64 - ax, q[1] as f64 - ay);
             let t = if l2 > 0.0 {
                 ((px * dx + py * dy) / l2).clamp(0.0, 1.0)
@@ -526,7 +672,7 @@ impl PlanScene {
     ) -> Option<[f64; 2]> {
         let c = base_from_part.translation.vector;
         let (mut sx, mut sy, mut n) = (0.0, 0.0, 0usize);
-        for q in &self.points {
+        for q in self.kept_points() {
             let (dx, dy) = (q[0] as f64 - c.x, q[1] as f64 - c.y);
             if dx * dx + dy * dy <= radius * radius && (q[2] as f64) > c.z - 0.01 {
                 sx += dx;
@@ -549,16 +695,22 @@ impl PlanScene {
 
     /// Distance from `p` to the nearest of the frame's points (∞ for none).
     fn points_nearest(&self, p: &Point3<f64>) -> f64 {
-        self.grid
-            .nearest(&[p.x as f32, p.y as f32, p.z as f32])
+        self.pile
+            .grid
+            .nearest_within_where(&[p.x as f32, p.y as f32, p.z as f32], f32::INFINITY, |i| {
+                !self.is_removed(i)
+            })
             .map_or(f64::INFINITY, |(d2, _)| (d2 as f64).sqrt())
     }
 
     /// The distance from `p` to the nearest of the frame's points if below `r`, else `r` (a
     /// lower bound): the search stops at `r`, however far the pile is.
     fn points_nearest_below(&self, p: &Point3<f64>, r: f64) -> f64 {
-        self.grid
-            .nearest_within(&[p.x as f32, p.y as f32, p.z as f32], r as f32)
+        self.pile
+            .grid
+            .nearest_within_where(&[p.x as f32, p.y as f32, p.z as f32], r as f32, |i| {
+                !self.is_removed(i)
+            })
             .map_or(r, |(d2, _)| (d2 as f64).sqrt().min(r))
     }
 
@@ -600,7 +752,7 @@ impl PlanScene {
         base_from_tool: &Isometry3<f64>,
         cap: f64,
     ) -> f64 {
-        if self.points.is_empty() {
+        if self.is_empty() {
             return f64::INFINITY;
         }
         let base_from_box = base_from_tool * b.tool_from_box;
@@ -614,8 +766,12 @@ impl PlanScene {
         let reach = (r + cap) as f32;
         let tool_from_base = base_from_tool.inverse();
         let mut best = cap;
-        self.grid
-            .for_each_within(&[c.x as f32, c.y as f32, c.z as f32], reach, |_, q| {
+        self.pile
+            .grid
+            .for_each_within(&[c.x as f32, c.y as f32, c.z as f32], reach, |i, q| {
+                if self.is_removed(i) {
+                    return;
+                }
                 let pt = tool_from_base * Point3::new(q[0] as f64, q[1] as f64, q[2] as f64);
                 best = best.min(b.distance(&pt));
             });
@@ -1296,15 +1452,7 @@ mod bound_tests {
                 ]
             })
             .collect();
-        let scene = PlanScene {
-            grid: PointGrid::new(&points, PILE_CELL_M),
-            bounds: DistanceBounds::new(&points, BOUND_CELL_M),
-            points,
-            statics: Vec::new(),
-            walls: Vec::new(),
-            floor_z: None,
-            sight: None,
-        };
+        let scene = PlanScene::of_points(points);
         let mut useful = 0;
         for _ in 0..20_000 {
             let p = Point3::new(
@@ -1313,7 +1461,7 @@ mod bound_tests {
                 rng.random_range(-0.05..0.1),
             );
             let exact = scene.nearest(&p);
-            let lb = scene.bounds.lower_bound(&p);
+            let lb = scene.bounds().lower_bound(&p);
             assert!(
                 lb <= exact + 1e-6,
                 "bound {lb} above exact {exact} at {p:?}"
@@ -1326,6 +1474,126 @@ mod bound_tests {
         assert!(
             useful > 5_000,
             "the bound skipped only {useful} of 20000 queries"
+        );
+    }
+}
+
+#[cfg(test)]
+mod shared_index_tests {
+    use super::*;
+    use rand::Rng;
+
+    /// A detection's pile from the frame's shared index with the part's points marked removed
+    /// answers every question as a pile indexed afresh from the points left: nearest point,
+    /// clearance below a radius, the bound (never above the exact distance), the highest point
+    /// near a segment, a gripper box's clearance.
+    #[test]
+    fn a_pile_with_its_part_removed_answers_as_one_indexed_without_it() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/parts");
+        let part = hw::part::PartModel::load(&dir, "calibration-block").expect("shipped part");
+        let model = Model::new(&part, 0.002).expect("model");
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(11);
+        let pose = Isometry3::from_parts(
+            Translation3::new(0.02, -0.01, 0.03),
+            UnitQuaternion::from_euler_angles(0.3, -0.2, 1.1),
+        );
+        // The part's own surface (noisy) and a pile around and under it.
+        let mut points: Vec<[f32; 3]> = model
+            .points
+            .iter()
+            .map(|p| {
+                let q = pose * p;
+                [
+                    q.x as f32 + rng.random_range(-0.001..0.001),
+                    q.y as f32 + rng.random_range(-0.001..0.001),
+                    q.z as f32 + rng.random_range(-0.001..0.001),
+                ]
+            })
+            .collect();
+        points.extend((0..20_000).map(|_| {
+            [
+                rng.random_range(-0.2..0.2f32),
+                rng.random_range(-0.15..0.15f32),
+                rng.random_range(0.0..0.06f32),
+            ]
+        }));
+        let remove_m = 0.003;
+        let voxels = FrameVoxels::of_points(points.clone());
+        let shared = PlanScene::from_voxels(&voxels, &model, &pose, remove_m);
+        assert!(
+            shared.n_removed > model.points.len() / 2,
+            "{}",
+            shared.n_removed
+        );
+        let left: Vec<[f32; 3]> = points
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| !shared.is_removed(*i as u32))
+            .map(|(_, p)| *p)
+            .collect();
+        assert_eq!(left.len(), shared.len());
+        let fresh = PlanScene::of_points(left);
+        // The bounds patched around the part are the bounds of the whole grid computed again.
+        let whole = shared.pile.bounds.without(
+            &shared.pile.points,
+            |i| shared.is_removed(i as u32),
+            &[f32::NEG_INFINITY; 3],
+            &[f32::INFINITY; 3],
+        );
+        assert_eq!(shared.bounds().cells, whole.cells);
+        assert_ne!(shared.bounds().cells, shared.pile.bounds.cells);
+        let gripper = Gripper::default();
+        let boxes = gripper.boxes(0.05);
+        for _ in 0..5_000 {
+            let p = pose
+                * Point3::new(
+                    rng.random_range(-0.12..0.12),
+                    rng.random_range(-0.12..0.12),
+                    rng.random_range(-0.12..0.12),
+                );
+            let exact = fresh.nearest(&p);
+            assert_eq!(shared.nearest(&p), exact, "at {p:?}");
+            assert!(shared.bounds().lower_bound(&p) <= exact + 1e-6, "at {p:?}");
+            for r in [0.003, 0.01] {
+                assert_eq!(shared.closer_than(&p, r), fresh.closer_than(&p, r));
+                // Exact below r; beyond it a bound of each grid's own (they differ in origin).
+                let (a, b) = (shared.nearest_below(&p, r), fresh.nearest_below(&p, r));
+                if exact < r {
+                    assert_eq!((a, b), (exact, exact));
+                } else {
+                    assert!(a >= r && b >= r && a <= exact + 1e-6, "{a} {b} {exact}");
+                }
+                assert_eq!(shared.nearest_capped(&p, r), fresh.nearest_capped(&p, r));
+            }
+        }
+        for _ in 0..200 {
+            let a = pose
+                * Point3::new(
+                    rng.random_range(-0.1..0.1),
+                    rng.random_range(-0.1..0.1),
+                    0.1,
+                );
+            let b = pose
+                * Point3::new(
+                    rng.random_range(-0.1..0.1),
+                    rng.random_range(-0.1..0.1),
+                    0.1,
+                );
+            assert_eq!(shared.top_near(&a, &b, 0.01), fresh.top_near(&a, &b, 0.01));
+            let tool = Isometry3::from_parts(
+                Translation3::from(a.coords),
+                UnitQuaternion::from_euler_angles(rng.random_range(-0.5..0.5), 0.0, 0.0),
+            );
+            for b in &boxes {
+                assert_eq!(
+                    shared.pile_box_clearance(b, &tool, 0.01),
+                    fresh.pile_box_clearance(b, &tool, 0.01)
+                );
+            }
+        }
+        assert_eq!(
+            shared.away_from_neighbours(&pose, 0.1),
+            fresh.away_from_neighbours(&pose, 0.1)
         );
     }
 }

@@ -224,6 +224,9 @@ impl runtime::stage::CycleStage for PlannerStage<'_> {
     // The cloud service keeps only the newest frame, and by the time a cycle's verdict comes
     // (after the matcher and the gate) the camera may have sent the next ones (stream mode).
     const KEPT_FRAMES: usize = FRAMES_KEPT;
+    // The frame's voxels and their index (≈ 20 ms per 1280 × 1024 frame) are made while the
+    // matcher and the gate work on it; the verdict then costs only its part's removal.
+    const KEEP_ON_ARRIVAL: bool = true;
 
     fn input(&self) -> &'static shared_types::catalogue::ServiceSpec {
         &catalogue::VERDICTS
@@ -265,9 +268,8 @@ impl runtime::stage::CycleStage for PlannerStage<'_> {
             .collect()
     }
 
-    /// A frame replaced before its verdict came: thinned to voxels without its mixed pixels.
-    /// In order mode the newest frame is the cycle's and stays as it came, so the voxel pass
-    /// is off the matcher's time.
+    /// A frame as it arrives (or is replaced before its verdict came): thinned to voxels
+    /// without its mixed pixels, indexed.
     fn keep(&mut self, frame: &runtime::CloudSample) -> Option<crate::FrameVoxels> {
         Some(voxels_of(
             frame,

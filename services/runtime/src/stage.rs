@@ -15,7 +15,10 @@
 //! cycle when the input comes ([`HeldCloud`]); a stage that answers late in the cycle (a planner:
 //! after the matcher and the gate) sets [`CycleStage::KEPT_FRAMES`], and the skeleton then takes
 //! every frame as it arrives, turning the one a newer frame replaces into what
-//! [`CycleStage::keep`] makes of it (the cloud service queues one frame per subscriber).
+//! [`CycleStage::keep`] makes of it (the cloud service queues one frame per subscriber). With
+//! [`CycleStage::KEEP_ON_ARRIVAL`] it keeps the newest frame too, as soon as no input waits:
+//! the stage's per-frame work is then done while the stages before it work on that frame, not
+//! after its input comes.
 
 use crate::{Cell, CellOpenError, CloudSample, Heartbeater, HeldCloud, keep_running, monotonic_ns};
 use core::fmt::Debug;
@@ -116,6 +119,10 @@ pub trait CycleStage {
     /// Frames kept through [`CycleStage::keep`] for inputs still to come; 0: only the held
     /// frame, taken when the input comes.
     const KEPT_FRAMES: usize = 0;
+    /// With [`CycleStage::KEPT_FRAMES`]: keep the newest frame too, once no input waits, so the
+    /// input finds it kept (the per-frame work off the cycle's path); false: the newest frame
+    /// is answered as it came, and only a replaced one is kept.
+    const KEEP_ON_ARRIVAL: bool = false;
     /// The input is the frame itself: every frame the cloud service delivers (the newest; one
     /// is queued) is an input, made into [`CycleStage::In`] by [`CycleStage::of_frame`], and
     /// [`CycleStage::input`] is not read.
@@ -205,6 +212,14 @@ impl<P> PartCache<P> {
     }
 }
 
+/// Adds what was kept of cycle `id`'s frame, dropping the oldest beyond `most`.
+fn push_kept<K>(kept: &mut VecDeque<(u64, K)>, id: u64, k: K, most: usize) {
+    kept.push_back((id, k));
+    if kept.len() > most {
+        kept.pop_front();
+    }
+}
+
 /// Runs `stage` until SIGTERM/SIGINT; returns the cycles answered.
 pub fn run<S: CycleStage>(
     stage: &mut S,
@@ -258,10 +273,7 @@ pub fn run<S: CycleStage>(
                     && old.user_header().cycle_id > last_cycle
                     && let Some(k) = stage.keep(&old)
                 {
-                    kept.push_back((old.user_header().cycle_id, k));
-                    if kept.len() > S::KEPT_FRAMES {
-                        kept.pop_front();
-                    }
+                    push_kept(&mut kept, old.user_header().cycle_id, k, S::KEPT_FRAMES);
                 }
                 match clouds.receive() {
                     Ok(Some(f)) => newest = Some(f),
@@ -274,7 +286,16 @@ pub fn run<S: CycleStage>(
         let msg = match &input {
             Some(sub) => match sub.receive() {
                 Ok(Some(s)) => *s.payload(),
-                Ok(None) => continue,
+                Ok(None) => {
+                    // Idle: the newest frame's per-frame work now, before its input comes.
+                    if S::KEEP_ON_ARRIVAL
+                        && let Some(f) = newest.take_if(|f| f.user_header().cycle_id > last_cycle)
+                        && let Some(k) = stage.keep(&f)
+                    {
+                        push_kept(&mut kept, f.user_header().cycle_id, k, S::KEPT_FRAMES);
+                    }
+                    continue;
+                }
                 Err(e) => {
                     tracing::warn!(error = ?e, "input not received");
                     continue;

@@ -25,6 +25,8 @@ pub fn plan_bench(bins: usize, trials: usize) -> Result<()> {
         cam_cfg.width, cam_cfg.height
     );
     let (mut one, mut two, mut setup) = (Vec::new(), Vec::new(), Vec::new());
+    // The two parts of the preparation: once per frame, and once per detection planned.
+    let (mut per_frame, mut per_detection) = (Vec::new(), Vec::new());
     let mut seq = Vec::new();
     let mut released = 0usize;
     for (pi, name) in names.iter().enumerate() {
@@ -68,10 +70,13 @@ pub fn plan_bench(bins: usize, trials: usize) -> Result<()> {
                 0.002,
             )
             .with_sight(&cell_prm, || planner::FrameSight::of_info(&info, &buf));
+            let t_frame = t.elapsed().as_secs_f64();
             let ps =
                 planner::PlanScene::from_voxels(&voxels, &model, &pose, planner::PART_REMOVAL_M)
                     .with_bin(&cfg.bin);
             setup.push(t.elapsed().as_secs_f64());
+            per_frame.push(t_frame);
+            per_detection.push(t.elapsed().as_secs_f64() - t_frame);
             let est = planner::Estimate {
                 base_from_part: pose,
                 sigma_position_m: 0.001,
@@ -113,8 +118,11 @@ pub fn plan_bench(bins: usize, trials: usize) -> Result<()> {
     };
     let n = one.len();
     println!(
-        "scene preparation (cloud minus part, 2 mm voxels, point index): median {:.1} ms",
-        q(&mut setup, 0.5)
+        "scene preparation (cloud minus part, 2 mm voxels, point index): median {:.1} ms \
+         (per frame: voxels {:.1} ms; per detection: the part removed, point index {:.1} ms)",
+        q(&mut setup, 0.5),
+        q(&mut per_frame, 0.5),
+        q(&mut per_detection, 0.5)
     );
     println!(
         "evaluate one plan × {trials} trials, 1 thread: median {:.2} ms, p95 {:.2} ms ({n} plans; {released} would be released)",
