@@ -249,9 +249,9 @@ pub fn soak(pickcell: &Path, minutes: f64, hz: f64, sample_s: f64, warmup_s: f64
         );
     }
     println!(
-        "\n| process | RSS after warm-up | last sample | slope after warm-up | anonymous: after warm-up → last, slope | shared: after warm-up → last, slope |"
+        "\n| process | RSS after warm-up | last sample | slope after warm-up | anonymous: after warm-up → last, slope | anonymous: slope of the later half | shared: after warm-up → last, slope |"
     );
-    println!("|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|");
     for (name, samples) in &per_process {
         let kept: Vec<(f64, Resident)> = samples
             .iter()
@@ -270,8 +270,13 @@ pub fn soak(pickcell: &Path, minutes: f64, hz: f64, sample_s: f64, warmup_s: f64
         let (t0, t1, ts_) = trend(|r| r.total);
         let (a0, a1, as_) = trend(|r| r.anon);
         let (s0, s1, ss) = trend(|r| r.shmem);
+        // Memory an allocator is still settling into grows ever slower; a leak grows at one
+        // rate: the later half's slope tells them apart.
+        let later = &kept[kept.len() / 2..];
+        let (x, y): (Vec<f64>, Vec<f64>) = later.iter().map(|(t, r)| (*t, r.anon as f64)).unzip();
+        let al = slope(&x, &y);
         println!(
-            "| {name} | {t0:.0} KiB | {t1:.0} KiB | {ts_:+.1} KiB/min | {a0:.0} → {a1:.0} KiB, {as_:+.1} KiB/min | {s0:.0} → {s1:.0} KiB, {ss:+.1} KiB/min |"
+            "| {name} | {t0:.0} KiB | {t1:.0} KiB | {ts_:+.1} KiB/min | {a0:.0} → {a1:.0} KiB, {as_:+.1} KiB/min | {al:+.1} KiB/min | {s0:.0} → {s1:.0} KiB, {ss:+.1} KiB/min |"
         );
     }
     let name_of = |d: u32| match d {
