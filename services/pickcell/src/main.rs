@@ -388,10 +388,12 @@ fn load_config(a: &ConfigArgs) -> Result<CellConfig> {
     Ok(CellConfig::load_with(a.config.as_deref(), &a.set)?)
 }
 
+#[global_allocator]
+static ALLOCATOR: runtime::CellAllocator = runtime::CellAllocator;
+
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     runtime::init_tracing(cli.json_logs);
-    runtime::keep_freed_memory();
     let r = match cli.command {
         Cmd::Run(a) => run(a, cli.json_logs),
         Cmd::Scene {

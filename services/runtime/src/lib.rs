@@ -585,25 +585,17 @@ impl Heartbeater {
     }
 }
 
-/// Lets the allocator keep freed blocks of up to 32 MiB for the next frame instead of handing
-/// them back to the kernel. Every frame allocates the same large buffers (normals, labels, the
-/// KD-tree's points: tens of MiB at 1280 × 1024); glibc maps blocks over 128 KiB afresh and
-/// unmaps them on free, so each frame paid a page fault per 4 KiB page (measured with `perf stat`
-/// on `cellbench match`: 11 700 faults and ≈ 40 ms of kernel time per frame). The memory kept is
-/// bounded by one frame's peak, so a long-lived stage stays flat (the soak bench checks it).
-/// A no-op on other C libraries.
-pub fn keep_freed_memory() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    {
-        const KEEP_BYTES: libc::c_int = 32 << 20; // glibc's largest mmap threshold on 64-bit
-        // SAFETY: mallopt only sets allocator parameters; called before the process has threads
-        // or after, it takes the allocator's own lock.
-        unsafe {
-            libc::mallopt(libc::M_MMAP_THRESHOLD, KEEP_BYTES);
-            libc::mallopt(libc::M_TRIM_THRESHOLD, 4 * KEEP_BYTES);
-        }
-    }
-}
+/// The allocator of every pickcell process (each binary's `#[global_allocator]`): mimalloc,
+/// not glibc's malloc. The stages allocate and free tens of MiB of per-frame buffers at 10 Hz,
+/// and the planner keeps eight frames' voxels and their index, freed out of order. Under glibc
+/// (its mmap threshold raised to 32 MiB so that a frame's buffers were not faulted in afresh
+/// every frame: 11 700 page faults and ≈ 40 ms of kernel time per frame in `cellbench match`)
+/// the planner's heap grew +610 KiB/min over 30 minutes while its allocated bytes stayed flat
+/// (heaptrack: 66–76 MB live throughout; the brk heap 89 → 97 MB in two minutes), and a
+/// `malloc_trim` every 50 cycles did not stop it. mimalloc's size-segregated pages do not
+/// fragment that way, and it keeps a freed page for a second before handing it back, so the
+/// next frame finds its buffers mapped (BENCHMARKS.md, Soak).
+pub use mimalloc::MiMalloc as CellAllocator;
 
 /// Sets up tracing: human-readable to stderr by default, JSON lines with `json`. The filter is
 /// `info` unless `RUST_LOG` says otherwise (a developer convenience, not configuration).

@@ -370,9 +370,12 @@ fn near_miss(s: &str) -> Result<Option<(f64, f64)>> {
     }
 }
 
+// The cell's allocator, so that what the bench times in-process is what the stages do.
+#[global_allocator]
+static ALLOCATOR: runtime::CellAllocator = runtime::CellAllocator;
+
 fn main() -> Result<()> {
     runtime::init_tracing(false);
-    runtime::keep_freed_memory();
     let cli = Cli::parse();
     let set = cli.set.clone();
     SETTINGS.get_or_init(|| cli.set);
