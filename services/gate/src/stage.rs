@@ -146,6 +146,13 @@ impl runtime::stage::CycleStage for GateStage<'_> {
         (self.cfg.gate.budget_ms * 1e6) as u64
     }
 
+    /// The ordered parts' calibrations, loaded before the first heartbeat: a gate restarted
+    /// mid-run loaded them on its first detection instead, which then took 41–167 ms against
+    /// 44 ms p50 (BENCHMARKS.md, Fault injection, 2026-12-24).
+    fn prewarm(&self) -> Vec<String> {
+        self.cfg.order.part_types()
+    }
+
     fn prepare(&mut self, part: &str) -> Result<Gate, String> {
         let g = Gate::for_part(self.cfg, part).map_err(|e: GatePrepareError| e.to_string())?;
         if let runtime::config::CameraSection::Sim(cam) = &self.cfg.camera

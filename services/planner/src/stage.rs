@@ -260,12 +260,7 @@ impl runtime::stage::CycleStage for PlannerStage<'_> {
     /// The ordered parts, so a planner that says it is up (a swapped-in one in shadow above
     /// all) plans them within its budget from the start.
     fn prewarm(&self) -> Vec<String> {
-        self.cfg
-            .order
-            .items
-            .iter()
-            .map(|i| i.part.clone())
-            .collect()
+        self.cfg.order.part_types()
     }
 
     /// A frame as it arrives (or is replaced before its verdict came): thinned to voxels

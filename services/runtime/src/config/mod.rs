@@ -672,6 +672,19 @@ mod tests {
     }
 
     #[test]
+    fn the_order_names_each_part_type_once_in_its_order() {
+        let text = apply_settings(
+            EMBEDDED_CELL_TOML,
+            Path::new("cell.toml"),
+            &[r#"order.items=[{ part = "l-bracket", count = 1 }, { part = "shaft", count = 2 }, { part = "l-bracket", count = 3 }]"#.to_string()],
+        )
+        .unwrap();
+        let c = load(&text).unwrap();
+        assert_eq!(c.order.part_types(), ["l-bracket", "shaft"]);
+        assert_eq!(c.order.first_part(), "l-bracket");
+    }
+
+    #[test]
     fn settings_override_the_file_and_meet_its_checks() {
         let with = |settings: &[&str]| {
             let s: Vec<String> = settings.iter().map(|s| s.to_string()).collect();

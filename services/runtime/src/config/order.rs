@@ -85,4 +85,16 @@ impl OrderSection {
     pub fn first_part(&self) -> &str {
         self.items.first().map_or("", |i| i.part.as_str())
     }
+
+    /// The part types of the items, each once, in order (what a stage prepares before it says
+    /// it is up).
+    pub fn part_types(&self) -> Vec<String> {
+        let mut out: Vec<String> = Vec::new();
+        for i in &self.items {
+            if !out.contains(&i.part) {
+                out.push(i.part.clone());
+            }
+        }
+        out
+    }
 }
