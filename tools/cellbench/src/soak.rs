@@ -258,23 +258,21 @@ pub fn soak(pickcell: &Path, minutes: f64, hz: f64, sample_s: f64, warmup_s: f64
             .filter(|(i, _)| ts[*i] >= warmup_s)
             .map(|(i, r)| (ts[*i] / 60.0, *r))
             .collect();
-        let trend = |f: fn(&Resident) -> u64| {
-            let x: Vec<f64> = kept.iter().map(|(t, _)| *t).collect();
-            let y: Vec<f64> = kept.iter().map(|(_, r)| f(r) as f64).collect();
+        let trend = |part: &[(f64, Resident)], f: fn(&Resident) -> u64| {
+            let x: Vec<f64> = part.iter().map(|(t, _)| *t).collect();
+            let y: Vec<f64> = part.iter().map(|(_, r)| f(r) as f64).collect();
             (
                 y.first().copied().unwrap_or(f64::NAN),
                 y.last().copied().unwrap_or(f64::NAN),
                 slope(&x, &y),
             )
         };
-        let (t0, t1, ts_) = trend(|r| r.total);
-        let (a0, a1, as_) = trend(|r| r.anon);
-        let (s0, s1, ss) = trend(|r| r.shmem);
+        let (t0, t1, ts_) = trend(&kept, |r| r.total);
+        let (a0, a1, as_) = trend(&kept, |r| r.anon);
+        let (s0, s1, ss) = trend(&kept, |r| r.shmem);
         // Memory an allocator is still settling into grows ever slower; a leak grows at one
         // rate: the later half's slope tells them apart.
-        let later = &kept[kept.len() / 2..];
-        let (x, y): (Vec<f64>, Vec<f64>) = later.iter().map(|(t, r)| (*t, r.anon as f64)).unzip();
-        let al = slope(&x, &y);
+        let (_, _, al) = trend(&kept[kept.len() / 2..], |r| r.anon);
         println!(
             "| {name} | {t0:.0} KiB | {t1:.0} KiB | {ts_:+.1} KiB/min | {a0:.0} → {a1:.0} KiB, {as_:+.1} KiB/min | {al:+.1} KiB/min | {s0:.0} → {s1:.0} KiB, {ss:+.1} KiB/min |"
         );
