@@ -418,6 +418,7 @@ fn main() -> Result<()> {
             peer_frames,
             export,
             unorganised,
+            warmed: Default::default(),
         }
         .run(),
         Cmd::Gate {

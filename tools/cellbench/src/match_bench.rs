@@ -81,6 +81,8 @@ pub struct MatchBench {
     pub export: Option<PathBuf>,
     /// Match on the valid points only (no image grid).
     pub unorganised: bool,
+    /// Set once the process's first, untimed find has run.
+    pub warmed: std::cell::Cell<bool>,
 }
 
 /// One frame's outcome.
@@ -391,6 +393,11 @@ impl MatchBench {
                 )
             };
             let m = &matchers[target];
+            if !self.warmed.replace(true) {
+                // The process's first find pays for its first page faults and allocator growth
+                // (2–5× a steady frame here): a cell's matcher pays that once, not per frame.
+                let _ = m.find(view, &info.base_from_camera, intrinsics);
+            }
             let out = m.find(view, &info.base_from_camera, intrinsics);
             let tm = &out.timings;
             let mut r = FrameResult {
