@@ -34,6 +34,7 @@ pub fn plan_truth(
     // The same, per σ level: pooled buckets mix levels whose errors may differ in sign.
     let mut pooled_sigma: [Calibration; 4] = Default::default();
     let mut pooled_mc: [McTally; 4] = Default::default();
+    let mut pooled_releases = Releases::default();
     let mut setups = 0;
     for set in sets {
         let (dir, names) = match set.as_str() {
@@ -58,8 +59,10 @@ pub fn plan_truth(
                     pose.name,
                     model.name()
                 );
-                let (all, by_sigma, mc) = one_setup(&cfg, &cam, cases, &dir, &names, opts)?;
+                let (all, by_sigma, mc, releases) =
+                    one_setup(&cfg, &cam, cases, &dir, &names, opts)?;
                 pooled.add(&all);
+                pooled_releases.add(&releases);
                 for (p, c) in pooled_sigma.iter_mut().zip(&by_sigma) {
                     p.add(c);
                 }
@@ -78,6 +81,7 @@ pub fn plan_truth(
             setups * cases
         );
         pooled.print();
+        pooled_releases.print();
         for (c, (sp, sd)) in pooled_sigma.iter().zip(SIGMAS) {
             println!("  σ {:.0} mm / {sd:.0}° alone:", sp * 1e3);
             c.print();
@@ -87,6 +91,62 @@ pub fn plan_truth(
         }
     }
     Ok(())
+}
+
+/// A setup's release counts, summed over setups for the pooled line.
+#[derive(Debug, Clone, Copy, Default)]
+struct Releases {
+    released: usize,
+    released_ok: usize,
+    no_plan: usize,
+    admitted: usize,
+    admitted_released: usize,
+    /// Per σ level: (cases admitting a plan, released for them).
+    per_sigma: [(usize, usize); 4],
+}
+
+impl Releases {
+    fn add(&mut self, o: &Releases) {
+        self.released += o.released;
+        self.released_ok += o.released_ok;
+        self.no_plan += o.no_plan;
+        self.admitted += o.admitted;
+        self.admitted_released += o.admitted_released;
+        for (a, b) in self.per_sigma.iter_mut().zip(&o.per_sigma) {
+            a.0 += b.0;
+            a.1 += b.1;
+        }
+    }
+
+    fn print(&self) {
+        let pct = |a: usize, b: usize| {
+            if b > 0 {
+                format!("{:.1} %", 100.0 * a as f64 / b as f64)
+            } else {
+                "–".into()
+            }
+        };
+        println!(
+            "  released plans: {}, truly singulated {} = {}; no plan at all: {}",
+            self.released,
+            self.released_ok,
+            pct(self.released_ok, self.released),
+            self.no_plan
+        );
+        println!(
+            "  cases admitting a singulating plan: {}; released for {} of them = {}",
+            self.admitted,
+            self.admitted_released,
+            pct(self.admitted_released, self.admitted)
+        );
+        for ((adm, rel), (sp, sd)) in self.per_sigma.iter().zip(SIGMAS) {
+            println!(
+                "  σ {:.0} mm / {sd:.0}°: released for {rel} of {adm} cases admitting a plan ({})",
+                sp * 1e3,
+                pct(*rel, *adm)
+            );
+        }
+    }
 }
 
 /// What `plan-truth` does besides the calibration.
@@ -233,7 +293,7 @@ fn one_setup(
     parts_dir: &std::path::Path,
     names: &[String],
     opts: &TruthOptions,
-) -> Result<(Calibration, [Calibration; 4], [McTally; 4])> {
+) -> Result<(Calibration, [Calibration; 4], [McTally; 4], Releases)> {
     let gripper = cfg.gripper.gripper();
     let prm = planner::stage::params_for(cfg);
     let parts: Vec<Arc<PartModel>> = names
@@ -592,5 +652,13 @@ fn one_setup(
     if opts.truth_mc > 0 {
         McTally::print_all(&mc, opts.truth_mc);
     }
-    Ok((calibration, by_sigma, mc))
+    let releases = Releases {
+        released,
+        released_ok,
+        no_plan,
+        admitted,
+        admitted_released,
+        per_sigma: per_sigma.map(|(adm, rel, _, _)| (adm, rel)),
+    };
+    Ok((calibration, by_sigma, mc, releases))
 }
