@@ -18,6 +18,9 @@ PC=target/release/pickcell
 rm -rf "$OUT"
 mkdir -p "$OUT/cal" "$OUT/eval" "$OUT/stereo-cal"
 cp config/calibration/*.toml "$OUT/cal/"
+# Every config below derives from this copy: an edit of config/cell.toml while the bench runs
+# (it takes a quarter of an hour) must not change it halfway.
+cp config/cell.toml "$OUT/cell.toml"
 CFG=config/zz-refit-bench.toml
 trap 'rm -f "$CFG"' EXIT
 make_cfg() { # seed calibration-dir
@@ -26,7 +29,7 @@ make_cfg() { # seed calibration-dir
         -e "s|^state-dir = \"../state\"|state-dir = \"$OUT/state\"|" \
         -e "s/^seed = 7$/seed = $1/" \
         -e 's/{ part = "shaft", count = 2, accuracy-mm = 2.0 },/{ part = "shaft", count = 1, accuracy-mm = 2.0 }, { part = "calibration-block", count = 1, accuracy-mm = 2.0 }, { part = "hex-prism", count = 1, accuracy-mm = 2.0 }, { part = "u-channel", count = 1, accuracy-mm = 2.0 },/' \
-        config/cell.toml >"$CFG"
+        "$OUT/cell.toml" >"$CFG"
 }
 echo "== collecting: $ORDERS orders on the stereo camera, shipped (structured-light) calibrations"
 for k in $(seq 1 "$ORDERS"); do
