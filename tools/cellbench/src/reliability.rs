@@ -101,8 +101,9 @@ struct Releases {
     no_plan: usize,
     admitted: usize,
     admitted_released: usize,
-    /// Per σ level: (cases admitting a plan, released for them).
-    per_sigma: [(usize, usize); 4],
+    /// Per σ level: (cases admitting a plan, released for them, released, released that
+    /// failed in the true scene).
+    per_sigma: [(usize, usize, usize, usize); 4],
 }
 
 impl Releases {
@@ -115,35 +116,36 @@ impl Releases {
         for (a, b) in self.per_sigma.iter_mut().zip(&o.per_sigma) {
             a.0 += b.0;
             a.1 += b.1;
+            a.2 += b.2;
+            a.3 += b.3;
         }
     }
 
+    /// The lines `plan-truth` prints per setup and pooled.
     fn print(&self) {
-        let pct = |a: usize, b: usize| {
-            if b > 0 {
-                format!("{:.1} %", 100.0 * a as f64 / b as f64)
-            } else {
-                "–".into()
-            }
-        };
+        let pct = |a: usize, b: usize| 100.0 * a as f64 / b.max(1) as f64;
         println!(
             "  released plans: {}, truly singulated {} = {}; no plan at all: {}",
             self.released,
             self.released_ok,
-            pct(self.released_ok, self.released),
+            if self.released > 0 {
+                format!("{:.1} %", pct(self.released_ok, self.released))
+            } else {
+                "–".into()
+            },
             self.no_plan
         );
         println!(
-            "  cases admitting a singulating plan: {}; released for {} of them = {}",
+            "  cases whose true scene admits a singulating plan (oracle planner at the true pose, checked in the true scene): {}; released for {} of them = {:.1} %",
             self.admitted,
             self.admitted_released,
             pct(self.admitted_released, self.admitted)
         );
-        for ((adm, rel), (sp, sd)) in self.per_sigma.iter().zip(SIGMAS) {
+        for ((adm, adm_rel, rel, rel_bad), (sp, sd)) in self.per_sigma.iter().zip(SIGMAS) {
             println!(
-                "  σ {:.0} mm / {sd:.0}°: released for {rel} of {adm} cases admitting a plan ({})",
+                "  σ {:.0} mm / {sd:.0}°: released for {adm_rel} of {adm} cases admitting a plan ({:.1} %); {rel} released, {rel_bad} failed in the true scene",
                 sp * 1e3,
-                pct(*rel, *adm)
+                pct(*adm_rel, *adm)
             );
         }
     }
@@ -607,26 +609,15 @@ fn one_setup(
         "planner calibration over {cases} cases (σ cycled over 1 mm/1°, 3 mm/2°, 6 mm/3°, 10 mm/4°; the estimate disturbed by that σ):"
     );
     calibration.print();
-    println!(
-        "  released plans: {released}, truly singulated {released_ok} = {}; no plan at all: {no_plan}",
-        if released > 0 {
-            format!("{:.1} %", 100.0 * released_ok as f64 / released as f64)
-        } else {
-            "–".into()
-        }
-    );
-    println!(
-        "  cases whose true scene admits a singulating plan (oracle planner at the true pose, checked in the true scene): {admitted}; released for {admitted_released} of them = {:.1} %",
-        100.0 * admitted_released as f64 / admitted.max(1) as f64
-    );
-    for (k, (adm, adm_rel, rel, rel_bad)) in per_sigma.iter().enumerate() {
-        println!(
-            "  σ {:.0} mm / {:.0}°: released for {adm_rel} of {adm} cases admitting a plan ({:.1} %); {rel} released, {rel_bad} failed in the true scene",
-            sigmas[k].0 * 1e3,
-            sigmas[k].1,
-            100.0 * *adm_rel as f64 / (*adm).max(1) as f64
-        );
-    }
+    let releases = Releases {
+        released,
+        released_ok,
+        no_plan,
+        admitted,
+        admitted_released,
+        per_sigma,
+    };
+    releases.print();
     println!(
         "  σ 1 mm by part type (cases / admitting a plan / released for those): {}",
         names
@@ -652,13 +643,5 @@ fn one_setup(
     if opts.truth_mc > 0 {
         McTally::print_all(&mc, opts.truth_mc);
     }
-    let releases = Releases {
-        released,
-        released_ok,
-        no_plan,
-        admitted,
-        admitted_released,
-        per_sigma: per_sigma.map(|(adm, rel, _, _)| (adm, rel)),
-    };
     Ok((calibration, by_sigma, mc, releases))
 }
