@@ -140,6 +140,75 @@ fn organised_normals(c: &CloudView, prm: &FeatureParams) -> Vec<Normal> {
         let n = (r - l).cross(&(uu - d)).try_normalize(1e-20)?;
         Some(if n.dot(&(camera - p0)) < 0.0 { -n } else { n })
     };
+    // Where the differences cross a depth jump: the plane of the window's points within 1.5
+    // baselines of the pixel in space (a jump's far side is not), if they spread in two
+    // directions and lie flat. Why: a face narrower than two baselines (the 6 mm top of a
+    // plate standing on edge, seen from above) had no pixel with a normal, so no segment.
+    let r2 = (1.5 * prm.normal_baseline_m).powi(2) as f32;
+    let patch_normal = |i: usize| -> Normal {
+        let p0 = c.point_f32(i)?;
+        let (u0, v0) = ((i % w) as isize, (i / w) as isize);
+        let kk = k as isize;
+        // The scatter about the pixel itself (no allocation: this runs for every pixel beside
+        // a jump).
+        let (mut n_pts, mut sum, mut sq) =
+            (0usize, Vector3::<f64>::zeros(), Matrix3::<f64>::zeros());
+        // Every other pixel of the window: a quarter of the look-ups, and a 6 mm face still
+        // gives eight of them.
+        let step = if kk >= 3 { 2 } else { 1 };
+        for dv in (-kk..=kk).step_by(step) {
+            for du in (-kk..=kk).step_by(step) {
+                let (u, v) = (u0 + du, v0 + dv);
+                if u < 0 || v < 0 || u >= w as isize || v >= h as isize {
+                    continue;
+                }
+                if let Some(q) = c.point_f32(v as usize * w + u as usize)
+                    && (q - p0).norm_squared() <= r2
+                {
+                    let d: Vector3<f64> = (q - p0).cast();
+                    n_pts += 1;
+                    sum += d;
+                    sq += d * d.transpose();
+                }
+            }
+        }
+        if n_pts < 6 {
+            return None;
+        }
+        let mean = sum / n_pts as f64;
+        let scatter = sq / n_pts as f64 - mean * mean.transpose();
+        let (n, var) = smallest_axis(&scatter)?;
+        // Spread across the face at least a millimetre each way, and flat: the smallest spread
+        // a twentieth of the other two (a step's two levels are not).
+        if var[1] < 1e-6 || var[0] > 0.05 * var[1] {
+            return None;
+        }
+        let n: Vector3<f32> = n.cast();
+        Some(if n.dot(&(camera - p0)) < 0.0 { -n } else { n })
+    };
+    // Only where all four neighbours returned and the second difference saw a jump: beside a
+    // hole in the returns the window has little to offer, and those pixels are many.
+    let jumps_across = |i: usize| -> bool {
+        let (Some(p0), Some(l), Some(r), Some(d), Some(uu)) = (
+            c.point_f32(i),
+            c.point_f32(i - k),
+            c.point_f32(i + k),
+            c.point_f32(i - k * w),
+            c.point_f32(i + k * w),
+        ) else {
+            return false;
+        };
+        (r - p0 - (p0 - l)).norm_squared() > j2 || (uu - p0 - (p0 - d)).norm_squared() > j2
+    };
+    let normal_at = |i: usize| {
+        normal_at(i).or_else(|| {
+            if jumps_across(i) {
+                patch_normal(i)
+            } else {
+                None
+            }
+        })
+    };
     if h <= 2 * k || w <= 2 * k {
         return out;
     }
@@ -199,6 +268,40 @@ fn plane_of_scatter(
         e.eigenvalues[idx[2]],
     ];
     (e.eigenvectors.column(idx[0]).into_owned(), centroid, var)
+}
+
+/// The eigenvalues of a symmetric 3 × 3 scatter matrix (smallest first) and the unit axis of the
+/// smallest, in closed form (the trigonometric solution of the characteristic cubic): a few
+/// dozen flops where `SymmetricEigen`'s iterations cost about ten times more, and this runs for
+/// every pixel beside a depth jump. `None` when that axis is not defined (two smallest equal).
+fn smallest_axis(m: &Matrix3<f64>) -> Option<(Vector3<f64>, [f64; 3])> {
+    let p1 = m[(0, 1)].powi(2) + m[(0, 2)].powi(2) + m[(1, 2)].powi(2);
+    let q = m.trace() / 3.0;
+    let p2 = (m[(0, 0)] - q).powi(2) + (m[(1, 1)] - q).powi(2) + (m[(2, 2)] - q).powi(2) + 2.0 * p1;
+    let p = (p2 / 6.0).sqrt();
+    // A zero or NaN scatter has no axis.
+    if p.is_nan() || p <= 0.0 {
+        return None;
+    }
+    let b = (m - Matrix3::identity() * q) / p;
+    let r = (b.determinant() / 2.0).clamp(-1.0, 1.0);
+    let phi = r.acos() / 3.0;
+    let largest = q + 2.0 * p * phi.cos();
+    let smallest = q + 2.0 * p * (phi + 2.0 * std::f64::consts::FRAC_PI_3).cos();
+    let middle = 3.0 * q - largest - smallest;
+    // The smallest's axis is orthogonal to every row of m − λ I: the longest cross product of
+    // two rows is the best conditioned.
+    let a = m - Matrix3::identity() * smallest;
+    let (r0, r1, r2) = (
+        a.row(0).transpose(),
+        a.row(1).transpose(),
+        a.row(2).transpose(),
+    );
+    let axis = [r0.cross(&r1), r0.cross(&r2), r1.cross(&r2)]
+        .into_iter()
+        .max_by(|x, y| x.norm_squared().total_cmp(&y.norm_squared()))?;
+    let axis = axis.try_normalize(1e-30)?;
+    Some((axis, [smallest, middle, largest]))
 }
 
 fn knn_normals(c: &CloudView, prm: &FeatureParams) -> Vec<Normal> {
@@ -618,6 +721,71 @@ mod tests {
             .filter(|n| n.cast::<f64>().angle(&expect) < 0.01)
             .count();
         assert!(good > pts.len() * 9 / 10, "{good}");
+    }
+
+    #[test]
+    fn a_face_narrower_than_two_baselines_gets_normals() {
+        // A strip 6 mm wide, 40 mm above the floor, seen straight down from 1 m with 1 mm
+        // pixels (the top of a plate standing on edge): every central difference of the 4 mm
+        // baseline crosses one of its edges, so only the patch fallback can give it normals.
+        let (w, h, f) = (120usize, 100usize, 1000.0);
+        let on_strip = |x: f64| (x * 0.96).abs() < 0.003;
+        let pts = render(w, h, f, |x, _| Some(if on_strip(x) { 0.96 } else { 1.0 }));
+        let c = CloudView {
+            points: &pts,
+            width: w,
+            height: h,
+            camera: Point3::new(0.0, 0.0, 1.0),
+            pixel_m: 0.001,
+        };
+        let ns = normals(&c, &FeatureParams::default());
+        let (mut strip, mut with_normal) = (0, 0);
+        for j in 10..h - 10 {
+            for i in 0..w {
+                let x = (i as f64 - w as f64 / 2.0) / f;
+                if !on_strip(x) {
+                    continue;
+                }
+                strip += 1;
+                if let Some(n) = ns[j * w + i] {
+                    with_normal += 1;
+                    assert!(n.cast::<f64>().angle(&Vector3::z()) < 0.02, "{n:?}");
+                }
+            }
+        }
+        assert!(strip > 300, "{strip}");
+        assert!(with_normal * 10 >= strip * 9, "{with_normal} of {strip}");
+        // Nothing beside the strip averages its two levels: every normal on the image is up.
+        for n in ns.iter().flatten() {
+            assert!(n.cast::<f64>().angle(&Vector3::z()) < 0.02, "{n:?}");
+        }
+    }
+
+    #[test]
+    fn the_closed_form_axis_agrees_with_the_iterative_one() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+        for _ in 0..500 {
+            // Scatters like a pixel's window: spreads of millimetres, a thin third axis.
+            let rot = nalgebra::Rotation3::from_scaled_axis(Vector3::new(
+                rng.random_range(-3.0..3.0),
+                rng.random_range(-3.0..3.0),
+                rng.random_range(-3.0..3.0),
+            ));
+            let d = Matrix3::from_diagonal(&Vector3::new(
+                rng.random_range(1e-9..1e-7),
+                rng.random_range(1e-6..1e-5),
+                rng.random_range(1e-5..4e-5),
+            ));
+            let m = rot.matrix() * d * rot.matrix().transpose();
+            let (n0, _, v0) = plane_of_scatter(m, Vector3::zeros());
+            let (n1, v1) = smallest_axis(&m).expect("a defined axis");
+            assert!(n0.dot(&n1).abs() > 1.0 - 1e-9, "{n0:?} {n1:?}");
+            for k in 0..3 {
+                assert!((v0[k] - v1[k]).abs() < 1e-12, "{v0:?} {v1:?}");
+            }
+        }
+        assert!(smallest_axis(&Matrix3::zeros()).is_none());
     }
 
     fn cuboid_scene() -> (Vec<PointXyz>, Point3<f64>) {
