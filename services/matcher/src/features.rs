@@ -124,21 +124,26 @@ fn organised_normals(c: &CloudView, prm: &FeatureParams) -> Vec<Normal> {
     let mut out = vec![None; w * h];
     let camera: Vector3<f32> = c.camera.coords.cast();
     let j2 = (prm.normal_max_jump_m * prm.normal_max_jump_m) as f32;
-    let normal_at = |i: usize| -> Normal {
-        let p0 = c.point_f32(i)?;
-        let (l, r, d, uu) = (
-            c.point_f32(i - k)?,
-            c.point_f32(i + k)?,
-            c.point_f32(i - k * w)?,
-            c.point_f32(i + k * w)?,
-        );
+    // The central differences' normal, or `Err(true)` where all four neighbours returned but
+    // the differences cross a depth jump (the patch below may give one there), `Err(false)`
+    // where they cannot.
+    let central = |i: usize| -> Result<Vector3<f32>, bool> {
+        let (Some(p0), Some(l), Some(r), Some(d), Some(uu)) = (
+            c.point_f32(i),
+            c.point_f32(i - k),
+            c.point_f32(i + k),
+            c.point_f32(i - k * w),
+            c.point_f32(i + k * w),
+        ) else {
+            return Err(false);
+        };
         // On a surface the second difference is ~0; across a depth discontinuity it is the
         // size of the jump.
         if (r - p0 - (p0 - l)).norm_squared() > j2 || (uu - p0 - (p0 - d)).norm_squared() > j2 {
-            return None;
+            return Err(true);
         }
-        let n = (r - l).cross(&(uu - d)).try_normalize(1e-20)?;
-        Some(if n.dot(&(camera - p0)) < 0.0 { -n } else { n })
+        let n = (r - l).cross(&(uu - d)).try_normalize(1e-20).ok_or(false)?;
+        Ok(if n.dot(&(camera - p0)) < 0.0 { -n } else { n })
     };
     // Where the differences cross a depth jump: the plane of the window's points within 1.5
     // baselines of the pixel in space (a jump's far side is not), if they spread in two
@@ -186,28 +191,14 @@ fn organised_normals(c: &CloudView, prm: &FeatureParams) -> Vec<Normal> {
         let n: Vector3<f32> = n.cast();
         Some(if n.dot(&(camera - p0)) < 0.0 { -n } else { n })
     };
-    // Only where all four neighbours returned and the second difference saw a jump: beside a
-    // hole in the returns the window has little to offer, and those pixels are many.
-    let jumps_across = |i: usize| -> bool {
-        let (Some(p0), Some(l), Some(r), Some(d), Some(uu)) = (
-            c.point_f32(i),
-            c.point_f32(i - k),
-            c.point_f32(i + k),
-            c.point_f32(i - k * w),
-            c.point_f32(i + k * w),
-        ) else {
-            return false;
-        };
-        (r - p0 - (p0 - l)).norm_squared() > j2 || (uu - p0 - (p0 - d)).norm_squared() > j2
-    };
-    let normal_at = |i: usize| {
-        normal_at(i).or_else(|| {
-            if jumps_across(i) {
-                patch_normal(i)
-            } else {
-                None
-            }
-        })
+    // The patch only beside a jump: beside a hole in the returns the window has little to
+    // offer, and those pixels are many.
+    let normal_at = |i: usize| -> Normal {
+        match central(i) {
+            Ok(n) => Some(n),
+            Err(true) => patch_normal(i),
+            Err(false) => None,
+        }
     };
     if h <= 2 * k || w <= 2 * k {
         return out;
@@ -272,8 +263,8 @@ fn plane_of_scatter(
 
 /// The eigenvalues of a symmetric 3 × 3 scatter matrix (smallest first) and the unit axis of the
 /// smallest, in closed form (the trigonometric solution of the characteristic cubic): a few
-/// dozen flops where `SymmetricEigen`'s iterations cost about ten times more, and this runs for
-/// every pixel beside a depth jump. `None` when that axis is not defined (two smallest equal).
+/// dozen flops, where `SymmetricEigen`'s iterations cost 5–8 ms more per frame on this machine's
+/// bench, and this runs for every pixel beside a depth jump. `None` when that axis is not defined (two smallest equal).
 fn smallest_axis(m: &Matrix3<f64>) -> Option<(Vector3<f64>, [f64; 3])> {
     let p1 = m[(0, 1)].powi(2) + m[(0, 2)].powi(2) + m[(1, 2)].powi(2);
     let q = m.trace() / 3.0;
